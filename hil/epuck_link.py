@@ -1,0 +1,800 @@
+"""Robot links: e-puck protocols over pyserial transports, one worker per robot.
+
+Public API (what the trial runner uses)::
+
+    link = open_link(url, protocol, name, **opts)        # url: /dev/rfcomm0, COM5,
+                                                          #   socket://host:port, a pty path
+    link = open_loopback_link(virtual_robot, protocol, name, **opts)   # in-process
+    # (open_link("loopback", protocol, name, robot=virtual_robot) is the same)
+
+    link.command_speeds(left_steps_per_s, right_steps_per_s) -> int   # non-blocking; 0 = refused
+    link.wait_acked(seq, timeout_s) -> bool
+    link.stop(wait_ack=True, timeout_s=0.5) -> bool
+    link.estop() / link.release_estop()                  # latched stop, any thread
+    link.state          # "connecting" | "connected" | "lost" | "closed"
+    link.wait_connected(timeout_s) -> bool
+    link.health() -> dict
+    link.close(timeout_s=1.0)                             # sends stop first
+
+    group = LinkGroup(links)                              # iterable of links, keyed by name
+    group.send_all({name: (l, r)}, wait=False, timeout_s=None) -> dict[str, bool] | None
+    group.stop_all(wait_ack=True, timeout_s=0.5) -> dict[str, bool]
+    group.estop(); group.release_estop()
+    group.lost() -> list[str]; group.states(); group.health()
+    group.close()
+
+``protocol`` is one of :data:`PROTOCOLS`:
+
+* ``"epuck1-text"``: SerCom text; drive = ``D,l,r`` acknowledged by ``d``,
+  stop = ``S`` / ``s``, keep-alive = ``b`` (battery).
+* ``"epuck1-binary"``: chain ``-D l r -E 00``; the acknowledgement is the
+  robot echoing the commanded speeds (a mismatch means desync: flush and send
+  again once); stop = ``-D 0 0 -E``; keep-alive = ``-b``.
+* ``"epuck2"`` (Bluetooth): the GCtronic cycle ``F7 + 19 B + F8 + 00`` answered
+  by the 103-byte sensor packet (the acknowledgement); keep-alive = ``-b``.
+* ``"epuck2-wifi"``: ``0x80, 0x02, 19 B`` answered by the tagged 0x02 sensor
+  packet; keep-alive repeats the last acknowledged speeds.
+
+Semantics:
+
+* Every link has a worker thread.  ``command_speeds`` only puts the command in
+  a one-slot mailbox (latest command wins) and wakes the worker, so a slow or
+  dead link never delays the caller or the other links.
+* A command is refused (returns 0) unless the link is ``connected`` and not
+  e-stopped: nothing queued while a link is down is ever sent later.
+* An exchange without its acknowledgement within ``timeout_s`` (default
+  0.05 s), or any transport error, marks the link ``lost``; the worker then
+  stops writing, closes the port and reopens it in the background with
+  exponential back-off (``backoff_initial_s`` .. ``backoff_max_s``).  A
+  reconnection is complete (``connected``) only once a STOP has been sent and
+  acknowledged; only then are drive commands accepted again.
+* When idle for ``keepalive_s`` the worker polls the battery, so a dead link
+  is noticed even without commands, and ``health()["battery_raw"]`` stays fresh.
+* ``close()`` sends a stop first (reconnecting once if needed); links still
+  open at interpreter exit are closed by an ``atexit`` hook.
+"""
+from __future__ import annotations
+
+import atexit
+import os
+import select
+import threading
+import time
+import weakref
+from dataclasses import dataclass
+from typing import Callable, Iterable, Mapping, Protocol
+
+import serial
+
+from hil import epuck_codec as C
+
+PROTOCOLS = ("epuck1-text", "epuck1-binary", "epuck2", "epuck2-wifi")
+STATES = ("connecting", "connected", "lost", "closed")
+MAX_STEPS_PER_S = {"epuck1-text": 1000, "epuck1-binary": 1000, "epuck2": 1100,
+                   "epuck2-wifi": 1100}
+PYSERIAL_SCHEMES = ("socket", "rfc2217", "loop", "spy", "alt", "hwgrep")
+
+
+class LinkError(Exception):
+    """A transport failed or the robot did not answer."""
+
+
+class LinkTimeout(LinkError):
+    """No acknowledgement within the link's timeout."""
+
+
+# ================================================================ transports
+class Transport(Protocol):
+    """What a link needs from a byte pipe (pyserial port, in-process loopback)."""
+
+    def write(self, data: bytes) -> None: ...
+
+    def read(self, timeout_s: float) -> bytes: ...   # what arrived within timeout_s (maybe b"")
+
+    def discard_input(self) -> int: ...
+
+    def close(self) -> None: ...
+
+
+def check_url(url: str, require_exists: bool = True) -> str:
+    """Validate a link URL; return it.  Raises ValueError with the reason."""
+    if not isinstance(url, str) or not url.strip():
+        raise ValueError(f"link URL must be a non-empty string, got {url!r}")
+    if url == "loopback":
+        raise ValueError("url 'loopback' needs a virtual robot: use "
+                         "open_loopback_link(robot, protocol, name) or "
+                         "open_link('loopback', protocol, name, robot=robot)")
+    if "://" in url:
+        scheme, rest = url.split("://", 1)
+        if scheme not in PYSERIAL_SCHEMES:
+            raise ValueError(f"unsupported URL scheme {scheme!r} in {url!r}; use a device "
+                             f"path, a pty path or one of {[s + '://' for s in PYSERIAL_SCHEMES]}")
+        if scheme == "socket":
+            hostport = rest.split("?", 1)[0].rstrip("/")
+            host, _, port = hostport.rpartition(":")
+            if not host or not port.isdigit() or not 0 < int(port) < 65536:
+                raise ValueError(f"bad socket URL {url!r}: expected socket://HOST:PORT "
+                                 "(e.g. socket://192.168.1.20:1000)")
+        return url
+    if require_exists and url.startswith("/") and not os.path.exists(url):
+        raise ValueError(f"no such device {url!r} (for Bluetooth run `rfcomm bind` first)")
+    return url
+
+
+class SerialTransport:
+    """A pyserial port (``serial.serial_for_url``) as a link transport.
+
+    The port is opened non-blocking (``timeout=0``); :meth:`read` waits with
+    ``select`` on the port's file descriptor where there is one (POSIX ports,
+    ``socket://``) and polls ``in_waiting`` otherwise (Windows COM ports)."""
+
+    def __init__(self, url: str, *, baudrate: int = 115200, write_timeout_s: float = 0.1,
+                 **serial_kwargs) -> None:
+        self.url = url
+        try:
+            self._port = serial.serial_for_url(url, baudrate=baudrate, timeout=0,
+                                               write_timeout=write_timeout_s, **serial_kwargs)
+        except (serial.SerialException, ValueError, OSError) as e:
+            raise LinkError(f"cannot open {url!r}: {e}") from e
+        try:
+            self._fd = self._port.fileno()
+        except Exception:
+            self._fd = None
+
+    def write(self, data: bytes) -> None:
+        try:
+            self._port.write(data)
+        except (serial.SerialException, OSError, ValueError) as e:
+            raise LinkError(f"write to {self.url!r} failed: {e}") from e
+
+    def read(self, timeout_s: float) -> bytes:
+        try:
+            if self._fd is not None:
+                r, _, _ = select.select([self._fd], [], [], max(0.0, timeout_s))
+                return self._port.read(65536) if r else b""
+            deadline = time.monotonic() + max(0.0, timeout_s)
+            while True:
+                n = self._port.in_waiting
+                if n:
+                    return self._port.read(n)
+                if time.monotonic() >= deadline:
+                    return b""
+                time.sleep(0.0005)
+        except (serial.SerialException, OSError, ValueError, TypeError) as e:
+            raise LinkError(f"read from {self.url!r} failed: {e}") from e
+
+    def discard_input(self) -> int:
+        try:
+            n = self._port.in_waiting
+            self._port.reset_input_buffer()
+            return n
+        except (serial.SerialException, OSError, ValueError, TypeError) as e:
+            raise LinkError(f"flush of {self.url!r} failed: {e}") from e
+
+    def close(self) -> None:
+        try:
+            self._port.close()
+        except Exception:
+            pass
+
+
+# ================================================================== dialects
+@dataclass
+class _Exchange:
+    request: bytes
+    chain: list | None                      # binary chain (decoder expectation)
+    accept: Callable[[object], str | None]  # reply -> "ack" | "retry" | None
+
+
+class _TextDialect:
+    def new_decoder(self):
+        return C.TextReplyDecoder()
+
+    def begin(self, decoder, ex: _Exchange) -> None:
+        decoder.reset()
+
+    @staticmethod
+    def _ack(letter):
+        def accept(rep):
+            if isinstance(rep, C.Ack) and rep.letter == letter:
+                return "ack"
+            return "retry" if isinstance(rep, C.NotFound) else None
+        return accept
+
+    def drive(self, left: int, right: int) -> _Exchange:
+        return _Exchange(C.encode_text_command(C.SetSpeed(left, right)), None, self._ack("d"))
+
+    def stop(self) -> _Exchange:
+        return _Exchange(C.encode_text_command(C.Stop()), None, self._ack("s"))
+
+    def poll(self, speeds) -> _Exchange:
+        return _Exchange(C.encode_text_command(C.GetBattery()), None,
+                         lambda rep: "ack" if isinstance(rep, C.Battery) else
+                         ("retry" if isinstance(rep, C.NotFound) else None))
+
+
+class _BinaryDialect:
+    def new_decoder(self):
+        return C.BinaryReplyDecoder()
+
+    def begin(self, decoder, ex: _Exchange) -> None:
+        decoder.reset()
+        decoder.expect(ex.chain)
+
+    @staticmethod
+    def _chain_ex(chain, accept) -> _Exchange:
+        return _Exchange(C.encode_binary_chain(chain), chain, accept)
+
+    def drive(self, left: int, right: int) -> _Exchange:
+        want = C.Speeds(left, right)
+        return self._chain_ex([C.SetSpeed(left, right), C.GetSpeed()],
+                              lambda rep: "ack" if rep == want else "retry")
+
+    def stop(self) -> _Exchange:
+        return self.drive(0, 0)
+
+    def poll(self, speeds) -> _Exchange:
+        return self._chain_ex([C.GetBattery()],
+                              lambda rep: "ack" if isinstance(rep, C.Battery) else None)
+
+
+class _Epuck2Dialect(_BinaryDialect):
+    def drive(self, left: int, right: int) -> _Exchange:
+        chain = [C.SetActuators(C.Actuators(left=left, right=right)), C.GetSensors()]
+        return self._chain_ex(chain, lambda rep: "ack" if isinstance(rep, C.SensorPacket) else None)
+
+
+class _WifiDialect:
+    def new_decoder(self):
+        return C.WifiReplyDecoder()
+
+    def begin(self, decoder, ex: _Exchange) -> None:
+        decoder.reset()
+
+    def drive(self, left: int, right: int) -> _Exchange:
+        req = C.WifiRequest(C.WIFI_REQ_SENSORS, C.Actuators(left=left, right=right))
+        return _Exchange(C.encode_wifi_request(req), None,
+                         lambda rep: "ack" if isinstance(rep, C.SensorPacket) else None)
+
+    def stop(self) -> _Exchange:
+        return self.drive(0, 0)
+
+    def poll(self, speeds) -> _Exchange:
+        return self.drive(*speeds)       # every WiFi request carries the actuators
+
+
+_DIALECTS = {"epuck1-text": _TextDialect, "epuck1-binary": _BinaryDialect,
+             "epuck2": _Epuck2Dialect, "epuck2-wifi": _WifiDialect}
+
+
+def check_protocol(protocol: str) -> str:
+    if protocol not in _DIALECTS:
+        raise ValueError(f"unknown e-puck protocol {protocol!r}; expected one of {list(PROTOCOLS)}")
+    return protocol
+
+
+def _percentile_ms(values, q: float) -> float | None:
+    if not values:
+        return None
+    s = sorted(values)
+    k = min(len(s) - 1, max(0, int(round(q * (len(s) - 1)))))
+    return s[k] * 1000.0
+
+
+_OPEN_LINKS: "weakref.WeakSet[EpuckLink]" = weakref.WeakSet()
+
+
+# ===================================================================== link
+class EpuckLink:
+    """One robot's link: a worker thread owning the transport (see module doc).
+
+    ``connect`` is a zero-argument callable returning a fresh
+    :class:`Transport`; it is called again on every reconnection."""
+
+    def __init__(self, name: str, protocol: str, connect: Callable[[], Transport], *,
+                 url: str = "", timeout_s: float = 0.05, backoff_initial_s: float = 0.05,
+                 backoff_max_s: float = 1.0, keepalive_s: float | None = 0.5,
+                 max_steps_per_s: int | None = None, history: int = 1000) -> None:
+        check_protocol(protocol)
+        if timeout_s <= 0:
+            raise ValueError(f"timeout_s must be positive, got {timeout_s}")
+        self.name = name
+        self.protocol = protocol
+        self.url = url
+        self.timeout_s = float(timeout_s)
+        self.backoff_initial_s = float(backoff_initial_s)
+        self.backoff_max_s = float(backoff_max_s)
+        self.keepalive_s = keepalive_s
+        self.max_steps_per_s = int(max_steps_per_s or MAX_STEPS_PER_S[protocol])
+        self._connect = connect
+        self._dialect = _DIALECTS[protocol]()
+        self._decoder = self._dialect.new_decoder()
+        self._cv = threading.Condition()
+        self._state = "connecting"
+        self._tr: Transport | None = None
+        self._pending = None           # (kind, seq, left, right, t_enqueued)
+        self._seq = 0
+        self._acked_seq = 0
+        self._failed_seq = 0
+        self._closing = False
+        self._estopped = False
+        self._speeds = (0, 0)          # last acknowledged
+        self._last_io = time.monotonic()
+        self._rtt = _Ring(history)
+        self._handoff = _Ring(history)
+        self._count = dict(exchanges=0, acked=0, timeouts=0, errors=0, reconnects=0,
+                           retries=0, refused_commands=0, banners=0, not_found=0, stray=0,
+                           discarded_bytes=0, stops_acked=0)
+        self._battery_raw: int | None = None
+        self._battery_t: float | None = None
+        self._last_error = ""
+        self._ever_connected = False
+        self._thread = threading.Thread(target=self._run, name=f"epuck-link-{name}", daemon=True)
+        _OPEN_LINKS.add(self)
+        self._thread.start()
+
+    # ------------------------------------------------------------ caller API
+    @property
+    def state(self) -> str:
+        return self._state
+
+    def _check_speed(self, what: str, v) -> int:
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise TypeError(f"{what} must be a number of steps/s, got {v!r}") from None
+        if f != f or f in (float("inf"), float("-inf")):
+            raise ValueError(f"{what} must be finite, got {v!r}")
+        m = self.max_steps_per_s
+        return max(-m, min(m, int(round(f))))
+
+    def command_speeds(self, left_steps_per_s, right_steps_per_s) -> int:
+        """Hand wheel speeds to the worker (latest wins); never blocks.
+
+        Returns a sequence number for :meth:`wait_acked`, or 0 when the
+        command is refused (link not connected, e-stopped or closing)."""
+        left = self._check_speed("left_steps_per_s", left_steps_per_s)
+        right = self._check_speed("right_steps_per_s", right_steps_per_s)
+        with self._cv:
+            if self._state != "connected" or self._estopped or self._closing:
+                self._count["refused_commands"] += 1
+                return 0
+            self._seq += 1
+            self._pending = ("drive", self._seq, left, right, time.monotonic())
+            self._cv.notify_all()
+            return self._seq
+
+    def _request_stop(self) -> int:
+        # caller holds self._cv
+        if self._state != "connected" or self._closing:
+            return 0
+        self._seq += 1
+        self._pending = ("stop", self._seq, 0, 0, time.monotonic())
+        self._cv.notify_all()
+        return self._seq
+
+    def request_stop(self) -> int:
+        """Hand a stop to the worker (latest wins); sequence number or 0."""
+        with self._cv:
+            return self._request_stop()
+
+    def stop(self, wait_ack: bool = True, timeout_s: float = 0.5) -> bool:
+        """Stop the robot.  With ``wait_ack`` wait for the acknowledgement.
+
+        Returns True once acknowledged (False when not waiting, on timeout, or
+        when the link is down -- its reconnection sends a stop first anyway)."""
+        with self._cv:
+            seq = self._request_stop()
+        if not seq or not wait_ack:
+            return False
+        return self.wait_acked(seq, timeout_s)
+
+    def estop(self) -> None:
+        """Latched stop from any thread: stop now, refuse drives until released."""
+        with self._cv:
+            self._estopped = True
+            self._request_stop()
+
+    def release_estop(self) -> None:
+        with self._cv:
+            self._estopped = False
+
+    @property
+    def estopped(self) -> bool:
+        return self._estopped
+
+    def wait_acked(self, seq: int, timeout_s: float) -> bool:
+        """Wait until command ``seq`` (or a later one) is acknowledged, the
+        link is marked lost, or ``timeout_s`` passes; True if acknowledged."""
+        if not seq:
+            return False
+        with self._cv:
+            self._cv.wait_for(lambda: self._acked_seq >= seq or self._failed_seq >= seq
+                              or self._state == "closed", timeout_s)
+            return self._acked_seq >= seq
+
+    def wait_connected(self, timeout_s: float) -> bool:
+        with self._cv:
+            return self._cv.wait_for(lambda: self._state in ("connected", "closed"),
+                                     timeout_s) and self._state == "connected"
+
+    def health(self) -> dict:
+        """Figures for the status page (latencies in ms)."""
+        with self._cv:
+            now = time.monotonic()
+            return dict(name=self.name, protocol=self.protocol, url=self.url,
+                        state=self._state, estopped=self._estopped,
+                        latency_ms_median=_percentile_ms(self._rtt.values(), 0.5),
+                        latency_ms_p99=_percentile_ms(self._rtt.values(), 0.99),
+                        handoff_ms_median=_percentile_ms(self._handoff.values(), 0.5),
+                        handoff_ms_p99=_percentile_ms(self._handoff.values(), 0.99),
+                        battery_raw=self._battery_raw,
+                        battery_age_s=None if self._battery_t is None else now - self._battery_t,
+                        last_speeds=self._speeds, last_error=self._last_error,
+                        **self._count)
+
+    def close(self, timeout_s: float = 1.0, wait: bool = True) -> None:
+        """Stop the robot, close the port, end the worker."""
+        with self._cv:
+            self._closing = True
+            self._pending = None
+            self._cv.notify_all()
+        if wait:
+            self.join(timeout_s)
+
+    def join(self, timeout_s: float = 1.0) -> None:
+        if threading.current_thread() is not self._thread:
+            self._thread.join(timeout_s)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"<EpuckLink {self.name} {self.protocol} {self.url or ''} {self._state}>"
+
+    # --------------------------------------------------------------- worker
+    def _run(self) -> None:
+        backoff = self.backoff_initial_s
+        try:
+            while not self._closing:
+                if self._tr is None:
+                    if self._connect_once():
+                        backoff = self.backoff_initial_s
+                        continue
+                    with self._cv:
+                        self._cv.wait_for(lambda: self._closing, backoff)
+                    backoff = min(backoff * 2, self.backoff_max_s)
+                    continue
+                job = self._take_job()
+                if job is not None:
+                    self._run_job(job)
+        except BaseException as e:          # a bug must not leave a robot driving
+            self._last_error = f"worker crashed: {e!r}"
+            raise
+        finally:
+            self._shutdown()
+
+    def _connect_once(self) -> bool:
+        try:
+            tr = self._connect()
+        except Exception as e:
+            with self._cv:
+                self._count["errors"] += 1
+                self._last_error = f"open failed: {e}"
+                self._set_state("lost")
+            return False
+        self._tr = tr
+        try:
+            self._exchange(self._dialect.stop())
+        except LinkError as e:
+            self._lose(e)
+            return False
+        with self._cv:
+            if self._ever_connected:
+                self._count["reconnects"] += 1
+            self._ever_connected = True
+            self._count["stops_acked"] += 1
+            self._speeds = (0, 0)
+            self._failed_seq = self._seq
+            self._set_state("connected")
+        return True
+
+    def _set_state(self, state: str) -> None:
+        # caller holds self._cv
+        if self._state != "closed":
+            self._state = state
+        self._cv.notify_all()
+
+    def _take_job(self):
+        with self._cv:
+            while not self._closing:
+                if self._pending is not None:
+                    job, self._pending = self._pending, None
+                    return job
+                if self.keepalive_s is None:
+                    self._cv.wait()
+                    continue
+                left = self._last_io + self.keepalive_s - time.monotonic()
+                if left <= 0:
+                    return ("poll", 0, *self._speeds, time.monotonic())
+                self._cv.wait(left)
+        return None
+
+    def _run_job(self, job) -> None:
+        kind, seq, left, right, t_enq = job
+        if kind == "drive":
+            ex = self._dialect.drive(left, right)
+        elif kind == "stop":
+            ex = self._dialect.stop()
+        else:
+            ex = self._dialect.poll(self._speeds)
+        try:
+            self._exchange(ex, t_enq if kind != "poll" else None)
+        except LinkError as e:
+            self._lose(e)
+            return
+        with self._cv:
+            if kind != "poll":
+                self._speeds = (left, right)
+                self._acked_seq = max(self._acked_seq, seq)
+            if kind == "stop":
+                self._count["stops_acked"] += 1
+            self._cv.notify_all()
+
+    def _observe(self, rep) -> None:
+        if isinstance(rep, C.Battery):
+            self._battery_raw, self._battery_t = rep.raw, time.monotonic()
+        elif isinstance(rep, C.SensorPacket):
+            self._battery_raw, self._battery_t = rep.battery_raw, time.monotonic()
+        elif isinstance(rep, C.Banner):
+            self._count["banners"] += 1
+        elif isinstance(rep, C.NotFound):
+            self._count["not_found"] += 1
+        elif isinstance(rep, C.Stray):
+            self._count["stray"] += 1
+
+    def _send(self, ex: _Exchange) -> float:
+        tr = self._tr
+        self._dialect.begin(self._decoder, ex)
+        self._count["discarded_bytes"] += tr.discard_input() or 0
+        t0 = time.monotonic()
+        tr.write(ex.request)
+        return t0
+
+    def _exchange(self, ex: _Exchange, t_enqueued: float | None = None):
+        """Write one request and read until it is acknowledged (or raise)."""
+        tr = self._tr
+        self._count["exchanges"] += 1
+        try:
+            t0 = self._send(ex)
+            if t_enqueued is not None:
+                self._handoff.add(t0 - t_enqueued)
+            retried = False
+            deadline = t0 + self.timeout_s
+            while True:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise LinkTimeout(f"{self.name}: no acknowledgement within "
+                                      f"{self.timeout_s * 1000:.0f} ms")
+                data = tr.read(left)
+                if not data:
+                    continue
+                for rep in self._decoder.feed(data):
+                    self._observe(rep)
+                    verdict = ex.accept(rep)
+                    if verdict == "ack":
+                        now = time.monotonic()
+                        self._rtt.add(now - t0)
+                        self._last_io = now
+                        self._count["acked"] += 1
+                        return rep
+                    if verdict == "retry" and not retried:
+                        retried = True
+                        self._count["retries"] += 1
+                        t0 = self._send(ex)
+                        deadline = t0 + self.timeout_s
+                        break
+        except LinkError:
+            raise
+        except Exception as e:             # transport-specific errors (OSError, ...)
+            raise LinkError(f"{self.name}: {e!r}") from e
+
+    def _lose(self, err: Exception) -> None:
+        with self._cv:
+            self._count["timeouts" if isinstance(err, LinkTimeout) else "errors"] += 1
+            self._last_error = str(err)
+            self._pending = None
+            self._failed_seq = self._seq
+            self._set_state("lost")
+        tr, self._tr = self._tr, None       # stop writing: close, reopen later
+        if tr is not None:
+            try:
+                tr.close()
+            except Exception:
+                pass
+
+    def _shutdown(self) -> None:
+        """Worker exit: stop the robot (reconnecting once if needed), close."""
+        try:
+            if self._tr is None:
+                self._connect_once()        # sends and awaits a stop
+            else:
+                try:
+                    self._exchange(self._dialect.stop())
+                except LinkError:
+                    try:                     # one more chance
+                        self._exchange(self._dialect.stop())
+                    except LinkError as e:
+                        self._last_error = f"final stop not acknowledged: {e}"
+        except Exception as e:
+            self._last_error = f"final stop failed: {e!r}"
+        finally:
+            tr, self._tr = self._tr, None
+            if tr is not None:
+                try:
+                    tr.close()
+                except Exception:
+                    pass
+            with self._cv:
+                self._state = "closed"
+                self._cv.notify_all()
+            _OPEN_LINKS.discard(self)
+
+
+class _Ring:
+    """Fixed-size ring of floats (latency samples)."""
+
+    def __init__(self, n: int) -> None:
+        self._v: list[float] = []
+        self._n = n
+        self._i = 0
+
+    def add(self, x: float) -> None:
+        if len(self._v) < self._n:
+            self._v.append(x)
+        else:
+            self._v[self._i] = x
+            self._i = (self._i + 1) % self._n
+
+    def values(self) -> list[float]:
+        return list(self._v)
+
+
+# ================================================================= factories
+_TRANSPORT_OPTS = ("baudrate", "write_timeout_s", "require_exists")
+
+
+def open_link(url: str, protocol: str, name: str, *, robot=None, **opts) -> EpuckLink:
+    """Open a link to a robot at ``url`` (device path, ``socket://host:port``,
+    pty path; or ``"loopback"`` with ``robot=`` a virtual robot).
+
+    Transport options: ``baudrate`` (115200), ``write_timeout_s`` (0.1),
+    ``require_exists`` (True: a missing device path is an error now).  Link
+    options: see :class:`EpuckLink` (``timeout_s``, ``backoff_initial_s``,
+    ``backoff_max_s``, ``keepalive_s``, ``max_steps_per_s``).  Returns at once;
+    the worker connects in the background (see ``state`` / ``wait_connected``)."""
+    check_protocol(protocol)
+    if url == "loopback":
+        if robot is None:
+            raise ValueError("open_link('loopback', ...) needs robot=<VirtualEpuck>")
+        return open_loopback_link(robot, protocol, name, **opts)
+    t_opts = {k: opts.pop(k) for k in _TRANSPORT_OPTS if k in opts}
+    check_url(url, t_opts.pop("require_exists", True))
+    baudrate = t_opts.get("baudrate", 115200)
+    write_timeout_s = t_opts.get("write_timeout_s", 0.1)
+
+    def connect() -> Transport:
+        return SerialTransport(url, baudrate=baudrate, write_timeout_s=write_timeout_s)
+    return EpuckLink(name, protocol, connect, url=url, **opts)
+
+
+def open_loopback_link(robot, protocol: str, name: str, **opts) -> EpuckLink:
+    """Link to an in-process virtual robot (``robot.open_loopback()`` gives the
+    port); the bytes still go through both sides' codecs."""
+    check_protocol(protocol)
+    if not callable(getattr(robot, "open_loopback", None)):
+        raise TypeError(f"a loopback link needs an object with open_loopback(), got {robot!r}")
+    framing = getattr(robot, "framing", None)
+    if framing is not None and (framing == "wifi") != (protocol == "epuck2-wifi"):
+        raise ValueError(f"protocol {protocol!r} does not match the virtual robot's "
+                         f"{getattr(robot, 'protocol', framing)!r}")
+    return EpuckLink(name, protocol, robot.open_loopback, url="loopback", **opts)
+
+
+# ===================================================================== group
+class LinkGroup:
+    """All robots' links of a trial, addressed by name."""
+
+    def __init__(self, links: Iterable[EpuckLink] | Mapping[str, EpuckLink]) -> None:
+        items = links.values() if isinstance(links, Mapping) else links
+        self.links: dict[str, EpuckLink] = {}
+        for link in items:
+            if link.name in self.links:
+                raise ValueError(f"two links are named {link.name!r}")
+            self.links[link.name] = link
+
+    def __getitem__(self, name: str) -> EpuckLink:
+        return self.links[name]
+
+    def __iter__(self):
+        return iter(self.links.values())
+
+    def __len__(self) -> int:
+        return len(self.links)
+
+    def _default_wait(self) -> float:
+        return 2 * max((l.timeout_s for l in self), default=0.05) + 0.05
+
+    def send_all(self, commands: Mapping[str, tuple], wait: bool = False,
+                 timeout_s: float | None = None) -> dict[str, bool] | None:
+        """Hand every robot its (left, right) steps/s.
+
+        ``wait=False``: returns at once (None).  ``wait=True`` (lockstep):
+        returns when each command is acknowledged or its link is lost/refused,
+        as {name: acknowledged}."""
+        unknown = [n for n in commands if n not in self.links]
+        if unknown:
+            raise KeyError(f"no link named {unknown} (known: {sorted(self.links)})")
+        seqs = {n: self.links[n].command_speeds(l, r) for n, (l, r) in commands.items()}
+        if not wait:
+            return None
+        deadline = time.monotonic() + (self._default_wait() if timeout_s is None else timeout_s)
+        return {n: self.links[n].wait_acked(s, max(0.0, deadline - time.monotonic()))
+                for n, s in seqs.items()}
+
+    def stop_all(self, wait_ack: bool = True, timeout_s: float = 0.5) -> dict[str, bool]:
+        """Stop every robot; {name: acknowledged}."""
+        seqs = {link.name: link.request_stop() for link in self}
+        if not wait_ack:
+            return {n: False for n in seqs}
+        deadline = time.monotonic() + timeout_s
+        return {n: self.links[n].wait_acked(s, max(0.0, deadline - time.monotonic()))
+                for n, s in seqs.items()}
+
+    def estop(self) -> None:
+        """Latched stop of every robot, from any thread; returns at once."""
+        for link in self:
+            link.estop()
+
+    def release_estop(self) -> None:
+        for link in self:
+            link.release_estop()
+
+    def lost(self) -> list[str]:
+        return [n for n, l in self.links.items() if l.state == "lost"]
+
+    def states(self) -> dict[str, str]:
+        return {n: l.state for n, l in self.links.items()}
+
+    def health(self) -> dict[str, dict]:
+        return {n: l.health() for n, l in self.links.items()}
+
+    def wait_connected(self, timeout_s: float) -> bool:
+        deadline = time.monotonic() + timeout_s
+        return all(l.wait_connected(max(0.0, deadline - time.monotonic())) for l in self)
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Stop and close every link (in parallel)."""
+        for link in self:
+            link.close(wait=False)
+        deadline = time.monotonic() + timeout_s
+        for link in self:
+            link.join(max(0.0, deadline - time.monotonic()))
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+@atexit.register
+def _close_open_links() -> None:
+    links = list(_OPEN_LINKS)
+    for link in links:
+        link.close(wait=False)
+    for link in links:
+        link.join(1.0)

@@ -1,0 +1,69 @@
+"""Fallback trials: the trial runner against the pymunk plant.
+
+Builds the plant from a scenario (seeded robot placement), the pose stream
+out of the plant, the robot I/O into it and a simulated clock in lockstep.
+Robot I/O is either ``direct`` (wheel commands straight into the plant) or
+one of the byte paths through e-puck links and virtual e-pucks (see
+:mod:`hil.link_io`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from sim_fallback.plant import Plant, PlantSettings
+
+from .clock import SimClock, WallClock
+from .scenarios import Scenario, place_robots
+from .trial import TrialOptions, TrialResult, TrialRunner
+
+
+class DirectPlantIO:
+    """Wheel commands straight into the plant (no bytes): tests and baselines."""
+
+    def __init__(self, plant: Plant):
+        self.plant = plant
+        self._lost = np.zeros(plant.n, bool)
+
+    def command(self, steps: np.ndarray) -> None:
+        self.plant.set_all_wheel_speeds(steps)
+
+    def stop_all(self) -> None:
+        self.plant.set_all_wheel_speeds(np.zeros((self.plant.n, 2)))
+
+    def lost(self) -> np.ndarray:
+        return self._lost
+
+    def close(self) -> None:
+        self.stop_all()
+
+
+def build_plant(scn: Scenario, seed: int, settings: PlantSettings = PlantSettings(),
+                robot_poses: np.ndarray | None = None, **plant_kw) -> Plant:
+    if robot_poses is None:
+        rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[0])
+        robot_poses = place_robots(scn, rng)
+    return Plant(scn.arena, scn.obj, scn.object_pose, robot_poses, scn.robot_spec, settings, **plant_kw)
+
+
+def run_fallback_trial(scn: Scenario, options: TrialOptions = TrialOptions(),
+                       settings: PlantSettings = PlantSettings(), link: str = "direct",
+                       protocol: str = "epuck1-binary", realtime: bool = False,
+                       runner_hook=None) -> TrialResult:
+    """Run one fallback trial to the end and return its result."""
+    plant = build_plant(scn, options.seed, settings)
+    if link == "direct":
+        io = DirectPlantIO(plant)
+    else:
+        from .link_io import open_fallback_links
+        io = open_fallback_links(plant, link, protocol, lockstep=not realtime)
+    clock = (WallClock if realtime else SimClock)(0.1, advance=plant.step)
+    try:
+        runner = TrialRunner(scn, plant.frame, io, clock, options)
+        if runner_hook:
+            runner_hook(runner, plant, io)
+        return runner.run()
+    finally:
+        io.close()

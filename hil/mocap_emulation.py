@@ -1,0 +1,171 @@
+"""The virtual 0.3 m sensor: what each robot would sense, emulated from poses.
+
+Exactly as ``grf_controller_spec.md`` ("Sensing") says, vectorised over robots
+and beams:
+
+* 63 beams per robot at ``heading + k * 0.1`` rad (k = 0..62), each of length
+  ``sensing_radius``; each beam keeps its closest hit on the object outline
+  (object points) and, separately, on obstacle outlines (walls and fixed
+  obstacles).  A beam that hits nothing gives no point.
+* neighbours: every other robot within the sensing radius whose line of sight
+  crosses no outline (walls, obstacles or the object);
+* neighbour velocities: by default the velocity the controller last chose for
+  that robot (``velocities`` passed in); :class:`VelocityEstimator` estimates
+  them from the pose history instead.
+
+This module makes no control decision.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+N_BEAMS = 63
+BEAM_STEP_RAD = 0.1
+
+
+@dataclass
+class Sensing:
+    """Emulated sensing of all robots at one tick (world frame).
+
+    ``object_points[i, k]`` is beam k's hit on the object (NaN where
+    ``object_hit[i, k]`` is False); likewise for obstacles.  ``neighbours[i, j]``
+    says robot i senses robot j.
+    """
+
+    positions: np.ndarray        # (N, 2)
+    headings: np.ndarray         # (N,)
+    object_points: np.ndarray    # (N, B, 2)
+    object_hit: np.ndarray       # (N, B) bool
+    obstacle_points: np.ndarray  # (N, B, 2)
+    obstacle_hit: np.ndarray     # (N, B) bool
+    neighbours: np.ndarray       # (N, N) bool
+    neighbour_velocities: np.ndarray  # (N, 2): velocity of each robot as others see it
+    goal: np.ndarray             # (2,)
+
+    @property
+    def n_robots(self) -> int:
+        return len(self.positions)
+
+
+def beam_directions(headings: np.ndarray, n_beams: int = N_BEAMS) -> np.ndarray:
+    """(N, B, 2) unit vectors of every robot's beams."""
+    ang = np.asarray(headings, float)[:, None] + BEAM_STEP_RAD * np.arange(n_beams)[None, :]
+    return np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+
+
+def cast_beams(origins: np.ndarray, directions: np.ndarray, length: float,
+               segments: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Closest hit of each beam on a set of segments.
+
+    origins (N, 2), directions (N, B, 2) unit, segments (M, 2, 2).
+    Returns (points (N, B, 2) with NaN where no hit, hit mask (N, B)).
+    """
+    n, b = directions.shape[:2]
+    if len(segments) == 0:
+        return np.full((n, b, 2), np.nan), np.zeros((n, b), bool)
+    a = segments[:, 0, :]                     # (M, 2)
+    e = segments[:, 1, :] - a                 # (M, 2)
+    d = directions[:, :, None, :]             # (N, B, 1, 2)
+    w = a[None, :, :] - origins[:, None, :]   # (N, M, 2)
+    w = w[:, None, :, :]                      # (N, 1, M, 2)
+    # Solve origin + t d = a + s e  ->  t = (w x e) / (d x e), s = (w x d) / (d x e)
+    denom = d[..., 0] * e[None, None, :, 1] - d[..., 1] * e[None, None, :, 0]   # (N, B, M)
+    wxe = w[..., 0] * e[None, None, :, 1] - w[..., 1] * e[None, None, :, 0]      # (N, 1, M)
+    wxd = w[..., 0] * d[..., 1] - w[..., 1] * d[..., 0]                          # (N, B, M)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = wxe / denom
+        s = wxd / denom
+    ok = (np.abs(denom) > 1e-12) & (t >= 0.0) & (t <= length) & (s >= 0.0) & (s <= 1.0)
+    t = np.where(ok, t, np.inf)
+    tmin = t.min(axis=2)                      # (N, B)
+    hit = np.isfinite(tmin)
+    pts = origins[:, None, :] + directions * np.where(hit, tmin, np.nan)[..., None]
+    return pts, hit
+
+
+def segments_cross(p: np.ndarray, q: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """Whether segment p->q crosses any of ``segments``.
+
+    p, q (..., 2); segments (M, 2, 2).  Returns (...) bool.  Touching counts as
+    crossing (a line of sight grazing a corner is blocked).
+    """
+    if len(segments) == 0:
+        return np.zeros(p.shape[:-1], bool)
+    a = segments[:, 0, :]
+    b = segments[:, 1, :]
+    p = p[..., None, :]
+    q = q[..., None, :]
+
+    def orient(u, v, w):
+        return (v[..., 0] - u[..., 0]) * (w[..., 1] - u[..., 1]) - (v[..., 1] - u[..., 1]) * (w[..., 0] - u[..., 0])
+
+    d1 = orient(a, b, p)
+    d2 = orient(a, b, q)
+    d3 = orient(p, q, a)
+    d4 = orient(p, q, b)
+    cross = (d1 * d2 <= 0) & (d3 * d4 <= 0)
+    # Exclude collinear non-overlapping cases (all four orientations zero).
+    collinear = (d1 == 0) & (d2 == 0)
+    if collinear.any():
+        lo = np.minimum(p, q)
+        hi = np.maximum(p, q)
+        overlap = ((np.minimum(a, b) <= hi) & (np.maximum(a, b) >= lo)).all(axis=-1)
+        cross = np.where(collinear, overlap, cross)
+    return cross.any(axis=-1)
+
+
+def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
+          object_segments: np.ndarray, obstacle_segments: np.ndarray,
+          goal, sensing_radius: float) -> Sensing:
+    """Emulate every robot's sensing.
+
+    ``object_segments`` are the pushed object's outline edges in the world frame
+    (empty once the object is delivered and counts as an obstacle: pass its edges
+    in ``obstacle_segments`` then).  ``velocities`` are what neighbours report.
+    """
+    positions = np.asarray(positions, float).reshape(-1, 2)
+    headings = np.asarray(headings, float).reshape(-1)
+    n = len(positions)
+    dirs = beam_directions(headings)
+    obj_pts, obj_hit = cast_beams(positions, dirs, sensing_radius, object_segments)
+    obs_pts, obs_hit = cast_beams(positions, dirs, sensing_radius, obstacle_segments)
+
+    diff = positions[None, :, :] - positions[:, None, :]
+    dist = np.hypot(diff[..., 0], diff[..., 1])
+    near = (dist <= sensing_radius) & ~np.eye(n, dtype=bool)
+    neighbours = np.zeros((n, n), bool)
+    if near.any():
+        ii, jj = np.nonzero(np.triu(near))
+        blockers = np.concatenate([s for s in (object_segments, obstacle_segments) if len(s)], axis=0) \
+            if (len(object_segments) or len(obstacle_segments)) else np.zeros((0, 2, 2))
+        blocked = segments_cross(positions[ii], positions[jj], blockers)
+        vis = ~blocked
+        neighbours[ii[vis], jj[vis]] = True
+        neighbours[jj[vis], ii[vis]] = True
+    return Sensing(positions, headings, obj_pts, obj_hit, obs_pts, obs_hit, neighbours,
+                   np.asarray(velocities, float).reshape(n, 2), np.asarray(goal, float))
+
+
+class VelocityEstimator:
+    """Neighbour velocities estimated from the pose history (an option).
+
+    A first-order low-pass of finite differences of positions; the time step
+    comes from the frames' timestamps.
+    """
+
+    def __init__(self, n_robots: int, smoothing: float = 0.5):
+        self.smoothing = float(smoothing)
+        self._last_p: np.ndarray | None = None
+        self._last_t: float | None = None
+        self.velocities = np.zeros((n_robots, 2))
+
+    def update(self, t: float, positions: np.ndarray) -> np.ndarray:
+        positions = np.asarray(positions, float)
+        if self._last_p is not None and t > self._last_t:
+            raw = (positions - self._last_p) / (t - self._last_t)
+            a = self.smoothing
+            self.velocities = a * self.velocities + (1 - a) * raw
+        self._last_p, self._last_t = positions.copy(), t
+        return self.velocities

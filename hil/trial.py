@@ -1,0 +1,307 @@
+"""The trial runner: one loop, pose source -> emulated sensing -> GRF
+controller -> wheel commands -> robots, on a clock (DESIGN.md decision 1).
+
+The runner sees robots only through a :class:`RobotIO` (wheel commands out,
+stop, lost links) and poses only through a frame callable; in fallback both
+are backed by the pymunk plant, on hardware by pose sources and e-puck links.
+Every way out of :meth:`TrialRunner.run` (delivered, timeout, exception,
+Ctrl-C, stop request) ends in ``io.stop_all()``.
+"""
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from dataclasses import dataclass, field, asdict
+from pathlib import Path
+from typing import Callable, Protocol
+
+import numpy as np
+
+from .clock import SimClock, WallClock
+from .grf_controller import GRFParams, choose_velocities
+from .mocap_emulation import VelocityEstimator, sense
+from .model import Frame, outline_segments, transform
+from .scenarios import Scenario
+from .task import Task
+from .wheel_mapping import WheelCalibration, holonomic_to_steps
+
+TOUCH_DISTANCE_M = 0.06
+
+
+class RobotIO(Protocol):
+    """Where wheel commands go: the plant directly, or e-puck links."""
+
+    def command(self, steps: np.ndarray) -> None: ...       # (N, 2) steps/s, row i = robot i
+    def stop_all(self) -> None: ...
+    def lost(self) -> np.ndarray: ...                        # (N,) bool
+
+
+@dataclass
+class TrialOptions:
+    seed: int = 0
+    max_time_s: float | None = None         # default: the scenario's
+    neighbour_velocities: str = "commanded"  # or "estimated" (from the pose history)
+    stale_after_s: float = 0.5
+    record_path: Path | None = None
+    progress: Callable[[float, float], None] | None = None   # (t, distance to goal)
+    stop_on_delivery: bool = True
+
+
+@dataclass
+class TickMetrics:
+    t: float
+    distance_to_goal_m: float
+    object_speed_mps: float
+    robots_in_contact: int
+    robots_pushing: int
+    goal_index: int
+
+
+@dataclass
+class TrialResult:
+    scenario: str
+    seed: int
+    robots: int
+    delivered: bool
+    transport_time_s: float | None
+    time_to_first_contact_s: float | None
+    sim_time_s: float
+    wall_time_s: float
+    ended_by: str
+    final_distance_m: float
+    waypoints_reached_s: list[float] = field(default_factory=list)
+    failed_robots: list[int] = field(default_factory=list)
+    goal_changed_at_s: float | None = None
+    ticks: list[TickMetrics] = field(default_factory=list, repr=False)
+
+    def summary(self) -> dict:
+        d = asdict(self)
+        d.pop("ticks")
+        return d
+
+    def write(self, out_dir: Path) -> None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "summary.json").write_text(json.dumps(self.summary(), indent=2) + "\n")
+
+
+def object_points_distance(positions: np.ndarray, outline: np.ndarray) -> np.ndarray:
+    """Distance from each position to the object's outline (0 inside)."""
+    seg = outline_segments(outline)
+    a, b = seg[:, 0], seg[:, 1]
+    ab = b - a
+    ap = positions[:, None, :] - a[None]
+    t = np.clip(np.sum(ap * ab[None], axis=-1) / np.sum(ab * ab, axis=-1)[None], 0, 1)
+    d = np.hypot(*(a[None] + t[..., None] * ab[None] - positions[:, None, :]).transpose(2, 0, 1)).min(axis=1)
+    return d
+
+
+class TrialRunner:
+    """Runs one trial of a scenario.  Thread-safe controls: stop, e-stop, goal, failure."""
+
+    def __init__(self, scenario: Scenario, frame_source: Callable[[], Frame], io: RobotIO,
+                 clock, options: TrialOptions = TrialOptions(), robot_names: list[str] | None = None,
+                 calibration: list[WheelCalibration] | None = None):
+        self.scn, self.frames, self.io, self.clock, self.opt = scenario, frame_source, io, clock, options
+        self.n = scenario.n_robots
+        self.names = robot_names or [f"r{i}" for i in range(self.n)]
+        self.params: GRFParams = scenario.params
+        self.calibration = calibration
+        seeds = np.random.SeedSequence(options.seed).spawn(3)
+        self.rng_control = np.random.default_rng(seeds[1])
+        self.rng_failures = np.random.default_rng(seeds[2])
+        self.task = Task(scenario.goals, scenario.goal_change, scenario.failures, self.n)
+        self._stop = threading.Event()
+        self._stop_reason = "stopped"
+        self._requests: list[tuple[str, object]] = []
+        self._lock = threading.Lock()
+        self.velocities = np.zeros((self.n, 2))
+        self.last_seen = np.zeros(self.n)
+        self.estimator = VelocityEstimator(self.n) if options.neighbour_velocities == "estimated" else None
+        if options.neighbour_velocities not in ("commanded", "estimated"):
+            raise ValueError("neighbour_velocities must be 'commanded' or 'estimated'")
+        self.recorder = None
+        if options.record_path is not None:
+            from .recording import TrialRecorder
+            self.recorder = TrialRecorder(options.record_path, scenario.name)
+            self.recorder.arena(scenario.arena, scenario.goals)
+        self.status: dict = {}
+        self.on_tick: Callable[[dict], None] | None = None
+
+    # ------------------------------------------------------------- controls
+    def stop(self, reason: str = "stopped") -> None:
+        self._stop_reason = reason
+        self._stop.set()
+
+    def estop(self) -> None:
+        """Stop every robot now (from any thread) and end the trial."""
+        self.stop("estop")
+        self.io.stop_all()
+
+    def change_goal(self, goal) -> None:
+        with self._lock:
+            self._requests.append(("goal", tuple(goal)))
+
+    def fail_robot(self, i: int) -> None:
+        if not 0 <= i < self.n:
+            raise ValueError(f"robot index {i} out of range 0..{self.n - 1}")
+        with self._lock:
+            self._requests.append(("fail", int(i)))
+
+    # ----------------------------------------------------------------- loop
+    def _apply_requests(self, t: float) -> None:
+        with self._lock:
+            reqs, self._requests = self._requests, []
+        for kind, arg in reqs:
+            if kind == "goal":
+                self.task.set_goal(arg)
+                self._event(t, f"goal changed to {arg}")
+                if self.recorder:
+                    self.recorder.goals([self.task.goal])
+            elif kind == "fail":
+                self.task.dead[arg] = True
+                self._event(t, f"robot {arg} failed (request)")
+
+    def _event(self, t, text):
+        if self.recorder:
+            self.recorder.event(t, text)
+
+    def run(self) -> TrialResult:
+        wall0 = time.perf_counter()
+        max_time = self.opt.max_time_s if self.opt.max_time_s is not None else self.scn.max_time_s
+        scn, P = self.scn, self.params
+        obstacle_segments = scn.arena.obstacle_segments()
+        ticks: list[TickMetrics] = []
+        first_contact = None
+        ended_by = "timeout"
+        t = 0.0
+        dist = float("nan")
+        try:
+            while True:
+                t = self.clock.now()
+                self._apply_requests(t)
+                frame = self.frames()
+                pos, yaw, seen = self._robot_poses(frame)
+                self.last_seen[seen] = frame.t
+                stale = (frame.t - self.last_seen) > self.opt.stale_after_s
+                ob = frame.bodies.get("object")
+                if ob is None or not ob.valid:
+                    # No object pose: keep the robots still rather than act blind.
+                    self.io.command(np.zeros((self.n, 2), int))
+                    if t >= max_time or self._stop.is_set():
+                        ended_by = self._stop_reason if self._stop.is_set() else "timeout"
+                        break
+                    self.clock.tick()
+                    continue
+                obj_xy = np.array([ob.x, ob.y])
+                outline = transform(scn.obj.outline, ob.x, ob.y, ob.yaw)
+                self.task.update(t, obj_xy)
+                delivered = self.task.delivered
+                goal = self.task.goal
+                dist = float(np.hypot(*(obj_xy - goal)))
+                obj_segs = outline_segments(outline)
+                if delivered:  # the object becomes an obstacle to the robots
+                    sensing = sense(pos, yaw, self._neighbour_vel(frame.t, pos), np.zeros((0, 2, 2)),
+                                    np.concatenate([obstacle_segments, obj_segs]), goal, P.sensing_radius_m)
+                else:
+                    sensing = sense(pos, yaw, self._neighbour_vel(frame.t, pos), obj_segs,
+                                    obstacle_segments, goal, P.sensing_radius_m)
+                decision = choose_velocities(sensing, self.velocities, P, self.rng_control)
+                lost = np.asarray(self.io.lost(), bool)
+                inactive = self.task.dead | stale | lost
+                v = np.where(inactive[:, None], 0.0, decision.velocities)
+                self.velocities = v
+                steps = holonomic_to_steps(v, yaw, scn.robot_spec, scn.mapping, P.vmax_mps, self.calibration)
+                steps[inactive] = 0
+                self.io.command(steps)
+
+                d_obj = object_points_distance(pos, outline)
+                touching = d_obj < TOUCH_DISTANCE_M
+                if first_contact is None and touching.any():
+                    first_contact = t
+                for i in self.task.fail_robots(decision.pushing & touching, self.rng_failures):
+                    self._event(t, f"robot {i} failed while pushing")
+                speed = self._object_speed(frame, ob)
+                m = TickMetrics(t, dist, speed, int(touching.sum()), int((decision.pushing & ~inactive).sum()),
+                                self.task.index)
+                ticks.append(m)
+                states = self._states(decision.sees_object, touching, inactive, lost)
+                self.status = {"t": t, "distance_to_goal_m": dist, "object": [ob.x, ob.y, ob.yaw],
+                               "robots": pos.tolist(), "states": states, "goal": goal.tolist(),
+                               "delivered": delivered}
+                if self.on_tick:
+                    self.on_tick(self.status)
+                if self.recorder:
+                    self.recorder.tick(t, pos, states, outline,
+                                       sensing.object_points[sensing.object_hit],
+                                       sensing.obstacle_points[sensing.obstacle_hit], v, dist, speed)
+                if self.opt.progress:
+                    self.opt.progress(t, dist)
+                if delivered and self.opt.stop_on_delivery:
+                    ended_by = "delivered"
+                    break
+                if self._stop.is_set():
+                    ended_by = self._stop_reason
+                    break
+                if t >= max_time:
+                    ended_by = "timeout"
+                    break
+                self.clock.tick()
+        except KeyboardInterrupt:
+            ended_by = "interrupted"
+            raise
+        except BaseException:
+            ended_by = "error"
+            raise
+        finally:
+            self.io.stop_all()
+            if self.recorder:
+                self.recorder.close()
+            self.result = TrialResult(
+                scenario=scn.name, seed=self.opt.seed, robots=self.n,
+                delivered=self.task.delivered,
+                transport_time_s=self.task.delivered_at,
+                time_to_first_contact_s=first_contact,
+                sim_time_s=round(t, 6), wall_time_s=time.perf_counter() - wall0,
+                ended_by=ended_by, final_distance_m=dist,
+                waypoints_reached_s=list(self.task.waypoints_reached),
+                failed_robots=[int(i) for i in np.flatnonzero(self.task.dead)],
+                goal_changed_at_s=self.task.goal_changed_at, ticks=ticks)
+        return self.result
+
+    # -------------------------------------------------------------- helpers
+    def _robot_poses(self, frame: Frame):
+        pos = np.zeros((self.n, 2))
+        yaw = np.zeros(self.n)
+        seen = np.zeros(self.n, bool)
+        prev = self.status.get("robots")
+        for i, nm in enumerate(self.names):
+            b = frame.bodies.get(nm)
+            if b is not None and b.valid:
+                pos[i], yaw[i], seen[i] = (b.x, b.y), b.yaw, True
+            elif prev is not None:
+                pos[i] = prev[i]
+        return pos, yaw, seen
+
+    def _neighbour_vel(self, t, pos):
+        if self.estimator is not None:
+            return self.estimator.update(t, pos)
+        return self.velocities
+
+    _last_obj = None
+
+    def _object_speed(self, frame, ob) -> float:
+        last = self._last_obj
+        self._last_obj = (frame.t, ob.x, ob.y)
+        if last is None or frame.t <= last[0]:
+            return 0.0
+        return math.hypot(ob.x - last[1], ob.y - last[2]) / (frame.t - last[0])
+
+    @staticmethod
+    def _states(sees, touching, inactive, lost):
+        out = []
+        for s, tch, ina, ls in zip(sees, touching, inactive, lost):
+            out.append("lost" if ls else "dead" if ina else "touching" if tch else
+                       "sees_object" if s else "searching")
+        return out

@@ -1,0 +1,231 @@
+"""The pymunk fallback plant: e-pucks, the pushed object with ground friction,
+walls and obstacles.
+
+* An e-puck is a dynamic disc driven through a traction-limited joint
+  (pivot + gear, ``max_bias = 0``) to a kinematic control body that moves at
+  the speed the wheels command.  Pushing a wall or a heavy object, the
+  joint's force limit is reached and the robot stalls and slips instead of
+  tunnelling.  Wheel commands are steps/s, clamped like the firmware; the
+  step counters integrate what the stepper motors turn (they do not slip).
+* The object rests on the ground through a pivot joint and a gear joint to
+  the static body whose max force / torque are Coulomb friction:
+  ``mu * m * g`` and ``mu * m * g * r_mean`` (r_mean: mean distance of the
+  contact area from the centroid, uniform pressure).
+* Fixed physics step with sub-steps per control tick.
+
+The plant never imports the controller: it is reached only through wheel
+commands (directly or via :mod:`sim_fallback.virtual_epuck`) and frames out.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pymunk
+
+from hil.model import Arena, BodyPose, Frame, ObjectSpec, RobotSpec, EPUCK1
+
+G = 9.81
+
+
+@dataclass(frozen=True)
+class PlantSettings:
+    """Physical constants of the fallback.  Defaults (see README "Plant"):
+
+    * ``traction_force_n = 1.5``: the most a robot's wheels push (ARGoS's
+      e-puck max force).  With the real-robot object (550 g, mu 0.5:
+      2.7 N friction) one robot stalls and two or more move it.
+    * ``traction_torque_nm``: traction force x half the axle.
+    * ``physics_dt_s``: 20 ms steps, 5 per 0.1 s control tick.
+    """
+
+    physics_dt_s: float = 0.02
+    traction_force_n: float = 1.5
+    traction_torque_nm: float = 1.5 * 0.053 / 2
+    robot_object_friction: float = 0.3
+    robot_robot_friction: float = 0.2
+    wall_friction: float = 0.2
+    wall_radius_m: float = 0.005
+    solver_iterations: int = 10
+    gravity_mps2: float = G
+
+
+ROBOT_CAT, OBJECT_CAT, WALL_CAT = 1, 2, 3
+
+
+def mean_contact_radius(outline: np.ndarray, n: int = 60) -> float:
+    """Mean distance from the centroid of points uniformly covering the outline."""
+    lo, hi = outline.min(axis=0), outline.max(axis=0)
+    xs, ys = np.meshgrid(np.linspace(lo[0], hi[0], n), np.linspace(lo[1], hi[1], n))
+    pts = np.c_[xs.ravel(), ys.ravel()]
+    inside = np.ones(len(pts), bool)
+    v = outline
+    for a, b in zip(v, np.roll(v, -1, axis=0)):  # CCW: inside is left of every edge
+        inside &= (b[0] - a[0]) * (pts[:, 1] - a[1]) - (b[1] - a[1]) * (pts[:, 0] - a[0]) >= 0
+    return float(np.hypot(pts[inside, 0], pts[inside, 1]).mean())
+
+
+class Plant:
+    """A pymunk world of robots, one pushed object, walls and obstacles."""
+
+    def __init__(self, arena: Arena, obj: ObjectSpec, object_pose: tuple[float, float, float],
+                 robot_poses: np.ndarray, robot_spec: RobotSpec = EPUCK1,
+                 settings: PlantSettings = PlantSettings(),
+                 wheel_factors: np.ndarray | None = None):
+        self.arena, self.obj, self.spec, self.settings = arena, obj, robot_spec, settings
+        robot_poses = np.asarray(robot_poses, float).reshape(-1, 3)
+        self.n = len(robot_poses)
+        # Hidden per-robot wheel factors (true m/s per nominal m/s): calibration tests.
+        self.wheel_factors = (np.ones((self.n, 2)) if wheel_factors is None
+                              else np.asarray(wheel_factors, float).reshape(self.n, 2))
+        self.space = pymunk.Space()
+        self.space.iterations = settings.solver_iterations
+        self.space.gravity = (0.0, 0.0)
+        self.time_s = 0.0
+        self._commands = np.zeros((self.n, 2))   # clamped steps/s
+        self._steps = np.zeros((self.n, 2))      # cumulative wheel steps
+        self._build_walls()
+        self._build_object(object_pose)
+        self._build_robots(robot_poses)
+
+    # ---------------------------------------------------------------- build
+    def _build_walls(self):
+        s = self.settings
+        static = self.space.static_body
+        for seg in self.arena.obstacle_segments():
+            sh = pymunk.Segment(static, tuple(seg[0]), tuple(seg[1]), s.wall_radius_m)
+            sh.friction = s.wall_friction
+            sh.elasticity = 0.0
+            sh.collision_type = WALL_CAT
+            self.space.add(sh)
+        for outline in self.arena.obstacles:
+            sh = pymunk.Poly(static, [tuple(p) for p in outline])
+            sh.friction = s.wall_friction
+            self.space.add(sh)
+
+    def _build_object(self, pose):
+        o, s = self.obj, self.settings
+        verts = [tuple(p) for p in o.outline]
+        moment = pymunk.moment_for_poly(o.mass_kg, verts)
+        body = pymunk.Body(o.mass_kg, moment)
+        body.position = (pose[0], pose[1])
+        body.angle = pose[2]
+        shape = pymunk.Poly(body, verts)
+        shape.friction = s.robot_object_friction
+        shape.elasticity = 0.0
+        shape.collision_type = OBJECT_CAT
+        fmax = o.friction * o.mass_kg * s.gravity_mps2
+        self.object_friction_n = fmax
+        self.object_friction_torque_nm = fmax * mean_contact_radius(o.outline)
+        pivot = pymunk.PivotJoint(self.space.static_body, body, (0, 0), (0, 0))
+        pivot.max_bias = 0
+        pivot.max_force = fmax
+        gear = pymunk.GearJoint(self.space.static_body, body, 0.0, 1.0)
+        gear.max_bias = 0
+        gear.max_force = self.object_friction_torque_nm
+        self.space.add(body, shape, pivot, gear)
+        self.object_body = body
+
+    def _build_robots(self, poses):
+        s, spec = self.settings, self.spec
+        self.robot_bodies, self.control_bodies = [], []
+        for x, y, yaw in poses:
+            body = pymunk.Body(spec.mass_kg, pymunk.moment_for_circle(spec.mass_kg, 0, spec.radius_m))
+            body.position = (x, y)
+            body.angle = yaw
+            shape = pymunk.Circle(body, spec.radius_m)
+            shape.friction = s.robot_robot_friction
+            shape.elasticity = 0.0
+            shape.collision_type = ROBOT_CAT
+            ctrl = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
+            ctrl.position = (x, y)
+            ctrl.angle = yaw
+            pivot = pymunk.PivotJoint(ctrl, body, (0, 0), (0, 0))
+            pivot.max_bias = 0
+            pivot.max_force = s.traction_force_n
+            gear = pymunk.GearJoint(ctrl, body, 0.0, 1.0)
+            gear.max_bias = 0
+            gear.max_force = s.traction_torque_nm
+            self.space.add(body, shape, ctrl, pivot, gear)
+            self.robot_bodies.append(body)
+            self.control_bodies.append(ctrl)
+
+    # ------------------------------------------------------------- commands
+    def set_wheel_speeds(self, i: int, left_steps_per_s: float, right_steps_per_s: float) -> None:
+        """Command robot i's wheels (steps/s), clamped to the firmware's limit."""
+        lim = self.spec.max_steps_per_s
+        self._commands[i] = np.clip([left_steps_per_s, right_steps_per_s], -lim, lim)
+
+    def set_all_wheel_speeds(self, steps: np.ndarray) -> None:
+        lim = self.spec.max_steps_per_s
+        self._commands[:] = np.clip(np.asarray(steps, float).reshape(self.n, 2), -lim, lim)
+
+    def wheel_steps(self, i: int) -> tuple[float, float]:
+        """Cumulative steps turned by robot i's wheels since the start."""
+        return float(self._steps[i, 0]), float(self._steps[i, 1])
+
+    def wheel_port(self, i: int) -> "WheelPort":
+        return WheelPort(self, i)
+
+    def commanded(self, i: int) -> tuple[float, float]:
+        return float(self._commands[i, 0]), float(self._commands[i, 1])
+
+    # --------------------------------------------------------------- stepping
+    def step(self, duration_s: float) -> None:
+        """Advance by ``duration_s`` in fixed physics steps."""
+        dt = self.settings.physics_dt_s
+        n_sub = max(1, int(round(duration_s / dt)))
+        mps = self._commands * self.spec.metres_per_step * self.wheel_factors   # (N, 2)
+        lin = mps.mean(axis=1)
+        ang = (mps[:, 1] - mps[:, 0]) / self.spec.axle_m
+        for _ in range(n_sub):
+            for i, (body, ctrl) in enumerate(zip(self.robot_bodies, self.control_bodies)):
+                a = body.angle
+                ctrl.velocity = (lin[i] * math.cos(a), lin[i] * math.sin(a))
+                ctrl.angular_velocity = ang[i]
+            self.space.step(dt)
+        self._steps += self._commands * dt * n_sub
+        self.time_s += dt * n_sub
+
+    # ----------------------------------------------------------------- state
+    def robot_states(self) -> np.ndarray:
+        """(N, 3) x, y, yaw of every robot."""
+        return np.array([(b.position.x, b.position.y, b.angle) for b in self.robot_bodies])
+
+    def robot_velocities(self) -> np.ndarray:
+        return np.array([(b.velocity.x, b.velocity.y) for b in self.robot_bodies])
+
+    def object_state(self) -> tuple[float, float, float]:
+        b = self.object_body
+        return b.position.x, b.position.y, b.angle
+
+    def object_speed(self) -> float:
+        return float(abs(self.object_body.velocity))
+
+    def object_outline_world(self) -> np.ndarray:
+        from hil.model import transform
+        x, y, a = self.object_state()
+        return transform(self.obj.outline, x, y, a)
+
+    def frame(self, names: list[str] | None = None) -> Frame:
+        """The plant as a pose source: every robot and the object."""
+        names = names or [f"r{i}" for i in range(self.n)]
+        bodies = {nm: BodyPose(float(b.position.x), float(b.position.y), float(b.angle))
+                  for nm, b in zip(names, self.robot_bodies)}
+        x, y, a = self.object_state()
+        bodies["object"] = BodyPose(float(x), float(y), float(a))
+        return Frame(self.time_s, bodies)
+
+
+class WheelPort:
+    """One robot's motors, as :mod:`sim_fallback.virtual_epuck` drives them."""
+
+    def __init__(self, plant: Plant, i: int):
+        self.plant, self.i = plant, i
+
+    def set_wheel_speeds(self, left_steps_per_s: float, right_steps_per_s: float) -> None:
+        self.plant.set_wheel_speeds(self.i, left_steps_per_s, right_steps_per_s)
+
+    def wheel_steps(self) -> tuple[float, float]:
+        return self.plant.wheel_steps(self.i)

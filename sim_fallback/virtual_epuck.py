@@ -1,0 +1,781 @@
+"""The robot side of the e-puck wire protocols, for the fallback and for tests.
+
+:class:`VirtualEpuck` behaves as the firmware does (SerCom text + binary
+chains on the e-puck1, plus the e-puck2 combined cycle, or e-puck2 WiFi
+framing) on top of any *wheel port*::
+
+    class WheelPort(Protocol):
+        def set_wheel_speeds(self, left_steps_per_s: float, right_steps_per_s: float) -> None: ...
+        def wheel_steps(self) -> tuple[float, float]: ...   # cumulative steps per wheel
+
+(the pymunk plant implements it; :class:`IdealWheels` is a tiny kinematic one).
+It is reachable the same ways a lab robot is:
+
+* ``serve_pty(robot)`` -> :class:`PtyServer`; ``server.path`` (also
+  ``str(server)``/``os.fspath``) is a pty slave the stack opens exactly as it
+  would ``/dev/rfcomm0``;
+* ``serve_tcp(robot, port=0)`` -> :class:`TcpServer` on 127.0.0.1;
+  ``server.url`` is ``socket://127.0.0.1:PORT`` (text/binary or WiFi framing,
+  whatever the robot speaks; one client at a time, a new one replaces the old);
+* ``robot.open_loopback()`` -> :class:`LoopbackPort`, an in-process "cable"
+  whose ``write`` runs the firmware synchronously, so a lockstep trial in
+  simulated time is deterministic (``hil.epuck_link.open_loopback_link``).
+
+Servers share a :class:`ServerLoop` (one daemon ``select`` thread; pass
+``loop=`` to host many robots on one thread) and stop with ``close()``.
+
+Fault injection (on the robot, applied by whatever endpoint serves it):
+``drop_link()`` / ``restore_link()`` (pty and loopback: the robot stops
+hearing and answering, as out of radio range -- it keeps its last speed, as a
+real e-puck does; TCP: the connection is closed and new ones are refused by
+accept-and-close until restored), ``reply_delay_s``, ``inject_garbage(data)``,
+``inject_banner()`` (both either now or glued in front of the next reply),
+``battery_raw`` (set it low for a low-battery fault).
+
+``robot.history`` records every command received with its ``clock()`` time.
+"""
+from __future__ import annotations
+
+import collections
+import errno
+import heapq
+import itertools
+import os
+import select
+import socket
+import threading
+import time
+import tty
+from typing import Callable, Protocol
+
+from hil import epuck_codec as C
+from hil.model import EPUCK1, EPUCK2, RobotSpec
+
+# ------------------------------------------------------------------ constants
+FIRMWARE_OF = {"epuck1": ("epuck1", "sercom"), "epuck1-text": ("epuck1", "sercom"),
+               "epuck1-binary": ("epuck1", "sercom"), "epuck2": ("epuck2", "sercom"),
+               "epuck2-wifi": ("epuck2", "wifi")}
+VERSION_TEXT = "Version 1.2.2 virtual e-puck (sim_fallback)"
+BATTERY_FULL_RAW = 3400     # ~4.15 V at raw / 819.2 (UNVERIFIED scale)
+BATTERY_LOW_RAW = 2700      # ~3.3 V
+
+
+class WheelPort(Protocol):
+    def set_wheel_speeds(self, left_steps_per_s: float, right_steps_per_s: float) -> None: ...
+
+    def wheel_steps(self) -> tuple[float, float]: ...
+
+
+class IdealWheels:
+    """A kinematic wheel port: wheels turn exactly at the commanded speed.
+
+    ``clock`` is any callable returning seconds (wall or simulated)."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self._clock = clock
+        self._t = clock()
+        self._speeds = (0.0, 0.0)
+        self._steps = [0.0, 0.0]
+        self._lock = threading.Lock()
+
+    def _advance(self) -> None:
+        t = self._clock()
+        dt = t - self._t
+        self._t = t
+        self._steps[0] += self._speeds[0] * dt
+        self._steps[1] += self._speeds[1] * dt
+
+    def set_wheel_speeds(self, left_steps_per_s: float, right_steps_per_s: float) -> None:
+        with self._lock:
+            self._advance()
+            self._speeds = (float(left_steps_per_s), float(right_steps_per_s))
+
+    def wheel_steps(self) -> tuple[float, float]:
+        with self._lock:
+            self._advance()
+            return (self._steps[0], self._steps[1])
+
+
+# ============================================================ the firmware
+class VirtualEpuck:
+    """Firmware behaviour of one e-puck over a byte stream.
+
+    ``protocol``: "epuck1" (SerCom text + binary; also accepts "epuck1-text",
+    "epuck1-binary"), "epuck2" (text + binary + F7/F8/F6) or "epuck2-wifi"
+    (the WiFi TCP framing).  Speeds are clamped to ``robot_spec.max_steps_per_s``
+    (default 1000 for e-puck1, 1100 for e-puck2).
+    """
+
+    def __init__(self, wheels: WheelPort, protocol: str = "epuck1",
+                 robot_spec: RobotSpec | None = None, name: str = "epuck",
+                 clock: Callable[[], float] = time.monotonic,
+                 banner_at_boot: bool | None = None, history_len: int = 100_000) -> None:
+        if protocol not in FIRMWARE_OF:
+            raise ValueError(f"unknown e-puck protocol {protocol!r}; "
+                             f"expected one of {sorted(FIRMWARE_OF)}")
+        self.firmware, self.framing = FIRMWARE_OF[protocol]
+        self.protocol = protocol
+        self.name = name
+        self.wheels = wheels
+        spec = robot_spec or (EPUCK2 if self.firmware == "epuck2" else EPUCK1)
+        self.max_steps_per_s = int(spec.max_steps_per_s)
+        self.clock = clock
+        self.banner_at_boot = (self.firmware == "epuck1" if banner_at_boot is None
+                               else banner_at_boot)
+        self.history: collections.deque = collections.deque(maxlen=history_len)
+        self.battery_raw = BATTERY_FULL_RAW
+        self.proximity = [0] * 8
+        self.ambient = [0] * 8
+        # fault state (applied by endpoints)
+        self.link_up = True
+        self.reply_delay_s = 0.0
+        self._prefix_next_reply = b""
+        self._endpoints: list = []
+        self._lock = threading.RLock()
+        self._step_offset = (0, 0)
+        self._reset_state()
+        self._step_offset = (0, 0)
+
+    # -------------------------------------------------------------- state
+    def _reset_state(self) -> None:
+        self.speeds = (0, 0)
+        self.ring_leds = [False] * 8
+        self.body_led = False
+        self.front_led = False
+        self.rgb = (0,) * 12
+        self.wheels.set_wheel_speeds(0.0, 0.0)
+        self._parser = C.SercomParser(epuck2=self.firmware == "epuck2")
+        self._wifi = C.WifiRequestParser()
+
+    def step_counters(self) -> tuple[int, int]:
+        """int16 step counters: int(cumulative steps) + offset set by P, wrapped."""
+        sl, sr = self.wheels.wheel_steps()
+        return (C.wrap_int16(int(sl) + self._step_offset[0]),
+                C.wrap_int16(int(sr) + self._step_offset[1]))
+
+    def _set_counters(self, left: int, right: int) -> None:
+        sl, sr = self.wheels.wheel_steps()
+        self._step_offset = (int(left) - int(sl), int(right) - int(sr))
+
+    def _clamp(self, v: int) -> int:
+        m = self.max_steps_per_s
+        return max(-m, min(m, int(v)))
+
+    def _set_speeds(self, left: int, right: int) -> None:
+        self.speeds = (self._clamp(left), self._clamp(right))
+        self.wheels.set_wheel_speeds(float(self.speeds[0]), float(self.speeds[1]))
+
+    def _led(self, current: bool, value: int) -> bool:
+        return (not current) if value >= 2 else bool(value)
+
+    def boot_output(self) -> bytes:
+        """What the robot prints at power-up."""
+        return C.BANNER if self.banner_at_boot else b""
+
+    # ------------------------------------------------------- byte handling
+    def receive(self, data: bytes) -> bytes:
+        """Run the firmware on incoming bytes; return the bytes it answers."""
+        with self._lock:
+            out = bytearray()
+            if self.framing == "wifi":
+                for req in self._wifi.feed(data):
+                    out += self._wifi_request(req)
+            else:
+                for item in self._parser.feed(data):
+                    if isinstance(item, list):
+                        out += self._chain(item)
+                    else:
+                        out += self._text(item)
+            if out and self._prefix_next_reply:
+                out[:0] = self._prefix_next_reply
+                self._prefix_next_reply = b""
+            return bytes(out)
+
+    def _log(self, cmd) -> None:
+        self.history.append((self.clock(), cmd))
+
+    def _text(self, cmd) -> bytes:
+        self._log(cmd)
+        r = self._execute(cmd)
+        if isinstance(cmd, C.Reset):
+            return C.encode_text_reply(C.Ack("r")) + C.BANNER
+        if r is None:
+            return C.NOT_FOUND_LINE
+        return C.encode_text_reply(r)
+
+    def _execute(self, cmd):
+        """Apply one command; return its reply item (text view) or None if unknown."""
+        if isinstance(cmd, C.SetSpeed):
+            self._set_speeds(cmd.left, cmd.right)
+            return C.Ack("d")
+        if isinstance(cmd, C.GetSpeed):
+            return C.Speeds(*self.speeds)
+        if isinstance(cmd, C.GetSteps):
+            return C.Steps(*self.step_counters())
+        if isinstance(cmd, C.SetSteps):
+            self._set_counters(cmd.left, cmd.right)
+            return C.Ack("p")
+        if isinstance(cmd, C.Stop):
+            self._set_speeds(0, 0)
+            self.ring_leds = [False] * 8      # firmware: e_set_led(8, 0)
+            return C.Ack("s")
+        if isinstance(cmd, C.SetLed):
+            if cmd.index > 7:
+                self.ring_leds = [self._led(v, cmd.value) for v in self.ring_leds]
+            else:
+                self.ring_leds[cmd.index] = self._led(self.ring_leds[cmd.index], cmd.value)
+            return C.Ack("l")
+        if isinstance(cmd, C.SetBodyLed):
+            self.body_led = self._led(self.body_led, cmd.value)
+            return C.Ack("b")
+        if isinstance(cmd, C.SetFrontLed):
+            self.front_led = self._led(self.front_led, cmd.value)
+            return C.Ack("f")
+        if isinstance(cmd, C.GetProximity):
+            return C.Proximity(tuple(self.proximity))
+        if isinstance(cmd, C.GetAmbient):
+            return C.Ambient(tuple(self.ambient))
+        if isinstance(cmd, C.GetBattery):
+            return C.Battery(int(self.battery_raw))
+        if isinstance(cmd, C.GetVersion):
+            return C.Version(VERSION_TEXT)
+        if isinstance(cmd, C.Reset):
+            self._reset_state()
+            self._set_counters(0, 0)
+            return C.Ack("r")
+        return None  # UnknownCommand
+
+    def _chain(self, chain: list) -> bytes:
+        replies = []
+        for cmd in chain:
+            self._log(cmd)
+            if isinstance(cmd, C.SetLed):        # binary: 8 = body, 9 = front
+                if cmd.index == 8:
+                    self.body_led = self._led(self.body_led, cmd.value)
+                elif cmd.index == 9:
+                    self.front_led = self._led(self.front_led, cmd.value)
+                elif cmd.index < 8:
+                    self._execute(cmd)
+            elif isinstance(cmd, C.SetActuators):
+                self._actuators(cmd.actuators)
+            elif isinstance(cmd, C.SetRgb):
+                self.rgb = tuple(cmd.rgb)
+            elif isinstance(cmd, C.GetSensors):
+                replies.append(self.sensor_packet())
+            else:
+                r = self._execute(cmd)
+                if type(cmd) in C.BINARY_REPLY_SIZES:
+                    replies.append(r)
+        return C.encode_binary_replies(replies)   # empty: no reading command, no reply
+
+    def _actuators(self, a: C.Actuators) -> None:
+        if not a.settings & 0x04:          # bit2: step targets (not modelled: ignored)
+            self._set_speeds(a.left, a.right)
+        for bit, idx in enumerate((0, 2, 4, 6)):
+            self.ring_leds[idx] = bool(a.leds >> bit & 1)
+        self.body_led = bool(a.leds & 0x10)
+        self.front_led = bool(a.leds & 0x20)
+        self.rgb = tuple(a.rgb)
+
+    def sensor_packet(self) -> C.SensorPacket:
+        return C.SensorPacket(proximity=tuple(self.proximity), ambient=tuple(self.ambient),
+                              steps=self.step_counters(), battery_raw=int(self.battery_raw),
+                              selector=15 if self.framing == "wifi" else 3)
+
+    def _wifi_request(self, req: C.WifiRequest) -> bytes:
+        self._log(req)
+        self._actuators(req.actuators)
+        out = b""
+        if req.request & C.WIFI_REQ_IMAGE:
+            out += C.encode_wifi_reply(C.Image(bytes(C.WIFI_IMAGE_SIZE)))
+        if req.request & C.WIFI_REQ_SENSORS:
+            out += C.encode_wifi_reply(self.sensor_packet())
+        return out or C.encode_wifi_reply(C.Empty())
+
+    # ---------------------------------------------------------- inspection
+    def commands(self, since: float = float("-inf")) -> list:
+        """Commands received at or after clock time ``since``."""
+        with self._lock:
+            return [c for t, c in self.history if t >= since]
+
+    # ------------------------------------------------------ fault injection
+    def _attach(self, endpoint) -> None:
+        with self._lock:
+            self._endpoints.append(endpoint)
+
+    def _detach(self, endpoint) -> None:
+        with self._lock:
+            if endpoint in self._endpoints:
+                self._endpoints.remove(endpoint)
+
+    def _unsolicited(self, data: bytes) -> None:
+        with self._lock:
+            eps = list(self._endpoints)
+        for ep in eps:
+            ep.send_unsolicited(data)
+
+    def drop_link(self) -> None:
+        """The link dies: the robot stops hearing and answering (TCP: closed)."""
+        self.link_up = False
+        with self._lock:
+            eps = list(self._endpoints)
+        for ep in eps:
+            ep.link_changed(False)
+
+    def restore_link(self) -> None:
+        self.link_up = True
+        with self._lock:
+            eps = list(self._endpoints)
+        for ep in eps:
+            ep.link_changed(True)
+
+    def inject_garbage(self, data: bytes, before_next_reply: bool = False) -> None:
+        """Garbage towards the PC: now, or glued in front of the next reply."""
+        if before_next_reply:
+            with self._lock:
+                self._prefix_next_reply += bytes(data)
+        else:
+            self._unsolicited(bytes(data))
+
+    def inject_banner(self, before_next_reply: bool = False) -> None:
+        """The banner mid-stream (as after a brown-out reset; state is kept)."""
+        self.inject_garbage(C.BANNER, before_next_reply)
+
+    def set_low_battery(self, raw: int = BATTERY_LOW_RAW) -> None:
+        self.battery_raw = int(raw)
+
+    # ------------------------------------------------------------ loopback
+    def open_loopback(self) -> "LoopbackPort":
+        """A new in-process cable to this robot (see :class:`LoopbackPort`)."""
+        return LoopbackPort(self)
+
+
+# ====================================================== in-process loopback
+class LoopbackPort:
+    """In-process transport to a :class:`VirtualEpuck` (the PC side's port).
+
+    ``write`` runs the firmware synchronously and queues its answer, so in a
+    lockstep trial everything a command does has happened when ``write``
+    returns.  Implements the link's transport interface: ``write(data)``,
+    ``read(timeout_s) -> bytes``, ``discard_input()``, ``close()``.
+    """
+
+    def __init__(self, robot: VirtualEpuck) -> None:
+        self._robot = robot
+        self._cv = threading.Condition()
+        self._rx = bytearray()
+        self._delayed: list[tuple[float, bytes]] = []
+        self._closed = False
+        robot._attach(self)
+        if not getattr(robot, "_loopback_booted", False):
+            robot._loopback_booted = True
+            self.send_unsolicited(robot.boot_output())
+
+    # robot -> PC
+    def send_unsolicited(self, data: bytes) -> None:
+        if not data or not self._robot.link_up:
+            return
+        with self._cv:
+            d = self._robot.reply_delay_s
+            if d > 0:
+                self._delayed.append((time.monotonic() + d, bytes(data)))
+            else:
+                self._rx += data
+            self._cv.notify_all()
+
+    def link_changed(self, up: bool) -> None:
+        if not up:
+            with self._cv:
+                self._delayed.clear()
+
+    # PC side
+    def write(self, data: bytes) -> None:
+        if self._closed:
+            raise OSError(errno.EBADF, "loopback port is closed")
+        if not self._robot.link_up:
+            return                       # out of range: bytes vanish
+        self.send_unsolicited(self._robot.receive(bytes(data)))
+
+    def _release(self) -> None:
+        now = time.monotonic()
+        keep = []
+        for t, d in self._delayed:
+            if t <= now:
+                self._rx += d
+            else:
+                keep.append((t, d))
+        self._delayed = keep
+
+    def read(self, timeout_s: float) -> bytes:
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        with self._cv:
+            while True:
+                if self._closed:
+                    raise OSError(errno.EBADF, "loopback port is closed")
+                self._release()
+                if self._rx:
+                    out = bytes(self._rx)
+                    self._rx.clear()
+                    return out
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return b""
+                if self._delayed:
+                    left = min(left, max(0.0, min(t for t, _ in self._delayed) - time.monotonic()))
+                self._cv.wait(left)
+
+    def discard_input(self) -> int:
+        with self._cv:
+            self._release()
+            n = len(self._rx)
+            self._rx.clear()
+            return n
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+        self._robot._detach(self)
+
+
+# ============================================================ select loop
+class ServerLoop:
+    """One daemon thread running ``select`` over any number of endpoints."""
+
+    def __init__(self, name: str = "virtual-epuck-server") -> None:
+        self._lock = threading.Lock()
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
+        self._readers: dict[int, Callable[[], None]] = {}
+        self._writers: dict[int, Callable[[], None]] = {}
+        self._calls: collections.deque = collections.deque()
+        self._timers: list = []
+        self._seq = itertools.count()
+        self._closed = False
+        self.errors: list[BaseException] = []
+        self._owners = 0
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"x")
+        except (BlockingIOError, OSError):
+            pass
+
+    def in_loop(self) -> bool:
+        return threading.current_thread() is self._thread
+
+    def call_soon(self, fn: Callable[[], None]) -> None:
+        self._calls.append(fn)
+        if not self.in_loop():
+            self._wake()
+
+    def call_at(self, t: float, fn: Callable[[], None]) -> None:
+        with self._lock:
+            heapq.heappush(self._timers, (t, next(self._seq), fn))
+        self._wake()
+
+    def set_reader(self, fd: int, cb: Callable[[], None] | None) -> None:
+        with self._lock:
+            if cb is None:
+                self._readers.pop(fd, None)
+            else:
+                self._readers[fd] = cb
+        self._wake()
+
+    def set_writer(self, fd: int, cb: Callable[[], None] | None) -> None:
+        with self._lock:
+            if cb is None:
+                self._writers.pop(fd, None)
+            else:
+                self._writers[fd] = cb
+        self._wake()
+
+    def _run(self) -> None:
+        while not self._closed:
+            with self._lock:
+                rd = dict(self._readers)
+                wr = dict(self._writers)
+                timeout = None
+                if self._timers:
+                    timeout = max(0.0, self._timers[0][0] - time.monotonic())
+            try:
+                r, w, _ = select.select([self._wake_r, *rd], list(wr), [], timeout)
+            except (OSError, ValueError):
+                r, w = [], []       # an fd was closed under us; rebuild the sets
+                time.sleep(0.001)
+            if self._wake_r in r:
+                try:
+                    while os.read(self._wake_r, 4096):
+                        pass
+                except (BlockingIOError, OSError):
+                    pass
+            while self._calls:
+                self._guard(self._calls.popleft())
+            now = time.monotonic()
+            due = []
+            with self._lock:
+                while self._timers and self._timers[0][0] <= now:
+                    due.append(heapq.heappop(self._timers)[2])
+            for fn in due:
+                self._guard(fn)
+            for fd in r:
+                if fd in rd and fd in self._readers:
+                    self._guard(rd[fd])
+            for fd in w:
+                if fd in wr and fd in self._writers:
+                    self._guard(wr[fd])
+
+    def _guard(self, fn) -> None:
+        try:
+            fn()
+        except Exception as e:  # keep serving the other robots
+            self.errors.append(e)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._wake()
+        if threading.current_thread() is not self._thread:
+            self._thread.join(2.0)
+        os.close(self._wake_r)
+        os.close(self._wake_w)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class _StreamEndpoint:
+    """Common output path of the pty and TCP servers: delay, buffering."""
+
+    def __init__(self, robot: VirtualEpuck, loop: ServerLoop | None) -> None:
+        self.robot = robot
+        self._own_loop = loop is None
+        self.loop = loop or ServerLoop(f"virtual-epuck-{robot.name}")
+        self._out = bytearray()
+        self._out_fd: int | None = None
+        self._writer_on = False
+        self.closed = False
+
+    def send_unsolicited(self, data: bytes) -> None:
+        self._send(data)
+
+    def _send(self, data: bytes) -> None:
+        if not data or not self.robot.link_up:
+            return
+        d = self.robot.reply_delay_s
+        if d > 0:
+            self.loop.call_at(time.monotonic() + d, lambda: self._enqueue(data))
+        elif self.loop.in_loop():
+            self._enqueue(data)
+        else:
+            self.loop.call_soon(lambda: self._enqueue(data))
+
+    def _enqueue(self, data: bytes) -> None:
+        # loop thread only
+        if self.closed or self._out_fd is None or not self.robot.link_up:
+            return
+        self._out += data
+        self._flush()
+
+    def _flush(self) -> None:
+        fd = self._out_fd
+        if fd is None:
+            self._out.clear()
+            return
+        try:
+            while self._out:
+                n = self._write(fd, bytes(self._out))
+                del self._out[:n]
+        except (BlockingIOError, InterruptedError):
+            pass
+        except OSError:
+            self._out.clear()
+            self._on_write_error()
+        want = bool(self._out) and self._out_fd == fd
+        if want != self._writer_on:
+            self._writer_on = want
+            self.loop.set_writer(fd, self._flush if want else None)
+
+    def _handle_input(self, data: bytes) -> None:
+        if self.robot.link_up:
+            self._send(self.robot.receive(data))
+
+    def _on_write_error(self) -> None:
+        pass
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        done = threading.Event()
+
+        def shut():
+            self.closed = True
+            self._shutdown()
+            done.set()
+        self.loop.call_soon(shut)
+        done.wait(2.0)
+        self.robot._detach(self)
+        if self._own_loop:
+            self.loop.close()
+
+    def _shutdown(self) -> None:  # loop thread
+        raise NotImplementedError
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class PtyServer(_StreamEndpoint):
+    """Serve a robot on a pseudo-terminal; open ``path`` like ``/dev/rfcomm0``.
+
+    The slave end is set raw and kept open by the server, so clients may
+    close and reopen the path freely (as a reconnecting link does)."""
+
+    def __init__(self, robot: VirtualEpuck, loop: ServerLoop | None = None) -> None:
+        super().__init__(robot, loop)
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)
+        os.set_blocking(self._master, False)
+        self.path = os.ttyname(self._slave)
+        self._out_fd = self._master
+        robot._attach(self)
+        self.loop.set_reader(self._master, self._on_readable)
+        self._send(robot.boot_output())
+
+    def __fspath__(self) -> str:
+        return self.path
+
+    def __str__(self) -> str:
+        return self.path
+
+    @staticmethod
+    def _write(fd: int, data: bytes) -> int:
+        return os.write(fd, data)
+
+    def _on_readable(self) -> None:
+        try:
+            data = os.read(self._master, 4096)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            return
+        if data:
+            self._handle_input(data)
+
+    def link_changed(self, up: bool) -> None:
+        if not up:
+            self.loop.call_soon(self._out.clear)
+
+    def _shutdown(self) -> None:
+        self.loop.set_reader(self._master, None)
+        self.loop.set_writer(self._master, None)
+        self._writer_on = False
+        self._out_fd = None
+        for fd in (self._master, self._slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+
+class TcpServer(_StreamEndpoint):
+    """Serve a robot over TCP on 127.0.0.1 (``url`` = ``socket://127.0.0.1:PORT``)."""
+
+    def __init__(self, robot: VirtualEpuck, port: int = 0,
+                 loop: ServerLoop | None = None) -> None:
+        super().__init__(robot, loop)
+        self._listen = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        self._listen.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        self._listen.bind(("127.0.0.1", port))
+        self._listen.listen(4)
+        self._listen.setblocking(False)
+        self.port = self._listen.getsockname()[1]
+        self.url = f"socket://127.0.0.1:{self.port}"
+        self._conn: socket.socket | None = None
+        self._booted = False
+        self.accepted = 0
+        robot._attach(self)
+        self.loop.set_reader(self._listen.fileno(), self._on_accept)
+
+    @staticmethod
+    def _write(fd: int, data: bytes) -> int:
+        return os.write(fd, data)
+
+    def _on_accept(self) -> None:
+        try:
+            conn, _ = self._listen.accept()
+        except (BlockingIOError, OSError):
+            return
+        if not self.robot.link_up:
+            conn.close()
+            return
+        self._drop_conn()
+        conn.setblocking(False)
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._conn = conn
+        self._out_fd = conn.fileno()
+        self.accepted += 1
+        self.loop.set_reader(conn.fileno(), self._on_readable)
+        if not self._booted:
+            self._booted = True
+            self._send(self.robot.boot_output())
+
+    def _on_readable(self) -> None:
+        conn = self._conn
+        if conn is None:
+            return
+        try:
+            data = conn.recv(4096)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            data = b""
+        if not data:
+            self._drop_conn()
+            return
+        self._handle_input(data)
+
+    def _on_write_error(self) -> None:
+        self._drop_conn()
+
+    def _drop_conn(self) -> None:  # loop thread
+        conn, self._conn = self._conn, None
+        if conn is not None:
+            self.loop.set_reader(conn.fileno(), None)
+            self.loop.set_writer(conn.fileno(), None)
+            self._writer_on = False
+            self._out_fd = None
+            self._out.clear()
+            try:
+                conn.close()
+            except OSError:
+                pass
+
+    def link_changed(self, up: bool) -> None:
+        if not up:
+            self.loop.call_soon(self._drop_conn)
+
+    def _shutdown(self) -> None:
+        self._drop_conn()
+        self.loop.set_reader(self._listen.fileno(), None)
+        self._listen.close()
+
+
+def serve_pty(robot: VirtualEpuck, loop: ServerLoop | None = None) -> PtyServer:
+    """Serve ``robot`` on a new pty; ``server.path`` is the device to open."""
+    return PtyServer(robot, loop)
+
+
+def serve_tcp(robot: VirtualEpuck, port: int = 0, loop: ServerLoop | None = None) -> TcpServer:
+    """Serve ``robot`` on 127.0.0.1:``port`` (0: pick a free port)."""
+    return TcpServer(robot, port, loop)
