@@ -1,0 +1,105 @@
+"""The ``hil`` command line."""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+from pathlib import Path
+
+
+def _raise_interrupt(signum, frame):
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def _progress_bar(total_s: float, enabled: bool):
+    if not enabled:
+        return None, lambda: None
+    from tqdm import tqdm
+    bar = tqdm(total=round(total_s), unit="sim-s", desc="trial", file=sys.stderr,
+               bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} sim-s "
+                          "[{elapsed}<{remaining}, {rate_fmt}] {postfix}")
+    state = {"last": 0}
+
+    def progress(t: float, dist: float) -> None:
+        step = int(t) - state["last"]
+        if step >= 1:
+            bar.update(step)
+            state["last"] = int(t)
+            bar.set_postfix_str(f"distance to goal {dist:.2f} m", refresh=False)
+    return progress, bar.close
+
+
+def cmd_demo(args) -> int:
+    from .scenarios import ScenarioError, get_scenario, list_scenarios
+    from .fallback import run_fallback_trial
+    from .trial import TrialOptions
+
+    if args.list:
+        for name in list_scenarios():
+            print(name)
+        return 0
+    try:
+        overrides = {"n_robots": args.robots} if args.robots else {}
+        scn = get_scenario(args.scenario, **overrides)
+    except ScenarioError as e:
+        print(f"hil demo: {e}", file=sys.stderr)
+        return 2
+    if args.robots is not None and args.robots < 1:
+        print("hil demo: --robots must be at least 1", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    max_time = args.max_time if args.max_time is not None else scn.max_time_s
+    progress, close_bar = _progress_bar(max_time, not args.quiet)
+    opts = TrialOptions(seed=args.seed, max_time_s=max_time, progress=progress,
+                        record_path=None if args.no_record else out / "trial.rrd")
+    signal.signal(signal.SIGTERM, _raise_interrupt)
+    try:
+        result = run_fallback_trial(scn, opts, link=args.link, protocol=args.protocol,
+                                    realtime=args.realtime)
+    except KeyboardInterrupt:
+        close_bar()
+        print("hil demo: interrupted; every robot was sent stop", file=sys.stderr)
+        return 130
+    close_bar()
+    result.write(out)
+    s = result.summary()
+    if result.delivered:
+        what = f"delivered in {result.transport_time_s:.1f} s"
+    else:
+        what = f"not delivered ({result.ended_by}, {result.final_distance_m:.2f} m to go)"
+    speed = result.sim_time_s / max(result.wall_time_s, 1e-9)
+    print(f"{scn.name} seed {args.seed}, {scn.n_robots} robots: {what}; "
+          f"{result.sim_time_s:.0f} sim-s in {result.wall_time_s:.1f} s ({speed:.0f}x real time); "
+          f"summary in {out / 'summary.json'}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="hil", description="GRF cooperative transport: e-puck HIL stack and fallback")
+    sub = p.add_subparsers(dest="command", required=True)
+    d = sub.add_parser("demo", help="run a fallback trial (pymunk plant) of a named scenario")
+    d.add_argument("--scenario", default="real-robot", help="scenario name (see --list)")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--robots", type=int, default=None, help="number of robots (default: the scenario's)")
+    d.add_argument("--out", default="out/demo", help="output folder for summary.json and trial.rrd")
+    d.add_argument("--max-time", type=float, default=None, help="simulated seconds (default: the scenario's)")
+    d.add_argument("--no-record", action="store_true", help="do not write the rerun recording")
+    d.add_argument("--list", action="store_true", help="print the scenario names and exit")
+    d.add_argument("--link", default="direct", choices=["direct", "loopback", "pty", "tcp"],
+                   help="how wheel commands reach the virtual robots")
+    d.add_argument("--protocol", default="epuck1-binary",
+                   choices=["epuck1-text", "epuck1-binary", "epuck2"])
+    d.add_argument("--realtime", action="store_true", help="run on wall time at 10 Hz instead of simulated time")
+    d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

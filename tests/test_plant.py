@@ -1,0 +1,104 @@
+"""Physics of the pymunk fallback plant."""
+import math
+
+import numpy as np
+import pytest
+
+from hil.model import Arena, ObjectSpec, EPUCK1
+from sim_fallback.plant import Plant, PlantSettings
+
+HEAVY = ObjectSpec.make("rectangle", (0.14, 0.48), 0.55, friction=0.5)
+
+
+def make(obj=HEAVY, robots=((0.9, 0.9, 0.0),), arena=Arena(2.0, 2.0)):
+    return Plant(arena, obj, (0.0, 0.0, 0.0), np.array(robots, float))
+
+
+def push_object(plant, force_n, seconds):
+    dt = plant.settings.physics_dt_s
+    for _ in range(int(seconds / dt)):
+        plant.object_body.apply_force_at_world_point((force_n, 0.0), plant.object_body.position)
+        plant.step(dt)
+
+
+def test_resting_object_does_not_drift():
+    p = make()
+    p.step(20.0)
+    x, y, a = p.object_state()
+    assert abs(x) < 1e-9 and abs(y) < 1e-9 and abs(a) < 1e-9
+
+
+def test_push_below_friction_does_not_move_object():
+    p = make()
+    assert p.object_friction_n == pytest.approx(0.5 * 0.55 * 9.81)
+    push_object(p, 0.8 * p.object_friction_n, 3.0)
+    assert abs(p.object_state()[0]) < 1e-6
+
+
+def test_push_above_friction_moves_object():
+    p = make()
+    push_object(p, 1.3 * p.object_friction_n, 0.5)
+    # net force 0.3 mu m g: a = 1.47 m/s^2, x = a t^2 / 2 = 0.184 m after 0.5 s
+    assert p.object_state()[0] == pytest.approx(0.184, rel=0.1)
+
+
+def test_robot_driving_into_wall_stalls():
+    p = make(robots=[(0.85, -0.5, 0.0)])
+    p.set_wheel_speeds(0, 1000, 1000)
+    p.step(5.0)
+    x, y, _ = p.robot_states()[0]
+    assert x <= 1.0 - EPUCK1.radius_m + 0.002         # never through the wall
+    assert x > 0.9                                      # but it did drive up to it
+    assert np.hypot(*p.robot_velocities()[0]) < 0.01    # stalled, wheels slipping
+    assert p.wheel_steps(0)[0] == pytest.approx(5000)   # the steppers kept turning
+
+
+def test_firmware_clamp_on_wheel_speeds():
+    p = make()
+    p.set_wheel_speeds(0, 5000, -5000)
+    assert p.commanded(0) == (1000.0, -1000.0)
+
+
+def robots_behind_face(k):
+    ys = np.linspace(-0.18, 0.18, k) if k > 1 else [0.0]
+    return [(-0.07 - EPUCK1.radius_m - 0.002, y, 0.0) for y in ys]
+
+
+def drive_all(p, seconds=5.0):
+    for i in range(p.n):
+        p.set_wheel_speeds(i, 600, 600)
+    p.step(seconds)
+
+
+def test_one_robot_cannot_move_the_heavy_object():
+    p = make(robots=robots_behind_face(1))
+    drive_all(p)
+    assert abs(p.object_state()[0]) < 0.002
+
+
+def test_five_robots_move_the_heavy_object():
+    p = make(robots=robots_behind_face(5))
+    drive_all(p)
+    assert p.object_state()[0] > 0.1
+
+
+def test_two_robots_suffice_and_are_needed():
+    """Cooperation matters: 1 x 1.5 N < 2.7 N friction < 2 x 1.5 N."""
+    s = PlantSettings()
+    f = 0.5 * 0.55 * 9.81
+    assert s.traction_force_n < f < 2 * s.traction_force_n
+
+
+def test_steps_integrate_commanded_speed():
+    p = make()
+    p.set_wheel_speeds(0, 300, -200)
+    p.step(2.0)
+    assert p.wheel_steps(0) == pytest.approx((600.0, -400.0))
+
+
+def test_spinning_robot_turns_at_wheel_rate():
+    p = make(robots=[(0.5, 0.5, 0.0)])
+    p.set_wheel_speeds(0, -200, 200)
+    p.step(1.0)
+    expect = (400 * EPUCK1.metres_per_step) / EPUCK1.axle_m
+    assert p.robot_states()[0][2] == pytest.approx(expect, rel=0.05)
