@@ -27,7 +27,7 @@ margin for the corner markers fills the image height.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -386,10 +386,11 @@ class VirtualCamera:
         self._fill_polygon(canvas, top, top_value)
 
     # ----------------------------------------------------------- render
-    def render_ideal(self, bodies) -> np.ndarray:
+    def render_ideal(self, bodies, object_outline=None) -> np.ndarray:
         """The undistorted, noise-free canvas (float32, 0..1 reflectance),
         covering every distorted pixel; canvas pixel = undistorted pixel - origin."""
         bodies = bodies.bodies if isinstance(bodies, Frame) else bodies
+        outline = self.object_outline if object_outline is None else np.asarray(object_outline, float)
         cw, ch = self._canvas_size
         canvas = np.full((ch, cw), self.FLOOR, np.float32)
         # arena walls: a dark band along the border on the floor
@@ -405,9 +406,9 @@ class VirtualCamera:
             self._draw_marker(canvas, self._fixed_corners(fm, self._card_scale()), fm.marker_id)
         # the object
         opose = bodies.get(self.object_name)
-        if opose is not None and opose.valid and self.object_outline is not None:
+        if opose is not None and opose.valid and outline is not None:
             c, s = math.cos(opose.yaw), math.sin(opose.yaw)
-            ow = self.object_outline @ np.array([[c, s], [-s, c]]) + [opose.x, opose.y]
+            ow = outline @ np.array([[c, s], [-s, c]]) + [opose.x, opose.y]
             self._draw_prism(canvas, ow, self.object_height_m, self.OBJECT_TOP, self.OBJECT_SIDE)
         if opose is not None and opose.valid:
             for bm in self.object_markers:
@@ -441,10 +442,14 @@ class VirtualCamera:
             self._lighting = (255.0 * g).astype(np.float32)
         return self._lighting
 
-    def render(self, bodies, color: bool = False) -> np.ndarray:
+    def render(self, bodies, color: bool = False, object_outline=None) -> np.ndarray:
         """Render the camera image (uint8, grey (H, W), or BGR with color=True)
-        of the true floor poses ``bodies`` (name -> BodyPose, or a Frame)."""
-        canvas = self.render_ideal(bodies)
+        of the true floor poses ``bodies`` (name -> BodyPose, or a Frame).
+        Robots are the bodies named in ``robot_ids``; the body named
+        ``object_name`` is the pushed object, drawn with ``object_outline``
+        ((N, 2) in its own frame; default: the constructor's); other names and
+        invalid poses are not drawn."""
+        canvas = self.render_ideal(bodies, object_outline)
         if self._identity_map:
             ox, oy = int(-self._canvas_origin[0]), int(-self._canvas_origin[1])
             w, h = self.image_size

@@ -2,9 +2,12 @@
 
 Pipeline per image (``ArucoTracker.process``):
 
-1. ``cv2.aruco.ArucoDetector`` (OpenCV 5 API) on the grey image, sub-pixel
-   corner refinement.  ``ids`` may come back shaped (N,) (OpenCV 5) or (N, 1)
-   (4.x): both are accepted.
+1. ``cv2.aruco.ArucoDetector`` (OpenCV 5 API) on the grey image, inside the
+   image region where the arena appears, with sub-pixel corner refinement
+   (CORNER_REFINE_CONTOUR line fits; the larger floor markers get
+   ``cv2.cornerSubPix`` during floor calibration).  Rejected candidates are
+   re-read in small crops with a second parameter set.  ``ids`` may come back
+   shaped (N,) (OpenCV 5) or (N, 1) (4.x): both are accepted.
 2. Unregistered ids and ids seen twice in one image are dropped.
 3. Corners are undistorted with the calibrated intrinsics
    (``cv2.undistortPoints(..., P=K)``, iterated to convergence).
@@ -43,7 +46,8 @@ from hil.sources.camera_model import (CameraIntrinsics, FloorHomography, FloorMa
                                       MarkerMount)
 
 __all__ = ["MarkerSpec", "MarkerRegistry", "ArucoTracker", "TrackResult", "Detection",
-           "VideoFrameSource", "normalise_ids", "fast_detector_parameters"]
+           "VideoFrameSource", "normalise_ids", "fast_detector_parameters",
+           "rescue_detector_parameters"]
 
 
 def normalise_ids(ids) -> np.ndarray:
@@ -53,24 +57,43 @@ def normalise_ids(ids) -> np.ndarray:
     return np.asarray(ids).reshape(-1).astype(np.int64)
 
 
-def fast_detector_parameters() -> "cv2.aruco.DetectorParameters":
+def fast_detector_parameters(window_px: int = 5) -> "cv2.aruco.DetectorParameters":
     """Detector parameters tuned for a 1920x1080 overhead view of a 2 x 2 m
     arena with ~20-25 px markers (figures in bench/bench_aruco.py):
 
-    * one adaptive-threshold pass with an 11 px window instead of three
-      (3, 13, 23): about half the detection time, same detection rate here;
+    * one adaptive-threshold pass with a small window (5 px) instead of three
+      (3, 13, 23): ~1/3 of the thresholding + contour time; small windows
+      also found more of the small blurred markers than 11-15 px ones;
     * perspectiveRemovePixelPerCell 8 (default 4): reads the bits of small,
       blurred, 45-degree-rotated markers reliably (4 missed ~10 % of them);
     * CORNER_REFINE_CONTOUR: line fits to the marker contour; with small
       markers it gives ~2-3x lower heading / position error than
       CORNER_REFINE_SUBPIX, whose window (relative to the ~4 px cell) is tiny.
+
+    The few markers this single pass misses are mostly among the detector's
+    rejected candidates; :class:`ArucoTracker` re-reads those in small crops
+    with :func:`rescue_detector_parameters`.
     """
     p = cv2.aruco.DetectorParameters()
-    p.adaptiveThreshWinSizeMin = 11
-    p.adaptiveThreshWinSizeMax = 11
+    p.adaptiveThreshWinSizeMin = int(window_px)
+    p.adaptiveThreshWinSizeMax = int(window_px)
     p.adaptiveThreshWinSizeStep = 10
     p.perspectiveRemovePixelPerCell = 8
     p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_CONTOUR
+    return p
+
+
+def rescue_detector_parameters() -> "cv2.aruco.DetectorParameters":
+    """Second look at rejected candidates, in small crops: threshold windows
+    7, 15, 23 and errorCorrectionRate 1.0 (DICT_4X4_100 can correct 1 bit:
+    its markers are >= 3 bits apart, so a 1-bit correction cannot turn one
+    id into another; the default rate 0.6 corrects none).  On the bench scene
+    this lifts the detection rate from ~96.5 % to ~99.8 % for ~1-1.5 ms."""
+    p = fast_detector_parameters(7)
+    p.adaptiveThreshWinSizeMax = 23
+    p.adaptiveThreshWinSizeStep = 8
+    p.errorCorrectionRate = 1.0
+    p.minMarkerPerimeterRate = 0.1  # relative to the crop (~2x the marker)
     return p
 
 
@@ -228,6 +251,10 @@ class ArucoTracker:
         arena (plus margin) appears, computed from the homography and the
         intrinsics -- about half the pixels of a 16:9 frame over a square
         arena; None: the whole image; or an (x0, y0, x1, y1) pixel box.
+    rescue_rejected : re-read the detector's rejected candidates in small
+        crops with :func:`rescue_detector_parameters` (at most
+        ``max_rescue`` per image); recovers most markers the fast single
+        threshold pass misses for ~1 ms.
     max_fit_rms_frac : reject a body whose rigid-fit residual exceeds this
         fraction of its marker side (a mangled detection).
     report_missing : registered bodies not seen appear with valid=False (their
@@ -240,7 +267,8 @@ class ArucoTracker:
                  calibration: Mapping[str, object] | None = None,
                  dictionary: int = cv2.aruco.DICT_4X4_100, detector_params=None,
                  refine_params=None, detect_scale: float = 1.0, arena_margin_m: float = 0.02,
-                 roi="auto",
+                 roi="auto", rescue_rejected: bool = True, max_rescue: int = 40,
+                 rescue_params=None,
                  max_fit_rms_frac: float = 0.15, report_missing: bool = True,
                  latency_window: int = 1000, clock: Callable[[], float] = time.perf_counter):
         self.registry = registry
@@ -260,6 +288,11 @@ class ArucoTracker:
         else:
             self.detector = cv2.aruco.ArucoDetector(self.dictionary, self.params, refine_params)
         self.max_fit_rms_frac = float(max_fit_rms_frac)
+        self.rescue_rejected = bool(rescue_rejected)
+        self.max_rescue = int(max_rescue)
+        self.rescue_detector = cv2.aruco.ArucoDetector(
+            self.dictionary, rescue_params if rescue_params is not None else rescue_detector_parameters())
+        self.last_rescued = 0
         self.report_missing = bool(report_missing)
         self.clock = clock
         self.latencies_s: deque[float] = deque(maxlen=int(latency_window))
@@ -378,9 +411,42 @@ class ArucoTracker:
                              (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
             pts = pts.reshape(-1, 4, 2).astype(np.float64)
             return [p for p in pts], ids
-        corners, ids, _ = self.detector.detectMarkers(gray)
+        corners, ids, rejected = self.detector.detectMarkers(gray)
         ids = normalise_ids(ids)
-        return [np.asarray(c, np.float64).reshape(4, 2) for c in corners], ids
+        out = [np.asarray(c, np.float64).reshape(4, 2) for c in corners]
+        self.last_rescued = 0
+        if self.rescue_rejected and rejected is not None and len(rejected):
+            out, ids = self._rescue(gray, rejected, out, ids)
+        return out, ids
+
+    def _rescue(self, gray, rejected, corners, ids):
+        """Re-read rejected candidate quads in crops around them."""
+        have = set(int(i) for i in ids)
+        h, w = gray.shape[:2]
+        extra_c, extra_i = [], []
+        for r in list(rejected)[: self.max_rescue]:
+            q = np.asarray(r, np.float64).reshape(4, 2)
+            lo, hi = q.min(axis=0), q.max(axis=0)
+            pad = max(8.0, 0.5 * float(np.max(hi - lo)))
+            x0, y0 = max(int(lo[0] - pad), 0), max(int(lo[1] - pad), 0)
+            x1, y1 = min(int(hi[0] + pad) + 1, w), min(int(hi[1] + pad) + 1, h)
+            if x1 - x0 < 8 or y1 - y0 < 8:
+                continue
+            c2, i2, _ = self.rescue_detector.detectMarkers(np.ascontiguousarray(gray[y0:y1, x0:x1]))
+            centre = q.mean(axis=0)
+            for c, i in zip(c2, normalise_ids(i2)):
+                c = np.asarray(c, np.float64).reshape(4, 2) + [x0, y0]
+                # the marker found must be the candidate, not a neighbour
+                if int(i) in have or np.linalg.norm(c.mean(axis=0) - centre) > 0.25 * pad + 2:
+                    continue
+                have.add(int(i))
+                extra_c.append(c)
+                extra_i.append(int(i))
+        if extra_i:
+            self.last_rescued = len(extra_i)
+            corners = corners + extra_c
+            ids = np.concatenate([ids, np.asarray(extra_i, np.int64)])
+        return corners, ids
 
     def undistort(self, pts) -> np.ndarray:
         p = np.asarray(pts, np.float64).reshape(-1, 2)

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -190,7 +189,8 @@ class FloorHomography:
 
     def __post_init__(self):
         self.H = np.asarray(self.H, dtype=np.float64).reshape(3, 3)
-        self.H = self.H / self.H[2, 2]
+        if abs(self.H[2, 2]) > 1e-12:
+            self.H = self.H / self.H[2, 2]
         if self.camera_position_m is not None:
             self.camera_position_m = np.asarray(self.camera_position_m, float).ravel()[:3]
         d = np.linalg.det(self.H)
