@@ -56,6 +56,7 @@ Semantics:
 from __future__ import annotations
 
 import atexit
+import collections
 import os
 import select
 import threading
@@ -124,34 +125,71 @@ def check_url(url: str, require_exists: bool = True) -> str:
 class SerialTransport:
     """A pyserial port (``serial.serial_for_url``) as a link transport.
 
-    The port is opened non-blocking (``timeout=0``); :meth:`read` waits with
-    ``select`` on the port's file descriptor where there is one (POSIX ports,
-    ``socket://``) and polls ``in_waiting`` otherwise (Windows COM ports)."""
+    pyserial opens and configures the port (device path, pty, ``socket://``,
+    ...).  Where the port has a non-blocking file descriptor (POSIX ports and
+    ``socket://``) the byte I/O then goes straight to it with ``select`` /
+    ``os.read`` / ``os.write`` (fewer system calls per exchange than pyserial's
+    own ``read``/``write``); elsewhere (Windows COM ports) pyserial's
+    ``write`` and ``in_waiting``/``read`` are used."""
 
     def __init__(self, url: str, *, baudrate: int = 115200, write_timeout_s: float = 0.1,
                  **serial_kwargs) -> None:
         self.url = url
+        self.write_timeout_s = write_timeout_s
         try:
             self._port = serial.serial_for_url(url, baudrate=baudrate, timeout=0,
                                                write_timeout=write_timeout_s, **serial_kwargs)
         except (serial.SerialException, ValueError, OSError) as e:
             raise LinkError(f"cannot open {url!r}: {e}") from e
+        self._fd = None
         try:
-            self._fd = self._port.fileno()
+            fd = self._port.fileno()
+            if isinstance(fd, int) and not os.get_blocking(fd):
+                self._fd = fd
+                self._is_tty = os.isatty(fd)   # raw tty: read() -> b"" means "no data"
         except Exception:
             self._fd = None
 
+    def _err(self, what: str, e: Exception) -> LinkError:
+        return LinkError(f"{what} {self.url!r} failed: {e}")
+
     def write(self, data: bytes) -> None:
+        if self._fd is None:
+            try:
+                self._port.write(data)
+            except (serial.SerialException, OSError, ValueError) as e:
+                raise self._err("write to", e) from e
+            return
+        view = memoryview(data)
+        deadline = time.monotonic() + self.write_timeout_s
         try:
-            self._port.write(data)
-        except (serial.SerialException, OSError, ValueError) as e:
-            raise LinkError(f"write to {self.url!r} failed: {e}") from e
+            while view:
+                try:
+                    n = os.write(self._fd, view)
+                    view = view[n:]
+                    continue
+                except BlockingIOError:
+                    pass
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise LinkTimeout(f"write to {self.url!r} timed out")
+                select.select([], [self._fd], [], left)
+        except OSError as e:
+            raise self._err("write to", e) from e
 
     def read(self, timeout_s: float) -> bytes:
         try:
             if self._fd is not None:
                 r, _, _ = select.select([self._fd], [], [], max(0.0, timeout_s))
-                return self._port.read(65536) if r else b""
+                if not r:
+                    return b""
+                try:
+                    data = os.read(self._fd, 65536)
+                except BlockingIOError:
+                    return b""
+                if not data:
+                    raise LinkError(f"{self.url!r} disconnected")
+                return data
             deadline = time.monotonic() + max(0.0, timeout_s)
             while True:
                 n = self._port.in_waiting
@@ -160,16 +198,33 @@ class SerialTransport:
                 if time.monotonic() >= deadline:
                     return b""
                 time.sleep(0.0005)
+        except LinkError:
+            raise
         except (serial.SerialException, OSError, ValueError, TypeError) as e:
-            raise LinkError(f"read from {self.url!r} failed: {e}") from e
+            raise self._err("read from", e) from e
 
     def discard_input(self) -> int:
+        """Drop whatever has arrived (stale replies, banners); bytes dropped."""
         try:
+            if self._fd is not None:
+                n = 0
+                while True:
+                    try:
+                        data = os.read(self._fd, 65536)
+                    except BlockingIOError:
+                        return n
+                    if not data:
+                        if self._is_tty:
+                            return n
+                        raise LinkError(f"{self.url!r} disconnected")
+                    n += len(data)
             n = self._port.in_waiting
             self._port.reset_input_buffer()
             return n
+        except LinkError:
+            raise
         except (serial.SerialException, OSError, ValueError, TypeError) as e:
-            raise LinkError(f"flush of {self.url!r} failed: {e}") from e
+            raise self._err("flush of", e) from e
 
     def close(self) -> None:
         try:
@@ -187,6 +242,11 @@ class _Exchange:
 
 
 class _TextDialect:
+    # the decoder tolerates stale bytes (noise lines), so input is drained right
+    # after each acknowledgement, off the send path; binary e-puck1 detects stale
+    # bytes by the speed echo.  e-puck2 packets cannot tell: drain before writing.
+    drain_before_write = False
+
     def new_decoder(self):
         return C.TextReplyDecoder()
 
@@ -214,6 +274,8 @@ class _TextDialect:
 
 
 class _BinaryDialect:
+    drain_before_write = False
+
     def new_decoder(self):
         return C.BinaryReplyDecoder()
 
@@ -239,12 +301,16 @@ class _BinaryDialect:
 
 
 class _Epuck2Dialect(_BinaryDialect):
+    drain_before_write = True
+
     def drive(self, left: int, right: int) -> _Exchange:
         chain = [C.SetActuators(C.Actuators(left=left, right=right)), C.GetSensors()]
         return self._chain_ex(chain, lambda rep: "ack" if isinstance(rep, C.SensorPacket) else None)
 
 
 class _WifiDialect:
+    drain_before_write = True
+
     def new_decoder(self):
         return C.WifiReplyDecoder()
 
@@ -322,6 +388,8 @@ class EpuckLink:
         self._last_io = time.monotonic()
         self._rtt = _Ring(history)
         self._handoff = _Ring(history)
+        self._writes: collections.deque = collections.deque(maxlen=history)
+        self._dirty = True
         self._count = dict(exchanges=0, acked=0, timeouts=0, errors=0, reconnects=0,
                            retries=0, refused_commands=0, banners=0, not_found=0, stray=0,
                            discarded_bytes=0, stops_acked=0)
@@ -433,6 +501,11 @@ class EpuckLink:
                         last_speeds=self._speeds, last_error=self._last_error,
                         **self._count)
 
+    def recent_writes(self) -> list[tuple[float, float]]:
+        """(command handed over, bytes written) ``time.monotonic`` pairs of the
+        last drive/stop commands -- for benches and status pages."""
+        return list(self._writes)
+
     def close(self, timeout_s: float = 1.0, wait: bool = True) -> None:
         """Stop the robot, close the port, end the worker."""
         with self._cv:
@@ -487,6 +560,7 @@ class EpuckLink:
                 self._set_state("lost")
             return False
         self._tr = tr
+        self._dirty = True               # fresh port: drain before the first write
         try:
             self._exchange(self._dialect.stop())
         except LinkError as e:
@@ -556,10 +630,11 @@ class EpuckLink:
         elif isinstance(rep, C.Stray):
             self._count["stray"] += 1
 
-    def _send(self, ex: _Exchange) -> float:
+    def _send(self, ex: _Exchange, drain: bool) -> float:
         tr = self._tr
         self._dialect.begin(self._decoder, ex)
-        self._count["discarded_bytes"] += tr.discard_input() or 0
+        if drain:
+            self._count["discarded_bytes"] += tr.discard_input() or 0
         t0 = time.monotonic()
         tr.write(ex.request)
         return t0
@@ -569,18 +644,21 @@ class EpuckLink:
         tr = self._tr
         self._count["exchanges"] += 1
         try:
-            t0 = self._send(ex)
+            t0 = self._send(ex, self._dialect.drain_before_write or self._dirty)
+            self._dirty = False
             if t_enqueued is not None:
                 self._handoff.add(t0 - t_enqueued)
+                self._writes.append((t_enqueued, t0))
             retried = False
             deadline = t0 + self.timeout_s
             while True:
-                left = deadline - time.monotonic()
-                if left <= 0:
-                    raise LinkTimeout(f"{self.name}: no acknowledgement within "
-                                      f"{self.timeout_s * 1000:.0f} ms")
-                data = tr.read(left)
+                # read first: a preempted worker must not time out on a reply
+                # that is already waiting
+                data = tr.read(max(0.0, deadline - time.monotonic()))
                 if not data:
+                    if time.monotonic() >= deadline:
+                        raise LinkTimeout(f"{self.name}: no acknowledgement within "
+                                          f"{self.timeout_s * 1000:.0f} ms")
                     continue
                 for rep in self._decoder.feed(data):
                     self._observe(rep)
@@ -590,11 +668,13 @@ class EpuckLink:
                         self._rtt.add(now - t0)
                         self._last_io = now
                         self._count["acked"] += 1
+                        if not self._dialect.drain_before_write:
+                            self._count["discarded_bytes"] += tr.discard_input() or 0
                         return rep
                     if verdict == "retry" and not retried:
                         retried = True
                         self._count["retries"] += 1
-                        t0 = self._send(ex)
+                        t0 = self._send(ex, True)
                         deadline = t0 + self.timeout_s
                         break
         except LinkError:

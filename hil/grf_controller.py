@@ -86,13 +86,13 @@ def saturate(v: np.ndarray, bound: float, mode: str = "linf") -> np.ndarray:
     ``linf`` (reference): the larger of |vx|, |vy| becomes the bound.
     """
     v = np.asarray(v, float)
+    x, y = v[..., 0], v[..., 1]
     if mode == "linf":
-        n = np.max(np.abs(v), axis=-1, keepdims=True)
+        n = np.maximum(np.abs(x), np.abs(y))
     else:
-        n = np.hypot(v[..., :1], v[..., 1:2])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        scale = np.where(n > bound, bound / n, 1.0)
-    return v * scale
+        n = np.sqrt(x * x + y * y)
+    scale = bound / np.maximum(n, bound)        # 1 where within the bound
+    return v * scale[..., None]
 
 
 # ------------------------------------------------------------------ energies
@@ -160,8 +160,7 @@ def _flat(mask: np.ndarray):
     rows, cols = np.nonzero(mask)
     if len(rows) == 0:
         return rows, cols, rows, rows
-    brk = np.flatnonzero(np.diff(rows)) + 1
-    starts = np.r_[0, brk]
+    starts = np.flatnonzero(np.diff(rows, prepend=-1))
     return rows, cols, starts, rows[starts]
 
 
@@ -212,13 +211,14 @@ def energies(sensing: Sensing, samples: np.ndarray, params: GRFParams,
         dx = px[ii] - qj[:, None, 0]
         dy = py[ii] - qj[:, None, 1]
         r = np.sqrt(dx * dx + dy * dy) + 1e-9                     # (P, S)
-        lost_nb = _segment_sum((r > lam).astype(float), starts, n, srows) > 0
-        u_nb = _segment_sum(coulomb_buckingham(r, *CB_NEIGHBOUR), starts, n, srows)
         mid = (r > P.safezone_m) & (r < lam)
-        cnt = _segment_sum(mid.astype(float), starts, n, srows)
-        sx = _segment_sum(mid * vj[:, None, 0], starts, n, srows)
-        sy = _segment_sum(mid * vj[:, None, 1], starts, n, srows)
-        vrel = np.stack([sx - cnt * samples[..., 0], sy - cnt * samples[..., 1]], axis=-1)
+        sums = _segment_sum(np.stack([r > lam, coulomb_buckingham(r, *CB_NEIGHBOUR), mid,
+                                      mid * vj[:, None, 0], mid * vj[:, None, 1]], axis=-1),
+                            starts, n, srows)                     # one reduction for all five sums
+        lost_nb = sums[..., 0] > 0
+        u_nb = sums[..., 1]
+        cnt = sums[..., 2]
+        vrel = np.stack([sums[..., 3] - cnt * samples[..., 0], sums[..., 4] - cnt * samples[..., 1]], axis=-1)
         M = M + m * cnt
     vrel = saturate(vrel, vmax, P.saturation)
     u_nb = u_nb + kinetic(vrel[..., 0] * vrel[..., 0] + vrel[..., 1] * vrel[..., 1] + 1e-9, M) \
@@ -244,24 +244,25 @@ def energies(sensing: Sensing, samples: np.ndarray, params: GRFParams,
         og = np.hypot(op[:, 0] - g[0], op[:, 1] - g[1])           # (T,)
         cand = (r - 1e-9 <= lam) & (og[:, None] < rg[rows])
         cross = gx[rows] * (-dy) - gy[rows] * (-dx)               # (g - p') x (o - p')
-        n_left = _segment_sum((cand & (cross >= 0)).astype(float), starts, n, srows)
-        n_right = _segment_sum((cand & (cross <= 0)).astype(float), starts, n, srows)
+        cb = coulomb_buckingham(r, *CB_CIRCLE)
+        last = np.append(starts[1:], len(rows)) - 1               # flat index of o_{n-1} per robot
+        cb[last] = 0.0                                            # the last point starts no pair
+        sums = _segment_sum(np.stack([cand & (cross >= 0), cand & (cross <= 0), r >= lam, cb], axis=-1),
+                            starts, n, srows)                     # one reduction for all four sums
+        n_left, n_right = sums[..., 0], sums[..., 1]
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = np.minimum(n_left / n_right, n_right / n_left)
         circle = (n_left == 0) | (n_right == 0) | (ratio <= P.rho)
         pushing = ~circle & has[:, None]
         # 3. consecutive points o_0 .. o_{n-1}
         first = starts                                            # flat index of o_0 per robot
-        last = np.r_[starts[1:], len(rows)] - 1
         push_far = np.zeros((n, s), bool)
         push_far[srows] = (r[first] >= lam) | (r[first + 1] >= lam)
         r0 = np.ones((n, s))
         r0[srows] = r[first]
         u_push = np.where(push_far, P.lost_energy, coulomb_buckingham(r0, *CB_PUSH))
-        far_any = _segment_sum((r >= lam).astype(float), starts, n, srows) > 0
-        cb = coulomb_buckingham(r, *CB_CIRCLE)
-        cb[last] = 0.0                                            # the last point starts no pair
-        cb_sum = _segment_sum(cb, starts, n, srows)
+        far_any = sums[..., 2] > 0
+        cb_sum = sums[..., 3]
         if clockwise is None:
             clockwise = circling_clockwise(sensing)
         span = np.zeros((n, 2))
@@ -307,12 +308,33 @@ def proposals(v0: np.ndarray, draws: Draws, params: GRFParams) -> np.ndarray:
     return np.concatenate([v0[:, None, :], prop], axis=1)
 
 
+SCAN_PYTHON_MAX_ROBOTS = 32
+
+
+def _scan_lists(U: np.ndarray, threshold: np.ndarray) -> np.ndarray:
+    """The accept/reject scan robot by robot in plain Python floats: for a few
+    robots this beats numpy's per-call overhead; same arithmetic, same result."""
+    out = []
+    for u_row, t_row in zip(U.tolist(), threshold.tolist()):
+        cur, cur_e = 0, u_row[0]
+        row = [0]
+        for k in range(1, len(u_row)):
+            e = u_row[k]
+            if e < cur_e + t_row[k - 1]:
+                cur, cur_e = k, e
+            row.append(cur)
+        out.append(row)
+    return np.array(out, dtype=np.intp)
+
+
 def metropolis_scan(U: np.ndarray, uniform: np.ndarray, temperature: float = 1.0) -> np.ndarray:
     """Indices (N, K+1) of the chain's state after each step (index 0 = start)."""
     # u < exp(-dE/T)  <=>  dE < -T log u, and dE < 0 is implied (-log u >= 0).
     n, k1 = U.shape
     with np.errstate(divide="ignore"):
         threshold = -temperature * np.log(uniform)                # (N, K), +inf for u = 0
+    if n <= SCAN_PYTHON_MAX_ROBOTS:
+        return _scan_lists(U, threshold)
     idx = np.zeros((k1, n), dtype=np.intp)
     cur = np.zeros(n, dtype=np.intp)
     cur_e = U[:, 0].copy()

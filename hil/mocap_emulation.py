@@ -55,6 +55,32 @@ def beam_directions(headings: np.ndarray, n_beams: int = N_BEAMS) -> np.ndarray:
     return np.stack([np.cos(ang), np.sin(ang)], axis=-1)
 
 
+def beam_params(origins: np.ndarray, directions: np.ndarray, length: float,
+                segments: np.ndarray) -> np.ndarray:
+    """Distance along each beam to each segment: (N, B, M), +inf where it misses."""
+    a = segments[:, 0, :]                     # (M, 2)
+    e = segments[:, 1, :] - a                 # (M, 2)
+    dx, dy = directions[..., 0:1], directions[..., 1:2]           # (N, B, 1)
+    wx = a[None, :, 0] - origins[:, None, 0]                       # (N, M)
+    wy = a[None, :, 1] - origins[:, None, 1]
+    # Solve origin + t d = a + s e  ->  t = (w x e) / (d x e), s = (w x d) / (d x e)
+    denom = dx * e[:, 1] - dy * e[:, 0]                            # (N, B, M)
+    wxe = (wx * e[:, 1] - wy * e[:, 0])[:, None, :]                # (N, 1, M)
+    wxd = wx[:, None, :] * dy - wy[:, None, :] * dx                # (N, B, M)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = wxe / denom
+        sp = wxd / denom
+    ok = (np.abs(denom) > 1e-12) & (t >= 0.0) & (t <= length) & (sp >= 0.0) & (sp <= 1.0)
+    return np.where(ok, t, np.inf)
+
+
+def _closest(origins, directions, t):
+    tmin = t.min(axis=2) if t.shape[2] else np.full(t.shape[:2], np.inf)
+    hit = np.isfinite(tmin)
+    pts = origins[:, None, :] + directions * np.where(hit, tmin, np.nan)[..., None]
+    return pts, hit
+
+
 def cast_beams(origins: np.ndarray, directions: np.ndarray, length: float,
                segments: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Closest hit of each beam on a set of segments.
@@ -62,27 +88,10 @@ def cast_beams(origins: np.ndarray, directions: np.ndarray, length: float,
     origins (N, 2), directions (N, B, 2) unit, segments (M, 2, 2).
     Returns (points (N, B, 2) with NaN where no hit, hit mask (N, B)).
     """
-    n, b = directions.shape[:2]
     if len(segments) == 0:
+        n, b = directions.shape[:2]
         return np.full((n, b, 2), np.nan), np.zeros((n, b), bool)
-    a = segments[:, 0, :]                     # (M, 2)
-    e = segments[:, 1, :] - a                 # (M, 2)
-    d = directions[:, :, None, :]             # (N, B, 1, 2)
-    w = a[None, :, :] - origins[:, None, :]   # (N, M, 2)
-    w = w[:, None, :, :]                      # (N, 1, M, 2)
-    # Solve origin + t d = a + s e  ->  t = (w x e) / (d x e), s = (w x d) / (d x e)
-    denom = d[..., 0] * e[None, None, :, 1] - d[..., 1] * e[None, None, :, 0]   # (N, B, M)
-    wxe = w[..., 0] * e[None, None, :, 1] - w[..., 1] * e[None, None, :, 0]      # (N, 1, M)
-    wxd = w[..., 0] * d[..., 1] - w[..., 1] * d[..., 0]                          # (N, B, M)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = wxe / denom
-        s = wxd / denom
-    ok = (np.abs(denom) > 1e-12) & (t >= 0.0) & (t <= length) & (s >= 0.0) & (s <= 1.0)
-    t = np.where(ok, t, np.inf)
-    tmin = t.min(axis=2)                      # (N, B)
-    hit = np.isfinite(tmin)
-    pts = origins[:, None, :] + directions * np.where(hit, tmin, np.nan)[..., None]
-    return pts, hit
+    return _closest(origins, directions, beam_params(origins, directions, length, segments))
 
 
 def segments_cross(p: np.ndarray, q: np.ndarray, segments: np.ndarray) -> np.ndarray:
@@ -129,8 +138,15 @@ def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
     headings = np.asarray(headings, float).reshape(-1)
     n = len(positions)
     dirs = beam_directions(headings)
-    obj_pts, obj_hit = cast_beams(positions, dirs, sensing_radius, object_segments)
-    obs_pts, obs_hit = cast_beams(positions, dirs, sensing_radius, obstacle_segments)
+    n_obj = len(object_segments)
+    all_segments = np.concatenate([np.asarray(object_segments, float).reshape(-1, 2, 2),
+                                   np.asarray(obstacle_segments, float).reshape(-1, 2, 2)])
+    if len(all_segments):
+        t = beam_params(positions, dirs, sensing_radius, all_segments)   # one batch for both kinds
+    else:
+        t = np.full((n, N_BEAMS, 0), np.inf)
+    obj_pts, obj_hit = _closest(positions, dirs, t[..., :n_obj])
+    obs_pts, obs_hit = _closest(positions, dirs, t[..., n_obj:])
 
     diff = positions[None, :, :] - positions[:, None, :]
     dist = np.hypot(diff[..., 0], diff[..., 1])
@@ -138,9 +154,7 @@ def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
     neighbours = np.zeros((n, n), bool)
     if near.any():
         ii, jj = np.nonzero(np.triu(near))
-        blockers = np.concatenate([s for s in (object_segments, obstacle_segments) if len(s)], axis=0) \
-            if (len(object_segments) or len(obstacle_segments)) else np.zeros((0, 2, 2))
-        blocked = segments_cross(positions[ii], positions[jj], blockers)
+        blocked = segments_cross(positions[ii], positions[jj], all_segments)
         vis = ~blocked
         neighbours[ii[vis], jj[vis]] = True
         neighbours[jj[vis], ii[vis]] = True

@@ -179,12 +179,19 @@ class Plant:
         mps = self._commands * self.spec.metres_per_step * self.wheel_factors   # (N, 2)
         lin = mps.mean(axis=1)
         ang = (mps[:, 1] - mps[:, 0]) / self.spec.axle_m
+        for ctrl, w in zip(self.control_bodies, ang.tolist()):
+            ctrl.angular_velocity = w
+        lin_l = lin.tolist()
+        moving = [i for i, v in enumerate(lin_l) if v != 0.0]
+        for ctrl in self.control_bodies:
+            ctrl.velocity = (0.0, 0.0)
+        bodies, ctrls, space = self.robot_bodies, self.control_bodies, self.space
         for _ in range(n_sub):
-            for i, (body, ctrl) in enumerate(zip(self.robot_bodies, self.control_bodies)):
-                a = body.angle
-                ctrl.velocity = (lin[i] * math.cos(a), lin[i] * math.sin(a))
-                ctrl.angular_velocity = ang[i]
-            self.space.step(dt)
+            # The control body drives along the robot's current heading.
+            for i in moving:
+                a = bodies[i].angle
+                ctrls[i].velocity = (lin_l[i] * math.cos(a), lin_l[i] * math.sin(a))
+            space.step(dt)
         self._steps += self._commands * dt * n_sub
         self.time_s += dt * n_sub
 

@@ -127,3 +127,16 @@ def test_neighbour_lost_gives_1000():
     away = np.array([[[-0.06, 0.0]], [[0.0, 0.0]]])   # robot 0 moves away: 0.32 m apart predicted
     U, _ = grf.energies(s, away, params)
     assert U[0, 0] == 1000.0
+
+
+def test_scan_paths_agree():
+    """The plain-Python scan (few robots) and the numpy scan (many) agree."""
+    rng = np.random.default_rng(4)
+    U = rng.normal(0, 3, (40, 61))
+    U[:, 5] = U[:, 4]                      # ties
+    uni = rng.random((40, 60))
+    uni[0, :5] = 0.0                       # u = 0: always accept
+    with np.errstate(divide="ignore"):
+        thr = -np.log(uni)
+    np.testing.assert_array_equal(grf._scan_lists(U, thr), grf.metropolis_scan(U, uni))
+    np.testing.assert_array_equal(grf._scan_lists(U[:3], thr[:3]), grf.metropolis_scan(U[:3], uni[:3]))
