@@ -7,6 +7,8 @@ import signal
 import sys
 from pathlib import Path
 
+from .experiments.cli import add_experiment_parser
+
 
 def _raise_interrupt(signum, frame):
     raise KeyboardInterrupt(f"signal {signum}")
@@ -56,7 +58,7 @@ def cmd_demo(args) -> int:
     signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         result = run_fallback_trial(scn, opts, link=args.link, protocol=args.protocol,
-                                    realtime=args.realtime)
+                                    realtime=args.realtime, tracking=args.tracking)
     except KeyboardInterrupt:
         close_bar()
         print("hil demo: interrupted; every robot was sent stop", file=sys.stderr)
@@ -90,9 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how wheel commands reach the virtual robots")
     d.add_argument("--protocol", default="epuck1-binary",
                    choices=["epuck1-text", "epuck1-binary", "epuck2"])
+    d.add_argument("--tracking", default="sim", choices=["sim", "camera"],
+                   help="poses from the plant, or through the virtual camera and the ArUco tracker")
     d.add_argument("--realtime", action="store_true", help="run on wall time at 10 Hz instead of simulated time")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(func=cmd_demo)
+    add_experiment_parser(sub)
     return p
 
 

@@ -51,9 +51,19 @@ def build_plant(scn: Scenario, seed: int, settings: PlantSettings = PlantSetting
 def run_fallback_trial(scn: Scenario, options: TrialOptions = TrialOptions(),
                        settings: PlantSettings = PlantSettings(), link: str = "direct",
                        protocol: str = "epuck1-binary", realtime: bool = False,
-                       runner_hook=None) -> TrialResult:
-    """Run one fallback trial to the end and return its result."""
+                       tracking: str = "sim", runner_hook=None) -> TrialResult:
+    """Run one fallback trial to the end and return its result.
+
+    tracking: ``sim`` (poses straight from the plant) or ``camera`` (the plant
+    rendered by the virtual camera and tracked by the ArUco tracker).
+    """
+    if tracking not in ("sim", "camera"):
+        raise ValueError(f"tracking must be 'sim' or 'camera', got {tracking!r}")
     plant = build_plant(scn, options.seed, settings)
+    frames = plant.frame
+    if tracking == "camera":
+        from .camera_tracking import CameraPoseStream
+        frames = CameraPoseStream(plant, scn, seed=options.seed)
     if link == "direct":
         io = DirectPlantIO(plant)
     else:
@@ -61,7 +71,7 @@ def run_fallback_trial(scn: Scenario, options: TrialOptions = TrialOptions(),
         io = open_fallback_links(plant, link, protocol, lockstep=not realtime)
     clock = (WallClock if realtime else SimClock)(0.1, advance=plant.step)
     try:
-        runner = TrialRunner(scn, plant.frame, io, clock, options)
+        runner = TrialRunner(scn, frames, io, clock, options)
         if runner_hook:
             runner_hook(runner, plant, io)
         return runner.run()

@@ -428,6 +428,23 @@ class VirtualCamera:
             self._draw_marker(canvas, corners, mid)
         return canvas
 
+    NOISE_POOL = 4
+    NOISE_PAD = 61
+
+    def _noise(self, shape) -> np.ndarray:
+        """Unit Gaussian sensor noise for one frame: a random window of one of a
+        few pre-drawn, padded noise fields (seeded).  Drawing 2 M normals per
+        frame cost more than the rest of the render; a window at a random offset
+        of a random pool field is as good for tracking tests."""
+        h, w = shape
+        pool = getattr(self, "_noise_pool", None)
+        if pool is None or pool[0].shape != (h + self.NOISE_PAD, w + self.NOISE_PAD):
+            pool = [self.rng.standard_normal((h + self.NOISE_PAD, w + self.NOISE_PAD), dtype=np.float32)
+                    for _ in range(self.NOISE_POOL)]
+            self._noise_pool = pool
+        k, oy, ox = (int(v) for v in self.rng.integers(0, [self.NOISE_POOL, self.NOISE_PAD, self.NOISE_PAD]))
+        return pool[k][oy:oy + h, ox:ox + w]
+
     def _lighting_field(self):
         if self._lighting is None:
             e = self.effects
@@ -464,7 +481,7 @@ class VirtualCamera:
         if e.offset:
             img += e.offset
         if e.noise_sigma > 0:
-            img += self.rng.standard_normal(img.shape, dtype=np.float32) * e.noise_sigma
+            img += self._noise(img.shape) * e.noise_sigma
         out = np.clip(img + 0.5, 0, 255).astype(np.uint8)
         if color:
             out = cv2.cvtColor(out, cv2.COLOR_GRAY2BGR)
