@@ -29,7 +29,7 @@ Public API (what the trial runner uses)::
   stop = ``S`` / ``s``, keep-alive = ``b`` (battery).
 * ``"epuck1-binary"``: chain ``-D l r -E 00``; the acknowledgement is the
   robot echoing the commanded speeds (a mismatch means desync: flush and send
-  again once); stop = ``-D 0 0 -E``; keep-alive = ``-b``.
+  again); stop = ``-D 0 0 -E``; keep-alive = ``-b``.
 * ``"epuck2"`` (Bluetooth): the GCtronic cycle ``F7 + 19 B + F8 + 00`` answered
   by the 103-byte sensor packet (the acknowledgement); keep-alive = ``-b``.
 * ``"epuck2-wifi"``: ``0x80, 0x02, 19 B`` answered by the tagged 0x02 sensor
@@ -48,6 +48,10 @@ Semantics:
   exponential back-off (``backoff_initial_s`` .. ``backoff_max_s``).  A
   reconnection is complete (``connected``) only once a STOP has been sent and
   acknowledged; only then are drive commands accepted again.
+* A reply that proves the request was garbled or answered out of step (text:
+  ``z,Command not found``; e-puck1 binary: a speed echo that differs) makes
+  the worker drain the input and send the request again, at most
+  ``max_retries`` (3) times, each with a fresh timeout.
 * When idle for ``keepalive_s`` the worker polls the battery, so a dead link
   is noticed even without commands, and ``health()["battery_raw"]`` stays fresh.
 * ``close()`` sends a stop first (reconnecting once if needed); links still
@@ -360,7 +364,8 @@ class EpuckLink:
     def __init__(self, name: str, protocol: str, connect: Callable[[], Transport], *,
                  url: str = "", timeout_s: float = 0.05, backoff_initial_s: float = 0.05,
                  backoff_max_s: float = 1.0, keepalive_s: float | None = 0.5,
-                 max_steps_per_s: int | None = None, history: int = 1000) -> None:
+                 max_steps_per_s: int | None = None, max_retries: int = 3,
+                 history: int = 1000) -> None:
         check_protocol(protocol)
         if timeout_s <= 0:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
@@ -371,6 +376,7 @@ class EpuckLink:
         self.backoff_initial_s = float(backoff_initial_s)
         self.backoff_max_s = float(backoff_max_s)
         self.keepalive_s = keepalive_s
+        self.max_retries = int(max_retries)
         self.max_steps_per_s = int(max_steps_per_s or MAX_STEPS_PER_S[protocol])
         self._connect = connect
         self._dialect = _DIALECTS[protocol]()
@@ -649,7 +655,7 @@ class EpuckLink:
             if t_enqueued is not None:
                 self._handoff.add(t0 - t_enqueued)
                 self._writes.append((t_enqueued, t0))
-            retried = False
+            retries = 0
             deadline = t0 + self.timeout_s
             while True:
                 # read first: a preempted worker must not time out on a reply
@@ -671,8 +677,8 @@ class EpuckLink:
                         if not self._dialect.drain_before_write:
                             self._count["discarded_bytes"] += tr.discard_input() or 0
                         return rep
-                    if verdict == "retry" and not retried:
-                        retried = True
+                    if verdict == "retry" and retries < self.max_retries:
+                        retries += 1
                         self._count["retries"] += 1
                         t0 = self._send(ex, True)
                         deadline = t0 + self.timeout_s

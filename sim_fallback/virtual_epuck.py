@@ -41,7 +41,7 @@ import errno
 import heapq
 import itertools
 import os
-import select
+import selectors
 import socket
 import threading
 import time
@@ -440,32 +440,34 @@ class LoopbackPort:
 
 # ============================================================ select loop
 class ServerLoop:
-    """One daemon thread running ``select`` over any number of endpoints."""
+    """One daemon thread running a ``selectors`` (epoll) loop over any number
+    of endpoints.  Registration changes from other threads are queued to the
+    loop thread, so the selector is only ever touched by its own thread."""
 
     def __init__(self, name: str = "virtual-epuck-server") -> None:
         self._lock = threading.Lock()
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
-        self._readers: dict[int, Callable[[], None]] = {}
-        self._writers: dict[int, Callable[[], None]] = {}
+        self._sel = selectors.DefaultSelector()
+        self._sel.register(self._wake_r, selectors.EVENT_READ, None)
+        self._handlers: dict[int, list] = {}     # fd -> [reader, writer]
         self._calls: collections.deque = collections.deque()
         self._timers: list = []
         self._seq = itertools.count()
         self._closed = False
         self.errors: list[BaseException] = []
-        self._owners = 0
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
+
+    def in_loop(self) -> bool:
+        return threading.current_thread() is self._thread
 
     def _wake(self) -> None:
         try:
             os.write(self._wake_w, b"x")
-        except (BlockingIOError, OSError):
+        except OSError:
             pass
-
-    def in_loop(self) -> bool:
-        return threading.current_thread() is self._thread
 
     def call_soon(self, fn: Callable[[], None]) -> None:
         self._calls.append(fn)
@@ -475,58 +477,70 @@ class ServerLoop:
     def call_at(self, t: float, fn: Callable[[], None]) -> None:
         with self._lock:
             heapq.heappush(self._timers, (t, next(self._seq), fn))
-        self._wake()
+        if not self.in_loop():
+            self._wake()
 
     def set_reader(self, fd: int, cb: Callable[[], None] | None) -> None:
-        with self._lock:
-            if cb is None:
-                self._readers.pop(fd, None)
-            else:
-                self._readers[fd] = cb
-        self._wake()
+        self._set(fd, 0, cb)
 
     def set_writer(self, fd: int, cb: Callable[[], None] | None) -> None:
-        with self._lock:
-            if cb is None:
-                self._writers.pop(fd, None)
+        self._set(fd, 1, cb)
+
+    def _set(self, fd: int, which: int, cb) -> None:
+        if not self.in_loop():
+            self.call_soon(lambda: self._set(fd, which, cb))
+            return
+        h = self._handlers.setdefault(fd, [None, None])
+        h[which] = cb
+        mask = (selectors.EVENT_READ if h[0] else 0) | (selectors.EVENT_WRITE if h[1] else 0)
+        registered = fd in self._sel.get_map()
+        try:
+            if not mask:
+                self._handlers.pop(fd, None)
+                if registered:
+                    self._sel.unregister(fd)
+            elif registered:
+                self._sel.modify(fd, mask, h)
             else:
-                self._writers[fd] = cb
-        self._wake()
+                self._sel.register(fd, mask, h)
+        except (OSError, ValueError, KeyError) as e:
+            self.errors.append(e)
 
     def _run(self) -> None:
         while not self._closed:
             with self._lock:
-                rd = dict(self._readers)
-                wr = dict(self._writers)
-                timeout = None
-                if self._timers:
-                    timeout = max(0.0, self._timers[0][0] - time.monotonic())
+                timeout = (max(0.0, self._timers[0][0] - time.monotonic())
+                           if self._timers else None)
             try:
-                r, w, _ = select.select([self._wake_r, *rd], list(wr), [], timeout)
-            except (OSError, ValueError):
-                r, w = [], []       # an fd was closed under us; rebuild the sets
+                events = self._sel.select(timeout)
+            except OSError:
+                events = []
                 time.sleep(0.001)
-            if self._wake_r in r:
-                try:
-                    while os.read(self._wake_r, 4096):
+            for key, mask in events:
+                if key.data is None:
+                    try:
+                        while os.read(self._wake_r, 4096):
+                            pass
+                    except OSError:
                         pass
-                except (BlockingIOError, OSError):
-                    pass
             while self._calls:
                 self._guard(self._calls.popleft())
-            now = time.monotonic()
-            due = []
-            with self._lock:
-                while self._timers and self._timers[0][0] <= now:
-                    due.append(heapq.heappop(self._timers)[2])
-            for fn in due:
-                self._guard(fn)
-            for fd in r:
-                if fd in rd and fd in self._readers:
-                    self._guard(rd[fd])
-            for fd in w:
-                if fd in wr and fd in self._writers:
-                    self._guard(wr[fd])
+            if self._timers:
+                now = time.monotonic()
+                due = []
+                with self._lock:
+                    while self._timers and self._timers[0][0] <= now:
+                        due.append(heapq.heappop(self._timers)[2])
+                for fn in due:
+                    self._guard(fn)
+            for key, mask in events:
+                h = key.data
+                if h is None:
+                    continue
+                if mask & selectors.EVENT_READ and h[0] is not None:
+                    self._guard(h[0])
+                if mask & selectors.EVENT_WRITE and h[1] is not None:
+                    self._guard(h[1])
 
     def _guard(self, fn) -> None:
         try:
@@ -539,8 +553,9 @@ class ServerLoop:
             return
         self._closed = True
         self._wake()
-        if threading.current_thread() is not self._thread:
+        if not self.in_loop():
             self._thread.join(2.0)
+        self._sel.close()
         os.close(self._wake_r)
         os.close(self._wake_w)
 
