@@ -88,8 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--max-time", type=float, default=None, help="simulated seconds (default: the scenario's)")
     d.add_argument("--no-record", action="store_true", help="do not write the rerun recording")
     d.add_argument("--list", action="store_true", help="print the scenario names and exit")
-    d.add_argument("--link", default="direct", choices=["direct", "loopback", "pty", "tcp"],
-                   help="how wheel commands reach the virtual robots")
+    d.add_argument("--link", default="loopback", choices=["loopback", "pty", "tcp", "direct"],
+                   help="how wheel commands reach the virtual robots: e-puck bytes over an in-process loopback (default), a pty or TCP on 127.0.0.1; direct = no bytes")
     d.add_argument("--protocol", default="epuck1-binary",
                    choices=["epuck1-text", "epuck1-binary", "epuck2"])
     d.add_argument("--tracking", default="sim", choices=["sim", "camera"],

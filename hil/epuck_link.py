@@ -365,7 +365,7 @@ class EpuckLink:
                  url: str = "", timeout_s: float = 0.05, backoff_initial_s: float = 0.05,
                  backoff_max_s: float = 1.0, keepalive_s: float | None = 0.5,
                  max_steps_per_s: int | None = None, max_retries: int = 3,
-                 history: int = 1000) -> None:
+                 history: int = 1000, inline: bool = False) -> None:
         check_protocol(protocol)
         if timeout_s <= 0:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
@@ -403,9 +403,18 @@ class EpuckLink:
         self._battery_t: float | None = None
         self._last_error = ""
         self._ever_connected = False
-        self._thread = threading.Thread(target=self._run, name=f"epuck-link-{name}", daemon=True)
+        self.inline = bool(inline)
+        self._next_connect_t = 0.0
         _OPEN_LINKS.add(self)
-        self._thread.start()
+        if self.inline:
+            # No worker: every command is one exchange in the caller's thread.
+            # For in-process loopback in simulated time (lockstep): the same
+            # bytes and codecs, without a thread hand-off per robot per tick.
+            self._thread = None
+            self._connect_once()
+        else:
+            self._thread = threading.Thread(target=self._run, name=f"epuck-link-{name}", daemon=True)
+            self._thread.start()
 
     # ------------------------------------------------------------ caller API
     @property
@@ -429,6 +438,8 @@ class EpuckLink:
         command is refused (link not connected, e-stopped or closing)."""
         left = self._check_speed("left_steps_per_s", left_steps_per_s)
         right = self._check_speed("right_steps_per_s", right_steps_per_s)
+        if self.inline:
+            self._inline_reconnect()
         with self._cv:
             if self._state != "connected" or self._estopped or self._closing:
                 self._count["refused_commands"] += 1
@@ -436,7 +447,24 @@ class EpuckLink:
             self._seq += 1
             self._pending = ("drive", self._seq, left, right, time.monotonic())
             self._cv.notify_all()
-            return self._seq
+            seq = self._seq
+        self._pump()
+        return seq
+
+    def _pump(self) -> None:
+        """Inline links: run the pending job now, in the caller's thread."""
+        if not self.inline:
+            return
+        with self._cv:
+            job, self._pending = self._pending, None
+        if job is not None and self._tr is not None:
+            self._run_job(job)
+
+    def _inline_reconnect(self) -> None:
+        """Inline links: reopen a lost port, at most once per back-off period."""
+        if self._tr is None and not self._closing and time.monotonic() >= self._next_connect_t:
+            if not self._connect_once():
+                self._next_connect_t = time.monotonic() + self.backoff_initial_s
 
     def _request_stop(self) -> int:
         # caller holds self._cv
@@ -450,7 +478,9 @@ class EpuckLink:
     def request_stop(self) -> int:
         """Hand a stop to the worker (latest wins); sequence number or 0."""
         with self._cv:
-            return self._request_stop()
+            seq = self._request_stop()
+        self._pump()
+        return seq
 
     def stop(self, wait_ack: bool = True, timeout_s: float = 0.5) -> bool:
         """Stop the robot.  With ``wait_ack`` wait for the acknowledgement.
@@ -459,6 +489,7 @@ class EpuckLink:
         when the link is down -- its reconnection sends a stop first anyway)."""
         with self._cv:
             seq = self._request_stop()
+        self._pump()
         if not seq or not wait_ack:
             return False
         return self.wait_acked(seq, timeout_s)
@@ -468,6 +499,7 @@ class EpuckLink:
         with self._cv:
             self._estopped = True
             self._request_stop()
+        self._pump()
 
     def release_estop(self) -> None:
         with self._cv:
@@ -515,14 +547,18 @@ class EpuckLink:
     def close(self, timeout_s: float = 1.0, wait: bool = True) -> None:
         """Stop the robot, close the port, end the worker."""
         with self._cv:
+            if self.inline and self._state == "closed":
+                return
             self._closing = True
             self._pending = None
             self._cv.notify_all()
-        if wait:
+        if self.inline:
+            self._shutdown()
+        elif wait:
             self.join(timeout_s)
 
     def join(self, timeout_s: float = 1.0) -> None:
-        if threading.current_thread() is not self._thread:
+        if self._thread is not None and threading.current_thread() is not self._thread:
             self._thread.join(timeout_s)
 
     def __enter__(self):

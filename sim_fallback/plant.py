@@ -155,7 +155,8 @@ class Plant:
     def set_wheel_speeds(self, i: int, left_steps_per_s: float, right_steps_per_s: float) -> None:
         """Command robot i's wheels (steps/s), clamped to the firmware's limit."""
         lim = self.spec.max_steps_per_s
-        self._commands[i] = np.clip([left_steps_per_s, right_steps_per_s], -lim, lim)
+        self._commands[i, 0] = max(-lim, min(lim, float(left_steps_per_s)))
+        self._commands[i, 1] = max(-lim, min(lim, float(right_steps_per_s)))
 
     def set_all_wheel_speeds(self, steps: np.ndarray) -> None:
         lim = self.spec.max_steps_per_s
