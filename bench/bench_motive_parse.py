@@ -16,6 +16,7 @@ Goal: blocks >= 100,000 frames/s (median).  Exits 1 when the goal is missed.
 from __future__ import annotations
 
 import argparse
+import io
 import math
 import statistics
 import sys
@@ -25,26 +26,49 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.model import BodyPose, Frame
 from hil.sources.motive_csv import MotiveCsvSource, MotiveCsvWriter
 
 GOAL_FPS = 100_000
 
 
-def make_file(path: Path, n_frames: int, n_bodies: int, seed: int = 0) -> None:
+def make_file(path: Path, n_frames: int, n_bodies: int, seed: int = 0,
+              chunk: int = 20_000) -> None:
+    """Write the synthetic export: header by :class:`MotiveCsvWriter`, data rows
+    vectorised (the same cells ``write_frame`` writes: 6 decimals, blank cells for
+    lost bodies, CRLF), ``chunk`` rows at a time."""
     rng = np.random.default_rng(seed)
     names = [f"robot{k}" for k in range(n_bodies - 1)] + ["object"]
     xy = rng.uniform(-1, 1, size=(n_bodies, 2))
     yaw = rng.uniform(-math.pi, math.pi, size=n_bodies)
-    with MotiveCsvWriter(path, names, frame_rate_hz=120.0) as w:
-        for i in range(n_frames):
-            xy += rng.normal(0, 1e-3, size=xy.shape)
-            yaw += rng.normal(0, 1e-2, size=yaw.shape)
-            lost = rng.random(n_bodies) < 0.002
-            bodies = {n: (BodyPose(math.nan, math.nan, math.nan, False) if lost[k] else
-                          BodyPose(float(xy[k, 0]), float(xy[k, 1]), float(yaw[k])))
-                      for k, n in enumerate(names)}
-            w.write_frame(Frame(i / 120.0, bodies, i))
+    w = MotiveCsvWriter(path, names, frame_rate_hz=120.0)
+    tf, eol = w.transform, w.eol
+    per = 8
+    fmt = ",".join(["%d", "%.6f"] + ["%.6f"] * (per * n_bodies))
+    try:
+        for start in range(0, n_frames, chunk):
+            n = min(chunk, n_frames - start)
+            # random walk, continued across chunks
+            xs = xy + np.cumsum(rng.normal(0, 1e-3, size=(n, n_bodies, 2)), axis=0)
+            yaws = yaw + np.cumsum(rng.normal(0, 1e-2, size=(n, n_bodies)), axis=0)
+            xy, yaw = xs[-1].copy(), yaws[-1].copy()
+            lost = rng.random((n, n_bodies)) < 0.002
+            X, Y, Z, yaw_up = tf.from_floor(xs[..., 0], xs[..., 1], yaws, w.height_m)
+            s, c = np.sin(yaw_up / 2.0), np.cos(yaw_up / 2.0)
+            zero = np.zeros_like(s)
+            if tf.up_axis == "Y":
+                q = (zero, s, zero, c)
+            else:
+                q = (zero, zero, s, c)
+            cells = np.stack([*q, X + zero, Y + zero, Z + zero, zero], axis=2) + 0.0  # (n, k, 8)
+            cells[lost] = np.nan          # written as "nan", then blanked below
+            idx = np.arange(start, start + n)
+            table = np.column_stack([idx, idx / 120.0, cells.reshape(n, -1)])
+            buf = io.StringIO()
+            np.savetxt(buf, table, fmt=fmt, delimiter=",", newline=eol)
+            w._f.write(buf.getvalue().replace("nan", "").encode("ascii"))
+        w.frames_written = n_frames  # row 1's frame counts are patched on close
+    finally:
+        w.close()
 
 
 def time_blocks(path: Path) -> tuple[float, int]:

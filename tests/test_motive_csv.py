@@ -574,3 +574,196 @@ def test_writer_with_transform_round_trip(tmp_path):
         for nm in ("r", "object"):
             assert g.bodies[nm].x == pytest.approx(f.bodies[nm].x, abs=1e-6)
             assert g.bodies[nm].y == pytest.approx(f.bodies[nm].y, abs=1e-6)
+
+
+# ------------------------------------------- fast (pyarrow) path vs exact path
+def _same_float(a, b):
+    return a == b or (math.isnan(a) and math.isnan(b))
+
+
+def _assert_same_frames(fast, exact):
+    assert len(fast) == len(exact)
+    for f, g in zip(fast, exact):
+        assert type(f) is type(g) and f.index == g.index and f.t == g.t
+        assert list(f.bodies) == list(g.bodies)
+        for n in f.bodies:
+            a, b = f.bodies[n], g.bodies[n]
+            assert a.valid == b.valid and type(a.valid) is bool
+            assert all(_same_float(u, v) for u, v in ((a.x, b.x), (a.y, b.y), (a.yaw, b.yaw)))
+        if isinstance(f, MotiveFrame):
+            assert f.markers.keys() == g.markers.keys()
+            assert f.rigid_body_markers == g.rigid_body_markers and f.markers == g.markers
+
+
+def _read(p, exact=False, blocks=False, **kw):
+    with MotiveCsvSource(p, **kw) as src:
+        if exact:
+            src._numeric_only = False  # force the exact line-by-line path
+        return list(src.iter_blocks()) if blocks else list(src)
+
+
+def _assert_same_blocks(fast, exact):
+    assert [len(b) for b in fast] == [len(b) for b in exact]
+    for a, b in zip(fast, exact):
+        for name in ("frame", "t", "x", "y", "yaw", "valid"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        assert a.markers.keys() == b.markers.keys()
+        for n in a.markers:
+            np.testing.assert_array_equal(a.markers[n], b.markers[n])
+
+
+@needs_real
+@pytest.mark.parametrize("path", [MOVEMENT, DECAR], ids=["movement", "decar"])
+@pytest.mark.parametrize("points", [False, True])
+@pytest.mark.parametrize("chunk", [4096, 100])
+def test_fast_path_matches_exact_on_real_exports(path, points, chunk, monkeypatch):
+    kw = dict(include_points=points, chunk_lines=chunk)
+    exact_frames = _read(path, exact=True, **kw)
+    exact_blocks = _read(path, exact=True, blocks=True, **kw)
+    # the fast path really parses these files: the exact parser is never called
+    calls = []
+    orig = MotiveCsvSource._parse_slow
+    monkeypatch.setattr(MotiveCsvSource, "_parse_slow",
+                        lambda self, *a: calls.append(a[1]) or orig(self, *a))
+    _assert_same_frames(_read(path, **kw), exact_frames)
+    _assert_same_blocks(_read(path, blocks=True, **kw), exact_blocks)
+    assert calls == []
+
+
+def _messy_rows(rng, n):
+    rows = []
+    for i in range(n):
+        poses = {b: (tuple(rng.normal(size=3)) + (float(rng.uniform(-3, 3)),))
+                 if rng.random() > 0.15 else None for b in ("a", "b")}
+        rows.append((3 * i + (i > n // 2) * 1000, i / 120, poses))  # a gap in frame numbers
+    return rows
+
+
+@pytest.mark.parametrize("eol,bom,final", [("\n", False, True), ("\r\n", True, False),
+                                           ("\r", False, True)])
+@pytest.mark.parametrize("chunk", [1, 7, 64, 4096])
+def test_fast_path_matches_exact_synthetic(tmp_path, eol, bom, final, chunk):
+    p = tmp_path / "s.csv"
+    rows = make_csv(p, rows=_messy_rows(np.random.default_rng(len(eol) + chunk), 300),
+                    eol=eol, bom=bom, final_newline=final, markers=("m1",))
+    for points in (False, True):
+        kw = dict(include_points=points, chunk_lines=chunk)
+        fast = _read(p, **kw)
+        _assert_same_frames(fast, _read(p, exact=True, **kw))
+        _assert_same_blocks(_read(p, blocks=True, **kw), _read(p, exact=True, blocks=True, **kw))
+    assert [f.index for f in fast] == [r[0] for r in rows]
+    assert sum(not f.bodies["a"].valid for f in fast) == sum(r[2]["a"] is None for r in rows) > 0
+
+
+def _edit_data_lines(p, edits, eol="\n"):
+    """edits: {data line index (0-based): new text or callable(old) -> text}."""
+    lines = p.read_text().split(eol)
+    for i, e in edits.items():
+        lines[7 + i] = e(lines[7 + i]) if callable(e) else e
+    p.write_text(eol.join(lines))
+
+
+@pytest.mark.parametrize("chunk", [1, 5, 16, 4096])
+def test_fast_path_falls_back_where_only_the_exact_parser_can_read(tmp_path, chunk):
+    """Blank lines, comma-only lines, quoted cells, longer/shorter rows, spaces, 'nan':
+    the exact parser reads them; the fast path hands those chunks to it."""
+    p = tmp_path / "m.csv"
+    make_csv(p, rows=_messy_rows(np.random.default_rng(9), 200))
+
+    def quote(s):
+        c = s.split(",")
+        c[4] = f'"{c[4]}"'
+        return ",".join(c)
+
+    def spaces(s):
+        c = s.split(",")
+        c[3], c[5] = f" {c[3]} ", "  "
+        return ",".join(c)
+
+    _edit_data_lines(p, {
+        0: lambda s: s + ",,,",                      # first row longer than the rest
+        10: "", 11: ",,,,,,,,", 40: quote, 41: spaces,
+        60: lambda s: s + ",extra",
+        80: lambda s: ",".join(s.split(",")[:17]),   # shorter, but has every used column
+        81: lambda s: s.replace("0.000100", "nan"),
+        120: "   ", 199: lambda s: s + "\n\n\n",        # blank lines at the end
+    })
+    _assert_same_frames(_read(p, chunk_lines=chunk), _read(p, exact=True, chunk_lines=chunk))
+    _assert_same_blocks(_read(p, blocks=True, chunk_lines=chunk),
+                        _read(p, exact=True, blocks=True, chunk_lines=chunk))
+    assert len(_read(p, chunk_lines=chunk)) == 197
+
+
+def _big_csv(p, n=3000):
+    return make_csv(p, rows=[(i, i / 100, {"a": (0.001 * i, 0.0, -0.002 * i, 0.01 * i),
+                                           "b": None if i % 97 == 0 else (1.0, 0.0, 1.0, 0.0)})
+                             for i in range(n)])
+
+
+@pytest.mark.parametrize("kind,col,msg", [
+    ("oops", 8, "cannot read 'oops' as a number"),
+    ("truncate", 13, "truncated row: 12 columns"),
+    ("blank_time", 2, "blank frame number or time"),
+    ("quoted_junk", 5, "cannot read 'x,y' as a number"),
+])
+def test_error_in_a_fast_path_block_names_line_and_column(tmp_path, kind, col, msg):
+    p = tmp_path / "err.csv"
+    _big_csv(p)
+    bad = 2345  # data line index; file line = 8 + bad
+
+    def edit(s):
+        c = s.split(",")
+        if kind == "oops":
+            c[7] = "oops"
+        elif kind == "truncate":
+            c = c[:12]
+        elif kind == "blank_time":
+            c[1] = ""
+        else:
+            c[4] = '"x,y"'
+        return ",".join(c)
+
+    _edit_data_lines(p, {bad: edit})
+    for chunk in (4096, 1000, 64):
+        seen = {}
+        for exact in (False, True):
+            got = []
+            with pytest.raises(MotiveCsvError) as ei:
+                with MotiveCsvSource(p, chunk_lines=chunk) as src:
+                    if exact:
+                        src._numeric_only = False
+                    for blk in src.iter_blocks():
+                        got.append(len(blk))
+            e = ei.value
+            assert (e.line, e.column) == (8 + bad, col), (chunk, exact, str(e))
+            assert str(p) in str(e) and msg in str(e)
+            seen[exact] = got
+        # the same blocks arrive before the error on both paths
+        assert seen[False] == seen[True] == [chunk] * (bad // chunk)
+
+
+def test_fast_path_worker_stops_when_abandoned(tmp_path):
+    import threading
+    p = tmp_path / "big.csv"
+    _big_csv(p)
+    with MotiveCsvSource(p, chunk_lines=100) as src:
+        it = src.iter_blocks()
+        assert len(next(it)) == 100
+        it.close()
+    assert not [t for t in threading.enumerate() if t.name == "motive-csv-arrow"]
+    with MotiveCsvSource(p, chunk_lines=100) as src:
+        next(iter(src))
+    assert not [t for t in threading.enumerate() if t.name == "motive-csv-arrow" and t.is_alive()]
+
+
+def test_fast_frame_objects_equal_plain_ones(tmp_path):
+    p = tmp_path / "o.csv"
+    make_csv(p)
+    with MotiveCsvSource(p) as src:
+        f = next(iter(src))
+    assert type(f) is Frame and type(f.bodies["a"]) is BodyPose
+    ref = Frame(f.t, {n: BodyPose(b.x, b.y, b.yaw, b.valid) for n, b in f.bodies.items()},
+                f.index)
+    assert f == ref and hash(f.bodies["a"]) == hash(ref.bodies["a"])
+    with pytest.raises(AttributeError):
+        f.bodies["a"].x = 1.0  # still frozen

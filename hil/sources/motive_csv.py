@@ -7,9 +7,13 @@ are found from the header rows (Type, Name, ID, optional Parent, the
 Rotation/Position row and the axis row), never by position: 1.21's unlabelled
 header rows, 1.23's ``,Type`` / ``,Name`` / ``,ID`` labels, an extra ``Parent``
 row and a leading ``TimeCode`` column are all accepted.  The data rows are
-streamed in chunks (a large take is never loaded whole); chunks are parsed by
-numpy's C parser, falling back to an exact line-by-line parse that reports the
-line and column of anything it cannot read (:class:`MotiveCsvError`).
+streamed in chunks of ``chunk_lines`` lines (a large take is never loaded whole);
+chunks are parsed by pyarrow's streaming CSV reader (in a worker thread, a block
+ahead), falling back, chunk by chunk, to an exact line-by-line parse for
+anything Arrow cannot read (blank or comma-only lines, quoted cells, rows of
+another width, TimeCode columns, errors), so that errors report the line and
+column of what cannot be read (:class:`MotiveCsvError`).  Both paths give
+identical frames.
 
 * Rigid bodies become ``Frame.bodies[name] = BodyPose(x, y, yaw, valid)``.
   A rigid body with any blank pose cell (Motive writes lost tracking as blank
@@ -56,7 +60,9 @@ import io
 import itertools
 import math
 import os
-import warnings
+import queue
+import re
+import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Iterable, Iterator, Sequence
@@ -460,6 +466,148 @@ def read_motive_metadata(path: str | os.PathLike) -> MotiveMetadata:
         return _Header(str(path), iter(f)).parse()
 
 
+# ------------------------------------------------------- data-row plumbing
+_EOL = re.compile(rb"\r\n?|\n")  # the line ends of Python's universal newlines
+
+
+class _LineCursor:
+    """A forward-only position in a file: ``line`` lines and ``offset`` bytes consumed.
+
+    Lines end as Python's universal newlines end them (``\n``, ``\r\n`` or ``\r``),
+    so line numbers agree with the text-mode header parse.  :meth:`skip_to` scans
+    bytes (C speed); :meth:`take` decodes lines for the exact parser."""
+
+    _BLOCK = 1 << 20
+
+    def __init__(self, path: str):
+        self._f = open(path, "rb")
+        self.line = 0
+        self.offset = 0
+
+    def skip_to(self, line: int) -> None:
+        f = self._f
+        while self.line < line:
+            f.seek(self.offset)
+            buf = f.read(self._BLOCK)
+            if not buf:
+                return
+            eof = len(buf) < self._BLOCK
+            if buf.endswith(b"\r") and not eof:
+                nxt = f.read(1)
+                if nxt == b"\n":
+                    buf += nxt  # keep a CRLF that straddles the read together
+            need = line - self.line
+            ends = _EOL.findall(buf)
+            if not ends:
+                self.offset += len(buf)  # (part of) one long line, or a last line with no EOL
+                if eof:
+                    self.line += 1
+                    return
+                continue
+            if len(ends) < need:
+                self.line += len(ends)
+                self.offset += max(buf.rfind(b"\n"), buf.rfind(b"\r")) + 1
+                continue
+            for i, m in enumerate(_EOL.finditer(buf)):
+                if i == need - 1:
+                    self.line += need
+                    self.offset += m.end()
+                    return
+
+    def take(self, n: int) -> list[str]:
+        """The next ``n`` lines (fewer at the end), line ends kept."""
+        f = self._f
+        f.seek(self.offset)
+        text = io.TextIOWrapper(f, encoding="utf-8", newline="")
+        try:
+            lines = list(itertools.islice(text, n))
+        finally:
+            text.detach()
+        self.line += len(lines)
+        self.offset += sum(len(s) if s.isascii() else len(s.encode("utf-8")) for s in lines)
+        return lines
+
+    def close(self) -> None:
+        self._f.close()
+
+
+class _Prefetch:
+    """Run a generator in a worker thread, a few items ahead of the consumer.
+
+    pyarrow parses with the GIL released, so the next Arrow block is parsed while
+    this thread turns the previous one into poses.  Exceptions are re-raised in
+    the consumer; :meth:`close` stops and joins the worker."""
+
+    _END = object()
+
+    def __init__(self, gen, depth: int = 2):
+        self._gen = gen
+        self._q: queue.Queue = queue.Queue(depth)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="motive-csv-arrow", daemon=True)
+        self._thread.start()
+
+    def _put(self, item) -> bool:
+        while not self._stop.is_set():
+            try:
+                self._q.put(item, timeout=0.05)
+                return True
+            except queue.Full:
+                pass
+        return False
+
+    def _run(self):
+        try:
+            for item in self._gen:
+                if not self._put((True, item)):
+                    break
+        except BaseException as e:  # noqa: BLE001 - handed to the consumer
+            self._put((False, e))
+        finally:
+            self._gen.close()
+            self._put((True, self._END))
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        if self._thread is None:
+            raise StopIteration
+        ok, item = self._q.get()
+        if not ok:
+            self.close()
+            raise item
+        if item is self._END:
+            self.close()
+            raise StopIteration
+        return item
+
+    def close(self) -> None:
+        if self._thread is None:
+            return
+        self._stop.set()
+        while self._thread.is_alive():
+            try:
+                self._q.get(timeout=0.05)
+            except queue.Empty:
+                pass
+        self._thread.join()
+        self._thread = None
+
+
+_ARROW = None
+
+
+def _arrow():
+    """pyarrow and pyarrow.csv, imported on first use (the fast data-row path)."""
+    global _ARROW
+    if _ARROW is None:
+        import pyarrow
+        import pyarrow.csv
+        _ARROW = (pyarrow, pyarrow.csv)
+    return _ARROW
+
+
 # ------------------------------------------------------------ the reader
 class MotiveCsvSource(PoseSource):
     """Stream a Motive CSV export as :class:`Frame` objects (or :class:`PoseBlock` arrays).
@@ -489,6 +637,7 @@ class MotiveCsvSource(PoseSource):
             self._file.close()
             raise
         self._started = False
+        self._cursor: _LineCursor | None = None
         self._setup_columns()
 
     # column bookkeeping
@@ -513,6 +662,9 @@ class MotiveCsvSource(PoseSource):
         self._pos = {c: i for i, c in enumerate(self._use)}
         self._need = max(self._use) + 1
         self._numeric_only = not self.metadata.has_timecode
+        # Arrow block: about one chunk of rows (bytes per row guessed from the width)
+        self.arrow_block_size = int(min(max(self.chunk_lines * self.metadata.n_columns * 10, 1 << 16),
+                                        1 << 22))
 
     # parsing
     def _parse_slow(self, lines: Sequence[str], first_line: int):
@@ -556,25 +708,6 @@ class MotiveCsvSource(PoseSource):
             raise MotiveCsvError("blank frame number or time", self.path,
                                  line_numbers[i] if line_numbers else None, col + 1)
 
-    def _parse_fast(self, lines: Sequence[str]):
-        text = "".join(lines)
-        if '"' in text or "\n," in text or text.startswith(","):
-            return None
-        if not text.endswith("\n"):
-            text += "\n"
-        text = text.replace(",,", ",nan,").replace(",,", ",nan,").replace(",\n", ",nan\n")
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("error")
-                arr = np.loadtxt(io.StringIO(text), delimiter=",", usecols=self._use,
-                                 comments=None, quotechar=None, ndmin=2, dtype=float)
-        except (ValueError, UserWarning):
-            return None
-        if not np.isfinite(arr[:, self._pos[self._hdr.lead["frame"]]]).all() or \
-                not np.isfinite(arr[:, self._pos[self._hdr.lead["time"]]]).all():
-            return None
-        return arr
-
     def _block(self, arr: np.ndarray) -> PoseBlock:
         p, u, tf = self._pos, self._unit, self.transform
         frame = arr[:, p[self._hdr.lead["frame"]]].astype(np.int64)
@@ -607,45 +740,150 @@ class MotiveCsvSource(PoseSource):
         return blk
 
     def iter_blocks(self) -> Iterator[PoseBlock]:
-        """Stream the data rows as :class:`PoseBlock` chunks (the fast interface)."""
+        """Stream the data rows as :class:`PoseBlock` chunks (the fast interface).
+
+        Chunk k holds the data rows among data lines k*chunk_lines ..
+        (k+1)*chunk_lines - 1 (blank lines give no row), whichever path parsed it."""
         if self._closed:
             raise ValueError("MotiveCsvSource is closed")
         if self._started:
             raise RuntimeError("a MotiveCsvSource can be iterated once; open a new one to replay")
         self._started = True
+        arrays = self._arrays_fast() if self._numeric_only else self._arrays_exact()
+        for arr in arrays:
+            if len(arr):
+                yield self._block(arr)
+
+    def _arrays_exact(self) -> Iterator[np.ndarray]:
+        """Chunks parsed line by line from the header's text stream."""
         f = self._file
         line_no = self._hdr.lineno + 1
         while True:
             lines = list(itertools.islice(f, self.chunk_lines))
             if not lines:
                 return
-            arr = self._parse_fast(lines) if self._numeric_only else None
-            if arr is None:
-                arr = self._parse_slow(lines, line_no)
+            yield self._parse_slow(lines, line_no)
             line_no += len(lines)
-            if len(arr):
-                yield self._block(arr)
+
+    def _arrays_fast(self) -> Iterator[np.ndarray]:
+        """Chunks parsed by pyarrow's streaming CSV reader, the exact parser as fallback.
+
+        Quoting is off and empty lines are kept (as all-null rows), so Arrow row i
+        of a run is line i of that run: chunks are cut on the same line boundaries
+        as the exact path.  A chunk with a blank/non-finite frame or time (blank
+        line, only commas, a real error) is re-parsed exactly; on an Arrow error
+        (a cell it cannot convert, a row with a different column count, quotes...)
+        the chunk where it stopped is parsed exactly and a new Arrow run starts at
+        the next chunk.  So every error is the exact parser's: file, line, column.
+        """
+        pa, pacsv = _arrow()
+        C, use = self.chunk_lines, self._use
+        first_line = self._hdr.lineno + 1  # file line number of data line 0
+        if self._cursor is None:
+            self._cursor = _LineCursor(self.path)
+        cur = self._cursor
+        cur.skip_to(self._hdr.lineno)
+        base = cur.line
+        size = os.path.getsize(self.path)
+        f_col, t_col = self._pos[self._hdr.lead["frame"]], self._pos[self._hdr.lead["time"]]
+        names = [f"f{c}" for c in use]
+        parse_opts = pacsv.ParseOptions(delimiter=",", quote_char=False, escape_char=False,
+                                        newlines_in_values=False, ignore_empty_lines=False)
+        convert_opts = pacsv.ConvertOptions(
+            column_types={n: pa.float64() for n in names}, include_columns=names,
+            null_values=[""], strings_can_be_null=False, quoted_strings_can_be_null=False)
+        block_size = self.arrow_block_size
+
+        def exact(k):
+            cur.skip_to(base + k * C)
+            return self._parse_slow(cur.take(C), first_line + k * C)
+
+        def good(a):
+            return bool(np.isfinite(a[f_col]).all() and np.isfinite(a[t_col]).all())
+
+        k = 0  # next chunk to yield
+        while True:
+            cur.skip_to(base + k * C)
+            if cur.line < base + k * C or cur.offset >= size:
+                return
+            src = pa.OSFile(self.path)
+            batches = None
+            try:
+                src.seek(cur.offset)
+                pending: list[np.ndarray] = []  # (n_use, rows) arrays, < C rows in all
+                n_pending = 0
+                failed = False
+                batches = _Prefetch(self._arrow_batches(src, pacsv, block_size, parse_opts,
+                                                        convert_opts))
+                for a in batches:
+                    if a is None:
+                        failed = True
+                        break
+                    pending.append(a)
+                    n_pending += a.shape[1]
+                    while n_pending >= C:
+                        cat = pending[0] if len(pending) == 1 else np.concatenate(pending, axis=1)
+                        chunk, rest = cat[:, :C], cat[:, C:]
+                        pending, n_pending = ([rest], rest.shape[1]) if rest.shape[1] else ([], 0)
+                        yield chunk.T if good(chunk) else exact(k)
+                        k += 1
+                if not failed:
+                    if n_pending:
+                        cat = pending[0] if len(pending) == 1 else np.concatenate(pending, axis=1)
+                        yield cat.T if good(cat) else exact(k)
+                    return
+            finally:
+                if batches is not None:
+                    batches.close()
+                src.close()
+            yield exact(k)  # where Arrow stopped; then a new Arrow run from the next chunk
+            k += 1
+
+    @staticmethod
+    def _arrow_batches(src, pacsv, block_size, parse_opts, convert_opts):
+        """(n_use, rows) float arrays from an Arrow CSV run; None (then stop) on an Arrow error."""
+        pa, _ = _arrow()
+        reader = None
+        try:
+            reader = pacsv.open_csv(
+                src, read_options=pacsv.ReadOptions(use_threads=True, block_size=block_size,
+                                                    autogenerate_column_names=True),
+                parse_options=parse_opts, convert_options=convert_opts)
+            for batch in reader:
+                a = np.empty((batch.num_columns, batch.num_rows))
+                for j, col in enumerate(batch.columns):
+                    a[j] = col.to_numpy(zero_copy_only=False)
+                yield a
+        except pa.ArrowException:
+            yield None
+        finally:
+            if reader is not None:
+                reader.close()
 
     def _frames(self) -> Iterator[Frame]:
         names = self.metadata.rigid_bodies
         clock, speed = self.clock, self.speed
+        points = self.include_points
+        pose, plain_frame = _new_pose, _new_frame
         c0 = t0 = None
         for blk in self.iter_blocks():
-            xs, ys, yaws, vs = (a.tolist() for a in (blk.x, blk.y, blk.yaw, blk.valid))
+            # per body: a column of BodyPose objects; then one dict per row
+            cols = [list(map(pose, blk.x[:, j].tolist(), blk.y[:, j].tolist(),
+                             blk.yaw[:, j].tolist(), blk.valid[:, j].tolist()))
+                    for j in range(len(names))]
             ts, fr = blk.t.tolist(), blk.frame.tolist()
-            pts = None
-            if self.include_points:
+            rows = zip(*cols) if cols else itertools.repeat((), len(ts))
+            if points:
                 mk = {n: a.tolist() for n, a in blk.markers.items()}
                 rb = {n: a.tolist() for n, a in blk.rigid_body_markers.items()}
-            for i in range(len(ts)):
-                bodies = {n: BodyPose(x, y, w, v) for n, x, y, w, v in
-                          zip(names, xs[i], ys[i], yaws[i], vs[i])}
-                if self.include_points:
+            for i, poses in enumerate(rows):
+                bodies = dict(zip(names, poses))
+                if points:
                     frame = MotiveFrame(ts[i], bodies, fr[i],
                                         markers={n: _pt(a[i]) for n, a in mk.items()},
                                         rigid_body_markers={n: _pt(a[i]) for n, a in rb.items()})
                 else:
-                    frame = Frame(ts[i], bodies, fr[i])
+                    frame = plain_frame(ts[i], bodies, fr[i])
                 if clock is not None:
                     if c0 is None:
                         c0, t0 = clock.now(), ts[i]
@@ -656,6 +894,56 @@ class MotiveCsvSource(PoseSource):
 
     def _close(self) -> None:
         self._file.close()
+        if self._cursor is not None:
+            self._cursor.close()
+
+
+def _is_plain(cls, sample: tuple) -> bool:
+    """True when ``cls(*sample)`` is nothing but its fields in ``__dict__`` (a dataclass
+    with no ``__post_init__``, no slots): then filling ``__dict__`` builds the same object."""
+    import dataclasses
+    if not dataclasses.is_dataclass(cls) or hasattr(cls, "__post_init__") or \
+            any("__slots__" in vars(k) for k in cls.__mro__[:-1]):
+        return False
+    names = tuple(f.name for f in dataclasses.fields(cls))
+    try:
+        return len(names) == len(sample) and vars(cls(*sample)) == dict(zip(names, sample))
+    except TypeError:
+        return False
+
+
+def _pose_factory():
+    if not _is_plain(BodyPose, (1.0, 2.0, 3.0, False)):
+        return BodyPose
+
+    def pose(x, y, yaw, valid, _new=object.__new__, _cls=BodyPose):
+        # BodyPose(x, y, yaw, valid) without the frozen-dataclass __init__ overhead
+        o = _new(_cls)
+        d = o.__dict__
+        d["x"] = x
+        d["y"] = y
+        d["yaw"] = yaw
+        d["valid"] = valid
+        return o
+    return pose
+
+
+def _frame_factory():
+    if not _is_plain(Frame, (1.0, {}, 2)):
+        return Frame
+
+    def frame(t, bodies, index, _new=object.__new__, _cls=Frame):
+        o = _new(_cls)
+        d = o.__dict__
+        d["t"] = t
+        d["bodies"] = bodies
+        d["index"] = index
+        return o
+    return frame
+
+
+_new_pose = _pose_factory()
+_new_frame = _frame_factory()
 
 
 def _pt(p):
