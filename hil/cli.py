@@ -54,7 +54,8 @@ def cmd_demo(args) -> int:
     max_time = args.max_time if args.max_time is not None else scn.max_time_s
     progress, close_bar = _progress_bar(max_time, not args.quiet)
     opts = TrialOptions(seed=args.seed, max_time_s=max_time, progress=progress,
-                        record_path=None if args.no_record else out / "trial.rrd")
+                        record_path=None if args.no_record else out / "trial.rrd",
+                        poses_csv=None if args.no_record else out / "poses.csv")
     signal.signal(signal.SIGTERM, _raise_interrupt)
     try:
         result = run_fallback_trial(scn, opts, link=args.link, protocol=args.protocol,
@@ -74,6 +75,39 @@ def cmd_demo(args) -> int:
     print(f"{scn.name} seed {args.seed}, {scn.n_robots} robots: {what}; "
           f"{result.sim_time_s:.0f} sim-s in {result.wall_time_s:.1f} s ({speed:.0f}x real time); "
           f"summary in {out / 'summary.json'}")
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from .replay import ReplayError, replay
+    from .scenarios import ScenarioError, get_scenario
+    from .sources.motive_csv import MotiveCsvError
+    from .trial import TrialOptions
+
+    path = Path(args.file)
+    if not path.is_file():
+        print(f"hil replay: no such file: {path}", file=sys.stderr)
+        return 2
+    out = Path(args.out)
+    try:
+        scn = get_scenario(args.scenario)
+        opts = TrialOptions(seed=args.seed, record_path=None if args.no_record else out / "replay.rrd",
+                            max_time_s=args.max_time)
+        signal.signal(signal.SIGTERM, _raise_interrupt)
+        result = replay(path, scn, args.map, opts, closed_loop=args.closed_loop, link=args.link,
+                        protocol=args.protocol)
+    except (ReplayError, ScenarioError, MotiveCsvError) as e:
+        print(f"hil replay: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("hil replay: interrupted; every robot was sent stop", file=sys.stderr)
+        return 130
+    result.write(out)
+    import numpy as np
+    np.save(out / "chosen_velocities.npy", np.array(result.chosen_velocities))
+    mode = "closed loop" if args.closed_loop else "open loop"
+    print(f"replayed {path.name} ({mode}): {len(result.chosen_velocities)} ticks, "
+          f"ended by {result.ended_by}; summary and chosen velocities in {out}")
     return 0
 
 
@@ -97,6 +131,20 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--realtime", action="store_true", help="run on wall time at 10 Hz instead of simulated time")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
     d.set_defaults(func=cmd_demo)
+
+    r = sub.add_parser("replay", help="replay a recorded Motive CSV through sensing and the controller")
+    r.add_argument("file", help="Motive CSV (e.g. a trial's poses.csv or a real Motive export)")
+    r.add_argument("--map", default=None, help="YAML: recorded body name -> r0, r1, ... / object")
+    r.add_argument("--scenario", default="real-robot", help="arena, object, goal and controller to use")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--closed-loop", action="store_true",
+                   help="seed the plant from the first frame and run the trial from there")
+    r.add_argument("--max-time", type=float, default=None, help="closed loop: simulated seconds")
+    r.add_argument("--out", default="out/replay")
+    r.add_argument("--no-record", action="store_true")
+    r.add_argument("--link", default="loopback", choices=["loopback", "pty", "tcp", "direct"])
+    r.add_argument("--protocol", default="epuck1-binary", choices=["epuck1-text", "epuck1-binary", "epuck2"])
+    r.set_defaults(func=cmd_replay)
     add_experiment_parser(sub)
     return p
 

@@ -20,6 +20,10 @@ import numpy as np
 from .mocap_emulation import Sensing
 
 FOUR_PI = 4.0 * math.pi
+# |cross product| (m^2) below which a point counts as on a line: collinear
+# points must not be classified by rounding noise (a heading-dependent
+# rounding flipped the circling direction and made replays diverge).
+COLLINEAR_M2 = 1e-12
 
 
 @dataclass(frozen=True)
@@ -138,8 +142,10 @@ def circling_clockwise(sensing: Sensing) -> np.ndarray:
     d = sensing.object_points - p
     cross = hx * d[..., 1] - hy * d[..., 0]
     hit = sensing.object_hit
-    left = (hit & (cross > 0)).sum(axis=1)
-    right = (hit & (cross < 0)).sum(axis=1)
+    # Beam 0 runs along the heading: its point is on the segment (cross = 0
+    # up to rounding) and belongs to neither side.
+    left = (hit & (cross > COLLINEAR_M2)).sum(axis=1)
+    right = (hit & (cross < -COLLINEAR_M2)).sum(axis=1)
     return right >= left
 
 
@@ -247,7 +253,8 @@ def energies(sensing: Sensing, samples: np.ndarray, params: GRFParams,
         cb = coulomb_buckingham(r, *CB_CIRCLE)
         last = np.append(starts[1:], len(rows)) - 1               # flat index of o_{n-1} per robot
         cb[last] = 0.0                                            # the last point starts no pair
-        sums = _segment_sum(np.stack([cand & (cross >= 0), cand & (cross <= 0), r >= lam, cb], axis=-1),
+        sums = _segment_sum(np.stack([cand & (cross >= -COLLINEAR_M2), cand & (cross <= COLLINEAR_M2),
+                                      r >= lam, cb], axis=-1),
                             starts, n, srows)                     # one reduction for all four sums
         n_left, n_right = sums[..., 0], sums[..., 1]
         with np.errstate(divide="ignore", invalid="ignore"):

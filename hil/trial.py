@@ -44,7 +44,9 @@ class TrialOptions:
     max_time_s: float | None = None         # default: the scenario's
     neighbour_velocities: str = "commanded"  # or "estimated" (from the pose history)
     stale_after_s: float = 0.5
-    record_path: Path | None = None
+    record_path: Path | None = None          # rerun .rrd recording
+    poses_csv: Path | None = None            # every frame's poses as a Motive-style 1.23 CSV
+    poses_csv_decimals: int = 9
     progress: Callable[[float, float], None] | None = None   # (t, distance to goal)
     stop_on_delivery: bool = True
 
@@ -75,11 +77,10 @@ class TrialResult:
     failed_robots: list[int] = field(default_factory=list)
     goal_changed_at_s: float | None = None
     ticks: list[TickMetrics] = field(default_factory=list, repr=False)
+    chosen_velocities: list[np.ndarray] = field(default_factory=list, repr=False)
 
     def summary(self) -> dict:
-        d = asdict(self)
-        d.pop("ticks")
-        return d
+        return {k: v for k, v in asdict(self).items() if k not in ("ticks", "chosen_velocities")}
 
     def write(self, out_dir: Path) -> None:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -126,6 +127,13 @@ class TrialRunner:
             from .recording import TrialRecorder
             self.recorder = TrialRecorder(options.record_path, scenario.name)
             self.recorder.arena(scenario.arena, scenario.goals)
+        self.poses_writer = None
+        if options.poses_csv is not None:
+            from .sources.motive_csv import MotiveCsvWriter
+            Path(options.poses_csv).parent.mkdir(parents=True, exist_ok=True)
+            self.poses_writer = MotiveCsvWriter(options.poses_csv, self.names + ["object"],
+                                                take_name=scenario.name, frame_rate_hz=10.0,
+                                                decimals=options.poses_csv_decimals)
         self.status: dict = {}
         self.on_tick: Callable[[dict], None] | None = None
 
@@ -173,6 +181,7 @@ class TrialRunner:
         scn, P = self.scn, self.params
         obstacle_segments = scn.arena.obstacle_segments()
         ticks: list[TickMetrics] = []
+        chosen: list[np.ndarray] = []
         first_contact = None
         ended_by = "timeout"
         t = 0.0
@@ -182,6 +191,11 @@ class TrialRunner:
                 t = self.clock.now()
                 self._apply_requests(t)
                 frame = self.frames()
+                if frame is None:            # a recorded source has ended
+                    ended_by = "source_ended"
+                    break
+                if self.poses_writer is not None:
+                    self.poses_writer.write_frame(frame)
                 pos, yaw, seen = self._robot_poses(frame)
                 self.last_seen[seen] = frame.t
                 stale = (frame.t - self.last_seen) > self.opt.stale_after_s
@@ -212,6 +226,7 @@ class TrialRunner:
                 inactive = self.task.dead | stale | lost
                 v = np.where(inactive[:, None], 0.0, decision.velocities)
                 self.velocities = v
+                chosen.append(v)
                 steps = holonomic_to_steps(v, yaw, scn.robot_spec, scn.mapping, P.vmax_mps, self.calibration)
                 steps[inactive] = 0
                 self.io.command(steps)
@@ -258,6 +273,8 @@ class TrialRunner:
             self.io.stop_all()
             if self.recorder:
                 self.recorder.close()
+            if self.poses_writer is not None:
+                self.poses_writer.close()
             self.result = TrialResult(
                 scenario=scn.name, seed=self.opt.seed, robots=self.n,
                 delivered=self.task.delivered,
@@ -267,7 +284,8 @@ class TrialRunner:
                 ended_by=ended_by, final_distance_m=dist,
                 waypoints_reached_s=list(self.task.waypoints_reached),
                 failed_robots=[int(i) for i in np.flatnonzero(self.task.dead)],
-                goal_changed_at_s=self.task.goal_changed_at, ticks=ticks)
+                goal_changed_at_s=self.task.goal_changed_at, ticks=ticks,
+                chosen_velocities=chosen)
         return self.result
 
     # -------------------------------------------------------------- helpers

@@ -39,9 +39,9 @@ def clockwise_of(sensing, i):
             continue
         o = sensing.object_points[i, k]
         c = h[0] * (o[1] - p[1]) - h[1] * (o[0] - p[0])
-        if c > 0:
+        if c > 1e-12:
             left += 1
-        elif c < 0:
+        elif c < -1e-12:
             right += 1
     return right >= left
 
@@ -90,9 +90,9 @@ def energy(sensing, i, v, P):
         for o in pts:
             if dist(q, o) <= lam and dist(o, g) < rg:
                 c = (g[0] - q[0]) * (o[1] - q[1]) - (g[1] - q[1]) * (o[0] - q[0])
-                if c >= 0:
+                if c >= -1e-12:
                     left += 1
-                if c <= 0:
+                if c <= 1e-12:
                     right += 1
         if left == 0 or right == 0 or min(left / right, right / left) <= P.rho:
             pushing = False

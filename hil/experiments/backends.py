@@ -86,15 +86,24 @@ class RayBackend:
         self.init_kwargs = init_kwargs
 
     def _init(self):
+        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")   # no usage report to the internet
+        if self.address == "local":
+            # A single-node instance that uses (and listens on) the loopback
+            # address only, as Ray does on macOS/Windows; its processes
+            # inherit the variable.
+            os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
         import ray
         if ray.is_initialized():
             return ray, False
-        os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
         kw = dict(self.init_kwargs)
         kw.setdefault("log_to_driver", False)
         if self.address == "local":
+            try:   # ray imported before the variable was set
+                from ray._private import ray_constants
+                ray_constants.ENABLE_RAY_CLUSTER = os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] not in ("0", "false", "False")
+            except (ImportError, AttributeError):
+                pass
             kw.setdefault("include_dashboard", False)
-            kw.setdefault("_node_ip_address", "127.0.0.1")
             kw.setdefault("object_store_memory", 128 * 1024 * 1024)
             if self.num_cpus:
                 kw.setdefault("num_cpus", self.num_cpus)

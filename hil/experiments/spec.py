@@ -195,3 +195,17 @@ def variant_hash(settings: dict[str, dict[str, object]]) -> str:
 def variant_label(settings: dict[str, dict[str, object]]) -> str:
     items = [f"{k}={v}" for _, kv in sorted(settings.items()) for k, v in sorted(kv.items())]
     return ", ".join(items) if items else "default"
+
+
+def effective_config(condition: str, settings: dict[str, dict[str, object]]) -> dict:
+    """The controller, plant and trial settings a run of ``condition`` gets
+    under ``settings`` (the scenario's own controller constants included)."""
+    from ..scenarios import get_scenario
+    scn = get_scenario(condition)
+    params = scn.params.with_(**settings.get("controller", {}))
+    plant = PlantSettings(**settings.get("plant", {}))
+    trial = {k: v for k, v in dataclasses.asdict(TrialOptions(**settings.get("trial", {}))).items()
+             if k not in _TRIAL_RESERVED}
+    if trial["max_time_s"] is None:
+        trial["max_time_s"] = scn.max_time_s
+    return {"controller": dataclasses.asdict(params), "plant": dataclasses.asdict(plant), "trial": trial}
