@@ -270,11 +270,10 @@ class TrialRunner:
             ended_by = "error"
             raise
         finally:
-            self.io.stop_all()
-            if self.recorder:
-                self.recorder.close()
-            if self.poses_writer is not None:
-                self.poses_writer.close()
+            try:
+                self.io.stop_all()          # first, whatever else fails
+            finally:
+                self._close_outputs()
             self.result = TrialResult(
                 scenario=scn.name, seed=self.opt.seed, robots=self.n,
                 delivered=self.task.delivered,
@@ -289,6 +288,16 @@ class TrialRunner:
         return self.result
 
     # -------------------------------------------------------------- helpers
+    def _close_outputs(self) -> None:
+        for out in (self.recorder, self.poses_writer):
+            if out is None:
+                continue
+            try:
+                out.close()
+            except Exception as e:           # a full disk must not hide the trial's end
+                import logging
+                logging.getLogger(__name__).error("closing %s failed: %s", out, e)
+
     def _robot_poses(self, frame: Frame):
         pos = np.zeros((self.n, 2))
         yaw = np.zeros(self.n)
