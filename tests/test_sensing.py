@@ -88,3 +88,26 @@ def test_segments_cross_agrees_with_parametric_solution(px, py, qx, qy, ax, ay, 
         return   # touching at an end point: either answer is acceptable
     expect = 0 <= t <= 1 and 0 <= u <= 1
     assert segments_cross(p[None], q[None], np.array([[a, b]]))[0] == expect
+
+
+def test_velocity_estimator_follows_pose_history():
+    from hil.mocap_emulation import VelocityEstimator
+    est = VelocityEstimator(2, smoothing=0.5)
+    v_true = np.array([[0.05, 0.0], [-0.02, 0.03]])
+    for k in range(40):
+        t = 0.1 * k
+        v = est.update(t, v_true * t)
+    np.testing.assert_allclose(v, v_true, atol=1e-6)
+    # a repeated timestamp changes nothing
+    np.testing.assert_allclose(est.update(3.9, v_true * 3.9), v)
+
+
+def test_estimated_neighbour_velocities_option_runs_a_trial():
+    from hil.fallback import run_fallback_trial
+    from hil.scenarios import get_scenario
+    from hil.trial import TrialOptions
+    a = run_fallback_trial(get_scenario("real-robot"), TrialOptions(seed=1, max_time_s=20))
+    b = run_fallback_trial(get_scenario("real-robot"),
+                           TrialOptions(seed=1, max_time_s=20, neighbour_velocities="estimated"))
+    assert np.array(a.chosen_velocities).shape == np.array(b.chosen_velocities).shape
+    assert not np.allclose(np.array(a.chosen_velocities), np.array(b.chosen_velocities))
