@@ -35,30 +35,26 @@ def scene(n: int, seed: int = 0):
     return pos, yaw, vel, outline_segments(obj), arena.obstacle_segments()
 
 
-def tick_ms(n: int, reps: int, params: GRFParams) -> list[float]:
+def time_ticks(n: int, reps: int, params: GRFParams, choose) -> list[float]:
+    """Wall ms of sensing + ``choose(sensing, velocities, draws)`` per tick."""
     pos, yaw, vel, obj, obs = scene(n)
     rng = np.random.default_rng(1)
     out = []
     for _ in range(reps):
         t = time.perf_counter()
         s = sense(pos, yaw, vel, obj, obs, (1.7, 0.0), params.sensing_radius_m)
-        choose_velocities(s, vel, params, rng)
+        choose(s, vel, draw(rng, n, params))
         out.append((time.perf_counter() - t) * 1e3)
     return out
+
+
+def tick_ms(n: int, reps: int, params: GRFParams) -> list[float]:
+    return time_ticks(n, reps, params, lambda s, v, d: choose_velocities(s, v, params, draws=d))
 
 
 def oracle_ms(n: int, reps: int, params: GRFParams) -> list[float]:
     import grf_oracle
-    pos, yaw, vel, obj, obs = scene(n)
-    rng = np.random.default_rng(1)
-    out = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        s = sense(pos, yaw, vel, obj, obs, (1.7, 0.0), params.sensing_radius_m)
-        d = draw(rng, n, params)
-        grf_oracle.choose(s, vel, params, d.noise, d.uniform)
-        out.append((time.perf_counter() - t) * 1e3)
-    return out
+    return time_ticks(n, reps, params, lambda s, v, d: grf_oracle.choose(s, v, params, d.noise, d.uniform))
 
 
 def main() -> int:
