@@ -175,3 +175,18 @@ def test_cli_demo_bad_scenario_is_a_clear_error():
     p = subprocess.run([sys.executable, "-m", "hil.cli", "demo", "--scenario", "nope"],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "unknown scenario 'nope'" in p.stderr
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_cli_demo_signal_ends_in_stop(tmp_path, sig):
+    import signal
+    import time
+    p = subprocess.Popen([sys.executable, "-m", "hil.cli", "demo", "--realtime", "--link", "pty",
+                          "--no-record", "--quiet", "--out", str(tmp_path)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    time.sleep(3.0)
+    p.send_signal(getattr(signal, sig))
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 130, err
+    assert "every robot was sent stop" in err
+    assert not (tmp_path / "summary.json").exists()
