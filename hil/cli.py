@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 
 from .experiments.cli import add_experiment_parser
+from calibration.cli import add_calibrate_parser
+from .grf_server import add_serve_parser
 
 
 def _raise_interrupt(signum, frame):
@@ -146,6 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--protocol", default="epuck1-binary", choices=["epuck1-text", "epuck1-binary", "epuck2"])
     r.set_defaults(func=cmd_replay)
     add_experiment_parser(sub)
+    add_calibrate_parser(sub)
+    add_serve_parser(sub)
     return p
 
 

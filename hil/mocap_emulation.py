@@ -67,7 +67,7 @@ def beam_params(origins: np.ndarray, directions: np.ndarray, length: float,
     denom = dx * e[:, 1] - dy * e[:, 0]                            # (N, B, M)
     wxe = (wx * e[:, 1] - wy * e[:, 0])[:, None, :]                # (N, 1, M)
     wxd = wx[:, None, :] * dy - wy[:, None, :] * dx                # (N, B, M)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         t = wxe / denom
         sp = wxd / denom
     ok = (np.abs(denom) > 1e-12) & (t >= 0.0) & (t <= length) & (sp >= 0.0) & (sp <= 1.0)

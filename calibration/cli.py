@@ -1,0 +1,349 @@
+"""``hil calibrate camera|arena|robots|markers``: the command line of the
+calibration package (hooked into ``hil`` by :func:`add_calibrate_parser`).
+
+Every command checks its input first and writes nothing when it fails (exit
+status 2, one clear message on stderr)."""
+from __future__ import annotations
+
+import glob
+import math
+import sys
+from pathlib import Path
+
+from .errors import CalibrationError
+
+__all__ = ["add_calibrate_parser"]
+
+DEFAULT_DIR = Path("out/calibration")
+
+
+# ------------------------------------------------------------------ helpers
+def _board(args):
+    from .board import BoardSpec
+    try:
+        nx, ny = (int(v) for v in args.squares.lower().split("x"))
+    except ValueError:
+        raise CalibrationError(f"--squares must look like 9x6, got {args.squares!r}") from None
+    try:
+        return BoardSpec(nx, ny, args.square_mm / 1000, args.marker_mm / 1000,
+                         args.dictionary or "DICT_5X5_100", args.legacy)
+    except ValueError as e:
+        raise CalibrationError(str(e)) from None
+
+
+def _expand(patterns) -> list[str]:
+    files = []
+    for p in patterns:
+        hits = sorted(glob.glob(p))
+        files += hits if hits else [p]
+    missing = [f for f in files if not Path(f).exists()]
+    if missing:
+        raise CalibrationError(f"image file(s) not found: {', '.join(missing[:5])}")
+    return files
+
+
+def _ids(text) -> list[int]:
+    out = []
+    for part in str(text).split(","):
+        part = part.strip()
+        if "-" in part:
+            a, b = part.split("-")
+            out += list(range(int(a), int(b) + 1))
+        elif part:
+            out.append(int(part))
+    return out
+
+
+def _virtual_camera(arena=(2.0, 2.0), floor_markers=None, seed=0):
+    from hil.camera_tracking import CameraSettings
+    from sim_fallback.virtual_camera import ImageEffects, VirtualCamera
+    cs = CameraSettings()
+    return VirtualCamera(arena_size=arena, image_size=cs.image_size, dist=cs.distortion,
+                         corner_markers=floor_markers,
+                         effects=ImageEffects(blur_sigma_px=cs.blur_sigma_px, noise_sigma=cs.noise_sigma),
+                         supersample=4, seed=seed)
+
+
+# ------------------------------------------------------------------- camera
+def cmd_camera(args) -> int:
+    from .camera import calibrate_images, calibrate_views, save_result
+    spec = _board(args)
+    truth = None
+    if args.virtual:
+        from tqdm import tqdm
+        from .board import detect_board
+        from .board_render import BoardRenderer, calibration_poses
+        cam = _virtual_camera(seed=args.seed)
+        truth = cam.intrinsics
+        r = BoardRenderer(cam, spec)
+        poses = calibration_poses(spec, cam.K, cam.image_size, n=args.virtual, seed=args.seed,
+                                  max_tilt_deg=35)
+        views, rejected = [], []
+        for k, (rv, tv) in enumerate(tqdm(poses, desc="render + detect", unit="view")):
+            v = detect_board(r.render(rv, tv), spec, name=f"virtual{k:02d}")
+            (views.append(v) if v else rejected.append(f"virtual{k:02d}"))
+        result = calibrate_views(views, cam.image_size, min_views=args.min_views, rejected_images=rejected)
+    elif args.live is not None:
+        from .capture import capture_views
+        src = int(args.live) if str(args.live).isdigit() else args.live
+        views, _, cov = capture_views(src, spec, n_views=args.views, out_dir=args.save_views,
+                                      preview_path=Path(args.out).with_name("capture_preview.png"))
+        if cov is None:
+            raise CalibrationError(f"no frames from camera {args.live!r}")
+        result = calibrate_views(views, cov.image_size, min_views=args.min_views)
+    elif args.images:
+        result = calibrate_images(_expand(args.images), spec, min_views=args.min_views, progress=True)
+    else:
+        raise CalibrationError("give --images FILES, --live SOURCE or --virtual N")
+    print(result.report())
+    if truth is not None:
+        K, Kt = result.intrinsics.K, truth.K
+        print(f"  vs ground truth: fx {100 * (K[0, 0] / Kt[0, 0] - 1):+.3f} %, fy {100 * (K[1, 1] / Kt[1, 1] - 1):+.3f} %, "
+              f"cx {K[0, 2] - Kt[0, 2]:+.2f} px, cy {K[1, 2] - Kt[1, 2]:+.2f} px")
+    paths = save_result(result, args.out, plot=not args.no_plot)
+    if args.config:
+        from .lab_config import update_config
+        update_config(args.config, "camera", {"intrinsics": str(Path(args.out))})
+    print("wrote " + ", ".join(str(p) for p in paths))
+    return 0
+
+
+# -------------------------------------------------------------------- arena
+def cmd_arena(args) -> int:
+    from hil.sources.camera_model import CameraIntrinsics
+    from .arena import calibrate_floor_images, save_floor
+    from .lab_config import check_arena, floor_markers, load_config, update_config
+    cfg = load_config(args.config)
+    if args.init:
+        if cfg:
+            raise CalibrationError(f"{args.config} exists; --init only writes a new file")
+        from .lab_config import example_config, write_config
+        write_config(args.config, example_config())
+        print(f"wrote an example lab configuration to {args.config}: survey the floor markers and edit it")
+        return 0
+    if not cfg:
+        raise CalibrationError(f"lab configuration {args.config} is missing or empty (create one with --init)")
+    problems = check_arena(cfg)
+    if problems:
+        raise CalibrationError("the arena definition is inconsistent:\n  " + "\n  ".join(problems))
+    print(f"arena definition in {args.config}: consistent")
+    if args.check_only:
+        return 0
+    markers = floor_markers(cfg)
+    dictionary = (cfg.get("markers") or {}).get("dictionary", "DICT_4X4_100")
+    a = cfg["arena"]
+    if args.virtual:
+        cam = _virtual_camera((float(a["width_m"]), float(a["height_m"])), markers, args.seed)
+        images = [cam.render({}) for _ in range(3)]
+        intr = cam.intrinsics if not args.camera else CameraIntrinsics.load(args.camera)
+    else:
+        if not args.images:
+            raise CalibrationError("give --images FILES (or --virtual)")
+        import cv2
+        images = [cv2.imread(f, cv2.IMREAD_GRAYSCALE) for f in _expand(args.images)]
+        cam_file = args.camera or (cfg.get("camera") or {}).get("intrinsics")
+        if not cam_file:
+            raise CalibrationError("no camera intrinsics: give --camera FILE or run `hil calibrate camera` first")
+        intr = CameraIntrinsics.load(cam_file)
+    result = calibrate_floor_images(images, markers, intr, dictionary, threshold_mm=args.threshold_mm)
+    print(result.report())
+    if args.virtual:
+        import numpy as np
+        g = np.stack(np.meshgrid(np.linspace(-a["width_m"] / 2, a["width_m"] / 2, 9),
+                                 np.linspace(-a["height_m"] / 2, a["height_m"] / 2, 9)), -1).reshape(-1, 2)
+        est = result.homography.image_to_floor(cam.floor_homography().floor_to_image(g))
+        print(f"  vs ground truth over the arena: max {1000 * np.abs(est - g).max():.2f} mm")
+    paths = save_floor(result, args.out, plot=not args.no_plot)
+    update_config(args.config, "camera", {"floor": str(Path(args.out))})
+    print("wrote " + ", ".join(str(p) for p in paths) + f", updated {args.config}")
+    return 0
+
+
+# ------------------------------------------------------------------- robots
+def cmd_robots(args) -> int:
+    from .lab_config import load_config, store_robot_results
+    from .robots import RoutinePlan, calibrate_robots
+    if args.fallback:
+        from .rig import FallbackRig
+        from .rig import HiddenMiscalibration
+        hidden = None
+        if args.stuck:
+            n = args.robots or 5
+            hidden = HiddenMiscalibration.random([f"r{i}" for i in range(n)], args.seed, height_m=0.05)
+            for nm in args.stuck.split(","):
+                if nm not in hidden.marker_ids:
+                    raise CalibrationError(f"--stuck {nm}: no such robot (r0..r{n - 1})")
+                hidden.wheel_factors[int(nm[1:])] = 0.0
+        rig = FallbackRig(n_robots=args.robots, seed=args.seed, hidden=hidden)
+        print(f"fallback rig: {len(rig.robot_names)} robots with hidden miscalibration (seed {args.seed}); "
+              f"candidate marker ids {rig.candidate_ids}, mapping unknown to the routine")
+    else:
+        rig = _live_rig(args, load_config(args.config))
+    try:
+        result = calibrate_robots(rig, RoutinePlan(), progress=not args.quiet)
+    finally:
+        rig.close()
+    print(result.report())
+    print(f"driving: {result.sim_time_s:.1f} s")
+    if args.fallback:
+        h = rig.hidden
+        print("vs hidden truth:")
+        for r in result.robots:
+            m = h.mounts[r.name]
+            f = h.wheel_factors[rig.robot_names.index(r.name)]
+            fm = r.fit.mount
+            print(f"  {r.name}: id {'ok' if r.marker_id == h.marker_ids[r.name] else 'WRONG'}, "
+                  f"heading {math.degrees(fm.heading_offset_rad - m.heading_offset_rad):+.2f} deg, "
+                  f"offset {1000 * math.hypot(fm.offset_x_m - m.offset_x_m, fm.offset_y_m - m.offset_y_m):.2f} mm, "
+                  f"left {100 * (r.fit.wheels.left_factor / f[0] - 1):+.2f} %, "
+                  f"right {100 * (r.fit.wheels.right_factor / f[1] - 1):+.2f} %")
+    out = args.config or str(DEFAULT_DIR / "lab_fallback.yaml")
+    store_robot_results(out, result.config_section())
+    print(f"wrote robots section of {out}")
+    return 0
+
+
+def _live_rig(args, cfg):
+    """Real robots: links from the config's robots.<name>.link (url) and the
+    camera from --camera-source; untested without hardware."""
+    from hil.epuck_link import LinkGroup, open_link
+    from hil.model import Arena
+    from hil.scenarios import ROBOT_SPECS
+    from hil.sources.aruco_tracker import ArucoTracker, VideoFrameSource
+    from hil.sources.camera_model import CameraIntrinsics, FloorHomography
+    from .lab_config import floor_markers
+    from .rig import LiveRig
+    if not args.config or not cfg:
+        raise CalibrationError("live robot calibration needs --config with robots.<name>.link and the camera files")
+    from .lab_config import _robot_entries
+    robots = _robot_entries(cfg)
+    links = {n: r.get("link") or r.get("port") for n, r in robots.items() if r.get("link") or r.get("port")}
+    if not links:
+        raise CalibrationError("no robots with a 'link' (serial device / socket URL) in the configuration")
+    cams = cfg.get("camera") or {}
+    if not cams.get("intrinsics") or not cams.get("floor"):
+        raise CalibrationError("calibrate the camera and the arena first (camera.intrinsics / camera.floor)")
+    mk = cfg.get("markers") or {}
+    cand = _ids(args.marker_ids) if args.marker_ids else _ids(mk.get("robot_ids", ""))
+    if not cand:
+        raise CalibrationError("give --marker-ids (the robot marker ids in use) or markers.robot_ids")
+    a = cfg["arena"]
+    arena = Arena(float(a["width_m"]), float(a["height_m"]))
+    reg = LiveRig.candidate_registry(cand, floor_markers(cfg), mk.get("robot_side_m", 0.045),
+                                     mk.get("robot_height_m", 0.05))
+    tracker = ArucoTracker(reg, CameraIntrinsics.load(cams["intrinsics"]), FloorHomography.load(cams["floor"]),
+                           arena)
+    src = int(args.camera_source) if str(args.camera_source).isdigit() else args.camera_source
+    source = VideoFrameSource(src, tracker).open()
+    group = LinkGroup({n: open_link(u, robots[n].get("protocol", args.protocol), n) for n, u in links.items()})
+    if not group.wait_connected(5.0):
+        raise CalibrationError(f"robots did not connect: {group.states()}")
+    spec = ROBOT_SPECS[(cfg.get("robot_spec") or "epuck1")]
+    return LiveRig(group, source, cand, arena, spec, list(links), marker_height_m=mk.get("robot_height_m", 0.05))
+
+
+# ------------------------------------------------------------------ markers
+def cmd_markers(args) -> int:
+    from .lab_config import floor_markers, load_config
+    from .sheets import arena_marker_sheets, board_sheet, robot_marker_sheets
+    cfg = load_config(args.config) if args.config else {}
+    dictionary = args.dictionary or (cfg.get("markers") or {}).get("dictionary", "DICT_4X4_100")
+    out = args.out or str(DEFAULT_DIR / f"{args.kind}_markers")
+    if args.kind == "robot":
+        from .lab_config import robot_marker_ids
+        ids = _ids(args.ids) if args.ids else sorted(robot_marker_ids(cfg).values())
+        if not ids:
+            raise CalibrationError("give --ids (e.g. 10-19) or a --config with robot marker ids")
+        side = args.side_mm or 1000 * (cfg.get("markers") or {}).get("robot_side_m", 0.045)
+        paths = robot_marker_sheets(ids, out, side, dictionary, page=args.page, dpi=args.dpi)
+    elif args.kind == "arena":
+        fms = floor_markers(cfg)
+        if args.ids:
+            from hil.sources.camera_model import FloorMarker
+            fms = [FloorMarker(i, 0.0, 0.0, math.pi / 2, (args.side_mm or 80) / 1000) for i in _ids(args.ids)]
+        if not fms:
+            raise CalibrationError("give --config with arena.floor_markers, or --ids and --side-mm")
+        paths = arena_marker_sheets(fms, out, dictionary, page=args.page, dpi=args.dpi)
+    else:
+        paths = board_sheet(_board(args), out, page=args.page, dpi=args.dpi)
+    print("wrote " + ", ".join(str(p) for p in paths) + "  (print at 100 % / actual size)")
+    return 0
+
+
+# ------------------------------------------------------------------- parser
+def _run(func):
+    def wrapped(args) -> int:
+        try:
+            return func(args)
+        except CalibrationError as e:
+            print(f"hil calibrate {args.what}: error: {e}", file=sys.stderr)
+            return 2
+    return wrapped
+
+
+def _board_args(p):
+    g = p.add_argument_group("ChArUco board")
+    g.add_argument("--squares", default="9x6", help="squares across x down (default 9x6)")
+    g.add_argument("--square-mm", type=float, default=30.0)
+    g.add_argument("--marker-mm", type=float, default=22.0)
+    g.add_argument("--dictionary", default="DICT_5X5_100")
+    g.add_argument("--legacy", action="store_true", help="board printed with OpenCV < 4.6")
+
+
+def add_calibrate_parser(sub) -> None:
+    """Add ``calibrate`` with its four subcommands to the ``hil`` parser."""
+    c = sub.add_parser("calibrate", help="camera intrinsics, arena floor, robots, printable marker sheets")
+    cs = c.add_subparsers(dest="what", required=True)
+
+    p = cs.add_parser("camera", help="intrinsics from ChArUco board images, a live camera or virtual views")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--images", nargs="+", help="image files or glob patterns")
+    src.add_argument("--live", metavar="SOURCE", help="camera index or URL for cv2.VideoCapture")
+    src.add_argument("--virtual", type=int, nargs="?", const=18, metavar="N",
+                     help="N views rendered by the virtual camera (known ground truth)")
+    p.add_argument("--views", type=int, default=20, help="live: views to capture")
+    p.add_argument("--save-views", metavar="DIR", help="live: save the kept frames here")
+    p.add_argument("--min-views", type=int, default=6)
+    p.add_argument("--out", default=str(DEFAULT_DIR / "camera.yaml"), help=".yaml or .json (OpenCV FileStorage)")
+    p.add_argument("--config", help="lab configuration YAML to record the file in")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-plot", action="store_true")
+    _board_args(p)
+    p.set_defaults(func=_run(cmd_camera))
+
+    p = cs.add_parser("arena", help="floor homography from the surveyed arena markers; arena definition check")
+    p.add_argument("--config", required=True, help="lab configuration YAML (arena section)")
+    p.add_argument("--images", nargs="+", help="camera image(s) showing the floor markers")
+    p.add_argument("--virtual", action="store_true", help="use a virtual-camera image of the configured arena")
+    p.add_argument("--camera", help="intrinsics file (default: the config's camera.intrinsics)")
+    p.add_argument("--out", default=str(DEFAULT_DIR / "floor.yaml"))
+    p.add_argument("--threshold-mm", type=float, default=5.0, help="warn above this residual")
+    p.add_argument("--check-only", action="store_true", help="only check the arena definition")
+    p.add_argument("--init", action="store_true", help="write an example lab configuration to --config")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-plot", action="store_true")
+    p.set_defaults(func=_run(cmd_arena))
+
+    p = cs.add_parser("robots", help="marker id, marker offset / heading offset, wheel factors and axle per robot")
+    p.add_argument("--config", help="lab configuration YAML (robots section is written)")
+    p.add_argument("--fallback", action="store_true",
+                   help="against the pymunk fallback with hidden miscalibration (no hardware)")
+    p.add_argument("--robots", type=int, default=None, help="fallback: number of robots (default 5)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--stuck", metavar="NAMES", help="fallback: these robots' wheels do not turn (see the error)")
+    p.add_argument("--camera-source", default="0", help="live: camera index or URL")
+    p.add_argument("--marker-ids", help="live: robot marker ids in use, e.g. 10-14")
+    p.add_argument("--protocol", default="epuck1-binary", choices=["epuck1-text", "epuck1-binary", "epuck2"])
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=_run(cmd_robots))
+
+    p = cs.add_parser("markers", help="printable PDF / PNG sheets at exact size")
+    p.add_argument("kind", choices=["robot", "arena", "board"])
+    p.add_argument("--ids", help="marker ids, e.g. 10-19 or 0,1,2,3")
+    p.add_argument("--side-mm", type=float, default=None, help="marker side (robot default 45, arena 80)")
+    p.add_argument("--config", help="take ids / sizes / floor markers from the lab configuration")
+    p.add_argument("--out", help="output stem (writes STEM.pdf and STEM_p1.png ...)")
+    p.add_argument("--page", default="A4")
+    p.add_argument("--dpi", type=int, default=300)
+    _board_args(p)
+    p.set_defaults(func=_run(cmd_markers), dictionary=None)

@@ -1,0 +1,472 @@
+"""The GRF server: a FastAPI app over the trial manager (HTTP only, no control
+logic of its own).  ``hil serve`` runs it with uvicorn; see README "Server".
+
+Security: binds 127.0.0.1 by default.  A token (``HIL_TOKEN`` or the file
+named by ``HIL_TOKEN_FILE`` / ``--token-file``; never logged) is required on
+every endpoint that moves robots or changes configuration whenever the
+server listens beyond loopback, or always with ``--require-token``.  Stop and
+e-stop never need it (they only make robots safer).  Sent as
+``Authorization: Bearer <token>`` or ``X-HIL-Token``.
+"""
+from __future__ import annotations
+
+import asyncio
+import hmac
+import json
+import os
+import re
+import sys
+import threading
+import time
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any, Optional
+
+from fastapi import Body, Depends, FastAPI, HTTPException, Path as PathParam, Query, Request, WebSocket
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, Field
+from starlette.websockets import WebSocketDisconnect
+
+from .calibration_jobs import KINDS, JobManager
+from .lab_config import LabConfig, LabConfigError, format_validation_error, is_loopback, parse_lab_config
+from .store import Store
+from .trial_manager import Hub, ManagerError, TrialManager, TrialRequest, _jsonable
+
+MAX_BODY_BYTES = 1 << 20           # JSON bodies
+MAX_UPLOAD_BYTES = 64 << 20        # pose recordings
+STATIC = Path(__file__).with_name("static")
+def _id():
+    return PathParam(..., ge=1, le=2**31 - 1)
+
+
+# ------------------------------------------------------------------ models
+class GoalRequest(BaseModel):
+    goal: tuple[float, float]
+
+
+class FailRequest(BaseModel):
+    robot: int = Field(..., ge=0, le=1000, description="robot index in the trial")
+
+
+class JobRequest(BaseModel):
+    kind: str = Field(..., max_length=64)
+    params: dict[str, Any] = Field(default_factory=dict, max_length=64)
+
+
+class Created(BaseModel):
+    id: int
+
+
+class Ok(BaseModel):
+    ok: bool = True
+    detail: Optional[str] = None
+
+
+class EstopResult(BaseModel):
+    trials: list[int]
+    configured_robots_stop_sent: bool
+    handled_in_ms: float
+
+
+class ValidateResult(BaseModel):
+    valid: bool
+    errors: Optional[str] = None
+
+
+# ---------------------------------------------------------------- settings
+class ServerSettings:
+    def __init__(self, config: LabConfig | None = None, data_dir: str | Path = "out/server",
+                 host: str = "127.0.0.1", token: str | None = None, require_token: bool | None = None):
+        self.data_dir = Path(data_dir)
+        self.host = host
+        self.token = token
+        self.require_token = (not is_loopback(host)) if require_token is None else bool(require_token)
+        if self.require_token and not token:
+            raise ValueError("a token is required when listening beyond loopback "
+                             "(set HIL_TOKEN or HIL_TOKEN_FILE, or bind 127.0.0.1)")
+        saved = self.data_dir / "lab_config.json"
+        if config is None and saved.is_file():
+            config = parse_lab_config(json.loads(saved.read_text()))
+        self.config = config or LabConfig()
+
+
+def read_token(token_file: str | None = None) -> str | None:
+    tok = os.environ.get("HIL_TOKEN")
+    path = token_file or os.environ.get("HIL_TOKEN_FILE")
+    if not tok and path:
+        tok = Path(path).read_text(encoding="utf-8").strip()
+    return tok or None
+
+
+# --------------------------------------------------------------------- app
+def create_app(settings: ServerSettings) -> FastAPI:
+    store = Store(settings.data_dir / "trials.sqlite")
+    hub = Hub()
+    state = {"config": settings.config}
+    manager = TrialManager(store, settings.data_dir, lambda: state["config"], hub)
+    jobs = JobManager(store, settings.data_dir)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        hub.loop = asyncio.get_running_loop()
+        app.state.recovery = await asyncio.to_thread(manager.recover)
+        try:
+            yield
+        finally:
+            await asyncio.to_thread(manager.shutdown)
+            store.close()
+
+    app = FastAPI(title="GRF server", version="0.1.0", lifespan=lifespan,
+                  description="Run GRF cooperative-transport trials on e-pucks (hardware), "
+                              "in the pymunk fallback, or as replays of recorded poses.")
+    app.state.manager, app.state.store, app.state.hub, app.state.jobs = manager, store, hub, jobs
+
+    # ---------------------------------------------------------- plumbing
+    def auth(request: Request) -> None:
+        if not settings.require_token:
+            return
+        got = request.headers.get("x-hil-token") or ""
+        h = request.headers.get("authorization") or ""
+        if h.lower().startswith("bearer "):
+            got = h[7:].strip()
+        if not got or not hmac.compare_digest(got.encode(), settings.token.encode()):
+            raise HTTPException(401, "a valid token is required (Authorization: Bearer <token>)")
+
+    @app.exception_handler(ManagerError)
+    async def _manager_error(request, exc: ManagerError):
+        return JSONResponse({"detail": exc.message}, status_code=exc.status)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request, exc: RequestValidationError):
+        errs = []
+        for e in exc.errors():
+            loc = ".".join(str(x) for x in e.get("loc", ()))
+            errs.append(f"{loc}: {e.get('msg')}")
+        return JSONResponse({"detail": "; ".join(errs) or "invalid request"}, status_code=422)
+
+    @app.middleware("http")
+    async def _limit_body(request: Request, call_next):
+        limit = MAX_UPLOAD_BYTES if request.url.path == "/recordings" else MAX_BODY_BYTES
+        cl = request.headers.get("content-length")
+        if cl is not None:
+            if not cl.isdigit():
+                return JSONResponse({"detail": "bad Content-Length"}, status_code=400)
+            if int(cl) > limit:
+                return JSONResponse({"detail": f"request body over {limit} bytes"}, status_code=413)
+        try:
+            return await call_next(request)
+        except Exception as e:             # never a bare 500 page
+            return JSONResponse({"detail": f"internal error: {type(e).__name__}"}, status_code=500)
+
+    # -------------------------------------------------------------- page
+    app.mount("/static", StaticFiles(directory=str(STATIC)), name="static")
+
+    @app.get("/", include_in_schema=False)
+    async def index():
+        return FileResponse(STATIC / "index.html")
+
+    @app.get("/api", summary="server information")
+    async def info():
+        return {"name": "grf-server", "version": "0.1.0", "token_required": settings.require_token,
+                "loopback_only": is_loopback(settings.host), "modes": ["hardware", "fallback", "replay"],
+                "recovery": _jsonable(getattr(app.state, "recovery", None))}
+
+    # ------------------------------------------------------------ config
+    @app.get("/config", response_model=LabConfig, summary="the lab configuration")
+    async def get_config():
+        return state["config"]
+
+    @app.put("/config", response_model=LabConfig, dependencies=[Depends(auth)],
+             summary="replace the lab configuration")
+    async def put_config(cfg: dict[str, Any] = Body(...)):
+        try:
+            new = parse_lab_config(cfg)
+        except LabConfigError as e:
+            raise HTTPException(422, str(e))
+        if manager.running_hardware() is not None:
+            raise HTTPException(409, "a hardware trial is running: stop it before changing the configuration")
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        (settings.data_dir / "lab_config.json").write_text(new.model_dump_json(indent=2))
+        state["config"] = new
+        return new
+
+    @app.post("/config/validate", response_model=ValidateResult, summary="check a lab configuration")
+    async def validate_config(cfg: dict[str, Any] = Body(...)):
+        try:
+            parse_lab_config(cfg)
+            return ValidateResult(valid=True)
+        except LabConfigError as e:
+            return ValidateResult(valid=False, errors=str(e))
+
+    # ------------------------------------------------------------ robots
+    def _robot_status(r) -> dict:
+        hw = manager.running_hardware()
+        d = {"name": r.name, "protocol": r.protocol, "port": r.port,
+             "tracking": r.tracking_name(), "in_trial": None, "link": None}
+        if hw is not None and r.name in (hw.robot_names or []) and hw.io is not None:
+            d["in_trial"] = hw.id
+            try:
+                d["link"] = _jsonable(hw.io.health().get(r.name))
+            except Exception:
+                pass
+        elif r.name in robot_pings:
+            d["link"] = robot_pings[r.name]
+        return d
+
+    robot_pings: dict[str, dict] = {}
+
+    def _robot(name: str):
+        try:
+            return state["config"].robot(name)
+        except KeyError:
+            raise HTTPException(404, f"no configured robot {name!r}")
+
+    @app.get("/robots", summary="configured robots with link status, battery and latency")
+    async def robots():
+        return [_robot_status(r) for r in state["config"].robots]
+
+    @app.get("/robots/{name}", summary="one robot's status")
+    async def robot(name: str = PathParam(..., max_length=64)):
+        return _robot_status(_robot(name))
+
+    @app.post("/robots/{name}/ping", dependencies=[Depends(auth)],
+              summary="open the robot's link, exchange stop and a battery poll (or report the trial's link)")
+    async def ping(name: str = PathParam(..., max_length=64)):
+        r = _robot(name)
+        st = _robot_status(r)
+        if st["in_trial"] is not None:
+            return st
+        from .hardware import ping_robot
+        try:
+            h = await asyncio.to_thread(ping_robot, r)
+        except Exception as e:
+            h = {"reachable": False, "last_error": f"{type(e).__name__}: {e}"}
+        robot_pings[name] = _jsonable(h)
+        return _robot_status(r)
+
+    # ------------------------------------------------------ calibrations
+    @app.get("/calibrations/kinds", summary="calibration job kinds")
+    async def job_kinds():
+        return sorted(KINDS)
+
+    @app.post("/calibrations", response_model=Created, status_code=201, dependencies=[Depends(auth)],
+              summary="start a calibration run")
+    async def start_job(req: JobRequest):
+        if req.kind not in KINDS:
+            raise HTTPException(422, f"kind: unknown calibration kind {req.kind!r}; known: {sorted(KINDS)}")
+        try:
+            json.dumps(req.params)
+        except (TypeError, ValueError):
+            raise HTTPException(422, "params: must be JSON")
+        return Created(id=jobs.start(req.kind, req.params))
+
+    @app.get("/calibrations", summary="calibration runs")
+    async def list_jobs(limit: int = Query(100, ge=1, le=1000)):
+        return _jsonable(store.jobs(limit))
+
+    @app.get("/calibrations/{job_id}", summary="one calibration run (progress, result)")
+    async def get_job(job_id: int = _id()):
+        j = store.job(job_id)
+        if j is None:
+            raise HTTPException(404, f"no calibration run {job_id}")
+        return _jsonable(j)
+
+    @app.post("/calibrations/{job_id}/cancel", response_model=Ok, dependencies=[Depends(auth)])
+    async def cancel_job(job_id: int = _id()):
+        if store.job(job_id) is None:
+            raise HTTPException(404, f"no calibration run {job_id}")
+        return Ok(ok=jobs.cancel(job_id))
+
+    # ------------------------------------------------------------ trials
+    @app.get("/scenarios", summary="named scenarios")
+    async def scenarios():
+        from .scenarios import list_scenarios
+        return list_scenarios()
+
+    @app.post("/trials", response_model=Created, status_code=201, dependencies=[Depends(auth)],
+              summary="create a trial (and start it with start: true)")
+    async def create_trial(req: TrialRequest):
+        return Created(id=await asyncio.to_thread(manager.create, req))
+
+    @app.get("/trials", summary="trials, newest first")
+    async def list_trials(limit: int = Query(50, ge=1, le=1000)):
+        out = []
+        for t in store.trials(limit):
+            h = manager.handles.get(t["id"])
+            out.append({"id": t["id"], "mode": t["mode"], "state": h.state if h else t["state"],
+                        "created_at": t["created_at"], "ended_by": t["ended_by"]})
+        return out
+
+    @app.get("/trials/{trial_id}", summary="a trial's status (live while it runs)")
+    async def trial_status(trial_id: int = _id()):
+        return _jsonable(manager.status(trial_id))
+
+    @app.post("/trials/{trial_id}/start", response_model=Ok, dependencies=[Depends(auth)])
+    async def start_trial(trial_id: int = _id()):
+        manager.start(trial_id)
+        return Ok()
+
+    @app.post("/trials/{trial_id}/stop", response_model=Ok, summary="stop a trial (no token needed)")
+    async def stop_trial(trial_id: int = _id()):
+        manager.stop(trial_id)
+        return Ok()
+
+    @app.post("/trials/{trial_id}/goal", response_model=Ok, dependencies=[Depends(auth)])
+    async def goal(req: GoalRequest, trial_id: int = _id()):
+        manager.change_goal(trial_id, req.goal)
+        return Ok()
+
+    @app.post("/trials/{trial_id}/fail", response_model=Ok, dependencies=[Depends(auth)],
+              summary="make a robot fail (it stops for good)")
+    async def fail(req: FailRequest, trial_id: int = _id()):
+        manager.fail_robot(trial_id, req.robot)
+        return Ok()
+
+    def _trial_rec(trial_id):
+        rec = store.trial(trial_id)
+        if rec is None:
+            raise HTTPException(404, f"no trial {trial_id}")
+        return rec
+
+    @app.get("/trials/{trial_id}/metrics", summary="per-tick metrics")
+    async def metrics(trial_id: int = _id(), after: int = Query(-1, ge=-1, le=2**31 - 1),
+                      limit: int = Query(1000, ge=1, le=100000)):
+        _trial_rec(trial_id)
+        return store.metrics(trial_id, after, limit)
+
+    @app.get("/trials/{trial_id}/events", summary="a trial's events")
+    async def events(trial_id: int = _id()):
+        _trial_rec(trial_id)
+        return _jsonable(store.events(trial_id))
+
+    @app.get("/trials/{trial_id}/summary", summary="a finished trial's summary")
+    async def summary(trial_id: int = _id()):
+        rec = _trial_rec(trial_id)
+        if rec["summary"] is None:
+            raise HTTPException(409, f"trial {trial_id} has no summary yet ({rec['state']})")
+        return rec["summary"]
+
+    def _file(trial_id: int, name: str, media: str):
+        _trial_rec(trial_id)
+        root = (settings.data_dir / "trials").resolve()
+        p = (root / str(int(trial_id)) / name).resolve()
+        if root not in p.parents or not p.is_file():
+            raise HTTPException(404, f"trial {trial_id} has no {name}")
+        return FileResponse(p, media_type=media, filename=f"trial-{trial_id}-{name}")
+
+    @app.get("/trials/{trial_id}/poses.csv", summary="the trial's poses (Motive CSV, every tick)")
+    async def poses_csv(trial_id: int = _id()):
+        return _file(trial_id, "poses.csv", "text/csv")
+
+    @app.get("/trials/{trial_id}/recording.rrd", summary="the trial's rerun recording")
+    async def recording(trial_id: int = _id()):
+        return _file(trial_id, "trial.rrd", "application/octet-stream")
+
+    @app.post("/estop", response_model=EstopResult, summary="stop every robot now, whatever is running")
+    async def estop():
+        return manager.estop_all()
+
+    # -------------------------------------------------------- recordings
+    name_re = re.compile(r"^[A-Za-z0-9_-]{1,64}\.csv$")
+
+    @app.post("/recordings", status_code=201, dependencies=[Depends(auth)],
+              summary="upload a Motive CSV for replay (raw body, at most 64 MiB)")
+    async def upload(request: Request, name: str = Query(..., max_length=68)):
+        if not name_re.match(name):
+            raise HTTPException(422, "name: letters, digits, _ and - then .csv")
+        d = manager.uploads_dir()
+        d.mkdir(parents=True, exist_ok=True)
+        tmp = d / f".{name}.{threading.get_ident()}.part"
+        size = 0
+        try:
+            with open(tmp, "wb") as f:
+                async for chunk in request.stream():
+                    size += len(chunk)
+                    if size > MAX_UPLOAD_BYTES:
+                        raise HTTPException(413, f"upload over {MAX_UPLOAD_BYTES} bytes")
+                    f.write(chunk)
+            if size == 0:
+                raise HTTPException(422, "empty upload")
+            try:
+                from .sources.motive_csv import MotiveCsvSource
+                with MotiveCsvSource(str(tmp)) as s:
+                    bodies = list(s.metadata.rigid_bodies)
+            except Exception as e:
+                raise HTTPException(422, f"not a readable Motive CSV: {type(e).__name__}: {e}")
+            os.replace(tmp, d / name)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+        return {"name": name, "bytes": size, "rigid_bodies": bodies}
+
+    @app.get("/recordings", summary="uploaded pose recordings")
+    async def recordings():
+        d = manager.uploads_dir()
+        return sorted(p.name for p in d.glob("*.csv")) if d.is_dir() else []
+
+    # --------------------------------------------------------- websocket
+    @app.websocket("/ws")
+    async def ws(websocket: WebSocket, trial: Optional[int] = None):
+        await websocket.accept()
+        q: asyncio.Queue = asyncio.Queue(maxsize=256)
+        hub.subscribers.add(q)
+        try:
+            active = [{"id": h.id, "mode": h.mode, "state": h.state} for h in manager.handles.values()
+                      if h.state in ("created", "starting", "running")]
+            await websocket.send_json({"type": "hello", "active": active,
+                                       "arena": _jsonable(state["config"].arena.model_dump())})
+            recv = asyncio.ensure_future(websocket.receive())
+            get = asyncio.ensure_future(q.get())
+            while True:
+                done, _ = await asyncio.wait({recv, get}, return_when=asyncio.FIRST_COMPLETED)
+                if recv in done:
+                    m = recv.result()
+                    if m.get("type") == "websocket.disconnect":
+                        break
+                    recv = asyncio.ensure_future(websocket.receive())
+                if get in done:
+                    msg = get.result()
+                    get = asyncio.ensure_future(q.get())
+                    if trial is None or msg.get("trial") == trial:
+                        await websocket.send_json(msg)
+        except (WebSocketDisconnect, RuntimeError):
+            pass
+        finally:
+            hub.subscribers.discard(q)
+            for t in (locals().get("recv"), locals().get("get")):
+                if t is not None:
+                    t.cancel()
+
+    return app
+
+
+# --------------------------------------------------------------------- CLI
+def add_serve_parser(sub) -> None:
+    s = sub.add_parser("serve", help="run the GRF server (REST API, status page, live WebSocket)")
+    s.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback only)")
+    s.add_argument("--port", type=int, default=8000)
+    s.add_argument("--config", help="lab configuration YAML")
+    s.add_argument("--data", default="out/server", help="folder for trials.sqlite and trial files")
+    s.add_argument("--token-file", help="file holding the API token (or set HIL_TOKEN)")
+    s.add_argument("--require-token", action="store_true", help="require the token even on loopback")
+    s.set_defaults(func=cmd_serve)
+
+
+def cmd_serve(args) -> int:
+    import uvicorn
+    from .lab_config import load_lab_config
+    try:
+        cfg = load_lab_config(args.config) if args.config else None
+        token = read_token(args.token_file)
+        settings = ServerSettings(cfg, args.data, args.host, token, True if args.require_token else None)
+    except (LabConfigError, OSError, ValueError) as e:
+        print(f"hil serve: {e}", file=sys.stderr)
+        return 2
+    # A short GIL switch interval keeps the hardware loop's wake-ups prompt
+    # while request handlers run.
+    sys.setswitchinterval(0.001)
+    app = create_app(settings)
+    uvicorn.run(app, host=args.host, port=args.port, log_level="warning", ws="auto")
+    return 0

@@ -1,0 +1,225 @@
+"""Trial records in SQLite (stdlib sqlite3, WAL): trials, events, per-tick
+metrics and calibration jobs, written as they happen.
+
+Every write commits at once (WAL + ``synchronous=NORMAL``: a commit is one
+append to the WAL file, no fsync), so a killed process (SIGKILL) keeps every
+row committed before the kill; only a power loss could lose the last
+transactions.  One connection shared by the server's threads, behind a lock.
+"""
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from pathlib import Path
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS trials (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    mode TEXT NOT NULL,
+    state TEXT NOT NULL,
+    request TEXT NOT NULL,
+    created_at REAL NOT NULL,
+    started_at REAL,
+    ended_at REAL,
+    ended_by TEXT,
+    summary TEXT,
+    error TEXT
+);
+CREATE TABLE IF NOT EXISTS events (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    trial_id INTEGER NOT NULL,
+    wall_time REAL NOT NULL,
+    t REAL,
+    text TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS events_trial ON events(trial_id);
+CREATE TABLE IF NOT EXISTS metrics (
+    trial_id INTEGER NOT NULL,
+    tick INTEGER NOT NULL,
+    t REAL NOT NULL,
+    wall_time REAL NOT NULL,
+    distance_to_goal_m REAL,
+    object_x REAL, object_y REAL, object_yaw REAL,
+    object_speed_mps REAL,
+    robots_touching INTEGER,
+    goal_x REAL, goal_y REAL,
+    delivered INTEGER,
+    robots TEXT,
+    states TEXT,
+    PRIMARY KEY (trial_id, tick)
+);
+CREATE TABLE IF NOT EXISTS jobs (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    kind TEXT NOT NULL,
+    state TEXT NOT NULL,
+    params TEXT NOT NULL,
+    progress REAL NOT NULL DEFAULT 0,
+    message TEXT,
+    result TEXT,
+    created_at REAL NOT NULL,
+    ended_at REAL
+);
+"""
+
+ACTIVE_STATES = ("created", "starting", "running")
+METRIC_COLS = ("tick", "t", "wall_time", "distance_to_goal_m", "object_x", "object_y", "object_yaw",
+               "object_speed_mps", "robots_touching", "goal_x", "goal_y", "delivered", "robots", "states")
+
+
+def _num(x):
+    """JSON/SQLite-friendly float (NaN -> None)."""
+    if x is None:
+        return None
+    x = float(x)
+    return x if x == x and abs(x) != float("inf") else None
+
+
+class Store:
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
+        self._db.row_factory = sqlite3.Row
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=NORMAL")
+        self._db.execute("PRAGMA busy_timeout=2000")
+        self._db.executescript(SCHEMA)
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+    def _exec(self, sql, args=()):
+        with self._lock:
+            cur = self._db.execute(sql, args)
+            return cur.lastrowid
+
+    def _all(self, sql, args=()):
+        with self._lock:
+            return [dict(r) for r in self._db.execute(sql, args).fetchall()]
+
+    # ---------------------------------------------------------------- trials
+    def create_trial(self, mode: str, request: dict) -> int:
+        return int(self._exec("INSERT INTO trials(mode, state, request, created_at) VALUES (?,?,?,?)",
+                              (mode, "created", json.dumps(request), time.time())))
+
+    def set_state(self, trial_id: int, state: str, **fields) -> None:
+        cols, args = ["state=?"], [state]
+        for k in ("started_at", "ended_at", "ended_by", "error"):
+            if k in fields:
+                cols.append(f"{k}=?")
+                args.append(fields[k])
+        if "summary" in fields:
+            cols.append("summary=?")
+            args.append(json.dumps(fields["summary"], default=_num))
+        args.append(trial_id)
+        self._exec(f"UPDATE trials SET {', '.join(cols)} WHERE id=?", args)
+
+    def trial(self, trial_id: int) -> dict | None:
+        rows = self._all("SELECT * FROM trials WHERE id=?", (trial_id,))
+        return self._decode_trial(rows[0]) if rows else None
+
+    def trials(self, limit: int = 100) -> list[dict]:
+        return [self._decode_trial(r) for r in
+                self._all("SELECT * FROM trials ORDER BY id DESC LIMIT ?", (limit,))]
+
+    @staticmethod
+    def _decode_trial(r: dict) -> dict:
+        r["request"] = json.loads(r["request"])
+        r["summary"] = json.loads(r["summary"]) if r["summary"] else None
+        return r
+
+    def active_trials(self) -> list[dict]:
+        q = ",".join("?" * len(ACTIVE_STATES))
+        return [self._decode_trial(r) for r in
+                self._all(f"SELECT * FROM trials WHERE state IN ({q})", ACTIVE_STATES)]
+
+    # ---------------------------------------------------------------- events
+    def event(self, trial_id: int, text: str, t: float | None = None) -> None:
+        self._exec("INSERT INTO events(trial_id, wall_time, t, text) VALUES (?,?,?,?)",
+                   (trial_id, time.time(), _num(t), text))
+
+    def events(self, trial_id: int) -> list[dict]:
+        return self._all("SELECT wall_time, t, text FROM events WHERE trial_id=? ORDER BY id", (trial_id,))
+
+    # --------------------------------------------------------------- metrics
+    @staticmethod
+    def metric_row(trial_id: int, tick: int, status: dict, speed: float | None) -> tuple:
+        ob = status.get("object") or [None, None, None]
+        goal = status.get("goal") or [None, None]
+        states = status.get("states") or []
+        return (trial_id, tick, float(status["t"]), time.time(), _num(status.get("distance_to_goal_m")),
+                _num(ob[0]), _num(ob[1]), _num(ob[2]), _num(speed),
+                sum(1 for s in states if s == "touching"), _num(goal[0]), _num(goal[1]),
+                int(bool(status.get("delivered"))), json.dumps(status.get("robots")), json.dumps(states))
+
+    def add_metrics(self, rows: list[tuple]) -> None:
+        """Insert tick rows in one transaction (committed on return)."""
+        if not rows:
+            return
+        q = ",".join("?" * (len(METRIC_COLS) + 1))
+        with self._lock:
+            self._db.execute("BEGIN")
+            try:
+                self._db.executemany(f"INSERT OR REPLACE INTO metrics(trial_id, {', '.join(METRIC_COLS)}) "
+                                     f"VALUES ({q})", rows)
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+
+    def metrics(self, trial_id: int, after: int = -1, limit: int = 1000) -> list[dict]:
+        rows = self._all(f"SELECT {', '.join(METRIC_COLS)} FROM metrics WHERE trial_id=? AND tick>? "
+                         "ORDER BY tick LIMIT ?", (trial_id, after, limit))
+        for r in rows:
+            r["robots"] = json.loads(r["robots"]) if r["robots"] else None
+            r["states"] = json.loads(r["states"]) if r["states"] else None
+            r["delivered"] = bool(r["delivered"])
+        return rows
+
+    def tick_count(self, trial_id: int) -> int:
+        return int(self._all("SELECT COUNT(*) AS n FROM metrics WHERE trial_id=?", (trial_id,))[0]["n"])
+
+    # ------------------------------------------------------------------ jobs
+    def create_job(self, kind: str, params: dict) -> int:
+        return int(self._exec("INSERT INTO jobs(kind, state, params, created_at) VALUES (?,?,?,?)",
+                              (kind, "running", json.dumps(params), time.time())))
+
+    def update_job(self, job_id: int, **f) -> None:
+        cols, args = [], []
+        for k in ("state", "progress", "message", "ended_at"):
+            if k in f:
+                cols.append(f"{k}=?")
+                args.append(f[k])
+        if "result" in f:
+            cols.append("result=?")
+            args.append(json.dumps(f["result"], default=str))
+        if cols:
+            args.append(job_id)
+            self._exec(f"UPDATE jobs SET {', '.join(cols)} WHERE id=?", args)
+
+    def job(self, job_id: int) -> dict | None:
+        rows = self._all("SELECT * FROM jobs WHERE id=?", (job_id,))
+        return self._decode_job(rows[0]) if rows else None
+
+    def jobs(self, limit: int = 100) -> list[dict]:
+        return [self._decode_job(r) for r in self._all("SELECT * FROM jobs ORDER BY id DESC LIMIT ?", (limit,))]
+
+    @staticmethod
+    def _decode_job(r):
+        r["params"] = json.loads(r["params"])
+        r["result"] = json.loads(r["result"]) if r["result"] else None
+        return r
+
+    def abort_left_running(self) -> list[dict]:
+        """Mark trials and jobs left active by a crash as aborted; return the trials."""
+        left = self.active_trials()
+        now = time.time()
+        for tr in left:
+            self.set_state(tr["id"], "aborted", ended_at=now, ended_by="aborted (server restarted)")
+            self.event(tr["id"], "server restarted: trial aborted")
+        self._exec("UPDATE jobs SET state='aborted', ended_at=? WHERE state='running'", (now,))
+        return left

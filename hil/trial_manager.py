@@ -1,0 +1,858 @@
+"""The trial manager: trials in background threads (hardware) or child
+processes (fallback, replay), their records in the store as they happen, and
+the controls (start, stop, e-stop, goal change, robot failure).
+
+* **hardware**: wall clock at the lab's tick rate, the configured pose source
+  (:mod:`hil.hardware`) and one e-puck link per configured robot, in a thread
+  of the server process.  At most one at a time.
+* **fallback**: the pymunk plant in simulated time (or paced to wall time by
+  ``realtime_factor``) in a ``spawn`` child process, so it never holds the
+  server's GIL while a hardware trial ticks; its ticks come back through a
+  queue and its controls go down a pipe.  The child e-stops itself when the
+  pipe breaks (server killed).
+* **replay**: the controller against the poses of a recorded trial (or an
+  uploaded Motive CSV), commands to nowhere, in a child process as well.
+
+Every tick: the pose row goes to the trial's ``poses.csv`` (MotiveCsvWriter,
+flushed per row), the metrics row is committed to SQLite, then the status is
+published (WebSocket); what a client has seen is already on disk.
+"""
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import queue
+import threading
+import time
+import traceback
+from dataclasses import fields as dc_fields, replace
+from pathlib import Path
+from typing import Callable, Literal, Optional
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .lab_config import LabConfig, ObjectModel
+from .store import Store
+
+MODES = ("hardware", "fallback", "replay")
+MAX_CHILD_TRIALS = 3          # fallback / replay processes at once (2-core lab PCs)
+FINAL_STATES = ("finished", "stopped", "estopped", "failed", "aborted")
+
+
+class ManagerError(Exception):
+    status = 400
+
+    def __init__(self, message: str):
+        super().__init__(message)
+        self.message = message
+
+
+class NotFound(ManagerError):
+    status = 404
+
+
+class Conflict(ManagerError):
+    status = 409
+
+
+class Invalid(ManagerError):
+    status = 422
+
+
+# ----------------------------------------------------------------- requests
+XY = tuple[float, float]
+
+
+class ObjectRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    shape: Literal["rectangle", "octagon", "triangle", "polygon"] = "rectangle"
+    size: Optional[list[float]] = Field(None, min_length=1, max_length=2)
+    vertices: Optional[list[XY]] = Field(None, min_length=3, max_length=256)
+    mass_kg: float = Field(0.55, gt=0, le=1000)
+    friction: float = Field(0.5, ge=0, le=5)
+    pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+class TrialRequest(BaseModel):
+    """A trial to create.  Fallback: a named scenario (default ``real-robot``)
+    with optional overrides; hardware: the lab's arena, object and robots with
+    the goal / waypoints / controller of the request (or of ``scenario``);
+    replay: the poses of ``replay_of`` (a trial id) or ``recording`` (an upload)."""
+    model_config = ConfigDict(extra="forbid")
+    mode: Literal["hardware", "fallback", "replay"] = "fallback"
+    scenario: Optional[str] = Field(None, max_length=64)
+    object: Optional[ObjectRequest] = None
+    goal: Optional[XY] = None
+    waypoints: Optional[list[XY]] = Field(None, min_length=1, max_length=64)
+    robots: Optional[int] = Field(None, ge=1, le=50, description="fallback: number of robots")
+    robot_names: Optional[list[str]] = Field(None, min_length=1, max_length=64,
+                                             description="hardware: configured robots to use (default all)")
+    controller: dict[str, float | int | str] = Field(default_factory=dict, max_length=32)
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+    max_time_s: Optional[float] = Field(None, gt=0, le=7200)
+    realtime_factor: Optional[float] = Field(None, gt=0, le=1000,
+                                             description="fallback/replay: pace to wall time x factor (None: as fast as possible)")
+    link: Literal["direct", "loopback"] = "loopback"
+    replay_of: Optional[int] = Field(None, ge=1)
+    recording: Optional[str] = Field(None, pattern=r"^[A-Za-z0-9_-]{1,64}\.csv$")
+    record_rrd: bool = True
+    start: bool = False
+
+
+def build_scenario(req: TrialRequest, cfg: LabConfig | None):
+    """The :class:`~hil.scenarios.Scenario` of a request (Invalid on bad input)."""
+    from .grf_controller import GRFParams
+    from .model import Arena, ObjectSpec, as_outline
+    from .scenarios import ROBOT_SPECS, ScenarioError, get_scenario, list_scenarios
+
+    name = req.scenario or "real-robot"
+    if name not in list_scenarios():
+        raise Invalid(f"scenario: unknown scenario {name!r}; known: {', '.join(list_scenarios())}")
+    try:
+        scn = get_scenario(name)
+        kw: dict = {}
+        if req.mode == "hardware":
+            if cfg is None or not cfg.robots:
+                raise Invalid("mode hardware: the lab configuration has no robots")
+            if cfg.pose_source.kind == "none":
+                raise Invalid("mode hardware: the lab configuration has no pose source")
+            names = req.robot_names or [r.name for r in cfg.robots]
+            known = {r.name for r in cfg.robots}
+            bad = [n for n in names if n not in known]
+            if bad or len(set(names)) != len(names):
+                raise Invalid(f"robot_names: {bad or names} are not distinct configured robots "
+                              f"(configured: {sorted(known)})")
+            a = cfg.arena
+            kw["arena"] = Arena(a.width_m, a.height_m, tuple(as_outline(o) for o in a.obstacles))
+            o: ObjectModel = cfg.objects[0]
+            kw["obj"] = ObjectSpec.make(o.shape, _size(o.shape, o.size), o.mass_kg, o.friction, o.vertices)
+            kw["object_pose"] = tuple(o.pose)
+            kw["n_robots"] = len(names)
+            kw["robot_spec"] = ROBOT_SPECS[cfg.robot(names[0]).spec]
+            kw["mapping"] = cfg.mapping
+        elif req.robots is not None:
+            kw["n_robots"] = req.robots
+        if req.object is not None:
+            ob = req.object
+            kw["obj"] = ObjectSpec.make(ob.shape, _size(ob.shape, ob.size), ob.mass_kg, ob.friction,
+                                        ob.vertices)
+            kw["object_pose"] = tuple(ob.pose)
+        if req.waypoints:
+            kw["goals"] = tuple((float(x), float(y)) for x, y in req.waypoints)
+        elif req.goal is not None:
+            kw["goals"] = ((float(req.goal[0]), float(req.goal[1])),)
+        if req.controller:
+            known_p = {f.name for f in dc_fields(GRFParams)}
+            for k in req.controller:
+                if k not in known_p:
+                    raise Invalid(f"controller.{k}: not a controller parameter (known: {sorted(known_p)})")
+            kw["params"] = replace(scn.params, **req.controller)
+        if req.max_time_s is not None:
+            kw["max_time_s"] = float(req.max_time_s)
+        scn = replace(scn, **kw)
+    except (ScenarioError, ValueError, TypeError) as e:
+        if isinstance(e, ManagerError):
+            raise
+        raise Invalid(f"scenario: {e}") from None
+    for g in scn.goals:
+        if not all(map(math.isfinite, g)) or not scn.arena.contains(*g):
+            raise Invalid(f"goal: {g} lies outside the {scn.arena.width_m} x {scn.arena.height_m} m arena")
+    x, y, yaw = scn.object_pose
+    if not all(map(math.isfinite, (x, y, yaw))) or not scn.arena.contains(x, y):
+        raise Invalid(f"object.pose: {scn.object_pose} lies outside the arena")
+    return scn
+
+
+def _size(shape, size):
+    if size is None:
+        if shape == "polygon":
+            return None
+        raise Invalid("object.size: required for shape " + shape)
+    if any(not (0 < s <= 100) for s in size):
+        raise Invalid("object.size: sizes must be in (0, 100] m")
+    if shape == "rectangle":
+        if len(size) != 2:
+            raise Invalid("object.size: a rectangle needs [width, height]")
+        return size
+    return size[0]
+
+
+# --------------------------------------------------------------------- hub
+class Hub:
+    """Thread-safe publish -> asyncio subscribers (the WebSocket fan-out)."""
+
+    def __init__(self):
+        self.loop = None
+        self.subscribers: set = set()
+
+    def publish(self, msg: dict) -> None:
+        loop = self.loop
+        if loop is None or not self.subscribers:
+            return
+        try:
+            loop.call_soon_threadsafe(self._fan, msg)
+        except RuntimeError:
+            pass
+
+    def _fan(self, msg):
+        for q in list(self.subscribers):
+            if q.full():
+                try:
+                    q.get_nowait()
+                except Exception:
+                    pass
+            q.put_nowait(msg)
+
+
+# ------------------------------------------------------------- the handles
+def _percentiles_ms(xs) -> dict:
+    if not xs:
+        return {"n": 0, "p50_ms": None, "p99_ms": None, "max_ms": None}
+    a = np.asarray(xs) * 1e3
+    return {"n": int(a.size), "p50_ms": float(np.percentile(a, 50)),
+            "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
+
+
+class TrialHandle:
+    def __init__(self, manager: "TrialManager", trial_id: int, req: TrialRequest, scn, cfg, out_dir: Path,
+                 robot_names: list[str]):
+        self.m, self.id, self.req, self.scn, self.cfg = manager, trial_id, req, scn, cfg
+        self.mode = req.mode
+        self.dir = out_dir
+        self.robot_names = robot_names
+        self.state = "created"
+        self.ticks = 0
+        self.status: dict = {}
+        self.csv = None
+        self.runner = None
+        self.io = None
+        self.clock = None
+        self.thread: threading.Thread | None = None
+        self.proc = None
+        self.ctrl = None
+        self._prev_obj = None
+        self._last_pub = 0.0
+        self.estop_requested = threading.Event()
+        self.extra: dict = {}
+        self.lock = threading.Lock()
+
+    # records ------------------------------------------------------------
+    def open_csv(self, bodies: list[str]):
+        from .sources.motive_csv import MotiveCsvWriter
+        self.csv = MotiveCsvWriter(self.dir / "poses.csv", bodies + ["object"], take_name=f"trial-{self.id}",
+                                   frame_rate_hz=10.0, line_ending="\n")
+
+    def record_ticks(self, items: list[tuple[dict, object]], publish_every_s: float = 0.0) -> None:
+        """Write each (status, frame) to the CSV and the store, then publish."""
+        rows = []
+        for status, frame in items:
+            if frame is not None and self.csv is not None:
+                self.csv.write_frame(frame)
+            ob = status.get("object")
+            speed = None
+            if ob is not None:
+                if self._prev_obj is not None and status["t"] > self._prev_obj[0]:
+                    p = self._prev_obj
+                    speed = math.hypot(ob[0] - p[1], ob[1] - p[2]) / (status["t"] - p[0])
+                self._prev_obj = (status["t"], ob[0], ob[1])
+            rows.append(Store.metric_row(self.id, self.ticks, status, speed))
+            self.ticks += 1
+        self.m.store.add_metrics(rows)
+        if items:
+            st = dict(items[-1][0])
+            st["tick"] = self.ticks - 1
+            self.status = st
+            now = time.monotonic()
+            if now - self._last_pub >= publish_every_s:
+                self._last_pub = now
+                self.publish_status()
+
+    def publish_status(self) -> None:
+        st = self.status
+        if st and self.m.hub.subscribers:
+                msg = {"type": "tick", "trial": self.id, "mode": self.mode, **_jsonable(st)}
+                ob = st.get("object")
+                if ob is not None and all(v is not None and math.isfinite(v) for v in ob):
+                    from .model import transform
+                    msg["outline"] = transform(self.scn.obj.outline, *ob).round(4).tolist()
+                msg["arena"] = [self.scn.arena.width_m, self.scn.arena.height_m]
+                self.m.hub.publish(msg)
+
+    def set_state(self, state: str, **f) -> None:
+        self.state = state
+        self.m.store.set_state(self.id, state, **f)
+        self.m.hub.publish({"type": "state", "trial": self.id, "state": state})
+
+    def event(self, text: str) -> None:
+        self.m.store.event(self.id, text, self.status.get("t"))
+
+    # controls -----------------------------------------------------------
+    def stop(self, reason="stopped"):
+        if self.runner is not None:
+            self.runner.stop(reason)
+        if self.ctrl is not None:
+            self._send(("stop", reason))
+        self.extra.setdefault("stop_requested", reason)
+
+    def estop(self):
+        self.estop_requested.set()
+        t0 = time.monotonic()
+        if self.io is not None and hasattr(self.io, "estop"):
+            self.io.estop()          # latched stop on every link, returns at once
+        if self.runner is not None:
+            self.runner.stop("estop")
+        if self.ctrl is not None:
+            self._send(("estop", None))
+        self.extra["estop_at_tick"] = self.ticks
+        self.extra["estop_wall"] = t0
+
+    def change_goal(self, goal):
+        if self.runner is not None:
+            self.runner.change_goal(goal)
+        elif self.ctrl is not None:
+            self._send(("goal", tuple(goal)))
+
+    def fail_robot(self, i):
+        if self.runner is not None:
+            self.runner.fail_robot(i)
+        elif self.ctrl is not None:
+            self._send(("fail", int(i)))
+
+    def _send(self, msg):
+        with self.lock:
+            try:
+                self.ctrl.send(msg)
+            except (OSError, ValueError, BrokenPipeError):
+                pass
+
+    def live(self) -> dict:
+        d = {"tick": self.ticks, "status": _jsonable(self.status)}
+        if self.clock is not None and hasattr(self.clock, "jitter_s"):
+            d["tick_jitter"] = _percentiles_ms(list(self.clock.jitter_s))
+        if self.io is not None and hasattr(self.io, "health"):
+            try:
+                d["links"] = _jsonable(self.io.health())
+            except Exception:
+                pass
+        return d
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        x = float(x)
+        return x if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    if isinstance(x, np.ndarray):
+        return _jsonable(x.tolist())
+    return x
+
+
+# ------------------------------------------------------- child (fallback)
+class PacedSimClock:
+    """Simulated time in lockstep with the plant, paced to wall time x factor."""
+
+    def __init__(self, period_s, advance, factor: float | None):
+        from .clock import SimClock
+        self._sim = SimClock(period_s, advance)
+        self.period_s = period_s
+        self.factor = factor
+        self._t0 = time.monotonic()
+
+    simulated = True
+
+    def now(self):
+        return self._sim.now()
+
+    def tick(self):
+        self._sim.tick()
+        if self.factor:
+            delay = self._t0 + self._sim.now() / self.factor - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+
+
+class NullIO:
+    """Replay: commands go nowhere (kept for the record)."""
+
+    def __init__(self, n):
+        self.n = n
+        self.last = np.zeros((n, 2))
+
+    def command(self, steps):
+        self.last = np.asarray(steps)
+
+    def stop_all(self):
+        self.last = np.zeros((self.n, 2))
+
+    def lost(self):
+        return np.zeros(self.n, bool)
+
+    def close(self):
+        pass
+
+
+def _frame_msg(frame):
+    return (frame.t, frame.index, {k: (b.x, b.y, b.yaw, b.valid) for k, b in frame.bodies.items()})
+
+
+def child_main(spec: dict, out_q, ctrl) -> None:
+    """Entry point of a fallback / replay child process (spawn)."""
+    from .trial import TrialOptions, TrialRunner
+    try:
+        scn = spec["scenario"]
+        opts = TrialOptions(seed=spec["seed"], max_time_s=spec.get("max_time_s"),
+                            record_path=Path(spec["record_path"]) if spec.get("record_path") else None)
+        closers = []
+        plant = None
+        if spec["mode"] == "fallback":
+            from .fallback import DirectPlantIO, build_plant
+            plant = build_plant(scn, spec["seed"])
+            if spec["link"] == "direct":
+                io = DirectPlantIO(plant)
+            else:
+                from .link_io import open_fallback_links
+                io = open_fallback_links(plant, "loopback", "epuck1-binary", lockstep=True)
+            closers.append(io.close)
+            clock = PacedSimClock(0.1, plant.step, spec.get("realtime_factor"))
+            names = [f"r{i}" for i in range(scn.n_robots)]
+            last = {}
+
+            def frames():
+                f = plant.frame(names)
+                last["f"] = f
+                return f
+        else:
+            from .sources.motive_csv import MotiveCsvSource
+            src = MotiveCsvSource(spec["replay_csv"])
+            closers.append(src.close)
+            it = iter(src)
+            names = spec["robot_names"]
+            io = NullIO(len(names))
+            clock = PacedSimClock(0.1, None, spec.get("realtime_factor"))
+            last = {}
+            state = {"t0": None, "next": None, "end": False}
+            runner_ref = {}
+
+            def frames():
+                now = clock.now()
+                f = last.get("f")
+                while True:
+                    nxt = state["next"] or next(it, None)
+                    state["next"] = None
+                    if nxt is None:
+                        if not state["end"] and "r" in runner_ref:
+                            state["end"] = True
+                            runner_ref["r"].stop("end of recording")
+                        break
+                    if state["t0"] is None:
+                        state["t0"] = nxt.t
+                    if nxt.t - state["t0"] > now + 1e-9:
+                        state["next"] = nxt
+                        break
+                    f = nxt
+                if f is None:
+                    from .model import Frame
+                    f = Frame(now, {})
+                last["f"] = f
+                return f
+        runner = TrialRunner(scn, frames, io, clock, opts, robot_names=names)
+        if spec["mode"] == "replay":
+            runner_ref["r"] = runner
+        info = {}
+
+        def on_tick(status):
+            out_q.put(("tick", status, _frame_msg(last["f"])))
+        runner.on_tick = on_tick
+
+        def control():
+            while True:
+                try:
+                    op, arg = ctrl.recv()
+                except (EOFError, OSError):
+                    op, arg = "estop", "server gone"
+                if op == "estop":
+                    info["estop_plant_t"] = plant.time_s if plant is not None else clock.now()
+                    info["estop_tick_t"] = clock.now()
+                    runner.stop("estop")
+                    if isinstance(io, (NullIO,)) or type(io).__name__ == "DirectPlantIO":
+                        io.stop_all()
+                    return
+                if op == "stop":
+                    runner.stop(arg or "stopped")
+                    return
+                if op == "goal":
+                    runner.change_goal(arg)
+                elif op == "fail":
+                    try:
+                        runner.fail_robot(arg)
+                    except ValueError:
+                        pass
+        threading.Thread(target=control, daemon=True).start()
+        out_q.put(("running", None, None))
+        try:
+            result = runner.run()
+        finally:
+            for c in closers:
+                try:
+                    c()
+                except Exception:
+                    pass
+        summary = result.summary()
+        if plant is not None:
+            info["final_plant_t"] = plant.time_s
+            info["final_commands_zero"] = bool(np.all(plant._commands == 0))
+            if "estop_plant_t" in info:
+                info["estop_latency_ticks"] = round((plant.time_s - info["estop_plant_t"]) / 0.1, 3)
+        summary["process"] = info
+        out_q.put(("done", _jsonable(summary), None))
+    except BaseException as e:
+        out_q.put(("error", f"{type(e).__name__}: {e}", traceback.format_exc()))
+
+
+# ------------------------------------------------------------------ manager
+class TrialManager:
+    def __init__(self, store: Store, data_dir: Path, get_config: Callable[[], LabConfig], hub: Hub | None = None):
+        self.store, self.data_dir, self.get_config = store, Path(data_dir), get_config
+        self.hub = hub or Hub()
+        self.handles: dict[int, TrialHandle] = {}
+        self._lock = threading.Lock()
+        self._ctx = mp.get_context("spawn")
+
+    def trial_dir(self, trial_id: int) -> Path:
+        return self.data_dir / "trials" / str(int(trial_id))
+
+    def uploads_dir(self) -> Path:
+        return self.data_dir / "uploads"
+
+    # ---------------------------------------------------------- lifecycle
+    def recover(self) -> dict:
+        """After a crash: abort trials left running; stop every configured robot."""
+        left = self.store.abort_left_running()
+        out = {"aborted": [t["id"] for t in left], "stopped": {}}
+        if left:
+            from .hardware import stop_robots
+            robots = self.get_config().robots
+            out["stopped"] = stop_robots(robots) if robots else {}
+            for t in left:
+                self.store.event(t["id"], f"stop sent to configured robots: {out['stopped']}")
+        return out
+
+    def shutdown(self, timeout_s: float = 5.0) -> None:
+        hs = [h for h in self.handles.values() if h.state in ("created", "starting", "running")]
+        for h in hs:
+            h.stop("server shutdown")
+        deadline = time.monotonic() + timeout_s
+        for h in hs:
+            if h.thread is not None:
+                h.thread.join(max(0.1, deadline - time.monotonic()))
+            if h.proc is not None:
+                h.proc.join(max(0.1, deadline - time.monotonic()))
+                if h.proc.is_alive():
+                    h.proc.terminate()
+
+    # ---------------------------------------------------------------- API
+    def create(self, req: TrialRequest) -> int:
+        cfg = self.get_config()
+        scn = build_scenario(req, cfg)
+        names = None
+        replay_csv = None
+        if req.mode == "hardware":
+            names = req.robot_names or [r.name for r in cfg.robots]
+        elif req.mode == "fallback":
+            names = [f"r{i}" for i in range(scn.n_robots)]
+        else:
+            if (req.replay_of is None) == (req.recording is None):
+                raise Invalid("replay: give exactly one of replay_of (a trial id) or recording (an upload)")
+            if req.replay_of is not None:
+                src = self.store.trial(req.replay_of)
+                if src is None:
+                    raise Invalid(f"replay_of: no trial {req.replay_of}")
+                replay_csv = self.trial_dir(req.replay_of) / "poses.csv"
+            else:
+                replay_csv = self.uploads_dir() / req.recording
+            if not replay_csv.is_file():
+                raise Invalid(f"replay: no pose recording at {replay_csv.name}")
+            try:
+                from .sources.motive_csv import MotiveCsvSource
+                with MotiveCsvSource(str(replay_csv)) as s:
+                    bodies = [b for b in s.metadata.rigid_bodies] if hasattr(s.metadata, "rigid_bodies") \
+                        else None
+            except Exception as e:
+                raise Invalid(f"replay: the recording cannot be read: {e}") from None
+            if not bodies:
+                raise Invalid("replay: the recording names no rigid bodies")
+            names = [b for b in bodies if b != "object"]
+            if "object" not in bodies or not names:
+                raise Invalid("replay: the recording needs an 'object' body and at least one robot")
+            scn = replace(scn, n_robots=len(names))
+        record = req.model_dump(mode="json")
+        tid = self.store.create_trial(req.mode, record)
+        d = self.trial_dir(tid)
+        d.mkdir(parents=True, exist_ok=True)
+        h = TrialHandle(self, tid, req, scn, cfg, d, names)
+        h.extra["replay_csv"] = str(replay_csv) if replay_csv else None
+        with self._lock:
+            self.handles[tid] = h
+        self.store.event(tid, f"created ({req.mode}, scenario {scn.name}, {scn.n_robots} robots)")
+        if req.start:
+            self.start(tid)
+        return tid
+
+    def handle(self, trial_id: int) -> TrialHandle:
+        h = self.handles.get(trial_id)
+        if h is None:
+            if self.store.trial(trial_id) is None:
+                raise NotFound(f"no trial {trial_id}")
+            raise Conflict(f"trial {trial_id} is not active (ended, or from before a restart)")
+        return h
+
+    def running_hardware(self) -> TrialHandle | None:
+        for h in self.handles.values():
+            if h.mode == "hardware" and h.state in ("starting", "running"):
+                return h
+        return None
+
+    def start(self, trial_id: int) -> None:
+        h = self.handle(trial_id)
+        with self._lock:
+            if h.state != "created":
+                raise Conflict(f"trial {trial_id} is {h.state}, not created")
+            if h.mode != "hardware":
+                n = sum(1 for o in self.handles.values() if o.mode != "hardware" and o.state in ("starting", "running"))
+                if n >= MAX_CHILD_TRIALS:
+                    raise Conflict(f"{n} fallback/replay trials are running (at most {MAX_CHILD_TRIALS})")
+            if h.mode == "hardware":
+                other = self.running_hardware()
+                if other is not None:
+                    raise Conflict(f"hardware trial {other.id} is {other.state}: "
+                                   "only one hardware trial may run at a time")
+            h.state = "starting"
+        h.set_state("starting", started_at=time.time())
+        target = self._run_hardware if h.mode == "hardware" else self._run_child
+        h.thread = threading.Thread(target=target, args=(h,), name=f"trial-{trial_id}", daemon=True)
+        h.thread.start()
+
+    def _active(self, trial_id) -> TrialHandle:
+        h = self.handle(trial_id)
+        if h.state not in ("starting", "running"):
+            raise Conflict(f"trial {trial_id} is {h.state}, not running")
+        return h
+
+    def stop(self, trial_id: int) -> None:
+        h = self.handle(trial_id)
+        if h.state == "created":
+            h.set_state("stopped", ended_at=time.time(), ended_by="stopped before start")
+            return
+        if h.state not in ("starting", "running"):
+            raise Conflict(f"trial {trial_id} is {h.state}, not running")
+        h.event("stop requested")
+        h.stop("stopped")
+
+    def change_goal(self, trial_id: int, goal) -> None:
+        h = self._active(trial_id)
+        if not h.scn.arena.contains(*goal):
+            raise Invalid(f"goal: {tuple(goal)} lies outside the arena")
+        h.event(f"goal change requested: {tuple(goal)}")
+        h.change_goal(goal)
+
+    def fail_robot(self, trial_id: int, i: int) -> None:
+        h = self._active(trial_id)
+        if not 0 <= i < h.scn.n_robots:
+            raise Invalid(f"robot: index {i} out of range 0..{h.scn.n_robots - 1}")
+        h.event(f"robot {i} failure requested")
+        h.fail_robot(i)
+
+    def estop_all(self) -> dict:
+        """E-stop every active trial at once (hardware: latched stop on every link)."""
+        t0 = time.monotonic()
+        hit = []
+        for h in list(self.handles.values()):
+            if h.state in ("starting", "running"):
+                h.estop()
+                hit.append(h.id)
+        for tid in hit:
+            self.store.event(tid, "E-STOP")
+        idle_stop = False
+        if self.running_hardware() is None:
+            robots = self.get_config().robots
+            if robots:
+                from .hardware import stop_robots
+                threading.Thread(target=stop_robots, args=(robots,), daemon=True).start()
+                idle_stop = True
+        return {"trials": hit, "configured_robots_stop_sent": idle_stop,
+                "handled_in_ms": (time.monotonic() - t0) * 1e3}
+
+    def status(self, trial_id: int) -> dict:
+        rec = self.store.trial(trial_id)
+        if rec is None:
+            raise NotFound(f"no trial {trial_id}")
+        h = self.handles.get(trial_id)
+        out = {"id": rec["id"], "mode": rec["mode"], "state": rec["state"], "created_at": rec["created_at"],
+               "started_at": rec["started_at"], "ended_at": rec["ended_at"], "ended_by": rec["ended_by"],
+               "error": rec["error"], "request": rec["request"], "summary": rec["summary"],
+               "ticks": self.store.tick_count(trial_id) if h is None else h.ticks,
+               "robot_names": h.robot_names if h else None, "live": None,
+               "files": {k: (self.trial_dir(trial_id) / f).is_file()
+                         for k, f in (("poses_csv", "poses.csv"), ("recording_rrd", "trial.rrd"))}}
+        if h is not None:
+            out["state"] = h.state
+            out["live"] = h.live()
+        return out
+
+    # ------------------------------------------------------------ runners
+    def _finish(self, h: TrialHandle, summary: dict | None, error: str | None = None) -> None:
+        if h.csv is not None:
+            try:
+                h.csv.close()
+            except Exception:
+                pass
+        ended_by = (summary or {}).get("ended_by")
+        if error:
+            state = "failed"
+        elif ended_by == "estop" or h.estop_requested.is_set():
+            state = "estopped"
+        elif ended_by in ("delivered", "timeout", "end of recording"):
+            state = "finished"
+        else:
+            state = "stopped"
+        if summary is not None:
+            summary = dict(summary)
+            summary["ticks_recorded"] = h.ticks
+            if h.clock is not None and hasattr(h.clock, "jitter_s"):
+                summary["tick_jitter"] = _percentiles_ms(list(h.clock.jitter_s))
+            if "estop_wall" in h.extra:
+                summary["estop_at_tick"] = h.extra["estop_at_tick"]
+        h.publish_status()           # the last tick, whatever the throttling
+        h.set_state(state, ended_at=time.time(), ended_by=ended_by or ("error" if error else state),
+                    summary=_jsonable(summary) if summary else None, error=error)
+        h.event(f"ended: {state} ({ended_by or error})")
+        if summary is not None:
+            import json
+            (h.dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
+
+    def _run_hardware(self, h: TrialHandle) -> None:
+        from .hardware import LatestFrame, open_pose_source, open_robot_links
+        from .link_io import LinkIO
+        from .clock import WallClock
+        from .sources.base import BodyMap
+        from .trial import TrialOptions, TrialRunner
+        from .wheel_mapping import WheelCalibration
+        cfg, names = h.cfg, h.robot_names
+        latest = group = io = None
+        summary = error = None
+        try:
+            robots = [cfg.robot(n) for n in names]
+            latest = LatestFrame(open_pose_source(cfg), BodyMap(cfg.body_map()), cfg.pose_source.stale_after_s)
+            group = open_robot_links(robots)
+            io = LinkIO(group, names, lockstep=False)
+            h.io = io
+            if h.estop_requested.is_set():
+                io.estop()
+                raise RuntimeError("e-stopped while starting")
+            if not latest.wait_first(2.0):
+                raise RuntimeError(f"no poses from the {cfg.pose_source.kind} source on "
+                                   f"{cfg.pose_source.host}:{cfg.pose_source.port}")
+            last = {}
+
+            def frames():
+                f = latest()
+                last["f"] = f
+                return f
+            cal = None
+            if any(r.calibration for r in robots):
+                cal = [WheelCalibration(**(r.calibration.model_dump() if r.calibration else {})) for r in robots]
+            h.open_csv(names)
+            opts = TrialOptions(seed=h.req.seed, max_time_s=h.scn.max_time_s,
+                                stale_after_s=cfg.pose_source.stale_after_s,
+                                record_path=(h.dir / "trial.rrd") if h.req.record_rrd else None)
+            runner = TrialRunner(h.scn, frames, io, None, opts, robot_names=names, calibration=cal)
+            runner.on_tick = lambda st: h.record_ticks([(st, last.get("f"))])
+            h.runner = runner
+            if h.estop_requested.is_set():
+                runner.stop("estop")
+            h.set_state("running")
+            h.event("running")
+            # the wall clock starts now (the recorder's set-up above takes a while)
+            runner.clock = h.clock = WallClock(1.0 / cfg.tick_rate_hz)
+            result = runner.run()
+            summary = result.summary()
+        except Exception as e:
+            error = f"{type(e).__name__}: {e}"
+        finally:
+            if io is not None:
+                io.close()            # stop to every robot, then close
+            elif group is not None:
+                group.close()
+            if latest is not None:
+                latest.close()
+            self._finish(h, summary, error)
+
+    def _run_child(self, h: TrialHandle) -> None:
+        summary = error = None
+        out_q = self._ctx.Queue()
+        parent, child = self._ctx.Pipe()
+        spec = {"mode": h.mode, "scenario": h.scn, "seed": h.req.seed, "max_time_s": h.scn.max_time_s,
+                "record_path": str(h.dir / "trial.rrd") if h.req.record_rrd else None,
+                "link": h.req.link, "realtime_factor": h.req.realtime_factor,
+                "replay_csv": h.extra.get("replay_csv"), "robot_names": h.robot_names}
+        try:
+            h.open_csv(h.robot_names)
+            proc = self._ctx.Process(target=child_main, args=(spec, out_q, child), daemon=True,
+                                     name=f"trial-{h.id}-{h.mode}")
+            proc.start()
+            child.close()
+            h.proc, h.ctrl = proc, parent
+            if h.estop_requested.is_set():
+                h._send(("estop", None))
+            from .model import BodyPose, Frame
+            publish_every = 0.0 if h.req.realtime_factor else 0.05
+            while True:
+                try:
+                    first = out_q.get(timeout=0.5)
+                except queue.Empty:
+                    if not proc.is_alive():
+                        error = f"trial process exited with code {proc.exitcode}"
+                        break
+                    continue
+                batch = [first]
+                while len(batch) < 500:
+                    try:
+                        batch.append(out_q.get_nowait())
+                    except queue.Empty:
+                        break
+                ticks = []
+                end = None
+                for kind, a, b in batch:
+                    if kind == "tick":
+                        t, idx, bodies = b
+                        ticks.append((a, Frame(t, {k: BodyPose(*v) for k, v in bodies.items()}, idx)))
+                    elif kind == "running":
+                        h.set_state("running")
+                        h.event("running")
+                    else:
+                        end = (kind, a, b)
+                h.record_ticks(ticks, publish_every)
+                if end is not None:
+                    if end[0] == "done":
+                        summary = end[1]
+                    else:
+                        error = end[1]
+                        h.extra["traceback"] = end[2]
+                    break
+            proc.join(5.0)
+            if proc.is_alive():
+                proc.terminate()
+        except Exception as e:
+            error = f"{type(e).__name__}: {e}"
+        finally:
+            try:
+                parent.close()
+            except Exception:
+                pass
+            self._finish(h, summary, error)
