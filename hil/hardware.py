@@ -12,6 +12,11 @@ Pose sources a lab configuration can name (``pose_source.kind``):
   whose tracking is lost.  Body names are tracking names (rigid-body names or
   marker ids as strings), mapped to robots by the lab configuration.
 * ``natnet``: Motive over NatNet (:class:`hil.sources.natnet_live.NatNetSource`).
+* ``camera``: the overhead camera (``pose_source.device``: an index, URL or
+  video file) through the ArUco tracker, with the intrinsics and floor
+  homography files named in ``camera:`` (``hil calibrate camera|arena``),
+  each robot's ``marker_id`` and ``marker_mount``, and the object's
+  ``marker_id``.
 
 :class:`LatestFrame` keeps the newest frame from a source's thread and
 hands it to the trial runner; when no frame has arrived for
@@ -85,7 +90,58 @@ def open_pose_source(cfg: LabConfig) -> PoseSource:
     if ps.kind == "natnet":
         from .sources.natnet_live import NatNetSource
         return NatNetSource(server_address=ps.server_address or ps.host)
+    if ps.kind == "camera":
+        return open_camera_source(cfg)
     raise ValueError("the lab configuration has no pose source (pose_source.kind is 'none')")
+
+
+class CameraPoseSource(PoseSource):
+    """Frames of the overhead camera tracked by ArUco, as a pose source."""
+
+    def __init__(self, video):
+        super().__init__()
+        self.video = video
+
+    def _frames(self) -> Iterator[Frame]:
+        yield from self.video
+
+    def _close(self) -> None:
+        self.video.close()
+
+
+def open_camera_source(cfg: LabConfig) -> PoseSource:
+    """The camera pose source a lab configuration describes (tracking names:
+    marker ids as strings, as the body map expects)."""
+    from .sources.aruco_tracker import ArucoTracker, MarkerRegistry, VideoFrameSource
+    from .sources.camera_model import CameraIntrinsics, FloorHomography, MarkerMount
+
+    ps, cam = cfg.pose_source, cfg.camera
+    if not ps.device:
+        raise ValueError("pose_source.device: the camera source needs a device index, URL or video file")
+    if cam is None or not cam.intrinsics or not cam.floor:
+        raise ValueError("camera.intrinsics and camera.floor: the camera source needs both calibration "
+                         "files (hil calibrate camera / hil calibrate arena)")
+    side = cfg.markers.robot_side_m if cfg.markers else 0.045
+    height = cfg.markers.robot_height_m if cfg.markers else 0.05
+    reg = MarkerRegistry()
+    mounts = {}
+    for r in cfg.robots:
+        if r.marker_id is None:
+            raise ValueError(f"robots.{r.name}.marker_id: a camera-tracked robot needs a marker id")
+        name = str(r.marker_id)
+        reg.add_robot(name, r.marker_id, side_m=side, height_m=height)
+        m = r.marker_mount
+        if m is not None:
+            mounts[name] = MarkerMount(m.offset_x_m, m.offset_y_m, m.heading_offset_rad, m.height_m)
+    obj = cfg.objects[0]
+    if obj.marker_id is None:
+        raise ValueError("objects.0.marker_id: a camera-tracked object needs a marker id")
+    reg.add_object(str(obj.marker_id), [(obj.marker_id, MarkerMount(0.0, 0.0, 0.0, height))])
+    tracker = ArucoTracker(reg, intrinsics=CameraIntrinsics.load(cam.intrinsics),
+                           homography=FloorHomography.load(cam.floor),
+                           arena=(cfg.arena.width_m, cfg.arena.height_m), calibration=mounts)
+    device = int(ps.device) if ps.device.isdigit() else ps.device
+    return CameraPoseSource(VideoFrameSource(device, tracker).open())
 
 
 class LatestFrame:

@@ -140,7 +140,9 @@ class RobotModel(_Strict):
 
 
 class PoseSourceModel(_Strict):
-    kind: Literal["none", "udp-json", "natnet"] = "none"
+    kind: Literal["none", "udp-json", "natnet", "camera"] = "none"
+    device: Optional[str] = Field(None, max_length=512,
+                                  description="camera: a cv2.VideoCapture index ('0'), URL or video file")
     host: str = Field("127.0.0.1", max_length=253)
     port: int = Field(5005, ge=1, le=65535)
     server_address: Optional[str] = Field(None, max_length=253, description="NatNet: Motive's address")
