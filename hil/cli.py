@@ -155,6 +155,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command != "serve":
+        # Any command may drive robots (demo, replay, calibrate robots --live):
+        # termination signals become KeyboardInterrupt, so every `finally`
+        # that stops the robots runs.  (`serve` leaves SIGINT / SIGTERM to
+        # uvicorn's graceful shutdown.)
+        for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT):
+            signal.signal(sig, _raise_interrupt)
     return args.func(args)
 
 

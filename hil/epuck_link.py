@@ -54,6 +54,10 @@ Semantics:
   ``max_retries`` (3) times, each with a fresh timeout.
 * When idle for ``keepalive_s`` the worker polls the battery, so a dead link
   is noticed even without commands, and ``health()["battery_raw"]`` stays fresh.
+* Deadman: a robot driving on a command older than ``command_ttl_s``
+  (default 0.5 s, five ticks) gets a stop from its worker, so a stalled
+  control loop never leaves it driving (``None`` turns it off; lockstep
+  simulations do).
 * ``close()`` sends a stop first (reconnecting once if needed); links still
   open at interpreter exit are closed by an ``atexit`` hook.
 """
@@ -365,7 +369,8 @@ class EpuckLink:
                  url: str = "", timeout_s: float = 0.05, backoff_initial_s: float = 0.05,
                  backoff_max_s: float = 1.0, keepalive_s: float | None = 0.5,
                  max_steps_per_s: int | None = None, max_retries: int = 3,
-                 history: int = 1000, inline: bool = False) -> None:
+                 history: int = 1000, inline: bool = False,
+                 command_ttl_s: float | None = 0.5) -> None:
         check_protocol(protocol)
         if timeout_s <= 0:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
@@ -403,7 +408,12 @@ class EpuckLink:
         self._battery_t: float | None = None
         self._last_error = ""
         self._ever_connected = False
+        # Deadman: a robot driving on a command older than this gets a stop
+        # (a stalled control loop must not leave it driving).  None = off.
+        self.command_ttl_s = command_ttl_s
+        self._last_cmd_t = time.monotonic()
         self.inline = bool(inline)
+        self._inline_lock = threading.RLock()   # one exchange at a time (e-stop from another thread)
         self._next_connect_t = 0.0
         _OPEN_LINKS.add(self)
         if self.inline:
@@ -445,7 +455,8 @@ class EpuckLink:
                 self._count["refused_commands"] += 1
                 return 0
             self._seq += 1
-            self._pending = ("drive", self._seq, left, right, time.monotonic())
+            self._last_cmd_t = time.monotonic()
+            self._pending = ("drive", self._seq, left, right, self._last_cmd_t)
             self._cv.notify_all()
             seq = self._seq
         self._pump()
@@ -455,10 +466,11 @@ class EpuckLink:
         """Inline links: run the pending job now, in the caller's thread."""
         if not self.inline:
             return
-        with self._cv:
-            job, self._pending = self._pending, None
-        if job is not None and self._tr is not None:
-            self._run_job(job)
+        with self._inline_lock:
+            with self._cv:
+                job, self._pending = self._pending, None
+            if job is not None and self._tr is not None:
+                self._run_job(job)
 
     def _inline_reconnect(self) -> None:
         """Inline links: reopen a lost port, at most once per back-off period."""
@@ -630,13 +642,23 @@ class EpuckLink:
                 if self._pending is not None:
                     job, self._pending = self._pending, None
                     return job
-                if self.keepalive_s is None:
-                    self._cv.wait()
-                    continue
-                left = self._last_io + self.keepalive_s - time.monotonic()
-                if left <= 0:
-                    return ("poll", 0, *self._speeds, time.monotonic())
-                self._cv.wait(left)
+                now = time.monotonic()
+                waits = []
+                if self.command_ttl_s is not None and self._speeds != (0, 0):
+                    stale_in = self._last_cmd_t + self.command_ttl_s - now
+                    if stale_in <= 0:           # deadman: the loop stopped commanding
+                        self._count["deadman_stops"] = self._count.get("deadman_stops", 0) + 1
+                        self._last_error = (f"no command for {self.command_ttl_s:.2f} s: "
+                                            "stopped the robot")
+                        self._seq += 1
+                        return ("stop", self._seq, 0, 0, now)
+                    waits.append(stale_in)
+                if self.keepalive_s is not None:
+                    left = self._last_io + self.keepalive_s - now
+                    if left <= 0:
+                        return ("poll", 0, *self._speeds, now)
+                    waits.append(left)
+                self._cv.wait(min(waits) if waits else None)
         return None
 
     def _run_job(self, job) -> None:
@@ -886,7 +908,10 @@ class LinkGroup:
             link.release_estop()
 
     def lost(self) -> list[str]:
-        return [n for n, l in self.links.items() if l.state == "lost"]
+        """Links that cannot carry commands: lost, or closed under a running
+        trial (a crashed worker stopped its robot and ended)."""
+        return [n for n, l in self.links.items()
+                if l.state == "lost" or (l.state == "closed" and not getattr(self, "_closing", False))]
 
     def states(self) -> dict[str, str]:
         return {n: l.state for n, l in self.links.items()}
@@ -900,6 +925,7 @@ class LinkGroup:
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Stop and close every link (in parallel)."""
+        self._closing = True
         for link in self:
             link.close(wait=False)
         deadline = time.monotonic() + timeout_s

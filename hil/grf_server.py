@@ -378,7 +378,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
             raise HTTPException(422, "name: letters, digits, _ and - then .csv")
         d = manager.uploads_dir()
         d.mkdir(parents=True, exist_ok=True)
-        tmp = d / f".{name}.{threading.get_ident()}.part"
+        import uuid
+        tmp = d / f".{name}.{uuid.uuid4().hex}.part"
         size = 0
         try:
             with open(tmp, "wb") as f:
@@ -468,5 +469,11 @@ def cmd_serve(args) -> int:
     # while request handlers run.
     sys.setswitchinterval(0.001)
     app = create_app(settings)
+    import signal
+    # uvicorn shuts down gracefully (lifespan: every robot stopped) on SIGINT /
+    # SIGTERM only; a closed terminal (SIGHUP) or SIGQUIT would kill the
+    # server with robots driving.  Route them to the graceful path.
+    for sig in (signal.SIGHUP, signal.SIGQUIT):
+        signal.signal(sig, lambda *_: os.kill(os.getpid(), signal.SIGTERM))
     uvicorn.run(app, host=args.host, port=args.port, log_level="warning", ws="auto")
     return 0

@@ -74,7 +74,8 @@ def open_fallback_links(plant, link: str, protocol: str, lockstep: bool = True,
     names = names or [f"r{i}" for i in range(plant.n)]
     # Lockstep trials do not need wall-clock keep-alive polls (they would add
     # entries to the robots' command history at wall-clock times).
-    opts = {"keepalive_s": None} if lockstep else {}
+    # (nor the deadman: simulated time may pause between ticks).
+    opts = {"keepalive_s": None, "command_ttl_s": None} if lockstep else {}
     if timeout_s is not None:
         opts["timeout_s"] = timeout_s
     robots, links, servers = [], [], []

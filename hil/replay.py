@@ -49,21 +49,46 @@ def robot_roles(body_map: BodyMap) -> list[str]:
 
 
 class RecordedFrames:
-    """Callable frame source over a recording (None once it has ended)."""
+    """Callable frame source over a recording, resampled to the loop's clock:
+    each call returns the last recorded frame at or before the clock's time
+    (a 120 Hz take is read at the 10 Hz tick rate, not frame by frame), or
+    None once the recording has ended."""
 
-    def __init__(self, source: MotiveCsvSource, body_map: BodyMap):
+    def __init__(self, source: MotiveCsvSource, body_map: BodyMap, clock):
+        self._src = source
         self._it = iter(source)
         self._map = body_map
+        self._clock = clock
+        self._t0 = 0.0
+        self._cur: Frame | None = None
+        self._next: Frame | None = None
+        self._served_last = False
         self.first: Frame | None = None
 
-    def __call__(self) -> Frame | None:
+    def _pull(self) -> Frame | None:
         try:
-            f = self._map.apply(next(self._it))
+            return self._map.apply(next(self._it))
         except StopIteration:
             return None
-        if self.first is None:
-            self.first = f
-        return f
+
+    def __call__(self) -> Frame | None:
+        if self._cur is None:
+            self._cur = self._pull()
+            if self._cur is None:
+                return None
+            self._t0, self.first = self._cur.t, self._cur
+            self._next = self._pull()
+        due = self._t0 + self._clock.now() + 1e-9
+        while self._next is not None and self._next.t <= due:
+            self._cur, self._next = self._next, self._pull()
+        if self._next is None:
+            if self._served_last:
+                return None
+            self._served_last = True
+        return self._cur
+
+    def close(self) -> None:
+        self._src.close()
 
 
 def first_frame(path, body_map: BodyMap) -> Frame:
@@ -98,10 +123,14 @@ def replay(path: str | Path, scn: Scenario, map_path: str | Path | None = None,
         if closed_loop:
             runner = TrialRunner(scn, plant.frame, io, SimClock(0.1, plant.step), options, robots)
         else:
-            src = MotiveCsvSource(path)
-            frames = RecordedFrames(src, body_map)
+            clock = SimClock(0.1)
+            frames = RecordedFrames(MotiveCsvSource(path), body_map, clock)
             opts = replace(options, stop_on_delivery=False, max_time_s=float("inf"))
-            runner = TrialRunner(scn, frames, io, SimClock(0.1), opts, robots)
+            runner = TrialRunner(scn, frames, io, clock, opts, robots)
+            try:
+                return runner.run()
+            finally:
+                frames.close()
         return runner.run()
     finally:
         io.close()

@@ -118,7 +118,7 @@ class TrialRunner:
         self._requests: list[tuple[str, object]] = []
         self._lock = threading.Lock()
         self.velocities = np.zeros((self.n, 2))
-        self.last_seen = np.zeros(self.n)
+        self.last_seen = np.full(self.n, -np.inf)   # never seen: stale
         self.estimator = VelocityEstimator(self.n) if options.neighbour_velocities == "estimated" else None
         if options.neighbour_velocities not in ("commanded", "estimated"):
             raise ValueError("neighbour_velocities must be 'commanded' or 'estimated'")
@@ -145,7 +145,8 @@ class TrialRunner:
     def estop(self) -> None:
         """Stop every robot now (from any thread) and end the trial."""
         self.stop("estop")
-        self.io.stop_all()
+        estop = getattr(self.io, "estop", None)     # latched where the I/O has it
+        (estop or self.io.stop_all)()
 
     def change_goal(self, goal) -> None:
         with self._lock:
@@ -198,7 +199,9 @@ class TrialRunner:
                     self.poses_writer.write_frame(frame)
                 pos, yaw, seen = self._robot_poses(frame)
                 self.last_seen[seen] = frame.t
-                stale = (frame.t - self.last_seen) > self.opt.stale_after_s
+                # stale: not seen for too long, or a source whose clock went backwards
+                age = frame.t - self.last_seen
+                stale = (age > self.opt.stale_after_s) | (age < 0)
                 ob = frame.bodies.get("object")
                 if ob is None or not ob.valid:
                     # No object pose: keep the robots still rather than act blind.
@@ -223,7 +226,8 @@ class TrialRunner:
                                     obstacle_segments, goal, P.sensing_radius_m)
                 decision = choose_velocities(sensing, self.velocities, P, self.rng_control)
                 lost = np.asarray(self.io.lost(), bool)
-                inactive = self.task.dead | stale | lost
+                # A robot missing from this frame is held still: its pose is a guess.
+                inactive = self.task.dead | stale | lost | ~seen
                 v = np.where(inactive[:, None], 0.0, decision.velocities)
                 self.velocities = v
                 chosen.append(v)
@@ -302,13 +306,14 @@ class TrialRunner:
         pos = np.zeros((self.n, 2))
         yaw = np.zeros(self.n)
         seen = np.zeros(self.n, bool)
-        prev = self.status.get("robots")
+        prev = getattr(self, "_last_pose", None)
         for i, nm in enumerate(self.names):
             b = frame.bodies.get(nm)
             if b is not None and b.valid:
                 pos[i], yaw[i], seen[i] = (b.x, b.y), b.yaw, True
-            elif prev is not None:
-                pos[i] = prev[i]
+            elif prev is not None:     # last known pose: others still sense the body there
+                pos[i], yaw[i] = prev[0][i], prev[1][i]
+        self._last_pose = (pos, yaw)
         return pos, yaw, seen
 
     def _neighbour_vel(self, t, pos):

@@ -755,6 +755,8 @@ class TrialManager:
             if h.estop_requested.is_set():
                 io.estop()
                 raise RuntimeError("e-stopped while starting")
+            if "stop_requested" in h.extra:
+                raise RuntimeError(f"stopped while starting ({h.extra['stop_requested']})")
             if not latest.wait_first(2.0):
                 raise RuntimeError(f"no poses from the {cfg.pose_source.kind} source on "
                                    f"{cfg.pose_source.host}:{cfg.pose_source.port}")
@@ -776,6 +778,8 @@ class TrialManager:
             h.runner = runner
             if h.estop_requested.is_set():
                 runner.stop("estop")
+            elif "stop_requested" in h.extra:       # stopped while links were opening
+                runner.stop(h.extra["stop_requested"])
             h.set_state("running")
             h.event("running")
             # the wall clock starts now (the recorder's set-up above takes a while)

@@ -358,3 +358,25 @@ def test_close_stops_a_robot_whose_link_was_lost(rigs):
     r1.restore_link()
     g.close()                                    # reconnects once just to stop
     assert r1.speeds == (0, 0) and rig.robots[0].speeds == (0, 0)
+
+
+def test_deadman_stops_a_robot_whose_commands_stop_coming(rigs):
+    """A stalled control loop must not leave a robot driving on its last command."""
+    rig = rigs(2, "epuck1-binary", "pty")
+    g = rig.group
+    assert g.send_all({"r0": (300, 300), "r1": (200, 200)}, wait=True) == {"r0": True, "r1": True}
+    assert rig.robots[0].speeds == (300, 300)
+    deadline = time.monotonic() + 2.0
+    while rig.robots[0].speeds != (0, 0) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert rig.robots[0].speeds == (0, 0) and rig.robots[1].speeds == (0, 0)
+    assert g["r0"].health()["deadman_stops"] == 1
+    assert g["r0"].state == "connected"                 # and it can be driven again
+    assert g.send_all({"r0": (100, 100)}, wait=True) == {"r0": True}
+    assert rig.robots[0].speeds == (100, 100)
+
+
+def test_a_closed_link_under_a_running_group_counts_as_lost(rigs):
+    rig = rigs(2, "epuck1-text", "pty")
+    rig.group["r1"].close()
+    assert rig.group.lost() == ["r1"]

@@ -76,3 +76,23 @@ def test_cli_replay_bad_file_is_clear_error(tmp_path):
     p = subprocess.run([sys.executable, "-m", "hil.cli", "replay", str(tmp_path / "nope.csv")],
                        capture_output=True, text=True, timeout=60)
     assert p.returncode == 2 and "no such file" in p.stderr
+
+
+def test_open_loop_replay_reads_a_fast_take_at_the_tick_rate(recorded, tmp_path):
+    """A 100 Hz recording is resampled to the 10 Hz loop, not read frame by frame."""
+    from hil.model import Frame
+    from hil.sources.motive_csv import MotiveCsvWriter
+    path, res = recorded
+    slow = list(MotiveCsvSource(path))[:50]          # 5 s at 10 Hz
+    fast = tmp_path / "fast.csv"
+    names = ["r0", "r1", "r2", "r3", "r4", "object"]
+    with MotiveCsvWriter(fast, names, frame_rate_hz=100.0, decimals=9) as w:
+        for k in range(len(slow) - 1):
+            for j in range(10):                      # 10 copies per tick, 10 ms apart
+                f = slow[k]
+                w.write_frame(Frame(round(f.t + 0.01 * j, 6), f.bodies))
+    rep = replay(fast, get_scenario("real-robot"), options=TrialOptions(seed=5))
+    # 49 recorded ticks (4.89 s of frames) -> ticks at 0.0 .. 4.9 s: the last holds frame 48
+    assert len(rep.ticks) == len(slow)
+    np.testing.assert_allclose(np.array(rep.chosen_velocities)[:len(slow) - 1],
+                               np.array(res.chosen_velocities)[:len(slow) - 1], atol=1e-9)
