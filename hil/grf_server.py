@@ -224,11 +224,14 @@ def create_app(settings: ServerSettings) -> FastAPI:
             raise HTTPException(404, f"no configured robot {name!r}")
 
     @app.get("/robots", summary="configured robots with link status, battery and latency")
-    async def robots():
+    # Handlers that read the store or open links are plain functions: FastAPI
+    # runs them in its thread pool, so a slow query never holds up /estop on
+    # the event loop.
+    def robots():
         return [_robot_status(r) for r in state["config"].robots]
 
     @app.get("/robots/{name}", summary="one robot's status")
-    async def robot(name: str = PathParam(..., max_length=64)):
+    def robot(name: str = PathParam(..., max_length=64)):
         return _robot_status(_robot(name))
 
     @app.post("/robots/{name}/ping", dependencies=[Depends(auth)],
@@ -263,11 +266,11 @@ def create_app(settings: ServerSettings) -> FastAPI:
         return Created(id=jobs.start(req.kind, req.params))
 
     @app.get("/calibrations", summary="calibration runs")
-    async def list_jobs(limit: int = Query(100, ge=1, le=1000)):
+    def list_jobs(limit: int = Query(100, ge=1, le=1000)):
         return _jsonable(store.jobs(limit))
 
     @app.get("/calibrations/{job_id}", summary="one calibration run (progress, result)")
-    async def get_job(job_id: int = _id()):
+    def get_job(job_id: int = _id()):
         j = store.job(job_id)
         if j is None:
             raise HTTPException(404, f"no calibration run {job_id}")
@@ -291,7 +294,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         return Created(id=await asyncio.to_thread(manager.create, req))
 
     @app.get("/trials", summary="trials, newest first")
-    async def list_trials(limit: int = Query(50, ge=1, le=1000)):
+    def list_trials(limit: int = Query(50, ge=1, le=1000)):
         out = []
         for t in store.trials(limit):
             h = manager.handles.get(t["id"])
@@ -300,7 +303,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         return out
 
     @app.get("/trials/{trial_id}", summary="a trial's status (live while it runs)")
-    async def trial_status(trial_id: int = _id()):
+    def trial_status(trial_id: int = _id()):
         return _jsonable(manager.status(trial_id))
 
     @app.post("/trials/{trial_id}/start", response_model=Ok, dependencies=[Depends(auth)])
@@ -331,18 +334,18 @@ def create_app(settings: ServerSettings) -> FastAPI:
         return rec
 
     @app.get("/trials/{trial_id}/metrics", summary="per-tick metrics")
-    async def metrics(trial_id: int = _id(), after: int = Query(-1, ge=-1, le=2**31 - 1),
+    def metrics(trial_id: int = _id(), after: int = Query(-1, ge=-1, le=2**31 - 1),
                       limit: int = Query(1000, ge=1, le=100000)):
         _trial_rec(trial_id)
         return store.metrics(trial_id, after, limit)
 
     @app.get("/trials/{trial_id}/events", summary="a trial's events")
-    async def events(trial_id: int = _id()):
+    def events(trial_id: int = _id()):
         _trial_rec(trial_id)
         return _jsonable(store.events(trial_id))
 
     @app.get("/trials/{trial_id}/summary", summary="a finished trial's summary")
-    async def summary(trial_id: int = _id()):
+    def summary(trial_id: int = _id()):
         rec = _trial_rec(trial_id)
         if rec["summary"] is None:
             raise HTTPException(409, f"trial {trial_id} has no summary yet ({rec['state']})")
@@ -403,7 +406,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         return {"name": name, "bytes": size, "rigid_bodies": bodies}
 
     @app.get("/recordings", summary="uploaded pose recordings")
-    async def recordings():
+    def recordings():
         d = manager.uploads_dir()
         return sorted(p.name for p in d.glob("*.csv")) if d.is_dir() else []
 
