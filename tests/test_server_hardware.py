@@ -113,7 +113,7 @@ def test_sigkill_keeps_every_tick_and_restart_aborts_and_stops_robots(lab, tmp_p
     # restart: the trial is marked aborted and every configured robot gets stop
     srv2 = Server(data, cfg)
     t_restart = time.monotonic()
-    with srv2.start():
+    with srv2:                     # __enter__ starts it (once)
         c = srv2.client()
         st = trial_state(c, tid)
         assert st["state"] == "aborted", st

@@ -40,6 +40,8 @@ class Server:
         self.log = self.data.parent / f"server-{self.port}.log"
 
     def start(self, timeout_s: float = 30.0) -> "Server":
+        if self.proc is not None and self.proc.poll() is None:
+            return self                  # already running: never start (and orphan) a second one
         self._logf = open(self.log, "ab")
         self.proc = subprocess.Popen(self.cmd, cwd=ROOT, env=self.env, stdout=self._logf, stderr=subprocess.STDOUT)
         deadline = time.monotonic() + timeout_s
