@@ -150,6 +150,11 @@ def create_app(settings: ServerSettings) -> FastAPI:
     async def _limit_body(request: Request, call_next):
         limit = MAX_UPLOAD_BYTES if request.url.path == "/recordings" else MAX_BODY_BYTES
         cl = request.headers.get("content-length")
+        if cl is None and "chunked" in request.headers.get("transfer-encoding", "").lower():
+            # A chunked body has no length to check up front: refuse it rather
+            # than read an unbounded stream into memory.
+            return JSONResponse({"detail": "send a Content-Length (chunked bodies are not accepted)"},
+                                status_code=411)
         if cl is not None:
             if not cl.isdigit():
                 return JSONResponse({"detail": "bad Content-Length"}, status_code=400)

@@ -146,3 +146,11 @@ robots:
     cfg = parse_lab_config(yaml.safe_load(text))
     assert cfg.robots[0].marker_mount.offset_x_m == 0.004
     assert cfg.arena.floor_markers[0].id == 0 and cfg.camera.floor == "floor.yaml"
+
+
+def test_chunked_body_is_refused_not_read(client):
+    def gen():
+        for _ in range(4):
+            yield b"x" * 1024
+    r = client.post("/config/validate", content=gen(), headers={"content-type": "application/json"})
+    assert r.status_code == 411 and "Content-Length" in r.json()["detail"]
