@@ -125,21 +125,4 @@ class BoardRenderer:
 
     def render(self, rvec, tvec) -> np.ndarray:
         """uint8 grey camera image of the board at pose (rvec, tvec: board -> camera)."""
-        cam = self.cam
-        canvas = self._canvas(rvec, tvec)
-        if cam._identity_map:
-            ox, oy = int(-cam._canvas_origin[0]), int(-cam._canvas_origin[1])
-            w, h = cam.image_size
-            img = canvas[oy:oy + h, ox:ox + w].copy()
-        else:
-            img = cv2.remap(canvas, cam._map_x, cam._map_y, interpolation=cv2.INTER_LINEAR,
-                            borderMode=cv2.BORDER_REPLICATE)
-        e = cam.effects
-        if e.blur_sigma_px > 0:
-            img = cv2.GaussianBlur(img, (0, 0), e.blur_sigma_px)
-        img = img * cam._lighting_field()
-        if e.offset:
-            img += e.offset
-        if e.noise_sigma > 0:
-            img += cam._noise(img.shape) * e.noise_sigma
-        return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+        return self.cam.expose(self._canvas(rvec, tvec))

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import signal
 import sys
 from pathlib import Path
@@ -68,7 +67,6 @@ def cmd_demo(args) -> int:
         return 130
     close_bar()
     result.write(out)
-    s = result.summary()
     if result.delivered:
         what = f"delivered in {result.transport_time_s:.1f} s"
     else:

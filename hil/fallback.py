@@ -8,8 +8,6 @@ one of the byte paths through e-puck links and virtual e-pucks (see
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 

@@ -16,21 +16,19 @@ import json
 import os
 import re
 import sys
-import threading
-import time
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any, Optional
 
 from fastapi import Body, Depends, FastAPI, HTTPException, Path as PathParam, Query, Request, WebSocket
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse, RedirectResponse
+from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, Field
 from starlette.websockets import WebSocketDisconnect
 
 from .calibration_jobs import KINDS, JobManager
-from .lab_config import LabConfig, LabConfigError, format_validation_error, is_loopback, parse_lab_config
+from .lab_config import LabConfig, LabConfigError, is_loopback, parse_lab_config
 from .store import Store
 from .trial_manager import Hub, ManagerError, TrialManager, TrialRequest, _jsonable
 

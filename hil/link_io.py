@@ -76,6 +76,10 @@ def open_fallback_links(plant, link: str, protocol: str, lockstep: bool = True,
     # entries to the robots' command history at wall-clock times).
     # (nor the deadman: simulated time may pause between ticks).
     opts = {"keepalive_s": None, "command_ttl_s": None} if lockstep else {}
+    if timeout_s is None and lockstep:
+        # In simulated time a slow answer must not become a lost robot (it
+        # would change the results): wait up to 1 s for each acknowledgement.
+        timeout_s = 1.0
     if timeout_s is not None:
         opts["timeout_s"] = timeout_s
     robots, links, servers = [], [], []
@@ -106,4 +110,5 @@ def open_fallback_links(plant, link: str, protocol: str, lockstep: bool = True,
         for s in servers:
             s.close()
         raise
-    return LinkIO(group, names, lockstep, servers=servers, robots=robots)
+    return LinkIO(group, names, lockstep, ack_timeout_s=2 * (timeout_s or 0.05) + 0.5,
+                  servers=servers, robots=robots)

@@ -7,7 +7,7 @@ counter-clockwise from +x (floor plane).  The arena is centred on the origin.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

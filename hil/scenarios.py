@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from functools import lru_cache
 from importlib import resources
 
@@ -11,7 +11,6 @@ import yaml
 
 from .grf_controller import GRFParams
 from .model import EPUCK1, EPUCK2, Arena, ObjectSpec, RobotSpec, as_outline, transform
-from .mocap_emulation import segments_cross
 
 ROBOT_SPECS = {"epuck1": EPUCK1, "epuck2": EPUCK2}
 

@@ -19,7 +19,6 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from .clock import SimClock, WallClock
 from .grf_controller import GRFParams, choose_velocities
 from .mocap_emulation import VelocityEstimator, sense
 from .model import Frame, outline_segments, transform

@@ -40,7 +40,6 @@ from __future__ import annotations
 import argparse
 import collections
 import json
-import math
 import signal
 import socket
 import sys

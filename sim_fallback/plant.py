@@ -19,7 +19,7 @@ commands (directly or via :mod:`sim_fallback.virtual_epuck`) and frames out.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pymunk

@@ -466,7 +466,15 @@ class VirtualCamera:
         ``object_name`` is the pushed object, drawn with ``object_outline``
         ((N, 2) in its own frame; default: the constructor's); other names and
         invalid poses are not drawn."""
-        canvas = self.render_ideal(bodies, object_outline)
+        out = self.expose(self.render_ideal(bodies, object_outline))
+        if color:
+            out = cv2.cvtColor(out, cv2.COLOR_GRAY2BGR)
+        return out
+
+    def expose(self, canvas: np.ndarray) -> np.ndarray:
+        """An undistorted ideal canvas (see :meth:`render_ideal`) through the
+        lens distortion, blur, lighting and sensor noise: the uint8 grey image.
+        Other renderers (e.g. a calibration board) use it too."""
         if self._identity_map:
             ox, oy = int(-self._canvas_origin[0]), int(-self._canvas_origin[1])
             w, h = self.image_size
@@ -482,7 +490,4 @@ class VirtualCamera:
             img += e.offset
         if e.noise_sigma > 0:
             img += self._noise(img.shape) * e.noise_sigma
-        out = np.clip(img + 0.5, 0, 255).astype(np.uint8)
-        if color:
-            out = cv2.cvtColor(out, cv2.COLOR_GRAY2BGR)
-        return out
+        return np.clip(img + 0.5, 0, 255).astype(np.uint8)
