@@ -86,10 +86,9 @@ class TrialResult:
         (out_dir / "summary.json").write_text(json.dumps(self.summary(), indent=2) + "\n")
 
 
-def object_points_distance(positions: np.ndarray, outline: np.ndarray) -> np.ndarray:
-    """Distance from each position to the object's outline (0 inside)."""
-    seg = outline_segments(outline)
-    a, b = seg[:, 0], seg[:, 1]
+def object_points_distance(positions: np.ndarray, segments: np.ndarray) -> np.ndarray:
+    """Distance from each position to the nearest of the outline's segments (M, 2, 2)."""
+    a, b = segments[:, 0], segments[:, 1]
     ab = b - a
     ap = positions[:, None, :] - a[None]
     t = np.clip(np.sum(ap * ab[None], axis=-1) / np.sum(ab * ab, axis=-1)[None], 0, 1)
@@ -234,7 +233,7 @@ class TrialRunner:
                 steps[inactive] = 0
                 self.io.command(steps)
 
-                d_obj = object_points_distance(pos, outline)
+                d_obj = object_points_distance(pos, obj_segs)   # the segments sensing used
                 touching = d_obj < TOUCH_DISTANCE_M
                 if first_contact is None and touching.any():
                     first_contact = t

@@ -4,7 +4,6 @@ a stop first, noise does not desynchronise, a slow robot delays nobody, and
 close/e-stop leave every robot at speed 0."""
 from __future__ import annotations
 
-import os
 import statistics
 import threading
 import time
@@ -18,21 +17,6 @@ from sim_fallback.virtual_epuck import IdealWheels, ServerLoop, VirtualEpuck, se
 FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2",
             "epuck2-wifi": "epuck2-wifi"}
 TIMEOUT_S = 0.05
-
-
-def fd_count() -> int:
-    return len(os.listdir("/proc/self/fd"))
-
-
-@pytest.fixture
-def no_leaks():
-    threads, fds = threading.active_count(), fd_count()
-    yield
-    deadline = time.monotonic() + 3.0
-    while time.monotonic() < deadline and (threading.active_count() > threads or fd_count() > fds):
-        time.sleep(0.01)
-    assert threading.active_count() <= threads, threading.enumerate()
-    assert fd_count() <= fds
 
 
 class Rig:

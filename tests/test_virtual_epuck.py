@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import os
 import socket
-import threading
 import time
 
 import pytest
@@ -27,21 +26,6 @@ class FakeWheels:
 
     def wheel_steps(self):
         return self.steps
-
-
-def fd_count() -> int:
-    return len(os.listdir("/proc/self/fd"))
-
-
-@pytest.fixture
-def no_leaks():
-    threads, fds = threading.active_count(), fd_count()
-    yield
-    deadline = time.monotonic() + 2.0
-    while time.monotonic() < deadline and (threading.active_count() > threads or fd_count() > fds):
-        time.sleep(0.01)
-    assert threading.active_count() <= threads, threading.enumerate()
-    assert fd_count() <= fds
 
 
 def robot(protocol="epuck1", **kw):
