@@ -580,6 +580,9 @@ _I16x2 = struct.Struct("<hh")
 
 
 def _encode_binary_command(cmd: Command) -> bytes:
+    simple = _SIMPLE_BINARY.get(type(cmd))
+    if simple is not None:               # reading commands: one opcode byte
+        return simple
     if isinstance(cmd, SetSpeed):
         return bytes([OP_SET_SPEED]) + _I16x2.pack(_check_int16("left", cmd.left),
                                                    _check_int16("right", cmd.right))
@@ -594,11 +597,12 @@ def _encode_binary_command(cmd: Command) -> bytes:
         if len(cmd.rgb) != 12:
             raise ValueError(f"SetRgb needs 12 values, got {len(cmd.rgb)}")
         return bytes([OP_SET_RGB] + [_check_u8("rgb", v) for v in cmd.rgb])
-    op = {GetSpeed: OP_GET_SPEED, GetSteps: OP_GET_STEPS, GetProximity: OP_GET_PROXIMITY,
-          GetBattery: OP_GET_BATTERY, GetSensors: OP_GET_SENSORS}.get(type(cmd))
-    if op is None:
-        raise ValueError(f"{type(cmd).__name__} has no binary form")
-    return bytes([op])
+    raise ValueError(f"{type(cmd).__name__} has no binary form")
+
+
+_SIMPLE_BINARY = {GetSpeed: bytes([OP_GET_SPEED]), GetSteps: bytes([OP_GET_STEPS]),
+                  GetProximity: bytes([OP_GET_PROXIMITY]), GetBattery: bytes([OP_GET_BATTERY]),
+                  GetSensors: bytes([OP_GET_SENSORS])}
 
 
 def encode_binary_chain(cmds: Iterable[Command]) -> bytes:
@@ -739,7 +743,7 @@ def encode_binary_replies(replies: Iterable[Reply]) -> bytes:
     """Robot side: the concatenated binary answer to one chain."""
     out = bytearray()
     for r in replies:
-        if isinstance(r, (Speeds, Steps)):
+        if type(r) is Speeds or isinstance(r, (Speeds, Steps)):
             out += _I16x2.pack(wrap_int16(r.left), wrap_int16(r.right))
         elif isinstance(r, Proximity):
             if len(r.values) != 8:

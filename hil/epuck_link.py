@@ -526,6 +526,8 @@ class EpuckLink:
         link is marked lost, or ``timeout_s`` passes; True if acknowledged."""
         if not seq:
             return False
+        if self._acked_seq >= seq:          # already acknowledged (inline links): no lock needed,
+            return True                     # the counter only grows
         with self._cv:
             self._cv.wait_for(lambda: self._acked_seq >= seq or self._failed_seq >= seq
                               or self._state == "closed", timeout_s)
@@ -683,6 +685,8 @@ class EpuckLink:
             self._cv.notify_all()
 
     def _observe(self, rep) -> None:
+        if type(rep) is C.Speeds:           # a drive's acknowledgement: nothing to note
+            return
         if isinstance(rep, C.Battery):
             self._battery_raw, self._battery_t = rep.raw, time.monotonic()
         elif isinstance(rep, C.SensorPacket):

@@ -166,7 +166,10 @@ def _flat(mask: np.ndarray):
     rows, cols = np.nonzero(mask)
     if len(rows) == 0:
         return rows, cols, rows, rows
-    starts = np.flatnonzero(np.diff(rows, prepend=-1))
+    change = np.empty(len(rows), bool)       # where a new row's block starts
+    change[0] = True
+    np.not_equal(rows[1:], rows[:-1], out=change[1:])
+    starts = np.flatnonzero(change)
     return rows, cols, starts, rows[starts]
 
 

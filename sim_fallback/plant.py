@@ -66,6 +66,12 @@ def mean_contact_radius(outline: np.ndarray, n: int = 60) -> float:
     return float(np.hypot(pts[inside, 0], pts[inside, 1]).mean())
 
 
+# The Body properties' own accessors: the inner physics loop skips pymunk's
+# generic ``__setattr__`` hook (same effect, a third of the per-call cost).
+_BODY_ANGLE = pymunk.Body.angle.fget
+_BODY_SET_VELOCITY = pymunk.Body.velocity.fset
+
+
 class Plant:
     """A pymunk world of robots, one pushed object, walls and obstacles."""
 
@@ -187,11 +193,12 @@ class Plant:
         for ctrl in self.control_bodies:
             ctrl.velocity = (0.0, 0.0)
         bodies, ctrls, space = self.robot_bodies, self.control_bodies, self.space
+        get_angle, set_velocity = _BODY_ANGLE, _BODY_SET_VELOCITY
         for _ in range(n_sub):
             # The control body drives along the robot's current heading.
             for i in moving:
-                a = bodies[i].angle
-                ctrls[i].velocity = (lin_l[i] * math.cos(a), lin_l[i] * math.sin(a))
+                a = get_angle(bodies[i])
+                set_velocity(ctrls[i], (lin_l[i] * math.cos(a), lin_l[i] * math.sin(a)))
             space.step(dt)
         self._steps += self._commands * dt * n_sub
         self.time_s += dt * n_sub
