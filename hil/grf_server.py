@@ -90,6 +90,26 @@ class ServerSettings:
         self.config = config or LabConfig()
 
 
+SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+ALWAYS_ALLOWED_PATHS = frozenset({"/estop"})
+
+
+def same_origin(origin: str | None, host: str | None) -> bool:
+    """True when a request carries no Origin (curl, scripts, the CLI) or its
+    Origin names this server (the status page).  ``null`` origins (sandboxed
+    frames, files) and other sites are refused."""
+    if origin is None:
+        return True
+    if not host:
+        return False
+    from urllib.parse import urlsplit
+    try:
+        parts = urlsplit(origin)
+    except ValueError:
+        return False
+    return parts.scheme in ("http", "https") and parts.netloc.lower() == host.lower()
+
+
 def read_token(token_file: str | None = None) -> str | None:
     tok = os.environ.get("HIL_TOKEN")
     path = token_file or os.environ.get("HIL_TOKEN_FILE")
@@ -146,6 +166,12 @@ def create_app(settings: ServerSettings) -> FastAPI:
 
     @app.middleware("http")
     async def _limit_body(request: Request, call_next):
+        if (request.method not in SAFE_METHODS and request.url.path not in ALWAYS_ALLOWED_PATHS
+                and not request.url.path.endswith("/stop")
+                and not same_origin(request.headers.get("origin"), request.headers.get("host"))):
+            # A page from another site in the lab PC's browser must not drive robots
+            # (browsers send Origin on every cross-site POST/PUT).  Stop and e-stop stay open.
+            return JSONResponse({"detail": "cross-origin request refused"}, status_code=403)
         limit = MAX_UPLOAD_BYTES if request.url.path == "/recordings" else MAX_BODY_BYTES
         cl = request.headers.get("content-length")
         if cl is None and "chunked" in request.headers.get("transfer-encoding", "").lower():
@@ -416,6 +442,9 @@ def create_app(settings: ServerSettings) -> FastAPI:
     # --------------------------------------------------------- websocket
     @app.websocket("/ws")
     async def ws(websocket: WebSocket, trial: Optional[int] = None):
+        if not same_origin(websocket.headers.get("origin"), websocket.headers.get("host")):
+            await websocket.close(code=1008)      # policy violation: another site's page
+            return
         await websocket.accept()
         q: asyncio.Queue = asyncio.Queue(maxsize=256)
         hub.subscribers.add(q)

@@ -154,3 +154,37 @@ def test_chunked_body_is_refused_not_read(client):
             yield b"x" * 1024
     r = client.post("/config/validate", content=gen(), headers={"content-type": "application/json"})
     assert r.status_code == 411 and "Content-Length" in r.json()["detail"]
+
+
+def test_cross_origin_requests_cannot_drive_robots(client):
+    """A page of another site in the lab PC's browser: its POSTs are refused
+    (403), the status page's own (same Origin) and scripts (no Origin) pass,
+    and stopping stays open to anyone."""
+    body = {"arena": {"width_m": 2, "height_m": 2}}
+    evil = {"origin": "http://evil.example"}
+    assert client.post("/config/validate", json=body, headers=evil).status_code == 403
+    assert client.post("/config/validate", json=body, headers={"origin": "null"}).status_code == 403
+    assert client.post("/trials", json={"mode": "fallback", "scenario": "real-robot"},
+                       headers=evil).status_code == 403
+    assert client.get("/trials").json() == []               # nothing was created
+    own = {"origin": "http://testserver"}                   # TestClient's Host
+    assert client.post("/config/validate", json=body, headers=own).status_code == 200
+    assert client.post("/config/validate", json=body).status_code == 200
+    assert client.post("/estop", headers=evil).status_code == 200
+    assert client.get("/trials", headers=evil).status_code == 200   # reading is not refused
+    from starlette.websockets import WebSocketDisconnect
+    with pytest.raises(WebSocketDisconnect):
+        with client.websocket_connect("/ws", headers=evil) as ws:
+            ws.receive_json()
+    with client.websocket_connect("/ws", headers=own) as ws:
+        assert ws.receive_json()["type"] == "hello"
+
+
+@pytest.mark.parametrize("origin,host,ok", [
+    (None, "127.0.0.1:8000", True), ("http://127.0.0.1:8000", "127.0.0.1:8000", True),
+    ("http://LOCALHOST:8000", "localhost:8000", True), ("http://127.0.0.1:8001", "127.0.0.1:8000", False),
+    ("null", "127.0.0.1:8000", False), ("file://", "127.0.0.1:8000", False),
+    ("http://127.0.0.1:8000", None, False), ("http://[::1", "127.0.0.1:8000", False)])
+def test_same_origin(origin, host, ok):
+    from hil.grf_server import same_origin
+    assert same_origin(origin, host) is ok
