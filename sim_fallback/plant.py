@@ -43,9 +43,9 @@ class PlantSettings:
     physics_dt_s: float = 0.02
     traction_force_n: float = 1.5
     traction_torque_nm: float = 1.5 * 0.053 / 2
-    robot_object_friction: float = 0.3
-    robot_robot_friction: float = 0.2
-    wall_friction: float = 0.2
+    robot_object_friction: float = 0.3     # contact friction of each pair of surfaces
+    robot_robot_friction: float = 0.2      # (pymunk would multiply two shapes' values:
+    wall_friction: float = 0.2             #  the plant sets these per pair, see _pair_friction)
     wall_radius_m: float = 0.005
     solver_iterations: int = 10
     gravity_mps2: float = G
@@ -94,6 +94,39 @@ class Plant:
         self._build_walls()
         self._build_object(object_pose)
         self._build_robots(robot_poses)
+        self._pair_friction()
+
+    def _pair_friction(self) -> None:
+        """Contact friction per pair of surfaces, as the settings name them.
+
+        pymunk's default for a contact is the product of the two shapes'
+        values, so per-shape 0.3 and 0.2 would give robot-object 0.06.  Shape
+        values are chosen so that the frequent pairs come out right as
+        products (robot-robot = r*r, robot-object = r*o, robot-wall = r*w);
+        the one pair that cannot also be a product (object-wall) is set in a
+        pre-solve callback, which only runs while the object touches a wall.
+        """
+        s = self.settings
+        r = math.sqrt(s.robot_robot_friction)
+        for body in self.robot_bodies:
+            for sh in body.shapes:
+                sh.friction = r
+        o = s.robot_object_friction / r if r > 0 else 0.0
+        for sh in self.object_body.shapes:
+            sh.friction = o
+        w = s.wall_friction / r if r > 0 else 0.0
+        for sh in self.space.static_body.shapes:
+            sh.friction = w
+        if r == 0:       # no product can give the robot pairs: every pair in callbacks
+            self._friction_callback(ROBOT_CAT, ROBOT_CAT, s.robot_robot_friction)
+            self._friction_callback(ROBOT_CAT, OBJECT_CAT, s.robot_object_friction)
+            self._friction_callback(ROBOT_CAT, WALL_CAT, s.wall_friction)
+        self._friction_callback(OBJECT_CAT, WALL_CAT, s.wall_friction)
+
+    def _friction_callback(self, a: int, b: int, mu: float) -> None:
+        def pre_solve(arbiter, space, data):
+            arbiter.friction = mu
+        self.space.on_collision(a, b, pre_solve=pre_solve)
 
     # ---------------------------------------------------------------- build
     def _build_walls(self):
@@ -108,6 +141,8 @@ class Plant:
         for outline in self.arena.obstacles:
             sh = pymunk.Poly(static, [tuple(p) for p in outline])
             sh.friction = s.wall_friction
+            sh.elasticity = 0.0
+            sh.collision_type = WALL_CAT        # fixed obstacles are walls to the plant
             self.space.add(sh)
 
     def _build_object(self, pose):

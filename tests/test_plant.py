@@ -102,3 +102,37 @@ def test_spinning_robot_turns_at_wheel_rate():
     p.step(1.0)
     expect = (400 * EPUCK1.metres_per_step) / EPUCK1.axle_m
     assert p.robot_states()[0][2] == pytest.approx(expect, rel=0.05)
+
+
+def _contact_frictions(plant, body):
+    """{frozenset of collision types: friction} of the body's current contacts."""
+    out = {}
+
+    def visit(arb):
+        a, b = arb.shapes
+        out[frozenset((a.collision_type, b.collision_type))] = arb.friction
+    body.each_arbiter(visit)
+    return out
+
+
+@pytest.mark.parametrize("ro,rr,w", [(0.3, 0.2, 0.2), (0.5, 0.1, 0.7), (0.4, 0.0, 0.3)])
+def test_contact_friction_is_the_pair_value_not_a_product(ro, rr, w):
+    """pymunk multiplies shapes' values by default (0.3 x 0.2 = 0.06): every
+    contact pair must get the coefficient the settings name."""
+    from sim_fallback.plant import OBJECT_CAT, ROBOT_CAT, WALL_CAT
+    settings = PlantSettings(robot_object_friction=ro, robot_robot_friction=rr, wall_friction=w)
+    obj = ObjectSpec.make("rectangle", (0.2, 0.2), 0.2, friction=0.5)
+    # robot 0 presses the object (at the origin) from the left, robot 1 presses
+    # robot 0 from behind; the object is pushed into an obstacle on its right;
+    # robot 2 presses the top wall.
+    arena = Arena(2.0, 2.0, obstacles=[np.array([[0.101, -0.3], [0.4, -0.3], [0.4, 0.3], [0.101, 0.3]])])
+    robots = [(-0.137, 0.0, 0.0), (-0.212, 0.0, 0.0), (0.6, 0.962, math.pi / 2)]
+    p = Plant(arena, obj, (0.0, 0.0, 0.0), np.array(robots, float), settings=settings)
+    for i in range(3):
+        p.set_wheel_speeds(i, 500, 500)
+    p.step(0.5)
+    got0 = _contact_frictions(p, p.robot_bodies[0])
+    assert got0[frozenset((ROBOT_CAT, OBJECT_CAT))] == pytest.approx(ro)
+    assert got0[frozenset((ROBOT_CAT,))] == pytest.approx(rr)
+    assert _contact_frictions(p, p.robot_bodies[2])[frozenset((ROBOT_CAT, WALL_CAT))] == pytest.approx(w)
+    assert _contact_frictions(p, p.object_body)[frozenset((OBJECT_CAT, WALL_CAT))] == pytest.approx(w)
