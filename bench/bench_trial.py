@@ -37,21 +37,33 @@ def main() -> int:
     links = ["direct", "loopback"] if args.link == "both" else [args.link]
     runs, sim_s = (3, 60.0) if args.quick else (5, 300.0)
     ok = True
+    # Interleaved (seed by seed, link by link) so that every link sees the same
+    # phases of a shared machine; the ratio to the direct path is printed too.
+    res: dict[str, list] = {link: [] for link in links}
+    for seed in range(runs):
+        for link in links:
+            if res[link] is None:
+                continue
+            try:
+                res[link].append(speed(link, seed, sim_s))
+            except (ImportError, ValueError) as e:
+                print(f"{link}: not available ({e})")
+                res[link] = None
+                ok = False
     for link in links:
-        try:
-            both = [speed(link, seed, sim_s) for seed in range(runs)]
-            xs = [b[0] for b in both]
-            cpu = float(np.median([b[1] for b in both]))
-        except (ImportError, ValueError) as e:
-            print(f"{link}: not available ({e})")
-            ok = False
+        if res[link] is None:
             continue
+        xs = [b[0] for b in res[link]]
+        cpu = float(np.median([b[1] for b in res[link]]))
         med = float(np.median(xs))
         hit = med >= GOAL_X
         ok &= hit
         print(f"5-robot fallback trial, link {link}: median {med:.0f}x real time over {runs} runs of "
               f"{sim_s:.0f} sim-s (min {min(xs):.0f}x, max {max(xs):.0f}x; goal >= {GOAL_X:.0f}x: "
               f"{'met' if hit else 'MISSED'}); per CPU second of this process: {cpu:.0f}x")
+        if link != "direct" and res.get("direct"):
+            ratio = float(np.median([b[0] / d[0] for b, d in zip(res[link], res["direct"])]))
+            print(f"  {link} / direct, same seeds back to back: median {ratio:.2f}")
     return 0 if ok else 1
 
 

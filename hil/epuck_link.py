@@ -281,6 +281,9 @@ class _TextDialect:
                          ("retry" if isinstance(rep, C.NotFound) else None))
 
 
+_GET_SPEED = C.GetSpeed()                   # immutable: one instance serves every chain
+
+
 class _BinaryDialect:
     drain_before_write = False
 
@@ -296,9 +299,9 @@ class _BinaryDialect:
         return _Exchange(C.encode_binary_chain(chain), chain, accept)
 
     def drive(self, left: int, right: int) -> _Exchange:
-        want = C.Speeds(left, right)
-        return self._chain_ex([C.SetSpeed(left, right), C.GetSpeed()],
-                              lambda rep: "ack" if rep == want else "retry")
+        def accept(rep):                    # the speed echo must be exactly the command
+            return "ack" if type(rep) is C.Speeds and rep.left == left and rep.right == right else "retry"
+        return self._chain_ex([C.SetSpeed(left, right), _GET_SPEED], accept)
 
     def stop(self) -> _Exchange:
         return self.drive(0, 0)
@@ -370,7 +373,7 @@ class EpuckLink:
                  backoff_max_s: float = 1.0, keepalive_s: float | None = 0.5,
                  max_steps_per_s: int | None = None, max_retries: int = 3,
                  history: int = 1000, inline: bool = False,
-                 command_ttl_s: float | None = 0.5) -> None:
+                 command_ttl_s: float | None = 0.5, battery_poll_s: float = 5.0) -> None:
         check_protocol(protocol)
         if timeout_s <= 0:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
@@ -381,6 +384,9 @@ class EpuckLink:
         self.backoff_initial_s = float(backoff_initial_s)
         self.backoff_max_s = float(backoff_max_s)
         self.keepalive_s = keepalive_s
+        # With keep-alives on, the battery is also read at least this often while
+        # commands flow (in the gap between two ticks), so health() stays fresh.
+        self.battery_poll_s = float(battery_poll_s)
         self.max_retries = int(max_retries)
         self.max_steps_per_s = int(max_steps_per_s or MAX_STEPS_PER_S[protocol])
         self._connect = connect
@@ -657,6 +663,10 @@ class EpuckLink:
                     waits.append(stale_in)
                 if self.keepalive_s is not None:
                     left = self._last_io + self.keepalive_s - now
+                    if self._battery_t is None or now - self._battery_t >= self.battery_poll_s:
+                        left = 0.0              # battery reading due: poll now, between commands
+                    else:
+                        left = min(left, self._battery_t + self.battery_poll_s - now)
                     if left <= 0:
                         return ("poll", 0, *self._speeds, now)
                     waits.append(left)

@@ -146,6 +146,9 @@ class PoseSourceModel(_Strict):
     host: str = Field("127.0.0.1", max_length=253)
     port: int = Field(5005, ge=1, le=65535)
     server_address: Optional[str] = Field(None, max_length=253, description="NatNet: Motive's address")
+    key_file: Optional[str] = Field(None, max_length=1024,
+                                    description="udp-json: file with the shared key; datagrams must be "
+                                                "signed with it (HMAC-SHA256)")
     stale_after_s: float = Field(0.5, gt=0, le=10)
 
 

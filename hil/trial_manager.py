@@ -758,8 +758,11 @@ class TrialManager:
             if "stop_requested" in h.extra:
                 raise RuntimeError(f"stopped while starting ({h.extra['stop_requested']})")
             if not latest.wait_first(2.0):
+                rejected = getattr(latest.source, "rejected_datagrams", 0)
+                why = (f" ({rejected} datagrams rejected: unsigned, wrongly signed or replayed; "
+                       "check pose_source.key_file)" if rejected else "")
                 raise RuntimeError(f"no poses from the {cfg.pose_source.kind} source on "
-                                   f"{cfg.pose_source.host}:{cfg.pose_source.port}")
+                                   f"{cfg.pose_source.host}:{cfg.pose_source.port}{why}")
             last = {}
 
             def frames():

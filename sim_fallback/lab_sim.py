@@ -70,8 +70,14 @@ class _LoggedWheels:
 
 
 class LabSim:
-    def __init__(self, world: dict, settings: PlantSettings = PlantSettings()):
+    def __init__(self, world: dict, settings: PlantSettings = PlantSettings(),
+                 pose_key_file: str | None = None):
         self.world = world
+        self.pose_key_file = pose_key_file
+        self._pose_key = None
+        if pose_key_file is not None:
+            from hil.hardware import read_pose_key
+            self._pose_key = read_pose_key(pose_key_file)
         a = world.get("arena", {})
         self.arena = Arena(float(a.get("width_m", 2.0)), float(a.get("height_m", 2.0)),
                            tuple(as_outline(o) for o in a.get("obstacles") or ()))
@@ -139,6 +145,9 @@ class LabSim:
                   for r, (x, y, a) in zip(self.robots_cfg, states)}
         bodies[self.object_tracking] = [float(ox), float(oy), float(oa)]
         msg = json.dumps({"t": round(t, 6), "frame": self.frames_sent, "bodies": bodies}).encode()
+        if self._pose_key is not None:
+            from hil.hardware import sign_pose_datagram
+            msg = sign_pose_datagram(msg, self._pose_key)
         try:
             self._sock.sendto(msg, self.poses_to)
             self.frames_sent += 1
@@ -176,6 +185,8 @@ class LabSim:
             "pose_source": {"kind": "udp-json", "host": "127.0.0.1",
                             "port": int(pose_port if pose_port is not None else self.poses_to[1])},
         }
+        if self.pose_key_file is not None:
+            cfg["pose_source"]["key_file"] = self.pose_key_file
         cfg.update(extra)
         return cfg
 
@@ -216,6 +227,8 @@ def main(argv=None) -> int:
     p.add_argument("--robots", type=int, default=5)
     p.add_argument("--pose-port", type=int, default=5005)
     p.add_argument("--write-lab", help="write a lab configuration for `hil serve --config`")
+    p.add_argument("--pose-key-file", help="sign the pose datagrams with the key in this file "
+                                           "(the lab configuration then names it)")
     p.add_argument("--status-every", type=float, default=0.0,
                    help="print robots' commanded speeds as JSON every N s (0: never)")
     args = p.parse_args(argv)
@@ -224,7 +237,7 @@ def main(argv=None) -> int:
             world = yaml.safe_load(f)
     else:
         world = default_world(args.robots, args.pose_port)
-    sim = LabSim(world).start()
+    sim = LabSim(world, pose_key_file=args.pose_key_file).start()
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: done.set())
     if args.write_lab:

@@ -376,6 +376,7 @@ class LoopbackPort:
         self._cv = threading.Condition()
         self._rx = bytearray()
         self._delayed: list[tuple[float, bytes]] = []
+        self._readers = 0                # threads waiting in read(): only they need a notify
         self._closed = False
         robot._attach(self)
         if not getattr(robot, "_loopback_booted", False):
@@ -392,7 +393,8 @@ class LoopbackPort:
                 self._delayed.append((time.monotonic() + d, bytes(data)))
             else:
                 self._rx += data
-            self._cv.notify_all()
+            if self._readers:
+                self._cv.notify_all()
 
     def link_changed(self, up: bool) -> None:
         if not up:
@@ -408,6 +410,8 @@ class LoopbackPort:
         self.send_unsolicited(self._robot.receive(bytes(data)))
 
     def _release(self) -> None:
+        if not self._delayed:
+            return
         now = time.monotonic()
         keep = []
         for t, d in self._delayed:
@@ -433,7 +437,11 @@ class LoopbackPort:
                     return b""
                 if self._delayed:
                     left = min(left, max(0.0, min(t for t, _ in self._delayed) - time.monotonic()))
-                self._cv.wait(left)
+                self._readers += 1
+                try:
+                    self._cv.wait(left)
+                finally:
+                    self._readers -= 1
 
     def discard_input(self) -> int:
         with self._cv:

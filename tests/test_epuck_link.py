@@ -171,6 +171,28 @@ def test_low_battery_shows_in_health(rigs):
     assert rig.group["r0"].health()["battery_raw"] == 2600
 
 
+@pytest.mark.parametrize("protocol", ["epuck1-text", "epuck1-binary"])
+def test_battery_is_read_while_commands_flow(rigs, protocol):
+    """Commands every 20 ms never leave the link idle for a keep-alive, yet
+    the battery is read every battery_poll_s between two commands."""
+    rig = rigs(1, protocol, "pty", battery_poll_s=0.2)
+    link, robot = rig.group["r0"], rig.robots[0]
+    t0 = time.monotonic()
+    seen = set()
+    while time.monotonic() - t0 < 1.5:
+        link.command_speeds(100, -100)
+        if time.monotonic() - t0 > 0.7 and robot.battery_raw != 2600:
+            robot.set_low_battery(2600)
+        seen.add(link.health()["battery_raw"])
+        time.sleep(0.02)
+    h = link.health()
+    assert h["battery_raw"] == 2600 and h["battery_age_s"] < 0.5
+    assert None in seen or len(seen) >= 2          # it changed while driving
+    polls = [c for c in robot.commands(since=0) if type(c).__name__ == "GetBattery"]
+    assert 4 <= len(polls) <= 12                   # ~every 0.2 s over 1.5 s, not every tick
+    assert h["timeouts"] == 0 and link.state == "connected"
+
+
 # ------------------------------------------------------------- loss/reconnect
 def tick_until(group, cond, speeds, timeout_s, period_s=0.1):
     """Send ``speeds`` every ``period_s`` until ``cond()``; return elapsed seconds."""

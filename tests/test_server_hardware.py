@@ -125,3 +125,44 @@ def test_sigkill_keeps_every_tick_and_restart_aborts_and_stops_robots(lab, tmp_p
         assert any("aborted" in e for e in ev) and any("stop sent" in e for e in ev)
         print(f"restart: robots stopped {max(stops.values()) - t_kill:.2f} s after the kill "
               f"({max(stops.values()) - t_restart:.2f} s after the restart began)")
+
+
+@pytest.mark.parametrize("same_key", [True, False])
+def test_signed_pose_source_drives_only_on_frames_signed_with_the_lab_key(tmp_path, same_key):
+    """pose_source.key_file: the lab simulator signs its datagrams; with the
+    lab's key the robots are driven; with any other key every frame is
+    dropped, the trial fails to start saying why, and no robot moves."""
+    lab_key = tmp_path / "lab.key"
+    lab_key.write_bytes(b"the-lab-shared-key-0001")
+    sim_key = lab_key
+    if not same_key:
+        sim_key = tmp_path / "other.key"
+        sim_key.write_bytes(b"someone-else-key-000002")
+    port = free_port(socket.SOCK_DGRAM)
+    sim = LabSim(lab_world(3, port), pose_key_file=str(sim_key)).start()
+    try:
+        cfg = sim.lab_config(pose_port=port)
+        cfg["pose_source"]["key_file"] = str(lab_key)
+        with Server(tmp_path / "data", cfg) as srv:
+            c = srv.client()
+            r = c.post("/trials", json={"mode": "hardware", "goal": [0.65, 0.0], "start": True})
+            assert r.status_code == 201, r.text
+            tid = r.json()["id"]
+            if not same_key:
+                st = wait_ended(c, tid, 20)
+                assert st["state"] == "failed" and "datagrams rejected" in st["error"], st
+                assert not _moving(sim)
+                return
+            wait_for(lambda: trial_state(c, tid)["ticks"] > 15, 20, what="ticks")
+            moved = False
+            deadline = time.monotonic() + 3.0
+            while time.monotonic() < deadline and not moved:
+                moved = _moving(sim)
+                time.sleep(0.05)
+            assert moved
+            assert c.post(f"/trials/{tid}/stop").status_code == 200
+            wait_ended(c, tid, 10)
+            time.sleep(0.3)
+            assert not _moving(sim)
+    finally:
+        sim.close()
