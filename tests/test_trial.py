@@ -181,12 +181,21 @@ def test_cli_demo_bad_scenario_is_a_clear_error():
 def test_cli_demo_signal_ends_in_stop(tmp_path, sig):
     import signal
     import time
+    import os
     p = subprocess.Popen([sys.executable, "-m", "hil.cli", "demo", "--realtime", "--link", "pty",
                           "--no-record", "--quiet", "--out", str(tmp_path)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         env=dict(os.environ, PYTHONFAULTHANDLER="1"))
     time.sleep(3.0)
     p.send_signal(getattr(signal, sig))
-    out, err = p.communicate(timeout=30)
+    try:
+        out, err = p.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        # A hang is a failure; make it say where (faulthandler dumps every
+        # thread's stack on SIGABRT).
+        p.send_signal(signal.SIGABRT)
+        out, err = p.communicate(timeout=10)
+        pytest.fail(f"hil demo still running 30 s after {sig}; its threads:\n{err[-6000:]}")
     assert p.returncode == 130, err
     assert "every robot was sent stop" in err
     assert not (tmp_path / "summary.json").exists()
