@@ -160,6 +160,10 @@ def main(argv=None) -> int:
         # uvicorn's graceful shutdown.)
         for sig in (signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT):
             signal.signal(sig, _raise_interrupt)
+        # Python leaves SIGINT ignored when it was ignored at start (a
+        # background job of a script, nohup): Ctrl-C / SIGINT must still stop
+        # the robots.
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     return args.func(args)
 
 

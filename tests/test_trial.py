@@ -185,7 +185,10 @@ def test_cli_demo_signal_ends_in_stop(tmp_path, sig):
     p = subprocess.Popen([sys.executable, "-m", "hil.cli", "demo", "--realtime", "--link", "pty",
                           "--no-record", "--quiet", "--out", str(tmp_path)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         env=dict(os.environ, PYTHONFAULTHANDLER="1"))
+                         env=dict(os.environ, PYTHONFAULTHANDLER="1"),
+                         # started as a background job would be: SIGINT ignored
+                         # (it must still stop the robots)
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     time.sleep(3.0)
     p.send_signal(getattr(signal, sig))
     try:
