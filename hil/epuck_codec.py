@@ -743,7 +743,7 @@ def encode_binary_replies(replies: Iterable[Reply]) -> bytes:
     """Robot side: the concatenated binary answer to one chain."""
     out = bytearray()
     for r in replies:
-        if type(r) is Speeds or isinstance(r, (Speeds, Steps)):
+        if isinstance(r, (Speeds, Steps)):
             out += _I16x2.pack(wrap_int16(r.left), wrap_int16(r.right))
         elif isinstance(r, Proximity):
             if len(r.values) != 8:

@@ -65,6 +65,7 @@ from __future__ import annotations
 
 import atexit
 import collections
+import math
 import os
 import select
 import threading
@@ -662,11 +663,9 @@ class EpuckLink:
                         return ("stop", self._seq, 0, 0, now)
                     waits.append(stale_in)
                 if self.keepalive_s is not None:
-                    left = self._last_io + self.keepalive_s - now
-                    if self._battery_t is None or now - self._battery_t >= self.battery_poll_s:
-                        left = 0.0              # battery reading due: poll now, between commands
-                    else:
-                        left = min(left, self._battery_t + self.battery_poll_s - now)
+                    # poll when idle for keepalive_s, or when a battery reading is due
+                    battery_due = -math.inf if self._battery_t is None else self._battery_t + self.battery_poll_s
+                    left = min(self._last_io + self.keepalive_s, battery_due) - now
                     if left <= 0:
                         return ("poll", 0, *self._speeds, now)
                     waits.append(left)
@@ -868,6 +867,7 @@ class LinkGroup:
 
     def __init__(self, links: Iterable[EpuckLink] | Mapping[str, EpuckLink]) -> None:
         items = links.values() if isinstance(links, Mapping) else links
+        self._closing = False           # set by close(): closed links are then not "lost"
         self.links: dict[str, EpuckLink] = {}
         for link in items:
             if link.name in self.links:
@@ -925,7 +925,7 @@ class LinkGroup:
         """Links that cannot carry commands: lost, or closed under a running
         trial (a crashed worker stopped its robot and ended)."""
         return [n for n, l in self.links.items()
-                if l.state == "lost" or (l.state == "closed" and not getattr(self, "_closing", False))]
+                if l.state == "lost" or (l.state == "closed" and not self._closing)]
 
     def states(self) -> dict[str, str]:
         return {n: l.state for n, l in self.links.items()}

@@ -117,6 +117,7 @@ class TrialRunner:
         self._lock = threading.Lock()
         self.velocities = np.zeros((self.n, 2))
         self.last_seen = np.full(self.n, -np.inf)   # never seen: stale
+        self._last_pose: tuple[np.ndarray, np.ndarray] | None = None   # last known robot poses
         self.estimator = VelocityEstimator(self.n) if options.neighbour_velocities == "estimated" else None
         if options.neighbour_velocities not in ("commanded", "estimated"):
             raise ValueError("neighbour_velocities must be 'commanded' or 'estimated'")
@@ -304,7 +305,7 @@ class TrialRunner:
         pos = np.zeros((self.n, 2))
         yaw = np.zeros(self.n)
         seen = np.zeros(self.n, bool)
-        prev = getattr(self, "_last_pose", None)
+        prev = self._last_pose
         for i, nm in enumerate(self.names):
             b = frame.bodies.get(nm)
             if b is not None and b.valid:

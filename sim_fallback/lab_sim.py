@@ -48,6 +48,7 @@ import time
 
 import numpy as np
 
+from hil.hardware import read_pose_key, sign_pose_datagram
 from hil.model import EPUCK1, EPUCK2, Arena, ObjectSpec, as_outline
 from sim_fallback.plant import Plant, PlantSettings
 from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, serve_pty
@@ -76,7 +77,6 @@ class LabSim:
         self.pose_key_file = pose_key_file
         self._pose_key = None
         if pose_key_file is not None:
-            from hil.hardware import read_pose_key
             self._pose_key = read_pose_key(pose_key_file)
         a = world.get("arena", {})
         self.arena = Arena(float(a.get("width_m", 2.0)), float(a.get("height_m", 2.0)),
@@ -146,7 +146,6 @@ class LabSim:
         bodies[self.object_tracking] = [float(ox), float(oy), float(oa)]
         msg = json.dumps({"t": round(t, 6), "frame": self.frames_sent, "bodies": bodies}).encode()
         if self._pose_key is not None:
-            from hil.hardware import sign_pose_datagram
             msg = sign_pose_datagram(msg, self._pose_key)
         try:
             self._sock.sendto(msg, self.poses_to)

@@ -205,12 +205,6 @@ class VirtualEpuck:
 
     def _execute(self, cmd):
         """Apply one command; return its reply item (text view) or None if unknown."""
-        t = type(cmd)                       # the two commands of every drive, first
-        if t is C.SetSpeed:
-            self._set_speeds(cmd.left, cmd.right)
-            return C.Ack("d")
-        if t is C.GetSpeed:
-            return C.Speeds(*self.speeds)
         if isinstance(cmd, C.SetSpeed):
             self._set_speeds(cmd.left, cmd.right)
             return C.Ack("d")
@@ -255,12 +249,7 @@ class VirtualEpuck:
         replies = []
         for cmd in chain:
             self._log(cmd)
-            t = type(cmd)
-            if t is C.SetSpeed:                 # the drive chain's commands: no reply / a reply
-                self._execute(cmd)
-            elif t is C.GetSpeed:
-                replies.append(self._execute(cmd))
-            elif isinstance(cmd, C.SetLed):        # binary: 8 = body, 9 = front
+            if isinstance(cmd, C.SetLed):        # binary: 8 = body, 9 = front
                 if cmd.index == 8:
                     self.body_led = self._led(self.body_led, cmd.value)
                 elif cmd.index == 9:
