@@ -15,7 +15,9 @@ the controls (start, stop, e-stop, goal change, robot failure).
 
 Every tick: the pose row goes to the trial's ``poses.csv`` (MotiveCsvWriter,
 flushed per row), the metrics row is committed to SQLite, then the status is
-published (WebSocket); what a client has seen is already on disk.
+published (WebSocket); what a client has seen is already on disk.  In hardware
+mode a writer thread does this (:mod:`hil.tick_writer`), so a stalled store
+never delays the robots' commands.
 """
 from __future__ import annotations
 
@@ -34,9 +36,11 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from .lab_config import LabConfig, ObjectModel
 from .store import Store
+from .tick_writer import TickWriter
 
 MODES = ("hardware", "fallback", "replay")
 MAX_CHILD_TRIALS = 3          # fallback / replay processes at once (2-core lab PCs)
+WRITER_DRAIN_S = 30.0         # how long a hardware trial's end waits for its queued tick rows
 FINAL_STATES = ("finished", "stopped", "estopped", "failed", "aborted")
 
 
@@ -744,7 +748,7 @@ class TrialManager:
         from .trial import TrialOptions, TrialRunner
         from .wheel_mapping import WheelCalibration
         cfg, names = h.cfg, h.robot_names
-        latest = group = io = None
+        latest = group = io = writer = None
         summary = error = None
         try:
             robots = [cfg.robot(n) for n in names]
@@ -777,7 +781,11 @@ class TrialManager:
                                 stale_after_s=cfg.pose_source.stale_after_s,
                                 record_path=(h.dir / "trial.rrd") if h.req.record_rrd else None)
             runner = TrialRunner(h.scn, frames, io, None, opts, robot_names=names, calibration=cal)
-            runner.on_tick = lambda st: h.record_ticks([(st, last.get("f"))])
+            # rows are written by a writer thread: a stalled disk or database
+            # delays the record, not the commands (hil/tick_writer.py)
+            writer = TickWriter(h.record_ticks, lambda e: runner.stop(f"recording failed: {e}"),
+                                name=f"trial-{h.id}-writer")
+            runner.on_tick = lambda st: writer.put(st, last.get("f"))
             h.runner = runner
             if h.estop_requested.is_set():
                 runner.stop("estop")
@@ -798,6 +806,11 @@ class TrialManager:
                 group.close()
             if latest is not None:
                 latest.close()
+            if writer is not None:
+                if not writer.close(WRITER_DRAIN_S):
+                    error = error or f"tick recording still stalled {WRITER_DRAIN_S:.0f} s after the trial ended"
+                elif writer.error:
+                    error = error or f"recording failed: {writer.error}"
             self._finish(h, summary, error)
 
     def _run_child(self, h: TrialHandle) -> None:

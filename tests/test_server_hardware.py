@@ -109,7 +109,9 @@ def test_sigkill_keeps_every_tick_and_restart_aborts_and_stops_robots(lab, tmp_p
           f"({len(ticks)} rows), poses.csv {rows} rows")
     assert state == "running"
     assert ticks == list(range(len(ticks))) and ticks[-1] >= last_seen
-    assert rows in (len(ticks), len(ticks) + 1)    # the CSV row is written just before the SQLite row
+    # a batch's CSV rows are written just before its SQLite rows (the writer
+    # thread batches the ticks that queued while it wrote; normally one)
+    assert 0 <= rows - len(ticks) <= 10
     # restart: the trial is marked aborted and every configured robot gets stop
     srv2 = Server(data, cfg)
     t_restart = time.monotonic()
