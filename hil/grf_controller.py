@@ -44,13 +44,24 @@ class GRFParams:
     lost_energy: float = 1000.0        # energy of a sample that loses a neighbour / the object
     # Options (improvements; defaults reproduce the reference):
     saturation: str = "linf"           # "linf" (reference) or "euclidean"
+    # When to push: "occlusion" (reference: the object hides the goal) or
+    # "towards-goal" (also: the object's centre lies ahead of the robot on its
+    # way to the goal, (g - c) . (c - p') > 0, so that the push moves the centre
+    # towards the goal; needs the object's centre, which the spec's robot
+    # does not know).
+    push_rule: str = "occlusion"
+    push_goal_margin_m: float = 0.0    # towards-goal: push only while the centre is this far short of the goal
 
     def __post_init__(self):
         if self.saturation not in ("linf", "euclidean"):
             raise ValueError(f"saturation must be 'linf' or 'euclidean', got {self.saturation!r}")
+        if self.push_rule not in ("occlusion", "towards-goal"):
+            raise ValueError(f"push_rule must be 'occlusion' or 'towards-goal', got {self.push_rule!r}")
         for name in ("sensing_radius_m", "horizon_s", "vmax_mps", "mass", "proposal_std_mps"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if self.push_goal_margin_m < 0:
+            raise ValueError(f"push_goal_margin_m must be >= 0, got {self.push_goal_margin_m}")
         if self.n_proposals < 1:
             raise ValueError("n_proposals must be >= 1")
 
@@ -263,6 +274,13 @@ def energies(sensing: Sensing, samples: np.ndarray, params: GRFParams,
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = np.minimum(n_left / n_right, n_right / n_left)
         circle = (n_left == 0) | (n_right == 0) | (ratio <= P.rho)
+        if P.push_rule == "towards-goal":
+            c = sensing.object_centre
+            if c is None:
+                raise ValueError("push_rule 'towards-goal' needs the object's centre in the sensing")
+            cx, cy = c[0] - px, c[1] - py                         # (N, S) robot -> centre
+            circle |= ((g[0] - c[0]) * cx + (g[1] - c[1]) * cy
+                       <= P.push_goal_margin_m * np.sqrt(cx * cx + cy * cy))
         pushing = ~circle & has[:, None]
         # 3. consecutive points o_0 .. o_{n-1}
         first = starts                                            # flat index of o_0 per robot

@@ -43,6 +43,9 @@ class Sensing:
     neighbours: np.ndarray       # (N, N) bool
     neighbour_velocities: np.ndarray  # (N, 2): velocity of each robot as others see it
     goal: np.ndarray             # (2,)
+    # The object's centre, for controller options that use it (the spec's
+    # robot does not); None when not given.
+    object_centre: np.ndarray | None = None
 
     @property
     def n_robots(self) -> int:
@@ -127,7 +130,7 @@ def segments_cross(p: np.ndarray, q: np.ndarray, segments: np.ndarray) -> np.nda
 
 def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
           object_segments: np.ndarray, obstacle_segments: np.ndarray,
-          goal, sensing_radius: float) -> Sensing:
+          goal, sensing_radius: float, object_centre=None) -> Sensing:
     """Emulate every robot's sensing.
 
     ``object_segments`` are the pushed object's outline edges in the world frame
@@ -159,7 +162,8 @@ def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
         neighbours[ii[vis], jj[vis]] = True
         neighbours[jj[vis], ii[vis]] = True
     return Sensing(positions, headings, obj_pts, obj_hit, obs_pts, obs_hit, neighbours,
-                   np.asarray(velocities, float).reshape(n, 2), np.asarray(goal, float))
+                   np.asarray(velocities, float).reshape(n, 2), np.asarray(goal, float),
+                   None if object_centre is None else np.asarray(object_centre, float).reshape(2))
 
 
 class VelocityEstimator:

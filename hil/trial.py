@@ -222,7 +222,7 @@ class TrialRunner:
                                     np.concatenate([obstacle_segments, obj_segs]), goal, P.sensing_radius_m)
                 else:
                     sensing = sense(pos, yaw, self._neighbour_vel(frame.t, pos), obj_segs,
-                                    obstacle_segments, goal, P.sensing_radius_m)
+                                    obstacle_segments, goal, P.sensing_radius_m, object_centre=obj_xy)
                 decision = choose_velocities(sensing, self.velocities, P, self.rng_control)
                 lost = np.asarray(self.io.lost(), bool)
                 # A robot missing from this frame is held still: its pose is a guess.

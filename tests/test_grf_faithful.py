@@ -140,3 +140,49 @@ def test_scan_paths_agree():
         thr = -np.log(uni)
     np.testing.assert_array_equal(grf._scan_lists(U, thr), grf.metropolis_scan(U, uni))
     np.testing.assert_array_equal(grf._scan_lists(U[:3], thr[:3]), grf.metropolis_scan(U[:3], uni[:3]))
+
+
+def _covered_goal_scene(object_centre=True):
+    """A 1 m square centred at the origin covering the goal (0.3, 0); robot 0
+    touches the face away from the goal (x = -0.54), robot 1 the face nearest
+    it (x = +0.54), both facing the object."""
+    obj = transform(rectangle(1.0, 1.0), 0.0, 0.0, 0.0)
+    pos = np.array([[-0.54, 0.0], [0.54, 0.0]])
+    yaw = np.array([0.0, np.pi])
+    return sense(pos, yaw, np.zeros((2, 2)), outline_segments(obj), np.zeros((0, 2, 2)), (0.3, 0.0), 0.5,
+                 object_centre=(0.0, 0.0) if object_centre else None)
+
+
+def test_push_rule_towards_goal_stops_pushes_that_move_the_centre_away():
+    s = _covered_goal_scene()
+    samples = np.random.default_rng(3).uniform(-0.06, 0.06, (2, 61, 2))
+    U_ref, push_ref = grf.energies(s, samples, GRFParams())
+    # reference: the object hides the goal from both robots, so both push
+    # (but for a sample or two that moves far sideways)
+    assert push_ref.mean(axis=1).min() > 0.95
+    U, push = grf.energies(s, samples, GRFParams(push_rule="towards-goal"))
+    assert not push[1].any(), "the robot between the goal and the centre must not push"
+    np.testing.assert_array_equal(push[0], push_ref[0])   # the robot behind the centre is unchanged
+    np.testing.assert_array_equal(U[0], U_ref[0])
+
+
+def test_push_goal_margin_stops_pushing_that_far_short_of_the_goal():
+    """Robot 0 pushes towards +x; the goal lies 0.3 m beyond the centre that way."""
+    s = _covered_goal_scene()
+    samples = np.zeros((2, 5, 2))                       # standing still: p' = p
+    _, push = grf.energies(s, samples, GRFParams(push_rule="towards-goal", push_goal_margin_m=0.25))
+    assert push[0].all()
+    _, push = grf.energies(s, samples, GRFParams(push_rule="towards-goal", push_goal_margin_m=0.35))
+    assert not push[0].any()
+
+
+def test_push_rule_is_validated_and_needs_the_object_centre():
+    with pytest.raises(ValueError, match="push_rule"):
+        GRFParams(push_rule="sideways")
+    with pytest.raises(ValueError, match="push_goal_margin_m"):
+        GRFParams(push_goal_margin_m=-0.1)
+    s = _covered_goal_scene(object_centre=False)
+    with pytest.raises(ValueError, match="object's centre"):
+        grf.energies(s, np.zeros((2, 3, 2)), GRFParams(push_rule="towards-goal"))
+    # the reference rule never looks at it
+    grf.energies(s, np.zeros((2, 3, 2)), GRFParams())
