@@ -44,18 +44,20 @@ class GRFParams:
     lost_energy: float = 1000.0        # energy of a sample that loses a neighbour / the object
     # Options (improvements; defaults reproduce the reference):
     saturation: str = "linf"           # "linf" (reference) or "euclidean"
-    # When to push: "occlusion" (reference: the object hides the goal) or
-    # "towards-goal" (also: the object's centre lies ahead of the robot on its
-    # way to the goal, (g - c) . (c - p') > 0, so that the push moves the centre
-    # towards the goal; needs the object's centre, which the spec's robot
-    # does not know).
+    # When to push: "occlusion" (reference: the object hides the goal), or
+    # also require that the push moves the object's centre c towards the goal
+    # g by more than push_goal_margin_m per metre of push, the push taken
+    # along robot -> centre ("towards-goal": (g - c) . u > margin, u the unit
+    # vector from p' to c) or along robot -> its nearest sensed object point,
+    # i.e. the face normal it pushes along ("towards-goal-contact").  Both use
+    # the object's centre, which the spec's robot does not know.
     push_rule: str = "occlusion"
-    push_goal_margin_m: float = 0.0    # towards-goal: push only while the centre is this far short of the goal
+    push_goal_margin_m: float = 0.0
 
     def __post_init__(self):
         if self.saturation not in ("linf", "euclidean"):
             raise ValueError(f"saturation must be 'linf' or 'euclidean', got {self.saturation!r}")
-        if self.push_rule not in ("occlusion", "towards-goal"):
+        if self.push_rule not in ("occlusion", "towards-goal", "towards-goal-contact"):
             raise ValueError(f"push_rule must be 'occlusion' or 'towards-goal', got {self.push_rule!r}")
         for name in ("sensing_radius_m", "horizon_s", "vmax_mps", "mass", "proposal_std_mps"):
             if getattr(self, name) <= 0:
@@ -184,6 +186,13 @@ def _flat(mask: np.ndarray):
     return rows, cols, starts, rows[starts]
 
 
+def _nearest_points(op: np.ndarray, pos: np.ndarray, rows: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Per robot block: the sensed object point nearest the robot (its contact)."""
+    d = op - pos[rows]
+    order = np.lexsort((d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1], rows))
+    return op[order[starts]]
+
+
 def energies(sensing: Sensing, samples: np.ndarray, params: GRFParams,
              clockwise: np.ndarray | None = None):
     """U(v) for every robot and sample.
@@ -274,11 +283,19 @@ def energies(sensing: Sensing, samples: np.ndarray, params: GRFParams,
         with np.errstate(divide="ignore", invalid="ignore"):
             ratio = np.minimum(n_left / n_right, n_right / n_left)
         circle = (n_left == 0) | (n_right == 0) | (ratio <= P.rho)
-        if P.push_rule == "towards-goal":
+        if P.push_rule != "occlusion":
             c = sensing.object_centre
             if c is None:
-                raise ValueError("push_rule 'towards-goal' needs the object's centre in the sensing")
-            cx, cy = c[0] - px, c[1] - py                         # (N, S) robot -> centre
+                raise ValueError(f"push_rule {P.push_rule!r} needs the object's centre in the sensing")
+            if P.push_rule == "towards-goal":
+                cx, cy = c[0] - px, c[1] - py                     # (N, S) robot -> centre
+            else:
+                near = _nearest_points(op, pos, rows, starts)     # (N, 2) contact point per robot
+                cx = np.zeros(n)
+                cy = np.zeros(n)
+                cx[srows] = near[:, 0] - pos[srows, 0]
+                cy[srows] = near[:, 1] - pos[srows, 1]
+                cx, cy = cx[:, None], cy[:, None]
             circle |= ((g[0] - c[0]) * cx + (g[1] - c[1]) * cy
                        <= P.push_goal_margin_m * np.sqrt(cx * cx + cy * cy))
         pushing = ~circle & has[:, None]

@@ -186,3 +186,23 @@ def test_push_rule_is_validated_and_needs_the_object_centre():
         grf.energies(s, np.zeros((2, 3, 2)), GRFParams(push_rule="towards-goal"))
     # the reference rule never looks at it
     grf.energies(s, np.zeros((2, 3, 2)), GRFParams())
+
+
+def test_push_rule_towards_goal_contact_uses_the_face_normal_not_the_centre():
+    """A robot on the top face of a long box, left of the centre: the centre
+    lies 0.08 m towards the goal from it (measured along robot -> centre), but
+    its push, along the face normal (-y), moves the centre only 0.02 m towards
+    the goal: below the 0.05 m margin."""
+    obj = rectangle(1.0, 0.4)
+    s = sense(np.array([[-0.1, 0.24]]), np.array([-np.pi / 2]), np.zeros((1, 2)), outline_segments(obj),
+              np.zeros((0, 2, 2)), (0.15, -0.02), 0.5, object_centre=(0.0, 0.0))
+    samples = np.zeros((1, 4, 2))
+    _, push_ref = grf.energies(s, samples, GRFParams())
+    _, push_centre = grf.energies(s, samples, GRFParams(push_rule="towards-goal", push_goal_margin_m=0.05))
+    _, push_contact = grf.energies(s, samples, GRFParams(push_rule="towards-goal-contact",
+                                                         push_goal_margin_m=0.05))
+    assert push_ref.all() and push_centre.all()
+    assert not push_contact.any()
+    _, push_contact = grf.energies(s, samples, GRFParams(push_rule="towards-goal-contact",
+                                                         push_goal_margin_m=0.01))
+    assert push_contact.all()
