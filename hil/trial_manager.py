@@ -284,8 +284,10 @@ class TrialHandle:
                 self.m.hub.publish(msg)
 
     def set_state(self, state: str, **f) -> None:
-        self.state = state
+        # the row first: a reader that sees the new state here finds its
+        # summary and error in the row (TrialManager.status)
         self.m.store.set_state(self.id, state, **f)
+        self.state = state
         self.m.hub.publish({"type": "state", "trial": self.id, "state": state})
 
     def event(self, text: str) -> None:
@@ -693,10 +695,11 @@ class TrialManager:
                 "handled_in_ms": (time.monotonic() - t0) * 1e3}
 
     def status(self, trial_id: int) -> dict:
+        h = self.handles.get(trial_id)
+        live_state = h.state if h is not None else None   # before the row: set_state writes the row first
         rec = self.store.trial(trial_id)
         if rec is None:
             raise NotFound(f"no trial {trial_id}")
-        h = self.handles.get(trial_id)
         out = {"id": rec["id"], "mode": rec["mode"], "state": rec["state"], "created_at": rec["created_at"],
                "started_at": rec["started_at"], "ended_at": rec["ended_at"], "ended_by": rec["ended_by"],
                "error": rec["error"], "request": rec["request"], "summary": rec["summary"],
@@ -705,7 +708,10 @@ class TrialManager:
                "files": {k: (self.trial_dir(trial_id) / f).is_file()
                          for k, f in (("poses_csv", "poses.csv"), ("recording_rrd", "trial.rrd"))}}
         if h is not None:
-            out["state"] = h.state
+            # once the row is final it is the whole truth (state with its
+            # summary); before that the handle may be a step ahead ("starting")
+            if rec["state"] not in FINAL_STATES:
+                out["state"] = live_state
             out["live"] = h.live()
         return out
 

@@ -188,3 +188,30 @@ def test_cross_origin_requests_cannot_drive_robots(client):
 def test_same_origin(origin, host, ok):
     from hil.grf_server import same_origin
     assert same_origin(origin, host) is ok
+
+
+def test_status_never_shows_a_final_state_without_its_summary(tmp_path, monkeypatch):
+    """The trial's end (state + summary) lands between the status call's read
+    of the row and its read of the live handle: the answer must be the old
+    state or the new state with its summary, never the new state alone."""
+    from hil.store import Store
+    app = create_app(ServerSettings(data_dir=tmp_path))
+    with TestClient(app) as c:
+        tid = c.post("/trials", json={"mode": "fallback", "robots": 2, "max_time_s": 5}).json()["id"]
+        manager = app.state.manager
+        h = manager.handles[tid]
+        real_trial = Store.trial
+        fired = []
+
+        def trial_then_end(self, trial_id):
+            row = real_trial(self, trial_id)
+            if trial_id == tid and not fired:
+                fired.append(True)
+                h.set_state("estopped", ended_at=time.time(), ended_by="estop", summary={"ended_by": "estop"})
+            return row
+        monkeypatch.setattr(Store, "trial", trial_then_end)
+        st = c.get(f"/trials/{tid}").json()
+        assert fired
+        assert (st["state"], st["summary"]) in (("created", None), ("estopped", {"ended_by": "estop"})), st
+        st = c.get(f"/trials/{tid}").json()
+        assert st["state"] == "estopped" and st["summary"] == {"ended_by": "estop"}
