@@ -20,6 +20,7 @@ import numpy as np
 from .mocap_emulation import Sensing
 
 FOUR_PI = 4.0 * math.pi
+PUSH_RULES = ("occlusion", "towards-goal", "towards-goal-contact")
 # |cross product| (m^2) below which a point counts as on a line: collinear
 # points must not be classified by rounding noise (a heading-dependent
 # rounding flipped the circling direction and made replays diverge).
@@ -57,8 +58,8 @@ class GRFParams:
     def __post_init__(self):
         if self.saturation not in ("linf", "euclidean"):
             raise ValueError(f"saturation must be 'linf' or 'euclidean', got {self.saturation!r}")
-        if self.push_rule not in ("occlusion", "towards-goal", "towards-goal-contact"):
-            raise ValueError(f"push_rule must be 'occlusion' or 'towards-goal', got {self.push_rule!r}")
+        if self.push_rule not in PUSH_RULES:
+            raise ValueError(f"push_rule must be one of {', '.join(PUSH_RULES)}, got {self.push_rule!r}")
         for name in ("sensing_radius_m", "horizon_s", "vmax_mps", "mass", "proposal_std_mps"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
@@ -289,13 +290,10 @@ def energies(sensing: Sensing, samples: np.ndarray, params: GRFParams,
                 raise ValueError(f"push_rule {P.push_rule!r} needs the object's centre in the sensing")
             if P.push_rule == "towards-goal":
                 cx, cy = c[0] - px, c[1] - py                     # (N, S) robot -> centre
-            else:
-                near = _nearest_points(op, pos, rows, starts)     # (N, 2) contact point per robot
-                cx = np.zeros(n)
-                cy = np.zeros(n)
-                cx[srows] = near[:, 0] - pos[srows, 0]
-                cy[srows] = near[:, 1] - pos[srows, 1]
-                cx, cy = cx[:, None], cy[:, None]
+            else:                                                 # robot -> its contact point, (N, 1)
+                u = np.zeros((n, 2))
+                u[srows] = _nearest_points(op, pos, rows, starts) - pos[srows]
+                cx, cy = u[:, 0:1], u[:, 1:2]
             circle |= ((g[0] - c[0]) * cx + (g[1] - c[1]) * cy
                        <= P.push_goal_margin_m * np.sqrt(cx * cx + cy * cy))
         pushing = ~circle & has[:, None]

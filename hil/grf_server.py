@@ -30,7 +30,7 @@ from starlette.websockets import WebSocketDisconnect
 from .calibration_jobs import KINDS, JobManager
 from .lab_config import LabConfig, LabConfigError, is_loopback, parse_lab_config
 from .store import Store
-from .trial_manager import FINAL_STATES, Hub, ManagerError, TrialManager, TrialRequest, _jsonable
+from .trial_manager import Hub, ManagerError, TrialManager, TrialRequest, _jsonable, displayed_state
 
 MAX_BODY_BYTES = 1 << 20           # JSON bodies
 MAX_UPLOAD_BYTES = 64 << 20        # pose recordings
@@ -327,8 +327,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
         out = []
         for t in store.trials(limit):
             h = manager.handles.get(t["id"])
-            state = h.state if h and t["state"] not in FINAL_STATES else t["state"]
-            out.append({"id": t["id"], "mode": t["mode"], "state": state,
+            out.append({"id": t["id"], "mode": t["mode"],
+                        "state": displayed_state(t["state"], h.state if h else None),
                         "created_at": t["created_at"], "ended_by": t["ended_by"]})
         return out
 

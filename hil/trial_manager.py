@@ -44,6 +44,14 @@ WRITER_DRAIN_S = 30.0         # how long a hardware trial's end waits for its qu
 FINAL_STATES = ("finished", "stopped", "estopped", "failed", "aborted")
 
 
+def displayed_state(row_state: str, live_state: str | None) -> str:
+    """A trial's state for clients: the stored row's once it is final (it then
+    holds the summary and error too), else the live handle's, which may be a
+    step ahead ("starting").  Read ``live_state`` before the row: the handle
+    changes only after its row is written."""
+    return row_state if live_state is None or row_state in FINAL_STATES else live_state
+
+
 class ManagerError(Exception):
     status = 400
 
@@ -700,7 +708,8 @@ class TrialManager:
         rec = self.store.trial(trial_id)
         if rec is None:
             raise NotFound(f"no trial {trial_id}")
-        out = {"id": rec["id"], "mode": rec["mode"], "state": rec["state"], "created_at": rec["created_at"],
+        out = {"id": rec["id"], "mode": rec["mode"], "state": displayed_state(rec["state"], live_state),
+               "created_at": rec["created_at"],
                "started_at": rec["started_at"], "ended_at": rec["ended_at"], "ended_by": rec["ended_by"],
                "error": rec["error"], "request": rec["request"], "summary": rec["summary"],
                "ticks": self.store.tick_count(trial_id) if h is None else h.ticks,
@@ -708,10 +717,6 @@ class TrialManager:
                "files": {k: (self.trial_dir(trial_id) / f).is_file()
                          for k, f in (("poses_csv", "poses.csv"), ("recording_rrd", "trial.rrd"))}}
         if h is not None:
-            # once the row is final it is the whole truth (state with its
-            # summary); before that the handle may be a step ahead ("starting")
-            if rec["state"] not in FINAL_STATES:
-                out["state"] = live_state
             out["live"] = h.live()
         return out
 

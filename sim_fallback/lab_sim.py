@@ -75,9 +75,7 @@ class LabSim:
                  pose_key_file: str | None = None):
         self.world = world
         self.pose_key_file = pose_key_file
-        self._pose_key = None
-        if pose_key_file is not None:
-            self._pose_key = read_pose_key(pose_key_file)
+        self._pose_key = read_pose_key(pose_key_file) if pose_key_file is not None else None
         a = world.get("arena", {})
         self.arena = Arena(float(a.get("width_m", 2.0)), float(a.get("height_m", 2.0)),
                            tuple(as_outline(o) for o in a.get("obstacles") or ()))

@@ -16,7 +16,7 @@ from hil.grf_server import ServerSettings, create_app
 from hil.lab_config import parse_lab_config
 from hil.store import Store
 from sim_fallback.lab_sim import LabSim
-from test_server_util import csv_rows, free_port, lab_world, wait_for
+from test_server_util import csv_rows, free_port, lab_world, robots_moving, trial_state, wait_ended, wait_for
 
 STALL_S = 0.8                     # longer than the links' 0.5 s deadman
 
@@ -29,19 +29,6 @@ def lab():
     sim.close()
 
 
-def _state(c, tid):
-    return c.get(f"/trials/{tid}").json()
-
-
-def _ended(c, tid, timeout_s):
-    return wait_for(lambda: (lambda s: s if s["state"] in ("finished", "stopped", "estopped", "failed")
-                             else None)(_state(c, tid)), timeout_s, 0.1, f"trial {tid} to end")
-
-
-def _moving(sim):
-    return any(l != 0 or r != 0 for l, r in sim.commanded().values())
-
-
 def test_a_stalled_store_delays_the_record_not_the_ticks(lab, tmp_path, monkeypatch):
     sim, cfg = lab
     original = Store.add_metrics
@@ -52,12 +39,12 @@ def test_a_stalled_store_delays_the_record_not_the_ticks(lab, tmp_path, monkeypa
     monkeypatch.setattr(Store, "add_metrics", slow_add_metrics)
     with TestClient(create_app(ServerSettings(cfg, data_dir=tmp_path / "data"))) as c:
         tid = c.post("/trials", json={"mode": "hardware", "goal": [0.65, 0.0], "start": True}).json()["id"]
-        wait_for(lambda: _state(c, tid)["state"] == "running", 15, what="running")
+        wait_for(lambda: trial_state(c, tid)["state"] == "running", 15, what="running")
         time.sleep(3.0)
         assert c.post(f"/trials/{tid}/stop").status_code == 200
-        st = _ended(c, tid, 60)
+        st = wait_ended(c, tid, 60)
         time.sleep(0.3)
-        assert not _moving(sim)
+        assert not robots_moving(sim)
     s = st["summary"]
     jit, ran = s["tick_jitter"], s["tick_jitter"]["n"]
     print(f"store stalled {STALL_S} s per write: tick jitter p99 {jit['p99_ms']:.1f} ms over {ran} ticks; "
@@ -90,10 +77,10 @@ def test_a_failing_store_fails_the_trial_and_stops_the_robots(lab, tmp_path, mon
         tid = c.post("/trials", json={"mode": "hardware", "goal": [0.65, 0.0], "start": True}).json()["id"]
         wait_for(lambda: writes["failed_at"] is not None, 30, what="the store to fail")
         t_fail = writes["failed_at"]
-        st = _ended(c, tid, 10)
+        st = wait_ended(c, tid, 10)
         stops = wait_for(lambda: (lambda d: d if all(d.values()) else None)(sim.stopped_at(t_fail)), 2,
                          what="every robot stopped")
         time.sleep(0.3)
-        assert not _moving(sim)
+        assert not robots_moving(sim)
     print(f"store failed: every robot stopped {(max(stops.values()) - t_fail) * 1e3:.0f} ms later")
     assert st["state"] == "failed" and "recording failed" in st["error"] and "disk full" in st["error"], st

@@ -11,8 +11,8 @@ import pytest
 from websockets.sync.client import connect
 
 from sim_fallback.lab_sim import LabSim
-from test_server_util import (Server, csv_rows, free_port, lab_world, recv_json, trial_state, wait_ended,
-                              wait_for, ws_url)
+from test_server_util import (Server, csv_rows, free_port, lab_world, recv_json, robots_moving, trial_state,
+                              wait_ended, wait_for, ws_url)
 import socket
 
 
@@ -24,10 +24,6 @@ def lab(tmp_path):
     sim.close()
 
 
-def _moving(sim):
-    return any(l != 0 or r != 0 for l, r in sim.commanded().values())
-
-
 def test_hardware_trial_estop_within_one_tick_and_second_refused(lab, tmp_path):
     sim, cfg = lab
     with Server(tmp_path / "data", cfg) as srv:
@@ -36,7 +32,7 @@ def test_hardware_trial_estop_within_one_tick_and_second_refused(lab, tmp_path):
         assert r.status_code == 201, r.text
         tid = r.json()["id"]
         wait_for(lambda: trial_state(c, tid)["state"] == "running", 15, what="running")
-        wait_for(lambda: _moving(sim) and trial_state(c, tid)["ticks"] > 10, 15, what="robots moving")
+        wait_for(lambda: robots_moving(sim) and trial_state(c, tid)["ticks"] > 10, 15, what="robots moving")
         # a second hardware trial is refused while this one runs
         r2 = c.post("/trials", json={"mode": "hardware", "goal": [0.65, 0.0], "start": True})
         assert r2.status_code == 409 and "hardware trial" in r2.json()["detail"], r2.text
@@ -56,7 +52,7 @@ def test_hardware_trial_estop_within_one_tick_and_second_refused(lab, tmp_path):
         st = wait_ended(c, tid, 10)
         assert st["state"] == "estopped"
         time.sleep(0.3)
-        assert not _moving(sim)
+        assert not robots_moving(sim)
         jit = st["summary"]["tick_jitter"]
         print(f"tick jitter p50 {jit['p50_ms']:.2f} ms p99 {jit['p99_ms']:.2f} ms over {jit['n']} ticks")
         # the refused trial can start now
@@ -66,7 +62,7 @@ def test_hardware_trial_estop_within_one_tick_and_second_refused(lab, tmp_path):
         assert c.post(f"/trials/{tid2}/stop").status_code == 200
         assert wait_ended(c, tid2, 10)["state"] == "stopped"
         time.sleep(0.3)
-        assert not _moving(sim)
+        assert not robots_moving(sim)
 
 
 def test_sigkill_keeps_every_tick_and_restart_aborts_and_stops_robots(lab, tmp_path):
@@ -90,7 +86,7 @@ def test_sigkill_keeps_every_tick_and_restart_aborts_and_stops_robots(lab, tmp_p
                 pass
         th = threading.Thread(target=watch, daemon=True)
         th.start()
-        wait_for(lambda: seen["tick"] >= 30 and _moving(sim), 20, what="30 ticks seen with robots moving")
+        wait_for(lambda: seen["tick"] >= 30 and robots_moving(sim), 20, what="30 ticks seen with robots moving")
         last_seen = seen["tick"]
         srv.kill()
         t_kill = time.monotonic()
@@ -99,7 +95,7 @@ def test_sigkill_keeps_every_tick_and_restart_aborts_and_stops_robots(lab, tmp_p
         srv.stop()
     # robots keep their last command (as real e-pucks do) until someone stops them
     time.sleep(0.3)
-    assert _moving(sim), "robots stopped by themselves: the test cannot show the restart stops them"
+    assert robots_moving(sim), "robots stopped by themselves: the test cannot show the restart stops them"
     db = sqlite3.connect(str(data / "trials.sqlite"))
     ticks = [r[0] for r in db.execute("SELECT tick FROM metrics WHERE trial_id=? ORDER BY tick", (tid,))]
     state = db.execute("SELECT state FROM trials WHERE id=?", (tid,)).fetchone()[0]
@@ -122,7 +118,7 @@ def test_sigkill_keeps_every_tick_and_restart_aborts_and_stops_robots(lab, tmp_p
         assert tid in c.get("/api").json()["recovery"]["aborted"]
         stops = sim.stopped_at(t_restart)
         assert all(stops.values()), stops
-        assert not _moving(sim)
+        assert not robots_moving(sim)
         ev = [e["text"] for e in c.get(f"/trials/{tid}/events").json()]
         assert any("aborted" in e for e in ev) and any("stop sent" in e for e in ev)
         print(f"restart: robots stopped {max(stops.values()) - t_kill:.2f} s after the kill "
@@ -153,18 +149,18 @@ def test_signed_pose_source_drives_only_on_frames_signed_with_the_lab_key(tmp_pa
             if not same_key:
                 st = wait_ended(c, tid, 20)
                 assert st["state"] == "failed" and "datagrams rejected" in st["error"], st
-                assert not _moving(sim)
+                assert not robots_moving(sim)
                 return
             wait_for(lambda: trial_state(c, tid)["ticks"] > 15, 20, what="ticks")
             moved = False
             deadline = time.monotonic() + 3.0
             while time.monotonic() < deadline and not moved:
-                moved = _moving(sim)
+                moved = robots_moving(sim)
                 time.sleep(0.05)
             assert moved
             assert c.post(f"/trials/{tid}/stop").status_code == 200
             wait_ended(c, tid, 10)
             time.sleep(0.3)
-            assert not _moving(sim)
+            assert not robots_moving(sim)
     finally:
         sim.close()

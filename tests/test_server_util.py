@@ -91,6 +91,11 @@ def wait_for(pred, timeout_s: float, every_s: float = 0.05, what: str = "conditi
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
+def robots_moving(sim) -> bool:
+    """Whether any robot of a lab simulator has non-zero wheel speeds."""
+    return any(l != 0 or r != 0 for l, r in sim.commanded().values())
+
+
 def trial_state(c: httpx.Client, tid: int) -> dict:
     return c.get(f"/trials/{tid}").json()
 

@@ -13,14 +13,9 @@ from hypothesis import given, settings, strategies as st
 from hil.hardware import (UdpJsonSource, open_pose_source, read_pose_key, sign_pose_datagram,
                           verify_pose_datagram)
 from hil.lab_config import parse_lab_config
+from test_server_util import free_port
 
 KEY = b"0123456789abcdef-lab-key"
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def frame(t: float, x: float = 0.1) -> bytes:
@@ -43,7 +38,7 @@ def collect(src: UdpJsonSource, n: int, timeout_s: float = 5.0) -> list:
 
 
 def test_only_signed_fresh_datagrams_are_accepted():
-    port = free_udp_port()
+    port = free_port(socket.SOCK_DGRAM)
     src = UdpJsonSource("127.0.0.1", port, timeout_s=0.05, key=KEY)
     out, done, th = collect(src, 2)
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -68,7 +63,7 @@ def test_only_signed_fresh_datagrams_are_accepted():
 
 
 def test_unsigned_source_still_accepts_plain_json():
-    port = free_udp_port()
+    port = free_port(socket.SOCK_DGRAM)
     src = UdpJsonSource("127.0.0.1", port, timeout_s=0.05)
     out, done, th = collect(src, 1)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
@@ -106,7 +101,7 @@ def test_key_file_errors_are_clear(tmp_path):
 def test_lab_configuration_names_the_key_file(tmp_path):
     key = tmp_path / "pose.key"
     key.write_bytes(KEY)
-    port = free_udp_port()
+    port = free_port(socket.SOCK_DGRAM)
     cfg = parse_lab_config({"pose_source": {"kind": "udp-json", "port": port, "key_file": str(key)}})
     src = open_pose_source(cfg)
     try:
