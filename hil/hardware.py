@@ -141,7 +141,7 @@ def open_pose_source(cfg: LabConfig) -> PoseSource:
         return UdpJsonSource(ps.host, ps.port, key=read_pose_key(ps.key_file) if ps.key_file else None)
     if ps.kind == "natnet":
         from .sources.natnet_live import NatNetSource
-        return NatNetSource(server_address=ps.server_address or ps.host)
+        return NatNetSource.from_config(ps)
     if ps.kind == "camera":
         return open_camera_source(cfg)
     raise ValueError("the lab configuration has no pose source (pose_source.kind is 'none')")

@@ -146,10 +146,30 @@ class PoseSourceModel(_Strict):
     host: str = Field("127.0.0.1", max_length=253)
     port: int = Field(5005, ge=1, le=65535)
     server_address: Optional[str] = Field(None, max_length=253, description="NatNet: Motive's address")
+    local_interface: Optional[str] = Field(
+        None, max_length=253, description="NatNet: this machine's address on Motive's network "
+                                          "(default 127.0.0.1 for a loopback server, else any)")
+    multicast: bool = Field(False, description="NatNet: Motive's transmission type is multicast "
+                                               "(default unicast)")
+    multicast_address: str = Field("239.255.42.99", max_length=15, description="NatNet: multicast group")
+    command_port: int = Field(1510, ge=1, le=65535, description="NatNet: Motive's command port")
+    data_port: int = Field(1511, ge=1, le=65535, description="NatNet: Motive's data port (multicast)")
+    keepalive_s: float = Field(1.0, ge=0.1, le=10, description="NatNet unicast: keep-alive period")
     key_file: Optional[str] = Field(None, max_length=1024,
                                     description="udp-json: file with the shared key; datagrams must be "
                                                 "signed with it (HMAC-SHA256)")
     stale_after_s: float = Field(0.5, gt=0, le=10)
+
+    @field_validator("multicast_address")
+    @classmethod
+    def _is_multicast(cls, v):
+        try:
+            ok = ipaddress.IPv4Address(v).is_multicast
+        except ValueError:
+            ok = False
+        if not ok:
+            raise ValueError(f"{v!r} is not an IPv4 multicast address (224.0.0.0/4)")
+        return v
 
 
 class LabConfig(_Strict):

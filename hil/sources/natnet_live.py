@@ -15,12 +15,22 @@ into our :class:`~hil.model.Frame`:
 * Poses go through the same :class:`~hil.sources.motive_csv.FloorTransform`
   as the CSV reader (Motive streams Y-up metres by default).
 
-The client is driven from one background thread of ours with
-``update_sync()`` (not ``run_async()``), so a packet it cannot decode is
-counted in :attr:`NatNetSource.decode_errors` instead of killing a receive
-thread.  Unicast is the default; the data socket that ``natnet`` opens in
-unicast mode is bound to an ephemeral port and unused: Motive sends unicast
-frames back to the command socket.
+The client's sockets are driven from one background thread of ours: it
+blocks in ``select`` on the command and data sockets (timeout 0.1 s, no
+polling) and hands each datagram to the client's decoder, so a packet it
+cannot decode is counted in :attr:`NatNetSource.decode_errors` instead of
+killing a receive thread.  ``natnet``'s own loops (``update_sync`` /
+``run_async``) send a keep-alive per received packet or per 0.1 s poll; we
+send one every ``keepalive_s`` (1 s) in unicast, none in multicast, as the
+NatNet SDK does.  Unicast is the default; the data socket that ``natnet``
+opens in unicast mode is bound to an ephemeral port and unused: Motive sends
+unicast frames back to the command socket.  Multicast: frames arrive on the
+data socket bound to the group and data port, joined on ``local_interface``.
+
+Figures (:meth:`NatNetSource.stats`): frames received / dropped, frame rate
+over the last second, Motive's latency (camera mid-exposure to transmit,
+from the frame's high-resolution stamps and the clock frequency in
+SERVERINFO), keep-alives sent per second, decode errors.
 
 Known limits of natnet 0.3.0 (see the report in the repository history):
 it prints warnings to stdout; its ``read_uint64`` uses the native ``L``
@@ -33,7 +43,12 @@ from __future__ import annotations
 
 import math
 import queue
+import select
+import socket
+import struct
 import threading
+import time
+from collections import deque
 from typing import Callable, Iterator
 
 from hil.model import BodyPose, Frame
@@ -66,6 +81,16 @@ def _load_natnet():
     return natnet
 
 
+def _is_loopback(host: str) -> bool:
+    import ipaddress
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 def frame_from_natnet(df, names: dict[int, str], transform: FloorTransform) -> Frame:
     """Convert a ``natnet.DataFrame`` into a Frame (rigid bodies only)."""
     bodies = {}
@@ -94,23 +119,44 @@ class NatNetSource(PoseSource):
     ``max_queue`` buffered; older ones are dropped when the consumer is slow)
     until :meth:`close`, or until no frame has arrived for ``idle_timeout_s``
     (if given).  :meth:`latest` returns the newest frame without blocking.
+
+    Parameter names follow the lab configuration (``server_address``,
+    ``local_interface``, ``multicast``, ``multicast_address``,
+    ``command_port``, ``data_port``); ``server_ip`` / ``local_ip`` /
+    ``use_multicast`` are accepted as the older spellings.
     """
 
-    def __init__(self, server_ip: str = "127.0.0.1", local_ip: str = "127.0.0.1", *,
-                 command_port: int = 1510, data_port: int = 1511, use_multicast: bool = False,
+    def __init__(self, server_address: str | None = None, local_interface: str | None = None, *,
+                 command_port: int = 1510, data_port: int = 1511, multicast: bool | None = None,
                  multicast_address: str = "239.255.42.99",
                  transform: FloorTransform | None = None, connect_timeout_s: float = 5.0,
-                 poll_s: float = 0.001, max_queue: int = 256,
+                 keepalive_s: float = 1.0, max_queue: int = 256,
                  idle_timeout_s: float | None = None, request_modeldef: bool = True,
-                 client_factory: Callable | None = None):
+                 client_factory: Callable | None = None,
+                 server_ip: str | None = None, local_ip: str | None = None,
+                 use_multicast: bool | None = None, clock: Callable[[], float] = time.monotonic):
+        server = server_address if server_address is not None else (server_ip or "127.0.0.1")
+        local = local_interface if local_interface is not None else (local_ip or "127.0.0.1")
+        mc = multicast if multicast is not None else bool(use_multicast)
+        if not (0.05 <= float(keepalive_s) <= 10.0):
+            raise ValueError(f"keepalive_s must be in [0.05, 10] s, got {keepalive_s}")
+        self.server_address, self.local_interface, self.multicast = server, local, mc
+        self.command_port, self.data_port = int(command_port), int(data_port)
         self.transform = transform or FloorTransform()
         self.idle_timeout_s = idle_timeout_s
+        self.keepalive_s = float(keepalive_s)
         self.names: dict[int, str] = {}
         self.decode_errors = 0
         self.last_error: BaseException | None = None
         self.frames_received = 0
         self.frames_dropped = 0
-        self._poll_s = poll_s
+        self.keepalives_sent = 0
+        self.clock_hz: int | None = None
+        self._clock = clock
+        self._t_open = clock()
+        self._arrivals: deque[float] = deque(maxlen=4096)
+        self._latencies: deque[float] = deque(maxlen=1024)
+        self._stamps: deque[tuple[int, int, int]] = deque(maxlen=8192)
         self._q: queue.Queue[Frame] = queue.Queue(maxsize=max(1, max_queue))
         self._latest: Frame | None = None
         self._stop = threading.Event()
@@ -119,25 +165,58 @@ class NatNetSource(PoseSource):
             nn = _load_natnet()
             client_factory = nn.NatNetClient
         self._client = client_factory(
-            server_ip_address=server_ip, local_ip_address=local_ip,
-            multicast_address=multicast_address, command_port=command_port,
-            data_port=data_port, use_multicast=use_multicast)
+            server_ip_address=server, local_ip_address=local,
+            multicast_address=multicast_address, command_port=self.command_port,
+            data_port=self.data_port, use_multicast=mc)
         self._client.on_data_frame_received_event.handlers.append(self._on_frame)
         self._client.on_data_description_received_event.handlers.append(self._on_desc)
         try:
             self._client.connect(timeout=connect_timeout_s)
         except TimeoutError:
             raise NatNetConnectError(
-                f"no NatNet server answered at {server_ip}:{command_port} within "
+                f"no NatNet server answered at {server}:{command_port} within "
                 f"{connect_timeout_s} s (is Motive streaming, unicast/multicast as configured?)"
             ) from None
+        self._socks = self._client_sockets()
         info = self._client.server_info
         self.server_name = getattr(info, "application_name", None)
         self.protocol_version = str(self._client.protocol_version)
         if request_modeldef:
             self._client.request_modeldef()
+        if not mc:
+            # a second CONNECT: natnet consumed the first SERVERINFO itself; this one
+            # reaches our reader, which takes the clock frequency from it
+            self._client.send_request(0)
+        self._next_keepalive = clock()
         self._thread = threading.Thread(target=self._run, name="natnet-rx", daemon=True)
         self._thread.start()
+
+    @classmethod
+    def from_config(cls, ps, **kw) -> "NatNetSource":
+        """The source a lab configuration's ``pose_source`` section (kind natnet) names."""
+        server = ps.server_address or ps.host
+        local = ps.local_interface
+        if local is None:
+            local = "127.0.0.1" if _is_loopback(server) else "0.0.0.0"
+        return cls(server_address=server, local_interface=local, multicast=ps.multicast,
+                   multicast_address=ps.multicast_address, command_port=ps.command_port,
+                   data_port=ps.data_port, keepalive_s=ps.keepalive_s, **kw)
+
+    def _client_sockets(self):
+        """The client's (data, command) sockets and its message decoder.
+
+        natnet 0.3's receive loops send a keep-alive per packet / per poll, so we
+        read its sockets ourselves and feed its decoder (private names, pinned
+        to natnet 0.3.x; a fake client may offer the same three)."""
+        c = self._client
+        try:
+            data = getattr(c, "_NatNetClient__data_socket")
+            cmd = getattr(c, "_NatNetClient__command_socket")
+            self._process = getattr(c, "_NatNetClient__process_message")
+        except AttributeError:
+            raise NatNetUnavailable("this 'natnet' version does not expose the sockets the adapter "
+                                    "reads; install 'natnet>=0.3,<0.4'") from None
+        return data, cmd
 
     # callbacks (run in our receive thread)
     def _on_desc(self, desc) -> None:
@@ -150,7 +229,15 @@ class NatNetSource(PoseSource):
         with self._lock:
             names = dict(self.names)
         fr = frame_from_natnet(df, names, self.transform)
+        now = self._clock()
         self.frames_received += 1
+        self._arrivals.append(now)
+        sx = df.suffix
+        mid, tx = getattr(sx, "stamp_camera_mid_exposure", None), getattr(sx, "stamp_transmit", None)
+        if mid is not None and tx is not None:
+            self._stamps.append((time.monotonic_ns(), int(mid), int(tx)))
+            if self.clock_hz and tx >= mid:
+                self._latencies.append((tx - mid) / self.clock_hz)
         self._latest = fr
         while True:
             try:
@@ -163,14 +250,73 @@ class NatNetSource(PoseSource):
                 except queue.Empty:
                     pass
 
+    def _packet(self, data: bytes) -> None:
+        if len(data) >= 4 and data[0] == 1 and data[1] == 0 and len(data) >= 4 + 264 + 8:
+            # SERVERINFO's sSender_Server tail: the high-resolution clock frequency
+            hz = struct.unpack_from("<Q", data, 4 + 264)[0]
+            self.clock_hz = int(hz) if hz > 0 else None
+        try:
+            self._process(_packet_buffer(data))
+        except Exception as exc:  # a packet natnet could not decode
+            self.decode_errors += 1
+            self.last_error = exc
+
+    def _send_keepalive(self) -> None:
+        try:
+            self._client.send_request(10)   # NAT_KEEPALIVE
+            self.keepalives_sent += 1
+        except OSError as exc:
+            self.last_error = exc
+
     def _run(self) -> None:
+        socks = list(self._socks)
         while not self._stop.is_set():
+            now = self._clock()
+            if not self.multicast and now >= self._next_keepalive:
+                self._send_keepalive()
+                self._next_keepalive = now + self.keepalive_s
+            wait = 0.1 if self.multicast else min(0.1, max(0.0, self._next_keepalive - now))
             try:
-                self._client.update_sync()
-            except Exception as exc:  # a packet natnet could not decode
-                self.decode_errors += 1
-                self.last_error = exc
-            self._stop.wait(self._poll_s)
+                ready, _, _ = select.select(socks, [], [], wait)
+            except (OSError, ValueError):
+                return  # sockets closed
+            for s in ready:
+                for _ in range(1024):    # drain what is queued, then block again
+                    try:
+                        data = s.recv(65536)
+                    except (BlockingIOError, InterruptedError, socket.timeout):
+                        break
+                    except OSError:
+                        return
+                    if data:
+                        self._packet(data)
+
+    # figures
+    def stats(self) -> dict:
+        """Frame rate (last second), Motive latency, keep-alives per second, counters."""
+        now = self._clock()
+        arr = list(self._arrivals)
+        recent = [t for t in arr if now - t <= 1.0]
+        rate = None
+        if len(recent) >= 2 and recent[-1] > recent[0]:
+            rate = (len(recent) - 1) / (recent[-1] - recent[0])
+        lat = sorted(self._latencies)
+        el = max(now - self._t_open, 1e-9)
+        return {"kind": "natnet", "server": self.server_name, "natnet_version": self.protocol_version,
+                "address": f"{self.server_address}:{self.command_port}",
+                "mode": "multicast" if self.multicast else "unicast",
+                "frames_received": self.frames_received, "frames_dropped": self.frames_dropped,
+                "decode_errors": self.decode_errors, "frame_rate_hz": rate,
+                "latency_s": lat[len(lat) // 2] if lat else None,
+                "latency_p99_s": lat[min(len(lat) - 1, int(0.99 * len(lat)))] if lat else None,
+                "last_frame_age_s": (now - arr[-1]) if arr else None,
+                "keepalives_sent": self.keepalives_sent, "keepalives_per_s": self.keepalives_sent / el}
+
+    def recent_stamps(self) -> list[tuple[int, int, int]]:
+        """(arrival time.monotonic_ns, mid-exposure stamp, transmit stamp) of recent frames;
+        with a server on this host whose stamps are ``monotonic_ns`` ticks (the twin),
+        arrival - transmit is the transport latency."""
+        return list(self._stamps)
 
     # consumer side
     def latest(self) -> Frame | None:
@@ -180,13 +326,13 @@ class NatNetSource(PoseSource):
     def read(self, timeout_s: float | None = None) -> Frame | None:
         """Next buffered frame, waiting up to ``timeout_s`` (None: forever, until closed)."""
         step = 0.05
-        waited = 0.0
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while not self._closed:
             try:
-                return self._q.get(timeout=step)
+                wait = step if deadline is None else max(0.0, min(step, deadline - time.monotonic()))
+                return self._q.get(timeout=wait)
             except queue.Empty:
-                waited += step
-                if timeout_s is not None and waited >= timeout_s:
+                if deadline is not None and time.monotonic() >= deadline:
                     return None
         return None
 
@@ -202,3 +348,8 @@ class NatNetSource(PoseSource):
         if self._thread.is_alive():
             self._thread.join(timeout=2.0)
         self._client.shutdown()
+
+
+def _packet_buffer(data: bytes):
+    from natnet.packet_buffer import PacketBuffer  # type: ignore
+    return PacketBuffer(data)
