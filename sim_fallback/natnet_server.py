@@ -190,7 +190,8 @@ def encode_frame(version, frame_number: int, rigid_bodies: Sequence[RigidBodySam
     if v >= (4, 1):
         p += _section(v, 0, b"")  # assets
     p += _section(v, len(mk), b"".join(
-        struct.pack("<i3ffhf", (bid << 16) | k, *m, 0.014, 0x04 | 0x08, 0.0002) for bid, k, m in mk))
+        struct.pack("<I3ffhf", ((bid & 0xFFFF) << 16) | k, *m, 0.014, 0x04 | 0x08, 0.0002)
+        for bid, k, m in mk))
     p += _section(v, 0, b"")  # force plates
     p += _section(v, 0, b"")  # devices
     tc = int(frame_number) & 0xFFFFFFFF

@@ -1,0 +1,107 @@
+"""NatNet source against the lab twin's NatNet server (loopback only).
+
+Runs the twin's server at --rate-hz (120) with --bodies rigid bodies (6: five
+robots and the object) for --seconds (60), our NatNetSource reading it in
+unicast (or --multicast), a consumer reading every frame as the trial runner
+would; prints frames sent / received, keep-alive packets per second (client
+and server side), the frame rate, Motive-side latency (mid-exposure ->
+transmit stamps) and the transport latency (transmit stamp -> frame decoded
+in our process; same host, same clock).
+
+Goals (exit status 1 when missed): received == sent (unicast; multicast:
+no gap in frame numbers), keep-alives <= 2 per second, p99 transport
+latency < 5 ms.
+
+    PYTHONPATH=. python bench/bench_natnet.py --seconds 60
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import threading
+import time
+
+import numpy as np
+
+from hil.sources.natnet_live import NatNetSource
+from sim_fallback.natnet_server import NatNetServer, RigidBodySample
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--rate-hz", type=float, default=120.0)
+    ap.add_argument("--bodies", type=int, default=6)
+    ap.add_argument("--multicast", action="store_true")
+    ap.add_argument("--version", default="3.1")
+    a = ap.parse_args(argv)
+    version = tuple(int(x) for x in a.version.split("."))
+    t0 = time.monotonic()
+
+    def provider():
+        t = time.monotonic() - t0
+        return [RigidBodySample(i + 1, (0.5 * math.cos(t + i), 0.05, 0.5 * math.sin(t + i)),
+                                (0.0, math.sin(t / 2), 0.0, math.cos(t / 2)), 0.0002, True)
+                for i in range(a.bodies)]
+
+    names = {i + 1: (f"epuck{i + 1}" if i < a.bodies - 1 else "object") for i in range(a.bodies)}
+    srv = NatNetServer(provider, names, rate_hz=a.rate_hz, multicast=a.multicast, version=version).start()
+    src = NatNetSource(server_address="127.0.0.1", local_interface="127.0.0.1", multicast=a.multicast,
+                       command_port=srv.command_port, data_port=srv.data_port, connect_timeout_s=3.0,
+                       max_queue=100_000)
+    consumed = []
+
+    def consume():
+        while True:
+            f = src.read(1.0)
+            if f is None:
+                return
+            consumed.append(f.index)
+    th = threading.Thread(target=consume, daemon=True)
+    th.start()
+    ka0, kc0, sent0, tstart = srv.keepalives_received, src.keepalives_sent, srv.frames_sent, time.monotonic()
+    time.sleep(a.seconds)
+    srv._stop.set()
+    elapsed = time.monotonic() - tstart
+    sent_at_stop = srv.frames_sent
+    ka_srv = (srv.keepalives_received - ka0) / elapsed
+    ka_cli = (src.keepalives_sent - kc0) / elapsed
+    time.sleep(0.3)
+    deadline = time.monotonic() + 3
+    while time.monotonic() < deadline and not a.multicast and src.frames_received < srv.frames_sent:
+        time.sleep(0.05)
+    stats = src.stats()
+    src.close()
+    th.join(3)
+    srv.close()
+    stamps = np.array(src.recent_stamps(), dtype=np.float64)
+    # the first second is left out of the latency: frames sent while natnet's
+    # connect() waits for SERVERINFO sit in the socket until our reader starts
+    warm = stamps[:, 0] >= stamps[0, 0] + 1e9 if len(stamps) else slice(None)
+    transit = (stamps[warm, 0] - stamps[warm, 2]) / 1e9 if len(stamps) else np.array([np.nan])
+    gaps = int(np.sum(np.diff(consumed) != 1)) if len(consumed) > 1 else 0
+    out = {
+        "seconds": round(elapsed, 2), "rate_hz": a.rate_hz, "bodies": a.bodies,
+        "mode": "multicast" if a.multicast else "unicast", "natnet": a.version,
+        "frames_sent": srv.frames_sent, "frames_received": src.frames_received,
+        "frames_consumed": len(consumed), "frame_number_gaps": gaps,
+        "frames_dropped": src.frames_dropped, "decode_errors": src.decode_errors,
+        "keepalives_per_s_client": round(ka_cli, 3), "keepalives_per_s_server": round(ka_srv, 3),
+        "frame_rate_hz_source": stats["frame_rate_hz"] and round(stats["frame_rate_hz"], 2),
+        "achieved_rate_hz": round((sent_at_stop - sent0) / elapsed, 2),
+        "latency_motive_s_median": stats["latency_s"],
+        "transport_latency_s_median": float(np.median(transit)),
+        "transport_latency_s_p99": float(np.percentile(transit, 99)),
+        "transport_latency_s_max": float(np.max(transit)),
+    }
+    print(json.dumps(out, indent=1))
+    ok = (gaps == 0 if a.multicast else src.frames_received == srv.frames_sent == len(consumed))
+    ok = ok and ka_cli <= 2.0 and out["transport_latency_s_p99"] < 0.005
+    print("OK" if ok else "GOAL MISSED")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
