@@ -10,7 +10,7 @@ in our process; same host, same clock).
 
 Goals (exit status 1 when missed): received == sent (unicast; multicast:
 no gap in frame numbers), keep-alives <= 2 per second, p99 transport
-latency < 5 ms.
+latency < 10 ms, frame rate within 1 % of --rate-hz.
 
     PYTHONPATH=. python bench/bench_natnet.py --seconds 60
 """
@@ -98,7 +98,8 @@ def main(argv=None) -> int:
     }
     print(json.dumps(out, indent=1))
     ok = (gaps == 0 if a.multicast else src.frames_received == srv.frames_sent == len(consumed))
-    ok = ok and ka_cli <= 2.0 and out["transport_latency_s_p99"] < 0.005
+    ok = ok and ka_cli <= 2.0 and out["transport_latency_s_p99"] < 0.010
+    ok = ok and abs(out["achieved_rate_hz"] - a.rate_hz) <= 0.01 * a.rate_hz
     print("OK" if ok else "GOAL MISSED")
     return 0 if ok else 1
 

@@ -395,8 +395,8 @@ class NatNetServer:
                 self._stop.wait(nxt - now)
                 continue
             nxt += period
-            if nxt < now - period:       # fell far behind: drop the missed ticks
-                nxt = now + period
+            if nxt < now - 0.25:         # stalled for long: drop the missed ticks
+                nxt = now + period       # (shorter stalls: catch up, keeping the rate)
             targets = self._targets()
             if not targets:
                 continue

@@ -47,7 +47,29 @@ from hil.sources.camera_model import (CameraIntrinsics, FloorHomography, FloorMa
 
 __all__ = ["MarkerSpec", "MarkerRegistry", "ArucoTracker", "TrackResult", "Detection",
            "VideoFrameSource", "normalise_ids", "fast_detector_parameters",
-           "rescue_detector_parameters"]
+           "rescue_detector_parameters", "aruco_dictionary", "DICTIONARY_NAMES",
+           "tracker_from_lab_config"]
+
+#: every predefined OpenCV ArUco / AprilTag dictionary, by name -> id
+DICTIONARY_NAMES: dict[str, int] = {
+    n: int(getattr(cv2.aruco, n)) for n in dir(cv2.aruco)
+    if n.startswith("DICT_") and isinstance(getattr(cv2.aruco, n), int)}
+
+
+def aruco_dictionary(dictionary) -> "cv2.aruco.Dictionary":
+    """A predefined dictionary from its name (``"DICT_6X6_250"``, case-insensitive,
+    the ``DICT_`` prefix optional), its OpenCV id, or a Dictionary (returned as is)."""
+    if isinstance(dictionary, cv2.aruco.Dictionary):
+        return dictionary
+    if isinstance(dictionary, str):
+        key = dictionary.strip().upper()
+        key = key if key.startswith("DICT_") else "DICT_" + key
+        ids = {n.upper(): i for n, i in DICTIONARY_NAMES.items()}
+        if key not in ids:
+            raise ValueError(f"unknown ArUco dictionary {dictionary!r}; predefined: "
+                             + ", ".join(sorted(n for n in DICTIONARY_NAMES if n == n.upper())))
+        dictionary = ids[key]
+    return cv2.aruco.getPredefinedDictionary(int(dictionary))
 
 
 def normalise_ids(ids) -> np.ndarray:
@@ -242,7 +264,8 @@ class ArucoTracker:
         ``offset_x_m``, ``offset_y_m``, ``heading_offset_rad``) measured by the
         calibration; overrides the registry's nominal offsets (the marker
         height stays the registry's unless the dict gives ``height_m``).
-    dictionary : ArUco dictionary id (DICT_4X4_100).
+    dictionary : predefined ArUco dictionary: a name ("DICT_6X6_250"), an
+        OpenCV id, or a ``cv2.aruco.Dictionary`` (default DICT_4X4_100).
     detector_params : ``cv2.aruco.DetectorParameters``; default
         :func:`fast_detector_parameters`.
     detect_scale : < 1 detects on a downscaled image and refines the corners
@@ -254,7 +277,16 @@ class ArucoTracker:
     rescue_rejected : re-read the detector's rejected candidates in small
         crops with :func:`rescue_detector_parameters` (at most
         ``max_rescue`` per image); recovers most markers the fast single
-        threshold pass misses for ~1 ms.
+        threshold pass misses for ~1 ms.  The rescue pass reads with a
+        permissive bit-error correction, so what it finds is trusted only
+        for a configured id (a body marker or a floor marker) and, for a
+        body marker read with corrected bits, only within
+        ``rescue_radius_m`` (plus the marker's offset on the body) of where
+        that body was last tracked, at most ``rescue_max_age_s`` before;
+        anything else is rejected ("rescue_unconfirmed"), so a body never
+        tracked is never rescued from a corrected read.  A rescued marker
+        that the same re-read without bit correction reads exactly counts as
+        a first-pass detection.
     max_fit_rms_frac : reject a body whose rigid-fit residual exceeds this
         fraction of its marker side (a mangled detection).
     report_missing : registered bodies not seen appear with valid=False (their
@@ -268,7 +300,7 @@ class ArucoTracker:
                  dictionary: int = cv2.aruco.DICT_4X4_100, detector_params=None,
                  refine_params=None, detect_scale: float = 1.0, arena_margin_m: float = 0.02,
                  roi="auto", rescue_rejected: bool = True, max_rescue: int = 40,
-                 rescue_params=None,
+                 rescue_params=None, rescue_radius_m: float = 0.1, rescue_max_age_s: float = 1.0,
                  max_fit_rms_frac: float = 0.15, report_missing: bool = True,
                  latency_window: int = 1000, clock: Callable[[], float] = time.perf_counter):
         self.registry = registry
@@ -280,7 +312,7 @@ class ArucoTracker:
             arena = Arena(float(arena[0]), float(arena[1]))
         self.arena = arena
         self.arena_margin_m = float(arena_margin_m)
-        self.dictionary = cv2.aruco.getPredefinedDictionary(dictionary)
+        self.dictionary = aruco_dictionary(dictionary)
         self.params = detector_params if detector_params is not None else fast_detector_parameters()
         self.detect_scale = float(detect_scale)
         if refine_params is None:
@@ -290,9 +322,24 @@ class ArucoTracker:
         self.max_fit_rms_frac = float(max_fit_rms_frac)
         self.rescue_rejected = bool(rescue_rejected)
         self.max_rescue = int(max_rescue)
-        self.rescue_detector = cv2.aruco.ArucoDetector(
-            self.dictionary, rescue_params if rescue_params is not None else rescue_detector_parameters())
+        rp = rescue_params if rescue_params is not None else rescue_detector_parameters()
+        self.rescue_detector = cv2.aruco.ArucoDetector(self.dictionary, rp)
+        # the same re-read without bit-error correction: a marker it reads exactly
+        # is as trustworthy as one of the first pass
+        exact = cv2.aruco.DetectorParameters()
+        for name in dir(rp):
+            if not name.startswith("_"):
+                try:
+                    setattr(exact, name, getattr(rp, name))
+                except (AttributeError, TypeError):
+                    pass
+        exact.errorCorrectionRate = 0.0
+        self.exact_detector = cv2.aruco.ArucoDetector(self.dictionary, exact)
         self.last_rescued = 0
+        self.rescue_radius_m = float(rescue_radius_m)
+        self.rescue_max_age_s = float(rescue_max_age_s)
+        self._rescued_ids: set[int] = set()   # rescued with corrected bits (need a prior)
+        self._last_tracked: dict[str, tuple[float, float, float]] = {}  # body -> (t, x, y)
         self.report_missing = bool(report_missing)
         self.clock = clock
         self.latencies_s: deque[float] = deque(maxlen=int(latency_window))
@@ -415,13 +462,17 @@ class ArucoTracker:
         ids = normalise_ids(ids)
         out = [np.asarray(c, np.float64).reshape(4, 2) for c in corners]
         self.last_rescued = 0
+        self._rescued_ids = set()
         if self.rescue_rejected and rejected is not None and len(rejected):
             out, ids = self._rescue(gray, rejected, out, ids)
         return out, ids
 
     def _rescue(self, gray, rejected, corners, ids):
-        """Re-read rejected candidate quads in crops around them."""
+        """Re-read rejected candidate quads in crops around them; only configured
+        ids are kept (the position check follows in :meth:`process_detailed`)."""
         have = set(int(i) for i in ids)
+        configured = set(self.registry.markers) | set(self.registry.floor_markers)
+        corrected: set[int] = set()
         h, w = gray.shape[:2]
         extra_c, extra_i = [], []
         for r in list(rejected)[: self.max_rescue]:
@@ -439,11 +490,17 @@ class ArucoTracker:
                 # the marker found must be the candidate, not a neighbour
                 if int(i) in have or np.linalg.norm(c.mean(axis=0) - centre) > 0.25 * pad + 2:
                     continue
+                if int(i) not in configured:
+                    continue
+                crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
+                if int(i) not in normalise_ids(self.exact_detector.detectMarkers(crop)[1]):
+                    corrected.add(int(i))
                 have.add(int(i))
                 extra_c.append(c)
                 extra_i.append(int(i))
         if extra_i:
             self.last_rescued = len(extra_i)
+            self._rescued_ids = corrected
             corners = corners + extra_c
             ids = np.concatenate([ids, np.asarray(extra_i, np.int64)])
         return corners, ids
@@ -533,6 +590,9 @@ class ArucoTracker:
                     if not self.arena.contains(cx, cy, margin=-self.arena_margin_m):
                         rejected.setdefault("outside_arena", []).append(i)
                         continue
+                if i in self._rescued_ids and not self._rescue_plausible(reg[i], fc, float(t)):
+                    rejected.setdefault("rescue_unconfirmed", []).append(i)
+                    continue
                 detections.append(Detection(i, reg[i].body, c, und[4 * k:4 * k + 4], fc))
 
         by_body: dict[str, list[Detection]] = {}
@@ -553,6 +613,7 @@ class ArucoTracker:
             pose = BodyPose(x, y, yaw, True)
             bodies[body] = pose
             self._last_pose[body] = pose
+            self._last_tracked[body] = (float(t), x, y)
 
         if self.report_missing:
             for body in self.registry.bodies:
@@ -571,6 +632,16 @@ class ArucoTracker:
         result = TrackResult(frame, latency, detections, rejected, fit_rms)
         self.last_result = result
         return result
+
+    def _rescue_plausible(self, spec: MarkerSpec, floor_corners, t: float) -> bool:
+        """A rescued marker counts only near where its body was last tracked, recently."""
+        last = self._last_tracked.get(spec.body)
+        if last is None or not (0.0 <= t - last[0] <= self.rescue_max_age_s):
+            return False
+        m = self.mount_for(spec)
+        cx, cy = np.asarray(floor_corners, float).mean(axis=0)
+        reach = self.rescue_radius_m + math.hypot(m.offset_x_m, m.offset_y_m)
+        return math.hypot(cx - last[1], cy - last[2]) <= reach
 
     def latency_summary(self) -> dict[str, float]:
         """Processing time over the recent frames: median, p99, max (seconds)."""

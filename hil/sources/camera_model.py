@@ -51,21 +51,57 @@ def _open_storage(path, mode):
     return fs
 
 
-def _read_mat(fs, key, required=True):
-    node = fs.getNode(key)
-    if node.empty():
-        if required:
-            raise KeyError(f"{key!r} missing in camera file")
-        return None
+def _node_array(node) -> np.ndarray | None:
+    """An opencv-matrix, a plain sequence, or a ROS-style {rows, cols, data} map."""
+    if node.isMap() and not node.getNode("data").empty():
+        data = node.getNode("data")
+        vals = np.array([data.at(i).real() for i in range(data.size())], dtype=np.float64)
+        rows, cols = node.getNode("rows"), node.getNode("cols")
+        if not rows.empty() and not cols.empty() and int(rows.real()) * int(cols.real()) == vals.size:
+            vals = vals.reshape(int(rows.real()), int(cols.real()))
+        return vals
     m = node.mat()
-    if m is None:  # a plain sequence rather than an opencv-matrix
+    if m is None and node.isSeq():  # a plain sequence rather than an opencv-matrix
         m = np.array([node.at(i).real() for i in range(node.size())])
-    return np.asarray(m, dtype=np.float64)
+    return None if m is None else np.asarray(m, dtype=np.float64)
+
+
+def _read_mat(fs, key, required=True, aliases=()):
+    for k in (key, *aliases):
+        node = fs.getNode(k)
+        if not node.empty():
+            m = _node_array(node)
+            if m is None:
+                raise KeyError(f"{k!r} in camera file is not a matrix or a list of numbers")
+            return m
+    if required:
+        raise KeyError(f"{key!r} missing in camera file")
+    return None
 
 
 def _read_real(fs, key, default=None):
     node = fs.getNode(key)
     return default if node.empty() else node.real()
+
+
+# names OpenCV's samples and tools (and ROS camera_info files) use
+_K_ALIASES = ("cameraMatrix", "camera_matrix_K", "K", "intrinsic_matrix")
+_DIST_ALIASES = ("dist_coeffs", "distCoeffs", "distortion_coeffs", "distortion", "D")
+
+
+def _read_size(fs):
+    """(width, height) from image_width/image_height, cameraResolution or
+    image_size / imageSize; None when the file does not say."""
+    w, h = _read_real(fs, "image_width"), _read_real(fs, "image_height")
+    if w is not None and h is not None:
+        return int(w), int(h)
+    for k in ("cameraResolution", "image_size", "imageSize", "resolution"):
+        node = fs.getNode(k)
+        if not node.empty():
+            a = _node_array(node)
+            if a is not None and a.size == 2:
+                return int(a.ravel()[0]), int(a.ravel()[1])
+    return None
 
 
 # --------------------------------------------------------------- intrinsics
@@ -77,6 +113,8 @@ class CameraIntrinsics:
     K: np.ndarray
     dist: np.ndarray = field(default_factory=lambda: np.zeros(5))
     size: tuple[int, int] = (1920, 1080)
+
+    size_from_file = True  # False: :meth:`load` estimated the size from the principal point
 
     def __post_init__(self):
         self.K = np.asarray(self.K, dtype=np.float64).reshape(3, 3)
@@ -136,17 +174,34 @@ class CameraIntrinsics:
 
     @staticmethod
     def load(path) -> "CameraIntrinsics":
+        """Read an intrinsics file: ours, or a standard OpenCV calibration file
+        (YAML or XML, as OpenCV's calibration tutorials and tools write it:
+        ``camera_matrix`` / ``cameraMatrix``, ``distortion_coefficients`` /
+        ``dist_coeffs``; ROS camera_info ``{rows, cols, data}`` maps too).
+        Without an image size in the file (``image_width`` / ``image_height``,
+        ``cameraResolution``) the size is taken from the principal point
+        (``2 cx + 1``, ``2 cy + 1``) and :attr:`size_from_file` is False."""
         fs = _open_storage(path, cv2.FILE_STORAGE_READ)
         try:
-            K = _read_mat(fs, "camera_matrix")
-            dist = _read_mat(fs, "distortion_coefficients", required=False)
-            w = _read_real(fs, "image_width")
-            h = _read_real(fs, "image_height")
+            K = _read_mat(fs, "camera_matrix", aliases=_K_ALIASES)
+            dist = _read_mat(fs, "distortion_coefficients", required=False, aliases=_DIST_ALIASES)
+            size = _read_size(fs)
         finally:
             fs.release()
-        if w is None or h is None:
-            raise KeyError("image_width / image_height missing in camera file")
-        return CameraIntrinsics(K, np.zeros(5) if dist is None else dist.ravel(), (int(w), int(h)))
+        if K.size != 9:
+            raise ValueError(f"{path}: camera_matrix has {K.size} values, not 3 x 3")
+        K = K.reshape(3, 3)
+        if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0 and K[2, 2] == 1.0):
+            raise ValueError(f"{path}: camera_matrix is not a camera matrix (fx, fy > 0, last row 0 0 1)")
+        dist = np.zeros(5) if dist is None else dist.ravel()
+        if dist.size not in (4, 5, 8, 12, 14) or not np.all(np.isfinite(dist)):
+            raise ValueError(f"{path}: distortion_coefficients must be 4, 5, 8, 12 or 14 finite numbers")
+        estimated = size is None
+        if estimated:
+            size = (int(round(2 * K[0, 2] + 1)), int(round(2 * K[1, 2] + 1)))
+        out = CameraIntrinsics(K, dist, size)
+        out.size_from_file = not estimated
+        return out
 
 
 # ------------------------------------------------------------------- poses
