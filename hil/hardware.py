@@ -163,9 +163,9 @@ class CameraPoseSource(PoseSource):
 
 def open_camera_source(cfg: LabConfig) -> PoseSource:
     """The camera pose source a lab configuration describes (tracking names:
-    marker ids as strings, as the body map expects)."""
-    from .sources.aruco_tracker import ArucoTracker, MarkerRegistry, VideoFrameSource
-    from .sources.camera_model import CameraIntrinsics, FloorHomography, MarkerMount
+    marker ids as strings, as the body map expects); dictionary and marker
+    sizes from ``markers:`` (:func:`hil.sources.aruco_tracker.tracker_from_lab_config`)."""
+    from .sources.aruco_tracker import VideoFrameSource, tracker_from_lab_config
 
     ps, cam = cfg.pose_source, cfg.camera
     if not ps.device:
@@ -173,25 +173,7 @@ def open_camera_source(cfg: LabConfig) -> PoseSource:
     if cam is None or not cam.intrinsics or not cam.floor:
         raise ValueError("camera.intrinsics and camera.floor: the camera source needs both calibration "
                          "files (hil calibrate camera / hil calibrate arena)")
-    side = cfg.markers.robot_side_m if cfg.markers else 0.045
-    height = cfg.markers.robot_height_m if cfg.markers else 0.05
-    reg = MarkerRegistry()
-    mounts = {}
-    for r in cfg.robots:
-        if r.marker_id is None:
-            raise ValueError(f"robots.{r.name}.marker_id: a camera-tracked robot needs a marker id")
-        name = str(r.marker_id)
-        reg.add_robot(name, r.marker_id, side_m=side, height_m=height)
-        m = r.marker_mount
-        if m is not None:
-            mounts[name] = MarkerMount(m.offset_x_m, m.offset_y_m, m.heading_offset_rad, m.height_m)
-    obj = cfg.objects[0]
-    if obj.marker_id is None:
-        raise ValueError("objects.0.marker_id: a camera-tracked object needs a marker id")
-    reg.add_object(str(obj.marker_id), [(obj.marker_id, MarkerMount(0.0, 0.0, 0.0, height))])
-    tracker = ArucoTracker(reg, intrinsics=CameraIntrinsics.load(cam.intrinsics),
-                           homography=FloorHomography.load(cam.floor),
-                           arena=(cfg.arena.width_m, cfg.arena.height_m), calibration=mounts)
+    tracker = tracker_from_lab_config(cfg)
     device = int(ps.device) if ps.device.isdigit() else ps.device
     return CameraPoseSource(VideoFrameSource(device, tracker).open())
 

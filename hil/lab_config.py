@@ -111,11 +111,29 @@ class CameraFilesModel(_Strict):
     floor: Optional[str] = Field(None, max_length=512)
 
 
+ARUCO_DICTIONARIES = tuple(f"DICT_{g}_{n}" for g in ("4X4", "5X5", "6X6", "7X7")
+                           for n in (50, 100, 250, 1000)) + (
+    "DICT_ARUCO_ORIGINAL", "DICT_APRILTAG_16h5", "DICT_APRILTAG_25h9", "DICT_APRILTAG_36h10",
+    "DICT_APRILTAG_36h11", "DICT_ARUCO_MIP_36h12")
+
+
 class MarkersModel(_Strict):
-    dictionary: str = Field("DICT_4X4_100", max_length=32)
+    dictionary: str = Field("DICT_4X4_100", max_length=32,
+                            description="a predefined OpenCV ArUco/AprilTag dictionary by name")
     robot_side_m: float = Field(0.045, gt=0, le=0.5)
     robot_height_m: float = Field(0.05, ge=0, le=1)
+    object_side_m: float = Field(0.05, gt=0, le=0.5, description="side of the object's marker")
     robot_ids: Optional[str] = Field(None, max_length=256)
+
+    @field_validator("dictionary")
+    @classmethod
+    def _known_dictionary(cls, v):
+        by_upper = {d.upper(): d for d in ARUCO_DICTIONARIES}
+        key = v.strip().upper()
+        key = key if key.startswith("DICT_") else "DICT_" + key
+        if key not in by_upper:
+            raise ValueError(f"unknown ArUco dictionary {v!r}; one of {', '.join(ARUCO_DICTIONARIES)}")
+        return by_upper[key]
 
 
 class RobotModel(_Strict):

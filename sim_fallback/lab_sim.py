@@ -27,9 +27,26 @@ In-process (tests)::
     sim.lab_config(pose_port=5005)               # a lab configuration dict for the server
     sim.close()
 
+Pose sources (``--pose-source``, or ``pose_source=`` in-process) -- what a
+real lab presents, on loopback only:
+
+* ``udp-json`` (default): the JSON datagrams above;
+* ``natnet``: a NatNet 3.1 server (:mod:`sim_fallback.natnet_server`) at
+  ``pose_rate_hz`` (world; 120 in this mode unless the world says otherwise),
+  one rigid body per robot (ids 1..N, named by their tracking names) and the
+  object (id N+1), in Motive's Y-up coordinates;
+* ``camera``: the overhead camera (:class:`sim_fallback.virtual_camera.VirtualCamera`:
+  floor markers at the arena corners, a marker on each robot (ids 10..) and
+  on the object (id 60), lens distortion, blur, noise) as an MJPEG stream on
+  ``http://127.0.0.1:PORT/stream.mjpg`` (:mod:`sim_fallback.camera_stream`).
+  World section ``camera: {dictionary: DICT_4X4_100, fps: 10, image_size:
+  [1920, 1080], robot_side_m: 0.045}``.  ``--write-lab`` also writes the
+  camera's intrinsics and floor homography (its factory calibration) next to
+  the lab file; ``hil calibrate arena`` can replace the floor file.
+
 As a process::
 
-    python -m sim_fallback.lab_sim world.yaml --write-lab lab.yaml
+    python -m sim_fallback.lab_sim world.yaml --pose-source natnet --write-lab lab.yaml
 
 prints ``{"ports": {...}}`` on one line once serving, writes a lab
 configuration for ``hil serve --config lab.yaml`` and runs until SIGTERM /
@@ -49,11 +66,12 @@ import time
 import numpy as np
 
 from hil.hardware import read_pose_key, sign_pose_datagram
-from hil.model import EPUCK1, EPUCK2, Arena, ObjectSpec, as_outline
+from hil.model import EPUCK1, EPUCK2, Arena, BodyPose, ObjectSpec, as_outline
 from sim_fallback.plant import Plant, PlantSettings
 from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, serve_pty
 
 FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2"}
+POSE_SOURCES = ("udp-json", "natnet", "camera")
 
 
 class _LoggedWheels:
@@ -72,7 +90,13 @@ class _LoggedWheels:
 
 class LabSim:
     def __init__(self, world: dict, settings: PlantSettings = PlantSettings(),
-                 pose_key_file: str | None = None):
+                 pose_key_file: str | None = None, pose_source: str = "udp-json"):
+        if pose_source not in POSE_SOURCES:
+            raise ValueError(f"pose_source must be one of {POSE_SOURCES}, got {pose_source!r}")
+        self.pose_source = pose_source
+        self.natnet = None   # the NatNet server (pose_source natnet)
+        self.camera = None   # the virtual camera and its stream (pose_source camera)
+        self.camera_stream = None
         self.world = world
         self.pose_key_file = pose_key_file
         self._pose_key = read_pose_key(pose_key_file) if pose_key_file is not None else None
@@ -91,7 +115,8 @@ class LabSim:
         self.dt = settings.physics_dt_s
         host, port = world.get("poses_to", ["127.0.0.1", 5005])
         self.poses_to = (str(host), int(port))
-        self.pose_period_s = 1.0 / float(world.get("pose_rate_hz", 50))
+        rate = world.get("pose_rate_hz", 120 if pose_source == "natnet" else 50)
+        self.pose_period_s = 1.0 / float(rate)
         self.speed_log = {r["name"]: collections.deque(maxlen=100_000) for r in self.robots_cfg}
         self.loop = ServerLoop("lab-sim-robots")
         self.robots: dict[str, VirtualEpuck] = {}
@@ -112,8 +137,91 @@ class LabSim:
             srv = serve_pty(robot, self.loop)
             self.servers[name] = srv
             self.ports[name] = srv.path
+        if self.pose_source == "natnet":
+            self._start_natnet()
+        elif self.pose_source == "camera":
+            self._start_camera()
         self._thread.start()
         return self
+
+    # ---------------------------------------------------- pose outputs
+    def _floor_poses(self) -> dict[str, tuple[float, float, float]]:
+        with self._lock:
+            states = self.plant.robot_states()
+            ox, oy, oa = self.plant.object_state()
+        out = {str(r.get("tracking", r["name"])): (float(x), float(y), float(a))
+               for r, (x, y, a) in zip(self.robots_cfg, states)}
+        out[self.object_tracking] = (float(ox), float(oy), float(oa))
+        return out
+
+    def natnet_ids(self) -> dict[str, int]:
+        """Tracking name -> NatNet rigid-body id (robots 1..N, the object N+1)."""
+        ids = {str(r.get("tracking", r["name"])): i + 1 for i, r in enumerate(self.robots_cfg)}
+        ids[self.object_tracking] = len(self.robots_cfg) + 1
+        return ids
+
+    def _start_natnet(self) -> None:
+        from sim_fallback.natnet_server import NatNetServer, floor_bodies_to_natnet
+        ids = self.natnet_ids()
+        self.natnet = NatNetServer(lambda: floor_bodies_to_natnet(self._floor_poses(), ids),
+                                   {i: n for n, i in ids.items()},
+                                   command_port=int(self.world.get("natnet_port", 0)),
+                                   rate_hz=1.0 / self.pose_period_s).start()
+
+    def camera_marker_ids(self) -> dict[str, int]:
+        """Robot name -> marker id (10..), and the object's (60)."""
+        ids = {r["name"]: int(r.get("marker_id", 10 + i)) for i, r in enumerate(self.robots_cfg)}
+        ids["object"] = int(self.world["object"].get("marker_id", 60))
+        return ids
+
+    def _start_camera(self) -> None:
+        from hil.sources.camera_model import MarkerMount
+        from sim_fallback.camera_stream import MjpegStream
+        from sim_fallback.virtual_camera import BodyMarker, ImageEffects, VirtualCamera
+        c = dict(self.world.get("camera") or {})
+        ids = self.camera_marker_ids()
+        height = float(c.get("robot_height_m", 0.05))
+        self.camera_settings = {"dictionary": str(c.get("dictionary", "DICT_4X4_100")),
+                                "robot_side_m": float(c.get("robot_side_m", 0.045)),
+                                "robot_height_m": height,
+                                "object_side_m": float(c.get("object_side_m", 0.05))}
+        from hil.sources.aruco_tracker import DICTIONARY_NAMES
+        self.camera = VirtualCamera(
+            arena_size=(self.arena.width_m, self.arena.height_m),
+            image_size=tuple(c.get("image_size", (1920, 1080))),
+            dist=c.get("distortion", (-0.15, 0.03, 0.001, -0.001, 0.0)),
+            dictionary=DICTIONARY_NAMES[self.camera_settings["dictionary"]],
+            robot_ids={r["name"]: ids[r["name"]] for r in self.robots_cfg},
+            robot_marker_side_m=self.camera_settings["robot_side_m"], robot_height_m=height,
+            object_name="object", object_outline=self.obj.outline,
+            object_markers=[BodyMarker(ids["object"], MarkerMount(0.0, 0.0, 0.0, height),
+                                       self.camera_settings["object_side_m"])],
+            effects=ImageEffects(blur_sigma_px=float(c.get("blur_sigma_px", 1.0)),
+                                 noise_sigma=float(c.get("noise_sigma", 3.0))),
+            supersample=int(c.get("supersample", 2)), seed=int(c.get("seed", 0)))
+        cam_lock = threading.Lock()
+
+        def render():
+            with self._lock:
+                states = self.plant.robot_states()
+                ox, oy, oa = self.plant.object_state()
+            bodies = {r["name"]: BodyPose(float(x), float(y), float(a))
+                      for r, (x, y, a) in zip(self.robots_cfg, states)}
+            bodies["object"] = BodyPose(float(ox), float(oy), float(oa))
+            with cam_lock:
+                return self.camera.render(bodies)
+        self.camera_stream = MjpegStream(render, port=int(c.get("port", 0)),
+                                         fps=float(c.get("fps", 10.0))).start()
+
+    def write_camera_files(self, lab_path: str) -> dict:
+        """The virtual camera's intrinsics and floor homography next to ``lab_path``;
+        returns the lab configuration's ``camera:`` section."""
+        import os
+        stem = os.path.splitext(lab_path)[0]
+        intr, floor = stem + ".camera.yaml", stem + ".floor.yaml"
+        self.camera.intrinsics.save(intr)
+        self.camera.floor_homography().save(floor)
+        return {"intrinsics": os.path.abspath(intr), "floor": os.path.abspath(floor)}
 
     # ---------------------------------------------------------------- loop
     def _run(self) -> None:
@@ -125,7 +233,7 @@ class LabSim:
                 self.plant.step(self.dt)
             k += 1
             now = time.monotonic()
-            if now >= next_pose:
+            if now >= next_pose and self.pose_source == "udp-json":
                 self._send_poses()
                 next_pose += self.pose_period_s
                 if next_pose < now:
@@ -184,6 +292,23 @@ class LabSim:
         }
         if self.pose_key_file is not None:
             cfg["pose_source"]["key_file"] = self.pose_key_file
+        if self.pose_source == "natnet":
+            cfg["pose_source"] = {"kind": "natnet", "server_address": "127.0.0.1",
+                                  "local_interface": "127.0.0.1", "multicast": False,
+                                  "command_port": self.natnet.command_port}
+        elif self.pose_source == "camera":
+            ids = self.camera_marker_ids()
+            for r in cfg["robots"]:
+                del r["rigid_body"]
+                r["marker_id"] = ids[r["name"]]
+            del cfg["objects"][0]["rigid_body"]
+            cfg["objects"][0]["marker_id"] = ids["object"]
+            cfg["pose_source"] = {"kind": "camera", "device": self.camera_stream.url}
+            cfg["markers"] = {k: self.camera_settings[k] for k in
+                              ("dictionary", "robot_side_m", "robot_height_m", "object_side_m")}
+            cfg["arena"]["floor_markers"] = [
+                {"id": fm.marker_id, "x": fm.x, "y": fm.y, "yaw": fm.yaw, "side_m": fm.side_m}
+                for fm in self.camera.corner_markers]
         cfg.update(extra)
         return cfg
 
@@ -191,6 +316,10 @@ class LabSim:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(2.0)
+        if self.natnet is not None:
+            self.natnet.close()
+        if self.camera_stream is not None:
+            self.camera_stream.close()
         for srv in self.servers.values():
             srv.close()
         self.loop.close()
@@ -223,6 +352,9 @@ def main(argv=None) -> int:
     p.add_argument("world", nargs="?", help="world YAML (default: the real-robot setting)")
     p.add_argument("--robots", type=int, default=5)
     p.add_argument("--pose-port", type=int, default=5005)
+    p.add_argument("--pose-source", choices=POSE_SOURCES, default="udp-json",
+                   help="what the lab presents: JSON datagrams (udp-json), a NatNet server "
+                        "(natnet), or an MJPEG camera stream (camera); all on 127.0.0.1")
     p.add_argument("--write-lab", help="write a lab configuration for `hil serve --config`")
     p.add_argument("--pose-key-file", help="sign the pose datagrams with the key in this file "
                                            "(the lab configuration then names it)")
@@ -234,13 +366,19 @@ def main(argv=None) -> int:
             world = yaml.safe_load(f)
     else:
         world = default_world(args.robots, args.pose_port)
-    sim = LabSim(world, pose_key_file=args.pose_key_file).start()
+    sim = LabSim(world, pose_key_file=args.pose_key_file, pose_source=args.pose_source).start()
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: done.set())
     if args.write_lab:
+        extra = {"camera": sim.write_camera_files(args.write_lab)} if args.pose_source == "camera" else {}
         with open(args.write_lab, "w", encoding="utf-8") as f:
-            yaml.safe_dump(sim.lab_config(), f, sort_keys=False)
-    print(json.dumps({"ports": sim.ports}), flush=True)
+            yaml.safe_dump(sim.lab_config(**extra), f, sort_keys=False)
+    ready = {"ports": sim.ports}
+    if sim.natnet is not None:
+        ready["natnet"] = {"command_port": sim.natnet.command_port}
+    if sim.camera_stream is not None:
+        ready["camera"] = sim.camera_stream.url
+    print(json.dumps(ready), flush=True)
     try:
         while not done.wait(args.status_every or 1.0):
             if args.status_every:

@@ -742,3 +742,59 @@ class VideoFrameSource:
     def __iter__(self) -> Iterator[Frame]:
         for t, idx, image in self.images():
             yield self.tracker.process(image, t, idx)
+
+
+# ------------------------------------------------------- from the lab file
+def tracker_from_lab_config(cfg, intrinsics: CameraIntrinsics | None = None,
+                            homography: FloorHomography | None = None, **kw) -> ArucoTracker:
+    """The tracker a lab configuration (:class:`hil.lab_config.LabConfig`) describes.
+
+    * dictionary: ``markers.dictionary`` (any predefined OpenCV dictionary by
+      name; default DICT_4X4_100);
+    * marker sizes: ``markers.robot_side_m`` / ``robot_height_m`` for the
+      robots, ``markers.object_side_m`` for the object's marker, each floor
+      marker's ``side_m`` (``arena.floor_markers``);
+    * robots by ``marker_id`` (tracking name: the id as a string), each
+      robot's ``marker_mount`` as its calibration; the object by its
+      ``marker_id``;
+    * intrinsics / floor homography: given, or loaded from
+      ``camera.intrinsics`` / ``camera.floor``.
+    """
+    mk = cfg.markers
+    dictionary = mk.dictionary if mk is not None else "DICT_4X4_100"
+    side = mk.robot_side_m if mk is not None else 0.045
+    height = mk.robot_height_m if mk is not None else 0.05
+    obj_side = getattr(mk, "object_side_m", None) or 0.05
+    reg = MarkerRegistry()
+    mounts = {}
+    for r in cfg.robots:
+        if r.marker_id is None:
+            raise ValueError(f"robots.{r.name}.marker_id: a camera-tracked robot needs a marker id")
+        name = str(r.marker_id)
+        m = r.marker_mount
+        reg.add_robot(name, r.marker_id, side_m=side, height_m=m.height_m if m is not None else height)
+        if m is not None:
+            mounts[name] = MarkerMount(m.offset_x_m, m.offset_y_m, m.heading_offset_rad, m.height_m)
+    obj = cfg.objects[0]
+    if obj.marker_id is None:
+        raise ValueError("objects.0.marker_id: a camera-tracked object needs a marker id")
+    reg.add_object(str(obj.marker_id), [(obj.marker_id, MarkerMount(0.0, 0.0, 0.0, height))],
+                   side_m=obj_side)
+    for fm in cfg.arena.floor_markers:
+        reg.add_floor_marker(FloorMarker(fm.id, fm.x, fm.y, fm.yaw, fm.side_m, fm.height_m))
+    cam = cfg.camera
+    if intrinsics is None and cam is not None and cam.intrinsics:
+        intrinsics = CameraIntrinsics.load(cam.intrinsics)
+    if homography is None and cam is not None and cam.floor:
+        homography = FloorHomography.load(cam.floor)
+    try:
+        d = aruco_dictionary(dictionary)
+    except ValueError as e:
+        raise ValueError(f"markers.dictionary: {e}") from None
+    n = d.bytesList.shape[0]
+    for mid in list(reg.markers) + list(reg.floor_markers):
+        if mid >= n:
+            raise ValueError(f"marker id {mid} does not exist in {dictionary} (ids 0-{n - 1})")
+    return ArucoTracker(reg, intrinsics=intrinsics, homography=homography,
+                        arena=(cfg.arena.width_m, cfg.arena.height_m), calibration=mounts,
+                        dictionary=d, **kw)
