@@ -183,10 +183,9 @@ class NatNetSource(PoseSource):
         self.protocol_version = str(self._client.protocol_version)
         if request_modeldef:
             self._client.request_modeldef()
-        if not mc:
-            # a second CONNECT: natnet consumed the first SERVERINFO itself; this one
-            # reaches our reader, which takes the clock frequency from it
-            self._client.send_request(0)
+        # a second CONNECT: natnet consumed the first SERVERINFO itself; this one
+        # reaches our reader, which takes the clock frequency from it
+        self._client.send_request(0)
         self._next_keepalive = clock()
         self._thread = threading.Thread(target=self._run, name="natnet-rx", daemon=True)
         self._thread.start()
