@@ -87,6 +87,7 @@ def main(argv=None) -> int:
         "mode": "multicast" if a.multicast else "unicast", "natnet": a.version,
         "frames_sent": srv.frames_sent, "frames_received": src.frames_received,
         "frames_consumed": len(consumed), "frame_number_gaps": gaps,
+        "frames_before_names": src.frames_before_names,
         "frames_dropped": src.frames_dropped, "decode_errors": src.decode_errors,
         "keepalives_per_s_client": round(ka_cli, 3), "keepalives_per_s_server": round(ka_srv, 3),
         "frame_rate_hz_source": stats["frame_rate_hz"] and round(stats["frame_rate_hz"], 2),
@@ -97,7 +98,9 @@ def main(argv=None) -> int:
         "transport_latency_s_max": float(np.max(transit)),
     }
     print(json.dumps(out, indent=1))
-    ok = (gaps == 0 if a.multicast else src.frames_received == srv.frames_sent == len(consumed))
+    # frames before the model definitions are received but held back (names unknown)
+    ok = (gaps == 0 if a.multicast else
+          src.frames_received == srv.frames_sent == len(consumed) + src.frames_before_names)
     ok = ok and ka_cli <= 2.0 and out["transport_latency_s_p99"] < 0.010
     ok = ok and abs(out["achieved_rate_hz"] - a.rate_hz) <= 0.01 * a.rate_hz
     print("OK" if ok else "GOAL MISSED")

@@ -32,7 +32,7 @@ real lab presents, on loopback only:
 
 * ``udp-json`` (default): the JSON datagrams above;
 * ``natnet``: a NatNet 3.1 server (:mod:`sim_fallback.natnet_server`) at
-  ``pose_rate_hz`` (world; 120 in this mode unless the world says otherwise),
+  ``natnet_rate_hz`` (world; default 120, Motive's usual rate),
   one rigid body per robot (ids 1..N, named by their tracking names) and the
   object (id N+1), in Motive's Y-up coordinates;
 * ``camera``: the overhead camera (:class:`sim_fallback.virtual_camera.VirtualCamera`:
@@ -115,8 +115,7 @@ class LabSim:
         self.dt = settings.physics_dt_s
         host, port = world.get("poses_to", ["127.0.0.1", 5005])
         self.poses_to = (str(host), int(port))
-        rate = world.get("pose_rate_hz", 120 if pose_source == "natnet" else 50)
-        self.pose_period_s = 1.0 / float(rate)
+        self.pose_period_s = 1.0 / float(world.get("pose_rate_hz", 50))
         self.speed_log = {r["name"]: collections.deque(maxlen=100_000) for r in self.robots_cfg}
         self.loop = ServerLoop("lab-sim-robots")
         self.robots: dict[str, VirtualEpuck] = {}
@@ -166,7 +165,7 @@ class LabSim:
         self.natnet = NatNetServer(lambda: floor_bodies_to_natnet(self._floor_poses(), ids),
                                    {i: n for n, i in ids.items()},
                                    command_port=int(self.world.get("natnet_port", 0)),
-                                   rate_hz=1.0 / self.pose_period_s).start()
+                                   rate_hz=float(self.world.get("natnet_rate_hz", 120.0))).start()
 
     def camera_marker_ids(self) -> dict[str, int]:
         """Robot name -> marker id (10..), and the object's (60)."""

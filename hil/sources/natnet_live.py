@@ -134,7 +134,8 @@ class NatNetSource(PoseSource):
                  idle_timeout_s: float | None = None, request_modeldef: bool = True,
                  client_factory: Callable | None = None,
                  server_ip: str | None = None, local_ip: str | None = None,
-                 use_multicast: bool | None = None, clock: Callable[[], float] = time.monotonic):
+                 use_multicast: bool | None = None, clock: Callable[[], float] = time.monotonic,
+                 modeldef_wait_s: float = 1.0):
         server = server_address if server_address is not None else (server_ip or "127.0.0.1")
         local = local_interface if local_interface is not None else (local_ip or "127.0.0.1")
         mc = multicast if multicast is not None else bool(use_multicast)
@@ -150,7 +151,10 @@ class NatNetSource(PoseSource):
         self.last_error: BaseException | None = None
         self.frames_received = 0
         self.frames_dropped = 0
+        self.frames_before_names = 0
         self.keepalives_sent = 0
+        self._names_known = threading.Event()
+        self._hold_until = clock() + connect_timeout_s + modeldef_wait_s
         self.clock_hz: int | None = None
         self._clock = clock
         self._t_open = clock()
@@ -181,6 +185,10 @@ class NatNetSource(PoseSource):
         info = self._client.server_info
         self.server_name = getattr(info, "application_name", None)
         self.protocol_version = str(self._client.protocol_version)
+        # frames that arrive before the model definitions (names) are received but
+        # not delivered, for at most modeldef_wait_s: a body map keyed by rigid-body
+        # names would otherwise see unnamed bodies first
+        self._hold_until = clock() + (modeldef_wait_s if request_modeldef else 0.0)
         if request_modeldef:
             self._client.request_modeldef()
         # a second CONNECT: natnet consumed the first SERVERINFO itself; this one
@@ -223,6 +231,7 @@ class NatNetSource(PoseSource):
             for rb in desc.rigid_bodies or ():
                 if rb.name:
                     self.names[int(rb.id_num)] = rb.name
+        self._names_known.set()
 
     def _on_frame(self, df) -> None:
         with self._lock:
@@ -230,13 +239,16 @@ class NatNetSource(PoseSource):
         fr = frame_from_natnet(df, names, self.transform)
         now = self._clock()
         self.frames_received += 1
-        self._arrivals.append(now)
+        self._arrivals.append((now, fr.t))
         sx = df.suffix
         mid, tx = getattr(sx, "stamp_camera_mid_exposure", None), getattr(sx, "stamp_transmit", None)
         if mid is not None and tx is not None:
             self._stamps.append((time.monotonic_ns(), int(mid), int(tx)))
             if self.clock_hz and tx >= mid:
                 self._latencies.append((tx - mid) / self.clock_hz)
+        if not self._names_known.is_set() and now < self._hold_until:
+            self.frames_before_names += 1
+            return
         self._latest = fr
         while True:
             try:
@@ -295,7 +307,9 @@ class NatNetSource(PoseSource):
         """Frame rate (last second), Motive latency, keep-alives per second, counters."""
         now = self._clock()
         arr = list(self._arrivals)
-        recent = [t for t in arr if now - t <= 1.0]
+        # Motive's frame rate: frames received in the last second over the span of
+        # their own timestamps (a burst after a stall does not inflate it)
+        recent = [ft for t, ft in arr if now - t <= 1.0]
         rate = None
         if len(recent) >= 2 and recent[-1] > recent[0]:
             rate = (len(recent) - 1) / (recent[-1] - recent[0])
@@ -305,10 +319,11 @@ class NatNetSource(PoseSource):
                 "address": f"{self.server_address}:{self.command_port}",
                 "mode": "multicast" if self.multicast else "unicast",
                 "frames_received": self.frames_received, "frames_dropped": self.frames_dropped,
+                "frames_before_names": self.frames_before_names,
                 "decode_errors": self.decode_errors, "frame_rate_hz": rate,
                 "latency_s": lat[len(lat) // 2] if lat else None,
                 "latency_p99_s": lat[min(len(lat) - 1, int(0.99 * len(lat)))] if lat else None,
-                "last_frame_age_s": (now - arr[-1]) if arr else None,
+                "last_frame_age_s": (now - arr[-1][0]) if arr else None,
                 "keepalives_sent": self.keepalives_sent, "keepalives_per_s": self.keepalives_sent / el}
 
     def recent_stamps(self) -> list[tuple[int, int, int]]:
