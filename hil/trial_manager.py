@@ -718,6 +718,9 @@ class TrialManager:
                          for k, f in (("poses_csv", "poses.csv"), ("recording_rrd", "trial.rrd"))}}
         if h is not None:
             out["live"] = h.live()
+            stats = h.extra.get("pose_source_stats")
+            if callable(stats):
+                out["pose_source"] = stats()
         return out
 
     # ------------------------------------------------------------ runners
@@ -764,6 +767,7 @@ class TrialManager:
         try:
             robots = [cfg.robot(n) for n in names]
             latest = LatestFrame(open_pose_source(cfg), BodyMap(cfg.body_map()), cfg.pose_source.stale_after_s)
+            h.extra["pose_source_stats"] = getattr(latest.source, "stats", None)  # rate, latency (NatNet)
             group = open_robot_links(robots)
             io = LinkIO(group, names, lockstep=False)
             h.io = io

@@ -148,3 +148,33 @@ def test_lab_sim_refuses_unknown_pose_source():
                        capture_output=True, text=True, env=_env(), cwd=REPO, timeout=60)
     assert p.returncode == 2 and "--pose-source" in p.stderr
     assert yaml  # (the lab file is YAML; imported for the subprocess tests above)
+
+
+@pytest.mark.parametrize("kind", ["natnet", "camera"])
+def test_hardware_trial_on_the_twin_shows_pose_source_figures(tmp_path, kind):
+    """hil serve (a real uvicorn process) runs a hardware trial from the twin's lab
+    file; the trial status shows the pose source's frame rate and latency."""
+    from test_server_util import Server, robots_moving, trial_state, wait_ended, wait_for
+    w = default_world(3)
+    if kind == "camera":
+        w["camera"] = {"fps": 10}
+    with LabSim(w, pose_source=kind) as sim:
+        extra = {"camera": sim.write_camera_files(str(tmp_path / "lab.yaml"))} if kind == "camera" else {}
+        with Server(tmp_path / "data", sim.lab_config(**extra)) as srv:
+            c = srv.client()
+            r = c.post("/trials", json={"mode": "hardware", "goal": [0.65, 0.0], "start": True})
+            assert r.status_code == 201, r.text
+            tid = r.json()["id"]
+            wait_for(lambda: robots_moving(sim) and trial_state(c, tid)["ticks"] > 10, 30,
+                     what="robots moving")
+            st = c.get(f"/trials/{tid}").json()
+            if kind == "natnet":
+                ps = st["pose_source"]
+                print("natnet during a hardware trial:", {k: ps[k] for k in (
+                    "frame_rate_hz", "latency_s", "keepalives_per_s", "frames_received", "decode_errors")})
+                assert ps["frame_rate_hz"] == pytest.approx(120, rel=0.2)
+                assert ps["keepalives_per_s"] < 2.0 and ps["decode_errors"] == 0
+            assert c.post(f"/trials/{tid}/stop").status_code == 200
+            assert wait_ended(c, tid, 15)["state"] == "stopped"
+            time.sleep(0.3)
+            assert not robots_moving(sim)
