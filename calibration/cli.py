@@ -232,7 +232,7 @@ def _live_rig(args, cfg):
     reg = LiveRig.candidate_registry(cand, floor_markers(cfg), mk.get("robot_side_m", 0.045),
                                      mk.get("robot_height_m", 0.05))
     tracker = ArucoTracker(reg, CameraIntrinsics.load(cams["intrinsics"]), FloorHomography.load(cams["floor"]),
-                           arena)
+                           arena, dictionary=mk.get("dictionary", "DICT_4X4_100"))
     src = int(args.camera_source) if str(args.camera_source).isdigit() else args.camera_source
     source = VideoFrameSource(src, tracker).open()
     group = LinkGroup({n: open_link(u, robots[n].get("protocol", args.protocol), n) for n, u in links.items()})
