@@ -28,9 +28,10 @@ unicast frames back to the command socket.  Multicast: frames arrive on the
 data socket bound to the group and data port, joined on ``local_interface``.
 
 Figures (:meth:`NatNetSource.stats`): frames received / dropped, frame rate
-over the last second, Motive's latency (camera mid-exposure to transmit,
-from the frame's high-resolution stamps and the clock frequency in
-SERVERINFO), keep-alives sent per second, decode errors.
+over the last second, Motive's system latency (camera mid-exposure to
+transmit, as the NatNet SDK defines it, from the frame's high-resolution
+stamps and the clock frequency in SERVERINFO), keep-alives sent per second,
+decode errors.
 
 Known limits of natnet 0.3.0 (see the report in the repository history):
 it prints warnings to stdout; its ``read_uint64`` uses the native ``L``
