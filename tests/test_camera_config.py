@@ -243,3 +243,21 @@ def test_bad_camera_matrix_is_refused(tmp_path):
     fs.release()
     with pytest.raises(ValueError, match="not 3 x 3"):
         CameraIntrinsics.load(p)
+
+
+def test_an_opencv_assertion_in_the_rescue_pass_skips_the_crop():
+    """OpenCV 5's CORNER_REFINE_CONTOUR can assert (nContours.size() >= 2) on a
+    degenerate crop; seen once in 1000 cluttered frames. The frame goes on."""
+    cam, intact = _damaged_scene()
+    tr = ArucoTracker(MarkerRegistry().add_robot("r0", 10), cam.intrinsics, cam.floor_homography(),
+                      cam.arena_size)
+
+    class Raising:
+        def detectMarkers(self, img):
+            raise cv2.error("(-215:Assertion failed) nContours.size() >= 2")
+    tr.rescue_detector = Raising()
+    here = cam.render({"r0": BodyPose(0.3, -0.2, 0.7)})
+    res = tr.process_detailed(here, 0.0)
+    assert tr.detect_errors >= 1 and not res.frame.bodies["r0"].valid
+    tr.detector = Raising()
+    assert not tr.process(intact, 0.1).bodies["r0"].valid and tr.detect_errors >= 2

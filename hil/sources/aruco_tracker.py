@@ -336,6 +336,7 @@ class ArucoTracker:
         exact.errorCorrectionRate = 0.0
         self.exact_detector = cv2.aruco.ArucoDetector(self.dictionary, exact)
         self.last_rescued = 0
+        self.detect_errors = 0   # OpenCV assertions inside detectMarkers (frame or crop skipped)
         self.rescue_radius_m = float(rescue_radius_m)
         self.rescue_max_age_s = float(rescue_max_age_s)
         self._rescued_ids: set[int] = set()   # rescued with corrected bits (need a prior)
@@ -458,7 +459,11 @@ class ArucoTracker:
                              (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
             pts = pts.reshape(-1, 4, 2).astype(np.float64)
             return [p for p in pts], ids
-        corners, ids, rejected = self.detector.detectMarkers(gray)
+        try:
+            corners, ids, rejected = self.detector.detectMarkers(gray)
+        except cv2.error:       # an OpenCV assertion on a degenerate contour: no markers
+            self.detect_errors += 1
+            corners, ids, rejected = (), None, None
         ids = normalise_ids(ids)
         out = [np.asarray(c, np.float64).reshape(4, 2) for c in corners]
         self.last_rescued = 0
@@ -483,7 +488,11 @@ class ArucoTracker:
             x1, y1 = min(int(hi[0] + pad) + 1, w), min(int(hi[1] + pad) + 1, h)
             if x1 - x0 < 8 or y1 - y0 < 8:
                 continue
-            c2, i2, _ = self.rescue_detector.detectMarkers(np.ascontiguousarray(gray[y0:y1, x0:x1]))
+            try:
+                c2, i2, _ = self.rescue_detector.detectMarkers(np.ascontiguousarray(gray[y0:y1, x0:x1]))
+            except cv2.error:   # e.g. CORNER_REFINE_CONTOUR's line fit on a degenerate crop
+                self.detect_errors += 1
+                continue
             centre = q.mean(axis=0)
             for c, i in zip(c2, normalise_ids(i2)):
                 c = np.asarray(c, np.float64).reshape(4, 2) + [x0, y0]
@@ -493,7 +502,12 @@ class ArucoTracker:
                 if int(i) not in configured:
                     continue
                 crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
-                if int(i) not in normalise_ids(self.exact_detector.detectMarkers(crop)[1]):
+                try:
+                    exact_ids = normalise_ids(self.exact_detector.detectMarkers(crop)[1])
+                except cv2.error:
+                    self.detect_errors += 1
+                    exact_ids = ()
+                if int(i) not in exact_ids:
                     corrected.add(int(i))
                 have.add(int(i))
                 extra_c.append(c)
