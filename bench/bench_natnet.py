@@ -63,6 +63,7 @@ def main(argv=None) -> int:
     th.start()
     ka0, kc0, sent0, tstart = srv.keepalives_received, src.keepalives_sent, srv.frames_sent, time.monotonic()
     time.sleep(a.seconds)
+    live = src.stats()            # while the stream runs (the rate is over the last second)
     srv._stop.set()
     elapsed = time.monotonic() - tstart
     sent_at_stop = srv.frames_sent
@@ -90,7 +91,8 @@ def main(argv=None) -> int:
         "frames_before_names": src.frames_before_names,
         "frames_dropped": src.frames_dropped, "decode_errors": src.decode_errors,
         "keepalives_per_s_client": round(ka_cli, 3), "keepalives_per_s_server": round(ka_srv, 3),
-        "frame_rate_hz_source": stats["frame_rate_hz"] and round(stats["frame_rate_hz"], 2),
+        "frame_rate_hz_source": live["frame_rate_hz"] and round(live["frame_rate_hz"], 2),
+        "receive_buffer_bytes": src.receive_buffer_bytes,
         "achieved_rate_hz": round((sent_at_stop - sent0) / elapsed, 2),
         "latency_motive_s_median": stats["latency_s"],
         "transport_latency_s_median": float(np.median(transit)),

@@ -59,6 +59,9 @@ from hil.sources.motive_csv import FloorTransform, yaw_from_quaternion
 __all__ = ["NatNetSource", "NatNetUnavailable", "NatNetConnectError", "frame_from_natnet"]
 
 
+RECEIVE_BUFFER_BYTES = 4 << 20  # asked for; the kernel caps it (Linux: net.core.rmem_max)
+
+
 class NatNetUnavailable(ImportError):
     """The ``natnet`` package (python-natnet-client 0.3.x) is not installed or is another project."""
 
@@ -183,6 +186,15 @@ class NatNetSource(PoseSource):
                 f"{connect_timeout_s} s (is Motive streaming, unicast/multicast as configured?)"
             ) from None
         self._socks = self._client_sockets()
+        # a large receive buffer: at 120 Hz the default (~90 datagrams on Linux)
+        # overflows when this process is starved for ~0.7 s (seen on a loaded machine)
+        self.receive_buffer_bytes = []
+        for sock in self._socks:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+                self.receive_buffer_bytes.append(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+            except OSError:
+                pass
         info = self._client.server_info
         self.server_name = getattr(info, "application_name", None)
         self.protocol_version = str(self._client.protocol_version)
