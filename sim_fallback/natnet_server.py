@@ -349,9 +349,8 @@ class NatNetServer:
                                           self.data_port, self.multicast, self.multicast_group), addr)
         elif msg_id == NAT_KEEPALIVE:
             self.keepalives_received += 1
-            with self._lock:
-                if addr in self._clients:
-                    self._clients[addr] = now
+            with self._lock:                 # (re)subscribes the sender, as a CONNECT does
+                self._clients[addr] = now
         elif msg_id == NAT_REQUEST_MODELDEF:
             self._reply(encode_modeldef(self.version, self.names), addr)
         elif msg_id == NAT_REQUEST:
