@@ -6,7 +6,8 @@ a non-default dictionary (seeded).
    markers of other dictionaries, blobs, blur, lighting, noise:
    :func:`sim_fallback.clutter.clutter_image`) through a tracker configured
    like a lab (5 robots ids 10-14, object id 60) for each --dictionary;
-   counts accepted detections, valid bodies, ids the rescue pass added that
+   counts detections (markers in a tracked pose), configured-id candidates
+   the rigid-fit check refused, valid bodies, ids the rescue pass added that
    are not configured, and the rejections by reason.
 2. With DICT_6X6_250 configured (tracker built from a lab configuration):
    the virtual camera's 6X6 markers at random poses are tracked; the same
@@ -45,14 +46,15 @@ def clutter_run(dictionary: str, frames: int, seed: int) -> dict:
     reg.add_object("object", [(60, MarkerMount(height_m=0.05))])
     tr = ArucoTracker(reg, None, cam.floor_homography(), cam.arena_size, dictionary=dictionary)
     rng = np.random.default_rng(seed)
-    det = valid = invented = rescued = 0
+    det = cand = valid = invented = rescued = 0
     rejected: dict[str, int] = {}
     lat = []
     for k in range(frames):
         img = clutter_image(rng, (1920, 1080), dictionary)
         res = tr.process_detailed(img, 0.1 * k)
         lat.append(res.latency_s)
-        det += len(res.detections)
+        det += sum(d.body in res.fit_rms for d in res.detections)   # markers in a tracked pose
+        cand += len(res.detections)                                # before the rigid-fit check
         valid += sum(b.valid for b in res.frame.bodies.values())
         rescued += tr.last_rescued
         for why, ids in res.rejected.items():
@@ -63,7 +65,9 @@ def clutter_run(dictionary: str, frames: int, seed: int) -> dict:
         first = set(tr.detect(img)[1].tolist())
         tr.rescue_rejected = True
         invented += len(with_rescue - first - CONFIGURED)
-    return {"dictionary": dictionary, "frames": frames, "detections": det, "valid_bodies": valid,
+    return {"dictionary": dictionary, "frames": frames, "detections": det,
+            "candidates_refused_by_fit": cand - det, "valid_bodies": valid,
+            "detect_errors": tr.detect_errors,
             "rescued_configured_ids": rescued, "rescued_unconfigured_ids": invented,
             "rejected": rejected, "latency_ms_median": round(1e3 * float(np.median(lat)), 1),
             "latency_ms_p99": round(1e3 * float(np.percentile(lat, 99)), 1)}
