@@ -438,23 +438,19 @@ class EpuckLink:
     def state(self) -> str:
         return self._state
 
-    def _check_speed(self, what: str, v) -> int:
-        try:
-            f = float(v)
-        except (TypeError, ValueError):
-            raise TypeError(f"{what} must be a number of steps/s, got {v!r}") from None
-        if f != f or f in (float("inf"), float("-inf")):
-            raise ValueError(f"{what} must be finite, got {v!r}")
-        m = self.max_steps_per_s
-        return max(-m, min(m, int(round(f))))
+    def check_speeds(self, left_steps_per_s, right_steps_per_s) -> tuple[int, int]:
+        """The codec's choke point with this link's firmware limit (raises on
+        a non-finite or out-of-range value; see ``epuck_codec.check_wheel_steps``)."""
+        return C.check_wheel_steps(left_steps_per_s, right_steps_per_s, self.max_steps_per_s)
 
     def command_speeds(self, left_steps_per_s, right_steps_per_s) -> int:
         """Hand wheel speeds to the worker (latest wins); never blocks.
 
         Returns a sequence number for :meth:`wait_acked`, or 0 when the
         command is refused (link not connected, e-stopped or closing)."""
-        left = self._check_speed("left_steps_per_s", left_steps_per_s)
-        right = self._check_speed("right_steps_per_s", right_steps_per_s)
+        # the only door a drive command has into the link: the worker encodes
+        # exactly the two ints this check returned, nothing else
+        left, right = self.check_speeds(left_steps_per_s, right_steps_per_s)
         if self.inline:
             self._inline_reconnect()
         with self._cv:
@@ -896,7 +892,15 @@ class LinkGroup:
         unknown = [n for n in commands if n not in self.links]
         if unknown:
             raise KeyError(f"no link named {unknown} (known: {sorted(self.links)})")
-        seqs = {n: self.links[n].command_speeds(l, r) for n, (l, r) in commands.items()}
+        # every command is checked before any is sent: a refused value
+        # (UnsafeWheelCommand) leaves no robot with half a tick's commands
+        checked = {}
+        for n, (l, r) in commands.items():
+            try:
+                checked[n] = self.links[n].check_speeds(l, r)
+            except (TypeError, ValueError) as e:
+                raise type(e)(f"robot {n}: {e}") from None
+        seqs = {n: self.links[n].command_speeds(l, r) for n, (l, r) in checked.items()}
         if not wait:
             return None
         deadline = time.monotonic() + (self._default_wait() if timeout_s is None else timeout_s)

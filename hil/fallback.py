@@ -14,6 +14,7 @@ import numpy as np
 from sim_fallback.plant import Plant, PlantSettings
 
 from .clock import SimClock, WallClock
+from .epuck_codec import check_wheel_steps
 from .scenarios import Scenario, place_robots
 from .trial import TrialOptions, TrialResult, TrialRunner
 
@@ -26,7 +27,10 @@ class DirectPlantIO:
         self._lost = np.zeros(plant.n, bool)
 
     def command(self, steps: np.ndarray) -> None:
-        self.plant.set_all_wheel_speeds(steps)
+        # the same choke point as every link's (no bytes here, same check)
+        lim = self.plant.spec.max_steps_per_s
+        checked = [check_wheel_steps(l, r, lim) for l, r in np.asarray(steps).reshape(-1, 2).tolist()]
+        self.plant.set_all_wheel_speeds(np.array(checked, int).reshape(-1, 2))
 
     def stop_all(self) -> None:
         self.plant.set_all_wheel_speeds(np.zeros((self.plant.n, 2)))

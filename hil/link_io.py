@@ -33,7 +33,9 @@ class LinkIO:
         self._closed = False
 
     def command(self, steps: np.ndarray) -> None:
-        cmds = {nm: (int(l), int(r)) for nm, (l, r) in zip(self.names, np.asarray(steps).tolist())}
+        # values go to the links' choke point as they are (no int() here: a
+        # conversion before the check could hide a NaN or wrap a huge value)
+        cmds = {nm: (l, r) for nm, (l, r) in zip(self.names, np.asarray(steps).tolist())}
         self.group.send_all(cmds, wait=self.lockstep, timeout_s=self.ack_timeout_s if self.lockstep else None)
 
     def stop_all(self) -> None:

@@ -58,6 +58,10 @@ def to_steps(left_mps, right_mps, spec: RobotSpec,
         rf = np.array([c.right_factor for c in calib])
         left_mps, right_mps = left_mps / lf, right_mps / rf
     steps = np.stack([left_mps, right_mps], axis=-1) / spec.metres_per_step
+    bad = ~np.isfinite(steps).all(axis=-1)
+    if bad.any():
+        # casting NaN to int gives INT64_MIN (a full-speed command once clamped)
+        raise ValueError(f"wheel speeds of robots {np.flatnonzero(bad).tolist()} are not finite")
     lim = spec.max_steps_per_s
     return np.clip(np.rint(steps), -lim, lim).astype(int)
 

@@ -130,10 +130,13 @@ def test_commands_reach_the_robot(rigs, protocol, transport):
     rig = rigs(2, protocol, transport)
     limit = 1100 if protocol.startswith("epuck2") else 1000
     for k in range(5):
-        res = rig.group.send_all({"r0": (100 * k, -50), "r1": (5000, -5000)}, wait=True)
+        res = rig.group.send_all({"r0": (100 * k, -50), "r1": (limit, -limit)}, wait=True)
         assert res == {"r0": True, "r1": True}
         assert rig.robots[0].speeds == (100 * k, -50)
-        assert rig.robots[1].speeds == (limit, -limit)       # clamped
+        assert rig.robots[1].speeds == (limit, -limit)
+    with pytest.raises(ValueError, match="outside"):        # beyond the firmware: refused, not clamped
+        rig.group.send_all({"r0": (0, 0), "r1": (limit + 1, 0)}, wait=True)
+    assert rig.robots[1].speeds == (limit, -limit) and rig.robots[0].speeds == (400, -50)
     first = [c for _, c in rig.robots[0].history if not isinstance(c, C.GetBattery)][0]
     assert is_stop(first)                                     # handshake is a stop
     h = rig.group["r0"].health()
