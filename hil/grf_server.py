@@ -24,13 +24,13 @@ from fastapi import Body, Depends, FastAPI, HTTPException, Path as PathParam, Qu
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictInt
 from starlette.websockets import WebSocketDisconnect
 
 from .calibration_jobs import KINDS, JobManager
 from .lab_config import LabConfig, LabConfigError, is_loopback, parse_lab_config
-from .store import Store
-from .trial_manager import Hub, ManagerError, TrialManager, TrialRequest, _jsonable, displayed_state
+from .store import Store, StoreError
+from .trial_manager import XY, Hub, ManagerError, TrialManager, TrialRequest, _jsonable, displayed_state
 
 MAX_BODY_BYTES = 1 << 20           # JSON bodies
 MAX_UPLOAD_BYTES = 64 << 20        # pose recordings
@@ -41,11 +41,13 @@ def _id():
 
 # ------------------------------------------------------------------ models
 class GoalRequest(BaseModel):
-    goal: tuple[float, float]
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    goal: XY
 
 
 class FailRequest(BaseModel):
-    robot: int = Field(..., ge=0, le=1000, description="robot index in the trial")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    robot: StrictInt = Field(..., ge=0, le=1000, description="robot index in the trial")
 
 
 class JobRequest(BaseModel):
@@ -402,12 +404,12 @@ def create_app(settings: ServerSettings) -> FastAPI:
         return manager.estop_all()
 
     # -------------------------------------------------------- recordings
-    name_re = re.compile(r"^[A-Za-z0-9_-]{1,64}\.csv$")
+    name_re = re.compile(r"[A-Za-z0-9_-]{1,64}\.csv")     # fullmatch: no "x.csv\n"
 
     @app.post("/recordings", status_code=201, dependencies=[Depends(auth)],
               summary="upload a Motive CSV for replay (raw body, at most 64 MiB)")
     async def upload(request: Request, name: str = Query(..., max_length=68)):
-        if not name_re.match(name):
+        if not name_re.fullmatch(name):
             raise HTTPException(422, "name: letters, digits, _ and - then .csv")
         d = manager.uploads_dir()
         d.mkdir(parents=True, exist_ok=True)
@@ -504,7 +506,11 @@ def cmd_serve(args) -> int:
     # A short GIL switch interval keeps the hardware loop's wake-ups prompt
     # while request handlers run.
     sys.setswitchinterval(0.001)
-    app = create_app(settings)
+    try:
+        app = create_app(settings)
+    except StoreError as e:            # a full or read-only data folder: one line, nothing left behind
+        print(f"hil serve: {e}", file=sys.stderr)
+        return 2
     import signal
     # uvicorn shuts down gracefully (lifespan: every robot stopped) on SIGINT /
     # SIGTERM only; a closed terminal (SIGHUP) or SIGQUIT would kill the

@@ -8,7 +8,9 @@ transactions.  One connection shared by the server's threads, behind a lock.
 """
 from __future__ import annotations
 
+import errno
 import json
+import os
 import sqlite3
 import threading
 import time
@@ -76,32 +78,119 @@ def _num(x):
     return x if x == x and abs(x) != float("inf") else None
 
 
+class StoreError(Exception):
+    """The trial records cannot be written (or read); the message names the
+    real cause ("disk full", "read-only", ...), never a follow-on error."""
+
+
+def describe_storage_error(e: BaseException) -> str:
+    """The cause of a storage error in words, then the system's message."""
+    msg = str(e)
+    low = msg.lower()
+    code = getattr(e, "errno", None)
+    if code in (errno.ENOSPC, errno.EDQUOT) or "disk is full" in low:
+        cause = "disk full"
+    elif code == errno.EFBIG or "file too large" in low:
+        cause = "file size limit reached"
+    elif code in (errno.EROFS, errno.EACCES, errno.EPERM) or "readonly" in low or "read-only" in low:
+        cause = "read-only"
+    else:
+        return msg
+    return f"{cause} ({msg})"
+
+
+def check_writable(folder: Path, probe_bytes: int = 64 << 10) -> None:
+    """Raise :class:`StoreError` unless ``folder`` takes a small file (a full
+    or read-only data folder is refused at start, not mid-trial)."""
+    p = folder / f".write-probe-{os.getpid()}"
+    try:
+        with open(p, "wb") as f:
+            f.write(b"\0" * probe_bytes)
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError as e:
+        raise StoreError(f"data folder {folder}: cannot write: {describe_storage_error(e)}") from None
+    finally:
+        try:
+            p.unlink()
+        except OSError:
+            pass
+
+
 class Store:
     def __init__(self, path: str | Path):
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._lock = threading.Lock()
-        self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
-        self._db.row_factory = sqlite3.Row
-        self._db.execute("PRAGMA journal_mode=WAL")
-        self._db.execute("PRAGMA synchronous=NORMAL")
-        self._db.execute("PRAGMA busy_timeout=2000")
-        self._db.executescript(SCHEMA)
+        self._db = None
+        existed = self.path.exists()
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            check_writable(self.path.parent)
+            self._db = sqlite3.connect(str(self.path), check_same_thread=False, isolation_level=None)
+            self._db.row_factory = sqlite3.Row
+            self._db.execute("PRAGMA journal_mode=WAL")
+            self._db.execute("PRAGMA synchronous=NORMAL")
+            self._db.execute("PRAGMA busy_timeout=2000")
+            self._db.executescript(SCHEMA)
+        except (sqlite3.Error, OSError, StoreError) as e:
+            if self._db is not None:
+                self._db.close()
+            if not existed:             # leave no empty trials.sqlite behind
+                for suffix in ("", "-wal", "-shm"):
+                    try:
+                        Path(str(self.path) + suffix).unlink()
+                    except OSError:
+                        pass
+            if isinstance(e, StoreError):
+                raise
+            raise StoreError(f"{self.path}: cannot open the trial store: {describe_storage_error(e)}") from None
 
     def close(self) -> None:
         with self._lock:
             self._db.close()
 
+    def _error(self, e: sqlite3.Error) -> StoreError:
+        return StoreError(f"trial store {self.path.name}: {describe_storage_error(e)}")
+
+    def _rollback(self) -> None:
+        # a failed COMMIT may have rolled back already: a second ROLLBACK would
+        # raise "no transaction is active" and hide the real cause
+        if self._db.in_transaction:
+            try:
+                self._db.execute("ROLLBACK")
+            except sqlite3.Error:
+                pass
+
     def _exec(self, sql, args=()):
         with self._lock:
-            cur = self._db.execute(sql, args)
-            return cur.lastrowid
+            try:
+                cur = self._db.execute(sql, args)
+                return cur.lastrowid
+            except sqlite3.Error as e:
+                self._rollback()
+                raise self._error(e) from None
 
     def _all(self, sql, args=()):
         with self._lock:
-            return [dict(r) for r in self._db.execute(sql, args).fetchall()]
+            try:
+                return [dict(r) for r in self._db.execute(sql, args).fetchall()]
+            except sqlite3.Error as e:
+                raise self._error(e) from None
 
     # ---------------------------------------------------------------- trials
+    def delete_trial(self, trial_id: int) -> None:
+        """Remove a trial that never ran (a refused start) with its events."""
+        with self._lock:
+            try:
+                self._db.execute("BEGIN")
+                self._db.execute("DELETE FROM events WHERE trial_id=?", (trial_id,))
+                self._db.execute("DELETE FROM metrics WHERE trial_id=?", (trial_id,))
+                self._db.execute("DELETE FROM trials WHERE id=?", (trial_id,))
+                self._db.execute("COMMIT")
+            except sqlite3.Error as e:
+                self._rollback()
+                raise self._error(e) from None
+
     def create_trial(self, mode: str, request: dict) -> int:
         return int(self._exec("INSERT INTO trials(mode, state, request, created_at) VALUES (?,?,?,?)",
                               (mode, "created", json.dumps(request), time.time())))
@@ -162,13 +251,16 @@ class Store:
             return
         q = ",".join("?" * (len(METRIC_COLS) + 1))
         with self._lock:
-            self._db.execute("BEGIN")
             try:
+                self._db.execute("BEGIN")
                 self._db.executemany(f"INSERT OR REPLACE INTO metrics(trial_id, {', '.join(METRIC_COLS)}) "
                                      f"VALUES ({q})", rows)
                 self._db.execute("COMMIT")
+            except sqlite3.Error as e:
+                self._rollback()
+                raise self._error(e) from None
             except BaseException:
-                self._db.execute("ROLLBACK")
+                self._rollback()
                 raise
 
     def metrics(self, trial_id: int, after: int = -1, limit: int = 1000) -> list[dict]:

@@ -29,6 +29,11 @@ from .wheel_mapping import WheelCalibration, holonomic_to_steps
 TOUCH_DISTANCE_M = 0.06
 
 
+class TrialFailed(RuntimeError):
+    """The trial cannot go on safely (e.g. the controller returned a
+    non-finite velocity); every robot has been stopped."""
+
+
 class RobotIO(Protocol):
     """Where wheel commands go: the plant directly, or e-puck links."""
 
@@ -227,7 +232,16 @@ class TrialRunner:
                 lost = np.asarray(self.io.lost(), bool)
                 # A robot missing from this frame is held still: its pose is a guess.
                 inactive = self.task.dead | stale | lost | ~seen
-                v = np.where(inactive[:, None], 0.0, decision.velocities)
+                chosen_v = np.asarray(decision.velocities, float)
+                bad = ~np.isfinite(chosen_v).all(axis=1) & ~inactive
+                if bad.any():
+                    # never map or send it: end the trial failed; the finally
+                    # below stops every robot first
+                    who = ", ".join(f"{self.names[i]} {tuple(chosen_v[i].tolist())}"
+                                    for i in np.flatnonzero(bad))
+                    raise TrialFailed(f"the controller returned a non-finite velocity at t={t:.2f} s "
+                                      f"for {who}: every robot stopped")
+                v = np.where(inactive[:, None], 0.0, chosen_v)
                 self.velocities = v
                 chosen.append(v)
                 steps = holonomic_to_steps(v, yaw, scn.robot_spec, scn.mapping, P.vmax_mps, self.calibration)
@@ -291,6 +305,10 @@ class TrialRunner:
         return self.result
 
     # -------------------------------------------------------------- helpers
+    def stopping(self) -> bool:
+        """True once a stop (or e-stop) has been asked for (clocks poll it)."""
+        return self._stop.is_set()
+
     def _close_outputs(self) -> None:
         for out in (self.recorder, self.poses_writer):
             if out is None:

@@ -29,19 +29,21 @@ import time
 import traceback
 from dataclasses import fields as dc_fields, replace
 from pathlib import Path
-from typing import Callable, Literal, Optional
+from typing import Annotated, Callable, Literal, Optional
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, field_serializer
 
 from .lab_config import LabConfig, ObjectModel
-from .store import Store
+from .store import Store, StoreError, describe_storage_error
 from .tick_writer import TickWriter
 
 MODES = ("hardware", "fallback", "replay")
 MAX_CHILD_TRIALS = 3          # fallback / replay processes at once (2-core lab PCs)
 WRITER_DRAIN_S = 30.0         # how long a hardware trial's end waits for its queued tick rows
 FINAL_STATES = ("finished", "stopped", "estopped", "failed", "aborted")
+MIN_REALTIME_FACTOR = 0.05    # paced trials: at most 20 s of wall time per simulated second
+MAX_SLEEP_SLICE_S = 0.05      # a paced tick sleeps in slices this long, watching for stop
 
 
 def displayed_state(row_state: str, live_state: str | None) -> str:
@@ -72,18 +74,54 @@ class Invalid(ManagerError):
     status = 422
 
 
+class Unavailable(ManagerError):
+    status = 503
+
+
 # ----------------------------------------------------------------- requests
-XY = tuple[float, float]
+# Every number of a request is finite and bounded (DESIGN.md decision 9):
+# JSON NaN / Infinity / 1e999 are refused (allow_inf_nan=False), counts are
+# strict integers (``true`` is not 1), sizes and coordinates have sane ranges.
+_STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
+Coord = Annotated[float, Field(ge=-1000.0, le=1000.0, allow_inf_nan=False)]   # m
+Yaw = Annotated[float, Field(ge=-10.0, le=10.0, allow_inf_nan=False)]          # rad
+XY = tuple[Coord, Coord]
+Size = Annotated[float, Field(gt=0.0, le=100.0, allow_inf_nan=False)]          # m
+Name = Annotated[str, Field(min_length=1, max_length=64)]
+
+
+class ControllerRequest(BaseModel):
+    """Overrides of the GRF controller constants (:class:`hil.grf_controller.GRFParams`)."""
+    model_config = _STRICT
+    sensing_radius_m: Optional[float] = Field(None, gt=0, le=5, description="lambda")
+    horizon_s: Optional[float] = Field(None, gt=0, le=10, description="dt of the prediction")
+    safezone_m: Optional[float] = Field(None, ge=0, le=2)
+    vmax_mps: Optional[float] = Field(None, gt=0, le=1)
+    mass: Optional[float] = Field(None, gt=0, le=1e9)
+    n_proposals: Optional[StrictInt] = Field(None, ge=1, le=1000)
+    proposal_std_mps: Optional[float] = Field(None, gt=0, le=1)
+    keep_from: Optional[float] = Field(None, ge=0, lt=1,
+                                       description="fraction of the chain dropped (at least one sample kept)")
+    temperature: Optional[float] = Field(None, gt=0, le=1e6)
+    rho: Optional[float] = Field(None, ge=0, le=1)
+    grad_saturation: Optional[float] = Field(None, gt=0, le=1e6)
+    lost_energy: Optional[float] = Field(None, ge=0, le=1e9)
+    saturation: Optional[Literal["linf", "euclidean"]] = None
+    push_rule: Optional[Literal["occlusion", "towards-goal", "towards-goal-contact"]] = None
+    push_goal_margin_m: Optional[float] = Field(None, ge=0, le=10)
+
+    def overrides(self) -> dict:
+        return self.model_dump(exclude_none=True)
 
 
 class ObjectRequest(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = _STRICT
     shape: Literal["rectangle", "octagon", "triangle", "polygon"] = "rectangle"
-    size: Optional[list[float]] = Field(None, min_length=1, max_length=2)
+    size: Optional[list[Size]] = Field(None, min_length=1, max_length=2)
     vertices: Optional[list[XY]] = Field(None, min_length=3, max_length=256)
     mass_kg: float = Field(0.55, gt=0, le=1000)
     friction: float = Field(0.5, ge=0, le=5)
-    pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    pose: tuple[Coord, Coord, Yaw] = (0.0, 0.0, 0.0)
 
 
 class TrialRequest(BaseModel):
@@ -91,25 +129,30 @@ class TrialRequest(BaseModel):
     with optional overrides; hardware: the lab's arena, object and robots with
     the goal / waypoints / controller of the request (or of ``scenario``);
     replay: the poses of ``replay_of`` (a trial id) or ``recording`` (an upload)."""
-    model_config = ConfigDict(extra="forbid")
+    model_config = _STRICT
     mode: Literal["hardware", "fallback", "replay"] = "fallback"
     scenario: Optional[str] = Field(None, max_length=64)
     object: Optional[ObjectRequest] = None
     goal: Optional[XY] = None
     waypoints: Optional[list[XY]] = Field(None, min_length=1, max_length=64)
-    robots: Optional[int] = Field(None, ge=1, le=50, description="fallback: number of robots")
-    robot_names: Optional[list[str]] = Field(None, min_length=1, max_length=64,
-                                             description="hardware: configured robots to use (default all)")
-    controller: dict[str, float | int | str] = Field(default_factory=dict, max_length=32)
-    seed: int = Field(0, ge=0, le=2**31 - 1)
+    robots: Optional[StrictInt] = Field(None, ge=1, le=50, description="fallback: number of robots")
+    robot_names: Optional[list[Name]] = Field(None, min_length=1, max_length=64,
+                                              description="hardware: configured robots to use (default all)")
+    controller: ControllerRequest = Field(default_factory=ControllerRequest)
+    seed: StrictInt = Field(0, ge=0, le=2**31 - 1)
     max_time_s: Optional[float] = Field(None, gt=0, le=7200)
-    realtime_factor: Optional[float] = Field(None, gt=0, le=1000,
-                                             description="fallback/replay: pace to wall time x factor (None: as fast as possible)")
+    realtime_factor: Optional[float] = Field(None, ge=MIN_REALTIME_FACTOR, le=1000,
+                                             description="fallback/replay: pace to wall time x factor "
+                                                         "(None: as fast as possible)")
     link: Literal["direct", "loopback"] = "loopback"
-    replay_of: Optional[int] = Field(None, ge=1)
+    replay_of: Optional[StrictInt] = Field(None, ge=1, le=2**31 - 1)
     recording: Optional[str] = Field(None, pattern=r"^[A-Za-z0-9_-]{1,64}\.csv$")
-    record_rrd: bool = True
-    start: bool = False
+    record_rrd: StrictBool = True
+    start: StrictBool = False
+
+    @field_serializer("controller")
+    def _controller_overrides(self, c: ControllerRequest) -> dict:
+        return c.overrides()          # the record keeps only what was set
 
 
 def build_scenario(req: TrialRequest, cfg: LabConfig | None):
@@ -154,12 +197,13 @@ def build_scenario(req: TrialRequest, cfg: LabConfig | None):
             kw["goals"] = tuple((float(x), float(y)) for x, y in req.waypoints)
         elif req.goal is not None:
             kw["goals"] = ((float(req.goal[0]), float(req.goal[1])),)
-        if req.controller:
+        over = req.controller.overrides()
+        if over:
             known_p = {f.name for f in dc_fields(GRFParams)}
-            for k in req.controller:
+            for k in over:
                 if k not in known_p:
                     raise Invalid(f"controller.{k}: not a controller parameter (known: {sorted(known_p)})")
-            kw["params"] = replace(scn.params, **req.controller)
+            kw["params"] = replace(scn.params, **over)
         if req.max_time_s is not None:
             kw["max_time_s"] = float(req.max_time_s)
         scn = replace(scn, **kw)
@@ -167,6 +211,12 @@ def build_scenario(req: TrialRequest, cfg: LabConfig | None):
         if isinstance(e, ManagerError):
             raise
         raise Invalid(f"scenario: {e}") from None
+    if scn.params.keep_index > scn.params.n_proposals:
+        raise Invalid(f"controller.keep_from: {scn.params.keep_from} keeps no sample of a chain of "
+                      f"{scn.params.n_proposals + 1}")
+    outline = np.asarray(scn.obj.outline, float)
+    if not np.isfinite(outline).all() or _area(outline) < 1e-6:
+        raise Invalid("object.vertices: the outline must be a simple polygon with a positive area")
     for g in scn.goals:
         if not all(map(math.isfinite, g)) or not scn.arena.contains(*g):
             raise Invalid(f"goal: {g} lies outside the {scn.arena.width_m} x {scn.arena.height_m} m arena")
@@ -174,6 +224,11 @@ def build_scenario(req: TrialRequest, cfg: LabConfig | None):
     if not all(map(math.isfinite, (x, y, yaw))) or not scn.arena.contains(x, y):
         raise Invalid(f"object.pose: {scn.object_pose} lies outside the arena")
     return scn
+
+
+def _area(outline: np.ndarray) -> float:
+    x, y = outline[:, 0], outline[:, 1]
+    return abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))) / 2.0
 
 
 def _size(shape, size):
@@ -248,6 +303,8 @@ class TrialHandle:
         self.estop_requested = threading.Event()
         self.extra: dict = {}
         self.lock = threading.Lock()
+        self.store_error: str | None = None   # the first write the store refused
+        self.final: dict | None = None        # ended_by / error / summary once ended (the row may lack them)
 
     # records ------------------------------------------------------------
     def open_csv(self, bodies: list[str]):
@@ -260,7 +317,10 @@ class TrialHandle:
         rows = []
         for status, frame in items:
             if frame is not None and self.csv is not None:
-                self.csv.write_frame(frame)
+                try:
+                    self.csv.write_frame(frame)
+                except OSError as e:
+                    raise StoreError(f"poses.csv: {describe_storage_error(e)}") from None
             ob = status.get("object")
             speed = None
             if ob is not None:
@@ -292,14 +352,31 @@ class TrialHandle:
                 self.m.hub.publish(msg)
 
     def set_state(self, state: str, **f) -> None:
-        # the row first: a reader that sees the new state here finds its
-        # summary and error in the row (TrialManager.status)
-        self.m.store.set_state(self.id, state, **f)
+        """The row first: a reader that sees the new state here finds its
+        summary and error in the row (TrialManager.status).  Never raises: a
+        store that refuses the write (disk full) must not keep the trial
+        "running" in memory; the handle keeps what the row could not."""
+        if state in FINAL_STATES:
+            self.final = {k: f.get(k) for k in ("ended_by", "error", "summary")}
+        try:
+            self.m.store.set_state(self.id, state, **f)
+        except StoreError as e:
+            self._store_failed(e)
         self.state = state
         self.m.hub.publish({"type": "state", "trial": self.id, "state": state})
 
     def event(self, text: str) -> None:
-        self.m.store.event(self.id, text, self.status.get("t"))
+        """Log an event; never raises (a full disk must not block a stop)."""
+        try:
+            self.m.store.event(self.id, text, self.status.get("t"))
+        except StoreError as e:
+            self._store_failed(e)
+
+    def _store_failed(self, e: Exception) -> None:
+        if self.store_error is None:
+            self.store_error = str(e)
+            import logging
+            logging.getLogger(__name__).error("trial %s: %s", self.id, e)
 
     # controls -----------------------------------------------------------
     def stop(self, reason="stopped"):
@@ -371,11 +448,15 @@ def _jsonable(x):
 class PacedSimClock:
     """Simulated time in lockstep with the plant, paced to wall time x factor."""
 
-    def __init__(self, period_s, advance, factor: float | None):
+    def __init__(self, period_s, advance, factor: float | None,
+                 interrupted: Callable[[], bool] | None = None):
         from .clock import SimClock
         self._sim = SimClock(period_s, advance)
         self.period_s = period_s
         self.factor = factor
+        # polled while a tick sleeps: a stop ends the wait at once, so the
+        # loop sees it within one slice whatever the factor
+        self.interrupted = interrupted or (lambda: False)
         self._t0 = time.monotonic()
 
     simulated = True
@@ -386,9 +467,12 @@ class PacedSimClock:
     def tick(self):
         self._sim.tick()
         if self.factor:
-            delay = self._t0 + self._sim.now() / self.factor - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+            deadline = self._t0 + self._sim.now() / self.factor
+            while not self.interrupted():
+                delay = deadline - time.monotonic()
+                if delay <= 0:
+                    break
+                time.sleep(min(delay, MAX_SLEEP_SLICE_S))
 
 
 class NullIO:
@@ -413,6 +497,28 @@ class NullIO:
 
 def _frame_msg(frame):
     return (frame.t, frame.index, {k: (b.x, b.y, b.yaw, b.valid) for k, b in frame.bodies.items()})
+
+
+def watch_parent(parent_pid: int | None, on_gone: Callable[[], None], every_s: float = 0.2,
+                 grace_s: float = 5.0) -> threading.Thread | None:
+    """In a child process: when ``parent_pid`` is no longer the parent (it
+    died; the child was re-parented), call ``on_gone`` and, if the process is
+    still alive ``grace_s`` later, exit it."""
+    import os
+    if not parent_pid:
+        return None
+
+    def run():
+        while os.getppid() == parent_pid:
+            time.sleep(every_s)
+        try:
+            on_gone()
+        finally:
+            time.sleep(grace_s)
+            os._exit(3)
+    t = threading.Thread(target=run, name="watch-parent", daemon=True)
+    t.start()
+    return t
 
 
 def child_main(spec: dict, out_q, ctrl) -> None:
@@ -476,6 +582,7 @@ def child_main(spec: dict, out_q, ctrl) -> None:
                 last["f"] = f
                 return f
         runner = TrialRunner(scn, frames, io, clock, opts, robot_names=names)
+        clock.interrupted = runner.stopping
         if spec["mode"] == "replay":
             runner_ref["r"] = runner
         info = {}
@@ -508,6 +615,17 @@ def child_main(spec: dict, out_q, ctrl) -> None:
                     except ValueError:
                         pass
         threading.Thread(target=control, daemon=True).start()
+
+        def parent_gone():
+            # the server died without closing the pipe (or it is held open):
+            # stop the robots and end; never outlive the server for long
+            info["parent_gone"] = True
+            runner.stop("estop")
+            try:
+                io.stop_all()
+            except Exception:
+                pass
+        watch_parent(spec.get("parent_pid"), parent_gone)
         out_q.put(("running", None, None))
         try:
             result = runner.run()
@@ -529,6 +647,31 @@ def child_main(spec: dict, out_q, ctrl) -> None:
         out_q.put(("error", f"{type(e).__name__}: {e}", traceback.format_exc()))
 
 
+def _error_text(e: Exception) -> str:
+    if isinstance(e, StoreError):
+        return f"recording failed: {e}"
+    return f"{type(e).__name__}: {e}"
+
+
+def _end_child(proc, out_q, timeout_s: float = 5.0) -> None:
+    """Wait for a trial child to exit, reading its queue meanwhile (a child
+    cannot exit while its queue's pipe is full), then terminate / kill it."""
+    deadline = time.monotonic() + timeout_s
+    while proc.is_alive() and time.monotonic() < deadline:
+        try:
+            out_q.get(timeout=0.05)
+        except (queue.Empty, OSError, EOFError, ValueError):
+            pass
+        except Exception:
+            pass
+    for end in (proc.terminate, proc.kill):
+        if not proc.is_alive():
+            break
+        end()
+        proc.join(2.0)
+    proc.join(0.1)
+
+
 # ------------------------------------------------------------------ manager
 class TrialManager:
     def __init__(self, store: Store, data_dir: Path, get_config: Callable[[], LabConfig], hub: Hub | None = None):
@@ -547,14 +690,23 @@ class TrialManager:
     # ---------------------------------------------------------- lifecycle
     def recover(self) -> dict:
         """After a crash: abort trials left running; stop every configured robot."""
-        left = self.store.abort_left_running()
-        out = {"aborted": [t["id"] for t in left], "stopped": {}}
-        if left:
+        try:
+            left = self.store.abort_left_running()
+        except StoreError as e:
+            # the records cannot be fixed now; the robots can still be stopped
+            left, err = None, str(e)
+        out = {"aborted": [t["id"] for t in left or ()], "stopped": {}}
+        if left is None:
+            out["error"] = err
+        if left or left is None:
             from .hardware import stop_robots
             robots = self.get_config().robots
             out["stopped"] = stop_robots(robots) if robots else {}
-            for t in left:
-                self.store.event(t["id"], f"stop sent to configured robots: {out['stopped']}")
+            for t in left or ():
+                try:
+                    self.store.event(t["id"], f"stop sent to configured robots: {out['stopped']}")
+                except StoreError:
+                    pass
         return out
 
     def shutdown(self, timeout_s: float = 5.0) -> None:
@@ -565,10 +717,14 @@ class TrialManager:
         for h in hs:
             if h.thread is not None:
                 h.thread.join(max(0.1, deadline - time.monotonic()))
+        for h in list(self.handles.values()):      # no trial child outlives the server
             if h.proc is not None:
                 h.proc.join(max(0.1, deadline - time.monotonic()))
-                if h.proc.is_alive():
-                    h.proc.terminate()
+                for end in (h.proc.terminate, h.proc.kill):
+                    if not h.proc.is_alive():
+                        break
+                    end()
+                    h.proc.join(2.0)
 
     # ---------------------------------------------------------------- API
     def create(self, req: TrialRequest) -> int:
@@ -606,17 +762,54 @@ class TrialManager:
                 raise Invalid("replay: the recording needs an 'object' body and at least one robot")
             scn = replace(scn, n_robots=len(names))
         record = req.model_dump(mode="json")
-        tid = self.store.create_trial(req.mode, record)
+        if req.start:
+            with self._lock:
+                self._check_slot(req.mode)      # refused before any row is written
+        try:
+            tid = self.store.create_trial(req.mode, record)
+        except StoreError as e:
+            raise Unavailable(f"cannot record a new trial: {e}") from None
         d = self.trial_dir(tid)
-        d.mkdir(parents=True, exist_ok=True)
         h = TrialHandle(self, tid, req, scn, cfg, d, names)
         h.extra["replay_csv"] = str(replay_csv) if replay_csv else None
+        try:
+            d.mkdir(parents=True, exist_ok=True)
+            self.store.event(tid, f"created ({req.mode}, scenario {scn.name}, {scn.n_robots} robots)")
+        except (OSError, StoreError) as e:
+            self._forget(tid)
+            raise Unavailable(f"cannot record a new trial: {describe_storage_error(e)}") from None
         with self._lock:
             self.handles[tid] = h
-        self.store.event(tid, f"created ({req.mode}, scenario {scn.name}, {scn.n_robots} robots)")
         if req.start:
-            self.start(tid)
+            try:
+                self.start(tid)
+            except Conflict:
+                # another request took the slot since the check: leave no row
+                with self._lock:
+                    self.handles.pop(tid, None)
+                self._forget(tid)
+                raise
         return tid
+
+    def _forget(self, tid: int) -> None:
+        try:
+            self.store.delete_trial(tid)
+        except StoreError:
+            pass
+        import shutil
+        shutil.rmtree(self.trial_dir(tid), ignore_errors=True)
+
+    def _check_slot(self, mode: str) -> None:
+        """Conflict unless a trial of ``mode`` may start now (caller holds the lock)."""
+        if mode != "hardware":
+            n = sum(1 for o in self.handles.values() if o.mode != "hardware" and o.state in ("starting", "running"))
+            if n >= MAX_CHILD_TRIALS:
+                raise Conflict(f"{n} fallback/replay trials are running (at most {MAX_CHILD_TRIALS})")
+        else:
+            other = self.running_hardware()
+            if other is not None:
+                raise Conflict(f"hardware trial {other.id} is {other.state}: "
+                               "only one hardware trial may run at a time")
 
     def handle(self, trial_id: int) -> TrialHandle:
         h = self.handles.get(trial_id)
@@ -637,15 +830,7 @@ class TrialManager:
         with self._lock:
             if h.state != "created":
                 raise Conflict(f"trial {trial_id} is {h.state}, not created")
-            if h.mode != "hardware":
-                n = sum(1 for o in self.handles.values() if o.mode != "hardware" and o.state in ("starting", "running"))
-                if n >= MAX_CHILD_TRIALS:
-                    raise Conflict(f"{n} fallback/replay trials are running (at most {MAX_CHILD_TRIALS})")
-            if h.mode == "hardware":
-                other = self.running_hardware()
-                if other is not None:
-                    raise Conflict(f"hardware trial {other.id} is {other.state}: "
-                                   "only one hardware trial may run at a time")
+            self._check_slot(h.mode)
             h.state = "starting"
         h.set_state("starting", started_at=time.time())
         target = self._run_hardware if h.mode == "hardware" else self._run_child
@@ -665,8 +850,8 @@ class TrialManager:
             return
         if h.state not in ("starting", "running"):
             raise Conflict(f"trial {trial_id} is {h.state}, not running")
+        h.stop("stopped")              # first: the event below may wait on a slow disk
         h.event("stop requested")
-        h.stop("stopped")
 
     def change_goal(self, trial_id: int, goal) -> None:
         h = self._active(trial_id)
@@ -690,8 +875,9 @@ class TrialManager:
             if h.state in ("starting", "running"):
                 h.estop()
                 hit.append(h.id)
-        for tid in hit:
-            self.store.event(tid, "E-STOP")
+        for h in list(self.handles.values()):
+            if h.id in hit:
+                h.event("E-STOP")      # never raises: the e-stop answers whatever the disk
         idle_stop = False
         if self.running_hardware() is None:
             robots = self.get_config().robots
@@ -718,6 +904,10 @@ class TrialManager:
                          for k, f in (("poses_csv", "poses.csv"), ("recording_rrd", "trial.rrd"))}}
         if h is not None:
             out["live"] = h.live()
+            if live_state in FINAL_STATES and rec["state"] not in FINAL_STATES and h.final is not None:
+                out.update(h.final)     # the store refused the final row: the handle has it
+            if h.store_error:
+                out["store_error"] = h.store_error
         return out
 
     # ------------------------------------------------------------ runners
@@ -743,13 +933,20 @@ class TrialManager:
                 summary["tick_jitter"] = _percentiles_ms(list(h.clock.jitter_s))
             if "estop_wall" in h.extra:
                 summary["estop_at_tick"] = h.extra["estop_at_tick"]
-        h.publish_status()           # the last tick, whatever the throttling
+        try:
+            h.publish_status()       # the last tick, whatever the throttling
+        except Exception:
+            pass
+        # set_state and event never raise: the slot is freed whatever the disk
         h.set_state(state, ended_at=time.time(), ended_by=ended_by or ("error" if error else state),
                     summary=_jsonable(summary) if summary else None, error=error)
         h.event(f"ended: {state} ({ended_by or error})")
         if summary is not None:
             import json
-            (h.dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
+            try:
+                (h.dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
+            except OSError as e:
+                h._store_failed(StoreError(f"summary.json: {describe_storage_error(e)}"))
 
     def _run_hardware(self, h: TrialHandle) -> None:
         from .hardware import LatestFrame, open_pose_source, open_robot_links
@@ -809,7 +1006,10 @@ class TrialManager:
             result = runner.run()
             summary = result.summary()
         except Exception as e:
-            error = f"{type(e).__name__}: {e}"
+            error = _error_text(e)
+            res = getattr(h.runner, "result", None)
+            if res is not None:
+                summary = res.summary()
         finally:
             if io is not None:
                 io.close()            # stop to every robot, then close
@@ -825,10 +1025,13 @@ class TrialManager:
             self._finish(h, summary, error)
 
     def _run_child(self, h: TrialHandle) -> None:
+        import os
         summary = error = None
+        proc = None
         out_q = self._ctx.Queue()
         parent, child = self._ctx.Pipe()
         spec = {"mode": h.mode, "scenario": h.scn, "seed": h.req.seed, "max_time_s": h.scn.max_time_s,
+                "parent_pid": os.getpid(),
                 "record_path": str(h.dir / "trial.rrd") if h.req.record_rrd else None,
                 "link": h.req.link, "realtime_factor": h.req.realtime_factor,
                 "replay_csv": h.extra.get("replay_csv"), "robot_names": h.robot_names}
@@ -876,12 +1079,13 @@ class TrialManager:
                         error = end[1]
                         h.extra["traceback"] = end[2]
                     break
-            proc.join(5.0)
-            if proc.is_alive():
-                proc.terminate()
         except Exception as e:
-            error = f"{type(e).__name__}: {e}"
+            error = _error_text(e)
         finally:
+            if proc is not None:
+                if error is not None:
+                    h._send(("estop", None))     # the trial failed here: its robots stop now
+                _end_child(proc, out_q)
             try:
                 parent.close()
             except Exception:
