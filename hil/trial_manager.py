@@ -216,7 +216,7 @@ def build_scenario(req: TrialRequest, cfg: LabConfig | None):
                       f"{scn.params.n_proposals + 1}")
     outline = np.asarray(scn.obj.outline, float)
     if not np.isfinite(outline).all() or _area(outline) < 1e-6:
-        raise Invalid("object.vertices: the outline must be a simple polygon with a positive area")
+        raise Invalid("object: the outline must have a positive area (at least 1e-6 m^2)")
     for g in scn.goals:
         if not all(map(math.isfinite, g)) or not scn.arena.contains(*g):
             raise Invalid(f"goal: {g} lies outside the {scn.arena.width_m} x {scn.arena.height_m} m arena")
