@@ -164,3 +164,35 @@ def test_paced_child_trial_wakes_on_stop(monkeypatch):
     assert kind == "done" and summary["ended_by"] == "stopped", q.items[-1]
     assert made and made[0].factor == 1e-6
     print(f"paced child ended {1e3 * (time.monotonic() - t0):.0f} ms after stop")
+
+
+def test_a_command_the_choke_point_refuses_ends_the_trial_with_every_robot_stopped(monkeypatch):
+    """Whatever produced it (here: a mapping that hands over INT64_MIN, as
+    np.rint(nan).astype(int) did), the link refuses it, sends nothing for that
+    tick, and the loop's way out stops every robot."""
+    from hil import epuck_codec as C
+    from hil.link_io import open_fallback_links
+    real = trial_mod.holonomic_to_steps
+    calls = {"n": 0}
+
+    def wrapped(*a, **kw):
+        s = real(*a, **kw)
+        calls["n"] += 1
+        if calls["n"] > 10:
+            s = s.astype(np.int64)
+            s[0, 0] = np.iinfo(np.int64).min
+        return s
+    monkeypatch.setattr(trial_mod, "holonomic_to_steps", wrapped)
+    scn = get_scenario("real-robot")
+    plant = build_plant(scn, 0)
+    io = open_fallback_links(plant, "loopback", "epuck1-binary", lockstep=True)
+    try:
+        runner = TrialRunner(scn, plant.frame, io, SimClock(0.1, plant.step), TrialOptions(seed=0))
+        with pytest.raises(C.UnsafeWheelCommand, match="robot r0"):
+            runner.run()
+        assert all(rb.speeds == (0, 0) for rb in io.robots)
+        drives = [c for rb in io.robots for _, c in rb.history if isinstance(c, C.SetSpeed)]
+        assert drives and all(abs(c.left) <= 1000 and abs(c.right) <= 1000 for c in drives)
+        assert not any(c.left == -1000 for c in drives), "the wrapped value was clamped and sent"
+    finally:
+        io.close()
