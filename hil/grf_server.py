@@ -272,7 +272,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         st = _robot_status(r)
         if st["in_trial"] is not None:
             return st
-        from .hardware import ping_robot
+        from .links import ping_robot
         try:
             h = await asyncio.to_thread(ping_robot, r)
         except Exception as e:

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import ipaddress
 from pathlib import Path
-from typing import Literal, Optional
+from typing import Annotated, Literal, Optional
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
@@ -34,15 +34,23 @@ class LabConfigError(ValueError):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # every float finite (NaN / inf refused), unknown keys refused
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+COORD = 100.0          # |x|, |y| of any position in metres (an arena is at most 100 m wide)
+XY = tuple[Annotated[float, Field(ge=-COORD, le=COORD)], Annotated[float, Field(ge=-COORD, le=COORD)]]
+ANGLE = Annotated[float, Field(ge=-100.0, le=100.0)]     # radians, any winding but bounded
+POSE = tuple[Annotated[float, Field(ge=-COORD, le=COORD)], Annotated[float, Field(ge=-COORD, le=COORD)], ANGLE]
+FILE_NAME = Field(None, min_length=1, max_length=512)
 
 
 class FloorMarkerModel(_Strict):
     """A fixed marker at a surveyed arena position (written by ``hil calibrate arena``)."""
     id: int = Field(..., ge=0, le=100000)
-    x: float
-    y: float
-    yaw: float = 1.5707963267948966
+    x: float = Field(..., ge=-COORD, le=COORD)
+    y: float = Field(..., ge=-COORD, le=COORD)
+    yaw: float = Field(1.5707963267948966, ge=-100, le=100)
     side_m: float = Field(0.08, gt=0, le=1)
     height_m: float = Field(0.0, ge=0, le=3)
 
@@ -50,11 +58,11 @@ class FloorMarkerModel(_Strict):
 class ArenaModel(_Strict):
     width_m: float = Field(2.0, gt=0, le=100)
     height_m: float = Field(2.0, gt=0, le=100)
-    obstacles: list[list[tuple[float, float]]] = Field(default_factory=list, max_length=64)
-    goal: Optional[tuple[float, float]] = None
-    waypoints: Optional[list[tuple[float, float]]] = Field(None, max_length=64)
+    obstacles: list[Annotated[list[XY], Field(min_length=3, max_length=256)]] = Field(
+        default_factory=list, max_length=64)
+    goal: Optional[XY] = None
+    waypoints: Optional[list[XY]] = Field(None, min_length=1, max_length=64)
     floor_markers: list[FloorMarkerModel] = Field(default_factory=list, max_length=64)
-    object: Optional[dict] = Field(None, description="calibration's copy of the object (shape, size, pose)")
 
 
 class ObjectModel(_Strict):
@@ -62,11 +70,11 @@ class ObjectModel(_Strict):
     rigid_body: Optional[str] = Field(None, max_length=64, description="tracking name of the object")
     marker_id: Optional[int] = Field(None, ge=0, le=100000)
     shape: Literal["rectangle", "octagon", "triangle", "polygon"] = "rectangle"
-    size: Optional[list[float]] = Field(default_factory=lambda: [0.14, 0.48], max_length=2)
-    vertices: Optional[list[tuple[float, float]]] = Field(None, max_length=256)
+    size: Optional[list[float]] = Field(default_factory=lambda: [0.14, 0.48], min_length=1, max_length=2)
+    vertices: Optional[list[XY]] = Field(None, min_length=3, max_length=256)
     mass_kg: float = Field(0.55, gt=0, le=1000)
     friction: float = Field(0.5, ge=0, le=5)
-    pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    pose: POSE = (0.0, 0.0, 0.0)
 
     @field_validator("size")
     @classmethod
@@ -92,9 +100,13 @@ class ObjectModel(_Strict):
 
 
 class CalibrationModel(_Strict):
+    """Wheel constants (``hil calibrate robots``): actual m/s per nominal m/s of
+    each wheel, and the effective axle length; the fit figures of that run."""
     left_factor: float = Field(1.0, gt=0.2, lt=5)
     right_factor: float = Field(1.0, gt=0.2, lt=5)
     axle_m: Optional[float] = Field(None, gt=0.01, lt=1)
+    fit_rms_position_mm: Optional[float] = Field(None, ge=0, le=1000)
+    fit_rms_heading_deg: Optional[float] = Field(None, ge=0, le=360)
 
 
 class MarkerMountModel(_Strict):
@@ -107,15 +119,18 @@ class MarkerMountModel(_Strict):
 
 
 class CameraFilesModel(_Strict):
-    intrinsics: Optional[str] = Field(None, max_length=512)
-    floor: Optional[str] = Field(None, max_length=512)
+    """Files written by ``hil calibrate camera`` (intrinsics) and ``hil calibrate
+    arena`` (floor homography); the calibration commands write absolute paths."""
+    intrinsics: Optional[str] = FILE_NAME
+    floor: Optional[str] = FILE_NAME
 
 
 class MarkersModel(_Strict):
-    dictionary: str = Field("DICT_4X4_100", max_length=32)
+    dictionary: str = Field("DICT_4X4_100", pattern=r"^DICT_[A-Z0-9_]{1,26}$")
     robot_side_m: float = Field(0.045, gt=0, le=0.5)
     robot_height_m: float = Field(0.05, ge=0, le=1)
-    robot_ids: Optional[str] = Field(None, max_length=256)
+    robot_ids: Optional[str] = Field(None, max_length=256, pattern=r"^[0-9, -]*$",
+                                     description="robot marker ids in use, e.g. '10-14' (camera calibration)")
 
 
 class RobotModel(_Strict):
@@ -152,6 +167,28 @@ class PoseSourceModel(_Strict):
     stale_after_s: float = Field(0.5, gt=0, le=10)
 
 
+class TwinModel(_Strict):
+    """The lab twin (:mod:`sim_fallback.lab_sim`) behind this configuration:
+    before every hardware trial the server asks it to put robots and object
+    back at their start poses (``POST reset_url``, loopback only)."""
+    reset_url: str = Field(..., max_length=256, description="http://127.0.0.1:PORT/reset")
+    reset_before_trial: bool = True
+    reset_timeout_s: float = Field(2.0, gt=0, le=30)
+
+    @field_validator("reset_url")
+    @classmethod
+    def _loopback(cls, v):
+        from urllib.parse import urlsplit
+        try:
+            u = urlsplit(v)
+            host, port = u.hostname, u.port
+        except ValueError:
+            raise ValueError("not a URL") from None
+        if u.scheme != "http" or not host or not is_loopback(host) or port is None:
+            raise ValueError("must be http://<loopback address>:<port>/... (the twin runs on this PC)")
+        return v
+
+
 class LabConfig(_Strict):
     name: str = Field("lab", max_length=64)
     arena: ArenaModel = Field(default_factory=ArenaModel)
@@ -162,6 +199,7 @@ class LabConfig(_Strict):
     mapping: Literal["sim", "epuck"] = "sim"
     camera: Optional[CameraFilesModel] = None     # written by ``hil calibrate camera|arena``
     markers: Optional[MarkersModel] = None
+    twin: Optional[TwinModel] = None              # written by ``python -m sim_fallback.lab_sim --write-lab``
 
     @model_validator(mode="after")
     def _unique(self):
@@ -196,6 +234,17 @@ class LabConfig(_Strict):
         return m
 
 
+def wheel_calibrations(cfg: LabConfig, names):
+    """Per robot (in ``names`` order) its :class:`~hil.wheel_mapping.WheelCalibration`
+    for the trial runner; None when none of them is calibrated."""
+    from .wheel_mapping import WheelCalibration
+    robots = [cfg.robot(n) for n in names]
+    if not any(r.calibration for r in robots):
+        return None
+    return [WheelCalibration(r.calibration.left_factor, r.calibration.right_factor, r.calibration.axle_m)
+            if r.calibration else WheelCalibration() for r in robots]
+
+
 def format_validation_error(e: ValidationError, prefix: str = "") -> str:
     parts = []
     for err in e.errors():
@@ -204,29 +253,192 @@ def format_validation_error(e: ValidationError, prefix: str = "") -> str:
     return "; ".join(parts)
 
 
+def old_layout_problem(data) -> str | None:
+    """What marks ``data`` as the old calibration layout (None: it is not)."""
+    if not isinstance(data, dict):
+        return None
+    if isinstance(data.get("robots"), dict):
+        return "robots is a mapping name -> entry"
+    if isinstance(data.get("arena"), dict) and "object" in data["arena"]:
+        return "the object is under arena.object"
+    return None
+
+
+CONVERT_HINT = "convert it with `python -m hil.lab_config convert FILE` (keeps a .bak copy)"
+
+
 def parse_lab_config(data) -> LabConfig:
     if data is None:
         data = {}
     if not isinstance(data, dict):
         raise LabConfigError(f"lab configuration must be a mapping, got {type(data).__name__}")
+    old = old_layout_problem(data)
+    if old:
+        raise LabConfigError(f"old calibration layout ({old}); {CONVERT_HINT}")
     try:
         return LabConfig.model_validate(data)
     except ValidationError as e:
         raise LabConfigError(format_validation_error(e)) from None
 
 
-def load_lab_config(path: str | Path) -> LabConfig:
-    p = Path(path)
+MAX_FILE_BYTES = 4 << 20
+
+
+def _read_yaml(p: Path):
     try:
-        data = yaml.safe_load(p.read_text(encoding="utf-8"))
+        if p.stat().st_size > MAX_FILE_BYTES:
+            raise LabConfigError(f"{p}: over {MAX_FILE_BYTES} bytes; not a lab configuration")
+        text = p.read_text(encoding="utf-8")
     except OSError as e:
         raise LabConfigError(f"{p}: cannot read: {e.strerror}") from None
+    except UnicodeDecodeError:
+        raise LabConfigError(f"{p}: not a text (UTF-8) file") from None
+    try:
+        return yaml.safe_load(text)
     except yaml.YAMLError as e:
-        raise LabConfigError(f"{p}: invalid YAML: {e}") from None
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise LabConfigError(f"{p}: invalid YAML{where}") from None
+
+
+def load_lab_config(path: str | Path) -> LabConfig:
+    p = Path(path)
+    data = _read_yaml(p)
     try:
         return parse_lab_config(data)
     except LabConfigError as e:
-        raise LabConfigError(f"{p}: {e}") from None
+        raise LabConfigError(f"{p}: {str(e).replace('FILE', str(p))}") from None
+
+
+def lab_config_dict(cfg: LabConfig) -> dict:
+    """The YAML form of a configuration: defaults included, ``None`` left out."""
+    return cfg.model_dump(mode="json", exclude_none=True)
+
+
+def save_lab_config(cfg: LabConfig, path: str | Path) -> Path:
+    """Write ``cfg`` to ``path`` atomically: a temporary file in the same
+    folder, flushed and fsynced, renamed over the old file (a crash leaves the
+    old file or the new one, never half of one)."""
+    import os
+    import tempfile
+    p = Path(path)
+    LabConfig.model_validate(cfg.model_dump())      # never write what would not load
+    text = yaml.safe_dump(lab_config_dict(cfg), sort_keys=False)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        if p.exists():
+            os.chmod(tmp, p.stat().st_mode & 0o777)
+        os.replace(tmp, p)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    try:
+        dfd = os.open(p.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
+    return p
+
+
+def updated(cfg: LabConfig, **sections) -> LabConfig:
+    """``cfg`` with top-level sections replaced (validated; LabConfigError naming the field)."""
+    data = cfg.model_dump()
+    data.update({k: (v.model_dump() if isinstance(v, BaseModel) else v) for k, v in sections.items()})
+    return parse_lab_config(data)
+
+
+def with_robot_results(cfg: LabConfig, results: dict[str, dict]) -> LabConfig:
+    """``cfg`` with per-robot calibration results merged into its robots (by
+    name): ``calibration`` (wheel constants, fit figures), ``marker_mount`` and,
+    for a marker-tracked robot, ``marker_id``.  Every other field is kept; a
+    result for a robot the configuration does not have is a LabConfigError."""
+    robots = [r.model_dump() for r in cfg.robots]
+    by_name = {r["name"]: r for r in robots}
+    for name, res in results.items():
+        r = by_name.get(name)
+        if r is None:
+            raise LabConfigError(f"robots: no robot {name!r} in the configuration "
+                                 f"(configured: {', '.join(sorted(by_name)) or 'none'})")
+        for key in ("calibration", "marker_mount"):
+            if key in res:
+                r[key] = dict(res[key])
+        if res.get("marker_id") is not None:
+            r["marker_id"], r["rigid_body"] = int(res["marker_id"]), None
+    return updated(cfg, robots=robots)
+
+
+def without_calibration(cfg: LabConfig) -> LabConfig:
+    """The same lab with every robot's calibration results removed."""
+    return updated(cfg, robots=[{**r.model_dump(), "calibration": None, "marker_mount": None}
+                                for r in cfg.robots])
+
+
+def convert_old_layout(data: dict) -> dict:
+    """An old calibration-layout dict (robots as a mapping, ``wheels`` /
+    ``mount``, the object under ``arena.object``) in this module's layout."""
+    data = dict(data)
+    arena = dict(data.get("arena") or {})
+    obj = arena.pop("object", None)
+    data["arena"] = arena
+    if obj and not data.get("objects"):
+        o = {k: v for k, v in dict(obj).items() if k in ObjectModel.model_fields}
+        data["objects"] = [{"name": "object", **o}]
+    robots = data.get("robots")
+    if isinstance(robots, dict):
+        out = []
+        for name, r in robots.items():
+            r = dict(r or {})
+            port = r.pop("port", None) or r.pop("link", None)
+            if not port:
+                raise LabConfigError(f"robots.{name}: no port (or link) to convert; add `port: /dev/...` "
+                                     "to that entry first")
+            e = {"name": str(name), "port": str(port)}
+            for k in ("marker_id", "rigid_body", "protocol", "spec"):
+                if r.get(k) is not None:
+                    e[k] = r[k]
+            wheels = dict(r.get("wheels") or r.get("calibration") or {})
+            for k in ("fit_rms_position_mm", "fit_rms_heading_deg"):
+                if k in r:
+                    wheels[k] = r[k]
+            if wheels:
+                e["calibration"] = {k: v for k, v in wheels.items() if v is not None}
+            mount = r.get("mount") or r.get("marker_mount")
+            if mount:
+                e["marker_mount"] = dict(mount)
+            out.append(e)
+        data["robots"] = out
+    if isinstance(data.get("camera"), dict):
+        data["camera"] = {k: v for k, v in data["camera"].items() if v is not None}
+    return data
+
+
+def convert_file(path: str | Path) -> Path:
+    """Convert an old-layout file in place; the original is kept as ``FILE.bak``."""
+    import shutil
+    p = Path(path)
+    data = _read_yaml(p)
+    if not isinstance(data, dict):
+        raise LabConfigError(f"{p}: lab configuration must be a mapping")
+    if old_layout_problem(data) is None:
+        cfg = parse_lab_config(data)
+    else:
+        try:
+            cfg = parse_lab_config(convert_old_layout(data))
+        except LabConfigError as e:
+            raise LabConfigError(f"{p}: after conversion: {e}") from None
+    bak = p.with_name(p.name + ".bak")
+    shutil.copy2(p, bak)
+    save_lab_config(cfg, p)
+    return bak
 
 
 def is_loopback(host: str) -> bool:
@@ -236,3 +448,28 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+def main(argv=None) -> int:
+    """``python -m hil.lab_config check|convert FILE``."""
+    import argparse
+    import sys
+    ap = argparse.ArgumentParser(prog="python -m hil.lab_config", description="check or convert a lab configuration")
+    ap.add_argument("action", choices=["check", "convert"])
+    ap.add_argument("file")
+    a = ap.parse_args(argv)
+    try:
+        if a.action == "check":
+            cfg = load_lab_config(a.file)
+            print(f"{a.file}: valid ({len(cfg.robots)} robots, pose source {cfg.pose_source.kind})")
+        else:
+            bak = convert_file(a.file)
+            print(f"converted {a.file} (the original is {bak})")
+    except LabConfigError as e:
+        print(f"lab configuration: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -3,7 +3,7 @@ processes (fallback, replay), their records in the store as they happen, and
 the controls (start, stop, e-stop, goal change, robot failure).
 
 * **hardware**: wall clock at the lab's tick rate, the configured pose source
-  (:mod:`hil.hardware`) and one e-puck link per configured robot, in a thread
+  (:mod:`hil.sources.factory`) and one e-puck link per configured robot, in a thread
   of the server process.  At most one at a time.
 * **fallback**: the pymunk plant in simulated time (or paced to wall time by
   ``realtime_factor``) in a ``spawn`` child process, so it never holds the
@@ -699,7 +699,7 @@ class TrialManager:
         if left is None:
             out["error"] = err
         if left or left is None:
-            from .hardware import stop_robots
+            from .links import stop_robots
             robots = self.get_config().robots
             out["stopped"] = stop_robots(robots) if robots else {}
             for t in left or ():
@@ -882,7 +882,7 @@ class TrialManager:
         if self.running_hardware() is None:
             robots = self.get_config().robots
             if robots:
-                from .hardware import stop_robots
+                from .links import stop_robots
                 threading.Thread(target=stop_robots, args=(robots,), daemon=True).start()
                 idle_stop = True
         return {"trials": hit, "configured_robots_stop_sent": idle_stop,
@@ -949,18 +949,21 @@ class TrialManager:
                 h._store_failed(StoreError(f"summary.json: {describe_storage_error(e)}"))
 
     def _run_hardware(self, h: TrialHandle) -> None:
-        from .hardware import LatestFrame, open_pose_source, open_robot_links
+        from .links import open_robot_links
         from .link_io import LinkIO
         from .clock import WallClock
-        from .sources.base import BodyMap
+        from .lab_config import wheel_calibrations
+        from .sources.factory import open_lab_frames
         from .trial import TrialOptions, TrialRunner
-        from .wheel_mapping import WheelCalibration
+        from .twin import reset_twin
         cfg, names = h.cfg, h.robot_names
         latest = group = io = writer = None
         summary = error = None
         try:
             robots = [cfg.robot(n) for n in names]
-            latest = LatestFrame(open_pose_source(cfg), BodyMap(cfg.body_map()), cfg.pose_source.stale_after_s)
+            if reset_twin(cfg) is not None:
+                h.event("lab twin reset: robots and object at their start poses")
+            latest = open_lab_frames(cfg)      # marker mounts applied (hil calibrate robots)
             group = open_robot_links(robots)
             io = LinkIO(group, names, lockstep=False)
             h.io = io
@@ -981,9 +984,7 @@ class TrialManager:
                 f = latest()
                 last["f"] = f
                 return f
-            cal = None
-            if any(r.calibration for r in robots):
-                cal = [WheelCalibration(**(r.calibration.model_dump() if r.calibration else {})) for r in robots]
+            cal = wheel_calibrations(cfg, names)     # None when no robot is calibrated
             h.open_csv(names)
             opts = TrialOptions(seed=h.req.seed, max_time_s=h.scn.max_time_s,
                                 stale_after_s=cfg.pose_source.stale_after_s,

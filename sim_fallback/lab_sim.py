@@ -4,7 +4,7 @@ The pymunk plant runs in real time (20 ms physics steps paced by the wall
 clock) in a thread; each robot is a virtual e-puck served on its own pty
 (the lab configuration names the pty path as the robot's port, exactly as
 ``/dev/rfcomm0``); poses go out as JSON datagrams over loopback UDP, the
-``udp-json`` pose source of :mod:`hil.hardware`::
+``udp-json`` pose source of :mod:`hil.sources.udp_json`::
 
     {"t": 12.34, "frame": 1234, "bodies": {"epuck1": [x, y, yaw], "object": [x, y, yaw]}}
 
@@ -48,7 +48,7 @@ import time
 
 import numpy as np
 
-from hil.hardware import read_pose_key, sign_pose_datagram
+from hil.sources.udp_json import read_pose_key, sign_pose_datagram
 from hil.model import EPUCK1, EPUCK2, Arena, ObjectSpec, as_outline
 from sim_fallback.plant import Plant, PlantSettings
 from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, serve_pty

@@ -1,0 +1,83 @@
+"""Links to the configured robots: open them all (connected or nothing),
+stop every configured robot, ping one.  Link construction itself is
+:func:`hil.epuck_link.open_link`; this module applies the lab configuration."""
+from __future__ import annotations
+
+import threading
+import time
+
+from .lab_config import RobotModel
+
+__all__ = ["open_robot_links", "stop_robots", "ping_robot"]
+
+
+def open_robot_links(robots: list[RobotModel], connect_timeout_s: float = 5.0, **opts):
+    """Open a link per configured robot and wait until all are connected.
+
+    Returns a :class:`~hil.epuck_link.LinkGroup`; raises ConnectionError (after
+    closing every link, which sends stop) when one does not connect."""
+    from .epuck_link import LinkGroup, open_link
+    links = []
+    try:
+        for r in robots:
+            links.append(open_link(r.port, r.protocol, r.name, require_exists=False, **opts))
+        group = LinkGroup(links)
+        if not group.wait_connected(connect_timeout_s):
+            raise ConnectionError("robots did not connect: " + ", ".join(
+                f"{n} {s}" for n, s in group.states().items() if s != "connected"))
+        return group
+    except BaseException:
+        for ln in links:
+            ln.close(wait=False)
+        for ln in links:
+            ln.join(1.0)
+        raise
+
+
+def stop_robots(robots: list[RobotModel], timeout_s: float = 2.0) -> dict[str, bool]:
+    """Open each robot's link, send stop, close: {name: stop acknowledged}.
+
+    Robots are handled in parallel; a robot that cannot be reached is False."""
+    from .epuck_link import open_link
+    out: dict[str, bool] = {}
+
+    def one(r: RobotModel):
+        try:
+            link = open_link(r.port, r.protocol, r.name, require_exists=False, keepalive_s=None)
+        except Exception:
+            out[r.name] = False
+            return
+        try:
+            ok = link.wait_connected(timeout_s)   # connecting sends and acks a STOP first
+            out[r.name] = bool(ok and link.stop(wait_ack=True, timeout_s=0.5))
+        finally:
+            link.close(timeout_s=1.0)
+
+    threads = [threading.Thread(target=one, args=(r,), daemon=True) for r in robots]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout_s + 2.0)
+    for r in robots:
+        out.setdefault(r.name, False)
+    return out
+
+
+def ping_robot(r: RobotModel, timeout_s: float = 2.0) -> dict:
+    """Open the robot's link, exchange a stop and a battery poll, close; the link's health."""
+    from .epuck_link import open_link
+    t0 = time.monotonic()
+    link = open_link(r.port, r.protocol, r.name, require_exists=False, keepalive_s=0.05)
+    try:
+        ok = link.wait_connected(timeout_s)
+        if ok:
+            link.stop(wait_ack=True, timeout_s=0.5)
+            deadline = time.monotonic() + 0.5
+            while time.monotonic() < deadline and link.health().get("battery_raw") is None:
+                time.sleep(0.02)
+        h = link.health()
+        h["reachable"] = bool(ok)
+        h["ping_s"] = time.monotonic() - t0
+        return h
+    finally:
+        link.close(timeout_s=1.0)

@@ -1,0 +1,105 @@
+"""Pose-source construction from the lab configuration (``pose_source.kind``):
+
+* ``udp-json``: :class:`hil.sources.udp_json.UdpJsonSource`;
+* ``natnet``: Motive over NatNet (:class:`hil.sources.natnet_live.NatNetSource`);
+* ``camera``: the overhead camera (``pose_source.device``: an index, URL or
+  video file) through the ArUco tracker, with the intrinsics and floor
+  homography files named in ``camera:`` (``hil calibrate camera|arena``),
+  each robot's ``marker_id`` and ``marker_mount``, and the object's
+  ``marker_id``.
+
+:func:`open_pose_source` gives the raw source (tracking names, poses as the
+tracker reports them); :func:`open_lab_frames` gives what a hardware trial
+reads: roles (robot names, ``object``), robots' marker mounts applied (the
+wheel-axis pose, see :mod:`hil.sources.latest`), stale frames emptied.
+"""
+from __future__ import annotations
+
+from typing import Iterator
+
+from hil.lab_config import LabConfig
+from hil.model import Frame
+
+from .base import BodyMap, PoseSource
+from .latest import LatestFrame, MountCorrection
+from .udp_json import UdpJsonSource, read_pose_key
+
+__all__ = ["open_pose_source", "open_camera_source", "CameraPoseSource", "open_lab_frames", "lab_mounts"]
+
+
+def open_pose_source(cfg: LabConfig) -> PoseSource:
+    ps = cfg.pose_source
+    if ps.kind == "udp-json":
+        return UdpJsonSource(ps.host, ps.port, key=read_pose_key(ps.key_file) if ps.key_file else None)
+    if ps.kind == "natnet":
+        from .natnet_live import NatNetSource
+        return NatNetSource(server_ip=ps.server_address or ps.host)
+    if ps.kind == "camera":
+        return open_camera_source(cfg)
+    raise ValueError("the lab configuration has no pose source (pose_source.kind is 'none')")
+
+
+class CameraPoseSource(PoseSource):
+    """Frames of the overhead camera tracked by ArUco, as a pose source."""
+
+    def __init__(self, video):
+        super().__init__()
+        self.video = video
+
+    def _frames(self) -> Iterator[Frame]:
+        yield from self.video
+
+    def _close(self) -> None:
+        self.video.close()
+
+
+def open_camera_source(cfg: LabConfig) -> PoseSource:
+    """The camera pose source a lab configuration describes (tracking names:
+    marker ids as strings, as the body map expects)."""
+    from .aruco_tracker import ArucoTracker, MarkerRegistry, VideoFrameSource
+    from .camera_model import CameraIntrinsics, FloorHomography, MarkerMount
+
+    ps, cam = cfg.pose_source, cfg.camera
+    if not ps.device:
+        raise ValueError("pose_source.device: the camera source needs a device index, URL or video file")
+    if cam is None or not cam.intrinsics or not cam.floor:
+        raise ValueError("camera.intrinsics and camera.floor: the camera source needs both calibration "
+                         "files (hil calibrate camera / hil calibrate arena)")
+    side = cfg.markers.robot_side_m if cfg.markers else 0.045
+    height = cfg.markers.robot_height_m if cfg.markers else 0.05
+    reg = MarkerRegistry()
+    mounts = {}
+    for r in cfg.robots:
+        if r.marker_id is None:
+            raise ValueError(f"robots.{r.name}.marker_id: a camera-tracked robot needs a marker id")
+        name = str(r.marker_id)
+        reg.add_robot(name, r.marker_id, side_m=side, height_m=height)
+        m = r.marker_mount
+        if m is not None:
+            mounts[name] = MarkerMount(m.offset_x_m, m.offset_y_m, m.heading_offset_rad, m.height_m)
+    obj = cfg.objects[0]
+    if obj.marker_id is None:
+        raise ValueError("objects.0.marker_id: a camera-tracked object needs a marker id")
+    reg.add_object(str(obj.marker_id), [(obj.marker_id, MarkerMount(0.0, 0.0, 0.0, height))])
+    tracker = ArucoTracker(reg, intrinsics=CameraIntrinsics.load(cam.intrinsics),
+                           homography=FloorHomography.load(cam.floor),
+                           arena=(cfg.arena.width_m, cfg.arena.height_m), calibration=mounts)
+    device = int(ps.device) if ps.device.isdigit() else ps.device
+    return CameraPoseSource(VideoFrameSource(device, tracker).open())
+
+
+def lab_mounts(cfg: LabConfig) -> dict:
+    """Robot name -> calibrated MarkerMount for the sources whose poses are the
+    marker's (udp-json, natnet); the camera source applies them itself."""
+    from .camera_model import MarkerMount
+    if cfg.pose_source.kind == "camera":
+        return {}
+    return {r.name: MarkerMount(r.marker_mount.offset_x_m, r.marker_mount.offset_y_m,
+                                r.marker_mount.heading_offset_rad, r.marker_mount.height_m)
+            for r in cfg.robots if r.marker_mount is not None}
+
+
+def open_lab_frames(cfg: LabConfig) -> LatestFrame:
+    """The configured pose source as a hardware trial reads it (see module doc)."""
+    return LatestFrame(open_pose_source(cfg), BodyMap(cfg.body_map()), cfg.pose_source.stale_after_s,
+                       correction=MountCorrection(lab_mounts(cfg)))
