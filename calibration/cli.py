@@ -103,7 +103,7 @@ def cmd_camera(args) -> int:
     paths = save_result(result, args.out, plot=not args.no_plot)
     if args.config:
         from .lab_config import update_config
-        update_config(args.config, "camera", {"intrinsics": str(Path(args.out))})
+        update_config(args.config, "camera", {"intrinsics": str(Path(args.out).resolve())})
     print("wrote " + ", ".join(str(p) for p in paths))
     return 0
 
@@ -113,16 +113,17 @@ def cmd_arena(args) -> int:
     from hil.sources.camera_model import CameraIntrinsics
     from .arena import calibrate_floor_images, save_floor
     from .lab_config import check_arena, floor_markers, load_config, update_config
-    cfg = load_config(args.config)
+    cfg = load_config(args.config, missing_ok=True)
     if args.init:
-        if cfg:
+        if cfg is not None:
             raise CalibrationError(f"{args.config} exists; --init only writes a new file")
         from .lab_config import example_config, write_config
         write_config(args.config, example_config())
-        print(f"wrote an example lab configuration to {args.config}: survey the floor markers and edit it")
+        print(f"wrote an example lab configuration to {args.config}: survey the floor markers, "
+              "add the robots (name, port) and edit it")
         return 0
-    if not cfg:
-        raise CalibrationError(f"lab configuration {args.config} is missing or empty (create one with --init)")
+    if cfg is None:
+        raise CalibrationError(f"lab configuration {args.config} is missing (create one with --init)")
     problems = check_arena(cfg)
     if problems:
         raise CalibrationError("the arena definition is inconsistent:\n  " + "\n  ".join(problems))
@@ -130,8 +131,8 @@ def cmd_arena(args) -> int:
     if args.check_only:
         return 0
     markers = floor_markers(cfg)
-    dictionary = (cfg.get("markers") or {}).get("dictionary", "DICT_4X4_100")
-    a = cfg["arena"]
+    dictionary = cfg.markers.dictionary if cfg.markers else "DICT_4X4_100"
+    a = {"width_m": cfg.arena.width_m, "height_m": cfg.arena.height_m}
     if args.virtual:
         cam = _virtual_camera((float(a["width_m"]), float(a["height_m"])), markers, args.seed)
         images = [cam.render({}) for _ in range(3)]
@@ -141,7 +142,7 @@ def cmd_arena(args) -> int:
             raise CalibrationError("give --images FILES (or --virtual)")
         import cv2
         images = [cv2.imread(f, cv2.IMREAD_GRAYSCALE) for f in _expand(args.images)]
-        cam_file = args.camera or (cfg.get("camera") or {}).get("intrinsics")
+        cam_file = args.camera or (cfg.camera.intrinsics if cfg.camera else None)
         if not cam_file:
             raise CalibrationError("no camera intrinsics: give --camera FILE or run `hil calibrate camera` first")
         intr = CameraIntrinsics.load(cam_file)
@@ -154,7 +155,7 @@ def cmd_arena(args) -> int:
         est = result.homography.image_to_floor(cam.floor_homography().floor_to_image(g))
         print(f"  vs ground truth over the arena: max {1000 * np.abs(est - g).max():.2f} mm")
     paths = save_floor(result, args.out, plot=not args.no_plot)
-    update_config(args.config, "camera", {"floor": str(Path(args.out))})
+    update_config(args.config, "camera", {"floor": str(Path(args.out).resolve())})
     print("wrote " + ", ".join(str(p) for p in paths) + f", updated {args.config}")
     return 0
 
@@ -178,7 +179,14 @@ def cmd_robots(args) -> int:
         print(f"fallback rig: {len(rig.robot_names)} robots with hidden miscalibration (seed {args.seed}); "
               f"candidate marker ids {rig.candidate_ids}, mapping unknown to the routine")
     else:
-        rig = _live_rig(args, load_config(args.config))
+        if not args.config:
+            raise CalibrationError("give --config LAB.yaml (the robots, their links and the pose source), "
+                                   "or --fallback")
+        from .lab_rig import open_config_rig
+        cfg = load_config(args.config)
+        rig = open_config_rig(cfg, marker_ids=_ids(args.marker_ids) if args.marker_ids else None)
+        print(f"{args.config}: calibrating {', '.join(rig.robot_names)} through their links and the "
+              f"{cfg.pose_source.kind} pose source, one at a time")
     try:
         result = calibrate_robots(rig, RoutinePlan(), progress=not args.quiet)
     finally:
@@ -197,64 +205,28 @@ def cmd_robots(args) -> int:
                   f"offset {1000 * math.hypot(fm.offset_x_m - m.offset_x_m, fm.offset_y_m - m.offset_y_m):.2f} mm, "
                   f"left {100 * (r.fit.wheels.left_factor / f[0] - 1):+.2f} %, "
                   f"right {100 * (r.fit.wheels.right_factor / f[1] - 1):+.2f} %")
-    out = args.config or str(DEFAULT_DIR / "lab_fallback.yaml")
-    store_robot_results(out, result.config_section())
-    print(f"wrote robots section of {out}")
+    if not args.config:
+        print("no --config: results not written")
+        return 0
+    store_robot_results(args.config, result.config_section())
+    print(f"updated the robots' calibration and marker_mount in {args.config}")
     return 0
-
-
-def _live_rig(args, cfg):
-    """Real robots: links from the config's robots.<name>.link (url) and the
-    camera from --camera-source; untested without hardware."""
-    from hil.epuck_link import LinkGroup, open_link
-    from hil.model import Arena
-    from hil.scenarios import ROBOT_SPECS
-    from hil.sources.aruco_tracker import ArucoTracker, VideoFrameSource
-    from hil.sources.camera_model import CameraIntrinsics, FloorHomography
-    from .lab_config import floor_markers
-    from .rig import LiveRig
-    if not args.config or not cfg:
-        raise CalibrationError("live robot calibration needs --config with robots.<name>.link and the camera files")
-    from .lab_config import _robot_entries
-    robots = _robot_entries(cfg)
-    links = {n: r.get("link") or r.get("port") for n, r in robots.items() if r.get("link") or r.get("port")}
-    if not links:
-        raise CalibrationError("no robots with a 'link' (serial device / socket URL) in the configuration")
-    cams = cfg.get("camera") or {}
-    if not cams.get("intrinsics") or not cams.get("floor"):
-        raise CalibrationError("calibrate the camera and the arena first (camera.intrinsics / camera.floor)")
-    mk = cfg.get("markers") or {}
-    cand = _ids(args.marker_ids) if args.marker_ids else _ids(mk.get("robot_ids", ""))
-    if not cand:
-        raise CalibrationError("give --marker-ids (the robot marker ids in use) or markers.robot_ids")
-    a = cfg["arena"]
-    arena = Arena(float(a["width_m"]), float(a["height_m"]))
-    reg = LiveRig.candidate_registry(cand, floor_markers(cfg), mk.get("robot_side_m", 0.045),
-                                     mk.get("robot_height_m", 0.05))
-    tracker = ArucoTracker(reg, CameraIntrinsics.load(cams["intrinsics"]), FloorHomography.load(cams["floor"]),
-                           arena)
-    src = int(args.camera_source) if str(args.camera_source).isdigit() else args.camera_source
-    source = VideoFrameSource(src, tracker).open()
-    group = LinkGroup({n: open_link(u, robots[n].get("protocol", args.protocol), n) for n, u in links.items()})
-    if not group.wait_connected(5.0):
-        raise CalibrationError(f"robots did not connect: {group.states()}")
-    spec = ROBOT_SPECS[(cfg.get("robot_spec") or "epuck1")]
-    return LiveRig(group, source, cand, arena, spec, list(links), marker_height_m=mk.get("robot_height_m", 0.05))
 
 
 # ------------------------------------------------------------------ markers
 def cmd_markers(args) -> int:
     from .lab_config import floor_markers, load_config
     from .sheets import arena_marker_sheets, board_sheet, robot_marker_sheets
-    cfg = load_config(args.config) if args.config else {}
-    dictionary = args.dictionary or (cfg.get("markers") or {}).get("dictionary", "DICT_4X4_100")
+    cfg = load_config(args.config) if args.config else None
+    mk = cfg.markers if cfg is not None else None
+    dictionary = args.dictionary or (mk.dictionary if mk else "DICT_4X4_100")
     out = args.out or str(DEFAULT_DIR / f"{args.kind}_markers")
     if args.kind == "robot":
         from .lab_config import robot_marker_ids
-        ids = _ids(args.ids) if args.ids else sorted(robot_marker_ids(cfg).values())
+        ids = _ids(args.ids) if args.ids else (sorted(robot_marker_ids(cfg).values()) if cfg else [])
         if not ids:
             raise CalibrationError("give --ids (e.g. 10-19) or a --config with robot marker ids")
-        side = args.side_mm or 1000 * (cfg.get("markers") or {}).get("robot_side_m", 0.045)
+        side = args.side_mm or 1000 * (mk.robot_side_m if mk else 0.045)
         paths = robot_marker_sheets(ids, out, side, dictionary, page=args.page, dpi=args.dpi)
     elif args.kind == "arena":
         fms = floor_markers(cfg)
@@ -325,15 +297,14 @@ def add_calibrate_parser(sub) -> None:
     p.set_defaults(func=_run(cmd_arena))
 
     p = cs.add_parser("robots", help="marker id, marker offset / heading offset, wheel factors and axle per robot")
-    p.add_argument("--config", help="lab configuration YAML (robots section is written)")
+    p.add_argument("--config", help="lab configuration YAML: its robots are driven through their links and "
+                                    "watched by its pose source; their calibration is written back")
     p.add_argument("--fallback", action="store_true",
                    help="against the pymunk fallback with hidden miscalibration (no hardware)")
     p.add_argument("--robots", type=int, default=None, help="fallback: number of robots (default 5)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--stuck", metavar="NAMES", help="fallback: these robots' wheels do not turn (see the error)")
-    p.add_argument("--camera-source", default="0", help="live: camera index or URL")
-    p.add_argument("--marker-ids", help="live: robot marker ids in use, e.g. 10-14")
-    p.add_argument("--protocol", default="epuck1-binary", choices=["epuck1-text", "epuck1-binary", "epuck2"])
+    p.add_argument("--marker-ids", help="camera: robot marker ids in use, e.g. 10-14 (default markers.robot_ids)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=_run(cmd_robots))
 

@@ -1,42 +1,49 @@
-"""The lab configuration (one YAML file): camera files, the arena (walls,
-fixed obstacles, goal or waypoints, surveyed floor markers), the pushed
-object's markers and, per robot, its marker id, marker mount (offset from
-the wheel axis, heading offset) and wheel calibration.
+"""Calibration's view of the lab configuration: the one model of
+:mod:`hil.lab_config`, read and updated in place.
 
-Example::
+Each calibration owns a part of the file and changes only that part:
 
-    camera: {intrinsics: camera.yaml, floor: floor.yaml}
-    markers: {dictionary: DICT_4X4_100, robot_side_m: 0.045, robot_height_m: 0.05}
+* ``hil calibrate camera``: ``camera.intrinsics``;
+* ``hil calibrate arena``: ``camera.floor`` (``--init`` writes a new file with
+  an example arena: walls, goal, object, four floor markers to survey);
+* ``hil calibrate robots``: per robot ``calibration`` (wheel factors, axle,
+  fit figures), ``marker_mount`` (marker offset and heading offset) and, for
+  a marker-tracked robot, ``marker_id``.
+
+Example (the parts calibration reads and writes)::
+
+    camera: {intrinsics: /lab/camera.yaml, floor: /lab/floor.yaml}
+    markers: {dictionary: DICT_4X4_100, robot_side_m: 0.045, robot_height_m: 0.05, robot_ids: "10-14"}
     arena:
       width_m: 2.0
       height_m: 2.0
       obstacles: [[[0.3, 0.3], [0.5, 0.3], [0.5, 0.5], [0.3, 0.5]]]
       goal: [0.65, 0.0]            # or waypoints: [[x, y], ...]
-      object: {shape: rectangle, size: [0.14, 0.48], pose: [-0.45, 0.0, 0.0]}   # optional
       floor_markers:
         - {id: 0, x: -1.06, y: -1.06, yaw: 1.5708, side_m: 0.08}
+    objects: [{name: object, marker_id: 20, shape: rectangle, size: [0.14, 0.48], pose: [-0.45, 0.0, 0.0]}]
     robots:
-      r0:
+      - name: e1
+        port: /dev/rfcomm0
         marker_id: 12
-        mount: {offset_x_m: 0.004, offset_y_m: -0.002, heading_offset_rad: 0.05, height_m: 0.05}
-        wheels: {left_factor: 0.97, right_factor: 1.02, axle_m: 0.053}
+        marker_mount: {offset_x_m: 0.004, offset_y_m: -0.002, heading_offset_rad: 0.05, height_m: 0.05}
+        calibration: {left_factor: 0.97, right_factor: 1.02, axle_m: 0.053}
 
-:func:`check_arena` lists every inconsistency; :func:`write_config`
-replaces the file atomically (a temporary file renamed over it), so a failed
-calibration never leaves a half-written file.  Sections a calibration does
-not own are kept as they were.
+Writes are atomic (:func:`hil.lab_config.save_lab_config`) and validated
+first, so a failed calibration never leaves a half-written or invalid file.
+A file in the old calibration layout (robots as a mapping) is refused with
+the command that converts it.
 """
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Mapping
 
 import numpy as np
-import yaml
 
+from hil.lab_config import (LabConfig, LabConfigError, lab_config_dict, load_lab_config, parse_lab_config,
+                            save_lab_config, updated, with_robot_results)
 from hil.model import ObjectSpec, transform
 from hil.sources.camera_model import FloorMarker, MarkerMount
 from hil.wheel_mapping import WheelCalibration
@@ -45,81 +52,91 @@ from .errors import CalibrationError
 
 __all__ = ["example_config", "load_config", "write_config", "update_config", "floor_markers", "check_arena",
            "robot_mounts", "wheel_calibrations", "robot_marker_ids", "mount_to_dict",
-           "merge_robot_results", "store_robot_results",
-           "wheels_to_dict"]
+           "store_robot_results", "wheels_to_dict", "as_config"]
 
 
 def example_config(width_m: float = 2.0, height_m: float = 2.0) -> dict:
     """A starting lab configuration: the paper's 2 x 2 m arena, goal 1.1 m
     ahead of the object, four 80 mm floor markers 6 cm outside the corners
-    (ids 0-3, counter-clockwise from bottom-left) -- survey and edit them."""
+    (ids 0-3, counter-clockwise from bottom-left) -- survey and edit them --
+    and no robots yet (add each robot's ``name`` and ``port``)."""
     dx, dy = width_m / 2 + 0.06, height_m / 2 + 0.06
     fm = [{"id": i, "x": x, "y": y, "yaw": round(math.pi / 2, 6), "side_m": 0.08}
           for i, (x, y) in enumerate([(-dx, -dy), (dx, -dy), (dx, dy), (-dx, dy)])]
-    return {"camera": {"intrinsics": None, "floor": None},
+    return {"name": "lab",
             "markers": {"dictionary": "DICT_4X4_100", "robot_side_m": 0.045, "robot_height_m": 0.05,
                         "robot_ids": "10-14"},
             "arena": {"width_m": width_m, "height_m": height_m, "obstacles": [], "goal": [0.65, 0.0],
-                      "object": {"shape": "rectangle", "size": [0.14, 0.48], "pose": [-0.45, 0.0, 0.0]},
                       "floor_markers": fm},
-            "robots": {}}
+            "objects": [{"name": "object", "shape": "rectangle", "size": [0.14, 0.48], "mass_kg": 0.55,
+                         "friction": 0.5, "pose": [-0.45, 0.0, 0.0]}],
+            "robots": [],
+            "pose_source": {"kind": "camera", "device": "0"}}
 
 
-def load_config(path) -> dict:
-    """The configuration as a plain dict ({} for a missing file)."""
-    p = Path(path)
-    if not p.exists():
-        return {}
-    data = yaml.safe_load(p.read_text()) or {}
-    if not isinstance(data, dict):
-        raise CalibrationError(f"{p}: the lab configuration must be a mapping")
-    return data
-
-
-def write_config(path, cfg: Mapping) -> Path:
-    """Atomically write ``cfg`` as YAML."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=p.name + ".", suffix=".tmp", dir=p.parent)
+def as_config(cfg) -> LabConfig:
+    """A LabConfig from a LabConfig or a dict (CalibrationError naming the field)."""
+    if isinstance(cfg, LabConfig):
+        return cfg
     try:
-        with os.fdopen(fd, "w") as f:
-            yaml.safe_dump(_plain(cfg), f, sort_keys=False)
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return p
+        return parse_lab_config(dict(cfg) if cfg is not None else {})
+    except LabConfigError as e:
+        raise CalibrationError(str(e)) from None
+
+
+def load_config(path, missing_ok: bool = False) -> LabConfig | None:
+    """The lab configuration at ``path`` (None for a missing file when ``missing_ok``)."""
+    p = Path(path)
+    if missing_ok and not p.exists():
+        return None
+    try:
+        return load_lab_config(p)
+    except LabConfigError as e:
+        raise CalibrationError(str(e)) from None
+
+
+def write_config(path, cfg) -> Path:
+    """Validate ``cfg`` (a LabConfig or a dict) and write it atomically."""
+    try:
+        return save_lab_config(as_config(cfg), path)
+    except OSError as e:
+        raise CalibrationError(f"{path}: cannot write: {e.strerror or e}") from None
 
 
 def update_config(path, section: str, value) -> Path:
-    """Replace (or for a mapping, merge into) one top-level section."""
+    """Merge ``value`` into one top-level section of the file (a mapping is
+    merged key by key), keeping everything else; validated, atomic.  A
+    missing file starts from the default configuration."""
+    cfg = load_config(path, missing_ok=True) or LabConfig()
+    cur = getattr(cfg, section, None)
+    if isinstance(value, Mapping) and cur is not None and hasattr(cur, "model_dump"):
+        value = {**cur.model_dump(), **value}
+    try:
+        new = updated(cfg, **{section: value})
+    except LabConfigError as e:
+        raise CalibrationError(f"{path}: {e}") from None
+    return write_config(path, new)
+
+
+def store_robot_results(path, section: Mapping[str, Mapping]) -> Path:
+    """Merge the robot routine's results (:meth:`RobotsCalibration.config_section`)
+    into the robots of the file at ``path`` (by name), keeping everything else."""
     cfg = load_config(path)
-    if isinstance(value, Mapping) and isinstance(cfg.get(section), Mapping):
-        merged = dict(cfg[section])
-        merged.update(value)
-        value = merged
-    cfg[section] = value
-    return write_config(path, cfg)
+    try:
+        new = with_robot_results(cfg, {n: dict(r) for n, r in section.items()})
+    except LabConfigError as e:
+        raise CalibrationError(f"{path}: {e}") from None
+    return write_config(path, new)
 
 
-def _plain(x):
-    """numpy scalars / arrays / tuples -> YAML-safe Python types."""
-    if isinstance(x, Mapping):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _plain(x.tolist())
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
+def _plain(cfg) -> dict:
+    return lab_config_dict(cfg) if isinstance(cfg, LabConfig) else dict(cfg or {})
 
 
 # ------------------------------------------------------------------ arena
-def floor_markers(cfg: Mapping) -> list[FloorMarker]:
+def floor_markers(cfg) -> list[FloorMarker]:
     out = []
-    for f in (cfg.get("arena") or {}).get("floor_markers") or []:
+    for f in (_plain(cfg).get("arena") or {}).get("floor_markers") or []:
         try:
             out.append(FloorMarker(int(f["id"]), float(f["x"]), float(f["y"]),
                                    float(f.get("yaw", math.pi / 2)), float(f.get("side_m", 0.08)),
@@ -161,6 +178,7 @@ def polygons_overlap(a, b) -> bool:
 def check_arena(cfg: Mapping, min_floor_markers: int = 4) -> list[str]:
     """Every inconsistency of the arena definition, as messages ([] = fine)."""
     problems: list[str] = []
+    cfg = _plain(cfg)
     a = cfg.get("arena")
     if not isinstance(a, Mapping):
         return ["no 'arena' section"]
@@ -183,9 +201,7 @@ def check_arena(cfg: Mapping, min_floor_markers: int = 4) -> list[str]:
         if not all(inside(p) for p in poly):
             problems.append(f"obstacle {k} reaches outside the arena")
         outlines.append((f"obstacle {k}", poly))
-    obj = a.get("object")
-    if not obj and isinstance(cfg.get("objects"), list) and cfg["objects"]:
-        obj = cfg["objects"][0]          # the server's layout: top-level objects list
+    obj = cfg["objects"][0] if isinstance(cfg.get("objects"), list) and cfg["objects"] else None
     if obj:
         try:
             spec = ObjectSpec.make(obj["shape"], obj.get("size"), float(obj.get("mass_kg", 1.0)),
@@ -229,7 +245,8 @@ def check_arena(cfg: Mapping, min_floor_markers: int = 4) -> list[str]:
         problems.append(f"floor marker ids repeat: {ids}")
     if len(fms) < min_floor_markers:
         problems.append(f"{len(fms)} floor markers surveyed; the homography needs >= {min_floor_markers}")
-    robot_ids = list(robot_marker_ids(cfg).values())
+    robot_ids = [r["marker_id"] for r in cfg.get("robots") or [] if isinstance(r, Mapping)
+                 and r.get("marker_id") is not None]
     clash = sorted(set(ids) & set(int(i) for i in robot_ids))
     if clash:
         problems.append(f"marker ids used both on the floor and on robots: {clash}")
@@ -237,87 +254,35 @@ def check_arena(cfg: Mapping, min_floor_markers: int = 4) -> list[str]:
 
 
 # ----------------------------------------------------------------- robots
-# ``robots`` may be a mapping name -> entry (this package's layout) or a list
-# of entries with a ``name`` (the server's :mod:`hil.lab_config` layout,
-# where the wheel constants live in ``calibration``).  Both are read; results
-# are written back in the layout the file already has.
-def _robot_entries(cfg: Mapping) -> dict[str, dict]:
-    robots = cfg.get("robots") or {}
-    if isinstance(robots, list):
-        return {str(r["name"]): r for r in robots if isinstance(r, Mapping) and "name" in r}
-    return {str(n): (r or {}) for n, r in robots.items()}
-
-
-def _wheels_of(entry: Mapping) -> Mapping:
-    return entry.get("wheels") or entry.get("calibration") or {}
-
-
-def merge_robot_results(cfg: dict, section: Mapping[str, Mapping]) -> dict:
-    """``cfg`` with the routine's per-robot entries (``marker_id``, ``mount``,
-    ``wheels``, fit figures) merged in, keeping every other key."""
-    out = dict(cfg)
-    robots = out.get("robots")
-    if isinstance(robots, list):
-        robots = [dict(r) for r in robots]
-        by_name = {r.get("name"): r for r in robots}
-        for name, res in section.items():
-            r = by_name.get(name)
-            if r is None:
-                r = {"name": name}
-                robots.append(r)
-            r["marker_id"] = res["marker_id"]
-            r.pop("rigid_body", None)
-            w = dict(res["wheels"])
-            if w.get("axle_m") is None:
-                w.pop("axle_m", None)
-            r["calibration"] = w
-            r["marker_mount"] = dict(res["mount"])
-        out["robots"] = robots
-    else:
-        robots = {str(k): dict(v or {}) for k, v in (robots or {}).items()}
-        for name, res in section.items():
-            robots.setdefault(name, {}).update(res)
-        out["robots"] = robots
-    return out
-
-
-def store_robot_results(path, section: Mapping[str, Mapping]) -> Path:
-    return write_config(path, merge_robot_results(load_config(path), section))
-
-
 def mount_to_dict(m: MarkerMount) -> dict:
     return {"offset_x_m": float(m.offset_x_m), "offset_y_m": float(m.offset_y_m),
             "heading_offset_rad": float(m.heading_offset_rad), "height_m": float(m.height_m)}
 
 
 def wheels_to_dict(w: WheelCalibration) -> dict:
-    return {"left_factor": float(w.left_factor), "right_factor": float(w.right_factor),
-            "axle_m": None if w.axle_m is None else float(w.axle_m)}
+    d = {"left_factor": float(w.left_factor), "right_factor": float(w.right_factor)}
+    if w.axle_m is not None:
+        d["axle_m"] = float(w.axle_m)
+    return d
 
 
-def robot_marker_ids(cfg: Mapping) -> dict[str, int]:
-    return {n: int(r["marker_id"]) for n, r in _robot_entries(cfg).items()
-            if isinstance(r, Mapping) and r.get("marker_id") is not None}
+def robot_marker_ids(cfg) -> dict[str, int]:
+    return {r.name: int(r.marker_id) for r in as_config(cfg).robots if r.marker_id is not None}
 
 
-def robot_mounts(cfg: Mapping) -> dict[str, MarkerMount]:
+def robot_mounts(cfg) -> dict[str, MarkerMount]:
     """Robot name -> calibrated MarkerMount (for ``ArucoTracker(calibration=...)``)."""
-    out = {}
-    for n, r in _robot_entries(cfg).items():
-        m = r.get("mount") or r.get("marker_mount")
-        if m:
-            out[str(n)] = MarkerMount(float(m.get("offset_x_m", 0.0)), float(m.get("offset_y_m", 0.0)),
-                                      float(m.get("heading_offset_rad", 0.0)), float(m.get("height_m", 0.0)))
-    return out
+    return {r.name: MarkerMount(r.marker_mount.offset_x_m, r.marker_mount.offset_y_m,
+                                r.marker_mount.heading_offset_rad, r.marker_mount.height_m)
+            for r in as_config(cfg).robots if r.marker_mount is not None}
 
 
-def wheel_calibrations(cfg: Mapping, names) -> list[WheelCalibration]:
+def wheel_calibrations(cfg, names) -> list[WheelCalibration]:
     """Per robot (in ``names`` order) the WheelCalibration for the
-    TrialRunner; uncalibrated robots get the neutral one."""
-    robots = _robot_entries(cfg)
+    TrialRunner; uncalibrated robots (or names not configured) get the neutral one."""
+    by = {r.name: r for r in as_config(cfg).robots}
     out = []
     for n in names:
-        w = _wheels_of(robots.get(n) or {})
-        out.append(WheelCalibration(float(w.get("left_factor", 1.0)), float(w.get("right_factor", 1.0)),
-                                    None if w.get("axle_m") is None else float(w["axle_m"])))
+        c = by[n].calibration if n in by else None
+        out.append(WheelCalibration(c.left_factor, c.right_factor, c.axle_m) if c else WheelCalibration())
     return out

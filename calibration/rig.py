@@ -238,4 +238,8 @@ class LiveRig(_TrackedRig):
         self.group.stop_all(wait_ack=True, timeout_s=0.5)
 
     def close(self) -> None:
-        self.stop()
+        try:
+            self.stop()
+        finally:
+            self.group.close()
+            self.source.close()

@@ -50,16 +50,20 @@ class RoutinePlan:
 @dataclass
 class RobotResult:
     name: str
-    marker_id: int
+    marker_id: int | str          # the body that turned: a marker id, or a rigid-body name
     fit: RobotFit
     log: DriveLog = field(repr=False)
     straight_sign: int = 1
 
     def config_entry(self) -> dict:
-        return {"marker_id": int(self.marker_id), "mount": mount_to_dict(self.fit.mount),
-                "wheels": wheels_to_dict(self.fit.wheels),
-                "fit_rms_position_mm": round(self.fit.rms_position_mm, 3),
-                "fit_rms_heading_deg": round(self.fit.rms_heading_deg, 3)}
+        """This robot's part of the lab configuration (:func:`hil.lab_config.with_robot_results`)."""
+        cal = wheels_to_dict(self.fit.wheels)
+        cal["fit_rms_position_mm"] = round(min(self.fit.rms_position_mm, 1000.0), 3)
+        cal["fit_rms_heading_deg"] = round(min(self.fit.rms_heading_deg, 360.0), 3)
+        entry = {"marker_mount": mount_to_dict(self.fit.mount), "calibration": cal}
+        if isinstance(self.marker_id, (int, np.integer)):
+            entry["marker_id"] = int(self.marker_id)
+        return entry
 
 
 @dataclass
@@ -86,7 +90,7 @@ class RobotsCalibration:
                  f"{'left f':>7s} {'right f':>7s} {'axle mm':>8s} {'fit mm':>7s}"]
         for r in self.robots:
             s = r.fit.summary()
-            lines.append(f"{r.name:6s} {r.marker_id:6d} {s['offset_x_mm']:9.2f} {s['offset_y_mm']:9.2f} "
+            lines.append(f"{r.name:6s} {str(r.marker_id):>6s} {s['offset_x_mm']:9.2f} {s['offset_y_mm']:9.2f} "
                          f"{s['heading_offset_deg']:9.2f} {s['left_factor']:7.4f} {s['right_factor']:7.4f} "
                          f"{s['axle_mm']:8.2f} {s['fit_rms_position_mm']:7.2f}")
         lines += [f"WARNING: {w}" for w in self.warnings]
@@ -161,6 +165,10 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
                 raise CalibrationError(f"driving robot {name!r} turned several markers {turned}; "
                                        "is another robot moving or being pushed?")
             mid = turned[0]
+            expected = (getattr(rig, "expected", None) or {}).get(name)
+            if expected is not None and mid != expected:
+                raise CalibrationError(f"driving robot {name!r} turned body {mid!r}, but the configuration "
+                                       f"tracks it as {expected!r}: are two links or rigid bodies swapped?")
             if others:
                 warnings.append(f"while {name} spun, markers {others} moved too")
             unassigned.discard(mid)

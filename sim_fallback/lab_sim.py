@@ -11,15 +11,30 @@ clock) in a thread; each robot is a virtual e-puck served on its own pty
 Like a real e-puck, a virtual robot keeps its last wheel speeds when the
 server goes away: only a stop command stops it.
 
+Hidden miscalibration (what a real lab has and only ``hil calibrate robots``
+recovers): per robot the tracked pose is the marker's / rigid body's, not the
+wheel axis' (an offset in the robot frame and a heading offset), and each
+wheel turns at a factor of its nominal speed.  Seeded (``miscalibration:
+{seed: 3}`` or ``--miscalibrate 3``); a robot's ``hidden:`` entry sets its own
+values.  The lab configuration the twin writes holds none of it.
+
+Reset: ``POST http://127.0.0.1:PORT/reset`` (``twin.reset_url`` in the lab
+configuration it writes; the server asks for it before every hardware trial)
+stops every robot and puts robots and object back at their start poses.
+``GET /state`` shows the true poses and the hidden values.
+
 World description (dict or YAML file)::
 
     arena: {width_m: 2.0, height_m: 2.0}
     object: {shape: rectangle, size: [0.14, 0.48], mass_kg: 0.55, friction: 0.5,
              pose: [-0.45, 0, 0], tracking: object}
     robots:
-      - {name: e1, tracking: epuck1, pose: [-0.8, 0.3, 0.0], protocol: epuck1-binary}
+      - {name: e1, tracking: epuck1, pose: [-0.8, 0.3, 0.0], protocol: epuck1-binary,
+         hidden: {marker_offset_m: [0.004, -0.002], heading_offset_rad: 0.1, wheel_factors: [0.95, 1.04]}}
     poses_to: [127.0.0.1, 5005]
     pose_rate_hz: 50
+    miscalibration: {seed: 3, max_offset_m: 0.01, max_heading_deg: 15, wheel_factors: [0.9, 1.1]}
+    reset_port: 0            # the reset / state HTTP endpoint on 127.0.0.1 (0: any free port)
 
 In-process (tests)::
 
@@ -40,6 +55,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import math
 import signal
 import socket
 import sys
@@ -70,6 +86,41 @@ class _LoggedWheels:
         return self.port.wheel_steps()
 
 
+MAX_HIDDEN_OFFSET_M = 0.05
+MAX_HIDDEN_HEADING_RAD = 0.8
+
+
+def hidden_miscalibration(robots: list[dict], spec: dict | None) -> dict[str, dict]:
+    """Per robot name: ``marker_offset_m`` (x, y in the robot frame),
+    ``heading_offset_rad``, ``wheel_factors`` (left, right).  Random from
+    ``spec['seed']`` (none when ``spec`` is None), a robot's ``hidden`` entry
+    overriding; bounded (a twin must stay a plausible lab)."""
+    spec = dict(spec or {})
+    rng = np.random.default_rng(np.random.SeedSequence([int(spec.get("seed", 0)), 13]))
+    max_off = float(spec.get("max_offset_m", 0.010))
+    max_head = math.radians(float(spec.get("max_heading_deg", 15.0)))
+    lo, hi = (float(v) for v in spec.get("wheel_factors", (0.9, 1.1)))
+    out = {}
+    for r in robots:
+        if spec:
+            rad, ang = rng.uniform(0.3, 1.0) * max_off, rng.uniform(-math.pi, math.pi)
+            h = {"marker_offset_m": [rad * math.cos(ang), rad * math.sin(ang)],
+                 "heading_offset_rad": float(rng.uniform(0.3, 1.0) * max_head * rng.choice([-1, 1])),
+                 "wheel_factors": [float(v) for v in rng.uniform(lo, hi, 2)]}
+        else:
+            h = {"marker_offset_m": [0.0, 0.0], "heading_offset_rad": 0.0, "wheel_factors": [1.0, 1.0]}
+        h.update(r.get("hidden") or {})
+        ox, oy = (float(v) for v in h["marker_offset_m"])
+        ph = float(h["heading_offset_rad"])
+        fl, fr = (float(v) for v in h["wheel_factors"])
+        if not all(map(math.isfinite, (ox, oy, ph, fl, fr))) or math.hypot(ox, oy) > MAX_HIDDEN_OFFSET_M \
+                or abs(ph) > MAX_HIDDEN_HEADING_RAD or not (0.5 <= fl <= 1.5 and 0.5 <= fr <= 1.5):
+            raise ValueError(f"robots.{r['name']}.hidden: offset <= {MAX_HIDDEN_OFFSET_M} m, |heading| <= "
+                             f"{MAX_HIDDEN_HEADING_RAD} rad, wheel factors in [0.5, 1.5]; got {h}")
+        out[r["name"]] = {"marker_offset_m": [ox, oy], "heading_offset_rad": ph, "wheel_factors": [fl, fr]}
+    return out
+
+
 class LabSim:
     def __init__(self, world: dict, settings: PlantSettings = PlantSettings(),
                  pose_key_file: str | None = None):
@@ -87,7 +138,14 @@ class LabSim:
         self.robots_cfg = list(world["robots"])
         poses = np.array([r["pose"] for r in self.robots_cfg], float)
         spec = EPUCK2 if any(r.get("protocol") == "epuck2" for r in self.robots_cfg) else EPUCK1
-        self.plant = Plant(self.arena, self.obj, tuple(o.get("pose", (0, 0, 0))), poses, spec, settings)
+        self.hidden = hidden_miscalibration(self.robots_cfg, world.get("miscalibration"))
+        wf = np.array([self.hidden[r["name"]]["wheel_factors"] for r in self.robots_cfg], float)
+        self.start_poses = poses.copy()
+        self.object_start = tuple(float(v) for v in o.get("pose", (0, 0, 0)))
+        self.plant = Plant(self.arena, self.obj, self.object_start, poses, spec, settings, wheel_factors=wf)
+        self.resets = 0
+        self.reset_port = int(world.get("reset_port", 0))
+        self._http = None
         self.dt = settings.physics_dt_s
         host, port = world.get("poses_to", ["127.0.0.1", 5005])
         self.poses_to = (str(host), int(port))
@@ -112,8 +170,52 @@ class LabSim:
             srv = serve_pty(robot, self.loop)
             self.servers[name] = srv
             self.ports[name] = srv.path
+        self._http = _serve_http(self, self.reset_port)
+        self.reset_port = self._http.server_address[1]
         self._thread.start()
         return self
+
+    @property
+    def reset_url(self) -> str:
+        return f"http://127.0.0.1:{self.reset_port}/reset"
+
+    def reset(self) -> dict:
+        """Stop every robot; robots and object back at their start poses, at rest."""
+        with self._lock:
+            for robot in self.robots.values():
+                robot.wheels.set_wheel_speeds(0.0, 0.0)
+                robot.speeds = (0, 0)
+            p = self.plant
+            p.set_all_wheel_speeds(np.zeros((p.n, 2)))
+            bodies = list(zip(p.robot_bodies, p.control_bodies, self.start_poses))
+            ox, oy, oa = self.object_start
+            for body, ctrl, (x, y, a) in bodies:
+                for b in (body, ctrl):
+                    b.position, b.angle = (float(x), float(y)), float(a)
+                    b.velocity, b.angular_velocity = (0.0, 0.0), 0.0
+                p.space.reindex_shapes_for_body(body)
+            ob = p.object_body
+            ob.position, ob.angle = (ox, oy), oa
+            ob.velocity, ob.angular_velocity = (0.0, 0.0), 0.0
+            p.space.reindex_shapes_for_body(ob)
+            self.resets += 1
+            t = p.time_s
+        return {"reset": True, "resets": self.resets, "t": t}
+
+    def state(self) -> dict:
+        with self._lock:
+            states = self.plant.robot_states().tolist()
+            obj = list(self.plant.object_state())
+        return {"robots": {r["name"]: s for r, s in zip(self.robots_cfg, states)}, "object": obj,
+                "commanded": self.commanded(), "hidden": self.hidden, "resets": self.resets}
+
+    def marker_pose(self, i: int, x: float, y: float, a: float) -> tuple[float, float, float]:
+        """What a tracker sees of robot i at wheel-axis pose (x, y, a): its marker."""
+        h = self.hidden[self.robots_cfg[i]["name"]]
+        ox, oy = h["marker_offset_m"]
+        c, s = math.cos(a), math.sin(a)
+        yaw = a + h["heading_offset_rad"]
+        return x + c * ox - s * oy, y + s * ox + c * oy, math.atan2(math.sin(yaw), math.cos(yaw))
 
     # ---------------------------------------------------------------- loop
     def _run(self) -> None:
@@ -139,8 +241,8 @@ class LabSim:
             states = self.plant.robot_states()
             ox, oy, oa = self.plant.object_state()
             t = self.plant.time_s
-        bodies = {str(r.get("tracking", r["name"])): [float(x), float(y), float(a)]
-                  for r, (x, y, a) in zip(self.robots_cfg, states)}
+        bodies = {str(r.get("tracking", r["name"])): [float(v) for v in self.marker_pose(i, x, y, a)]
+                  for i, (r, (x, y, a)) in enumerate(zip(self.robots_cfg, states))}
         bodies[self.object_tracking] = [float(ox), float(oy), float(oa)]
         msg = json.dumps({"t": round(t, 6), "frame": self.frames_sent, "bodies": bodies}).encode()
         if self._pose_key is not None:
@@ -182,6 +284,8 @@ class LabSim:
             "pose_source": {"kind": "udp-json", "host": "127.0.0.1",
                             "port": int(pose_port if pose_port is not None else self.poses_to[1])},
         }
+        if self._http is not None:
+            cfg["twin"] = {"reset_url": self.reset_url}
         if self.pose_key_file is not None:
             cfg["pose_source"]["key_file"] = self.pose_key_file
         cfg.update(extra)
@@ -189,6 +293,9 @@ class LabSim:
 
     def close(self) -> None:
         self._stop.set()
+        if self._http is not None:
+            self._http.shutdown()
+            self._http.server_close()
         if self._thread.is_alive():
             self._thread.join(2.0)
         for srv in self.servers.values():
@@ -201,6 +308,43 @@ class LabSim:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _serve_http(sim: LabSim, port: int):
+    """The twin's control endpoint on 127.0.0.1 (POST /reset, GET /state) in a daemon thread."""
+    from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+    class Handler(BaseHTTPRequestHandler):
+        def _send(self, code: int, body: dict) -> None:
+            data = json.dumps(body).encode()
+            self.send_response(code)
+            self.send_header("Content-Type", "application/json")
+            self.send_header("Content-Length", str(len(data)))
+            self.end_headers()
+            self.wfile.write(data)
+
+        def do_POST(self):
+            n = int(self.headers.get("Content-Length") or 0)
+            if n > 0:
+                self.rfile.read(min(n, 65536))
+            if self.headers.get("Origin") is not None:      # never from a web page
+                return self._send(403, {"detail": "cross-origin request refused"})
+            if self.path.split("?")[0] == "/reset":
+                return self._send(200, sim.reset())
+            self._send(404, {"detail": "POST /reset"})
+
+        def do_GET(self):
+            if self.path.split("?")[0] == "/state":
+                return self._send(200, sim.state())
+            self._send(404, {"detail": "GET /state"})
+
+        def log_message(self, *a):
+            pass
+
+    srv = ThreadingHTTPServer(("127.0.0.1", port), Handler)
+    srv.daemon_threads = True
+    threading.Thread(target=srv.serve_forever, name="lab-sim-http", daemon=True).start()
+    return srv
 
 
 def default_world(n_robots: int = 5, pose_port: int = 5005, protocol: str = "epuck1-binary") -> dict:
@@ -224,6 +368,11 @@ def main(argv=None) -> int:
     p.add_argument("--robots", type=int, default=5)
     p.add_argument("--pose-port", type=int, default=5005)
     p.add_argument("--write-lab", help="write a lab configuration for `hil serve --config`")
+    p.add_argument("--miscalibrate", type=int, metavar="SEED",
+                   help="hidden per-robot miscalibration (marker offset, heading offset, wheel factors) "
+                        "drawn from SEED; only `hil calibrate robots` recovers it")
+    p.add_argument("--reset-port", type=int, default=None,
+                   help="port of the reset endpoint on 127.0.0.1 (default: any free port)")
     p.add_argument("--pose-key-file", help="sign the pose datagrams with the key in this file "
                                            "(the lab configuration then names it)")
     p.add_argument("--status-every", type=float, default=0.0,
@@ -234,13 +383,21 @@ def main(argv=None) -> int:
             world = yaml.safe_load(f)
     else:
         world = default_world(args.robots, args.pose_port)
-    sim = LabSim(world, pose_key_file=args.pose_key_file).start()
+    if args.miscalibrate is not None:
+        world["miscalibration"] = {**(world.get("miscalibration") or {}), "seed": args.miscalibrate}
+    if args.reset_port is not None:
+        world["reset_port"] = args.reset_port
+    try:
+        sim = LabSim(world, pose_key_file=args.pose_key_file).start()
+    except (ValueError, KeyError, OSError) as e:
+        print(f"lab_sim: {e}", file=sys.stderr)
+        return 2
     done = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: done.set())
     if args.write_lab:
-        with open(args.write_lab, "w", encoding="utf-8") as f:
-            yaml.safe_dump(sim.lab_config(), f, sort_keys=False)
-    print(json.dumps({"ports": sim.ports}), flush=True)
+        from hil.lab_config import parse_lab_config, save_lab_config
+        save_lab_config(parse_lab_config(sim.lab_config()), args.write_lab)
+    print(json.dumps({"ports": sim.ports, "reset_url": sim.reset_url}), flush=True)
     try:
         while not done.wait(args.status_every or 1.0):
             if args.status_every:

@@ -84,7 +84,7 @@ def test_arena_definition_check():
                                  [[0.4, 0.4], [0.7, 0.4], [0.7, 0.7], [0.4, 0.7]],
                                  [[-0.6, -0.1], [-0.3, -0.1], [-0.3, 0.1], [-0.6, 0.1]]]
     bad["arena"]["floor_markers"].append(dict(bad["arena"]["floor_markers"][0]))
-    bad["robots"] = {"r0": {"marker_id": 0}}
+    bad["robots"] = [{"name": "r0", "marker_id": 0, "port": "/dev/rfcomm0"}]
     problems = "\n".join(check_arena(bad))
     assert "goal (1.5, 0.0) is outside" in problems
     assert "obstacle 0 overlaps obstacle 1" in problems
@@ -102,7 +102,7 @@ def test_cli_arena_check_and_calibrate(tmp_path, capsys):
     from hil.cli import main
     lab = tmp_path / "lab.yaml"
     assert main(["calibrate", "arena", "--config", str(lab), "--init"]) == 0
-    cfg = load_config(lab)
+    cfg = load_config(lab).model_dump()
     cfg["arena"]["goal"] = [3.0, 0.0]
     write_config(lab, cfg)
     assert main(["calibrate", "arena", "--config", str(lab), "--virtual", "--out", str(tmp_path / "f.yaml")]) == 2
@@ -110,5 +110,5 @@ def test_cli_arena_check_and_calibrate(tmp_path, capsys):
     cfg["arena"]["goal"] = [0.65, 0.0]
     write_config(lab, cfg)
     assert main(["calibrate", "arena", "--config", str(lab), "--virtual", "--out", str(tmp_path / "f.yaml")]) == 0
-    assert load_config(lab)["camera"]["floor"] == str(tmp_path / "f.yaml")
+    assert load_config(lab).camera.floor == str((tmp_path / "f.yaml").resolve())
     assert len(floor_markers(load_config(lab))) == 4

@@ -6,7 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from calibration.lab_config import load_config, robot_marker_ids, robot_mounts, wheel_calibrations, update_config
+from calibration.lab_config import (load_config, robot_marker_ids, robot_mounts, store_robot_results,
+                                    wheel_calibrations, write_config)
 from calibration.rig import FallbackRig, HiddenMiscalibration
 from calibration.robots import calibrate_robots
 from calibration.trial_check import format_comparison, run_check_trial
@@ -66,7 +67,9 @@ def test_routine_recovers_hidden_calibration(calibrated):
 def test_results_go_to_the_config_and_the_tracker_uses_them(tmp_path, calibrated):
     rig, res = calibrated
     lab = tmp_path / "lab.yaml"
-    update_config(lab, "robots", res.config_section())
+    write_config(lab, {"robots": [{"name": n, "port": f"/dev/rfcomm{i}", "rigid_body": f"b{i}"}
+                                  for i, n in enumerate(rig.robot_names)]})
+    store_robot_results(lab, res.config_section())
     cfg = load_config(lab)
     assert robot_marker_ids(cfg) == rig.hidden.marker_ids
     wc = wheel_calibrations(cfg, rig.robot_names)
@@ -114,28 +117,33 @@ def test_robot_that_does_not_move_is_an_error_and_writes_nothing(tmp_path, capsy
     assert not lab.exists()
 
 
-def test_results_merge_into_the_servers_list_layout(tmp_path):
-    """The server's lab.yaml keeps robots as a list with wheel constants in
-    ``calibration``: the results go there, other keys are kept."""
-    from calibration.lab_config import merge_robot_results, write_config
-    from hil.lab_config import parse_lab_config
-    server_cfg = {"arena": {"width_m": 2.0, "height_m": 2.0},
-                  "robots": [{"name": "r0", "marker_id": 99, "port": "/dev/rfcomm0"},
-                             {"name": "r1", "rigid_body": "epuck1", "port": "/dev/rfcomm1", "protocol": "epuck2"}]}
-    section = {"r0": {"marker_id": 12, "mount": {"offset_x_m": 0.004, "offset_y_m": 0.0,
-                                                  "heading_offset_rad": 0.1, "height_m": 0.05},
-                      "wheels": {"left_factor": 0.95, "right_factor": 1.05, "axle_m": 0.0531}},
-               "r1": {"marker_id": 13, "mount": {"offset_x_m": 0.0, "offset_y_m": 0.002,
-                                                  "heading_offset_rad": -0.1, "height_m": 0.05},
-                      "wheels": {"left_factor": 1.0, "right_factor": 0.98, "axle_m": 0.0529}}}
-    merged = merge_robot_results(server_cfg, section)
-    assert merged["robots"][1]["protocol"] == "epuck2" and "rigid_body" not in merged["robots"][1]
-    assert robot_marker_ids(merged) == {"r0": 12, "r1": 13}
-    assert robot_mounts(merged)["r0"].heading_offset_rad == 0.1
-    assert wheel_calibrations(merged, ["r1", "r0"])[1].left_factor == 0.95
-    # without the mount (not in the server's schema yet) it is a valid server config
-    plain = {**merged, "robots": [{k: v for k, v in r.items() if k != "marker_mount"} for r in merged["robots"]]}
-    lab = parse_lab_config(plain)
-    assert lab.robot("r0").calibration.right_factor == 1.05 and lab.robot("r1").marker_id == 13
-    write_config(tmp_path / "lab.yaml", merged)
-    assert load_config(tmp_path / "lab.yaml") == merged
+def test_results_merge_into_the_configured_robots_in_place(tmp_path):
+    """The routine's results go into the robots the lab file already has (by
+    name): every other field and section is kept, no robot is added; a result
+    for a robot the file does not have is an error and writes nothing."""
+    from calibration.errors import CalibrationError
+    from hil.lab_config import load_lab_config
+    lab = tmp_path / "lab.yaml"
+    write_config(lab, {"arena": {"width_m": 2.0, "height_m": 2.0},
+                       "robots": [{"name": "r0", "marker_id": 99, "port": "/dev/rfcomm0"},
+                                  {"name": "r1", "rigid_body": "epuck1", "port": "/dev/rfcomm1",
+                                   "protocol": "epuck2"}],
+                       "pose_source": {"kind": "udp-json", "port": 5006}})
+    section = {"r0": {"marker_id": 12, "marker_mount": {"offset_x_m": 0.004, "offset_y_m": 0.0,
+                                                         "heading_offset_rad": 0.1, "height_m": 0.05},
+                      "calibration": {"left_factor": 0.95, "right_factor": 1.05, "axle_m": 0.0531}},
+               "r1": {"marker_mount": {"offset_x_m": 0.0, "offset_y_m": 0.002,
+                                       "heading_offset_rad": -0.1, "height_m": 0.05},
+                      "calibration": {"left_factor": 1.0, "right_factor": 0.98, "axle_m": 0.0529}}}
+    store_robot_results(lab, section)
+    cfg = load_lab_config(lab)
+    assert [r.name for r in cfg.robots] == ["r0", "r1"]
+    assert cfg.robot("r1").protocol == "epuck2" and cfg.robot("r1").rigid_body == "epuck1"
+    assert cfg.pose_source.port == 5006
+    assert robot_marker_ids(cfg) == {"r0": 12}
+    assert robot_mounts(cfg)["r0"].heading_offset_rad == 0.1
+    assert wheel_calibrations(cfg, ["r1", "r0"])[1].left_factor == 0.95
+    before = lab.read_bytes()
+    with pytest.raises(CalibrationError, match="no robot 'r7'"):
+        store_robot_results(lab, {"r7": section["r1"]})
+    assert lab.read_bytes() == before
