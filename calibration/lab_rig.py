@@ -100,7 +100,10 @@ class SourceRig:
             raise CalibrationError(f"link lost to {', '.join(lost)}")
         self.group.send_all({nm: commands.get(nm, (0, 0)) for nm in self.robot_names}, wait=False)
         self._next += self.dt_s
-        time.sleep(max(0.0, self._next - time.monotonic()))
+        now = time.monotonic()
+        if self._next < now:            # late: start the next tick from now, never a burst of short ones
+            self._next = now + self.dt_s
+        time.sleep(max(0.0, self._next - now))
         return self.observe()
 
     def stop(self) -> None:

@@ -120,6 +120,7 @@ def fit_robot(log: DriveLog, spec: RobotSpec, sigma_pos_m: float = 0.001,
                      wrap_angle(pr[:, 2] - unwrapped) / sigma_yaw_rad]
 
     max_lag = 0.9 * float(np.min(np.diff(log.t)))
+    p0[9] = min(p0[9], 0.5 * max_lag)          # wall-time ticks may be short (a late tick)
     lo = [-np.inf, -np.inf, -np.inf, -0.05, -0.05, -math.pi, 0.3, 0.3, 0.5 * spec.axle_m, 0.0]
     hi = [np.inf, np.inf, np.inf, 0.05, 0.05, math.pi, 3.0, 3.0, 2.0 * spec.axle_m, max_lag]
     sol = least_squares(resid, p0, bounds=(lo, hi), loss="soft_l1", f_scale=3.0, x_scale="jac")

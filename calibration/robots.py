@@ -105,9 +105,13 @@ def _moved(a, b, deg, m):
             or math.hypot(b[0] - a[0], b[1] - a[1]) > m)
 
 
-def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progress: bool = False
-                     ) -> RobotsCalibration:
-    """Run the routine on every robot of ``rig`` (or ``names``)."""
+def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progress: bool = False,
+                     on_tick=None) -> RobotsCalibration:
+    """Run the routine on every robot of ``rig`` (or ``names``).
+
+    ``on_tick(done, total, robot)`` is called after every tick (a job's
+    progress); an exception it raises (e.g. cancelled) ends the routine, with
+    every robot stopped."""
     names = list(names or rig.robot_names)
     dt = rig.dt_s
     n_spin = max(1, int(round(plan.spin_s / dt)))
@@ -123,6 +127,8 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
     warnings: list[str] = []
     t_start, poses = rig.observe()
     t_now = t_start
+    done = [0]
+    total = ticks_per_robot * len(names)
     try:
         for name in names:
             if bar is not None:
@@ -138,6 +144,9 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
                     track.append(dict(poses))
                     if bar is not None:
                         bar.update(1)
+                    done[0] += 1
+                    if on_tick is not None:
+                        on_tick(done[0], total, name)
 
             s = plan.spin_steps_per_s
             run((-s, s), n_spin)

@@ -16,6 +16,7 @@ import json
 import os
 import re
 import sys
+import threading
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any, Optional
@@ -27,13 +28,15 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, StrictInt
 from starlette.websockets import WebSocketDisconnect
 
-from .calibration_jobs import KINDS, JobManager
-from .lab_config import LabConfig, LabConfigError, is_loopback, parse_lab_config
+from .calibration_jobs import (IMAGE_NAME_PATTERN, IMAGES_DIR, KINDS, ArenaParams, CameraParams, JobManager,
+                               RobotsParams, validate_params)
+from .lab_config import LabConfig, LabConfigError, is_loopback, parse_lab_config, save_lab_config
 from .store import Store, StoreError
 from .trial_manager import XY, Hub, ManagerError, TrialManager, TrialRequest, _jsonable, displayed_state
 
 MAX_BODY_BYTES = 1 << 20           # JSON bodies
 MAX_UPLOAD_BYTES = 64 << 20        # pose recordings
+MAX_IMAGE_BYTES = 32 << 20         # calibration images
 STATIC = Path(__file__).with_name("static")
 def _id():
     return PathParam(..., ge=1, le=2**31 - 1)
@@ -51,8 +54,10 @@ class FailRequest(BaseModel):
 
 
 class JobRequest(BaseModel):
-    kind: str = Field(..., max_length=64)
-    params: dict[str, Any] = Field(default_factory=dict, max_length=64)
+    kind: str = Field(..., max_length=64, description="camera, arena, robots, selftest (GET /calibrations/kinds)")
+    params: dict[str, Any] = Field(default_factory=dict, max_length=64,
+                                   description="the kind's parameters: CameraParams, ArenaParams, RobotsParams "
+                                               "(also POST /calibrations/{camera,arena,robots})")
 
 
 class Created(BaseModel):
@@ -78,8 +83,12 @@ class ValidateResult(BaseModel):
 # ---------------------------------------------------------------- settings
 class ServerSettings:
     def __init__(self, config: LabConfig | None = None, data_dir: str | Path = "out/server",
-                 host: str = "127.0.0.1", token: str | None = None, require_token: bool | None = None):
+                 host: str = "127.0.0.1", token: str | None = None, require_token: bool | None = None,
+                 config_path: str | Path | None = None):
         self.data_dir = Path(data_dir)
+        # the lab file given with --config: PUT /config and calibration results are written there
+        self.config_path = Path(config_path) if config_path else None
+        self.url: str | None = None         # set by cmd_serve, printed when ready
         self.host = host
         self.token = token
         self.require_token = (not is_loopback(host)) if require_token is None else bool(require_token)
@@ -90,6 +99,28 @@ class ServerSettings:
         if config is None and saved.is_file():
             config = parse_lab_config(json.loads(saved.read_text()))
         self.config = config or LabConfig()
+
+    def save_config(self, cfg: LabConfig) -> Path:
+        """Persist ``cfg``: the --config file in place (atomic), else the data folder's copy."""
+        if self.config_path is not None:
+            return save_lab_config(cfg, self.config_path)
+        self.data_dir.mkdir(parents=True, exist_ok=True)
+        p = self.data_dir / "lab_config.json"
+        p.write_text(cfg.model_dump_json(indent=2))
+        return p
+
+
+def ready_message(settings: ServerSettings) -> str:
+    """What ``hil serve`` prints once it is ready: URL, data folder, lab file, robots found."""
+    cfg = settings.config
+    robots = ", ".join(f"{r.name} ({r.port})" for r in cfg.robots) or "none configured"
+    where = str(settings.config_path) if settings.config_path else "none (PUT /config to set one)"
+    return (f"hil serve: ready at {settings.url or 'http://' + settings.host}\n"
+            f"  data folder: {settings.data_dir.resolve()}\n"
+            f"  lab configuration: {where}\n"
+            f"  robots found: {len(cfg.robots)}: {robots}\n"
+            f"  pose source: {cfg.pose_source.kind}"
+            + (f"; lab twin: {cfg.twin.reset_url}" if cfg.twin else ""))
 
 
 SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
@@ -126,15 +157,28 @@ def create_app(settings: ServerSettings) -> FastAPI:
     hub = Hub()
     state = {"config": settings.config}
     manager = TrialManager(store, settings.data_dir, lambda: state["config"], hub)
-    jobs = JobManager(store, settings.data_dir)
+    config_lock = threading.Lock()
+
+    def update_config(change) -> LabConfig:
+        """Apply ``change`` (LabConfig -> LabConfig) to the server's lab configuration and persist it."""
+        with config_lock:
+            new = change(state["config"])
+            settings.save_config(new)
+            state["config"] = settings.config = new
+            return new
+
+    jobs = JobManager(store, settings.data_dir, lambda: state["config"], update_config)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         hub.loop = asyncio.get_running_loop()
         app.state.recovery = await asyncio.to_thread(manager.recover)
+        if settings.url:
+            print(ready_message(settings), flush=True)
         try:
             yield
         finally:
+            await asyncio.to_thread(jobs.shutdown)
             await asyncio.to_thread(manager.shutdown)
             store.close()
 
@@ -174,7 +218,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
             # A page from another site in the lab PC's browser must not drive robots
             # (browsers send Origin on every cross-site POST/PUT).  Stop and e-stop stay open.
             return JSONResponse({"detail": "cross-origin request refused"}, status_code=403)
-        limit = MAX_UPLOAD_BYTES if request.url.path == "/recordings" else MAX_BODY_BYTES
+        limit = MAX_UPLOAD_BYTES if request.url.path in ("/recordings", "/calibrations/images") else MAX_BODY_BYTES
         cl = request.headers.get("content-length")
         if cl is None and "chunked" in request.headers.get("transfer-encoding", "").lower():
             # A chunked body has no length to check up front: refuse it rather
@@ -218,10 +262,12 @@ def create_app(settings: ServerSettings) -> FastAPI:
             raise HTTPException(422, str(e))
         if manager.running_hardware() is not None:
             raise HTTPException(409, "a hardware trial is running: stop it before changing the configuration")
-        settings.data_dir.mkdir(parents=True, exist_ok=True)
-        (settings.data_dir / "lab_config.json").write_text(new.model_dump_json(indent=2))
-        state["config"] = new
-        return new
+        if jobs.running("robots"):
+            raise HTTPException(409, "a robot calibration is running: wait for it or cancel it")
+        try:
+            return await asyncio.to_thread(update_config, lambda _: new)
+        except OSError as e:
+            raise HTTPException(507, f"cannot write the lab configuration: {e.strerror or e}")
 
     @app.post("/config/validate", response_model=ValidateResult, summary="check a lab configuration")
     async def validate_config(cfg: dict[str, Any] = Body(...)):
@@ -285,16 +331,71 @@ def create_app(settings: ServerSettings) -> FastAPI:
     async def job_kinds():
         return sorted(KINDS)
 
+    def _start_job(kind: str, params) -> Created:
+        if kind == "robots":
+            if manager.running_hardware() is not None:
+                raise HTTPException(409, "a hardware trial is running: the robots are busy")
+            if jobs.running("robots"):
+                raise HTTPException(409, "a robot calibration is already running")
+        try:
+            return Created(id=jobs.start(kind, params))
+        except ValueError as e:
+            raise HTTPException(422, str(e))
+
     @app.post("/calibrations", response_model=Created, status_code=201, dependencies=[Depends(auth)],
-              summary="start a calibration run")
+              summary="start a calibration run (kind + that kind's parameters)")
     async def start_job(req: JobRequest):
         if req.kind not in KINDS:
             raise HTTPException(422, f"kind: unknown calibration kind {req.kind!r}; known: {sorted(KINDS)}")
         try:
-            json.dumps(req.params)
-        except (TypeError, ValueError):
-            raise HTTPException(422, "params: must be JSON")
-        return Created(id=jobs.start(req.kind, req.params))
+            json.dumps(req.params, allow_nan=False)
+            validate_params(req.kind, req.params)
+        except (TypeError, ValueError) as e:
+            raise HTTPException(422, str(e) if isinstance(e, ValueError) and "params." in str(e)
+                                else "params: must be JSON")
+        return _start_job(req.kind, req.params)
+
+    @app.post("/calibrations/camera", response_model=Created, status_code=201, dependencies=[Depends(auth)],
+              summary="camera intrinsics from uploaded board images or the configured camera")
+    async def start_camera(params: CameraParams = Body(default_factory=CameraParams)):
+        return _start_job("camera", params)
+
+    @app.post("/calibrations/arena", response_model=Created, status_code=201, dependencies=[Depends(auth)],
+              summary="floor homography from the surveyed floor markers, seen by the configured camera")
+    async def start_arena(params: ArenaParams = Body(default_factory=ArenaParams)):
+        return _start_job("arena", params)
+
+    @app.post("/calibrations/robots", response_model=Created, status_code=201, dependencies=[Depends(auth)],
+              summary="drive the configured robots one at a time and fit their calibration")
+    async def start_robots(params: RobotsParams = Body(default_factory=RobotsParams)):
+        return _start_job("robots", params)
+
+    image_re = re.compile(IMAGE_NAME_PATTERN)
+
+    @app.post("/calibrations/images", status_code=201, dependencies=[Depends(auth)],
+              summary="upload a calibration image (raw body, at most 32 MiB) for the camera / arena kinds")
+    async def upload_image(request: Request, name: str = Query(..., max_length=69)):
+        if not image_re.fullmatch(name) or "\n" in name:
+            raise HTTPException(422, "name: letters, digits, _ and - then .png/.jpg/.jpeg/.bmp/.tif/.tiff")
+        d = settings.data_dir / IMAGES_DIR
+        d.mkdir(parents=True, exist_ok=True)
+        import uuid
+        tmp = d / f".{name}.{uuid.uuid4().hex}.part"
+        size = 0
+        try:
+            with open(tmp, "wb") as f:
+                async for chunk in request.stream():
+                    size += len(chunk)
+                    if size > MAX_IMAGE_BYTES:
+                        raise HTTPException(413, f"image over {MAX_IMAGE_BYTES} bytes")
+                    f.write(chunk)
+            if size == 0:
+                raise HTTPException(422, "empty upload")
+            os.replace(tmp, d / name)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+        return {"name": name, "bytes": size}
 
     @app.get("/calibrations", summary="calibration runs")
     def list_jobs(limit: int = Query(100, ge=1, le=1000)):
@@ -322,6 +423,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
     @app.post("/trials", response_model=Created, status_code=201, dependencies=[Depends(auth)],
               summary="create a trial (and start it with start: true)")
     async def create_trial(req: TrialRequest):
+        if req.mode == "hardware" and jobs.running("robots"):
+            raise HTTPException(409, "a robot calibration is running: the robots are busy")
         return Created(id=await asyncio.to_thread(manager.create, req))
 
     @app.get("/trials", summary="trials, newest first")
@@ -499,7 +602,9 @@ def cmd_serve(args) -> int:
     try:
         cfg = load_lab_config(args.config) if args.config else None
         token = read_token(args.token_file)
-        settings = ServerSettings(cfg, args.data, args.host, token, True if args.require_token else None)
+        settings = ServerSettings(cfg, args.data, args.host, token, True if args.require_token else None,
+                                  config_path=args.config)
+        settings.url = f"http://{args.host}:{args.port}"
     except (LabConfigError, OSError, ValueError) as e:
         print(f"hil serve: {e}", file=sys.stderr)
         return 2
