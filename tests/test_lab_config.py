@@ -241,3 +241,40 @@ def test_put_config_writes_the_lab_file_in_place(client):
     assert client.put("/config", json={**LAB, "robots": {"r0": {}}}).status_code == 422
     assert load_lab_config(client.lab_path).name == "renamed"
     assert lab_config_dict(LabConfig()) == lab_config_dict(parse_lab_config({}))
+
+
+def test_rest_arena_calibration_from_the_configured_camera_updates_the_lab_file(tmp_path):
+    import cv2
+    from hil.grf_server import ServerSettings, create_app
+    from hil.sources.camera_model import FloorHomography
+    from sim_fallback.virtual_camera import ImageEffects, VirtualCamera, default_corner_markers
+    import numpy as np
+    fms = default_corner_markers((2.0, 2.0))
+    cam = VirtualCamera(corner_markers=fms, effects=ImageEffects(blur_sigma_px=0.8, noise_sigma=2.0), seed=1)
+    video = tmp_path / "floor.avi"
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, cam.image_size)
+    for _ in range(4):
+        w.write(cam.render({}, color=True))
+    w.release()
+    cam.intrinsics.save(tmp_path / "camera.yaml")
+    d = {"arena": {"width_m": 2.0, "height_m": 2.0, "goal": [0.65, 0.0],
+                   "floor_markers": [{"id": f.marker_id, "x": f.x, "y": f.y, "yaw": f.yaw, "side_m": f.side_m}
+                                     for f in fms]},
+         "objects": [{"name": "object", "marker_id": 60, "pose": [-0.45, 0.0, 0.0]}],
+         "camera": {"intrinsics": str(tmp_path / "camera.yaml")},
+         "pose_source": {"kind": "camera", "device": str(video)}}
+    lab = tmp_path / "lab.yaml"
+    save_lab_config(parse_lab_config(d), lab)
+    s = ServerSettings(load_lab_config(lab), data_dir=tmp_path / "data", config_path=lab)
+    with TestClient(create_app(s)) as c:
+        r = c.post("/calibrations/arena", json={"frames": 2})
+        assert r.status_code == 201, r.text
+        j = _wait_job(c, r.json()["id"], 60)
+        assert j["state"] == "finished", j
+        floor = load_lab_config(lab).camera.floor
+        assert floor == j["result"]["camera.floor"] and floor.startswith(str((tmp_path / "data").resolve()))
+        assert c.get("/config").json()["camera"]["floor"] == floor
+    g = np.array([[0.0, 0.0], [0.8, -0.6], [-0.7, 0.9]])
+    est = FloorHomography.load(floor).image_to_floor(cam.floor_homography().floor_to_image(g))
+    assert np.abs(est - g).max() < 0.003
+    assert load_lab_config(lab).camera.intrinsics == str(tmp_path / "camera.yaml")     # kept

@@ -150,3 +150,36 @@ def test_calibrate_robots_through_links_and_the_udp_source_recovers_the_hidden_v
         assert 1000 * math.hypot(m.offset_x_m - h["marker_offset_m"][0], m.offset_y_m - h["marker_offset_m"][1]) < 3
         assert abs(r.fit.wheels.left_factor / h["wheel_factors"][0] - 1) < 0.03
         assert abs(r.fit.wheels.right_factor / h["wheel_factors"][1] - 1) < 0.03
+
+
+def test_rest_robots_calibration_drives_the_lab_and_writes_the_lab_file(tmp_path):
+    from hil.lab_config import load_lab_config, parse_lab_config as parse, save_lab_config
+    w, port = _world(2)
+    with LabSim(w) as sim:
+        lab = tmp_path / "lab.yaml"
+        save_lab_config(parse(sim.lab_config(pose_port=port)), lab)
+        with Server(tmp_path / "data", extra=("--config", str(lab))) as srv:
+            c = srv.client()
+            # cancelled mid-way: the robots are stopped, nothing is written
+            jid = c.post("/calibrations/robots", json={}).json()["id"]
+            wait_for(lambda: c.get(f"/calibrations/{jid}").json()["progress"] > 0.1, 30, what="progress")
+            assert c.post("/trials", json={"mode": "hardware", "start": True}).status_code == 409   # robots busy
+            assert c.post(f"/calibrations/{jid}/cancel").json()["ok"]
+            j = wait_for(lambda: (lambda j: j if j["state"] != "running" else None)(
+                c.get(f"/calibrations/{jid}").json()), 10, what="cancelled")
+            assert j["state"] == "cancelled"
+            time.sleep(0.3)
+            assert sim.commanded() == {"e1": (0.0, 0.0), "e2": (0.0, 0.0)}
+            assert load_lab_config(lab).robot("e1").calibration is None
+            jid = c.post("/calibrations", json={"kind": "robots", "params": {"robots": ["e2"]}}).json()["id"]
+            j = wait_for(lambda: (lambda j: j if j["state"] != "running" else None)(
+                c.get(f"/calibrations/{jid}").json()), 60, what="robots job")
+            assert j["state"] == "finished", j["message"]
+            assert set(j["result"]["robots"]) == {"e2"}
+            cfg = load_lab_config(lab)
+            h = sim.hidden["e2"]
+            assert cfg.robot("e1").calibration is None
+            assert abs(cfg.robot("e2").calibration.right_factor / h["wheel_factors"][1] - 1) < 0.04
+            assert c.get("/config").json()["robots"][1]["marker_mount"] is not None
+            time.sleep(0.3)
+            assert sim.commanded() == {"e1": (0.0, 0.0), "e2": (0.0, 0.0)}
