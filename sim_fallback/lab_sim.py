@@ -44,11 +44,13 @@ In-process (tests)::
 
 As a process::
 
-    python -m sim_fallback.lab_sim world.yaml --write-lab lab.yaml
+    python -m sim_fallback.lab_sim [world.yaml] [--robots 5] [--miscalibrate 3] --write-lab lab.yaml
 
-prints ``{"ports": {...}}`` on one line once serving, writes a lab
-configuration for ``hil serve --config lab.yaml`` and runs until SIGTERM /
-Ctrl-C.  This module imports nothing from the controller.
+prints ``{"ports": {...}, "reset_url": "..."}`` on one line once serving,
+writes a lab configuration for ``hil serve --config lab.yaml`` (atomically,
+the one model of :mod:`hil.lab_config`, with ``twin.reset_url``) and runs
+until SIGTERM / Ctrl-C.  Other code (a camera or NatNet front end) renders
+what a tracker sees with :meth:`LabSim.marker_pose` (the hidden mount).  This module imports nothing from the controller.
 """
 from __future__ import annotations
 
