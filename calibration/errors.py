@@ -4,3 +4,8 @@ input (nothing is written when it is raised)."""
 
 class CalibrationError(RuntimeError):
     """Calibration cannot proceed from this input; the message says why."""
+
+
+class LinkInterrupted(CalibrationError):
+    """A robot's link dropped mid-routine (it reconnects with a stop); the
+    routine may drive that robot again (``rig.link_retries``)."""

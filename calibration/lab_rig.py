@@ -22,7 +22,7 @@ import time
 from hil.lab_config import LabConfig
 from hil.model import Arena
 
-from .errors import CalibrationError
+from .errors import CalibrationError, LinkInterrupted
 
 __all__ = ["SourceRig", "open_config_rig"]
 
@@ -31,6 +31,7 @@ class SourceRig:
     """Configured robots (links) and the configured non-camera pose source."""
 
     robot_radius_m = 0.035
+    link_retries = 2            # a link that drops mid-routine: drive that robot again, at most twice
 
     def __init__(self, cfg: LabConfig, names=None, dt_s: float = 0.1, connect_timeout_s: float = 5.0,
                  first_frame_timeout_s: float = 3.0):
@@ -97,13 +98,25 @@ class SourceRig:
             self._next = time.monotonic()
         lost = self.group.lost()
         if lost:
-            raise CalibrationError(f"link lost to {', '.join(lost)}")
+            raise LinkInterrupted(f"link lost to {', '.join(lost)}")
         self.group.send_all({nm: commands.get(nm, (0, 0)) for nm in self.robot_names}, wait=False)
         self._next += self.dt_s
         now = time.monotonic()
         if self._next < now:            # late: start the next tick from now, never a burst of short ones
             self._next = now + self.dt_s
         time.sleep(max(0.0, self._next - now))
+        return self.observe()
+
+    def recover(self, timeout_s: float = 5.0):
+        """After a dropped link: stop everyone, wait until every link is back
+        (a reconnection sends stop first), let the robots settle; observe."""
+        self.stop()
+        if not self.group.wait_connected(timeout_s):
+            raise CalibrationError("robot links did not come back: " + ", ".join(
+                f"{n} {s}" for n, s in self.group.states().items() if s != "connected"))
+        self.stop()
+        time.sleep(0.3)
+        self._next = None
         return self.observe()
 
     def stop(self) -> None:

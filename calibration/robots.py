@@ -27,7 +27,7 @@ import numpy as np
 from hil.model import wrap_angle
 from hil.wheel_mapping import WheelCalibration
 
-from .errors import CalibrationError
+from .errors import CalibrationError, LinkInterrupted
 from .lab_config import mount_to_dict, wheels_to_dict
 from .robot_fit import DriveLog, RobotFit, fit_robot
 
@@ -131,82 +131,93 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
     total = ticks_per_robot * len(names)
     try:
         for name in names:
-            if bar is not None:
-                bar.set_postfix_str(name)
-            ts, cmds, track = [t_now], [], [dict(poses)]
-
-            def run(cmd, n):
-                nonlocal t_now, poses
-                for _ in range(n):
-                    t_now, poses = rig.step({name: cmd})
-                    ts.append(t_now)
-                    cmds.append(cmd)
-                    track.append(dict(poses))
+            retries = int(getattr(rig, "link_retries", 0))
+            for attempt in range(retries + 1):
+                before_ids = set(unassigned)
+                try:
                     if bar is not None:
-                        bar.update(1)
-                    done[0] += 1
-                    if on_tick is not None:
-                        on_tick(done[0], total, name)
+                        bar.set_postfix_str(name)
+                    ts, cmds, track = [t_now], [], [dict(poses)]
 
-            s = plan.spin_steps_per_s
-            run((-s, s), n_spin)
-            run((0, 0), n_pause)
-            # which marker turned?
-            before, after = track[0], track[-1]
-            turned, others = [], []
-            for mid in sorted(unassigned):
-                a = before.get(mid)
-                yaws = [p[mid][2] for p in track if mid in p]
-                if a is None or len(yaws) < 3:
-                    continue
-                total = float(np.sum(np.abs(wrap_angle(np.diff(yaws)))))
-                if math.degrees(total) >= plan.min_turn_deg:
-                    turned.append(mid)
-                elif _moved(a, after.get(mid), plan.moved_deg, plan.moved_m):
-                    others.append(mid)
-            if not turned:
-                seen = sorted(m for m in unassigned if m in before)
-                raise CalibrationError(
-                    f"robot {name!r} did not move when driven: no unassigned robot marker turned "
-                    f"(markers in view: {seen}); check that it is switched on, its link, and that "
-                    "its marker is visible")
-            if len(turned) > 1:
-                raise CalibrationError(f"driving robot {name!r} turned several markers {turned}; "
-                                       "is another robot moving or being pushed?")
-            mid = turned[0]
-            expected = (getattr(rig, "expected", None) or {}).get(name)
-            if expected is not None and mid != expected:
-                raise CalibrationError(f"driving robot {name!r} turned body {mid!r}, but the configuration "
-                                       f"tracks it as {expected!r}: are two links or rigid bodies swapped?")
-            if others:
-                warnings.append(f"while {name} spun, markers {others} moved too")
-            unassigned.discard(mid)
-            # straight out and back, towards the freer side
-            x, y, yaw = poses[mid]
-            dist = plan.straight_steps_per_s * rig.spec.metres_per_step * plan.straight_s
-            free = {sg: rig.clearance_m((x, y), (x + sg * dist * math.cos(yaw), y + sg * dist * math.sin(yaw)),
-                                        exclude_id=mid) for sg in (1, -1)}
-            sign = max(free, key=free.get)
-            st = plan.straight_steps_per_s
-            n_go = n_str
-            if free[sign] < 0:
-                # shorten the run to the room there is
-                room = dist + free[sign]
-                if room < plan.min_straight_m:
-                    warnings.append(f"{name}: little free room to drive straight ({room * 1000:.0f} mm)")
-                    room = plan.min_straight_m
-                n_go = max(3, int(n_str * room / dist))
-            run((sign * st, sign * st), n_go)
-            run((0, 0), n_pause)
-            run((-sign * st, -sign * st), n_go)
-            run((0, 0), n_pause)
-            obs = np.array([p.get(mid, (np.nan, np.nan, np.nan)) for p in track], float)
-            log = DriveLog(np.array(ts, float), np.array(cmds, float), obs)
-            try:
-                fit = fit_robot(log, rig.spec, height_m=rig.marker_height_m)
-            except ValueError as e:
-                raise CalibrationError(f"robot {name!r}: {e}") from None
-            results.append(RobotResult(name, mid, fit, log, sign))
+                    def run(cmd, n):
+                        nonlocal t_now, poses
+                        for _ in range(n):
+                            t_now, poses = rig.step({name: cmd})
+                            ts.append(t_now)
+                            cmds.append(cmd)
+                            track.append(dict(poses))
+                            if bar is not None:
+                                bar.update(1)
+                            done[0] += 1
+                            if on_tick is not None:
+                                on_tick(done[0], total, name)
+
+                    s = plan.spin_steps_per_s
+                    run((-s, s), n_spin)
+                    run((0, 0), n_pause)
+                    # which marker turned?
+                    before, after = track[0], track[-1]
+                    turned, others = [], []
+                    for mid in sorted(unassigned):
+                        a = before.get(mid)
+                        yaws = [p[mid][2] for p in track if mid in p]
+                        if a is None or len(yaws) < 3:
+                            continue
+                        total = float(np.sum(np.abs(wrap_angle(np.diff(yaws)))))
+                        if math.degrees(total) >= plan.min_turn_deg:
+                            turned.append(mid)
+                        elif _moved(a, after.get(mid), plan.moved_deg, plan.moved_m):
+                            others.append(mid)
+                    if not turned:
+                        seen = sorted(m for m in unassigned if m in before)
+                        raise CalibrationError(
+                            f"robot {name!r} did not move when driven: no unassigned robot marker turned "
+                            f"(markers in view: {seen}); check that it is switched on, its link, and that "
+                            "its marker is visible")
+                    if len(turned) > 1:
+                        raise CalibrationError(f"driving robot {name!r} turned several markers {turned}; "
+                                               "is another robot moving or being pushed?")
+                    mid = turned[0]
+                    expected = (getattr(rig, "expected", None) or {}).get(name)
+                    if expected is not None and mid != expected:
+                        raise CalibrationError(f"driving robot {name!r} turned body {mid!r}, but the configuration "
+                                               f"tracks it as {expected!r}: are two links or rigid bodies swapped?")
+                    if others:
+                        warnings.append(f"while {name} spun, markers {others} moved too")
+                    unassigned.discard(mid)
+                    # straight out and back, towards the freer side
+                    x, y, yaw = poses[mid]
+                    dist = plan.straight_steps_per_s * rig.spec.metres_per_step * plan.straight_s
+                    free = {sg: rig.clearance_m((x, y), (x + sg * dist * math.cos(yaw), y + sg * dist * math.sin(yaw)),
+                                                exclude_id=mid) for sg in (1, -1)}
+                    sign = max(free, key=free.get)
+                    st = plan.straight_steps_per_s
+                    n_go = n_str
+                    if free[sign] < 0:
+                        # shorten the run to the room there is
+                        room = dist + free[sign]
+                        if room < plan.min_straight_m:
+                            warnings.append(f"{name}: little free room to drive straight ({room * 1000:.0f} mm)")
+                            room = plan.min_straight_m
+                        n_go = max(3, int(n_str * room / dist))
+                    run((sign * st, sign * st), n_go)
+                    run((0, 0), n_pause)
+                    run((-sign * st, -sign * st), n_go)
+                    run((0, 0), n_pause)
+                    obs = np.array([p.get(mid, (np.nan, np.nan, np.nan)) for p in track], float)
+                    log = DriveLog(np.array(ts, float), np.array(cmds, float), obs)
+                    try:
+                        fit = fit_robot(log, rig.spec, height_m=rig.marker_height_m)
+                    except ValueError as e:
+                        raise CalibrationError(f"robot {name!r}: {e}") from None
+                    results.append(RobotResult(name, mid, fit, log, sign))
+                    break
+                except LinkInterrupted as e:
+                    unassigned = before_ids
+                    if attempt == retries:
+                        raise CalibrationError(f"robot {name!r}: {e} (tried {retries + 1} times)") from None
+                    warnings.append(f"{name}: {e}; driven again")
+                    t_now, poses = rig.recover()
     finally:
         rig.stop()
         if bar is not None:

@@ -183,3 +183,43 @@ def test_rest_robots_calibration_drives_the_lab_and_writes_the_lab_file(tmp_path
             assert c.get("/config").json()["robots"][1]["marker_mount"] is not None
             time.sleep(0.3)
             assert sim.commanded() == {"e1": (0.0, 0.0), "e2": (0.0, 0.0)}
+
+
+def test_a_link_that_drops_mid_routine_drives_that_robot_again_then_gives_up():
+    from calibration.errors import CalibrationError, LinkInterrupted
+    from calibration.rig import FallbackRig
+    from calibration.robots import calibrate_robots
+
+    class Flaky:
+        def __init__(self, rig, drops):
+            self.rig, self.drops, self.calls, self.stops, self.link_retries = rig, set(drops), 0, 0, 1
+
+        def __getattr__(self, k):
+            return getattr(self.rig, k)
+
+        def step(self, cmd):
+            self.calls += 1
+            if self.calls in self.drops:
+                raise LinkInterrupted("link lost to r0")
+            return self.rig.step(cmd)
+
+        def recover(self):
+            self.rig.stop()
+            return self.rig.observe()
+
+        def stop(self):
+            self.stops += 1
+            self.rig.stop()
+
+    rig = FallbackRig(n_robots=2, seed=1)
+    try:
+        res = calibrate_robots(Flaky(rig, {10}))
+        assert [r.name for r in res.robots] == ["r0", "r1"]
+        assert any("driven again" in w for w in res.warnings)
+        assert res.by_name()["r0"].marker_id == rig.hidden.marker_ids["r0"]
+        flaky = Flaky(rig, {3, 40})
+        with pytest.raises(CalibrationError, match="tried 2 times"):
+            calibrate_robots(flaky)
+        assert flaky.stops >= 1
+    finally:
+        rig.close()
