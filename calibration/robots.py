@@ -27,7 +27,7 @@ import numpy as np
 from hil.model import wrap_angle
 from hil.wheel_mapping import WheelCalibration
 
-from .errors import CalibrationError
+from .errors import CalibrationError, LinkInterrupted
 from .lab_config import mount_to_dict, wheels_to_dict
 from .robot_fit import DriveLog, RobotFit, fit_robot
 
@@ -50,16 +50,20 @@ class RoutinePlan:
 @dataclass
 class RobotResult:
     name: str
-    marker_id: int
+    marker_id: int | str          # the body that turned: a marker id, or a rigid-body name
     fit: RobotFit
     log: DriveLog = field(repr=False)
     straight_sign: int = 1
 
     def config_entry(self) -> dict:
-        return {"marker_id": int(self.marker_id), "mount": mount_to_dict(self.fit.mount),
-                "wheels": wheels_to_dict(self.fit.wheels),
-                "fit_rms_position_mm": round(self.fit.rms_position_mm, 3),
-                "fit_rms_heading_deg": round(self.fit.rms_heading_deg, 3)}
+        """This robot's part of the lab configuration (:func:`hil.lab_config.with_robot_results`)."""
+        cal = wheels_to_dict(self.fit.wheels)
+        cal["fit_rms_position_mm"] = round(min(self.fit.rms_position_mm, 1000.0), 3)
+        cal["fit_rms_heading_deg"] = round(min(self.fit.rms_heading_deg, 360.0), 3)
+        entry = {"marker_mount": mount_to_dict(self.fit.mount), "calibration": cal}
+        if isinstance(self.marker_id, (int, np.integer)):
+            entry["marker_id"] = int(self.marker_id)
+        return entry
 
 
 @dataclass
@@ -86,7 +90,7 @@ class RobotsCalibration:
                  f"{'left f':>7s} {'right f':>7s} {'axle mm':>8s} {'fit mm':>7s}"]
         for r in self.robots:
             s = r.fit.summary()
-            lines.append(f"{r.name:6s} {r.marker_id:6d} {s['offset_x_mm']:9.2f} {s['offset_y_mm']:9.2f} "
+            lines.append(f"{r.name:6s} {str(r.marker_id):>6s} {s['offset_x_mm']:9.2f} {s['offset_y_mm']:9.2f} "
                          f"{s['heading_offset_deg']:9.2f} {s['left_factor']:7.4f} {s['right_factor']:7.4f} "
                          f"{s['axle_mm']:8.2f} {s['fit_rms_position_mm']:7.2f}")
         lines += [f"WARNING: {w}" for w in self.warnings]
@@ -101,9 +105,13 @@ def _moved(a, b, deg, m):
             or math.hypot(b[0] - a[0], b[1] - a[1]) > m)
 
 
-def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progress: bool = False
-                     ) -> RobotsCalibration:
-    """Run the routine on every robot of ``rig`` (or ``names``)."""
+def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progress: bool = False,
+                     on_tick=None) -> RobotsCalibration:
+    """Run the routine on every robot of ``rig`` (or ``names``).
+
+    ``on_tick(done, total, robot)`` is called after every tick (a job's
+    progress); an exception it raises (e.g. cancelled) ends the routine, with
+    every robot stopped."""
     names = list(names or rig.robot_names)
     dt = rig.dt_s
     n_spin = max(1, int(round(plan.spin_s / dt)))
@@ -119,77 +127,97 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
     warnings: list[str] = []
     t_start, poses = rig.observe()
     t_now = t_start
+    done = [0]
+    total = ticks_per_robot * len(names)
     try:
         for name in names:
-            if bar is not None:
-                bar.set_postfix_str(name)
-            ts, cmds, track = [t_now], [], [dict(poses)]
-
-            def run(cmd, n):
-                nonlocal t_now, poses
-                for _ in range(n):
-                    t_now, poses = rig.step({name: cmd})
-                    ts.append(t_now)
-                    cmds.append(cmd)
-                    track.append(dict(poses))
+            retries = int(getattr(rig, "link_retries", 0))
+            for attempt in range(retries + 1):
+                before_ids = set(unassigned)
+                try:
                     if bar is not None:
-                        bar.update(1)
+                        bar.set_postfix_str(name)
+                    ts, cmds, track = [t_now], [], [dict(poses)]
 
-            s = plan.spin_steps_per_s
-            run((-s, s), n_spin)
-            run((0, 0), n_pause)
-            # which marker turned?
-            before, after = track[0], track[-1]
-            turned, others = [], []
-            for mid in sorted(unassigned):
-                a = before.get(mid)
-                yaws = [p[mid][2] for p in track if mid in p]
-                if a is None or len(yaws) < 3:
-                    continue
-                total = float(np.sum(np.abs(wrap_angle(np.diff(yaws)))))
-                if math.degrees(total) >= plan.min_turn_deg:
-                    turned.append(mid)
-                elif _moved(a, after.get(mid), plan.moved_deg, plan.moved_m):
-                    others.append(mid)
-            if not turned:
-                seen = sorted(m for m in unassigned if m in before)
-                raise CalibrationError(
-                    f"robot {name!r} did not move when driven: no unassigned robot marker turned "
-                    f"(markers in view: {seen}); check that it is switched on, its link, and that "
-                    "its marker is visible")
-            if len(turned) > 1:
-                raise CalibrationError(f"driving robot {name!r} turned several markers {turned}; "
-                                       "is another robot moving or being pushed?")
-            mid = turned[0]
-            if others:
-                warnings.append(f"while {name} spun, markers {others} moved too")
-            unassigned.discard(mid)
-            # straight out and back, towards the freer side
-            x, y, yaw = poses[mid]
-            dist = plan.straight_steps_per_s * rig.spec.metres_per_step * plan.straight_s
-            free = {sg: rig.clearance_m((x, y), (x + sg * dist * math.cos(yaw), y + sg * dist * math.sin(yaw)),
-                                        exclude_id=mid) for sg in (1, -1)}
-            sign = max(free, key=free.get)
-            st = plan.straight_steps_per_s
-            n_go = n_str
-            if free[sign] < 0:
-                # shorten the run to the room there is
-                room = dist + free[sign]
-                if room < plan.min_straight_m:
-                    warnings.append(f"{name}: little free room to drive straight ({room * 1000:.0f} mm)")
-                    room = plan.min_straight_m
-                n_go = max(3, int(n_str * room / dist))
-            run((sign * st, sign * st), n_go)
-            run((0, 0), n_pause)
-            run((-sign * st, -sign * st), n_go)
-            run((0, 0), n_pause)
-            obs = np.array([p.get(mid, (np.nan, np.nan, np.nan)) for p in track], float)
-            log = DriveLog(np.array(ts, float), np.array(cmds, float), obs)
-            try:
-                fit = fit_robot(log, rig.spec, height_m=rig.marker_height_m)
-            except ValueError as e:
-                raise CalibrationError(f"robot {name!r}: {e}") from None
-            results.append(RobotResult(name, mid, fit, log, sign))
+                    def run(cmd, n):
+                        nonlocal t_now, poses
+                        for _ in range(n):
+                            t_now, poses = rig.step({name: cmd})
+                            ts.append(t_now)
+                            cmds.append(cmd)
+                            track.append(dict(poses))
+                            if bar is not None:
+                                bar.update(1)
+                            done[0] += 1
+                            if on_tick is not None:
+                                on_tick(done[0], total, name)
+
+                    s = plan.spin_steps_per_s
+                    run((-s, s), n_spin)
+                    run((0, 0), n_pause)
+                    # which marker turned?
+                    before, after = track[0], track[-1]
+                    turned, others = [], []
+                    for mid in sorted(unassigned):
+                        a = before.get(mid)
+                        yaws = [p[mid][2] for p in track if mid in p]
+                        if a is None or len(yaws) < 3:
+                            continue
+                        total = float(np.sum(np.abs(wrap_angle(np.diff(yaws)))))
+                        if math.degrees(total) >= plan.min_turn_deg:
+                            turned.append(mid)
+                        elif _moved(a, after.get(mid), plan.moved_deg, plan.moved_m):
+                            others.append(mid)
+                    if not turned:
+                        seen = sorted(m for m in unassigned if m in before)
+                        raise CalibrationError(
+                            f"robot {name!r} did not move when driven: no unassigned robot marker turned "
+                            f"(markers in view: {seen}); check that it is switched on, its link, and that "
+                            "its marker is visible")
+                    if len(turned) > 1:
+                        raise CalibrationError(f"driving robot {name!r} turned several markers {turned}; "
+                                               "is another robot moving or being pushed?")
+                    mid = turned[0]
+                    expected = (getattr(rig, "expected", None) or {}).get(name)
+                    if expected is not None and mid != expected:
+                        raise CalibrationError(f"driving robot {name!r} turned body {mid!r}, but the configuration "
+                                               f"tracks it as {expected!r}: are two links or rigid bodies swapped?")
+                    if others:
+                        warnings.append(f"while {name} spun, markers {others} moved too")
+                    unassigned.discard(mid)
+                    # straight out and back, towards the freer side
+                    x, y, yaw = poses[mid]
+                    dist = plan.straight_steps_per_s * rig.spec.metres_per_step * plan.straight_s
+                    free = {sg: rig.clearance_m((x, y), (x + sg * dist * math.cos(yaw), y + sg * dist * math.sin(yaw)),
+                                                exclude_id=mid) for sg in (1, -1)}
+                    sign = max(free, key=free.get)
+                    st = plan.straight_steps_per_s
+                    n_go = n_str
+                    if free[sign] < 0:
+                        # shorten the run to the room there is
+                        room = dist + free[sign]
+                        if room < plan.min_straight_m:
+                            warnings.append(f"{name}: little free room to drive straight ({room * 1000:.0f} mm)")
+                            room = plan.min_straight_m
+                        n_go = max(3, int(n_str * room / dist))
+                    run((sign * st, sign * st), n_go)
+                    run((0, 0), n_pause)
+                    run((-sign * st, -sign * st), n_go)
+                    run((0, 0), n_pause)
+                    obs = np.array([p.get(mid, (np.nan, np.nan, np.nan)) for p in track], float)
+                    log = DriveLog(np.array(ts, float), np.array(cmds, float), obs)
+                    try:
+                        fit = fit_robot(log, rig.spec, height_m=rig.marker_height_m)
+                    except ValueError as e:
+                        raise CalibrationError(f"robot {name!r}: {e}") from None
+                    results.append(RobotResult(name, mid, fit, log, sign))
+                    break
+                except LinkInterrupted as e:
+                    unassigned = before_ids
+                    if attempt == retries:
+                        raise CalibrationError(f"robot {name!r}: {e} (tried {retries + 1} times)") from None
+                    warnings.append(f"{name}: {e}; driven again")
+                    t_now, poses = rig.recover()
     finally:
         rig.stop()
         if bar is not None:
