@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -692,8 +693,13 @@ class VideoFrameSource:
         self.cap = capture
         self.index = 0
         self._fps = None
+        # close() from another thread must not release the capture inside a
+        # grab / retrieve (FFmpeg then crashes the process)
+        self._cap_lock = threading.Lock()
+        self._closed = False
 
     def open(self) -> "VideoFrameSource":
+        self._closed = False
         if self.cap is None:
             width, height, fps, fourcc, api = self._settings
             src = self.source if isinstance(self.source, int) else str(self.source)
@@ -714,9 +720,11 @@ class VideoFrameSource:
         return self
 
     def close(self) -> None:
-        if self.cap is not None:
-            self.cap.release()
-            self.cap = None
+        with self._cap_lock:
+            self._closed = True
+            if self.cap is not None:
+                self.cap.release()
+                self.cap = None
 
     def __enter__(self):
         return self.open()
@@ -726,12 +734,15 @@ class VideoFrameSource:
 
     def read(self):
         """Next (t, index, image), or None at the end / on a failed grab."""
-        if self.cap is None:
+        if self.cap is None and not self._closed:
             self.open()
-        if not self.cap.grab():
-            return None
-        t_grab = self.clock()
-        ok, image = self.cap.retrieve()
+        with self._cap_lock:
+            if self.cap is None:
+                return None          # closed
+            if not self.cap.grab():
+                return None
+            t_grab = self.clock()
+            ok, image = self.cap.retrieve()
         if not ok or image is None:
             return None
         if self.is_file:
