@@ -148,13 +148,16 @@ def test_natnet_source_is_built_with_its_real_parameters(monkeypatch):
     import hil.sources.natnet_live as nl
     got = {}
 
-    class Fake:
+    class Fake(nl.NatNetSource):
         def __init__(self, **kw):
             got.update(kw)
     monkeypatch.setattr(nl, "NatNetSource", Fake)
     from hil.sources.factory import open_pose_source
-    open_pose_source(parse_lab_config({"pose_source": {"kind": "natnet", "server_address": "127.0.0.5"}}))
-    assert got["server_ip"] == "127.0.0.5"           # before: server_address=... (TypeError)
+    open_pose_source(parse_lab_config({"pose_source": {"kind": "natnet", "server_address": "127.0.0.5",
+                                                       "command_port": 1600, "multicast": True}}))
+    # the configuration's names (before: server_address=... gave a TypeError)
+    assert got["server_address"] == "127.0.0.5" and got["local_interface"] == "127.0.0.1"
+    assert got["command_port"] == 1600 and got["multicast"] is True and got["keepalive_s"] == 1.0
 
 
 def test_hardware_trial_reads_mounts_and_wheels_from_the_config():
