@@ -84,6 +84,29 @@ MAX_STEPS_PER_S = {"epuck1-text": 1000, "epuck1-binary": 1000, "epuck2": 1100,
                    "epuck2-wifi": 1100}
 PYSERIAL_SCHEMES = ("socket", "rfc2217", "loop", "spy", "alt", "hwgrep")
 
+# Per-protocol timing defaults (a robot's lab configuration may override them,
+# see hil.lab_config.LinkTimingModel).  Reasoning:
+# * Bluetooth (e-puck1 SPP, e-puck2 through its ESP32): round trips of 30-70 ms
+#   are ordinary and stalls of a few hundred ms happen (GCtronic's own ROS
+#   driver reads with a 10 s timeout "because of Bluetooth delays"); measured
+#   against a double with a 66 ms sensor period, 50 ms gave 5 reconnects in
+#   8 s, 0.2 s none.  0.5 s is 7x the ordinary p99 and still notices a dead
+#   robot within five 10 Hz ticks (and the deadman, command_ttl_s, is 0.5 s).
+#   The transport is reliable (RFCOMM): a late reply is waited for, never
+#   re-requested, so waiting longer cannot desynchronise.
+# * WiFi (e-puck2): the robot streams a sensor packet every 15-66 ms; the
+#   link is lost when no packet came for 0.5 s (8-30 missed packets); a
+#   command whose effect the stream has not shown within 0.3 s is re-sent.
+# * keep-alive: with no command for 0.5 s the worker polls (battery; WiFi:
+#   the last speeds), so a silent drop is noticed without commands.
+LINK_DEFAULTS = {
+    "epuck1-text": dict(timeout_s=0.5, keepalive_s=0.5),
+    "epuck1-binary": dict(timeout_s=0.5, keepalive_s=0.5),
+    "epuck2": dict(timeout_s=0.5, keepalive_s=0.5),
+    "epuck2-wifi": dict(timeout_s=0.5, keepalive_s=0.5, confirm_timeout_s=0.3),
+}
+_UNSET = object()
+
 
 class LinkError(Exception):
     """A transport failed or the robot did not answer."""
@@ -211,6 +234,25 @@ class SerialTransport:
             raise
         except (serial.SerialException, OSError, ValueError, TypeError) as e:
             raise self._err("read from", e) from e
+
+    def read_wake(self, timeout_s: float, wake_fd: int) -> bytes:
+        """Like :meth:`read`, but return early (maybe with b"") when ``wake_fd``
+        becomes readable (a new command for the worker)."""
+        if self._fd is None:
+            return self.read(min(timeout_s, 0.002))
+        try:
+            r, _, _ = select.select([self._fd, wake_fd], [], [], max(0.0, timeout_s))
+        except OSError as e:
+            raise self._err("read from", e) from e
+        if wake_fd in r:
+            try:
+                while os.read(wake_fd, 4096):
+                    pass
+            except (BlockingIOError, OSError):
+                pass
+        if self._fd in r:
+            return self.read(0.0)
+        return b""
 
     def discard_input(self) -> int:
         """Drop whatever has arrived (stale replies, banners); bytes dropped."""
@@ -370,14 +412,26 @@ class EpuckLink:
     :class:`Transport`; it is called again on every reconnection."""
 
     def __init__(self, name: str, protocol: str, connect: Callable[[], Transport], *,
-                 url: str = "", timeout_s: float = 0.05, backoff_initial_s: float = 0.05,
-                 backoff_max_s: float = 1.0, keepalive_s: float | None = 0.5,
+                 url: str = "", timeout_s: float | None = None, backoff_initial_s: float = 0.05,
+                 backoff_max_s: float = 1.0, keepalive_s=_UNSET,
                  max_steps_per_s: int | None = None, max_retries: int = 3,
                  history: int = 1000, inline: bool = False,
-                 command_ttl_s: float | None = 0.5, battery_poll_s: float = 5.0) -> None:
+                 command_ttl_s: float | None = 0.5, battery_poll_s: float = 5.0,
+                 confirm_timeout_s: float | None = None, confirm: str = "state") -> None:
         check_protocol(protocol)
+        defaults = LINK_DEFAULTS[protocol]
+        if timeout_s is None:
+            timeout_s = defaults["timeout_s"]
+        if keepalive_s is _UNSET:
+            keepalive_s = defaults["keepalive_s"]
         if timeout_s <= 0:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
+        if confirm not in ("state", "packet"):
+            raise ValueError(f"confirm must be 'state' or 'packet', got {confirm!r}")
+        # e-puck2 WiFi (threaded worker): the sensor stream is read continuously
+        self.streaming = protocol == "epuck2-wifi" and not inline
+        self.confirm = confirm
+        self.confirm_timeout_s = float(confirm_timeout_s or defaults.get("confirm_timeout_s", timeout_s))
         self.name = name
         self.protocol = protocol
         self.url = url
@@ -422,6 +476,21 @@ class EpuckLink:
         self.inline = bool(inline)
         self._inline_lock = threading.RLock()   # one exchange at a time (e-stop from another thread)
         self._next_connect_t = 0.0
+        self._stream_t0 = time.monotonic()
+        # stream state (e-puck2 WiFi): latest sensor packet and its arrival time
+        self._latest: C.SensorPacket | None = None
+        self._latest_t: float | None = None
+        self._prev_pkt: tuple[float, tuple[int, int]] | None = None
+        self._pkt_times: collections.deque = collections.deque(maxlen=64)
+        self._outstanding: dict | None = None
+        self._last_write_t = time.monotonic()
+        self._last_req = (0, 0)
+        self._wake_r = self._wake_w = None
+        if self.streaming:
+            self._count.update(packets=0, confirmed=0, resent=0, superseded=0, skipped_bytes=0)
+            self._wake_r, self._wake_w = os.pipe()
+            os.set_blocking(self._wake_r, False)
+            os.set_blocking(self._wake_w, False)
         _OPEN_LINKS.add(self)
         if self.inline:
             # No worker: every command is one exchange in the caller's thread.
@@ -462,8 +531,16 @@ class EpuckLink:
             self._pending = ("drive", self._seq, left, right, self._last_cmd_t)
             self._cv.notify_all()
             seq = self._seq
+        self._wake()
         self._pump()
         return seq
+
+    def _wake(self) -> None:
+        if self._wake_w is not None:
+            try:
+                os.write(self._wake_w, b"x")
+            except (BlockingIOError, OSError):
+                pass
 
     def _pump(self) -> None:
         """Inline links: run the pending job now, in the caller's thread."""
@@ -488,6 +565,7 @@ class EpuckLink:
         self._seq += 1
         self._pending = ("stop", self._seq, 0, 0, time.monotonic())
         self._cv.notify_all()
+        self._wake()
         return self._seq
 
     def request_stop(self) -> int:
@@ -554,7 +632,25 @@ class EpuckLink:
                         battery_raw=self._battery_raw,
                         battery_age_s=None if self._battery_t is None else now - self._battery_t,
                         last_speeds=self._speeds, last_error=self._last_error,
+                        timeout_s=self.timeout_s, **self._stream_health(now),
                         **self._count)
+
+    def _stream_health(self, now: float) -> dict:
+        # caller holds self._cv
+        if not self.streaming:
+            return {}
+        ts = list(self._pkt_times)
+        rate = (len(ts) - 1) / (ts[-1] - ts[0]) if len(ts) >= 2 and ts[-1] > ts[0] else None
+        pkt = self._latest
+        return dict(packet_rate_hz=rate,
+                    state_age_s=None if self._latest_t is None else now - self._latest_t,
+                    latest_steps=None if pkt is None else pkt.steps,
+                    confirm_timeout_s=self.confirm_timeout_s)
+
+    def latest_state(self) -> tuple[float, C.SensorPacket] | None:
+        """e-puck2 WiFi: (arrival ``time.monotonic``, latest sensor packet) or None."""
+        with self._cv:
+            return None if self._latest is None else (self._latest_t, self._latest)
 
     def recent_writes(self) -> list[tuple[float, float]]:
         """(command handed over, bytes written) ``time.monotonic`` pairs of the
@@ -569,6 +665,7 @@ class EpuckLink:
             self._closing = True
             self._pending = None
             self._cv.notify_all()
+        self._wake()
         if self.inline:
             self._shutdown()
         elif wait:
@@ -589,6 +686,8 @@ class EpuckLink:
 
     # --------------------------------------------------------------- worker
     def _run(self) -> None:
+        if self.streaming:
+            return self._run_stream()
         backoff = self.backoff_initial_s
         try:
             while not self._closing:
@@ -608,6 +707,232 @@ class EpuckLink:
             raise
         finally:
             self._shutdown()
+
+    # ------------------------------------------------- e-puck2 WiFi stream
+    # The robot streams a sensor packet every loop of its socket task after the
+    # first request (tag and body in two send() calls).  The worker parses the
+    # stream continuously (the decoder is never reset or flushed while the
+    # port is open), keeps the latest state with its arrival time, judges a
+    # command applied from the step counters the stream reports, and marks the
+    # link lost when no packet came for timeout_s.
+    def _run_stream(self) -> None:
+        backoff = self.backoff_initial_s
+        try:
+            while not self._closing:
+                if self._tr is None:
+                    if self._stream_connect():
+                        backoff = self.backoff_initial_s
+                        continue
+                    with self._cv:
+                        self._cv.wait_for(lambda: self._closing, backoff)
+                    backoff = min(backoff * 2, self.backoff_max_s)
+                    continue
+                try:
+                    self._stream_step()
+                except LinkError as e:
+                    self._lose(e)
+        except BaseException as e:          # a bug must not leave a robot driving
+            self._last_error = f"worker crashed: {e!r}"
+            raise
+        finally:
+            self._stream_shutdown()
+
+    def _stream_step(self) -> None:
+        now = time.monotonic()
+        with self._cv:
+            job, wait = self._due_job(now)
+        if job is not None:
+            kind, seq, left, right, t_enq = job
+            if kind == "poll":
+                left, right = self._last_req
+            self._stream_write(kind, seq, left, right, None if kind == "poll" else t_enq)
+            wait = 0.0
+        deadlines = [self._stream_loss_deadline()]
+        o = self._outstanding
+        if o is not None:
+            deadlines.append(o["t_write"] + self.confirm_timeout_s)
+        if wait is not None:
+            deadlines.append(now + wait)
+        timeout = max(0.0, min(deadlines) - time.monotonic())
+        self._stream_read(timeout)
+        now = time.monotonic()
+        if now >= self._stream_loss_deadline():
+            raise LinkTimeout(f"{self.name}: no sensor packet for {self.timeout_s * 1000:.0f} ms")
+        o = self._outstanding
+        if o is not None and now >= o["t_write"] + self.confirm_timeout_s:
+            # not shown applied: send it again (every request carries the actuators)
+            self._count["resent"] += 1
+            self._stream_write(o["kind"], o["seq"], o["left"], o["right"], None, resend=True)
+
+    def _stream_loss_deadline(self) -> float:
+        return max(self._latest_t or 0.0, self._stream_t0) + self.timeout_s
+
+    def _stream_write(self, kind, seq, left, right, t_enq, resend=False) -> None:
+        req = C.WifiRequest(C.WIFI_REQ_SENSORS, C.Actuators(left=left, right=right))
+        data = C.encode_wifi_request(req)
+        t0 = time.monotonic()
+        self._tr.write(data)
+        self._count["exchanges"] += 1
+        self._last_write_t = t0
+        self._last_req = (left, right)
+        if t_enq is not None:
+            self._handoff.add(t0 - t_enq)
+            self._writes.append((t_enq, t0))
+        o = self._outstanding
+        if kind == "poll":
+            return
+        if o is not None and not resend and o["seq"] != seq:
+            self._count["superseded"] += 1
+        if resend and o is not None:
+            o["t_write"] = t0
+            return
+        self._outstanding = dict(kind=kind, seq=seq, left=left, right=right, t_write=t0, t_first=t0)
+
+    def _stream_read(self, timeout_s: float) -> None:
+        tr = self._tr
+        rw = getattr(tr, "read_wake", None)
+        if rw is not None:
+            data = rw(timeout_s, self._wake_r)
+        else:                                 # in-process loopback: poll in short slices
+            data = tr.read(min(timeout_s, 0.002))
+        if not data:
+            return
+        before = self._decoder.skipped_bytes
+        for rep in self._decoder.feed(data):
+            if isinstance(rep, C.SensorPacket):
+                self._on_packet(rep, time.monotonic())
+        self._count["skipped_bytes"] += self._decoder.skipped_bytes - before
+
+    @staticmethod
+    def _wheel_consistent(d: int, v: int, dt: float) -> bool:
+        if v == 0:
+            return abs(d) <= 1
+        if abs(v) * dt < 3:                   # too slow to show within one packet
+            return True
+        return d != 0 and (d > 0) == (v > 0)
+
+    def _on_packet(self, pkt: C.SensorPacket, t: float) -> None:
+        prev = self._prev_pkt
+        self._prev_pkt = (t, pkt.steps)
+        with self._cv:
+            self._latest, self._latest_t = pkt, t
+            self._pkt_times.append(t)
+            self._count["packets"] += 1
+            self._battery_raw, self._battery_t = pkt.battery_raw, t
+            self._last_io = t
+            o = self._outstanding
+            if o is None or t <= o["t_first"]:
+                return
+            if self.confirm == "state":
+                # two packets after the write: the step counters between them
+                # must move as the command says
+                if prev is None or prev[0] <= o["t_first"]:
+                    return
+                dt = t - prev[0]
+                dl = C.wrap_int16(pkt.steps[0] - prev[1][0])
+                dr = C.wrap_int16(pkt.steps[1] - prev[1][1])
+                if not (self._wheel_consistent(dl, o["left"], dt)
+                        and self._wheel_consistent(dr, o["right"], dt)):
+                    return
+            self._outstanding = None
+            self._rtt.add(t - o["t_first"])
+            self._count["acked"] += 1
+            self._count["confirmed"] += 1
+            self._speeds = (o["left"], o["right"])
+            self._acked_seq = max(self._acked_seq, o["seq"])
+            if o["kind"] == "stop":
+                self._count["stops_acked"] += 1
+            self._cv.notify_all()
+
+    def _stream_open(self) -> bool:
+        try:
+            tr = self._connect()
+        except Exception as e:
+            with self._cv:
+                self._count["errors"] += 1
+                self._last_error = f"open failed: {e}"
+                self._set_state("lost")
+            return False
+        self._tr = tr
+        self._decoder = self._dialect.new_decoder()     # fresh port: fresh parser
+        self._prev_pkt = None
+        self._outstanding = None
+        self._stream_t0 = time.monotonic()
+        with self._cv:
+            self._latest = self._latest_t = None
+            self._pkt_times.clear()
+        return True
+
+    def _stream_until_confirmed(self, seq: int, deadline: float) -> bool:
+        while time.monotonic() < deadline:
+            self._stream_read(max(0.0, min(deadline, self._stream_loss_deadline()) - time.monotonic()))
+            if self._acked_seq >= seq:
+                return True
+            now = time.monotonic()
+            if now >= self._stream_loss_deadline():
+                raise LinkTimeout(f"{self.name}: no sensor packet for {self.timeout_s * 1000:.0f} ms")
+            o = self._outstanding
+            if o is not None and now >= o["t_write"] + self.confirm_timeout_s:
+                self._count["resent"] += 1
+                self._stream_write(o["kind"], o["seq"], o["left"], o["right"], None, resend=True)
+        return False
+
+    def _stream_connect(self) -> bool:
+        """Open, send a stop, wait until the stream shows it applied."""
+        if not self._stream_open():
+            return False
+        try:
+            with self._cv:
+                self._seq += 1
+                seq = self._seq
+            self._stream_write("stop", seq, 0, 0, None)
+            if not self._stream_until_confirmed(seq, time.monotonic() + self.timeout_s
+                                                + 2 * self.confirm_timeout_s):
+                raise LinkTimeout(f"{self.name}: stop not shown applied by the sensor stream")
+        except LinkError as e:
+            self._lose(e)
+            return False
+        with self._cv:
+            if self._ever_connected:
+                self._count["reconnects"] += 1
+            self._ever_connected = True
+            self._speeds = (0, 0)
+            self._failed_seq = self._seq
+            self._set_state("connected")
+        return True
+
+    def _stream_shutdown(self) -> None:
+        try:
+            if self._tr is None:
+                self._stream_connect()      # sends a stop and waits for it
+            else:
+                with self._cv:
+                    self._seq += 1
+                    seq = self._seq
+                try:
+                    self._stream_write("stop", seq, 0, 0, None)
+                    if not self._stream_until_confirmed(seq, time.monotonic() + self.timeout_s):
+                        self._last_error = "final stop not shown applied by the sensor stream"
+                except LinkError as e:
+                    self._last_error = f"final stop failed: {e}"
+        except Exception as e:
+            self._last_error = f"final stop failed: {e!r}"
+        finally:
+            tr, self._tr = self._tr, None
+            if tr is not None:
+                try:
+                    tr.close()
+                except Exception:
+                    pass
+            for fd in (self._wake_r, self._wake_w):
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+            with self._cv:
+                self._state = "closed"
+                self._cv.notify_all()
+            _OPEN_LINKS.discard(self)
 
     def _connect_once(self) -> bool:
         try:
@@ -641,31 +966,44 @@ class EpuckLink:
             self._state = state
         self._cv.notify_all()
 
+    def _due_job(self, now: float):
+        """(job, seconds until one may be due); caller holds self._cv."""
+        if self._pending is not None:
+            job, self._pending = self._pending, None
+            return job, 0.0
+        waits = []
+        if self.command_ttl_s is not None and self._speeds_for_deadman() != (0, 0):
+            stale_in = self._last_cmd_t + self.command_ttl_s - now
+            if stale_in <= 0:           # deadman: the loop stopped commanding
+                self._count["deadman_stops"] = self._count.get("deadman_stops", 0) + 1
+                self._last_error = (f"no command for {self.command_ttl_s:.2f} s: "
+                                    "stopped the robot")
+                self._seq += 1
+                self._last_cmd_t = now
+                return ("stop", self._seq, 0, 0, now), 0.0
+            waits.append(stale_in)
+        if self.keepalive_s is not None:
+            if self.streaming:          # WiFi: re-send the current speeds when idle
+                left = self._last_write_t + self.keepalive_s - now
+            else:
+                # poll when idle for keepalive_s, or when a battery reading is due
+                battery_due = -math.inf if self._battery_t is None else self._battery_t + self.battery_poll_s
+                left = min(self._last_io + self.keepalive_s, battery_due) - now
+            if left <= 0:
+                return ("poll", 0, *self._speeds, now), 0.0
+            waits.append(left)
+        return None, (min(waits) if waits else None)
+
+    def _speeds_for_deadman(self):
+        return self._last_req if self.streaming else self._speeds
+
     def _take_job(self):
         with self._cv:
             while not self._closing:
-                if self._pending is not None:
-                    job, self._pending = self._pending, None
+                job, wait = self._due_job(time.monotonic())
+                if job is not None:
                     return job
-                now = time.monotonic()
-                waits = []
-                if self.command_ttl_s is not None and self._speeds != (0, 0):
-                    stale_in = self._last_cmd_t + self.command_ttl_s - now
-                    if stale_in <= 0:           # deadman: the loop stopped commanding
-                        self._count["deadman_stops"] = self._count.get("deadman_stops", 0) + 1
-                        self._last_error = (f"no command for {self.command_ttl_s:.2f} s: "
-                                            "stopped the robot")
-                        self._seq += 1
-                        return ("stop", self._seq, 0, 0, now)
-                    waits.append(stale_in)
-                if self.keepalive_s is not None:
-                    # poll when idle for keepalive_s, or when a battery reading is due
-                    battery_due = -math.inf if self._battery_t is None else self._battery_t + self.battery_poll_s
-                    left = min(self._last_io + self.keepalive_s, battery_due) - now
-                    if left <= 0:
-                        return ("poll", 0, *self._speeds, now)
-                    waits.append(left)
-                self._cv.wait(min(waits) if waits else None)
+                self._cv.wait(wait)
         return None
 
     def _run_job(self, job) -> None:

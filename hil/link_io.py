@@ -77,7 +77,7 @@ def open_fallback_links(plant, link: str, protocol: str, lockstep: bool = True,
     # Lockstep trials do not need wall-clock keep-alive polls (they would add
     # entries to the robots' command history at wall-clock times).
     # (nor the deadman: simulated time may pause between ticks).
-    opts = {"keepalive_s": None, "command_ttl_s": None} if lockstep else {}
+    opts = {"keepalive_s": None, "command_ttl_s": None, "confirm": "packet"} if lockstep else {}
     if timeout_s is None and lockstep:
         # In simulated time a slow answer must not become a lost robot (it
         # would change the results): wait up to 1 s for each acknowledgement.
@@ -90,7 +90,12 @@ def open_fallback_links(plant, link: str, protocol: str, lockstep: bool = True,
         servers.append(loop)
     try:
         for i, nm in enumerate(names):
-            robot = VirtualEpuck(plant.wheel_port(i), protocol=FIRMWARE[protocol], name=nm)
+            # Fallback trials give the same results whichever link carries the
+            # bytes: exact wheel speeds (no e-puck1 quantisation), and in
+            # lockstep one WiFi packet per request (a wall-clock stream cannot
+            # be in step with a simulated plant).  The lab twin has both.
+            robot = VirtualEpuck(plant.wheel_port(i), protocol=FIRMWARE[protocol], name=nm,
+                                 motor_quantisation=False, wifi_stream=not lockstep)
             robots.append(robot)
             if link == "loopback":
                 # in simulated time the exchange runs in the loop's thread

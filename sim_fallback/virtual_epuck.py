@@ -50,6 +50,8 @@ from typing import Callable, Protocol
 
 from hil import epuck_codec as C
 from hil.model import EPUCK1, EPUCK2, RobotSpec
+from sim_fallback.radio import IDEAL, RadioModel
+from sim_fallback.sercom_firmware import SercomFirmware, quantise_epuck1
 
 # ------------------------------------------------------------------ constants
 FIRMWARE_OF = {"epuck1": ("epuck1", "sercom"), "epuck1-text": ("epuck1", "sercom"),
@@ -109,7 +111,9 @@ class VirtualEpuck:
     def __init__(self, wheels: WheelPort, protocol: str = "epuck1",
                  robot_spec: RobotSpec | None = None, name: str = "epuck",
                  clock: Callable[[], float] = time.monotonic,
-                 banner_at_boot: bool | None = None, history_len: int = 100_000) -> None:
+                 banner_at_boot: bool | None = None, history_len: int = 100_000,
+                 radio: RadioModel | None = None, wifi_stream: bool = True,
+                 motor_quantisation: bool | None = None) -> None:
         if protocol not in FIRMWARE_OF:
             raise ValueError(f"unknown e-puck protocol {protocol!r}; "
                              f"expected one of {sorted(FIRMWARE_OF)}")
@@ -123,6 +127,17 @@ class VirtualEpuck:
         self.banner_at_boot = (self.firmware == "epuck1" if banner_at_boot is None
                                else banner_at_boot)
         self.history: collections.deque = collections.deque(maxlen=history_len)
+        self.radio = radio or IDEAL        # applied by the pty / TCP endpoints
+        # e-puck1 stepper timer: 10000 / floor(10000 / v) steps/s (False: exact speeds)
+        self.motor_quantisation = (self.firmware == "epuck1" if motor_quantisation is None
+                                   else bool(motor_quantisation))
+        # e-puck2 WiFi: stream sensor packets after the first request (the
+        # firmware); False answers each request with exactly one packet (for
+        # lockstep simulations, whose plant does not move while the loop waits)
+        self.wifi_stream = bool(wifi_stream)
+        self.wifi_streaming = False        # a 0x80 request has come on this connection
+        self.wifi_request_bits = 0
+        self.selector = 15 if self.framing == "wifi" else 3
         self.battery_raw = BATTERY_FULL_RAW
         self.proximity = [0] * 8
         self.ambient = [0] * 8
@@ -138,13 +153,15 @@ class VirtualEpuck:
 
     # -------------------------------------------------------------- state
     def _reset_state(self) -> None:
-        self.speeds = (0, 0)
+        self.speeds = (0, 0)               # clamped command (steps/s)
+        self.raw_speeds = (0, 0)           # as received: what E echoes
+        self.wheel_speeds = (0.0, 0.0)     # what the motors run at (e-puck1: quantised)
         self.ring_leds = [False] * 8
         self.body_led = False
         self.front_led = False
         self.rgb = (0,) * 12
         self.wheels.set_wheel_speeds(0.0, 0.0)
-        self._parser = C.SercomParser(epuck2=self.firmware == "epuck2")
+        self._firmware = SercomFirmware(self, epuck2=self.firmware == "epuck2")
         self._wifi = C.WifiRequestParser()
 
     def step_counters(self) -> tuple[int, int]:
@@ -162,15 +179,38 @@ class VirtualEpuck:
         return max(-m, min(m, int(v)))
 
     def _set_speeds(self, left: int, right: int) -> None:
+        self.raw_speeds = (int(left), int(right))
         self.speeds = (self._clamp(left), self._clamp(right))
-        self.wheels.set_wheel_speeds(float(self.speeds[0]), float(self.speeds[1]))
+        if self.motor_quantisation:
+            self.wheel_speeds = (quantise_epuck1(self.speeds[0]), quantise_epuck1(self.speeds[1]))
+        else:
+            self.wheel_speeds = (float(self.speeds[0]), float(self.speeds[1]))
+        self.wheels.set_wheel_speeds(*self.wheel_speeds)
 
     def _led(self, current: bool, value: int) -> bool:
         return (not current) if value >= 2 else bool(value)
 
+    def _ring_led(self, index: int, value: int) -> None:
+        if index > 7:                       # e_set_led(n > 7, v): all eight
+            self.ring_leds = [self._led(v, value) for v in self.ring_leds]
+        elif index >= 0:
+            self.ring_leds[index] = self._led(self.ring_leds[index], value)
+
+    def _reboot(self) -> None:
+        self._reset_state()
+        self._set_counters(0, 0)
+
     def boot_output(self) -> bytes:
-        """What the robot prints at power-up."""
+        """What the robot prints at power-up (to a PC connected at that moment)."""
         return C.BANNER if self.banner_at_boot else b""
+
+    def power_cycle(self) -> None:
+        """Switch the robot off and on: state reset, the banner goes to whoever
+        is connected now (nobody hears it later)."""
+        with self._lock:
+            self._reboot()
+            self.wifi_streaming = False
+        self._unsolicited(self.boot_output())
 
     # ------------------------------------------------------- byte handling
     def receive(self, data: bytes) -> bytes:
@@ -181,11 +221,7 @@ class VirtualEpuck:
                 for req in self._wifi.feed(data):
                     out += self._wifi_request(req)
             else:
-                for item in self._parser.feed(data):
-                    if isinstance(item, list):
-                        out += self._chain(item)
-                    else:
-                        out += self._text(item)
+                out += self._firmware.feed(data)
             if out and self._prefix_next_reply:
                 out[:0] = self._prefix_next_reply
                 self._prefix_next_reply = b""
@@ -194,82 +230,10 @@ class VirtualEpuck:
     def _log(self, cmd) -> None:
         self.history.append((self.clock(), cmd))
 
-    def _text(self, cmd) -> bytes:
-        self._log(cmd)
-        r = self._execute(cmd)
-        if isinstance(cmd, C.Reset):
-            return C.encode_text_reply(C.Ack("r")) + C.BANNER
-        if r is None:
-            return C.NOT_FOUND_LINE
-        return C.encode_text_reply(r)
-
-    def _execute(self, cmd):
-        """Apply one command; return its reply item (text view) or None if unknown."""
-        if isinstance(cmd, C.SetSpeed):
-            self._set_speeds(cmd.left, cmd.right)
-            return C.Ack("d")
-        if isinstance(cmd, C.GetSpeed):
-            return C.Speeds(*self.speeds)
-        if isinstance(cmd, C.GetSteps):
-            return C.Steps(*self.step_counters())
-        if isinstance(cmd, C.SetSteps):
-            self._set_counters(cmd.left, cmd.right)
-            return C.Ack("p")
-        if isinstance(cmd, C.Stop):
-            self._set_speeds(0, 0)
-            self.ring_leds = [False] * 8      # firmware: e_set_led(8, 0)
-            return C.Ack("s")
-        if isinstance(cmd, C.SetLed):
-            if cmd.index > 7:
-                self.ring_leds = [self._led(v, cmd.value) for v in self.ring_leds]
-            else:
-                self.ring_leds[cmd.index] = self._led(self.ring_leds[cmd.index], cmd.value)
-            return C.Ack("l")
-        if isinstance(cmd, C.SetBodyLed):
-            self.body_led = self._led(self.body_led, cmd.value)
-            return C.Ack("b")
-        if isinstance(cmd, C.SetFrontLed):
-            self.front_led = self._led(self.front_led, cmd.value)
-            return C.Ack("f")
-        if isinstance(cmd, C.GetProximity):
-            return C.Proximity(tuple(self.proximity))
-        if isinstance(cmd, C.GetAmbient):
-            return C.Ambient(tuple(self.ambient))
-        if isinstance(cmd, C.GetBattery):
-            return C.Battery(int(self.battery_raw))
-        if isinstance(cmd, C.GetVersion):
-            return C.Version(VERSION_TEXT)
-        if isinstance(cmd, C.Reset):
-            self._reset_state()
-            self._set_counters(0, 0)
-            return C.Ack("r")
-        return None  # UnknownCommand
-
-    def _chain(self, chain: list) -> bytes:
-        replies = []
-        for cmd in chain:
-            self._log(cmd)
-            if isinstance(cmd, C.SetLed):        # binary: 8 = body, 9 = front
-                if cmd.index == 8:
-                    self.body_led = self._led(self.body_led, cmd.value)
-                elif cmd.index == 9:
-                    self.front_led = self._led(self.front_led, cmd.value)
-                elif cmd.index < 8:
-                    self._execute(cmd)
-            elif isinstance(cmd, C.SetActuators):
-                self._actuators(cmd.actuators)
-            elif isinstance(cmd, C.SetRgb):
-                self.rgb = tuple(cmd.rgb)
-            elif isinstance(cmd, C.GetSensors):
-                replies.append(self.sensor_packet())
-            else:
-                r = self._execute(cmd)
-                if type(cmd) in C.BINARY_REPLY_SIZES:
-                    replies.append(r)
-        return C.encode_binary_replies(replies)   # empty: no reading command, no reply
-
     def _actuators(self, a: C.Actuators) -> None:
-        if not a.settings & 0x04:          # bit2: step targets (not modelled: ignored)
+        if a.settings & 0x04:              # bit2: bytes 1-4 set the step counters
+            self._set_counters(a.left, a.right)
+        else:
             self._set_speeds(a.left, a.right)
         for bit, idx in enumerate((0, 2, 4, 6)):
             self.ring_leds[idx] = bool(a.leds >> bit & 1)
@@ -280,17 +244,31 @@ class VirtualEpuck:
     def sensor_packet(self) -> C.SensorPacket:
         return C.SensorPacket(proximity=tuple(self.proximity), ambient=tuple(self.ambient),
                               steps=self.step_counters(), battery_raw=int(self.battery_raw),
-                              selector=15 if self.framing == "wifi" else 3)
+                              selector=self.selector)
 
     def _wifi_request(self, req: C.WifiRequest) -> bytes:
         self._log(req)
         self._actuators(req.actuators)
-        out = b""
-        if req.request & C.WIFI_REQ_IMAGE:
-            out += C.encode_wifi_reply(C.Image(bytes(C.WIFI_IMAGE_SIZE)))
-        if req.request & C.WIFI_REQ_SENSORS:
-            out += C.encode_wifi_reply(self.sensor_packet())
-        return out or C.encode_wifi_reply(C.Empty())
+        self.wifi_request_bits = req.request
+        if self.wifi_stream:               # the socket task now streams (endpoints send)
+            self.wifi_streaming = True
+            return b""
+        return self.wifi_packet()
+
+    def wifi_packets(self) -> list[bytes]:
+        """One loop of the WiFi socket task: the packets it sends, each as
+        [tag, body] (two send() calls on the robot)."""
+        with self._lock:
+            bits = self.wifi_request_bits
+            out = []
+            if bits & C.WIFI_REQ_IMAGE:
+                out.append(C.encode_wifi_reply(C.Image(bytes(C.WIFI_IMAGE_SIZE))))
+            if bits & C.WIFI_REQ_SENSORS:
+                out.append(C.encode_wifi_reply(self.sensor_packet()))
+            return out or [C.encode_wifi_reply(C.Empty())]
+
+    def wifi_packet(self) -> bytes:
+        return b"".join(self.wifi_packets())
 
     # ---------------------------------------------------------- inspection
     def commands(self, since: float = float("-inf")) -> list:
@@ -367,10 +345,10 @@ class LoopbackPort:
         self._delayed: list[tuple[float, bytes]] = []
         self._readers = 0                # threads waiting in read(): only they need a notify
         self._closed = False
+        self._next_stream_t = None       # e-puck2 WiFi: when the next streamed packet is due
         robot._attach(self)
-        if not getattr(robot, "_loopback_booted", False):
-            robot._loopback_booted = True
-            self.send_unsolicited(robot.boot_output())
+        robot.wifi_streaming = False     # a new connection: the socket task waits for a request
+        # no banner: the robot booted before this cable was plugged in
 
     # robot -> PC
     def send_unsolicited(self, data: bytes) -> None:
@@ -397,6 +375,20 @@ class LoopbackPort:
         if not self._robot.link_up:
             return                       # out of range: bytes vanish
         self.send_unsolicited(self._robot.receive(bytes(data)))
+        if self._robot.wifi_streaming and self._next_stream_t is None:
+            self._next_stream_t = time.monotonic()
+
+    def _stream(self) -> None:
+        # WiFi streaming without a thread: packets "sent" up to now are made
+        # when the PC side looks (caller holds self._cv)
+        t = self._next_stream_t
+        if t is None or not self._robot.link_up:
+            return
+        now = time.monotonic()
+        period = self._robot.radio.wifi_period_s
+        if t <= now:
+            self._rx += self._robot.wifi_packet()
+            self._next_stream_t = max(t + period, now - period)
 
     def _release(self) -> None:
         if not self._delayed:
@@ -417,6 +409,7 @@ class LoopbackPort:
                 if self._closed:
                     raise OSError(errno.EBADF, "loopback port is closed")
                 self._release()
+                self._stream()
                 if self._rx:
                     out = bytes(self._rx)
                     self._rx.clear()
@@ -426,6 +419,8 @@ class LoopbackPort:
                     return b""
                 if self._delayed:
                     left = min(left, max(0.0, min(t for t, _ in self._delayed) - time.monotonic()))
+                if self._next_stream_t is not None:
+                    left = min(left, max(0.0, self._next_stream_t - time.monotonic()))
                 self._readers += 1
                 try:
                     self._cv.wait(left)
@@ -435,6 +430,7 @@ class LoopbackPort:
     def discard_input(self) -> int:
         with self._cv:
             self._release()
+            self._stream()
             n = len(self._rx)
             self._rx.clear()
             return n
@@ -575,7 +571,8 @@ class ServerLoop:
 
 
 class _StreamEndpoint:
-    """Common output path of the pty and TCP servers: delay, buffering."""
+    """Common output path of the pty and TCP servers: radio timing, buffering,
+    the e-puck2 WiFi sensor stream."""
 
     def __init__(self, robot: VirtualEpuck, loop: ServerLoop | None) -> None:
         self.robot = robot
@@ -585,25 +582,39 @@ class _StreamEndpoint:
         self._out_fd: int | None = None
         self._writer_on = False
         self.closed = False
+        radio = robot.radio
+        self._down = radio.channel(f"{robot.name}:down")     # robot -> PC
+        self._up = radio.channel(f"{robot.name}:up")         # PC -> robot
+        self._gen = 0                  # bumped when the link drops: in-flight bytes vanish
+        self._streaming = False
+        self.write_sizes: collections.deque = collections.deque(maxlen=10_000)   # robot-side send() sizes
 
     def send_unsolicited(self, data: bytes) -> None:
         self._send(data)
 
-    def _send(self, data: bytes) -> None:
+    def _send(self, data: bytes, at: float | None = None) -> None:
         if not data or not self.robot.link_up:
             return
         d = self.robot.reply_delay_s
-        if d > 0:
-            self.loop.call_at(time.monotonic() + d, lambda: self._enqueue(data))
-        elif self.loop.in_loop():
-            self._enqueue(data)
-        else:
-            self.loop.call_soon(lambda: self._enqueue(data))
+        radio = self.robot.radio
+        if radio.ideal and d <= 0 and at is None:
+            if self.loop.in_loop():
+                self._enqueue(data)
+            else:
+                self.loop.call_soon(lambda: self._enqueue(data))
+            return
+        now = time.monotonic() if at is None else at
+        gen = self._gen
+        for t, piece in self._down.schedule(now + max(0.0, d), data):
+            self.loop.call_at(t, lambda p=piece: self._enqueue(p, gen))
 
-    def _enqueue(self, data: bytes) -> None:
+    def _enqueue(self, data: bytes, gen: int | None = None) -> None:
         # loop thread only
         if self.closed or self._out_fd is None or not self.robot.link_up:
             return
+        if gen is not None and gen != self._gen:
+            return
+        self.write_sizes.append(len(data))
         self._out += data
         self._flush()
 
@@ -627,8 +638,45 @@ class _StreamEndpoint:
             self.loop.set_writer(fd, self._flush if want else None)
 
     def _handle_input(self, data: bytes) -> None:
+        if not self.robot.link_up:
+            return
+        if self.robot.radio.ideal:
+            self._receive(data)
+            return
+        gen = self._gen
+        for t, piece in self._up.schedule(time.monotonic(), data):
+            self.loop.call_at(t, lambda p=piece: self._receive(p, gen))
+
+    def _receive(self, data: bytes, gen: int | None = None) -> None:
+        if not self.robot.link_up or self.closed or (gen is not None and gen != self._gen):
+            return
+        self._send(self.robot.receive(data))
+        if self.robot.wifi_streaming and not self._streaming:
+            self._streaming = True
+            self.loop.call_at(time.monotonic() + self._down.wifi_period(), self._stream_tick)
+
+    def _stream_tick(self) -> None:
+        """One loop of the WiFi socket task: each packet as two send() calls
+        (tag, then body), then sleep one period."""
+        if self.closed or self._out_fd is None or not self.robot.wifi_streaming:
+            self._streaming = False
+            return
         if self.robot.link_up:
-            self._send(self.robot.receive(data))
+            now = time.monotonic()
+            gap = self.robot.radio.wifi_tag_gap_s
+            for pkt in self.robot.wifi_packets():
+                if self.robot.radio.ideal and gap <= 0:
+                    self._enqueue(pkt[:1])
+                    self._enqueue(pkt[1:])
+                else:
+                    self._send(pkt[:1], now)
+                    self._send(pkt[1:], now + gap)
+                    now += gap
+        self.loop.call_at(time.monotonic() + self._down.wifi_period(), self._stream_tick)
+
+    def _link_down(self) -> None:   # loop thread
+        self._gen += 1
+        self._out.clear()
 
     def _on_write_error(self) -> None:
         pass
@@ -673,7 +721,7 @@ class PtyServer(_StreamEndpoint):
         self._out_fd = self._master
         robot._attach(self)
         self.loop.set_reader(self._master, self._on_readable)
-        self._send(robot.boot_output())
+        # no banner: the robot booted long before anyone opens the port
 
     def __fspath__(self) -> str:
         return self.path
@@ -697,7 +745,7 @@ class PtyServer(_StreamEndpoint):
 
     def link_changed(self, up: bool) -> None:
         if not up:
-            self.loop.call_soon(self._out.clear)
+            self.loop.call_soon(self._link_down)
 
     def _shutdown(self) -> None:
         self.loop.set_reader(self._master, None)
@@ -712,20 +760,31 @@ class PtyServer(_StreamEndpoint):
 
 
 class TcpServer(_StreamEndpoint):
-    """Serve a robot over TCP on 127.0.0.1 (``url`` = ``socket://127.0.0.1:PORT``)."""
+    """Serve a robot over TCP on a loopback address (``url`` =
+    ``socket://HOST:PORT``).  Several WiFi robots can each listen on port 1000
+    of their own address (127.0.0.2, 127.0.0.3, ...), as robots on a WiFi
+    network each have their own IP."""
 
     def __init__(self, robot: VirtualEpuck, port: int = 0,
-                 loop: ServerLoop | None = None) -> None:
+                 loop: ServerLoop | None = None, host: str = "127.0.0.1") -> None:
+        if not str(host).startswith("127."):
+            raise ValueError(f"virtual robots listen on loopback only (127.0.0.0/8), got {host!r}")
         super().__init__(robot, loop)
         self._listen = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._listen.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        self._listen.bind(("127.0.0.1", port))
+        try:
+            self._listen.bind((host, port))
+        except OSError:
+            self._listen.close()
+            if self._own_loop:
+                self.loop.close()
+            raise
         self._listen.listen(4)
         self._listen.setblocking(False)
+        self.host = host
         self.port = self._listen.getsockname()[1]
-        self.url = f"socket://127.0.0.1:{self.port}"
+        self.url = f"socket://{host}:{self.port}"
         self._conn: socket.socket | None = None
-        self._booted = False
         self.accepted = 0
         robot._attach(self)
         self.loop.set_reader(self._listen.fileno(), self._on_accept)
@@ -748,10 +807,8 @@ class TcpServer(_StreamEndpoint):
         self._conn = conn
         self._out_fd = conn.fileno()
         self.accepted += 1
+        self.robot.wifi_streaming = False    # the socket task waits for this client's first request
         self.loop.set_reader(conn.fileno(), self._on_readable)
-        if not self._booted:
-            self._booted = True
-            self._send(self.robot.boot_output())
 
     def _on_readable(self) -> None:
         conn = self._conn
@@ -773,7 +830,9 @@ class TcpServer(_StreamEndpoint):
 
     def _drop_conn(self) -> None:  # loop thread
         conn, self._conn = self._conn, None
+        self._gen += 1
         if conn is not None:
+            self.robot.wifi_streaming = False
             self.loop.set_reader(conn.fileno(), None)
             self.loop.set_writer(conn.fileno(), None)
             self._writer_on = False
@@ -799,6 +858,8 @@ def serve_pty(robot: VirtualEpuck, loop: ServerLoop | None = None) -> PtyServer:
     return PtyServer(robot, loop)
 
 
-def serve_tcp(robot: VirtualEpuck, port: int = 0, loop: ServerLoop | None = None) -> TcpServer:
-    """Serve ``robot`` on 127.0.0.1:``port`` (0: pick a free port)."""
-    return TcpServer(robot, port, loop)
+def serve_tcp(robot: VirtualEpuck, port: int = 0, loop: ServerLoop | None = None,
+              host: str = "127.0.0.1") -> TcpServer:
+    """Serve ``robot`` on ``host``:``port`` (0: pick a free port; host: a
+    127.x.y.z address)."""
+    return TcpServer(robot, port, loop, host)

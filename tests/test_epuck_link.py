@@ -12,6 +12,7 @@ import pytest
 
 from hil import epuck_codec as C
 from hil.epuck_link import LinkGroup, check_url, open_link, open_loopback_link
+from sim_fallback.sercom_firmware import quantise_epuck1
 from sim_fallback.virtual_epuck import IdealWheels, ServerLoop, VirtualEpuck, serve_pty, serve_tcp
 
 FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2",
@@ -161,8 +162,9 @@ def test_loopback_lockstep_is_deterministic(no_leaks):
         return counters, [[c for _, c in rb.history] for rb in robots]
     a, b = trial(), trial()
     assert a == b
-    assert a[0][0] == (int(sum(10 * k * 0.1 for k in range(40)) + 1e-9),
-                       -int(sum(k * 0.1 for k in range(40)) + 1e-9))
+    # the e-puck1's stepper timer runs at 10000 / floor(10000 / v) steps/s
+    assert a[0][0] == (int(sum(quantise_epuck1(10 * k) * 0.1 for k in range(40)) + 1e-9),
+                       -int(sum(quantise_epuck1(k) * 0.1 for k in range(40)) + 1e-9))
 
 
 def test_low_battery_shows_in_health(rigs):

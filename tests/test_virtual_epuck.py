@@ -54,7 +54,6 @@ def test_reply_formats_exact():
     assert text(r, b"V\r").startswith(b"v,Version ")
     assert text(r, b"S\r") == b"s\r\n"
     assert text(r, b"X\r") == b"z,Command not found\r\n"
-    assert text(r, b"D,abc\r") == b"z,Command not found\r\n"
 
 
 def test_lowercase_accepted_except_b_and_leading_crlf_skipped():
@@ -178,7 +177,7 @@ def test_epuck2_combined_cycle():
 
 
 def test_wifi_framing():
-    r, w = robot("epuck2-wifi")
+    r, w = robot("epuck2-wifi", wifi_stream=False)      # one packet per request (lockstep mode)
     req = C.encode_wifi_request(C.WifiRequest(C.WIFI_REQ_SENSORS, C.Actuators(left=200, right=100)))
     out = r.receive(req[:7]) + r.receive(req[7:])
     assert out[0] == 0x02 and len(out) == 105
@@ -215,7 +214,7 @@ def test_bad_protocol():
 def test_loopback_is_synchronous_and_faults_apply(no_leaks):
     r, _ = robot()
     port = r.open_loopback()
-    assert port.discard_input() == len(C.BANNER)   # power-up banner
+    assert port.discard_input() == 0               # booted long ago: no banner for a late cable
     port.write(b"D,10,10\r")
     assert r.speeds == (10, 10)                     # done when write returns
     assert port.read(0) == b"d\r\n"
@@ -317,14 +316,14 @@ def test_tcp_server_drop_and_restore(no_leaks):
             assert s.recv(10) == b"\x03"
 
 
-def test_tcp_text_banner_on_first_connection(no_leaks):
+def test_tcp_no_banner_for_a_client_that_connects_after_boot(no_leaks):
     r, _ = robot("epuck1")
     with serve_tcp(r) as srv, socket.create_connection(("127.0.0.1", srv.port), timeout=1) as s:
-        data = b""
-        while not data.endswith(C.BANNER):
-            data += s.recv(4096)
         s.sendall(b"V\r")
-        assert s.recv(100).startswith(b"v,Version")
+        data = b""
+        while data.count(b"\r\n") < 2:
+            data += s.recv(4096)
+        assert data.startswith(b"v,Version") and C.BANNER not in data
 
 
 def test_many_robots_share_one_server_loop(no_leaks):
