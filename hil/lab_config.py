@@ -133,6 +133,23 @@ class MarkersModel(_Strict):
                                      description="robot marker ids in use, e.g. '10-14' (camera calibration)")
 
 
+class LinkTimingModel(_Strict):
+    """A robot's link timing; a field left out takes its protocol's default
+    (hil.epuck_link.LINK_DEFAULTS, where the reasoning is written down)."""
+
+    timeout_s: Optional[float] = Field(None, ge=0.02, le=10.0,
+                                       description="request/reply: no reply this long = lost; "
+                                                   "WiFi: no sensor packet this long = lost")
+    confirm_timeout_s: Optional[float] = Field(None, ge=0.02, le=10.0,
+                                               description="WiFi: re-send a command the sensor stream "
+                                                           "has not shown applied within this")
+    keepalive_s: Optional[float] = Field(None, ge=0.05, le=10.0,
+                                         description="poll a robot that got no command for this long")
+
+    def link_options(self) -> dict:
+        return {k: v for k, v in self.model_dump().items() if v is not None}
+
+
 class RobotModel(_Strict):
     name: str = Field(..., pattern=NAME_PATTERN)
     rigid_body: Optional[str] = Field(None, max_length=64)
@@ -143,6 +160,11 @@ class RobotModel(_Strict):
     spec: Literal["epuck1", "epuck2"] = "epuck1"
     calibration: Optional[CalibrationModel] = None
     marker_mount: Optional[MarkerMountModel] = None
+    link: Optional[LinkTimingModel] = None
+
+    def link_options(self) -> dict:
+        """Options for hil.epuck_link.open_link (per-protocol defaults fill the rest)."""
+        return self.link.link_options() if self.link is not None else {}
 
     @model_validator(mode="after")
     def _tracked_once(self):

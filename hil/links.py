@@ -20,7 +20,8 @@ def open_robot_links(robots: list[RobotModel], connect_timeout_s: float = 5.0, *
     links = []
     try:
         for r in robots:
-            links.append(open_link(r.port, r.protocol, r.name, require_exists=False, **opts))
+            links.append(open_link(r.port, r.protocol, r.name, require_exists=False,
+                                   **{**r.link_options(), **opts}))
         group = LinkGroup(links)
         if not group.wait_connected(connect_timeout_s):
             raise ConnectionError("robots did not connect: " + ", ".join(
@@ -43,7 +44,8 @@ def stop_robots(robots: list[RobotModel], timeout_s: float = 2.0) -> dict[str, b
 
     def one(r: RobotModel):
         try:
-            link = open_link(r.port, r.protocol, r.name, require_exists=False, keepalive_s=None)
+            link = open_link(r.port, r.protocol, r.name, require_exists=False,
+                             **{**r.link_options(), "keepalive_s": None})
         except Exception:
             out[r.name] = False
             return
@@ -67,7 +69,8 @@ def ping_robot(r: RobotModel, timeout_s: float = 2.0) -> dict:
     """Open the robot's link, exchange a stop and a battery poll, close; the link's health."""
     from .epuck_link import open_link
     t0 = time.monotonic()
-    link = open_link(r.port, r.protocol, r.name, require_exists=False, keepalive_s=0.05)
+    link = open_link(r.port, r.protocol, r.name, require_exists=False,
+                     **{**r.link_options(), "keepalive_s": 0.05})
     try:
         ok = link.wait_connected(timeout_s)
         if ok:

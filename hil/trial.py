@@ -82,9 +82,10 @@ class TrialResult:
     goal_changed_at_s: float | None = None
     ticks: list[TickMetrics] = field(default_factory=list, repr=False)
     chosen_velocities: list[np.ndarray] = field(default_factory=list, repr=False)
+    events: list[dict] = field(default_factory=list, repr=False)   # see TrialRunner._emit
 
     def summary(self) -> dict:
-        return {k: v for k, v in asdict(self).items() if k not in ("ticks", "chosen_velocities")}
+        return {k: v for k, v in asdict(self).items() if k not in ("ticks", "chosen_velocities", "events")}
 
     def write(self, out_dir: Path) -> None:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -140,6 +141,15 @@ class TrialRunner:
                                                 decimals=options.poses_csv_decimals)
         self.status: dict = {}
         self.on_tick: Callable[[dict], None] | None = None
+        # Events (link_lost, link_restored, pose_stale, pose_restored, held,
+        # released): kept in self.events and handed out with the tick's status
+        # (status["events"]), so whoever records the ticks records them too.
+        self.events: list[dict] = []
+        self._tick_events: list[dict] = []
+        self._was_lost = np.zeros(self.n, bool)
+        self._was_bad_pose = np.zeros(self.n, bool)
+        self._object_was_missing = False
+        self._held: dict[int, str] = {}
 
     # ------------------------------------------------------------- controls
     def stop(self, reason: str = "stopped") -> None:
@@ -180,6 +190,58 @@ class TrialRunner:
         if self.recorder:
             self.recorder.event(t, text)
 
+    @staticmethod
+    def event_text(e: dict) -> str:
+        return f"{e['kind']}: {', '.join(e['robots'])}" + (f" ({e['why']})" if e.get("why") else "")
+
+    def _emit(self, t: float, kind: str, robots, why: str = "") -> None:
+        e = {"t": round(float(t), 6), "kind": kind, "robots": list(robots), "why": why}
+        self.events.append(e)
+        self._tick_events.append(e)
+        self._event(t, self.event_text(e))
+
+    def _track(self, t: float, lost: np.ndarray, bad_pose: np.ndarray, object_missing: bool,
+               held: dict[int, str]) -> None:
+        """Emit the events of this tick's changes in links, poses and holds."""
+        names = self.names
+        for mask, kind in ((lost & ~self._was_lost, "link_lost"), (~lost & self._was_lost, "link_restored"),
+                           (bad_pose & ~self._was_bad_pose, "pose_stale"),
+                           (~bad_pose & self._was_bad_pose, "pose_restored")):
+            if mask.any():
+                self._emit(t, kind, [names[i] for i in np.flatnonzero(mask)])
+        if object_missing != self._object_was_missing:
+            self._emit(t, "pose_stale" if object_missing else "pose_restored", ["object"])
+        self._was_lost, self._was_bad_pose = lost.copy(), bad_pose.copy()
+        self._object_was_missing = object_missing
+        by_why: dict[str, list[str]] = {}
+        for i, why in held.items():
+            if self._held.get(i) != why:
+                by_why.setdefault(why, []).append(names[i])
+        for why, robots in by_why.items():
+            self._emit(t, "held", robots, why)
+        released = [names[i] for i in self._held if i not in held]
+        if released:
+            self._emit(t, "released", released)
+        self._held = dict(held)
+
+    def _take_tick_events(self, status: dict) -> dict:
+        if self._tick_events:
+            status["events"], self._tick_events = self._tick_events, []
+        return status
+
+    def _held_reasons(self, lost, stale, seen, object_missing: bool) -> dict[int, str]:
+        out = {}
+        for i in range(self.n):
+            if self.task.dead[i]:
+                out[i] = "failed"
+            elif lost[i]:
+                out[i] = "link lost"
+            elif object_missing:
+                out[i] = "object pose missing"
+            elif stale[i] or not seen[i]:
+                out[i] = "pose stale"
+        return out
+
     def run(self) -> TrialResult:
         wall0 = time.perf_counter()
         max_time = self.opt.max_time_s if self.opt.max_time_s is not None else self.scn.max_time_s
@@ -207,9 +269,23 @@ class TrialRunner:
                 age = frame.t - self.last_seen
                 stale = (age > self.opt.stale_after_s) | (age < 0)
                 ob = frame.bodies.get("object")
-                if ob is None or not ob.valid:
-                    # No object pose: keep the robots still rather than act blind.
+                lost = np.asarray(self.io.lost(), bool)
+                object_missing = ob is None or not ob.valid
+                self._track(t, lost, stale | ~seen, object_missing,
+                            self._held_reasons(lost, stale, seen, object_missing))
+                if object_missing:
+                    # No object pose: keep the robots still rather than act blind,
+                    # and record the tick (every tick is recorded).
                     self.io.command(np.zeros((self.n, 2), int))
+                    self.velocities = np.zeros((self.n, 2))
+                    chosen.append(self.velocities)
+                    ticks.append(TickMetrics(t, float("nan"), float("nan"), 0, 0, self.task.index))
+                    self.status = self._take_tick_events(
+                        {"t": t, "distance_to_goal_m": None, "object": None, "robots": pos.tolist(),
+                         "states": ["lost" if ls else "held" for ls in lost],
+                         "goal": self.task.goal.tolist(), "delivered": self.task.delivered})
+                    if self.on_tick:
+                        self.on_tick(self.status)
                     if t >= max_time or self._stop.is_set():
                         ended_by = self._stop_reason if self._stop.is_set() else "timeout"
                         break
@@ -229,7 +305,6 @@ class TrialRunner:
                     sensing = sense(pos, yaw, self._neighbour_vel(frame.t, pos), obj_segs,
                                     obstacle_segments, goal, P.sensing_radius_m, object_centre=obj_xy)
                 decision = choose_velocities(sensing, self.velocities, P, self.rng_control)
-                lost = np.asarray(self.io.lost(), bool)
                 # A robot missing from this frame is held still: its pose is a guess.
                 inactive = self.task.dead | stale | lost | ~seen
                 chosen_v = np.asarray(decision.velocities, float)
@@ -259,9 +334,10 @@ class TrialRunner:
                                 self.task.index)
                 ticks.append(m)
                 states = self._states(decision.sees_object, touching, inactive, lost)
-                self.status = {"t": t, "distance_to_goal_m": dist, "object": [ob.x, ob.y, ob.yaw],
-                               "robots": pos.tolist(), "states": states, "goal": goal.tolist(),
-                               "delivered": delivered}
+                self.status = self._take_tick_events(
+                    {"t": t, "distance_to_goal_m": dist, "object": [ob.x, ob.y, ob.yaw],
+                     "robots": pos.tolist(), "states": states, "goal": goal.tolist(),
+                     "delivered": delivered})
                 if self.on_tick:
                     self.on_tick(self.status)
                 if self.recorder:
@@ -301,7 +377,7 @@ class TrialRunner:
                 waypoints_reached_s=list(self.task.waypoints_reached),
                 failed_robots=[int(i) for i in np.flatnonzero(self.task.dead)],
                 goal_changed_at_s=self.task.goal_changed_at, ticks=ticks,
-                chosen_velocities=chosen)
+                chosen_velocities=chosen, events=list(self.events))
         return self.result
 
     # -------------------------------------------------------------- helpers

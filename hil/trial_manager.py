@@ -331,6 +331,10 @@ class TrialHandle:
             rows.append(Store.metric_row(self.id, self.ticks, status, speed))
             self.ticks += 1
         self.m.store.add_metrics(rows)
+        from .trial import TrialRunner
+        for status, _ in items:              # link / pose / hold events of the tick (hil/trial.py)
+            for e in status.get("events") or ():
+                self.m.store.event(self.id, TrialRunner.event_text(e), e.get("t"))
         if items:
             st = dict(items[-1][0])
             st["tick"] = self.ticks - 1

@@ -251,8 +251,9 @@ def test_pc_decodes_whatever_the_robot_answers_in_text(cmds, noises, cut, steps)
     wheels.steps = (float(steps), float(-steps))
     robot = VirtualEpuck(wheels, protocol="epuck1")
     answers = [robot.receive(C.encode_text_command(c)) for c in cmds]
-    reference = [C.TextReplyDecoder().feed(a) for a in answers]
-    assert all(len(r) == 1 and not C.is_noise(r[0]) for r in reference)
+    # (V answers two lines as the firmware does: "v,..." and "HW version: ..." -- noise to the PC)
+    reference = [[x for x in C.TextReplyDecoder().feed(a) if not C.is_noise(x)] for a in answers]
+    assert all(len(r) == 1 for r in reference)
     data = b""
     for k, a in enumerate(answers):
         data += (noises[k] if k < len(noises) else b"") + a
