@@ -31,10 +31,19 @@ World description (dict or YAML file)::
     robots:
       - {name: e1, tracking: epuck1, pose: [-0.8, 0.3, 0.0], protocol: epuck1-binary,
          hidden: {marker_offset_m: [0.004, -0.002], heading_offset_rad: 0.1, wheel_factors: [0.95, 1.04]}}
+      - {name: e2, tracking: epuck2, pose: [-0.8, 0.0, 0.0], protocol: epuck2-wifi,
+         radio: ideal}                      # per-robot radio (default: the world's)
     poses_to: [127.0.0.1, 5005]
     pose_rate_hz: 50
     miscalibration: {seed: 3, max_offset_m: 0.01, max_heading_deg: 15, wheel_factors: [0.9, 1.1]}
     reset_port: 0            # the reset / state HTTP endpoint on 127.0.0.1 (0: any free port)
+    radio: realistic                        # ideal | realistic (sim_fallback/radio.py)
+    radio_seed: 0
+    wifi_port: 1000                         # each WiFi robot on its own 127.0.0.x (0: any free port)
+
+Protocols: epuck1-text / epuck1-binary / epuck2 are served on a pty each (as
+``/dev/rfcommN``); epuck2-wifi robots are TCP servers, the k-th on
+127.0.0.(10+k):``wifi_port``, streaming sensor packets like the firmware.
 
 In-process (tests)::
 
@@ -69,9 +78,12 @@ import numpy as np
 from hil.sources.udp_json import read_pose_key, sign_pose_datagram
 from hil.model import EPUCK1, EPUCK2, Arena, ObjectSpec, as_outline
 from sim_fallback.plant import Plant, PlantSettings
-from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, serve_pty
+from sim_fallback.radio import PROFILES, radio_for
+from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, serve_pty, serve_tcp
 
-FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2"}
+FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2",
+            "epuck2-wifi": "epuck2-wifi"}
+WIFI_HOST_BASE = 10          # WiFi robot k listens on 127.0.0.(10 + k), port wifi_port (1000)
 
 
 class _LoggedWheels:
@@ -139,7 +151,15 @@ class LabSim:
         self.object_tracking = str(o.get("tracking", "object"))
         self.robots_cfg = list(world["robots"])
         poses = np.array([r["pose"] for r in self.robots_cfg], float)
-        spec = EPUCK2 if any(r.get("protocol") == "epuck2" for r in self.robots_cfg) else EPUCK1
+        spec = EPUCK2 if any(str(r.get("protocol", "")).startswith("epuck2") for r in self.robots_cfg) else EPUCK1
+        self.radio = str(world.get("radio", "realistic"))
+        self.radio_seed = int(world.get("radio_seed", 0))
+        self.wifi_port = int(world.get("wifi_port", 1000))
+        for r in self.robots_cfg:
+            if r.get("protocol", "epuck1-binary") not in FIRMWARE:
+                raise ValueError(f"robot {r.get('name')!r}: protocol must be one of {sorted(FIRMWARE)}")
+            if str(r.get("radio", self.radio)) not in PROFILES:
+                raise ValueError(f"robot {r.get('name')!r}: radio must be one of {list(PROFILES)}")
         self.hidden = hidden_miscalibration(self.robots_cfg, world.get("miscalibration"))
         wf = np.array([self.hidden[r["name"]]["wheel_factors"] for r in self.robots_cfg], float)
         self.start_poses = poses.copy()
@@ -167,11 +187,19 @@ class LabSim:
         for i, r in enumerate(self.robots_cfg):
             name = r["name"]
             wheels = _LoggedWheels(self.plant.wheel_port(i), self.speed_log[name])
-            robot = VirtualEpuck(wheels, protocol=FIRMWARE[r.get("protocol", "epuck1-binary")], name=name)
+            protocol = r.get("protocol", "epuck1-binary")
+            radio = radio_for(str(r.get("radio", self.radio)), protocol, self.radio_seed * 1000 + i)
+            robot = VirtualEpuck(wheels, protocol=FIRMWARE[protocol], name=name, radio=radio)
             self.robots[name] = robot
-            srv = serve_pty(robot, self.loop)
-            self.servers[name] = srv
-            self.ports[name] = srv.path
+            if protocol == "epuck2-wifi":
+                k = sum(1 for q in self.robots_cfg[:i] if q.get("protocol") == "epuck2-wifi")
+                srv = serve_tcp(robot, self.wifi_port, self.loop, host=f"127.0.0.{WIFI_HOST_BASE + k}")
+                self.servers[name] = srv
+                self.ports[name] = srv.url
+            else:
+                srv = serve_pty(robot, self.loop)
+                self.servers[name] = srv
+                self.ports[name] = srv.path
         self._http = _serve_http(self, self.reset_port)
         self.reset_port = self._http.server_address[1]
         self._thread.start()
@@ -377,6 +405,8 @@ def main(argv=None) -> int:
                    help="port of the reset endpoint on 127.0.0.1 (default: any free port)")
     p.add_argument("--pose-key-file", help="sign the pose datagrams with the key in this file "
                                            "(the lab configuration then names it)")
+    p.add_argument("--radio", choices=PROFILES, help="every robot's radio (default: the world's, "
+                                                      "else realistic)")
     p.add_argument("--status-every", type=float, default=0.0,
                    help="print robots' commanded speeds as JSON every N s (0: never)")
     args = p.parse_args(argv)
@@ -389,6 +419,10 @@ def main(argv=None) -> int:
         world["miscalibration"] = {**(world.get("miscalibration") or {}), "seed": args.miscalibrate}
     if args.reset_port is not None:
         world["reset_port"] = args.reset_port
+    if args.radio:
+        world["radio"] = args.radio
+        for r in world.get("robots", []):
+            r.pop("radio", None)
     try:
         sim = LabSim(world, pose_key_file=args.pose_key_file).start()
     except (ValueError, KeyError, OSError) as e:
