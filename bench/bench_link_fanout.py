@@ -16,6 +16,7 @@ missing.  Prints medians / p99 and exits 1 when a goal is missed.
 
     python bench/bench_link_fanout.py            # 20 robots, 10 Hz, 60 s
     python bench/bench_link_fanout.py --quick    # ~5 s
+    python bench/bench_link_fanout.py --radio realistic --protocol mixed --seconds 20
 """
 from __future__ import annotations
 
@@ -26,7 +27,8 @@ import time
 
 from hil import epuck_codec as C
 from hil.epuck_link import LinkGroup, open_link
-from sim_fallback.virtual_epuck import IdealWheels, ServerLoop, VirtualEpuck, serve_pty
+from sim_fallback.radio import PROFILES, radio_for
+from sim_fallback.virtual_epuck import IdealWheels, ServerLoop, VirtualEpuck, serve_pty, serve_tcp
 
 FANOUT_P99_GOAL_MS = 5.0
 JITTER_P99_GOAL_MS = 10.0
@@ -39,10 +41,32 @@ def pct(values, q):
     return s[min(len(s) - 1, int(round(q * (len(s) - 1))))] if s else float("nan")
 
 
+def _make_robots(protos, radio, loop):
+    robots = [VirtualEpuck(IdealWheels(), protocol=FIRMWARE[p], name=f"r{i}", radio=radio_for(radio, p, i))
+              for i, p in enumerate(protos)]
+    servers = [serve_tcp(rb, loop=loop) if p == "epuck2-wifi" else serve_pty(rb, loop=loop)
+               for rb, p in zip(robots, protos)]
+    return robots, servers, [getattr(s, "url", None) or s.path for s in servers]
+
+
+def _serve_robots(protos, radio, conn):
+    """Child process: serve the robots, hand back their histories at the end."""
+    loop = ServerLoop("bench-robots")
+    robots, servers, urls = _make_robots(protos, radio, loop)
+    conn.send(urls)
+    conn.recv()
+    hist = [list(rb.history) for rb in robots]
+    for s in servers:
+        s.close()
+    loop.close()
+    conn.send(hist)
+
+
 def arrivals(robot, first_tick_left: dict[int, int]) -> dict[int, float]:
     """tick -> time the robot received that tick's drive (left speed encodes the tick)."""
     out = {}
-    for t, c in list(robot.history):
+    history = robot if isinstance(robot, list) else list(robot.history)
+    for t, c in history:
         if isinstance(c, C.SetSpeed):
             sp = c.left
         elif isinstance(c, (C.SetActuators, C.WifiRequest)):
@@ -61,11 +85,17 @@ def main(argv=None) -> int:
     ap.add_argument("--hz", type=float, default=10.0)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--quick", action="store_true", help="run ~5 s instead of 60 s")
-    ap.add_argument("--protocol", default="epuck1-text", choices=sorted(FIRMWARE))
+    ap.add_argument("--protocol", default="epuck1-text", choices=sorted(FIRMWARE) + ["mixed"],
+                    help="mixed: robots cycle through the four protocols")
+    ap.add_argument("--radio", default="ideal", choices=PROFILES,
+                    help="the virtual robots' radio model (sim_fallback/radio.py)")
     ap.add_argument("--goal-on", choices=("written", "received"), default="written",
                     help="which fan-out figure the 5 ms goal applies to")
     ap.add_argument("--server-per-robot", action="store_true",
                     help="one server thread per virtual robot (default: one shared)")
+    ap.add_argument("--robots-process", action="store_true",
+                    help="serve the virtual robots from a child process (as real robots are "
+                         "elsewhere: their radio simulation then does not share the stack's GIL)")
     args = ap.parse_args(argv)
     seconds = 5.0 if args.quick else args.seconds
     period = 1.0 / args.hz
@@ -74,12 +104,21 @@ def main(argv=None) -> int:
         raise SystemExit("at most 900 ticks (speeds encode the tick number)")
 
     load0 = f"{os.getloadavg()[0]:.2f}"
-    shared = None if args.server_per_robot else ServerLoop("bench-server")
-    robots = [VirtualEpuck(IdealWheels(), protocol=FIRMWARE[args.protocol], name=f"r{i}")
-              for i in range(args.robots)]
-    servers = [serve_pty(rb, loop=shared) for rb in robots]
-    group = LinkGroup([open_link(s.path, args.protocol, f"r{i}")
-                       for i, s in enumerate(servers)])
+    protos = ([sorted(FIRMWARE)[i % 4] for i in range(args.robots)] if args.protocol == "mixed"
+              else [args.protocol] * args.robots)
+    child = None
+    if args.robots_process:
+        import multiprocessing as mp
+        ctx = mp.get_context("spawn")
+        conn, child_conn = ctx.Pipe()
+        child = ctx.Process(target=_serve_robots, args=(protos, args.radio, child_conn), daemon=True)
+        child.start()
+        urls = conn.recv()
+        robots, servers, shared = [], [], None
+    else:
+        shared = None if args.server_per_robot else ServerLoop("bench-server")
+        robots, servers, urls = _make_robots(protos, args.radio, shared)
+    group = LinkGroup([open_link(u, p, f"r{i}") for i, (u, p) in enumerate(zip(urls, protos))])
     ok = True
     try:
         if not group.wait_connected(5.0):
@@ -110,9 +149,16 @@ def main(argv=None) -> int:
             s.close()
         if shared:
             shared.close()
+        if child is not None:
+            conn.send("close")
+            histories = conn.recv()
+            child.join(5)
 
     fanout, missing = [], 0
-    per_robot = [arrivals(rb, tick_left) for rb in robots]
+    if child is not None:
+        per_robot = [arrivals(h, tick_left) for h in histories]
+    else:
+        per_robot = [arrivals(rb, tick_left) for rb in robots]
     for k in range(n_ticks):
         ts = [a.get(k) for a in per_robot]
         if None in ts:
@@ -134,8 +180,8 @@ def main(argv=None) -> int:
     ms = 1000.0
     print(f"load average before/after: {load0} / {os.getloadavg()[0]:.2f} (2-core machine: "
           "other processes' load shows up in the tails)")
-    print(f"robots={args.robots} protocol={args.protocol} rate={args.hz:g} Hz "
-          f"ticks={n_ticks} server={'per-robot' if args.server_per_robot else 'shared'}")
+    print(f"robots={args.robots} protocol={args.protocol} radio={args.radio} rate={args.hz:g} Hz "
+          f"ticks={n_ticks} server={'child process' if child is not None else 'per-robot' if args.server_per_robot else 'shared'}")
     goal = f"   goal p99 <= {FANOUT_P99_GOAL_MS} ms"
     for label, vals, key in (("all bytes written", written, "written"),
                              ("last robot received", fanout, "received")):

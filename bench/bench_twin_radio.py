@@ -13,8 +13,9 @@ events (per robot).
 
 Goals (exit 1 when missed): no link_lost event unless --drop is given (then
 exactly one link_lost and one link_restored, for the dropped robot only),
-every tick recorded (tick numbers contiguous, count = duration x rate + 1),
-every trial delivered.
+every tick recorded (tick numbers contiguous, and no row shifted by a
+period: the wall clock is deadline based, so a missing tick would shift every
+later row by 0.1 s), every trial delivered.
 
     python bench/bench_twin_radio.py --minutes 10
     python bench/bench_twin_radio.py --minutes 1 --drop e4@8:2      # drop e4's link 8 s in, for 2 s
@@ -55,6 +56,7 @@ def port_1000_free(n_wifi: int) -> bool:
     try:
         for k in range(n_wifi):
             s = socket.socket()
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)   # as the twin's servers do
             socks.append(s)
             s.bind((f"127.0.0.{10 + k}", 1000))
         return True
@@ -155,11 +157,20 @@ def run_trial(c: httpx.Client, sim: LabSim, goal, drop, timeout_s: float) -> dic
         after = chunk[-1]["tick"]
     ts = [row["t"] for row in rows]
     gaps = [b - a for a, b in zip(ts, ts[1:])]
+    # The wall clock is deadline based (tick k is due at k x 0.1 s): a late tick
+    # is jitter, a missing row shifts every later row by a whole period.  So:
+    # the smallest lateness from tick k on must stay below half a period.
+    lateness = [t - k * 0.1 for k, t in enumerate(ts)]
+    floor_after, m = [], float("inf")
+    for x in reversed(lateness):
+        m = min(m, x)
+        floor_after.append(m)
+    shift = max(floor_after, default=0.0)
     summ = st.get("summary") or {}
     return {"id": tid, "state": st["state"], "error": st.get("error"), "delivered": bool(summ.get("delivered")),
             "ended_by": summ.get("ended_by"), "t_end": ts[-1] if ts else 0.0, "ticks": len(rows),
             "ticks_contiguous": [row["tick"] for row in rows] == list(range(len(rows))),
-            "max_gap_s": max(gaps, default=0.0),
+            "max_gap_s": max(gaps, default=0.0), "shift_s": shift,
             "events": [e["text"] for e in events],
             "jitter": summ.get("tick_jitter")}
 
@@ -174,6 +185,11 @@ def main(argv=None) -> int:
     ap.add_argument("--max-trials", type=int, default=100)
     ap.add_argument("--json", help="write the per-trial results here")
     args = ap.parse_args(argv)
+    import signal
+
+    def _term(*_):
+        raise KeyboardInterrupt("SIGTERM")
+    signal.signal(signal.SIGTERM, _term)       # so the server child and the twin are closed
     drop = None
     if args.drop:
         name, rest = args.drop.split("@")
@@ -214,13 +230,14 @@ def main(argv=None) -> int:
     ok = True
     total_t = sum(r["t_end"] for r in results)
     total_ticks = sum(r["ticks"] for r in results)
-    expected = sum(int(round(r["t_end"] * 10)) + 1 for r in results)
+    shift = max((r["shift_s"] for r in results), default=0.0)
     lost = [(r["id"], e) for r in results for e in r["events"] if e.startswith("link_lost")]
     restored = [(r["id"], e) for r in results for e in r["events"] if e.startswith("link_restored")]
     held = sum(1 for r in results for e in r["events"] if e.startswith("held"))
     print(f"\nradio={args.radio} robots={args.robots} trials={len(results)} covered {total_t:.1f} s "
           f"({total_t / 60:.2f} min) delivered {sum(r['delivered'] for r in results)}/{len(results)}")
-    print(f"ticks recorded {total_ticks}, expected from the clock {expected}; max gap between recorded ticks "
+    print(f"ticks recorded {total_ticks}; no tick missing: every row k at k x 0.1 s + jitter (largest "
+          f"persistent shift {shift * 1000:.1f} ms, a missing row would make it >= 100 ms); max gap between recorded ticks "
           f"{max((r['max_gap_s'] for r in results), default=0) * 1000:.0f} ms; held events {held}")
     print(f"link_lost events: {lost}\nlink_restored events: {restored}")
     if drop is None and lost:
@@ -232,7 +249,7 @@ def main(argv=None) -> int:
             print("GOAL MISSED: expected exactly one link_lost and one link_restored for", drop[0])
             ok = False
     # (a late tick -- jitter -- is not a missing one: the clock never skips a tick)
-    if any(not r["ticks_contiguous"] for r in results) or abs(total_ticks - expected) > len(results):
+    if any(not r["ticks_contiguous"] or r["shift_s"] >= 0.05 for r in results):
         print("GOAL MISSED: ticks missing")
         ok = False
     if not all(r["delivered"] for r in results):

@@ -304,6 +304,14 @@ class _TextDialect:
     def begin(self, decoder, ex: _Exchange) -> None:
         decoder.reset()
 
+    def more(self, decoder, ex: _Exchange) -> None:
+        """A request written while earlier ones still await their replies."""
+
+    @staticmethod
+    def answers(rep) -> bool:
+        """Whether ``rep`` is some request's reply (not a banner or stray bytes)."""
+        return not isinstance(rep, (C.Banner, C.Stray))
+
     @staticmethod
     def _ack(letter):
         def accept(rep):
@@ -336,6 +344,13 @@ class _BinaryDialect:
     def begin(self, decoder, ex: _Exchange) -> None:
         decoder.reset()
         decoder.expect(ex.chain)
+
+    def more(self, decoder, ex: _Exchange) -> None:
+        decoder.expect(ex.chain)
+
+    @staticmethod
+    def answers(rep) -> bool:
+        return True
 
     @staticmethod
     def _chain_ex(chain, accept) -> _Exchange:
@@ -486,8 +501,13 @@ class EpuckLink:
         self._last_write_t = time.monotonic()
         self._last_req = (0, 0)
         self._wake_r = self._wake_w = None
+        self._ex_job = None
+        self._count["pipelined"] = 0
         if self.streaming:
             self._count.update(packets=0, confirmed=0, resent=0, superseded=0, skipped_bytes=0)
+        if not self.inline:
+            # the worker's reads return early when a command arrives, so a new
+            # command is written at once, even while an earlier reply is awaited
             self._wake_r, self._wake_w = os.pipe()
             os.set_blocking(self._wake_r, False)
             os.set_blocking(self._wake_w, False)
@@ -530,12 +550,13 @@ class EpuckLink:
             self._last_cmd_t = time.monotonic()
             self._pending = ("drive", self._seq, left, right, self._last_cmd_t)
             self._cv.notify_all()
+            self._wake()
             seq = self._seq
-        self._wake()
         self._pump()
         return seq
 
     def _wake(self) -> None:
+        # caller holds self._cv (the pipe is closed under it)
         if self._wake_w is not None:
             try:
                 os.write(self._wake_w, b"x")
@@ -665,7 +686,7 @@ class EpuckLink:
             self._closing = True
             self._pending = None
             self._cv.notify_all()
-        self._wake()
+            self._wake()
         if self.inline:
             self._shutdown()
         elif wait:
@@ -924,12 +945,14 @@ class EpuckLink:
                     tr.close()
                 except Exception:
                     pass
-            for fd in (self._wake_r, self._wake_w):
-                try:
-                    os.close(fd)
-                except OSError:
-                    pass
-            with self._cv:
+            with self._cv:                  # _wake() writes under the same lock
+                for fd in (self._wake_r, self._wake_w):
+                    if fd is not None:
+                        try:
+                            os.close(fd)
+                        except OSError:
+                            pass
+                self._wake_r = self._wake_w = None
                 self._state = "closed"
                 self._cv.notify_all()
             _OPEN_LINKS.discard(self)
@@ -1015,10 +1038,11 @@ class EpuckLink:
         else:
             ex = self._dialect.poll(self._speeds)
         try:
-            self._exchange(ex, t_enq if kind != "poll" else None)
+            self._exchange(ex, t_enq if kind != "poll" else None, job=job)
         except LinkError as e:
             self._lose(e)
             return
+        kind, seq, left, right, t_enq = self._ex_job or job   # a later command may have been pipelined
         with self._cv:
             if kind != "poll":
                 self._speeds = (left, right)
@@ -1050,10 +1074,35 @@ class EpuckLink:
         tr.write(ex.request)
         return t0
 
-    def _exchange(self, ex: _Exchange, t_enqueued: float | None = None):
-        """Write one request and read until it is acknowledged (or raise)."""
+    def _take_pipelined(self):
+        """A pending drive/stop to write now, while earlier replies are awaited."""
+        with self._cv:
+            job = self._pending
+            if job is None or job[0] == "poll" or self._closing:
+                return None
+            self._pending = None
+            return job
+
+    def _read(self, timeout_s: float) -> bytes:
+        tr = self._tr
+        rw = getattr(tr, "read_wake", None)
+        if rw is not None and self._wake_r is not None:
+            return rw(timeout_s, self._wake_r)
+        if self._wake_r is not None:           # no wake-up on this transport: short slices
+            return tr.read(min(timeout_s, 0.003))
+        return tr.read(timeout_s)
+
+    def _exchange(self, ex: _Exchange, t_enqueued: float | None = None, job=None):
+        """Write one request and read until it is acknowledged (or raise).
+
+        With ``job`` (a worker's drive/stop/poll), a newer drive or stop handed
+        over meanwhile is written at once (pipelined, at most 3 outstanding):
+        the robot answers in order, so the replies of the older requests are
+        counted off first and the newest request's reply is its acknowledgement.
+        The loss deadline runs from the oldest unanswered request."""
         tr = self._tr
         self._count["exchanges"] += 1
+        self._ex_job = job
         try:
             t0 = self._send(ex, self._dialect.drain_before_write or self._dirty)
             self._dirty = False
@@ -1061,11 +1110,26 @@ class EpuckLink:
                 self._handoff.add(t0 - t_enqueued)
                 self._writes.append((t_enqueued, t0))
             retries = 0
-            deadline = t0 + self.timeout_s
+            outstanding = collections.deque([t0])     # write times, oldest first
             while True:
+                if job is not None and len(outstanding) < 3:
+                    nxt = self._take_pipelined()
+                    if nxt is not None:
+                        kind, _, left, right, t_enq = nxt
+                        ex = self._dialect.drive(left, right) if kind == "drive" else self._dialect.stop()
+                        self._dialect.more(self._decoder, ex)
+                        t0 = time.monotonic()
+                        tr.write(ex.request)
+                        self._handoff.add(t0 - t_enq)
+                        self._writes.append((t_enq, t0))
+                        self._count["exchanges"] += 1
+                        self._count["pipelined"] += 1
+                        outstanding.append(t0)
+                        job = self._ex_job = nxt
+                deadline = outstanding[0] + self.timeout_s
                 # read first: a preempted worker must not time out on a reply
                 # that is already waiting
-                data = tr.read(max(0.0, deadline - time.monotonic()))
+                data = self._read(max(0.0, deadline - time.monotonic()))
                 if not data:
                     if time.monotonic() >= deadline:
                         raise LinkTimeout(f"{self.name}: no acknowledgement within "
@@ -1073,6 +1137,10 @@ class EpuckLink:
                     continue
                 for rep in self._decoder.feed(data):
                     self._observe(rep)
+                    if len(outstanding) > 1:           # an older request's reply
+                        if self._dialect.answers(rep):
+                            outstanding.popleft()
+                        continue
                     verdict = ex.accept(rep)
                     if verdict == "ack":
                         now = time.monotonic()
@@ -1086,7 +1154,7 @@ class EpuckLink:
                         retries += 1
                         self._count["retries"] += 1
                         t0 = self._send(ex, True)
-                        deadline = t0 + self.timeout_s
+                        outstanding = collections.deque([t0])
                         break
         except LinkError:
             raise
@@ -1129,7 +1197,14 @@ class EpuckLink:
                     tr.close()
                 except Exception:
                     pass
-            with self._cv:
+            with self._cv:                  # _wake() writes under the same lock
+                for fd in (self._wake_r, self._wake_w):
+                    if fd is not None:
+                        try:
+                            os.close(fd)
+                        except OSError:
+                            pass
+                self._wake_r = self._wake_w = None
                 self._state = "closed"
                 self._cv.notify_all()
             _OPEN_LINKS.discard(self)
