@@ -32,8 +32,15 @@ Public API (what the trial runner uses)::
   again); stop = ``-D 0 0 -E``; keep-alive = ``-b``.
 * ``"epuck2"`` (Bluetooth): the GCtronic cycle ``F7 + 19 B + F8 + 00`` answered
   by the 103-byte sensor packet (the acknowledgement); keep-alive = ``-b``.
-* ``"epuck2-wifi"``: ``0x80, 0x02, 19 B`` answered by the tagged 0x02 sensor
-  packet; keep-alive repeats the last acknowledged speeds.
+* ``"epuck2-wifi"``: ``0x80, 0x02, 19 B``; the robot then streams tagged 0x02
+  sensor packets (tag and body in separate sends) until the connection
+  closes.  The worker parses the stream continuously (never flushes), keeps
+  the latest state with its arrival time (``latest_state()``), judges a
+  command applied when the step counters of two later packets move as the
+  command says (``confirm="state"``; ``"packet"`` = the first packet after
+  the write, for lockstep robots that answer each request once), re-sends a
+  command not shown applied within ``confirm_timeout_s``, and marks the link
+  lost when no packet came for ``timeout_s``.  Keep-alive repeats the speeds.
 
 Semantics:
 
@@ -42,8 +49,12 @@ Semantics:
   dead link never delays the caller or the other links.
 * A command is refused (returns 0) unless the link is ``connected`` and not
   e-stopped: nothing queued while a link is down is ever sent later.
-* An exchange without its acknowledgement within ``timeout_s`` (default
-  0.05 s), or any transport error, marks the link ``lost``; the worker then
+* A newer command handed over while an earlier reply is awaited is written
+  at once (at most 3 outstanding): the robot answers in order, so the older
+  replies are counted off and the newest one acknowledges.
+* An exchange without its acknowledgement within ``timeout_s`` (per-protocol
+  default in :data:`LINK_DEFAULTS`, 0.5 s; counted from the oldest unanswered
+  request), or any transport error, marks the link ``lost``; the worker then
   stops writing, closes the port and reopens it in the background with
   exponential back-off (``backoff_initial_s`` .. ``backoff_max_s``).  A
   reconnection is complete (``connected``) only once a STOP has been sent and
@@ -1038,7 +1049,8 @@ class EpuckLink:
         else:
             ex = self._dialect.poll(self._speeds)
         try:
-            self._exchange(ex, t_enq if kind != "poll" else None, job=job)
+            # inline (lockstep) links: exactly one exchange per command, as before
+            self._exchange(ex, t_enq if kind != "poll" else None, job=None if self.inline else job)
         except LinkError as e:
             self._lose(e)
             return

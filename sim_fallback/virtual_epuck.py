@@ -1,8 +1,10 @@
 """The robot side of the e-puck wire protocols, for the fallback and for tests.
 
 :class:`VirtualEpuck` behaves as the firmware does (SerCom text + binary
-chains on the e-puck1, plus the e-puck2 combined cycle, or e-puck2 WiFi
-framing) on top of any *wheel port*::
+chains on the e-puck1, plus the e-puck2 combined cycle, byte by byte as in
+:mod:`sim_fallback.sercom_firmware`; or e-puck2 WiFi framing, streaming a
+sensor packet per socket-task loop after the first request) on top of any
+*wheel port*::
 
     class WheelPort(Protocol):
         def set_wheel_speeds(self, left_steps_per_s: float, right_steps_per_s: float) -> None: ...
@@ -14,8 +16,9 @@ It is reachable the same ways a lab robot is:
 * ``serve_pty(robot)`` -> :class:`PtyServer`; ``server.path`` (also
   ``str(server)``/``os.fspath``) is a pty slave the stack opens exactly as it
   would ``/dev/rfcomm0``;
-* ``serve_tcp(robot, port=0)`` -> :class:`TcpServer` on 127.0.0.1;
-  ``server.url`` is ``socket://127.0.0.1:PORT`` (text/binary or WiFi framing,
+* ``serve_tcp(robot, port=0, host="127.0.0.1")`` -> :class:`TcpServer` on a
+  loopback address (WiFi robots: each its own 127.0.0.x, port 1000);
+  ``server.url`` is ``socket://HOST:PORT`` (text/binary or WiFi framing,
   whatever the robot speaks; one client at a time, a new one replaces the old);
 * ``robot.open_loopback()`` -> :class:`LoopbackPort`, an in-process "cable"
   whose ``write`` runs the firmware synchronously, so a lockstep trial in
@@ -33,6 +36,12 @@ accept-and-close until restored), ``reply_delay_s``, ``inject_garbage(data)``,
 ``battery_raw`` (set it low for a low-battery fault).
 
 ``robot.history`` records every command received with its ``clock()`` time.
+
+Radio timing: ``radio=`` a :class:`~sim_fallback.radio.RadioModel` (default
+``ideal``), applied by the pty and TCP servers in both directions (latency,
+stalls, fragments; WiFi stream period, tag and body as two sends).  The
+power-up banner goes only to a PC connected at boot (``power_cycle()``), not
+to one that opens the port later.
 """
 from __future__ import annotations
 
@@ -57,7 +66,6 @@ from sim_fallback.sercom_firmware import SercomFirmware, quantise_epuck1
 FIRMWARE_OF = {"epuck1": ("epuck1", "sercom"), "epuck1-text": ("epuck1", "sercom"),
                "epuck1-binary": ("epuck1", "sercom"), "epuck2": ("epuck2", "sercom"),
                "epuck2-wifi": ("epuck2", "wifi")}
-VERSION_TEXT = "Version 1.2.2 virtual e-puck (sim_fallback)"
 BATTERY_FULL_RAW = 3400     # ~4.15 V at raw / 819.2 (UNVERIFIED scale)
 BATTERY_LOW_RAW = 2700      # ~3.3 V
 
