@@ -189,7 +189,11 @@ class LabSim:
             wheels = _LoggedWheels(self.plant.wheel_port(i), self.speed_log[name])
             protocol = r.get("protocol", "epuck1-binary")
             radio = radio_for(str(r.get("radio", self.radio)), protocol, self.radio_seed * 1000 + i)
-            robot = VirtualEpuck(wheels, protocol=FIRMWARE[protocol], name=name, radio=radio)
+            # a short command history: a long one (10 robots x 100k entries of
+            # small objects) makes the garbage collector freeze the whole twin
+            # for ~0.5 s once it is full, which every link sees as lost
+            robot = VirtualEpuck(wheels, protocol=FIRMWARE[protocol], name=name, radio=radio,
+                                 history_len=5000)
             self.robots[name] = robot
             if protocol == "epuck2-wifi":
                 k = sum(1 for q in self.robots_cfg[:i] if q.get("protocol") == "epuck2-wifi")

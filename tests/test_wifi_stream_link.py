@@ -207,3 +207,37 @@ def test_open_robot_links_passes_each_robots_timing(no_leaks):
         for s in servers:
             s.close()
         loop.close()
+
+
+@pytest.mark.parametrize("protocol,firmware", [("epuck1-text", "epuck1"), ("epuck1-binary", "epuck1"),
+                                               ("epuck2", "epuck2")])
+def test_a_slow_reply_does_not_delay_the_next_command(no_leaks, protocol, firmware):
+    """Round trip 150 ms, commands every 100 ms: each command is written as
+    soon as it is handed over (pipelined), none is skipped, replies are
+    counted off in order (no retry, no timeout)."""
+    loop = ServerLoop()
+    rb = VirtualEpuck(IdealWheels(), protocol=firmware)
+    srv = serve_pty(rb, loop)
+    link = open_link(srv.path, protocol, "b0", keepalive_s=None)
+    try:
+        assert link.wait_connected(3.0)
+        rb.reply_delay_s = 0.15
+        t0 = time.monotonic()
+        for k in range(20):
+            assert link.command_speeds(100 + k, -k) > 0
+            time.sleep(0.1)
+        seq = link.command_speeds(500, 500)
+        assert link.wait_acked(seq, 1.0)
+        h = link.health()
+        got = [c for t, c in rb.history if t >= t0]
+        speeds = [(c.left, c.right) if isinstance(c, C.SetSpeed) else (c.actuators.left, c.actuators.right)
+                  for c in got if isinstance(c, (C.SetSpeed, C.SetActuators))]
+        print(f"{protocol}: handoff p99 {h['handoff_ms_p99']:.1f} ms, round trip median "
+              f"{h['latency_ms_median']:.0f} ms, pipelined {h['pipelined']}")
+        assert speeds == [(100 + k, -k) for k in range(20)] + [(500, 500)]
+        assert h["handoff_ms_p99"] < 30 and h["pipelined"] >= 10
+        assert h["timeouts"] == h["retries"] == 0 and rb.speeds == (500, 500)
+    finally:
+        link.close()
+        srv.close()
+        loop.close()
