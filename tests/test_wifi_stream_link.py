@@ -241,3 +241,24 @@ def test_a_slow_reply_does_not_delay_the_next_command(no_leaks, protocol, firmwa
         link.close()
         srv.close()
         loop.close()
+
+
+def test_twin_world_names_each_robots_protocol_and_radio(no_leaks):
+    from sim_fallback.lab_sim import LabSim, default_world
+    w = default_world(3, 5999)
+    w["robots"][0]["protocol"] = "epuck2-wifi"
+    w["robots"][1].update(protocol="epuck2-wifi", radio="ideal")
+    w["robots"][2]["protocol"] = "epuck1-text"
+    w["wifi_port"] = 0
+    sim = LabSim(w)            # the lab twin: realistic unless the world says otherwise
+    try:
+        sim.start()
+        assert [sim.robots[n].radio.name for n in ("e1", "e2", "e3")] == ["realistic", "ideal", "realistic"]
+        assert sim.ports["e1"].startswith("socket://127.0.0.10:") and sim.ports["e2"].startswith("socket://127.0.0.11:")
+        assert sim.ports["e3"].startswith("/dev/")
+        assert sim.robots["e1"].radio.wifi_period_s == 0.02 and sim.robots["e3"].radio.fragment_bytes
+    finally:
+        sim.close()
+    w["robots"][0]["radio"] = "perfect"
+    with pytest.raises(ValueError, match="radio must be one of"):
+        LabSim(w)
