@@ -96,7 +96,10 @@ def main(argv=None) -> int:
     ap.add_argument("--robots-process", action="store_true",
                     help="serve the virtual robots from a child process (as real robots are "
                          "elsewhere: their radio simulation then does not share the stack's GIL)")
+    ap.add_argument("--nice", type=int, default=0, help="scheduling priority (e.g. -10 on a shared machine)")
     args = ap.parse_args(argv)
+    if args.nice:
+        os.setpriority(os.PRIO_PROCESS, 0, args.nice)
     seconds = 5.0 if args.quick else args.seconds
     period = 1.0 / args.hz
     n_ticks = int(round(seconds * args.hz))

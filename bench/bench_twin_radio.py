@@ -183,6 +183,11 @@ def main(argv=None) -> int:
     ap.add_argument("--goal", type=float, nargs=2, default=(0.65, 0.0))
     ap.add_argument("--drop", help="NAME@AT:FOR -- drop NAME's link AT s into the first trial for FOR s")
     ap.add_argument("--max-trials", type=int, default=100)
+    ap.add_argument("--trial-timeout", type=float, default=240.0,
+                    help="stop a trial that has not delivered after this many seconds")
+    ap.add_argument("--nice", type=int, default=0,
+                    help="scheduling priority of the twin and the server (e.g. -10 on a shared machine: "
+                         "a lab PC runs nothing else)")
     ap.add_argument("--json", help="write the per-trial results here")
     args = ap.parse_args(argv)
     import signal
@@ -190,6 +195,8 @@ def main(argv=None) -> int:
     def _term(*_):
         raise KeyboardInterrupt("SIGTERM")
     signal.signal(signal.SIGTERM, _term)       # so the server child and the twin are closed
+    if args.nice:
+        os.setpriority(os.PRIO_PROCESS, 0, args.nice)       # the server child inherits it
     drop = None
     if args.drop:
         name, rest = args.drop.split("@")
@@ -213,7 +220,7 @@ def main(argv=None) -> int:
             if k:
                 reset_plant(sim)
                 time.sleep(0.5)
-            res = run_trial(c, sim, args.goal, drop if k == 0 else None, 600)
+            res = run_trial(c, sim, args.goal, drop if k == 0 else None, args.trial_timeout)
             results.append(res)
             covered += res["t_end"]
             lost = [e for e in res["events"] if e.startswith("link_lost")]
