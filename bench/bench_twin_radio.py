@@ -78,7 +78,11 @@ def mixed_world(n: int, pose_port: int, radio: str) -> dict:
 
 
 def reset_plant(sim: LabSim) -> None:
-    """Put the twin back to its start (a fresh plant under the same robots)."""
+    """Put the twin back to its start (the twin's own reset where it has one;
+    the server also calls it before every hardware trial)."""
+    if hasattr(sim, "reset"):
+        sim.reset()
+        return
     o = sim.world["object"]
     with sim._lock:
         plant = Plant(sim.arena, sim.obj, tuple(o.get("pose", (0, 0, 0))),
