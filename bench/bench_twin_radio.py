@@ -72,6 +72,7 @@ def mixed_world(n: int, pose_port: int, radio: str) -> dict:
     for i, r in enumerate(w["robots"]):
         r["protocol"] = PROTOCOLS[i % len(PROTOCOLS)]
     w["radio"] = radio
+    w["motor_quantisation"] = True        # the firmware's e-puck1 stepper speeds
     n_wifi = sum(r["protocol"] == "epuck2-wifi" for r in w["robots"])
     w["wifi_port"] = 1000 if port_1000_free(n_wifi) else 0
     return w

@@ -40,6 +40,7 @@ World description (dict or YAML file)::
     radio: realistic                        # ideal | realistic (sim_fallback/radio.py)
     radio_seed: 0
     wifi_port: 1000                         # each WiFi robot on its own 127.0.0.x (0: any free port)
+    motor_quantisation: false               # true: e-puck1 wheels at 10000/floor(10000/v) (the firmware)
 
 Protocols: epuck1-text / epuck1-binary / epuck2 are served on a pty each (as
 ``/dev/rfcommN``); epuck2-wifi robots are TCP servers, the k-th on
@@ -192,8 +193,12 @@ class LabSim:
             # a short command history: a long one (10 robots x 100k entries of
             # small objects) makes the garbage collector freeze the whole twin
             # for ~0.5 s once it is full, which every link sees as lost
+            # e-puck1 speed quantisation (the firmware's stepper timer) only when the
+            # world asks for it: `hil calibrate robots` does not model it yet and
+            # would misread the hidden wheel factors by up to ~4 %
+            quant = bool(r.get("motor_quantisation", self.world.get("motor_quantisation", False)))
             robot = VirtualEpuck(wheels, protocol=FIRMWARE[protocol], name=name, radio=radio,
-                                 history_len=5000)
+                                 history_len=5000, motor_quantisation=quant)
             self.robots[name] = robot
             if protocol == "epuck2-wifi":
                 k = sum(1 for q in self.robots_cfg[:i] if q.get("protocol") == "epuck2-wifi")
