@@ -32,8 +32,15 @@ Public API (what the trial runner uses)::
   again); stop = ``-D 0 0 -E``; keep-alive = ``-b``.
 * ``"epuck2"`` (Bluetooth): the GCtronic cycle ``F7 + 19 B + F8 + 00`` answered
   by the 103-byte sensor packet (the acknowledgement); keep-alive = ``-b``.
-* ``"epuck2-wifi"``: ``0x80, 0x02, 19 B`` answered by the tagged 0x02 sensor
-  packet; keep-alive repeats the last acknowledged speeds.
+* ``"epuck2-wifi"``: ``0x80, 0x02, 19 B``; the robot then streams tagged 0x02
+  sensor packets (tag and body in separate sends) until the connection
+  closes.  The worker parses the stream continuously (never flushes), keeps
+  the latest state with its arrival time (``latest_state()``), judges a
+  command applied when the step counters of two later packets move as the
+  command says (``confirm="state"``; ``"packet"`` = the first packet after
+  the write, for lockstep robots that answer each request once), re-sends a
+  command not shown applied within ``confirm_timeout_s``, and marks the link
+  lost when no packet came for ``timeout_s``.  Keep-alive repeats the speeds.
 
 Semantics:
 
@@ -42,8 +49,12 @@ Semantics:
   dead link never delays the caller or the other links.
 * A command is refused (returns 0) unless the link is ``connected`` and not
   e-stopped: nothing queued while a link is down is ever sent later.
-* An exchange without its acknowledgement within ``timeout_s`` (default
-  0.05 s), or any transport error, marks the link ``lost``; the worker then
+* A newer command handed over while an earlier reply is awaited is written
+  at once (at most 3 outstanding): the robot answers in order, so the older
+  replies are counted off and the newest one acknowledges.
+* An exchange without its acknowledgement within ``timeout_s`` (per-protocol
+  default in :data:`LINK_DEFAULTS`, 0.5 s; counted from the oldest unanswered
+  request), or any transport error, marks the link ``lost``; the worker then
   stops writing, closes the port and reopens it in the background with
   exponential back-off (``backoff_initial_s`` .. ``backoff_max_s``).  A
   reconnection is complete (``connected``) only once a STOP has been sent and
@@ -83,6 +94,29 @@ STATES = ("connecting", "connected", "lost", "closed")
 MAX_STEPS_PER_S = {"epuck1-text": 1000, "epuck1-binary": 1000, "epuck2": 1100,
                    "epuck2-wifi": 1100}
 PYSERIAL_SCHEMES = ("socket", "rfc2217", "loop", "spy", "alt", "hwgrep")
+
+# Per-protocol timing defaults (a robot's lab configuration may override them,
+# see hil.lab_config.LinkTimingModel).  Reasoning:
+# * Bluetooth (e-puck1 SPP, e-puck2 through its ESP32): round trips of 30-70 ms
+#   are ordinary and stalls of a few hundred ms happen (GCtronic's own ROS
+#   driver reads with a 10 s timeout "because of Bluetooth delays"); measured
+#   against a double with a 66 ms sensor period, 50 ms gave 5 reconnects in
+#   8 s, 0.2 s none.  0.5 s is 7x the ordinary p99 and still notices a dead
+#   robot within five 10 Hz ticks (and the deadman, command_ttl_s, is 0.5 s).
+#   The transport is reliable (RFCOMM): a late reply is waited for, never
+#   re-requested, so waiting longer cannot desynchronise.
+# * WiFi (e-puck2): the robot streams a sensor packet every 15-66 ms; the
+#   link is lost when no packet came for 0.5 s (8-30 missed packets); a
+#   command whose effect the stream has not shown within 0.3 s is re-sent.
+# * keep-alive: with no command for 0.5 s the worker polls (battery; WiFi:
+#   the last speeds), so a silent drop is noticed without commands.
+LINK_DEFAULTS = {
+    "epuck1-text": dict(timeout_s=0.5, keepalive_s=0.5),
+    "epuck1-binary": dict(timeout_s=0.5, keepalive_s=0.5),
+    "epuck2": dict(timeout_s=0.5, keepalive_s=0.5),
+    "epuck2-wifi": dict(timeout_s=0.5, keepalive_s=0.5, confirm_timeout_s=0.3),
+}
+_UNSET = object()
 
 
 class LinkError(Exception):
@@ -212,6 +246,25 @@ class SerialTransport:
         except (serial.SerialException, OSError, ValueError, TypeError) as e:
             raise self._err("read from", e) from e
 
+    def read_wake(self, timeout_s: float, wake_fd: int) -> bytes:
+        """Like :meth:`read`, but return early (maybe with b"") when ``wake_fd``
+        becomes readable (a new command for the worker)."""
+        if self._fd is None:
+            return self.read(min(timeout_s, 0.002))
+        try:
+            r, _, _ = select.select([self._fd, wake_fd], [], [], max(0.0, timeout_s))
+        except OSError as e:
+            raise self._err("read from", e) from e
+        if wake_fd in r:
+            try:
+                while os.read(wake_fd, 4096):
+                    pass
+            except (BlockingIOError, OSError):
+                pass
+        if self._fd in r:
+            return self.read(0.0)
+        return b""
+
     def discard_input(self) -> int:
         """Drop whatever has arrived (stale replies, banners); bytes dropped."""
         try:
@@ -262,6 +315,14 @@ class _TextDialect:
     def begin(self, decoder, ex: _Exchange) -> None:
         decoder.reset()
 
+    def more(self, decoder, ex: _Exchange) -> None:
+        """A request written while earlier ones still await their replies."""
+
+    @staticmethod
+    def answers(rep) -> bool:
+        """Whether ``rep`` is some request's reply (not a banner or stray bytes)."""
+        return not isinstance(rep, (C.Banner, C.Stray))
+
     @staticmethod
     def _ack(letter):
         def accept(rep):
@@ -294,6 +355,13 @@ class _BinaryDialect:
     def begin(self, decoder, ex: _Exchange) -> None:
         decoder.reset()
         decoder.expect(ex.chain)
+
+    def more(self, decoder, ex: _Exchange) -> None:
+        decoder.expect(ex.chain)
+
+    @staticmethod
+    def answers(rep) -> bool:
+        return True
 
     @staticmethod
     def _chain_ex(chain, accept) -> _Exchange:
@@ -370,14 +438,26 @@ class EpuckLink:
     :class:`Transport`; it is called again on every reconnection."""
 
     def __init__(self, name: str, protocol: str, connect: Callable[[], Transport], *,
-                 url: str = "", timeout_s: float = 0.05, backoff_initial_s: float = 0.05,
-                 backoff_max_s: float = 1.0, keepalive_s: float | None = 0.5,
+                 url: str = "", timeout_s: float | None = None, backoff_initial_s: float = 0.05,
+                 backoff_max_s: float = 1.0, keepalive_s=_UNSET,
                  max_steps_per_s: int | None = None, max_retries: int = 3,
                  history: int = 1000, inline: bool = False,
-                 command_ttl_s: float | None = 0.5, battery_poll_s: float = 5.0) -> None:
+                 command_ttl_s: float | None = 0.5, battery_poll_s: float = 5.0,
+                 confirm_timeout_s: float | None = None, confirm: str = "state") -> None:
         check_protocol(protocol)
+        defaults = LINK_DEFAULTS[protocol]
+        if timeout_s is None:
+            timeout_s = defaults["timeout_s"]
+        if keepalive_s is _UNSET:
+            keepalive_s = defaults["keepalive_s"]
         if timeout_s <= 0:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
+        if confirm not in ("state", "packet"):
+            raise ValueError(f"confirm must be 'state' or 'packet', got {confirm!r}")
+        # e-puck2 WiFi (threaded worker): the sensor stream is read continuously
+        self.streaming = protocol == "epuck2-wifi" and not inline
+        self.confirm = confirm
+        self.confirm_timeout_s = float(confirm_timeout_s or defaults.get("confirm_timeout_s", timeout_s))
         self.name = name
         self.protocol = protocol
         self.url = url
@@ -422,6 +502,26 @@ class EpuckLink:
         self.inline = bool(inline)
         self._inline_lock = threading.RLock()   # one exchange at a time (e-stop from another thread)
         self._next_connect_t = 0.0
+        self._stream_t0 = time.monotonic()
+        # stream state (e-puck2 WiFi): latest sensor packet and its arrival time
+        self._latest: C.SensorPacket | None = None
+        self._latest_t: float | None = None
+        self._prev_pkt: tuple[float, tuple[int, int]] | None = None
+        self._pkt_times: collections.deque = collections.deque(maxlen=64)
+        self._outstanding: dict | None = None
+        self._last_write_t = time.monotonic()
+        self._last_req = (0, 0)
+        self._wake_r = self._wake_w = None
+        self._ex_job = None
+        self._count["pipelined"] = 0
+        if self.streaming:
+            self._count.update(packets=0, confirmed=0, resent=0, superseded=0, skipped_bytes=0)
+        if not self.inline:
+            # the worker's reads return early when a command arrives, so a new
+            # command is written at once, even while an earlier reply is awaited
+            self._wake_r, self._wake_w = os.pipe()
+            os.set_blocking(self._wake_r, False)
+            os.set_blocking(self._wake_w, False)
         _OPEN_LINKS.add(self)
         if self.inline:
             # No worker: every command is one exchange in the caller's thread.
@@ -461,9 +561,18 @@ class EpuckLink:
             self._last_cmd_t = time.monotonic()
             self._pending = ("drive", self._seq, left, right, self._last_cmd_t)
             self._cv.notify_all()
+            self._wake()
             seq = self._seq
         self._pump()
         return seq
+
+    def _wake(self) -> None:
+        # caller holds self._cv (the pipe is closed under it)
+        if self._wake_w is not None:
+            try:
+                os.write(self._wake_w, b"x")
+            except (BlockingIOError, OSError):
+                pass
 
     def _pump(self) -> None:
         """Inline links: run the pending job now, in the caller's thread."""
@@ -488,6 +597,7 @@ class EpuckLink:
         self._seq += 1
         self._pending = ("stop", self._seq, 0, 0, time.monotonic())
         self._cv.notify_all()
+        self._wake()
         return self._seq
 
     def request_stop(self) -> int:
@@ -554,7 +664,25 @@ class EpuckLink:
                         battery_raw=self._battery_raw,
                         battery_age_s=None if self._battery_t is None else now - self._battery_t,
                         last_speeds=self._speeds, last_error=self._last_error,
+                        timeout_s=self.timeout_s, **self._stream_health(now),
                         **self._count)
+
+    def _stream_health(self, now: float) -> dict:
+        # caller holds self._cv
+        if not self.streaming:
+            return {}
+        ts = list(self._pkt_times)
+        rate = (len(ts) - 1) / (ts[-1] - ts[0]) if len(ts) >= 2 and ts[-1] > ts[0] else None
+        pkt = self._latest
+        return dict(packet_rate_hz=rate,
+                    state_age_s=None if self._latest_t is None else now - self._latest_t,
+                    latest_steps=None if pkt is None else pkt.steps,
+                    confirm_timeout_s=self.confirm_timeout_s)
+
+    def latest_state(self) -> tuple[float, C.SensorPacket] | None:
+        """e-puck2 WiFi: (arrival ``time.monotonic``, latest sensor packet) or None."""
+        with self._cv:
+            return None if self._latest is None else (self._latest_t, self._latest)
 
     def recent_writes(self) -> list[tuple[float, float]]:
         """(command handed over, bytes written) ``time.monotonic`` pairs of the
@@ -569,6 +697,7 @@ class EpuckLink:
             self._closing = True
             self._pending = None
             self._cv.notify_all()
+            self._wake()
         if self.inline:
             self._shutdown()
         elif wait:
@@ -589,6 +718,8 @@ class EpuckLink:
 
     # --------------------------------------------------------------- worker
     def _run(self) -> None:
+        if self.streaming:
+            return self._run_stream()
         backoff = self.backoff_initial_s
         try:
             while not self._closing:
@@ -608,6 +739,234 @@ class EpuckLink:
             raise
         finally:
             self._shutdown()
+
+    # ------------------------------------------------- e-puck2 WiFi stream
+    # The robot streams a sensor packet every loop of its socket task after the
+    # first request (tag and body in two send() calls).  The worker parses the
+    # stream continuously (the decoder is never reset or flushed while the
+    # port is open), keeps the latest state with its arrival time, judges a
+    # command applied from the step counters the stream reports, and marks the
+    # link lost when no packet came for timeout_s.
+    def _run_stream(self) -> None:
+        backoff = self.backoff_initial_s
+        try:
+            while not self._closing:
+                if self._tr is None:
+                    if self._stream_connect():
+                        backoff = self.backoff_initial_s
+                        continue
+                    with self._cv:
+                        self._cv.wait_for(lambda: self._closing, backoff)
+                    backoff = min(backoff * 2, self.backoff_max_s)
+                    continue
+                try:
+                    self._stream_step()
+                except LinkError as e:
+                    self._lose(e)
+        except BaseException as e:          # a bug must not leave a robot driving
+            self._last_error = f"worker crashed: {e!r}"
+            raise
+        finally:
+            self._stream_shutdown()
+
+    def _stream_step(self) -> None:
+        now = time.monotonic()
+        with self._cv:
+            job, wait = self._due_job(now)
+        if job is not None:
+            kind, seq, left, right, t_enq = job
+            if kind == "poll":
+                left, right = self._last_req
+            self._stream_write(kind, seq, left, right, None if kind == "poll" else t_enq)
+            wait = 0.0
+        deadlines = [self._stream_loss_deadline()]
+        o = self._outstanding
+        if o is not None:
+            deadlines.append(o["t_write"] + self.confirm_timeout_s)
+        if wait is not None:
+            deadlines.append(now + wait)
+        timeout = max(0.0, min(deadlines) - time.monotonic())
+        self._stream_read(timeout)
+        now = time.monotonic()
+        if now >= self._stream_loss_deadline():
+            raise LinkTimeout(f"{self.name}: no sensor packet for {self.timeout_s * 1000:.0f} ms")
+        o = self._outstanding
+        if o is not None and now >= o["t_write"] + self.confirm_timeout_s:
+            # not shown applied: send it again (every request carries the actuators)
+            self._count["resent"] += 1
+            self._stream_write(o["kind"], o["seq"], o["left"], o["right"], None, resend=True)
+
+    def _stream_loss_deadline(self) -> float:
+        return max(self._latest_t or 0.0, self._stream_t0) + self.timeout_s
+
+    def _stream_write(self, kind, seq, left, right, t_enq, resend=False) -> None:
+        req = C.WifiRequest(C.WIFI_REQ_SENSORS, C.Actuators(left=left, right=right))
+        data = C.encode_wifi_request(req)
+        t0 = time.monotonic()
+        self._tr.write(data)
+        self._count["exchanges"] += 1
+        self._last_write_t = t0
+        self._last_req = (left, right)
+        if t_enq is not None:
+            self._handoff.add(t0 - t_enq)
+            self._writes.append((t_enq, t0))
+        o = self._outstanding
+        if kind == "poll":
+            return
+        if o is not None and not resend and o["seq"] != seq:
+            self._count["superseded"] += 1
+        if resend and o is not None:
+            o["t_write"] = t0
+            return
+        self._outstanding = dict(kind=kind, seq=seq, left=left, right=right, t_write=t0, t_first=t0)
+
+    def _stream_read(self, timeout_s: float) -> None:
+        tr = self._tr
+        rw = getattr(tr, "read_wake", None)
+        if rw is not None:
+            data = rw(timeout_s, self._wake_r)
+        else:                                 # in-process loopback: poll in short slices
+            data = tr.read(min(timeout_s, 0.002))
+        if not data:
+            return
+        before = self._decoder.skipped_bytes
+        for rep in self._decoder.feed(data):
+            if isinstance(rep, C.SensorPacket):
+                self._on_packet(rep, time.monotonic())
+        self._count["skipped_bytes"] += self._decoder.skipped_bytes - before
+
+    @staticmethod
+    def _wheel_consistent(d: int, v: int, dt: float) -> bool:
+        if v == 0:
+            return abs(d) <= 1
+        if abs(v) * dt < 3:                   # too slow to show within one packet
+            return True
+        return d != 0 and (d > 0) == (v > 0)
+
+    def _on_packet(self, pkt: C.SensorPacket, t: float) -> None:
+        prev = self._prev_pkt
+        self._prev_pkt = (t, pkt.steps)
+        with self._cv:
+            self._latest, self._latest_t = pkt, t
+            self._pkt_times.append(t)
+            self._count["packets"] += 1
+            self._battery_raw, self._battery_t = pkt.battery_raw, t
+            self._last_io = t
+            o = self._outstanding
+            if o is None or t <= o["t_first"]:
+                return
+            if self.confirm == "state":
+                # two packets after the write: the step counters between them
+                # must move as the command says
+                if prev is None or prev[0] <= o["t_first"]:
+                    return
+                dt = t - prev[0]
+                dl = C.wrap_int16(pkt.steps[0] - prev[1][0])
+                dr = C.wrap_int16(pkt.steps[1] - prev[1][1])
+                if not (self._wheel_consistent(dl, o["left"], dt)
+                        and self._wheel_consistent(dr, o["right"], dt)):
+                    return
+            self._outstanding = None
+            self._rtt.add(t - o["t_first"])
+            self._count["acked"] += 1
+            self._count["confirmed"] += 1
+            self._speeds = (o["left"], o["right"])
+            self._acked_seq = max(self._acked_seq, o["seq"])
+            if o["kind"] == "stop":
+                self._count["stops_acked"] += 1
+            self._cv.notify_all()
+
+    def _stream_open(self) -> bool:
+        try:
+            tr = self._connect()
+        except Exception as e:
+            with self._cv:
+                self._count["errors"] += 1
+                self._last_error = f"open failed: {e}"
+                self._set_state("lost")
+            return False
+        self._tr = tr
+        self._decoder = self._dialect.new_decoder()     # fresh port: fresh parser
+        self._prev_pkt = None
+        self._outstanding = None
+        self._stream_t0 = time.monotonic()
+        with self._cv:
+            self._latest = self._latest_t = None
+            self._pkt_times.clear()
+        return True
+
+    def _stream_until_confirmed(self, seq: int, deadline: float) -> bool:
+        while time.monotonic() < deadline:
+            self._stream_read(max(0.0, min(deadline, self._stream_loss_deadline()) - time.monotonic()))
+            if self._acked_seq >= seq:
+                return True
+            now = time.monotonic()
+            if now >= self._stream_loss_deadline():
+                raise LinkTimeout(f"{self.name}: no sensor packet for {self.timeout_s * 1000:.0f} ms")
+            o = self._outstanding
+            if o is not None and now >= o["t_write"] + self.confirm_timeout_s:
+                self._count["resent"] += 1
+                self._stream_write(o["kind"], o["seq"], o["left"], o["right"], None, resend=True)
+        return False
+
+    def _stream_connect(self) -> bool:
+        """Open, send a stop, wait until the stream shows it applied."""
+        if not self._stream_open():
+            return False
+        try:
+            with self._cv:
+                self._seq += 1
+                seq = self._seq
+            self._stream_write("stop", seq, 0, 0, None)
+            if not self._stream_until_confirmed(seq, time.monotonic() + self.timeout_s
+                                                + 2 * self.confirm_timeout_s):
+                raise LinkTimeout(f"{self.name}: stop not shown applied by the sensor stream")
+        except LinkError as e:
+            self._lose(e)
+            return False
+        with self._cv:
+            if self._ever_connected:
+                self._count["reconnects"] += 1
+            self._ever_connected = True
+            self._speeds = (0, 0)
+            self._failed_seq = self._seq
+            self._set_state("connected")
+        return True
+
+    def _stream_shutdown(self) -> None:
+        try:
+            if self._tr is None:
+                self._stream_connect()      # sends a stop and waits for it
+            else:
+                with self._cv:
+                    self._seq += 1
+                    seq = self._seq
+                try:
+                    self._stream_write("stop", seq, 0, 0, None)
+                    if not self._stream_until_confirmed(seq, time.monotonic() + self.timeout_s):
+                        self._last_error = "final stop not shown applied by the sensor stream"
+                except LinkError as e:
+                    self._last_error = f"final stop failed: {e}"
+        except Exception as e:
+            self._last_error = f"final stop failed: {e!r}"
+        finally:
+            tr, self._tr = self._tr, None
+            if tr is not None:
+                try:
+                    tr.close()
+                except Exception:
+                    pass
+            with self._cv:                  # _wake() writes under the same lock
+                for fd in (self._wake_r, self._wake_w):
+                    if fd is not None:
+                        try:
+                            os.close(fd)
+                        except OSError:
+                            pass
+                self._wake_r = self._wake_w = None
+                self._state = "closed"
+                self._cv.notify_all()
+            _OPEN_LINKS.discard(self)
 
     def _connect_once(self) -> bool:
         try:
@@ -641,31 +1000,44 @@ class EpuckLink:
             self._state = state
         self._cv.notify_all()
 
+    def _due_job(self, now: float):
+        """(job, seconds until one may be due); caller holds self._cv."""
+        if self._pending is not None:
+            job, self._pending = self._pending, None
+            return job, 0.0
+        waits = []
+        if self.command_ttl_s is not None and self._speeds_for_deadman() != (0, 0):
+            stale_in = self._last_cmd_t + self.command_ttl_s - now
+            if stale_in <= 0:           # deadman: the loop stopped commanding
+                self._count["deadman_stops"] = self._count.get("deadman_stops", 0) + 1
+                self._last_error = (f"no command for {self.command_ttl_s:.2f} s: "
+                                    "stopped the robot")
+                self._seq += 1
+                self._last_cmd_t = now
+                return ("stop", self._seq, 0, 0, now), 0.0
+            waits.append(stale_in)
+        if self.keepalive_s is not None:
+            if self.streaming:          # WiFi: re-send the current speeds when idle
+                left = self._last_write_t + self.keepalive_s - now
+            else:
+                # poll when idle for keepalive_s, or when a battery reading is due
+                battery_due = -math.inf if self._battery_t is None else self._battery_t + self.battery_poll_s
+                left = min(self._last_io + self.keepalive_s, battery_due) - now
+            if left <= 0:
+                return ("poll", 0, *self._speeds, now), 0.0
+            waits.append(left)
+        return None, (min(waits) if waits else None)
+
+    def _speeds_for_deadman(self):
+        return self._last_req if self.streaming else self._speeds
+
     def _take_job(self):
         with self._cv:
             while not self._closing:
-                if self._pending is not None:
-                    job, self._pending = self._pending, None
+                job, wait = self._due_job(time.monotonic())
+                if job is not None:
                     return job
-                now = time.monotonic()
-                waits = []
-                if self.command_ttl_s is not None and self._speeds != (0, 0):
-                    stale_in = self._last_cmd_t + self.command_ttl_s - now
-                    if stale_in <= 0:           # deadman: the loop stopped commanding
-                        self._count["deadman_stops"] = self._count.get("deadman_stops", 0) + 1
-                        self._last_error = (f"no command for {self.command_ttl_s:.2f} s: "
-                                            "stopped the robot")
-                        self._seq += 1
-                        return ("stop", self._seq, 0, 0, now)
-                    waits.append(stale_in)
-                if self.keepalive_s is not None:
-                    # poll when idle for keepalive_s, or when a battery reading is due
-                    battery_due = -math.inf if self._battery_t is None else self._battery_t + self.battery_poll_s
-                    left = min(self._last_io + self.keepalive_s, battery_due) - now
-                    if left <= 0:
-                        return ("poll", 0, *self._speeds, now)
-                    waits.append(left)
-                self._cv.wait(min(waits) if waits else None)
+                self._cv.wait(wait)
         return None
 
     def _run_job(self, job) -> None:
@@ -677,10 +1049,12 @@ class EpuckLink:
         else:
             ex = self._dialect.poll(self._speeds)
         try:
-            self._exchange(ex, t_enq if kind != "poll" else None)
+            # inline (lockstep) links: exactly one exchange per command, as before
+            self._exchange(ex, t_enq if kind != "poll" else None, job=None if self.inline else job)
         except LinkError as e:
             self._lose(e)
             return
+        kind, seq, left, right, t_enq = self._ex_job or job   # a later command may have been pipelined
         with self._cv:
             if kind != "poll":
                 self._speeds = (left, right)
@@ -712,10 +1086,35 @@ class EpuckLink:
         tr.write(ex.request)
         return t0
 
-    def _exchange(self, ex: _Exchange, t_enqueued: float | None = None):
-        """Write one request and read until it is acknowledged (or raise)."""
+    def _take_pipelined(self):
+        """A pending drive/stop to write now, while earlier replies are awaited."""
+        with self._cv:
+            job = self._pending
+            if job is None or job[0] == "poll" or self._closing:
+                return None
+            self._pending = None
+            return job
+
+    def _read(self, timeout_s: float) -> bytes:
+        tr = self._tr
+        rw = getattr(tr, "read_wake", None)
+        if rw is not None and self._wake_r is not None:
+            return rw(timeout_s, self._wake_r)
+        if self._wake_r is not None:           # no wake-up on this transport: short slices
+            return tr.read(min(timeout_s, 0.003))
+        return tr.read(timeout_s)
+
+    def _exchange(self, ex: _Exchange, t_enqueued: float | None = None, job=None):
+        """Write one request and read until it is acknowledged (or raise).
+
+        With ``job`` (a worker's drive/stop/poll), a newer drive or stop handed
+        over meanwhile is written at once (pipelined, at most 3 outstanding):
+        the robot answers in order, so the replies of the older requests are
+        counted off first and the newest request's reply is its acknowledgement.
+        The loss deadline runs from the oldest unanswered request."""
         tr = self._tr
         self._count["exchanges"] += 1
+        self._ex_job = job
         try:
             t0 = self._send(ex, self._dialect.drain_before_write or self._dirty)
             self._dirty = False
@@ -723,11 +1122,26 @@ class EpuckLink:
                 self._handoff.add(t0 - t_enqueued)
                 self._writes.append((t_enqueued, t0))
             retries = 0
-            deadline = t0 + self.timeout_s
+            outstanding = collections.deque([t0])     # write times, oldest first
             while True:
+                if job is not None and len(outstanding) < 3:
+                    nxt = self._take_pipelined()
+                    if nxt is not None:
+                        kind, _, left, right, t_enq = nxt
+                        ex = self._dialect.drive(left, right) if kind == "drive" else self._dialect.stop()
+                        self._dialect.more(self._decoder, ex)
+                        t0 = time.monotonic()
+                        tr.write(ex.request)
+                        self._handoff.add(t0 - t_enq)
+                        self._writes.append((t_enq, t0))
+                        self._count["exchanges"] += 1
+                        self._count["pipelined"] += 1
+                        outstanding.append(t0)
+                        job = self._ex_job = nxt
+                deadline = outstanding[0] + self.timeout_s
                 # read first: a preempted worker must not time out on a reply
                 # that is already waiting
-                data = tr.read(max(0.0, deadline - time.monotonic()))
+                data = self._read(max(0.0, deadline - time.monotonic()))
                 if not data:
                     if time.monotonic() >= deadline:
                         raise LinkTimeout(f"{self.name}: no acknowledgement within "
@@ -735,6 +1149,10 @@ class EpuckLink:
                     continue
                 for rep in self._decoder.feed(data):
                     self._observe(rep)
+                    if len(outstanding) > 1:           # an older request's reply
+                        if self._dialect.answers(rep):
+                            outstanding.popleft()
+                        continue
                     verdict = ex.accept(rep)
                     if verdict == "ack":
                         now = time.monotonic()
@@ -748,7 +1166,7 @@ class EpuckLink:
                         retries += 1
                         self._count["retries"] += 1
                         t0 = self._send(ex, True)
-                        deadline = t0 + self.timeout_s
+                        outstanding = collections.deque([t0])
                         break
         except LinkError:
             raise
@@ -791,7 +1209,14 @@ class EpuckLink:
                     tr.close()
                 except Exception:
                     pass
-            with self._cv:
+            with self._cv:                  # _wake() writes under the same lock
+                for fd in (self._wake_r, self._wake_w):
+                    if fd is not None:
+                        try:
+                            os.close(fd)
+                        except OSError:
+                            pass
+                self._wake_r = self._wake_w = None
                 self._state = "closed"
                 self._cv.notify_all()
             _OPEN_LINKS.discard(self)
