@@ -142,8 +142,8 @@ def calibrate_images(images, spec: BoardSpec = BoardSpec(), min_views: int = 6,
         Path(i).name if not isinstance(i, np.ndarray) else f"view{k:02d}" for k, i in enumerate(images)]
     it = zip(images, names)
     if progress:
-        from tqdm import tqdm
-        it = tqdm(list(it), desc="detect board", unit="image")
+        from hil.progress import progress_bar
+        it = progress_bar(list(it), desc="detect board", unit="image")
     views, rejected, size = [], [], None
     for item, name in it:
         img = _load(item)

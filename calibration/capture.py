@@ -41,7 +41,7 @@ def capture_views(source=0, spec: BoardSpec = BoardSpec(), n_views: int = 20, ou
     """Capture up to ``n_views`` distinct board views.  ``capture`` may be any
     object with ``read() -> (ok, image)`` (tests inject one).  Returns
     (views, images, coverage)."""
-    from tqdm import tqdm
+    from hil.progress import progress_bar
     cap = capture
     if cap is None:
         cap = cv2.VideoCapture(source)
@@ -57,7 +57,7 @@ def capture_views(source=0, spec: BoardSpec = BoardSpec(), n_views: int = 20, ou
         out_dir.mkdir(parents=True, exist_ok=True)
     views, images, cov = [], [], None
     last_t, frames = -1e9, 0
-    bar = tqdm(total=n_views, desc="board views", unit="view")
+    bar = progress_bar(total=n_views, desc="board views", unit="view")
     try:
         while len(views) < n_views and (max_frames is None or frames < max_frames):
             ok, img = cap.read()

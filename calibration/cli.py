@@ -7,14 +7,16 @@ from __future__ import annotations
 
 import glob
 import math
-import sys
 from pathlib import Path
+
+from hil.cli_args import MAX_ROBOTS, MAX_SEED, id_list, number
 
 from .errors import CalibrationError
 
 __all__ = ["add_calibrate_parser"]
 
 DEFAULT_DIR = Path("out/calibration")
+SEED = number(0, MAX_SEED, integer=True)
 
 
 # ------------------------------------------------------------------ helpers
@@ -42,16 +44,19 @@ def _expand(patterns) -> list[str]:
     return files
 
 
-def _ids(text) -> list[int]:
-    out = []
-    for part in str(text).split(","):
-        part = part.strip()
-        if "-" in part:
-            a, b = part.split("-")
-            out += list(range(int(a), int(b) + 1))
-        elif part:
-            out.append(int(part))
-    return out
+def _intrinsics(path, what: str = "--camera"):
+    """Camera intrinsics from ``path``; a missing or unreadable file is a CalibrationError."""
+    from hil.sources.camera_model import CameraIntrinsics
+    p = Path(path)
+    if not p.is_file():
+        raise CalibrationError(f"{what} {p}: no such file (calibrate the camera first: hil calibrate camera)")
+    try:
+        return CameraIntrinsics.load(p)
+    except CalibrationError:
+        raise
+    except Exception as e:  # noqa: BLE001 - OpenCV / YAML errors of a bad file, shown in one line
+        raise CalibrationError(f"{what} {p}: not a readable camera intrinsics file "
+                               f"({type(e).__name__})") from None
 
 
 def _virtual_camera(arena=(2.0, 2.0), floor_markers=None, seed=0):
@@ -70,7 +75,7 @@ def cmd_camera(args) -> int:
     spec = _board(args)
     truth = None
     if args.virtual:
-        from tqdm import tqdm
+        from hil.progress import progress_bar
         from .board import detect_board
         from .board_render import BoardRenderer, calibration_poses
         cam = _virtual_camera(seed=args.seed)
@@ -79,7 +84,7 @@ def cmd_camera(args) -> int:
         poses = calibration_poses(spec, cam.K, cam.image_size, n=args.virtual, seed=args.seed,
                                   max_tilt_deg=35)
         views, rejected = [], []
-        for k, (rv, tv) in enumerate(tqdm(poses, desc="render + detect", unit="view")):
+        for k, (rv, tv) in enumerate(progress_bar(poses, desc="render + detect", unit="view")):
             v = detect_board(r.render(rv, tv), spec, name=f"virtual{k:02d}")
             (views.append(v) if v else rejected.append(f"virtual{k:02d}"))
         result = calibrate_views(views, cam.image_size, min_views=args.min_views, rejected_images=rejected)
@@ -110,7 +115,6 @@ def cmd_camera(args) -> int:
 
 # -------------------------------------------------------------------- arena
 def cmd_arena(args) -> int:
-    from hil.sources.camera_model import CameraIntrinsics
     from .arena import calibrate_floor_images, save_floor
     from .lab_config import check_arena, floor_markers, load_config, update_config
     cfg = load_config(args.config, missing_ok=True)
@@ -136,16 +140,20 @@ def cmd_arena(args) -> int:
     if args.virtual:
         cam = _virtual_camera((float(a["width_m"]), float(a["height_m"])), markers, args.seed)
         images = [cam.render({}) for _ in range(3)]
-        intr = cam.intrinsics if not args.camera else CameraIntrinsics.load(args.camera)
+        intr = cam.intrinsics if not args.camera else _intrinsics(args.camera)
     else:
         if not args.images:
             raise CalibrationError("give --images FILES (or --virtual)")
-        import cv2
-        images = [cv2.imread(f, cv2.IMREAD_GRAYSCALE) for f in _expand(args.images)]
         cam_file = args.camera or (cfg.camera.intrinsics if cfg.camera else None)
         if not cam_file:
             raise CalibrationError("no camera intrinsics: give --camera FILE or run `hil calibrate camera` first")
-        intr = CameraIntrinsics.load(cam_file)
+        intr = _intrinsics(cam_file, "--camera" if args.camera else f"{args.config}: camera.intrinsics")
+        import cv2
+        files = _expand(args.images)
+        images = [cv2.imread(f, cv2.IMREAD_GRAYSCALE) for f in files]
+        unread = [f for f, im in zip(files, images) if im is None]
+        if unread:
+            raise CalibrationError(f"not an image (cannot be read): {', '.join(unread[:5])}")
     result = calibrate_floor_images(images, markers, intr, dictionary, threshold_mm=args.threshold_mm)
     print(result.report())
     if args.virtual:
@@ -164,12 +172,15 @@ def cmd_arena(args) -> int:
 def cmd_robots(args) -> int:
     from .lab_config import load_config, store_robot_results
     from .robots import RoutinePlan, calibrate_robots
+    if not args.fallback and not args.config:
+        raise CalibrationError("give --config LAB.yaml (the lab's robots, camera and arena) "
+                               "or --fallback (the pymunk fallback, no hardware)")
     if args.fallback:
         from .rig import FallbackRig
         from .rig import HiddenMiscalibration
         hidden = None
         if args.stuck:
-            n = args.robots or 5
+            n = args.robots if args.robots is not None else 5
             hidden = HiddenMiscalibration.random([f"r{i}" for i in range(n)], args.seed, height_m=0.05)
             for nm in args.stuck.split(","):
                 if nm not in hidden.marker_ids:
@@ -184,7 +195,7 @@ def cmd_robots(args) -> int:
                                    "or --fallback")
         from .lab_rig import open_config_rig
         cfg = load_config(args.config)
-        rig = open_config_rig(cfg, marker_ids=_ids(args.marker_ids) if args.marker_ids else None)
+        rig = open_config_rig(cfg, marker_ids=args.marker_ids or None)
         print(f"{args.config}: calibrating {', '.join(rig.robot_names)} through their links and the "
               f"{cfg.pose_source.kind} pose source, one at a time")
     try:
@@ -223,7 +234,7 @@ def cmd_markers(args) -> int:
     out = args.out or str(DEFAULT_DIR / f"{args.kind}_markers")
     if args.kind == "robot":
         from .lab_config import robot_marker_ids
-        ids = _ids(args.ids) if args.ids else (sorted(robot_marker_ids(cfg).values()) if cfg else [])
+        ids = args.ids or (sorted(robot_marker_ids(cfg).values()) if cfg else [])
         if not ids:
             raise CalibrationError("give --ids (e.g. 10-19) or a --config with robot marker ids")
         side = args.side_mm or 1000 * (mk.robot_side_m if mk else 0.045)
@@ -232,7 +243,7 @@ def cmd_markers(args) -> int:
         fms = floor_markers(cfg)
         if args.ids:
             from hil.sources.camera_model import FloorMarker
-            fms = [FloorMarker(i, 0.0, 0.0, math.pi / 2, (args.side_mm or 80) / 1000) for i in _ids(args.ids)]
+            fms = [FloorMarker(i, 0.0, 0.0, math.pi / 2, (args.side_mm or 80) / 1000) for i in args.ids]
         if not fms:
             raise CalibrationError("give --config with arena.floor_markers, or --ids and --side-mm")
         paths = arena_marker_sheets(fms, out, dictionary, page=args.page, dpi=args.dpi)
@@ -243,27 +254,19 @@ def cmd_markers(args) -> int:
 
 
 # ------------------------------------------------------------------- parser
-def _run(func):
-    def wrapped(args) -> int:
-        try:
-            return func(args)
-        except CalibrationError as e:
-            print(f"hil calibrate {args.what}: error: {e}", file=sys.stderr)
-            return 2
-    return wrapped
-
-
 def _board_args(p):
     g = p.add_argument_group("ChArUco board")
     g.add_argument("--squares", default="9x6", help="squares across x down (default 9x6)")
-    g.add_argument("--square-mm", type=float, default=30.0)
-    g.add_argument("--marker-mm", type=float, default=22.0)
+    g.add_argument("--square-mm", type=number(1, 1000, lo_open=False), default=30.0)
+    g.add_argument("--marker-mm", type=number(1, 1000), default=22.0)
     g.add_argument("--dictionary", default="DICT_5X5_100")
     g.add_argument("--legacy", action="store_true", help="board printed with OpenCV < 4.6")
 
 
 def add_calibrate_parser(sub) -> None:
-    """Add ``calibrate`` with its four subcommands to the ``hil`` parser."""
+    """Add ``calibrate`` with its four subcommands to the ``hil`` parser.  A
+    command's CalibrationError is shown as one line with exit status 2 by
+    :func:`hil.cli_args.run_command`."""
     c = sub.add_parser("calibrate", help="camera intrinsics, arena floor, robots, printable marker sheets")
     cs = c.add_subparsers(dest="what", required=True)
 
@@ -271,17 +274,17 @@ def add_calibrate_parser(sub) -> None:
     src = p.add_mutually_exclusive_group()
     src.add_argument("--images", nargs="+", help="image files or glob patterns")
     src.add_argument("--live", metavar="SOURCE", help="camera index or URL for cv2.VideoCapture")
-    src.add_argument("--virtual", type=int, nargs="?", const=18, metavar="N",
+    src.add_argument("--virtual", type=number(1, 200, integer=True), nargs="?", const=18, metavar="N",
                      help="N views rendered by the virtual camera (known ground truth)")
-    p.add_argument("--views", type=int, default=20, help="live: views to capture")
+    p.add_argument("--views", type=number(1, 500, integer=True), default=20, help="live: views to capture")
     p.add_argument("--save-views", metavar="DIR", help="live: save the kept frames here")
-    p.add_argument("--min-views", type=int, default=6)
+    p.add_argument("--min-views", type=number(3, 500, integer=True), default=6)
     p.add_argument("--out", default=str(DEFAULT_DIR / "camera.yaml"), help=".yaml or .json (OpenCV FileStorage)")
     p.add_argument("--config", help="lab configuration YAML to record the file in")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--no-plot", action="store_true")
     _board_args(p)
-    p.set_defaults(func=_run(cmd_camera))
+    p.set_defaults(func=cmd_camera)
 
     p = cs.add_parser("arena", help="floor homography from the surveyed arena markers; arena definition check")
     p.add_argument("--config", required=True, help="lab configuration YAML (arena section)")
@@ -289,32 +292,34 @@ def add_calibrate_parser(sub) -> None:
     p.add_argument("--virtual", action="store_true", help="use a virtual-camera image of the configured arena")
     p.add_argument("--camera", help="intrinsics file (default: the config's camera.intrinsics)")
     p.add_argument("--out", default=str(DEFAULT_DIR / "floor.yaml"))
-    p.add_argument("--threshold-mm", type=float, default=5.0, help="warn above this residual")
+    p.add_argument("--threshold-mm", type=number(0, 1000, lo_open=True), default=5.0,
+                   help="warn above this residual")
     p.add_argument("--check-only", action="store_true", help="only check the arena definition")
     p.add_argument("--init", action="store_true", help="write an example lab configuration to --config")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--no-plot", action="store_true")
-    p.set_defaults(func=_run(cmd_arena))
+    p.set_defaults(func=cmd_arena)
 
     p = cs.add_parser("robots", help="marker id, marker offset / heading offset, wheel factors and axle per robot")
     p.add_argument("--config", help="lab configuration YAML: its robots are driven through their links and "
                                     "watched by its pose source; their calibration is written back")
     p.add_argument("--fallback", action="store_true",
                    help="against the pymunk fallback with hidden miscalibration (no hardware)")
-    p.add_argument("--robots", type=int, default=None, help="fallback: number of robots (default 5)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--robots", type=number(1, MAX_ROBOTS, integer=True), default=None,
+                   help=f"fallback: number of robots, 1 .. {MAX_ROBOTS} (default 5)")
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--stuck", metavar="NAMES", help="fallback: these robots' wheels do not turn (see the error)")
-    p.add_argument("--marker-ids", help="camera: robot marker ids in use, e.g. 10-14 (default markers.robot_ids)")
+    p.add_argument("--marker-ids", type=id_list, help="camera: robot marker ids in use, e.g. 10-14 (default markers.robot_ids)")
     p.add_argument("--quiet", action="store_true")
-    p.set_defaults(func=_run(cmd_robots))
+    p.set_defaults(func=cmd_robots)
 
     p = cs.add_parser("markers", help="printable PDF / PNG sheets at exact size")
     p.add_argument("kind", choices=["robot", "arena", "board"])
-    p.add_argument("--ids", help="marker ids, e.g. 10-19 or 0,1,2,3")
-    p.add_argument("--side-mm", type=float, default=None, help="marker side (robot default 45, arena 80)")
+    p.add_argument("--ids", type=id_list, help="marker ids, e.g. 10-19 or 0,1,2,3")
+    p.add_argument("--side-mm", type=number(1, 1000), default=None, help="marker side (robot default 45, arena 80)")
     p.add_argument("--config", help="take ids / sizes / floor markers from the lab configuration")
     p.add_argument("--out", help="output stem (writes STEM.pdf and STEM_p1.png ...)")
     p.add_argument("--page", default="A4")
-    p.add_argument("--dpi", type=int, default=300)
+    p.add_argument("--dpi", type=number(72, 1200, integer=True), default=300)
     _board_args(p)
-    p.set_defaults(func=_run(cmd_markers), dictionary=None)
+    p.set_defaults(func=cmd_markers, dictionary=None)

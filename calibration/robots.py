@@ -120,8 +120,8 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
     ticks_per_robot = n_spin + 3 * n_pause + 2 * n_str
     bar = None
     if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=ticks_per_robot * len(names), desc="calibrate robots", unit="tick")
+        from hil.progress import progress_bar
+        bar = progress_bar(total=ticks_per_robot * len(names), desc="calibrate robots", unit="tick")
     unassigned = set(rig.candidate_ids)
     results: list[RobotResult] = []
     warnings: list[str] = []

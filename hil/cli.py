@@ -1,14 +1,19 @@
 """The ``hil`` command line."""
 from __future__ import annotations
 
-import argparse
 import signal
 import sys
 from pathlib import Path
 
+from .cli_args import MAX_ROBOTS, MAX_SEED, MAX_TIME_S, Parser, in_file, number, out_dir, run_command
 from .experiments.cli import add_experiment_parser
 from calibration.cli import add_calibrate_parser
 from .grf_server import add_serve_parser
+
+
+SEED = number(0, MAX_SEED, integer=True)
+ROBOTS = number(1, MAX_ROBOTS, integer=True)
+SECONDS = number(0, MAX_TIME_S, lo_open=True)
 
 
 def _raise_interrupt(signum, frame):
@@ -16,12 +21,13 @@ def _raise_interrupt(signum, frame):
 
 
 def _progress_bar(total_s: float, enabled: bool):
-    if not enabled:
+    from .progress import progress_bar
+    bar = progress_bar(total=round(total_s), enabled=enabled, unit="sim-s", desc="trial",
+                       bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} sim-s "
+                                  "[{elapsed}<{remaining}, {rate_fmt}] {postfix}")
+    if bar.disable:
+        bar.close()
         return None, lambda: None
-    from tqdm import tqdm
-    bar = tqdm(total=round(total_s), unit="sim-s", desc="trial", file=sys.stderr,
-               bar_format="{desc}: {percentage:3.0f}%|{bar}| {n:.0f}/{total:.0f} sim-s "
-                          "[{elapsed}<{remaining}, {rate_fmt}] {postfix}")
     state = {"last": 0}
 
     def progress(t: float, dist: float) -> None:
@@ -34,7 +40,7 @@ def _progress_bar(total_s: float, enabled: bool):
 
 
 def cmd_demo(args) -> int:
-    from .scenarios import ScenarioError, get_scenario, list_scenarios
+    from .scenarios import get_scenario, list_scenarios
     from .fallback import run_fallback_trial
     from .trial import TrialOptions
 
@@ -42,28 +48,32 @@ def cmd_demo(args) -> int:
         for name in list_scenarios():
             print(name)
         return 0
-    try:
-        overrides = {"n_robots": args.robots} if args.robots else {}
-        scn = get_scenario(args.scenario, **overrides)
-    except ScenarioError as e:
-        print(f"hil demo: {e}", file=sys.stderr)
-        return 2
-    if args.robots is not None and args.robots < 1:
-        print("hil demo: --robots must be at least 1", file=sys.stderr)
-        return 2
-    out = Path(args.out)
+    overrides = {"n_robots": args.robots} if args.robots is not None else {}
+    scn = get_scenario(args.scenario, **overrides)   # ScenarioError: one line, exit 2
+    out = args.out
     max_time = args.max_time if args.max_time is not None else scn.max_time_s
     progress, close_bar = _progress_bar(max_time, not args.quiet)
     opts = TrialOptions(seed=args.seed, max_time_s=max_time, progress=progress,
                         record_path=None if args.no_record else out / "trial.rrd",
                         poses_csv=None if args.no_record else out / "poses.csv")
-    signal.signal(signal.SIGTERM, _raise_interrupt)
+    runner = {}
+
+    def keep_runner(r, plant, io):
+        runner["r"] = r
     try:
         result = run_fallback_trial(scn, opts, link=args.link, protocol=args.protocol,
-                                    realtime=args.realtime, tracking=args.tracking)
+                                    realtime=args.realtime, tracking=args.tracking,
+                                    runner_hook=keep_runner)
     except KeyboardInterrupt:
         close_bar()
-        print("hil demo: interrupted; every robot was sent stop", file=sys.stderr)
+        # the runner stopped every robot before it let the interrupt through;
+        # its result (ended_by "interrupted") is the summary of what ran
+        partial = getattr(runner.get("r"), "result", None)
+        where = ""
+        if partial is not None:
+            partial.write(out)
+            where = f"; summary in {out / 'summary.json'}"
+        print(f"hil demo: interrupted; every robot was sent stop{where}", file=sys.stderr)
         return 130
     close_bar()
     result.write(out)
@@ -79,26 +89,21 @@ def cmd_demo(args) -> int:
 
 
 def cmd_replay(args) -> int:
-    from .replay import ReplayError, replay
-    from .scenarios import ScenarioError, get_scenario
-    from .sources.motive_csv import MotiveCsvError
+    from .replay import replay
+    from .scenarios import get_scenario
     from .trial import TrialOptions
 
-    path = Path(args.file)
-    if not path.is_file():
-        print(f"hil replay: no such file: {path}", file=sys.stderr)
-        return 2
-    out = Path(args.out)
+    lab = None
+    if args.config is not None:
+        from .lab_config import load_lab_config
+        lab = load_lab_config(args.config)          # LabConfigError: one line, exit 2
+    out = args.out
+    scn = get_scenario(args.scenario)
+    opts = TrialOptions(seed=args.seed, record_path=None if args.no_record else out / "replay.rrd",
+                        max_time_s=args.max_time)
     try:
-        scn = get_scenario(args.scenario)
-        opts = TrialOptions(seed=args.seed, record_path=None if args.no_record else out / "replay.rrd",
-                            max_time_s=args.max_time)
-        signal.signal(signal.SIGTERM, _raise_interrupt)
-        result = replay(path, scn, args.map, opts, closed_loop=args.closed_loop, link=args.link,
-                        protocol=args.protocol)
-    except (ReplayError, ScenarioError, MotiveCsvError) as e:
-        print(f"hil replay: {e}", file=sys.stderr)
-        return 2
+        result = replay(args.file, scn, args.map, opts, closed_loop=args.closed_loop, link=args.link,
+                        protocol=args.protocol, lab=lab)
     except KeyboardInterrupt:
         print("hil replay: interrupted; every robot was sent stop", file=sys.stderr)
         return 130
@@ -106,20 +111,22 @@ def cmd_replay(args) -> int:
     import numpy as np
     np.save(out / "chosen_velocities.npy", np.array(result.chosen_velocities))
     mode = "closed loop" if args.closed_loop else "open loop"
-    print(f"replayed {path.name} ({mode}): {len(result.chosen_velocities)} ticks, "
+    print(f"replayed {args.file.name} ({mode}): {len(result.chosen_velocities)} ticks, "
           f"ended by {result.ended_by}; summary and chosen velocities in {out}")
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="hil", description="GRF cooperative transport: e-puck HIL stack and fallback")
+def build_parser() -> Parser:
+    p = Parser(prog="hil", description="GRF cooperative transport: e-puck HIL stack and fallback")
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="run a fallback trial (pymunk plant) of a named scenario")
     d.add_argument("--scenario", default="real-robot", help="scenario name (see --list)")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--robots", type=int, default=None, help="number of robots (default: the scenario's)")
-    d.add_argument("--out", default="out/demo", help="output folder for summary.json and trial.rrd")
-    d.add_argument("--max-time", type=float, default=None, help="simulated seconds (default: the scenario's)")
+    d.add_argument("--seed", type=SEED, default=0, help=f"0 .. {MAX_SEED}")
+    d.add_argument("--robots", type=ROBOTS, default=None,
+                   help=f"number of robots, 1 .. {MAX_ROBOTS} (default: the scenario's)")
+    d.add_argument("--out", type=out_dir, default="out/demo", help="output folder for summary.json and trial.rrd")
+    d.add_argument("--max-time", type=SECONDS, default=None,
+                   help=f"simulated seconds, (0, {MAX_TIME_S:g}] (default: the scenario's)")
     d.add_argument("--no-record", action="store_true", help="do not write the rerun recording")
     d.add_argument("--list", action="store_true", help="print the scenario names and exit")
     d.add_argument("--link", default="loopback", choices=["loopback", "pty", "tcp", "direct"],
@@ -133,14 +140,18 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=cmd_demo)
 
     r = sub.add_parser("replay", help="replay a recorded Motive CSV through sensing and the controller")
-    r.add_argument("file", help="Motive CSV (e.g. a trial's poses.csv or a real Motive export)")
-    r.add_argument("--map", default=None, help="YAML: recorded body name -> r0, r1, ... / object")
-    r.add_argument("--scenario", default="real-robot", help="arena, object, goal and controller to use")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("file", type=in_file, help="Motive CSV (e.g. a trial's poses.csv or a real Motive export)")
+    r.add_argument("--map", type=in_file, default=None,
+                   help="YAML: recorded rigid body (or bone) name -> r0, r1, ... (or the lab's robot names) / object")
+    r.add_argument("--config", type=in_file, default=None,
+                   help="lab configuration: its arena, object, goal, floor transform and (without --map) body map")
+    r.add_argument("--scenario", default="real-robot",
+                   help="controller and time limit (and, without --config, arena, object and goal)")
+    r.add_argument("--seed", type=SEED, default=0)
     r.add_argument("--closed-loop", action="store_true",
                    help="seed the plant from the first frame and run the trial from there")
-    r.add_argument("--max-time", type=float, default=None, help="closed loop: simulated seconds")
-    r.add_argument("--out", default="out/replay")
+    r.add_argument("--max-time", type=SECONDS, default=None, help="closed loop: simulated seconds")
+    r.add_argument("--out", type=out_dir, default="out/replay")
     r.add_argument("--no-record", action="store_true")
     r.add_argument("--link", default="loopback", choices=["loopback", "pty", "tcp", "direct"])
     r.add_argument("--protocol", default="epuck1-binary", choices=["epuck1-text", "epuck1-binary", "epuck2"])
@@ -151,8 +162,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+def _install_signals(args) -> None:
     if args.command != "serve":
         # Any command may drive robots (demo, replay, calibrate robots --live):
         # termination signals become KeyboardInterrupt, so every `finally`
@@ -164,7 +174,12 @@ def main(argv=None) -> int:
         # background job of a script, nohup): Ctrl-C / SIGINT must still stop
         # the robots.
         signal.signal(signal.SIGINT, signal.default_int_handler)
-    return args.func(args)
+
+
+def main(argv=None) -> int:
+    """Run a command; a bad argument or input file is one line on stderr and
+    exit status 2 (:func:`hil.cli_args.run_command`)."""
+    return run_command(build_parser(), argv, before_run=_install_signals)
 
 
 if __name__ == "__main__":

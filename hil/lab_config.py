@@ -154,6 +154,16 @@ class RobotModel(_Strict):
         return self.rigid_body if self.rigid_body is not None else str(self.marker_id)
 
 
+class FloorTransformModel(_Strict):
+    """Motion capture -> arena floor (see :class:`hil.sources.motive_csv.FloorTransform`):
+    Y-up (Motive's default) or Z-up, then scale, rotation and offset."""
+    up_axis: Literal["Y", "Z"] = "Y"
+    offset_x_m: float = Field(0.0, ge=-100, le=100, allow_inf_nan=False)
+    offset_y_m: float = Field(0.0, ge=-100, le=100, allow_inf_nan=False)
+    rotation_rad: float = Field(0.0, ge=-7, le=7, allow_inf_nan=False)
+    scale: float = Field(1.0, gt=0, le=1000, allow_inf_nan=False)
+
+
 class PoseSourceModel(_Strict):
     kind: Literal["none", "udp-json", "natnet", "camera"] = "none"
     device: Optional[str] = Field(None, max_length=512,
@@ -165,6 +175,8 @@ class PoseSourceModel(_Strict):
                                     description="udp-json: file with the shared key; datagrams must be "
                                                 "signed with it (HMAC-SHA256)")
     stale_after_s: float = Field(0.5, gt=0, le=10)
+    floor_transform: Optional[FloorTransformModel] = Field(
+        None, description="mocap (NatNet, Motive CSV replay): Motive frame -> arena floor")
 
 
 class TwinModel(_Strict):

@@ -14,7 +14,10 @@ from hil.sources.motive_csv import (
     read_motive_metadata, write_motive_csv, yaw_from_euler, yaw_from_quaternion,
 )
 
-TESTDATA = Path(__file__).resolve().parents[2] / "shared" / "testdata" / "motive"
+# ../shared/testdata next to the repository (in a git worktree: /work/shared/testdata)
+TESTDATA = next((p for p in (Path(__file__).resolve().parents[2] / "shared" / "testdata" / "motive",
+                             Path("/work/shared/testdata/motive")) if p.is_dir()),
+                Path(__file__).resolve().parents[2] / "shared" / "testdata" / "motive")
 MOVEMENT = TESTDATA / "motive_1_23_movement_data.csv"
 DECAR = TESTDATA / "motive_1_23_decar.csv"
 needs_real = pytest.mark.skipif(

@@ -256,8 +256,8 @@ def run_sweep(jobs: list[Job], out_dir: Path | str, backend=None, progress: bool
     if progress:
         import sys
 
-        from tqdm import tqdm
-        bar = tqdm(total=len(jobs), initial=outcome.skipped, desc=desc, unit="run", file=sys.stderr,
+        from ..progress import progress_bar
+        bar = progress_bar(total=len(jobs), initial=outcome.skipped, desc=desc, unit="run", file=sys.stderr,
                    dynamic_ncols=True)
     delivered = 0
     t0 = time.perf_counter()

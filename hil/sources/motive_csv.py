@@ -234,6 +234,21 @@ class MotiveMetadata:
     has_timecode: bool
     n_columns: int
     header_lines: int  # number of lines before the first data row
+    bones: tuple[str, ...] = ()   # skeleton bones (Type "Bone"): poses like rigid bodies
+
+    def describe(self) -> str:
+        """What the export holds, in words ("3 rigid bodies (a, b, c), 12 markers")."""
+        def names(ns):
+            shown = ", ".join(ns[:6]) + (", ..." if len(ns) > 6 else "")
+            return f" ({shown})" if ns else ""
+        parts = []
+        for one, many, ns in (("rigid body", "rigid bodies", self.rigid_bodies),
+                              ("bone", "bones", self.bones),
+                              ("rigid-body marker", "rigid-body markers", self.rigid_body_markers),
+                              ("marker", "markers", self.markers)):
+            if ns:
+                parts.append(f"{len(ns)} {one if len(ns) == 1 else many}{names(list(ns))}")
+        return ", ".join(parts) if parts else "no rigid bodies, bones or markers"
 
 
 @dataclass
@@ -285,7 +300,11 @@ class _Header:
         self._lines = lines
 
     def _next(self) -> str | None:
-        line = next(self._lines, None)
+        try:
+            line = next(self._lines, None)
+        except UnicodeDecodeError:
+            raise MotiveCsvError("not a Motive CSV export: not UTF-8 text (a binary file?)",
+                                 self.path) from None
         if line is not None:
             self.lineno += 1
         return line
@@ -411,33 +430,34 @@ class _Header:
         if rot_type and rot_type != "Quaternion" and sorted(rot_type.upper()) != ["X", "Y", "Z"]:
             raise self.err(f"unknown Rotation Type {rot_type!r}", line=1)
 
-        bodies, rbm, mk = [], [], []
+        bodies, bones, rbm, mk = [], [], [], []
         used = set()
         for g in groups:
             t = g.type.lower()
-            if t == "rigid body":
+            if t in ("rigid body", "bone"):
                 name = g.name if g.name not in used else f"{g.name}#{g.id}"
                 used.add(name)
                 for ax in "XYZ":
                     if g.col("Position", ax) is None:
-                        raise self.err(f"rigid body {g.name!r} has no Position {ax} column",
+                        raise self.err(f"{t} {g.name!r} has no Position {ax} column",
                                        line=axis_line, column=min(g.columns.values()) + 1)
                 want = "XYZW" if (rot_type or "Quaternion") == "Quaternion" else "XYZ"
                 if not rot_type:
                     want = "XYZW" if g.col("Rotation", "W") is not None else "XYZ"
                 for ax in want:
                     if g.col("Rotation", ax) is None:
-                        raise self.err(f"rigid body {g.name!r} has no Rotation {ax} column",
+                        raise self.err(f"{t} {g.name!r} has no Rotation {ax} column",
                                        line=axis_line, column=min(g.columns.values()) + 1)
-                bodies.append((name, g))
+                (bodies if t == "rigid body" else bones).append((name, g))
             elif t in _MARKER_TYPES and all(g.col("Position", a) is not None for a in "XYZ"):
                 (rbm if t == "rigid body marker" else mk).append(g)
         if not rot_type:
-            rot_type = "Quaternion" if any(g.col("Rotation", "W") is not None for _, g in bodies) \
+            rot_type = "Quaternion" if any(g.col("Rotation", "W") is not None for _, g in bodies + bones) \
                 else "XYZ"
 
         self.lead = lead
         self.bodies = bodies
+        self.bones = bones
         self.rbm = rbm
         self.mk = mk
         return MotiveMetadata(
@@ -452,7 +472,7 @@ class _Header:
             rigid_bodies=tuple(n for n, _ in bodies),
             rigid_body_markers=tuple(g.name for g in rbm), markers=tuple(g.name for g in mk),
             groups=tuple(groups), has_timecode="timecode" in lead, n_columns=width,
-            header_lines=axis_line)
+            header_lines=axis_line, bones=tuple(n for n, _ in bones))
 
 
 def _open_text(path) -> IO[str]:
@@ -620,8 +640,9 @@ class MotiveCsvSource(PoseSource):
 
     def __init__(self, path: str | os.PathLike, transform: FloorTransform | None = None, *,
                  include_points: bool = False, clock: Clock | None = None, speed: float = 1.0,
-                 chunk_lines: int = 4096):
+                 chunk_lines: int = 4096, include_bones: bool = False):
         self.path = str(path)
+        self.include_bones = include_bones
         self.transform = transform or FloorTransform()
         self.include_points = include_points
         self.clock = clock
@@ -647,7 +668,10 @@ class MotiveCsvSource(PoseSource):
         self._quat = md.rotation_type == "Quaternion"
         cols = [h.lead["frame"], h.lead["time"]]
         self._body_cols = []
-        for _, g in h.bodies:
+        bodies = h.bodies + (h.bones if self.include_bones else [])
+        self._names = tuple(n for n, _ in bodies)
+        self.body_names = self._names   # the bodies of every frame / block, in column order
+        for _, g in bodies:
             rot = [g.col("Rotation", a) for a in ("XYZW" if self._quat else "XYZ")]
             pos = [g.col("Position", a) for a in "XYZ"]
             self._body_cols.append((rot, pos))
@@ -730,7 +754,7 @@ class MotiveCsvSource(PoseSource):
             yaw = np.pi - np.mod(np.pi - yaw, 2 * np.pi)
             x[~ok] = y[~ok] = yaw[~ok] = np.nan
             xs[:, b], ys[:, b], yaws[:, b], valid[:, b] = x, y, yaw, ok
-        blk = PoseBlock(self.metadata.rigid_bodies, frame, t, xs, ys, yaws, valid)
+        blk = PoseBlock(self._names, frame, t, xs, ys, yaws, valid)
         for g in self._point_groups:
             X, Y, Z = (arr[:, p[g.col("Position", a)]] * u for a in "XYZ")
             x, y, _, h = tf.to_floor(X, Y, Z, 0.0)
@@ -750,9 +774,13 @@ class MotiveCsvSource(PoseSource):
             raise RuntimeError("a MotiveCsvSource can be iterated once; open a new one to replay")
         self._started = True
         arrays = self._arrays_fast() if self._numeric_only else self._arrays_exact()
-        for arr in arrays:
-            if len(arr):
-                yield self._block(arr)
+        try:
+            for arr in arrays:
+                if len(arr):
+                    yield self._block(arr)
+        except UnicodeDecodeError:
+            raise MotiveCsvError("the data rows are not UTF-8 text (a binary file?)",
+                                 self.path) from None
 
     def _arrays_exact(self) -> Iterator[np.ndarray]:
         """Chunks parsed line by line from the header's text stream."""
@@ -861,7 +889,7 @@ class MotiveCsvSource(PoseSource):
                 reader.close()
 
     def _frames(self) -> Iterator[Frame]:
-        names = self.metadata.rigid_bodies
+        names = self._names
         clock, speed = self.clock, self.speed
         points = self.include_points
         pose, plain_frame = _new_pose, _new_frame
