@@ -51,9 +51,10 @@ def _robot_role_key(role: str):
 
 
 def load_map(source: str | Path | Mapping | None, recorded_names: list[str],
-             default: Mapping[str, str] | None = None) -> BodyMap:
+             default: Mapping[str, str] | None = None, identity: str = "roles") -> BodyMap:
     """The body map from a YAML file, a mapping, the lab's ``default`` or the
-    recorded names themselves (``r0``.. / ``object``)."""
+    recorded names themselves: ``identity="roles"`` maps the bodies named
+    ``r0``.. and ``object``, ``"all"`` every rigid body (robots by their recorded names)."""
     if isinstance(source, Mapping):
         if len(source) > MAX_MAP_ENTRIES:
             raise ReplayError(f"body map: more than {MAX_MAP_ENTRIES} entries")
@@ -81,11 +82,12 @@ def load_map(source: str | Path | Mapping | None, recorded_names: list[str],
         return bm
     if default:
         return BodyMap.from_dict(dict(default))
-    identity = {n: n for n in recorded_names if n == OBJECT or (n[:1] == "r" and n[1:].isdigit())}
-    if OBJECT not in identity:
+    same = {n: n for n in recorded_names
+            if identity == "all" or n == OBJECT or (n[:1] == "r" and n[1:].isdigit())}
+    if OBJECT not in same:
         raise ReplayError("the recording has no body named 'object': give a --map saying which "
                           f"body is the object (recorded bodies: {', '.join(recorded_names) or 'none'})")
-    return BodyMap.from_dict(identity)
+    return BodyMap.from_dict(same)
 
 
 def robot_roles(body_map: BodyMap, order: list[str] | None = None) -> list[str]:
@@ -134,7 +136,7 @@ def _check_names(path: Path, md: MotiveMetadata, bm: BodyMap) -> None:
 
 def plan_replay(path: str | Path, map_source=None, arena: Arena | None = None,
                 transform: FloorTransform | None = None, default_map: Mapping[str, str] | None = None,
-                robot_order: list[str] | None = None) -> ReplayPlan:
+                robot_order: list[str] | None = None, identity: str = "roles") -> ReplayPlan:
     """Check a recording, its map and (with ``arena``) every mapped pose before
     a replay; ReplayError / MotiveCsvError (one line) on any problem."""
     path = Path(path)
@@ -147,7 +149,7 @@ def plan_replay(path: str | Path, map_source=None, arena: Arena | None = None,
     if map_source is None and default_map is None and not md.rigid_bodies:
         raise ReplayError(f"{path}: holds only skeleton data ({md.describe()}); give a --map "
                           "naming the bones that are the robots and the object")
-    bm = load_map(map_source, list(md.rigid_bodies), default_map)
+    bm = load_map(map_source, list(md.rigid_bodies), default_map, identity)
     if OBJECT not in bm.roles:
         raise ReplayError(f"body map: no body is mapped to 'object' (map: {bm.as_dict()})")
     robots = robot_roles(bm, robot_order)

@@ -147,6 +147,10 @@ class TrialRequest(BaseModel):
     link: Literal["direct", "loopback"] = "loopback"
     replay_of: Optional[StrictInt] = Field(None, ge=1, le=2**31 - 1)
     recording: Optional[str] = Field(None, pattern=r"^[A-Za-z0-9_-]{1,64}\.csv$")
+    body_map: Optional[dict[Annotated[str, Field(min_length=1, max_length=64)],
+                            Annotated[str, Field(pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,31}$")]]] = Field(
+        None, min_length=1, max_length=65,
+        description="replay: recorded rigid body (or bone) name -> robot name / 'object', as `hil replay --map`")
     record_rrd: StrictBool = True
     start: StrictBool = False
 
@@ -549,9 +553,11 @@ def child_main(spec: dict, out_q, ctrl) -> None:
                 return f
         else:
             from .sources.motive_csv import MotiveCsvSource
-            src = MotiveCsvSource(spec["replay_csv"])
+            from .sources.base import BodyMap
+            bm = spec.get("body_map")
+            src = MotiveCsvSource(spec["replay_csv"], include_bones=bool(bm))
             closers.append(src.close)
-            it = iter(src)
+            it = iter(src) if not bm else map(BodyMap.from_dict(bm).apply, src)
             names = spec["robot_names"]
             io = NullIO(len(names))
             clock = PacedSimClock(0.1, None, spec.get("realtime_factor"))
@@ -748,18 +754,13 @@ class TrialManager:
                 replay_csv = self.uploads_dir() / req.recording
             if not replay_csv.is_file():
                 raise Invalid(f"replay: no pose recording at {replay_csv.name}")
-            try:
-                from .sources.motive_csv import MotiveCsvSource
-                with MotiveCsvSource(str(replay_csv)) as s:
-                    bodies = [b for b in s.metadata.rigid_bodies] if hasattr(s.metadata, "rigid_bodies") \
-                        else None
-            except Exception as e:
-                raise Invalid(f"replay: the recording cannot be read: {e}") from None
-            if not bodies:
-                raise Invalid("replay: the recording names no rigid bodies")
-            names = [b for b in bodies if b != "object"]
-            if "object" not in bodies or not names:
-                raise Invalid("replay: the recording needs an 'object' body and at least one robot")
+            from .replay import ReplayError, plan_replay
+            from .sources.motive_csv import MotiveCsvError
+            try:   # the same checks as `hil replay --map` (names, roles, poses inside the arena)
+                plan = plan_replay(replay_csv, req.body_map, scn.arena, identity="all")
+            except (ReplayError, MotiveCsvError) as e:
+                raise Invalid(f"replay: {e}".replace(str(replay_csv.parent) + "/", "")) from None
+            names = plan.robots
             scn = replace(scn, n_robots=len(names))
         record = req.model_dump(mode="json")
         if req.start:
@@ -1035,7 +1036,8 @@ class TrialManager:
                 "parent_pid": os.getpid(),
                 "record_path": str(h.dir / "trial.rrd") if h.req.record_rrd else None,
                 "link": h.req.link, "realtime_factor": h.req.realtime_factor,
-                "replay_csv": h.extra.get("replay_csv"), "robot_names": h.robot_names}
+                "replay_csv": h.extra.get("replay_csv"), "robot_names": h.robot_names,
+                "body_map": h.req.body_map}
         try:
             h.open_csv(h.robot_names)
             proc = self._ctx.Process(target=child_main, args=(spec, out_q, child), daemon=True,

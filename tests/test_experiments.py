@@ -104,7 +104,7 @@ def test_parse_settings_types_and_sections():
     ("n_proposals=2.5", "--set n_proposals: expected an integer"),
     ("saturation=l2", "--set saturation: must be one of linf, euclidean"),
     ("neighbour_velocities=psychic", "--set neighbour_velocities: must be one of"),
-    ("horizon_s=-1", "horizon_s must be positive"),
+    ("horizon_s=-1", "--set horizon_s: must be in (0, 10], got -1.0"),
     ("stop_on_delivery=maybe", "--set stop_on_delivery: expected true or false"),
     ("trial.seed=3", "unknown key 'seed' in trial"),
     ("physics.dt=1", "unknown section 'physics'"),

@@ -6,6 +6,7 @@ import signal
 import sys
 from pathlib import Path
 
+from ..cli_args import out_dir
 from .spec import ExperimentError, experiments, merge_settings, parse_settings, variant_label
 
 DEFAULT_OUT = Path("out/experiments")
@@ -20,8 +21,8 @@ def _positive_int(text: str) -> int:
         v = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}")
+    if not 1 <= v <= 100_000:
+        raise argparse.ArgumentTypeError(f"expected an integer in [1, 100000], got {text!r}")
     return v
 
 
@@ -34,7 +35,7 @@ def _sweep_options() -> argparse.ArgumentParser:
                    help="local process pool, or Ray (pip install 'grf-hil[ray]')")
     p.add_argument("--ray-address", default=None,
                    help="Ray cluster to join (auto, ray://head:10001); default: a private local instance")
-    p.add_argument("--out", default=None, help="results folder (default out/experiments/NAME)")
+    p.add_argument("--out", type=out_dir, default=None, help="results folder (default out/experiments/NAME)")
     p.add_argument("--set", dest="settings", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
                    help="override a controller (GRFParams), plant (PlantSettings) or trial option, "
                         "e.g. saturation=euclidean traction_force_n=1.2 max_time_s=600; "
@@ -109,9 +110,17 @@ def _finish(prog: str, outcome, out: Path) -> int | None:
     return None
 
 
+def _report(prog: str, out: Path) -> None:
+    from .report import write_report
+    kept: list[Path] = []
+    print(f"report: {write_report(out, kept=kept)}")
+    for p in kept:
+        print(f"{prog}: kept {p} as it is: some of its runs' traces are missing", file=sys.stderr)
+
+
 def cmd_experiment_run(args) -> int:
     from .runner import plan_jobs, iter_rows
-    from .report import condition_stats, stats_table, write_report
+    from .report import condition_stats, stats_table
     from .spec import variant_hash
     prog = f"hil experiment {args.experiment}"
     try:
@@ -134,12 +143,12 @@ def cmd_experiment_run(args) -> int:
           f"{outcome.skipped} already recorded, {outcome.completed} run now in {outcome.wall_time_s:.1f} s")
     print(stats_table(condition_stats(rows, args.experiment)))
     if not args.no_report:
-        print(f"report: {write_report(out)}")
+        _report(prog, out)
     return 1 if outcome.errors else 0
 
 
 def cmd_experiment_compare(args) -> int:
-    from .report import compare_rows, comparison_table, write_report
+    from .report import compare_rows, comparison_table
     from .runner import ResultStore, iter_rows, plan_jobs
     from .spec import effective_config, variant_hash
     prog = f"hil experiment compare {args.experiment}"
@@ -172,16 +181,22 @@ def cmd_experiment_compare(args) -> int:
           f"({outcome.skipped} runs already recorded, {outcome.completed} run now)")
     print(comparison_table(compare_rows(pick(base), pick(var), args.experiment)))
     if not args.no_report:
-        print(f"report: {write_report(out)}")
+        _report(prog, out)
     return 1 if outcome.errors else 0
 
 
 def cmd_experiment_report(args) -> int:
-    from .report import write_report
+    from .report import unredrawable_plots, write_report
     from .runner import RUNS_FILE
     d = Path(args.dir)
     if not (d / RUNS_FILE).exists():
-        print(f"hil experiment report: no {RUNS_FILE} in {d}", file=sys.stderr)
-        return 2
+        raise ExperimentError(f"no {RUNS_FILE} in {d}")
+    if not args.no_plots:
+        bad = unredrawable_plots(d)
+        if bad:
+            png, n = bad[0]
+            more = f" (and {len(bad) - 1} more plots)" if len(bad) > 1 else ""
+            raise ExperimentError(f"will not overwrite {png}{more}: {n} of its runs' traces are missing "
+                                  f"(no {d / 'traces'}?); use --no-plots to rewrite report.md only")
     print(write_report(d, plots=not args.no_plots))
     return 0

@@ -212,14 +212,46 @@ def plot_experiment(groups: dict[str, list[dict]], path: Path, title: str) -> Pa
 
 
 # ------------------------------------------------------------------ report
-def write_report(out_dir: Path | str, plots: bool = True) -> Path:
-    """(Re)generate ``report.md`` (and the PNGs) from the results folder."""
-    store = ResultStore(out_dir)
-    rows = store.rows()
+def _plot_name(exp: str, vh: str) -> str:
+    return f"{exp}.png" if vh == DEFAULT_HASH else f"{exp}-{vh}.png"
+
+
+def _groups(rows: list[dict]) -> dict[tuple[str, str], list[dict]]:
     groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
-    settings_of: dict[str, dict] = {}
     for r in rows:
         groups[(r["experiment"], r["variant_hash"])].append(r)
+    return groups
+
+
+def _missing_traces(store: ResultStore, rows: list[dict]) -> int:
+    """Rows whose recorded trace file is not there (e.g. a folder committed without traces/)."""
+    return sum(1 for r in rows if r.get("trace") and not (store.dir / r["trace"]).is_file())
+
+
+def unredrawable_plots(out_dir: Path | str) -> list[tuple[Path, int]]:
+    """Existing plots of a results folder that cannot be redrawn as they are:
+    (plot, number of runs whose trace is missing)."""
+    store = ResultStore(out_dir)
+    out = []
+    for (exp, vh), rs in _groups(store.rows()).items():
+        png = store.dir / _plot_name(exp, vh)
+        n = _missing_traces(store, rs)
+        if n and png.exists():
+            out.append((png, n))
+    return out
+
+
+def write_report(out_dir: Path | str, plots: bool = True, kept: list[Path] | None = None) -> Path:
+    """(Re)generate ``report.md`` (and the PNGs) from the results folder.
+
+    A plot whose runs' traces are missing is never redrawn (it would lose
+    data): the existing PNG is kept and linked, and appended to ``kept``.
+    With ``plots=False`` existing PNGs are linked, none is drawn."""
+    store = ResultStore(out_dir)
+    rows = store.rows()
+    groups = _groups(rows)
+    settings_of: dict[str, dict] = {}
+    for r in rows:
         settings_of.setdefault(r["variant_hash"], json.loads(r.get("variant") or "{}"))
     order = list(experiments())
     keys = sorted(groups, key=lambda k: (order.index(k[0]) if k[0] in order else len(order), k[0],
@@ -243,12 +275,16 @@ def write_report(out_dir: Path | str, plots: bool = True) -> Path:
         if max_times:
             md += ["Time limit per run: " + ", ".join(f"{m:.0f} s" for m in max_times) + ".", ""]
         md += [stats_table(st), ""]
-        if plots:
+        name = _plot_name(exp, vh)
+        if (not plots or _missing_traces(store, rs)) and (store.dir / name).exists():
+            if plots and kept is not None:
+                kept.append(store.dir / name)
+            md += [f"![{exp}, {label}]({name})", ""]
+        elif plots:
             by_cond = defaultdict(list)
             for r in sorted(rs, key=lambda r: int(r["run"])):
                 by_cond[r["condition"]].append(store.trace(r))
             by_cond = {c: by_cond[c] for c in _ordered_conditions(exp, rs)}
-            name = f"{exp}.png" if vh == DEFAULT_HASH else f"{exp}-{vh}.png"
             p = plot_experiment(by_cond, store.dir / name, f"{exp} ({label})")
             if p is not None:
                 md += [f"![{exp}, {label}]({name})", ""]

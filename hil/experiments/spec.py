@@ -80,6 +80,52 @@ _CHOICES = {("trial", "neighbour_velocities"): ("commanded", "estimated"),
             ("controller", "saturation"): ("linf", "euclidean")}
 
 
+# Bounds of every numeric ``--set`` key: (low, high, low open, high open).
+# A run with a value outside them is refused before anything runs (a run with
+# max_time_s = -1 would otherwise be recorded as a 0 % success).
+_BOUNDS: dict[tuple[str, str], tuple[float, float, bool, bool]] = {
+    ("controller", "sensing_radius_m"): (0.0, 5.0, True, False),
+    ("controller", "horizon_s"): (0.0, 10.0, True, False),
+    ("controller", "safezone_m"): (0.0, 2.0, False, False),
+    ("controller", "vmax_mps"): (0.0, 1.0, True, False),
+    ("controller", "mass"): (0.0, 1e6, True, False),
+    ("controller", "n_proposals"): (1, 1000, False, False),
+    ("controller", "proposal_std_mps"): (0.0, 1.0, True, False),
+    ("controller", "keep_from"): (0.0, 1.0, False, True),
+    ("controller", "temperature"): (0.0, 1e6, True, False),
+    ("controller", "rho"): (0.0, 1.0, False, False),
+    ("controller", "grad_saturation"): (0.0, 1e6, True, False),
+    ("controller", "lost_energy"): (0.0, 1e9, False, False),
+    ("controller", "push_goal_margin_m"): (0.0, 1.0, False, False),
+    ("plant", "physics_dt_s"): (0.0, 0.1, True, False),
+    ("plant", "traction_force_n"): (0.0, 100.0, True, False),
+    ("plant", "traction_torque_nm"): (0.0, 10.0, True, False),
+    ("plant", "robot_object_friction"): (0.0, 5.0, False, False),
+    ("plant", "robot_robot_friction"): (0.0, 5.0, False, False),
+    ("plant", "wall_friction"): (0.0, 5.0, False, False),
+    ("plant", "wall_radius_m"): (0.0, 0.1, True, False),
+    ("plant", "solver_iterations"): (1, 1000, False, False),
+    ("plant", "gravity_mps2"): (0.0, 100.0, True, False),
+    ("trial", "max_time_s"): (0.0, 86_400.0, True, False),
+    ("trial", "stale_after_s"): (0.0, 10.0, True, False),
+    ("trial", "poses_csv_decimals"): (1, 12, False, False),
+}
+
+
+def bounds_of(section: str, name: str) -> tuple[float, float, bool, bool] | None:
+    return _BOUNDS.get((section, name))
+
+
+def _check_bounds(key: str, section: str, name: str, value) -> None:
+    b = _BOUNDS.get((section, name))
+    if b is None or value is None or isinstance(value, (bool, str)):
+        return
+    lo, hi, lo_open, hi_open = b
+    if value < lo or value > hi or (lo_open and value == lo) or (hi_open and value == hi):
+        raise ExperimentError(f"--set {key}: must be in {'(' if lo_open else '['}{lo:g}, {hi:g}"
+                              f"{')' if hi_open else ']'}, got {value!r}")
+
+
 def _fields(section: str) -> dict[str, object]:
     cls = SECTIONS[section]
     hints = typing.get_type_hints(cls)
@@ -162,6 +208,7 @@ def parse_settings(items: typing.Iterable[str]) -> dict[str, dict[str, object]]:
                     f"{s}: {', '.join(k)}" for s, k in settable_keys().items()))
         section = sections[0]
         value = _parse_value(key, text, _fields(section)[name])
+        _check_bounds(key, section, name, value)
         choices = _CHOICES.get((section, name))
         if choices and value not in choices:
             raise ExperimentError(f"--set {key}: must be one of {', '.join(choices)}, got {value!r}")
