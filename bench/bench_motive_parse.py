@@ -1,17 +1,32 @@
-"""Motive CSV parse speed with 10 rigid bodies.
+"""Motive CSV parse speed on narrow and wide exports.
 
-Generates a synthetic Motive 1.23 export (default 200k frames, 10 rigid bodies,
-some blank cells) in a temporary directory, then times, over repeated runs:
+Times, over repeated runs (median), file -> per-body (x, y, yaw, valid) numpy
+arrays streamed in chunks (``MotiveCsvSource.iter_blocks``), on:
 
-* blocks: file -> per-body (x, y, yaw, valid) numpy arrays, streamed in chunks
-  (``MotiveCsvSource.iter_blocks``) -- the figure the goal applies to;
-* frames: file -> ``Frame`` objects with ``BodyPose`` per body (reported; the
-  Python object construction costs more than the parse).
+* ``narrow``: a synthetic 1.23 export of 10 rigid bodies (82 columns, some
+  blank cells), header by :class:`MotiveCsvWriter`;
+* ``wide``: a synthetic 1.23 export laid out like a marker-heavy Motive take:
+  4 rigid bodies each with 4 rigid-body markers (position + marker quality)
+  and 4 labelled markers, plus 10 unlabelled markers that come and go (blank
+  cells), 176 columns.  Timed twice: poses only (the default; every column is
+  still tokenised) and ``include_points=True`` (every marker parsed too); and
+  as a short take (2379 frames, like the real 177-column export of the issue,
+  20 passes per run: the cost of opening a file counts);
+* ``real``: /work/shared/testdata/motive/motive_1_23_decar.csv (a real
+  marker-heavy export), when present (repeated to 20 passes per run, it is
+  short);
+* and, for reference, file -> ``Frame`` objects on the narrow file.
 
-Goal: blocks >= 100,000 frames/s (median).  Exits 1 when the goal is missed.
+Goal: the poses figures (narrow, wide, real) >= 100,000 frames/s (median);
+the wide file with every marker parsed is reported beside them.  Two figures
+per line: by wall clock, and per second of CPU time used by this process (all
+its threads: Arrow's and the prefetch worker).  On the shared 2-core machine
+wall-clock figures depend on what else runs (the load average is printed);
+the CPU figure is what the parse costs, so by default the goal is judged on it
+(``--clock wall`` judges the wall-clock figures).  Exits 1 when a goal is missed.
 
     python bench/bench_motive_parse.py            # 200k frames, 5 runs
-    python bench/bench_motive_parse.py --quick    # 20k frames, 3 runs
+    python bench/bench_motive_parse.py --quick    # 40k frames, 3 runs
 """
 from __future__ import annotations
 
@@ -29,13 +44,14 @@ import numpy as np
 from hil.sources.motive_csv import MotiveCsvSource, MotiveCsvWriter
 
 GOAL_FPS = 100_000
+REAL_WIDE = Path("/work/shared/testdata/motive/motive_1_23_decar.csv")
 
 
 def make_file(path: Path, n_frames: int, n_bodies: int, seed: int = 0,
               chunk: int = 20_000) -> None:
-    """Write the synthetic export: header by :class:`MotiveCsvWriter`, data rows
-    vectorised (the same cells ``write_frame`` writes: 6 decimals, blank cells for
-    lost bodies, CRLF), ``chunk`` rows at a time."""
+    """Write the narrow synthetic export: header by :class:`MotiveCsvWriter`,
+    data rows vectorised (the same cells ``write_frame`` writes: 6 decimals,
+    blank cells for lost bodies, CRLF), ``chunk`` rows at a time."""
     rng = np.random.default_rng(seed)
     names = [f"robot{k}" for k in range(n_bodies - 1)] + ["object"]
     xy = rng.uniform(-1, 1, size=(n_bodies, 2))
@@ -71,59 +87,163 @@ def make_file(path: Path, n_frames: int, n_bodies: int, seed: int = 0,
         w.close()
 
 
-def time_blocks(path: Path) -> tuple[float, int]:
-    t0 = time.perf_counter()
+def wide_layout(n_bodies: int = 4, rb_markers: int = 4, unlabelled: int = 10):
+    """(type, name, id, kind, axis) per column after Frame, Time: like a Motive
+    1.23 export with markers (rigid bodies, their rigid-body markers with a
+    Marker Quality column, their labelled markers, unlabelled markers)."""
+    cols = []
+    for b in range(n_bodies):
+        name, gid = f"Robot{b + 1}", f"{b + 1}"
+        cols += [("Rigid Body", name, gid, "Rotation", a) for a in "XYZW"]
+        cols += [("Rigid Body", name, gid, "Position", a) for a in "XYZ"]
+        cols += [("Rigid Body", name, gid, "Mean Marker Error", "")]
+        for m in range(rb_markers):
+            mn = f"{name}:Marker{m + 1}"
+            cols += [("Rigid Body Marker", mn, gid, "Position", a) for a in "XYZ"]
+            cols += [("Rigid Body Marker", mn, gid, "Marker Quality", "")]
+    for b in range(n_bodies):
+        for m in range(rb_markers):
+            cols += [("Marker", f"Robot{b + 1}:Marker{m + 1}", f"{b + 1}", "Position", a) for a in "XYZ"]
+    for u in range(unlabelled):
+        cols += [("Marker", f"Unlabeled {1000 + u}", f"{1000 + u}", "Position", a) for a in "XYZ"]
+    return cols
+
+
+def make_wide_file(path: Path, n_frames: int, seed: int = 0, block: int = 4000) -> int:
+    """Write the wide synthetic export; returns its number of columns.  Values:
+    6 decimals; the rigid bodies lost in 0.2 % of rows, each unlabelled marker
+    blank in about half of them.  ``block`` distinct rows are repeated with
+    fresh frame numbers and times (the parse cost is the same; writing stays fast)."""
+    rng = np.random.default_rng(seed)
+    cols = wide_layout()
+    n = len(cols)
+    eol = "\r\n"
+    kinds = np.array([c[3] for c in cols])
+    types = np.array([c[0] for c in cols])
+    vals = rng.uniform(-2.0, 2.0, size=(block, n))
+    rot = np.flatnonzero((types == "Rigid Body") & (kinds == "Rotation"))
+    q = rng.normal(size=(block, len(rot) // 4, 4))
+    q /= np.linalg.norm(q, axis=2, keepdims=True)
+    vals[:, rot] = q.reshape(block, -1)
+    vals[:, kinds == "Marker Quality"] = rng.uniform(0.9, 1.0, size=(block, int((kinds == "Marker Quality").sum())))
+    vals[:, kinds == "Mean Marker Error"] = rng.uniform(0, 1e-3, size=(block, int((kinds == "Mean Marker Error").sum())))
+    text = np.char.mod("%.6f", vals).astype(object)
+    unl = np.flatnonzero(np.char.startswith(np.array([c[1] for c in cols]), "Unlabeled"))
+    for j in range(0, len(unl), 3):                        # a marker is blank as a whole
+        gone = rng.random(block) < 0.5
+        text[np.ix_(gone, unl[j:j + 3])] = ""
+    rb = np.flatnonzero(types == "Rigid Body")
+    for j in range(0, len(rb), 8):
+        lost = rng.random(block) < 0.002
+        text[np.ix_(lost, rb[j:j + 8])] = ""
+    rows = [",".join(r) for r in text]
+    hdr = [",".join(["Format Version", "1.23", "Take Name", "wide", "Take Notes", "", "Capture Frame Rate",
+                     "120.000000", "Export Frame Rate", "120.000000", "Capture Start Time",
+                     "2026-01-01 12.00.00.000 PM", "Total Frames in Take", str(n_frames),
+                     "Total Exported Frames", str(n_frames), "Rotation Type", "Quaternion", "Length Units",
+                     "Meters", "Coordinate Space", "Global"]), "",
+           ",Type," + ",".join(c[0] for c in cols),
+           ",Name," + ",".join(c[1] for c in cols),
+           ",ID," + ",".join(c[2] for c in cols),
+           ",," + ",".join(c[3] for c in cols),
+           "Frame,Time (Seconds)," + ",".join(c[4] for c in cols)]
+    with open(path, "w", newline="") as f:
+        f.write(eol.join(hdr) + eol)
+        for start in range(0, n_frames, block):
+            k = min(block, n_frames - start)
+            f.write("".join(f"{start + i},{(start + i) / 120.0:.6f},{rows[i]}{eol}" for i in range(k)))
+    return n + 2
+
+
+def time_blocks(path: Path, include_points: bool = False, passes: int = 1) -> tuple[float, float, int]:
+    """(wall s, CPU s of this process (all its threads), frames) of ``passes`` parses."""
+    t0, c0 = time.perf_counter(), time.process_time()
     n = 0
-    with MotiveCsvSource(path) as src:
-        for blk in src.iter_blocks():
-            n += len(blk)
-    return time.perf_counter() - t0, n
+    for _ in range(passes):
+        with MotiveCsvSource(path, include_points=include_points) as src:
+            for blk in src.iter_blocks():
+                n += len(blk)
+    return time.perf_counter() - t0, time.process_time() - c0, n
 
 
-def time_frames(path: Path) -> tuple[float, int]:
-    t0 = time.perf_counter()
+def time_frames(path: Path) -> tuple[float, float, int]:
+    t0, c0 = time.perf_counter(), time.process_time()
     n = 0
     with MotiveCsvSource(path) as src:
         for _ in src:
             n += 1
-    return time.perf_counter() - t0, n
+    return time.perf_counter() - t0, time.process_time() - c0, n
+
+
+def measure(label: str, fn, runs: int, expect: int) -> tuple[float, float]:
+    """Median frames/s over ``runs`` (after a warm-up run): (by wall clock, by CPU time)."""
+    fn()   # warm-up (imports, page cache)
+    wall, cpu = [], []
+    for _ in range(runs):
+        dw, dc, n = fn()
+        assert n == expect, (label, n, expect)
+        wall.append(n / dw)
+        cpu.append(n / max(dc, 1e-9))
+    mw, mc = statistics.median(wall), statistics.median(cpu)
+    print(f"{label:<34} median {mw:>10,.0f} frames/s wall, {mc:>10,.0f} frames/CPU-s  "
+          f"[wall {', '.join(f'{v:,.0f}' for v in wall)}]")
+    return mw, mc
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="20k frames, 3 runs")
+    ap.add_argument("--quick", action="store_true", help="40k frames, 3 runs")
     ap.add_argument("--frames", type=int, default=None)
-    ap.add_argument("--bodies", type=int, default=10)
+    ap.add_argument("--bodies", type=int, default=10, help="narrow file: rigid bodies")
     ap.add_argument("--runs", type=int, default=None)
+    ap.add_argument("--clock", choices=["cpu", "wall"], default="cpu",
+                    help="which figure the goal is judged on (default cpu: see the module docstring)")
     args = ap.parse_args(argv)
-    n_frames = args.frames or (20_000 if args.quick else 200_000)
+    n_frames = args.frames or (40_000 if args.quick else 200_000)
     runs = args.runs or (3 if args.quick else 5)
 
+    results: dict[str, tuple[float, float]] = {}
+    import os
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     with tempfile.TemporaryDirectory() as d:
-        path = Path(d) / "bench.csv"
+        narrow, wide = Path(d) / "narrow.csv", Path(d) / "wide.csv"
         t0 = time.perf_counter()
-        make_file(path, n_frames, args.bodies)
-        size_mb = path.stat().st_size / 1e6
-        print(f"synthetic export: {n_frames} frames x {args.bodies} rigid bodies, "
-              f"{size_mb:.1f} MB, written in {time.perf_counter() - t0:.1f} s")
-        blk = []
-        for _ in range(runs):
-            dt, n = time_blocks(path)
-            assert n == n_frames, (n, n_frames)
-            blk.append(n / dt)
-        frm = []
-        for _ in range(max(1, runs // 2)):
-            dt, n = time_frames(path)
-            assert n == n_frames
-            frm.append(n / dt)
-    med_b, med_f = statistics.median(blk), statistics.median(frm)
-    print(f"blocks (arrays):  median {med_b:,.0f} frames/s  "
-          f"[{', '.join(f'{v:,.0f}' for v in blk)}]  ({med_b * size_mb / n_frames:.1f} MB/s)")
-    print(f"frames (objects): median {med_f:,.0f} frames/s  "
-          f"[{', '.join(f'{v:,.0f}' for v in frm)}]")
-    ok = med_b >= GOAL_FPS
-    print(f"goal: blocks >= {GOAL_FPS:,} frames/s -> {'MET' if ok else 'MISSED'}")
-    return 0 if ok else 1
+        make_file(narrow, n_frames, args.bodies)
+        ncols = make_wide_file(wide, n_frames)
+        print(f"narrow: {n_frames} frames x {args.bodies} rigid bodies, {narrow.stat().st_size / 1e6:.1f} MB; "
+              f"wide: {n_frames} frames x {ncols} columns (4 rigid bodies, 16 rigid-body markers, "
+              f"26 markers), {wide.stat().st_size / 1e6:.1f} MB; written in {time.perf_counter() - t0:.1f} s")
+        short = Path(d) / "short.csv"
+        make_wide_file(short, 2379)
+        results["narrow blocks"] = measure("narrow blocks (poses)", lambda: time_blocks(narrow), runs, n_frames)
+        results["wide blocks"] = measure(f"wide {ncols} cols blocks (poses)", lambda: time_blocks(wide), runs,
+                                         n_frames)
+        results["wide short take"] = measure(f"wide {ncols} cols, 2379 frames (poses)",
+                                             lambda: time_blocks(short, False, 20), runs, 2379 * 20)
+        info = {"wide blocks + points": measure(f"wide {ncols} cols blocks (+ points)",
+                                                lambda: time_blocks(wide, True), runs, n_frames)}
+        if REAL_WIDE.is_file():
+            with MotiveCsvSource(REAL_WIDE) as s:
+                md = s.metadata
+                n_real = sum(len(b) for b in s.iter_blocks())
+            passes = 20
+            print(f"real: {REAL_WIDE.name}: {n_real} frames x {md.n_columns} columns, "
+                  f"{len(md.rigid_bodies)} rigid bodies, {len(md.rigid_body_markers)} rigid-body markers, "
+                  f"{len(md.markers)} markers ({passes} passes per run)")
+            results["real blocks"] = measure("real blocks (poses)",
+                                             lambda: time_blocks(REAL_WIDE, False, passes), runs, n_real * passes)
+            info["real blocks + points"] = measure("real blocks (+ points)",
+                                                   lambda: time_blocks(REAL_WIDE, True, passes), runs,
+                                                   n_real * passes)
+        else:
+            print(f"real: {REAL_WIDE} not present; skipped")
+        measure("narrow frames (objects, reference)", lambda: time_frames(narrow), max(1, runs // 2), n_frames)
+    k = 0 if args.clock == "wall" else 1
+    missed = [name for name, v in results.items() if v[k] < GOAL_FPS]
+    unit = "frames/s (wall clock)" if args.clock == "wall" else "frames per CPU-second"
+    print(f"goal: poses >= {GOAL_FPS:,} {unit} -> {'MET' if not missed else 'MISSED: ' + ', '.join(missed)}"
+          f"; with every marker: " + ", ".join(f"{n} {v[k]:,.0f}" for n, v in info.items()))
+    return 0 if not missed else 1
 
 
 if __name__ == "__main__":

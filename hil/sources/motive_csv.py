@@ -508,15 +508,28 @@ class _LineCursor:
         f = self._f
         while self.line < line:
             f.seek(self.offset)
-            buf = f.read(self._BLOCK)
+            want = self._BLOCK if line - self.line > 64 else self._BLOCK >> 4
+            buf = f.read(want)
             if not buf:
                 return
-            eof = len(buf) < self._BLOCK
+            eof = len(buf) < want
             if buf.endswith(b"\r") and not eof:
                 nxt = f.read(1)
                 if nxt == b"\n":
                     buf += nxt  # keep a CRLF that straddles the read together
             need = line - self.line
+            if need <= 64:      # a few lines (the header): stop scanning at the last one needed
+                count, last = 0, 0
+                for m in _EOL.finditer(buf):
+                    count, last = count + 1, m.end()
+                    if count == need:
+                        self.line += need
+                        self.offset += last
+                        return
+                if count:
+                    self.line += count
+                    self.offset += last
+                    continue
             ends = _EOL.findall(buf)
             if not ends:
                 self.offset += len(buf)  # (part of) one long line, or a last line with no EOL
@@ -841,8 +854,12 @@ class MotiveCsvSource(PoseSource):
                 pending: list[np.ndarray] = []  # (n_use, rows) arrays, < C rows in all
                 n_pending = 0
                 failed = False
-                batches = _Prefetch(self._arrow_batches(src, pacsv, block_size, parse_opts,
-                                                        convert_opts))
+                big = size - cur.offset > 2 * block_size
+                batches = self._arrow_batches(src, pacsv, block_size, parse_opts, convert_opts, big)
+                if big:
+                    # parse the next block in a worker thread while this one becomes poses;
+                    # a short file is parsed inline (a thread costs more than it saves)
+                    batches = _Prefetch(batches)
                 for a in batches:
                     if a is None:
                         failed = True
@@ -868,13 +885,14 @@ class MotiveCsvSource(PoseSource):
             k += 1
 
     @staticmethod
-    def _arrow_batches(src, pacsv, block_size, parse_opts, convert_opts):
-        """(n_use, rows) float arrays from an Arrow CSV run; None (then stop) on an Arrow error."""
+    def _arrow_batches(src, pacsv, block_size, parse_opts, convert_opts, threads=True):
+        """(n_use, rows) float arrays from an Arrow CSV run; None (then stop) on an Arrow error.
+        ``threads``: Arrow's thread pool (a short file is faster without)."""
         pa, _ = _arrow()
         reader = None
         try:
             reader = pacsv.open_csv(
-                src, read_options=pacsv.ReadOptions(use_threads=True, block_size=block_size,
+                src, read_options=pacsv.ReadOptions(use_threads=threads, block_size=block_size,
                                                     autogenerate_column_names=True),
                 parse_options=parse_opts, convert_options=convert_opts)
             for batch in reader:
