@@ -770,3 +770,82 @@ def test_fast_frame_objects_equal_plain_ones(tmp_path):
     assert f == ref and hash(f.bodies["a"]) == hash(ref.bodies["a"])
     with pytest.raises(AttributeError):
         f.bodies["a"].x = 1.0  # still frozen
+
+
+def _wide_export(p, n_rows, unlabelled, eol, seed=0):
+    """A marker-heavy layout (rigid bodies, their markers with Marker Quality,
+    labelled and unlabelled markers that come and go)."""
+    rng = np.random.default_rng(seed)
+    cols = []
+    for b in range(3):
+        cols += [("Rigid Body", f"R{b}", "Rotation", a) for a in "XYZW"]
+        cols += [("Rigid Body", f"R{b}", "Position", a) for a in "XYZ"] + [("Rigid Body", f"R{b}", "Mean Marker Error", "")]
+        for m in range(3):
+            cols += [("Rigid Body Marker", f"R{b}:M{m}", "Position", a) for a in "XYZ"]
+            cols += [("Rigid Body Marker", f"R{b}:M{m}", "Marker Quality", "")]
+    for u in range(unlabelled):
+        cols += [("Marker", f"Unlabeled {1000 + u}", "Position", a) for a in "XYZ"]
+    hdr = ["Format Version,1.23,Take Name,wide,Rotation Type,Quaternion,Length Units,Millimeters", "",
+           ",Type," + ",".join(c[0] for c in cols), ",Name," + ",".join(c[1] for c in cols),
+           ",ID," + ",".join("1" for _ in cols), ",," + ",".join(c[2] for c in cols),
+           "Frame,Time (Seconds)," + ",".join(c[3] for c in cols)]
+    rows = []
+    for i in range(n_rows):
+        v = [f"{x:.6f}" for x in rng.uniform(-900, 900, len(cols))]
+        for j in range(0, 20 * 3, 20):               # a rigid body (8 of its 20 columns) lost now and then
+            if rng.random() < 0.05:
+                v[j:j + 8] = [""] * 8
+        base = 60
+        for u in range(unlabelled):                  # unlabelled markers come and go
+            if rng.random() < 0.5:
+                v[base + 3 * u:base + 3 * u + 3] = ["", "", ""]
+        rows.append(f"{i},{i / 120:.6f}," + ",".join(v))
+    p.write_bytes((eol.join(hdr + rows) + eol).encode())
+    return len(cols) + 2
+
+
+@pytest.mark.parametrize("eol", ["\r\n", "\n", "\r"])
+@pytest.mark.parametrize("unlabelled", [40, 2500])   # 2500 markers: header rows of over 64 KiB
+def test_fast_path_matches_exact_on_wide_marker_exports(tmp_path, eol, unlabelled, monkeypatch):
+    p = tmp_path / "wide.csv"
+    ncols = _wide_export(p, 150, unlabelled, eol)
+    assert ncols >= 150
+    md = read_motive_metadata(p)
+    assert md.rigid_bodies == ("R0", "R1", "R2") and len(md.markers) == unlabelled
+    for points in (False, True):
+        kw = dict(include_points=points, chunk_lines=64)
+        exact_f, exact_b = _read(p, exact=True, **kw), _read(p, exact=True, blocks=True, **kw)
+        calls = []
+        orig = MotiveCsvSource._parse_slow
+        monkeypatch.setattr(MotiveCsvSource, "_parse_slow", lambda self, *a: calls.append(a[1]) or orig(self, *a))
+        _assert_same_frames(_read(p, **kw), exact_f)
+        _assert_same_blocks(_read(p, blocks=True, **kw), exact_b)
+        monkeypatch.setattr(MotiveCsvSource, "_parse_slow", orig)
+        assert calls == [] and len(exact_f) == 150
+
+
+def test_bone_assets_read_like_rigid_bodies_when_asked(tmp_path):
+    p = tmp_path / "skel.csv"
+    w = MotiveCsvWriter(p, ["S:Hip", "S:Head"], frame_rate_hz=10)
+    for k in range(5):
+        w.write_frame(Frame(k * 0.1, {"S:Hip": BodyPose(0.1 * k, 0.2, 0.3), "S:Head": BodyPose(-0.1, 0.0, 1.0)}, k))
+    w.close()
+    rb = list(MotiveCsvSource(p))
+    lines = p.read_bytes().split(b"\r\n")
+    lines[2] = lines[2].replace(b"Rigid Body", b"Bone")
+    p.write_bytes(b"\r\n".join(lines))
+    md = read_motive_metadata(p)
+    assert md.rigid_bodies == () and md.bones == ("S:Hip", "S:Head")
+    assert "2 bones (S:Hip, S:Head)" in md.describe()
+    assert all(f.bodies == {} for f in MotiveCsvSource(p))          # default: rigid bodies only
+    _assert_same_frames(list(MotiveCsvSource(p, include_bones=True)), rb)
+
+
+def test_binary_file_is_a_clear_error(tmp_path):
+    p = tmp_path / "b.csv"
+    p.write_bytes(bytes(range(256)) * 64)
+    with pytest.raises(MotiveCsvError, match="not UTF-8 text"):
+        MotiveCsvSource(p)
+    p.write_bytes(b"Format Version,1.23\n\n" + bytes(range(128, 256)) * 64)
+    with pytest.raises(MotiveCsvError, match="not UTF-8 text"):
+        MotiveCsvSource(p)
