@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import signal
 import sys
-from pathlib import Path
 
 from .cli_args import MAX_ROBOTS, MAX_SEED, MAX_TIME_S, Parser, in_file, number, out_dir, run_command
 from .experiments.cli import add_experiment_parser

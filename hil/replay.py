@@ -114,12 +114,6 @@ class ReplayPlan:
     def source(self) -> MotiveCsvSource:
         return MotiveCsvSource(self.path, self.transform, include_bones=self.include_bones)
 
-    def frames(self):
-        """Mapped frames (the recording's bodies renamed to roles)."""
-        with self.source() as src:
-            for f in src:
-                yield self.body_map.apply(f)
-
 
 def _check_names(path: Path, md: MotiveMetadata, bm: BodyMap) -> None:
     poses = set(md.rigid_bodies) | set(md.bones)
@@ -287,17 +281,6 @@ class RecordedFrames:
 
     def close(self) -> None:
         self._src.close()
-
-
-def first_frame(path, body_map: BodyMap) -> Frame:
-    """The first frame in which every mapped body (and the object) is tracked."""
-    with MotiveCsvSource(path) as src:
-        for f in src:
-            f = body_map.apply(f)
-            if all(b.valid for b in f.bodies.values()) and OBJECT in f.bodies \
-                    and len(f.bodies) == len(body_map):
-                return f
-    raise ReplayError(f"{path}: no frame in which every mapped body is tracked")
 
 
 def replay(path: str | Path, scn: Scenario, map_path: str | Path | Mapping | None = None,
