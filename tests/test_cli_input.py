@@ -242,3 +242,30 @@ def test_experiment_report_refuses_to_overwrite_a_plot_it_cannot_redraw(tmp_path
         if name.endswith(".png"):
             assert (d / name).read_bytes() == data
             assert f"({name})" in (d / "report.md").read_text()
+
+
+def test_interrupted_demo_stops_the_robots_before_writing_the_summary(tmp_path, monkeypatch):
+    """In-process: SIGINT during a wall-clock demo; the robots' stop comes
+    first, then the summary (ended_by interrupted) is written."""
+    import threading
+    from hil import cli, fallback, trial
+    order = []
+    stop_all, write = fallback.DirectPlantIO.stop_all, trial.TrialResult.write
+    monkeypatch.setattr(fallback.DirectPlantIO, "stop_all",
+                        lambda self: (order.append("stop"), stop_all(self))[1])
+    monkeypatch.setattr(trial.TrialResult, "write",
+                        lambda self, d: (order.append(("write", self.ended_by)), write(self, d))[1])
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP, signal.SIGQUIT)}
+    timer = threading.Timer(1.5, os.kill, (os.getpid(), signal.SIGINT))
+    try:
+        timer.start()
+        rc = cli.main(["demo", "--realtime", "--link", "direct", "--max-time", "60", "--quiet",
+                       "--no-record", "--out", str(tmp_path / "o")])
+    finally:
+        timer.cancel()
+        for s, h in saved.items():
+            signal.signal(s, h)
+    assert rc == 130
+    assert "stop" in order and order[-1] == ("write", "interrupted")
+    assert order.index("stop") < len(order) - 1
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["ended_by"] == "interrupted"
