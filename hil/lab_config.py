@@ -151,6 +151,23 @@ class MarkersModel(_Strict):
         return by_upper[key]
 
 
+class LinkTimingModel(_Strict):
+    """A robot's link timing; a field left out takes its protocol's default
+    (hil.epuck_link.LINK_DEFAULTS, where the reasoning is written down)."""
+
+    timeout_s: Optional[float] = Field(None, ge=0.02, le=10.0,
+                                       description="request/reply: no reply this long = lost; "
+                                                   "WiFi: no sensor packet this long = lost")
+    confirm_timeout_s: Optional[float] = Field(None, ge=0.02, le=10.0,
+                                               description="WiFi: re-send a command the sensor stream "
+                                                           "has not shown applied within this")
+    keepalive_s: Optional[float] = Field(None, ge=0.05, le=10.0,
+                                         description="poll a robot that got no command for this long")
+
+    def link_options(self) -> dict:
+        return {k: v for k, v in self.model_dump().items() if v is not None}
+
+
 class RobotModel(_Strict):
     name: str = Field(..., pattern=NAME_PATTERN)
     rigid_body: Optional[str] = Field(None, max_length=64)
@@ -161,6 +178,11 @@ class RobotModel(_Strict):
     spec: Literal["epuck1", "epuck2"] = "epuck1"
     calibration: Optional[CalibrationModel] = None
     marker_mount: Optional[MarkerMountModel] = None
+    link: Optional[LinkTimingModel] = None
+
+    def link_options(self) -> dict:
+        """Options for hil.epuck_link.open_link (per-protocol defaults fill the rest)."""
+        return self.link.link_options() if self.link is not None else {}
 
     @model_validator(mode="after")
     def _tracked_once(self):
@@ -170,6 +192,16 @@ class RobotModel(_Strict):
 
     def tracking_name(self) -> str:
         return self.rigid_body if self.rigid_body is not None else str(self.marker_id)
+
+
+class FloorTransformModel(_Strict):
+    """Motion capture -> arena floor (see :class:`hil.sources.motive_csv.FloorTransform`):
+    Y-up (Motive's default) or Z-up, then scale, rotation and offset."""
+    up_axis: Literal["Y", "Z"] = "Y"
+    offset_x_m: float = Field(0.0, ge=-100, le=100, allow_inf_nan=False)
+    offset_y_m: float = Field(0.0, ge=-100, le=100, allow_inf_nan=False)
+    rotation_rad: float = Field(0.0, ge=-7, le=7, allow_inf_nan=False)
+    scale: float = Field(1.0, gt=0, le=1000, allow_inf_nan=False)
 
 
 class PoseSourceModel(_Strict):
@@ -192,6 +224,8 @@ class PoseSourceModel(_Strict):
                                     description="udp-json: file with the shared key; datagrams must be "
                                                 "signed with it (HMAC-SHA256)")
     stale_after_s: float = Field(0.5, gt=0, le=10)
+    floor_transform: Optional[FloorTransformModel] = Field(
+        None, description="mocap (NatNet, Motive CSV replay): Motive frame -> arena floor")
 
     @field_validator("multicast_address")
     @classmethod
