@@ -8,6 +8,7 @@ from .cli_args import MAX_ROBOTS, MAX_SEED, MAX_TIME_S, Parser, in_file, number,
 from .experiments.cli import add_experiment_parser
 from calibration.cli import add_calibrate_parser
 from .grf_server import add_serve_parser
+from .sim2real_cli import add_sim2real_parser
 
 
 SEED = number(0, MAX_SEED, integer=True)
@@ -158,6 +159,7 @@ def build_parser() -> Parser:
     add_experiment_parser(sub)
     add_calibrate_parser(sub)
     add_serve_parser(sub)
+    add_sim2real_parser(sub)
     return p
 
 

@@ -1,0 +1,123 @@
+"""``hil sim2real RECORDING``: the fallback beside a recorded trial, and a fit of the plant."""
+from __future__ import annotations
+
+import math
+import sys
+from pathlib import Path
+
+
+def _fixed(items: list[str]) -> dict:
+    from .sim2real import FIT_PARAMS, Sim2RealError
+    out = {}
+    for it in items or []:
+        k, sep, v = it.partition("=")
+        if not sep or k not in FIT_PARAMS:
+            raise Sim2RealError(f"--fix {it!r}: expected NAME=VALUE with NAME one of {', '.join(FIT_PARAMS)}")
+        try:
+            out[k] = float(v)
+        except ValueError:
+            raise Sim2RealError(f"--fix {it!r}: {v!r} is not a number") from None
+    return out
+
+
+def cmd_sim2real(args) -> int:
+    from sim_fallback.plant import PlantSettings
+
+    from .model import transform
+    from .scenarios import ScenarioError, get_scenario
+    from .sim2real import (Sim2RealError, closed_loop_runs, constants_of, fit_plant,
+                           load_recording, recorded_run, scenario_for,
+                           with_constants)
+    from .sim2real_report import write_report
+    from .sources.base import BodyMap, BodyMapError
+
+    prog = "hil sim2real"
+    try:
+        if not (1 <= args.seeds <= 100):
+            raise Sim2RealError(f"--seeds {args.seeds}: must be 1..100")
+        if not (10 <= args.max_evals <= 2000):
+            raise Sim2RealError(f"--max-evals {args.max_evals}: must be 10..2000")
+        fixed = _fixed(args.fix)
+        body_map = None
+        if args.map:
+            if not Path(args.map).is_file():
+                raise Sim2RealError(f"--map {args.map}: no such file")
+            body_map = BodyMap.from_yaml(Path(args.map))
+        recs = [load_recording(p, body_map) for p in args.recording]
+        scn = get_scenario(args.scenario) if args.scenario else None
+        scn0 = scenario_for(recs[0], scn)
+        out = Path(args.out)
+        try:
+            out.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise Sim2RealError(f"--out {out}: cannot create ({e.strerror})") from None
+    except (Sim2RealError, ScenarioError, BodyMapError) as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 2
+
+    settings = PlantSettings()
+    show = sys.stderr.isatty() and not args.quiet
+    bar = None
+    if show:
+        from tqdm import tqdm
+        bar = tqdm(total=args.max_evals if args.fit else args.seeds, file=sys.stderr,
+                   desc="fitting" if args.fit else "fallback runs")
+
+    def progress(n, loss=None):
+        if bar is not None:
+            bar.n = n
+            if loss is not None:
+                bar.set_postfix_str(f"one-step error {math.sqrt(loss) * 1000:.2f} mm", refresh=False)
+            bar.refresh()
+
+    rec = recs[0]
+    seeds = [rec.seed] + [rec.seed + 1000 + i for i in range(args.seeds - 1)]
+    fit = wf = None
+    refit = []
+    if args.fit:
+        fit = fit_plant(recs, scn, settings, fixed=fixed, max_evals=args.max_evals,
+                        progress=progress)
+    if bar is not None:
+        bar.close()
+    sims = closed_loop_runs(rec, scn, settings, seeds)
+    if fit is not None:
+        s2, st2 = with_constants(scn0, settings, fit.constants)
+        refit = closed_loop_runs(rec, s2, st2, seeds, wheel_factors=wf)
+    real = recorded_run(rec, scn)
+    outline = transform(scn0.obj.outline, *rec.obj[0])
+    write_report(out, rec.path, real, sims, scn0.goals[-1], outline, constants_of(scn0, settings),
+                 fit, refit, wf)
+    if args.config and fit is not None:
+        try:
+            from .lab_config import store_plant_constants
+        except ImportError:
+            print(f"{prog}: this lab configuration has no plant section to write", file=sys.stderr)
+            return 2
+        store_plant_constants(args.config, fit.constants)
+        print(f"fitted plant constants written to {args.config} (plant:)")
+    tt = ", ".join("-" if s.transport_time_s is None else f"{s.transport_time_s:.1f}" for s in sims)
+    line = (f"recorded transport {real.transport_time_s if real.transport_time_s is not None else '-'} s; "
+            f"fallback {tt} s")
+    if fit is not None:
+        c = ", ".join(f"{k}={v:.3g}" for k, v in fit.constants.items())
+        line += f"; fitted {c}"
+    print(f"{line}; report in {out / 'report.md'}")
+    return 0
+
+
+def add_sim2real_parser(sub) -> None:
+    s = sub.add_parser("sim2real", help="compare the fallback with a recorded trial; fit the plant to it")
+    s.add_argument("recording", nargs="+",
+                   help="trial folder(s) with poses.csv and summary.json (or poses CSV files); "
+                        "the fit uses all, the report the first")
+    s.add_argument("--config", default=None, help="lab configuration: --fit writes the plant section")
+    s.add_argument("--scenario", default=None, help="scenario (default: the one the summary names)")
+    s.add_argument("--map", default=None, help="YAML body map: recorded name -> r0.. / object")
+    s.add_argument("--out", default="out/sim2real")
+    s.add_argument("--seeds", type=int, default=3, help="fallback runs from the first frame (1..100)")
+    s.add_argument("--fit", action="store_true", help="fit traction force and frictions (scipy.optimize)")
+    s.add_argument("--fix", action="append", metavar="NAME=VALUE",
+                   help="hold a constant at a measured value during the fit (repeatable)")
+    s.add_argument("--max-evals", type=int, default=150)
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_sim2real)
