@@ -42,6 +42,23 @@ class DirectPlantIO:
         self.stop_all()
 
 
+def with_constants(scn: Scenario, settings: PlantSettings, c: dict) -> tuple[Scenario, PlantSettings]:
+    """Scenario and plant settings with a lab's plant constants applied (the lab
+    configuration's ``plant`` section, or a sim-to-real fit): ``traction_force_n``
+    (the torque limit follows: the same traction at the wheel contact),
+    ``object_friction`` (ground mu), ``robot_object_friction``."""
+    from dataclasses import replace
+    if c.get("object_friction") is not None:
+        scn = replace(scn, obj=replace(scn.obj, friction=float(c["object_friction"])))
+    kw = {}
+    if c.get("traction_force_n") is not None:
+        f = float(c["traction_force_n"])
+        kw.update(traction_force_n=f, traction_torque_nm=f * scn.robot_spec.axle_m / 2)
+    if c.get("robot_object_friction") is not None:
+        kw["robot_object_friction"] = float(c["robot_object_friction"])
+    return scn, replace(settings, **kw)
+
+
 def build_plant(scn: Scenario, seed: int, settings: PlantSettings = PlantSettings(),
                 robot_poses: np.ndarray | None = None, **plant_kw) -> Plant:
     if robot_poses is None:

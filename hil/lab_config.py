@@ -223,6 +223,18 @@ class TwinModel(_Strict):
         return v
 
 
+class PlantModel(_Strict):
+    """Plant constants of this lab's fallback (``hil sim2real --fit --config`` writes them):
+    fallback trials of the lab use them instead of the defaults."""
+    traction_force_n: Optional[float] = Field(None, gt=0, le=10, description="most a robot's wheels push (N)")
+    object_friction: Optional[float] = Field(None, gt=0, le=2, description="object ground friction mu")
+    robot_object_friction: Optional[float] = Field(None, ge=0, le=2,
+                                                   description="contact friction robot-object")
+
+    def constants(self) -> dict:
+        return {k: v for k, v in self.model_dump().items() if v is not None}
+
+
 class LabConfig(_Strict):
     name: str = Field("lab", max_length=64)
     arena: ArenaModel = Field(default_factory=ArenaModel)
@@ -234,6 +246,7 @@ class LabConfig(_Strict):
     camera: Optional[CameraFilesModel] = None     # written by ``hil calibrate camera|arena``
     markers: Optional[MarkersModel] = None
     twin: Optional[TwinModel] = None              # written by ``python -m sim_fallback.lab_sim --write-lab``
+    plant: Optional[PlantModel] = None            # written by ``hil sim2real --fit --config``
 
     @model_validator(mode="after")
     def _unique(self):

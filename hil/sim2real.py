@@ -40,7 +40,7 @@ import numpy as np
 from sim_fallback.plant import Plant, PlantSettings
 
 from .clock import SimClock
-from .fallback import DirectPlantIO, build_plant
+from .fallback import DirectPlantIO, build_plant, with_constants
 from .model import Frame, outline_segments, transform
 from .scenarios import Scenario, get_scenario
 from .sources.base import BodyMap
@@ -144,20 +144,6 @@ def scenario_for(rec: Recording, scn: Scenario | None = None) -> Scenario:
     return replace(scn, n_robots=rec.n, object_pose=tuple(float(v) for v in rec.obj[0]))
 
 
-def with_constants(scn: Scenario, settings: PlantSettings, c: dict) -> tuple[Scenario, PlantSettings]:
-    """Scenario and plant settings with the fitted constants ``c`` applied."""
-    if "object_friction" in c:
-        scn = replace(scn, obj=replace(scn.obj, friction=float(c["object_friction"])))
-    kw = {}
-    if "traction_force_n" in c:
-        f = float(c["traction_force_n"])
-        # the torque limit is the same traction at the wheel contact (README "Plant")
-        kw.update(traction_force_n=f, traction_torque_nm=f * scn.robot_spec.axle_m / 2)
-    if "robot_object_friction" in c:
-        kw["robot_object_friction"] = float(c["robot_object_friction"])
-    return scn, replace(settings, **kw)
-
-
 def constants_of(scn: Scenario, settings: PlantSettings) -> dict:
     return {"traction_force_n": settings.traction_force_n, "object_friction": scn.obj.friction,
             "robot_object_friction": settings.robot_object_friction}
@@ -184,7 +170,7 @@ class _CaptureIO:
         pass
 
 
-def commanded_steps(rec: Recording, scn: Scenario) -> np.ndarray:
+def commanded_steps(rec: Recording, scn: Scenario, calibration=None) -> np.ndarray:
     """(T, N, 2) wheel commands the controller gives on each recorded tick (open-loop
     replay of the recording with the trial's seed)."""
     scn = scenario_for(rec, scn)
@@ -203,7 +189,7 @@ def commanded_steps(rec: Recording, scn: Scenario) -> np.ndarray:
 
     io = _CaptureIO(rec.n)
     opts = TrialOptions(seed=rec.seed, stop_on_delivery=False, max_time_s=float("inf"))
-    TrialRunner(scn, frames, io, clock, opts, [f"r{i}" for i in range(rec.n)]).run()
+    TrialRunner(scn, frames, io, clock, opts, [f"r{i}" for i in range(rec.n)], calibration).run()
     cmds = np.zeros((len(rec.t), rec.n, 2))
     m = min(len(io.commands), len(rec.t))
     if m:
@@ -275,7 +261,8 @@ def fit_plant(recs: Sequence[Recording], scn: Scenario | None = None,
               settings: PlantSettings = PlantSettings(), fixed: dict | None = None,
               params: Sequence[str] = tuple(FIT_PARAMS), max_evals: int = 150,
               max_ticks: int = 400, progress: Callable[[int, float], None] | None = None,
-              wheel_factors: Sequence[np.ndarray | None] | None = None) -> FitResult:
+              wheel_factors: Sequence[np.ndarray | None] | None = None,
+              calibration=None) -> FitResult:
     """Fit ``params`` (names from FIT_PARAMS) to one or more recordings of the same lab."""
     from scipy.optimize import minimize
 
@@ -297,7 +284,7 @@ def fit_plant(recs: Sequence[Recording], scn: Scenario | None = None,
         if len(ticks) > max_ticks:      # evenly thinned: cost bounded, whole trial covered
             ticks = ticks[np.linspace(0, len(ticks) - 1, max_ticks).round().astype(int)]
         wf = None if wheel_factors is None else wheel_factors[i]
-        prepared.append((rec, commanded_steps(rec, s), s, ticks, wf))
+        prepared.append((rec, commanded_steps(rec, s, calibration), s, ticks, wf))
     n_ticks = sum(len(p[3]) for p in prepared)
     if n_ticks == 0:
         raise Sim2RealError("no recorded tick has a robot touching the object: nothing decides "

@@ -20,6 +20,27 @@ def _fixed(items: list[str]) -> dict:
     return out
 
 
+def _lab(path, scn):
+    """The lab's scenario (arena, object, robots, mapping as a hardware trial builds it),
+    its robots as r0.. in configuration order, and their wheel calibration."""
+    from .lab_config import load_lab_config, wheel_calibrations
+    from .sim2real import Sim2RealError
+    from .sources.base import BodyMap
+    from .trial_manager import Invalid, TrialRequest, build_scenario
+
+    if not Path(path).is_file():
+        raise Sim2RealError(f"--config {path}: no such file")
+    cfg = load_lab_config(path)
+    try:
+        req = TrialRequest(mode="hardware", scenario=scn.name if scn is not None else None)
+        lab_scn = build_scenario(req, cfg)
+    except Invalid as e:
+        raise Sim2RealError(f"--config {path}: {e}") from None
+    names = [r.name for r in cfg.robots]
+    body_map = BodyMap.from_dict({**{n: f"r{i}" for i, n in enumerate(names)}, "object": "object"})
+    return cfg, lab_scn, body_map, wheel_calibrations(cfg, names)
+
+
 def cmd_sim2real(args) -> int:
     from sim_fallback.plant import PlantSettings
 
@@ -29,6 +50,7 @@ def cmd_sim2real(args) -> int:
                            load_recording, recorded_run, scenario_for,
                            with_constants)
     from .sim2real_report import write_report
+    from .lab_config import LabConfigError
     from .sources.base import BodyMap, BodyMapError
 
     prog = "hil sim2real"
@@ -38,20 +60,28 @@ def cmd_sim2real(args) -> int:
         if not (10 <= args.max_evals <= 2000):
             raise Sim2RealError(f"--max-evals {args.max_evals}: must be 10..2000")
         fixed = _fixed(args.fix)
+        params = [p.strip() for p in args.params.split(",") if p.strip()]
+        from .sim2real import FIT_PARAMS
+        bad = [p for p in params if p not in FIT_PARAMS]
+        if bad or not params:
+            raise Sim2RealError(f"--params {args.params!r}: names from {', '.join(FIT_PARAMS)}")
         body_map = None
+        calibration = None
+        scn = get_scenario(args.scenario) if args.scenario else None
+        if args.config:
+            cfg, scn, body_map, calibration = _lab(args.config, scn)
         if args.map:
             if not Path(args.map).is_file():
                 raise Sim2RealError(f"--map {args.map}: no such file")
             body_map = BodyMap.from_yaml(Path(args.map))
         recs = [load_recording(p, body_map) for p in args.recording]
-        scn = get_scenario(args.scenario) if args.scenario else None
         scn0 = scenario_for(recs[0], scn)
         out = Path(args.out)
         try:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise Sim2RealError(f"--out {out}: cannot create ({e.strerror})") from None
-    except (Sim2RealError, ScenarioError, BodyMapError) as e:
+    except (Sim2RealError, ScenarioError, BodyMapError, LabConfigError) as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 2
 
@@ -75,8 +105,8 @@ def cmd_sim2real(args) -> int:
     fit = wf = None
     refit = []
     if args.fit:
-        fit = fit_plant(recs, scn, settings, fixed=fixed, max_evals=args.max_evals,
-                        progress=progress)
+        fit = fit_plant(recs, scn, settings, fixed=fixed, params=params, max_evals=args.max_evals,
+                        progress=progress, calibration=calibration)
     if bar is not None:
         bar.close()
     sims = closed_loop_runs(rec, scn, settings, seeds)
@@ -88,12 +118,9 @@ def cmd_sim2real(args) -> int:
     write_report(out, rec.path, real, sims, scn0.goals[-1], outline, constants_of(scn0, settings),
                  fit, refit, wf)
     if args.config and fit is not None:
-        try:
-            from .lab_config import store_plant_constants
-        except ImportError:
-            print(f"{prog}: this lab configuration has no plant section to write", file=sys.stderr)
-            return 2
-        store_plant_constants(args.config, fit.constants)
+        from .lab_config import load_lab_config, save_lab_config, updated
+        cfg = load_lab_config(args.config)
+        save_lab_config(updated(cfg, plant={k: float(v) for k, v in fit.constants.items()}), args.config)
         print(f"fitted plant constants written to {args.config} (plant:)")
     tt = ", ".join("-" if s.transport_time_s is None else f"{s.transport_time_s:.1f}" for s in sims)
     line = (f"recorded transport {real.transport_time_s if real.transport_time_s is not None else '-'} s; "
@@ -116,6 +143,9 @@ def add_sim2real_parser(sub) -> None:
     s.add_argument("--out", default="out/sim2real")
     s.add_argument("--seeds", type=int, default=3, help="fallback runs from the first frame (1..100)")
     s.add_argument("--fit", action="store_true", help="fit traction force and frictions (scipy.optimize)")
+    s.add_argument("--params", default="traction_force_n,robot_object_friction",
+                   help="constants to fit (comma-separated; the object's ground friction is held at the "
+                        "lab's value unless named here: the recordings decide only its ratio to traction)")
     s.add_argument("--fix", action="append", metavar="NAME=VALUE",
                    help="hold a constant at a measured value during the fit (repeatable)")
     s.add_argument("--max-evals", type=int, default=150)

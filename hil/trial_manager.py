@@ -539,8 +539,11 @@ def child_main(spec: dict, out_q, ctrl) -> None:
         closers = []
         plant = None
         if spec["mode"] == "fallback":
-            from .fallback import DirectPlantIO, build_plant
-            plant = build_plant(scn, spec["seed"])
+            from sim_fallback.plant import PlantSettings
+
+            from .fallback import DirectPlantIO, build_plant, with_constants
+            scn, settings = with_constants(scn, PlantSettings(), spec.get("plant") or {})
+            plant = build_plant(scn, spec["seed"], settings)
             if spec["link"] == "direct":
                 io = DirectPlantIO(plant)
             else:
@@ -652,6 +655,8 @@ def child_main(spec: dict, out_q, ctrl) -> None:
             if "estop_plant_t" in info:
                 info["estop_latency_ticks"] = round((plant.time_s - info["estop_plant_t"]) / 0.1, 3)
         summary["process"] = info
+        if spec.get("plant"):
+            summary["plant"] = spec["plant"]
         out_q.put(("done", _jsonable(summary), None))
     except BaseException as e:
         out_q.put(("error", f"{type(e).__name__}: {e}", traceback.format_exc()))
@@ -1041,7 +1046,9 @@ class TrialManager:
                 "record_path": str(h.dir / "trial.rrd") if h.req.record_rrd else None,
                 "link": h.req.link, "realtime_factor": h.req.realtime_factor,
                 "replay_csv": h.extra.get("replay_csv"), "robot_names": h.robot_names,
-                "body_map": h.req.body_map}
+                "body_map": h.req.body_map,
+                # the lab's fitted plant constants (``hil sim2real --fit --config``)
+                "plant": h.cfg.plant.constants() if h.cfg is not None and h.cfg.plant else {}}
         try:
             h.open_csv(h.robot_names)
             proc = self._ctx.Process(target=child_main, args=(spec, out_q, child), daemon=True,

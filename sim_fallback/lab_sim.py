@@ -136,6 +136,26 @@ def hidden_miscalibration(robots: list[dict], spec: dict | None) -> dict[str, di
     return out
 
 
+PLANT_KEYS = ("traction_force_n", "robot_object_friction", "robot_robot_friction", "wall_friction")
+
+
+def plant_settings(spec: dict | None) -> PlantSettings:
+    """The twin's hidden plant constants (world ``plant:``; the object's ground friction is
+    ``object.friction``); never written into the lab file, so only a sim-to-real fit finds them."""
+    if not spec:
+        return PlantSettings()
+    if not isinstance(spec, dict) or set(spec) - set(PLANT_KEYS):
+        raise ValueError(f"plant: a mapping of {', '.join(PLANT_KEYS)}; got {spec!r}")
+    kw = {}
+    for k, v in spec.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 <= float(v) <= 10):
+            raise ValueError(f"plant.{k}: a number in [0, 10], got {v!r}")
+        kw[k] = float(v)
+    if "traction_force_n" in kw:
+        kw["traction_torque_nm"] = kw["traction_force_n"] * EPUCK1.axle_m / 2
+    return PlantSettings(**kw)
+
+
 class LabSim:
     def __init__(self, world: dict, settings: PlantSettings = PlantSettings(),
                  pose_key_file: str | None = None):
@@ -433,7 +453,7 @@ def main(argv=None) -> int:
         for r in world.get("robots", []):
             r.pop("radio", None)
     try:
-        sim = LabSim(world, pose_key_file=args.pose_key_file).start()
+        sim = LabSim(world, plant_settings(world.get("plant")), pose_key_file=args.pose_key_file).start()
     except (ValueError, KeyError, OSError) as e:
         print(f"lab_sim: {e}", file=sys.stderr)
         return 2

@@ -106,3 +106,52 @@ def test_cli_report(lab_recording, tmp_path):
     assert (out / "overlay.png").stat().st_size > 20_000
     doc = json.loads((out / "sim2real.json").read_text())
     assert [s["seed"] for s in doc["fallback"]] == [0, 1000]
+
+
+def test_cli_params_must_be_fit_constants(lab_recording, tmp_path):
+    r = _cli(str(lab_recording[0]), "--fit", "--params", "traction_force_n,gravity", "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and "--params" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_twin_plant_constants_are_checked():
+    from sim_fallback.lab_sim import plant_settings
+    st = plant_settings({"traction_force_n": 1.1, "robot_object_friction": 0.5})
+    assert st.traction_force_n == 1.1 and st.robot_object_friction == 0.5
+    assert st.traction_torque_nm == pytest.approx(1.1 * 0.053 / 2)
+    assert plant_settings(None) == PlantSettings()
+    for bad in ({"gravity_mps2": 1.0}, {"traction_force_n": float("nan")}, {"traction_force_n": -1},
+                {"traction_force_n": True}, [1, 2]):
+        with pytest.raises(ValueError, match="plant"):
+            plant_settings(bad)
+
+
+def test_lab_plant_section_is_bounded():
+    from hil.lab_config import LabConfigError, parse_lab_config
+    cfg = parse_lab_config({"plant": {"traction_force_n": 1.1, "object_friction": 0.35}})
+    assert cfg.plant.constants() == {"traction_force_n": 1.1, "object_friction": 0.35}
+    for bad in ({"traction_force_n": 0}, {"object_friction": float("inf")}, {"robot_object_friction": 3},
+                {"gravity": 1.0}):
+        with pytest.raises(LabConfigError, match="plant"):
+            parse_lab_config({"plant": bad})
+
+
+def test_fallback_trials_of_a_lab_use_its_plant_constants(tmp_path):
+    """A lab whose robots push 0.5 N each: five of them (2.5 N) cannot move the 550 g object
+    at mu 0.5 (2.7 N); the same trial without the section delivers."""
+    from test_server_util import Server, wait_ended
+    req = {"mode": "fallback", "scenario": "real-robot", "goal": [0.0, 0.0], "seed": 1, "max_time_s": 150,
+           "start": True, "link": "direct"}
+    out = {}
+    for name, plant in (("weak", {"traction_force_n": 0.5}), ("default", None)):
+        cfg = {"plant": plant} if plant else {}
+        (tmp_path / name).mkdir()
+        with Server(tmp_path / name / "data", config=cfg) as s:
+            c = s.client()
+            r = c.post("/trials", json=req)
+            assert r.status_code == 201, r.text
+            out[name] = wait_ended(c, r.json()["id"], 120)
+    assert out["default"]["summary"]["delivered"] and "plant" not in out["default"]["summary"]
+    weak = out["weak"]["summary"]
+    assert not weak["delivered"] and weak["plant"] == {"traction_force_n": 0.5}
+    assert weak["final_distance_m"] > 0.3
