@@ -122,9 +122,13 @@ def load_recording(path: str | Path, body_map: BodyMap | None = None) -> Recordi
     if len(rows_t) < 3:
         raise Sim2RealError(f"{csv}: fewer than 3 frames with every body tracked")
     t = np.asarray(rows_t) - rows_t[0]
-    # resample to the tick: the last frame at or before each tick time
-    ticks = np.arange(0.0, t[-1] + 1e-9, TICK_S)
-    idx = np.searchsorted(t, ticks + 1e-6, side="right") - 1
+    if np.median(np.diff(t)) < 0.9 * TICK_S:
+        # a denser take (a Motive export): the last frame at or before each tick time
+        ticks = np.arange(0.0, t[-1] + 1e-9, TICK_S)
+        idx = np.searchsorted(t, ticks + 1e-6, side="right") - 1
+    else:
+        # a trial's own record, one row per tick: keep its times (a wall-clock tick jitters)
+        ticks, idx = t, np.arange(len(t))
     seed = summary.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise Sim2RealError(f"{sp}: seed must be an integer, got {seed!r}")
@@ -210,13 +214,14 @@ def contact_ticks(rec: Recording, scn: Scenario, margin_m: float = TOUCH_DISTANC
 # ----------------------------------------------------------- one-step loss
 def _prime(plant: Plant, rec: Recording, k: int) -> None:
     """Give the plant the recorded velocities at tick k (backward difference)."""
-    vo = (rec.obj[k] - rec.obj[k - 1]) / TICK_S
+    dt = max(float(rec.t[k] - rec.t[k - 1]), 1e-3)
+    vo = (rec.obj[k] - rec.obj[k - 1]) / dt
     plant.object_body.velocity = (float(vo[0]), float(vo[1]))
-    plant.object_body.angular_velocity = float(_wrap(rec.obj[k, 2] - rec.obj[k - 1, 2]) / TICK_S)
+    plant.object_body.angular_velocity = float(_wrap(rec.obj[k, 2] - rec.obj[k - 1, 2]) / dt)
     for i, b in enumerate(plant.robot_bodies):
         d = rec.robots[k, i] - rec.robots[k - 1, i]
-        b.velocity = (float(d[0] / TICK_S), float(d[1] / TICK_S))
-        b.angular_velocity = float(_wrap(d[2]) / TICK_S)
+        b.velocity = (float(d[0] / dt), float(d[1] / dt))
+        b.angular_velocity = float(_wrap(d[2]) / dt)
 
 
 def one_step_residuals(rec: Recording, cmds: np.ndarray, scn: Scenario, settings: PlantSettings,
@@ -227,11 +232,13 @@ def one_step_residuals(rec: Recording, cmds: np.ndarray, scn: Scenario, settings
     r_obj = float(np.hypot(*scn.obj.outline.T).mean())
     out = np.empty(len(ticks))
     for j, k in enumerate(ticks):
-        p = Plant(scn.arena, scn.obj, tuple(rec.obj[k]), rec.robots[k], scn.robot_spec, settings,
-                  wheel_factors=wheel_factors)
+        # the tick as long as it really was (a wall-clock tick jitters), in 5 physics steps
+        step_s = min(max(float(rec.t[k + 1] - rec.t[k]), 0.02), 0.5)
+        p = Plant(scn.arena, scn.obj, tuple(rec.obj[k]), rec.robots[k], scn.robot_spec,
+                  replace(settings, physics_dt_s=step_s / 5), wheel_factors=wheel_factors)
         _prime(p, rec, k)
         p.set_all_wheel_speeds(cmds[k])
-        p.step(TICK_S)
+        p.step(step_s)
         x, y, a = p.object_state()
         e = ((x - rec.obj[k + 1, 0]) ** 2 + (y - rec.obj[k + 1, 1]) ** 2
              + (r_obj * _wrap(a - rec.obj[k + 1, 2])) ** 2)
@@ -338,7 +345,7 @@ def recorded_run(rec: Recording, scn: Scenario) -> SimRun:
     s = scenario_for(rec, scn)
     goal = np.asarray(s.goals[-1])
     dist = np.hypot(*(rec.obj[:, :2] - goal).T)
-    speed = np.r_[0.0, np.hypot(*np.diff(rec.obj[:, :2], axis=0).T) / TICK_S]
+    speed = np.r_[0.0, np.hypot(*np.diff(rec.obj[:, :2], axis=0).T) / np.maximum(np.diff(rec.t), 1e-3)]
     touch = contact_ticks(rec, s)
     tt = rec.summary.get("transport_time_s")
     return SimRun(rec.seed, rec.t, rec.obj, dist, speed,
