@@ -167,7 +167,8 @@ def _camera_rig(cfg: LabConfig, names, marker_ids=None):
     side, height = (mk.robot_side_m, mk.robot_height_m) if mk else (0.045, 0.05)
     reg = LiveRig.candidate_registry(cand, floor_markers(cfg), side, height)
     tracker = ArucoTracker(reg, CameraIntrinsics.load(cfg.camera.intrinsics),
-                           FloorHomography.load(cfg.camera.floor), (cfg.arena.width_m, cfg.arena.height_m))
+                           FloorHomography.load(cfg.camera.floor), (cfg.arena.width_m, cfg.arena.height_m),
+                           dictionary=mk.dictionary if mk else "DICT_4X4_100")
     dev = cfg.pose_source.device
     source = VideoFrameSource(int(dev) if dev.isdigit() else dev, tracker).open()
     try:

@@ -125,12 +125,30 @@ class CameraFilesModel(_Strict):
     floor: Optional[str] = FILE_NAME
 
 
+ARUCO_DICTIONARIES = tuple(f"DICT_{g}_{n}" for g in ("4X4", "5X5", "6X6", "7X7")
+                           for n in (50, 100, 250, 1000)) + (
+    "DICT_ARUCO_ORIGINAL", "DICT_APRILTAG_16h5", "DICT_APRILTAG_25h9", "DICT_APRILTAG_36h10",
+    "DICT_APRILTAG_36h11", "DICT_ARUCO_MIP_36h12")
+
+
 class MarkersModel(_Strict):
-    dictionary: str = Field("DICT_4X4_100", pattern=r"^DICT_[A-Z0-9_]{1,26}$")
+    dictionary: str = Field("DICT_4X4_100", max_length=32,
+                            description="a predefined OpenCV ArUco/AprilTag dictionary by name")
     robot_side_m: float = Field(0.045, gt=0, le=0.5)
     robot_height_m: float = Field(0.05, ge=0, le=1)
+    object_side_m: float = Field(0.05, gt=0, le=0.5, description="side of the object's marker")
     robot_ids: Optional[str] = Field(None, max_length=256, pattern=r"^[0-9, -]*$",
                                      description="robot marker ids in use, e.g. '10-14' (camera calibration)")
+
+    @field_validator("dictionary")
+    @classmethod
+    def _known_dictionary(cls, v):
+        by_upper = {d.upper(): d for d in ARUCO_DICTIONARIES}
+        key = v.strip().upper()
+        key = key if key.startswith("DICT_") else "DICT_" + key
+        if key not in by_upper:
+            raise ValueError(f"unknown ArUco dictionary {v!r}; one of {', '.join(ARUCO_DICTIONARIES)}")
+        return by_upper[key]
 
 
 class LinkTimingModel(_Strict):
@@ -193,12 +211,32 @@ class PoseSourceModel(_Strict):
     host: str = Field("127.0.0.1", max_length=253)
     port: int = Field(5005, ge=1, le=65535)
     server_address: Optional[str] = Field(None, max_length=253, description="NatNet: Motive's address")
+    local_interface: Optional[str] = Field(
+        None, max_length=253, description="NatNet: this machine's address on Motive's network "
+                                          "(default 127.0.0.1 for a loopback server, else any)")
+    multicast: bool = Field(False, description="NatNet: Motive's transmission type is multicast "
+                                               "(default unicast)")
+    multicast_address: str = Field("239.255.42.99", max_length=15, description="NatNet: multicast group")
+    command_port: int = Field(1510, ge=1, le=65535, description="NatNet: Motive's command port")
+    data_port: int = Field(1511, ge=1, le=65535, description="NatNet: Motive's data port (multicast)")
+    keepalive_s: float = Field(1.0, ge=0.1, le=10, description="NatNet unicast: keep-alive period")
     key_file: Optional[str] = Field(None, max_length=1024,
                                     description="udp-json: file with the shared key; datagrams must be "
                                                 "signed with it (HMAC-SHA256)")
     stale_after_s: float = Field(0.5, gt=0, le=10)
     floor_transform: Optional[FloorTransformModel] = Field(
         None, description="mocap (NatNet, Motive CSV replay): Motive frame -> arena floor")
+
+    @field_validator("multicast_address")
+    @classmethod
+    def _is_multicast(cls, v):
+        try:
+            ok = ipaddress.IPv4Address(v).is_multicast
+        except ValueError:
+            ok = False
+        if not ok:
+            raise ValueError(f"{v!r} is not an IPv4 multicast address (224.0.0.0/4)")
+        return v
 
 
 class TwinModel(_Strict):

@@ -918,6 +918,9 @@ class TrialManager:
                 out.update(h.final)     # the store refused the final row: the handle has it
             if h.store_error:
                 out["store_error"] = h.store_error
+            stats = h.extra.get("pose_source_stats")
+            if callable(stats):
+                out["pose_source"] = stats()
         return out
 
     # ------------------------------------------------------------ runners
@@ -974,6 +977,7 @@ class TrialManager:
             if reset_twin(cfg) is not None:
                 h.event("lab twin reset: robots and object at their start poses")
             latest = open_lab_frames(cfg)      # marker mounts applied (hil calibrate robots)
+            h.extra["pose_source_stats"] = getattr(latest.source, "stats", None)  # rate, latency (NatNet)
             group = open_robot_links(robots)
             io = LinkIO(group, names, lockstep=False)
             h.io = io

@@ -52,9 +52,26 @@ In-process (tests)::
     sim.lab_config(pose_port=5005)               # a lab configuration dict for the server
     sim.close()
 
+Pose sources (``--pose-source``, or ``pose_source=`` in-process) -- what a
+real lab presents, on loopback only:
+
+* ``udp-json`` (default): the JSON datagrams above;
+* ``natnet``: a NatNet 3.1 server (:mod:`sim_fallback.natnet_server`) at
+  ``natnet_rate_hz`` (world; default 120, Motive's usual rate),
+  one rigid body per robot (ids 1..N, named by their tracking names) and the
+  object (id N+1), in Motive's Y-up coordinates;
+* ``camera``: the overhead camera (:class:`sim_fallback.virtual_camera.VirtualCamera`:
+  floor markers at the arena corners, a marker on each robot (ids 10..) and
+  on the object (id 60), lens distortion, blur, noise) as an MJPEG stream on
+  ``http://127.0.0.1:PORT/stream.mjpg`` (:mod:`sim_fallback.camera_stream`).
+  World section ``camera: {dictionary: DICT_4X4_100, fps: 10, image_size:
+  [1920, 1080], robot_side_m: 0.045}``.  ``--write-lab`` also writes the
+  camera's intrinsics and floor homography (its factory calibration) next to
+  the lab file; ``hil calibrate arena`` can replace the floor file.
+
 As a process::
 
-    python -m sim_fallback.lab_sim [world.yaml] [--robots 5] [--miscalibrate 3] --write-lab lab.yaml
+    python -m sim_fallback.lab_sim [world.yaml] [--robots 5] [--miscalibrate 3] [--pose-source udp-json|natnet|camera] --write-lab lab.yaml
 
 prints ``{"ports": {...}, "reset_url": "..."}`` on one line once serving,
 writes a lab configuration for ``hil serve --config lab.yaml`` (atomically,
@@ -77,7 +94,7 @@ import time
 import numpy as np
 
 from hil.sources.udp_json import read_pose_key, sign_pose_datagram
-from hil.model import EPUCK1, EPUCK2, Arena, ObjectSpec, as_outline
+from hil.model import EPUCK1, EPUCK2, Arena, BodyPose, ObjectSpec, as_outline
 from sim_fallback.plant import Plant, PlantSettings
 from sim_fallback.radio import PROFILES, radio_for
 from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, serve_pty, serve_tcp
@@ -85,6 +102,7 @@ from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, serve_pty, serv
 FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2",
             "epuck2-wifi": "epuck2-wifi"}
 WIFI_HOST_BASE = 10          # WiFi robot k listens on 127.0.0.(10 + k), port wifi_port (1000)
+POSE_SOURCES = ("udp-json", "natnet", "camera")
 
 
 class _LoggedWheels:
@@ -158,7 +176,13 @@ def plant_settings(spec: dict | None) -> PlantSettings:
 
 class LabSim:
     def __init__(self, world: dict, settings: PlantSettings = PlantSettings(),
-                 pose_key_file: str | None = None):
+                 pose_key_file: str | None = None, pose_source: str = "udp-json"):
+        if pose_source not in POSE_SOURCES:
+            raise ValueError(f"pose_source must be one of {POSE_SOURCES}, got {pose_source!r}")
+        self.pose_source = pose_source
+        self.natnet = None   # the NatNet server (pose_source natnet)
+        self.camera = None   # the virtual camera and its stream (pose_source camera)
+        self.camera_stream = None
         self.world = world
         self.pose_key_file = pose_key_file
         self._pose_key = read_pose_key(pose_key_file) if pose_key_file is not None else None
@@ -229,10 +253,96 @@ class LabSim:
                 srv = serve_pty(robot, self.loop)
                 self.servers[name] = srv
                 self.ports[name] = srv.path
+        if self.pose_source == "natnet":
+            self._start_natnet()
+        elif self.pose_source == "camera":
+            self._start_camera()
         self._http = _serve_http(self, self.reset_port)
         self.reset_port = self._http.server_address[1]
         self._thread.start()
         return self
+
+    # ---------------------------------------------------- pose outputs
+    def _floor_poses(self) -> dict[str, tuple[float, float, float]]:
+        with self._lock:
+            states = self.plant.robot_states()
+            ox, oy, oa = self.plant.object_state()
+        out = {str(r.get("tracking", r["name"])): tuple(float(v) for v in self.marker_pose(i, x, y, a))
+               for i, (r, (x, y, a)) in enumerate(zip(self.robots_cfg, states))}
+        out[self.object_tracking] = (float(ox), float(oy), float(oa))
+        return out
+
+    def natnet_ids(self) -> dict[str, int]:
+        """Tracking name -> NatNet rigid-body id (robots 1..N, the object N+1)."""
+        ids = {str(r.get("tracking", r["name"])): i + 1 for i, r in enumerate(self.robots_cfg)}
+        ids[self.object_tracking] = len(self.robots_cfg) + 1
+        return ids
+
+    def _start_natnet(self) -> None:
+        from sim_fallback.natnet_server import NatNetServer, floor_bodies_to_natnet
+        ids = self.natnet_ids()
+        self.natnet = NatNetServer(lambda: floor_bodies_to_natnet(self._floor_poses(), ids),
+                                   {i: n for n, i in ids.items()},
+                                   command_port=int(self.world.get("natnet_port", 0)),
+                                   rate_hz=float(self.world.get("natnet_rate_hz", 120.0))).start()
+
+    def camera_marker_ids(self) -> dict[str, int]:
+        """Robot name -> marker id (10..), and the object's (60)."""
+        ids = {r["name"]: int(r.get("marker_id", 10 + i)) for i, r in enumerate(self.robots_cfg)}
+        ids["object"] = int(self.world["object"].get("marker_id", 60))
+        return ids
+
+    def _start_camera(self) -> None:
+        from hil.sources.camera_model import MarkerMount
+        from sim_fallback.camera_stream import MjpegStream
+        from sim_fallback.virtual_camera import BodyMarker, ImageEffects, VirtualCamera
+        c = dict(self.world.get("camera") or {})
+        ids = self.camera_marker_ids()
+        height = float(c.get("robot_height_m", 0.05))
+        self.camera_settings = {"dictionary": str(c.get("dictionary", "DICT_4X4_100")),
+                                "robot_side_m": float(c.get("robot_side_m", 0.045)),
+                                "robot_height_m": height,
+                                "object_side_m": float(c.get("object_side_m", 0.05))}
+        from hil.sources.aruco_tracker import DICTIONARY_NAMES
+        self.camera = VirtualCamera(
+            arena_size=(self.arena.width_m, self.arena.height_m),
+            image_size=tuple(c.get("image_size", (1920, 1080))),
+            dist=c.get("distortion", (-0.15, 0.03, 0.001, -0.001, 0.0)),
+            dictionary=DICTIONARY_NAMES[self.camera_settings["dictionary"]],
+            robot_ids={r["name"]: ids[r["name"]] for r in self.robots_cfg},
+            robot_mounts={r["name"]: MarkerMount(*self.hidden[r["name"]]["marker_offset_m"],
+                                                 self.hidden[r["name"]]["heading_offset_rad"], height)
+                          for r in self.robots_cfg},   # the hidden miscalibration
+            robot_marker_side_m=self.camera_settings["robot_side_m"], robot_height_m=height,
+            object_name="object", object_outline=self.obj.outline,
+            object_markers=[BodyMarker(ids["object"], MarkerMount(0.0, 0.0, 0.0, height),
+                                       self.camera_settings["object_side_m"])],
+            effects=ImageEffects(blur_sigma_px=float(c.get("blur_sigma_px", 1.0)),
+                                 noise_sigma=float(c.get("noise_sigma", 3.0))),
+            supersample=int(c.get("supersample", 2)), seed=int(c.get("seed", 0)))
+        cam_lock = threading.Lock()
+
+        def render():
+            with self._lock:
+                states = self.plant.robot_states()
+                ox, oy, oa = self.plant.object_state()
+            bodies = {r["name"]: BodyPose(float(x), float(y), float(a))
+                      for r, (x, y, a) in zip(self.robots_cfg, states)}
+            bodies["object"] = BodyPose(float(ox), float(oy), float(oa))
+            with cam_lock:
+                return self.camera.render(bodies)
+        self.camera_stream = MjpegStream(render, port=int(c.get("port", 0)),
+                                         fps=float(c.get("fps", 10.0))).start()
+
+    def write_camera_files(self, lab_path: str) -> dict:
+        """The virtual camera's intrinsics and floor homography next to ``lab_path``;
+        returns the lab configuration's ``camera:`` section."""
+        import os
+        stem = os.path.splitext(lab_path)[0]
+        intr, floor = stem + ".camera.yaml", stem + ".floor.yaml"
+        self.camera.intrinsics.save(intr)
+        self.camera.floor_homography().save(floor)
+        return {"intrinsics": os.path.abspath(intr), "floor": os.path.abspath(floor)}
 
     @property
     def reset_url(self) -> str:
@@ -286,7 +396,7 @@ class LabSim:
                 self.plant.step(self.dt)
             k += 1
             now = time.monotonic()
-            if now >= next_pose:
+            if now >= next_pose and self.pose_source == "udp-json":
                 self._send_poses()
                 next_pose += self.pose_period_s
                 if next_pose < now:
@@ -347,6 +457,23 @@ class LabSim:
             cfg["twin"] = {"reset_url": self.reset_url}
         if self.pose_key_file is not None:
             cfg["pose_source"]["key_file"] = self.pose_key_file
+        if self.pose_source == "natnet":
+            cfg["pose_source"] = {"kind": "natnet", "server_address": "127.0.0.1",
+                                  "local_interface": "127.0.0.1", "multicast": False,
+                                  "command_port": self.natnet.command_port}
+        elif self.pose_source == "camera":
+            ids = self.camera_marker_ids()
+            for r in cfg["robots"]:
+                del r["rigid_body"]
+                r["marker_id"] = ids[r["name"]]
+            del cfg["objects"][0]["rigid_body"]
+            cfg["objects"][0]["marker_id"] = ids["object"]
+            cfg["pose_source"] = {"kind": "camera", "device": self.camera_stream.url}
+            cfg["markers"] = {k: self.camera_settings[k] for k in
+                              ("dictionary", "robot_side_m", "robot_height_m", "object_side_m")}
+            cfg["arena"]["floor_markers"] = [
+                {"id": fm.marker_id, "x": fm.x, "y": fm.y, "yaw": fm.yaw, "side_m": fm.side_m}
+                for fm in self.camera.corner_markers]
         cfg.update(extra)
         return cfg
 
@@ -357,6 +484,10 @@ class LabSim:
             self._http.server_close()
         if self._thread.is_alive():
             self._thread.join(2.0)
+        if self.natnet is not None:
+            self.natnet.close()
+        if self.camera_stream is not None:
+            self.camera_stream.close()
         for srv in self.servers.values():
             srv.close()
         self.loop.close()
@@ -426,6 +557,9 @@ def main(argv=None) -> int:
     p.add_argument("world", nargs="?", help="world YAML (default: the real-robot setting)")
     p.add_argument("--robots", type=int, default=5)
     p.add_argument("--pose-port", type=int, default=5005)
+    p.add_argument("--pose-source", choices=POSE_SOURCES, default="udp-json",
+                   help="what the lab presents: JSON datagrams (udp-json), a NatNet server "
+                        "(natnet), or an MJPEG camera stream (camera); all on 127.0.0.1")
     p.add_argument("--write-lab", help="write a lab configuration for `hil serve --config`")
     p.add_argument("--miscalibrate", type=int, metavar="SEED",
                    help="hidden per-robot miscalibration (marker offset, heading offset, wheel factors) "
@@ -453,7 +587,8 @@ def main(argv=None) -> int:
         for r in world.get("robots", []):
             r.pop("radio", None)
     try:
-        sim = LabSim(world, plant_settings(world.get("plant")), pose_key_file=args.pose_key_file).start()
+        sim = LabSim(world, plant_settings(world.get("plant")), pose_key_file=args.pose_key_file,
+                     pose_source=args.pose_source).start()
     except (ValueError, KeyError, OSError) as e:
         print(f"lab_sim: {e}", file=sys.stderr)
         return 2
@@ -461,8 +596,14 @@ def main(argv=None) -> int:
     signal.signal(signal.SIGTERM, lambda *a: done.set())
     if args.write_lab:
         from hil.lab_config import parse_lab_config, save_lab_config
-        save_lab_config(parse_lab_config(sim.lab_config()), args.write_lab)
-    print(json.dumps({"ports": sim.ports, "reset_url": sim.reset_url}), flush=True)
+        extra = {"camera": sim.write_camera_files(args.write_lab)} if args.pose_source == "camera" else {}
+        save_lab_config(parse_lab_config(sim.lab_config(**extra)), args.write_lab)
+    ready = {"ports": sim.ports, "reset_url": sim.reset_url}
+    if sim.natnet is not None:
+        ready["natnet"] = {"command_port": sim.natnet.command_port}
+    if sim.camera_stream is not None:
+        ready["camera"] = sim.camera_stream.url
+    print(json.dumps(ready), flush=True)
     try:
         while not done.wait(args.status_every or 1.0):
             if args.status_every:

@@ -33,7 +33,7 @@ def open_pose_source(cfg: LabConfig) -> PoseSource:
         return UdpJsonSource(ps.host, ps.port, key=read_pose_key(ps.key_file) if ps.key_file else None)
     if ps.kind == "natnet":
         from .natnet_live import NatNetSource
-        return NatNetSource(server_ip=ps.server_address or ps.host)
+        return NatNetSource.from_config(ps)
     if ps.kind == "camera":
         return open_camera_source(cfg)
     raise ValueError("the lab configuration has no pose source (pose_source.kind is 'none')")
@@ -56,8 +56,7 @@ class CameraPoseSource(PoseSource):
 def open_camera_source(cfg: LabConfig) -> PoseSource:
     """The camera pose source a lab configuration describes (tracking names:
     marker ids as strings, as the body map expects)."""
-    from .aruco_tracker import ArucoTracker, MarkerRegistry, VideoFrameSource
-    from .camera_model import CameraIntrinsics, FloorHomography, MarkerMount
+    from .aruco_tracker import VideoFrameSource, tracker_from_lab_config
 
     ps, cam = cfg.pose_source, cfg.camera
     if not ps.device:
@@ -65,25 +64,8 @@ def open_camera_source(cfg: LabConfig) -> PoseSource:
     if cam is None or not cam.intrinsics or not cam.floor:
         raise ValueError("camera.intrinsics and camera.floor: the camera source needs both calibration "
                          "files (hil calibrate camera / hil calibrate arena)")
-    side = cfg.markers.robot_side_m if cfg.markers else 0.045
-    height = cfg.markers.robot_height_m if cfg.markers else 0.05
-    reg = MarkerRegistry()
-    mounts = {}
-    for r in cfg.robots:
-        if r.marker_id is None:
-            raise ValueError(f"robots.{r.name}.marker_id: a camera-tracked robot needs a marker id")
-        name = str(r.marker_id)
-        reg.add_robot(name, r.marker_id, side_m=side, height_m=height)
-        m = r.marker_mount
-        if m is not None:
-            mounts[name] = MarkerMount(m.offset_x_m, m.offset_y_m, m.heading_offset_rad, m.height_m)
-    obj = cfg.objects[0]
-    if obj.marker_id is None:
-        raise ValueError("objects.0.marker_id: a camera-tracked object needs a marker id")
-    reg.add_object(str(obj.marker_id), [(obj.marker_id, MarkerMount(0.0, 0.0, 0.0, height))])
-    tracker = ArucoTracker(reg, intrinsics=CameraIntrinsics.load(cam.intrinsics),
-                           homography=FloorHomography.load(cam.floor),
-                           arena=(cfg.arena.width_m, cfg.arena.height_m), calibration=mounts)
+    # dictionary, marker sizes, floor markers, mounts from the lab file
+    tracker = tracker_from_lab_config(cfg)
     device = int(ps.device) if ps.device.isdigit() else ps.device
     return CameraPoseSource(VideoFrameSource(device, tracker).open())
 
