@@ -105,7 +105,14 @@ def main() -> int:
                 if httpx.get(url + "/api", timeout=0.5).status_code == 200:
                     break
             except httpx.HTTPError:
+                if server.poll() is not None:
+                    break
                 time.sleep(0.1)
+        else:
+            server.poll()
+        if server.returncode is not None:
+            print("hil serve did not start:\n" + (work / "server.log").read_text()[-2000:], file=sys.stderr)
+            return 1
         print(f"work folder {work}; recording {len(args.record_seeds)} hardware trials on the twin", flush=True)
         t0 = time.monotonic()
         recorded = run_trials(url, args.record_seeds, args.max_time)
