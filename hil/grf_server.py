@@ -1,7 +1,10 @@
 """The GRF server: a FastAPI app over the trial manager (HTTP only, no control
 logic of its own).  ``hil serve`` runs it with uvicorn; see README "Server".
 
-Security: binds 127.0.0.1 by default.  A token (``HIL_TOKEN`` or the file
+Security: binds 127.0.0.1 by default; Host allow-list, Origin checks, body
+limits and the access log are in ``server_guard``, connection timeouts and
+the connection cap in ``server_conn``, the one-server-per-folder lock in
+``server_lock``.  A token (``HIL_TOKEN`` or the file
 named by ``HIL_TOKEN_FILE`` / ``--token-file``; never logged) is required on
 every endpoint that moves robots or changes configuration whenever the
 server listens beyond loopback, or always with ``--require-token``.  Stop and
@@ -11,7 +14,6 @@ e-stop never need it (they only make robots safer).  Sent as
 from __future__ import annotations
 
 import asyncio
-import hmac
 import json
 import os
 import re
@@ -26,12 +28,15 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field, StrictInt
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.websockets import WebSocketDisconnect
 
 from .calibration_jobs import (IMAGE_NAME_PATTERN, IMAGES_DIR, KINDS, ArenaParams, CameraParams, JobManager,
                                RobotsParams, validate_params)
 from .lab_config import LabConfig, LabConfigError, is_loopback, parse_lab_config, save_lab_config
-from .store import Store, StoreError
+from .server_guard import AccessLog, GuardMiddleware, HostPolicy, presented_token, token_ok, ws_subprotocol
+from .server_openapi import allowed_methods, install_openapi
+from .store import Store, StoreError, describe_storage_error
 from .trial_manager import XY, Hub, ManagerError, TrialManager, TrialRequest, _jsonable, displayed_state
 
 MAX_BODY_BYTES = 1 << 20           # JSON bodies
@@ -84,12 +89,17 @@ class ValidateResult(BaseModel):
 class ServerSettings:
     def __init__(self, config: LabConfig | None = None, data_dir: str | Path = "out/server",
                  host: str = "127.0.0.1", token: str | None = None, require_token: bool | None = None,
-                 config_path: str | Path | None = None):
+                 config_path: str | Path | None = None,
+                 port: int | None = None, allowed_hosts: list[str] | tuple[str, ...] = (),
+                 access_log: bool = True):
         self.data_dir = Path(data_dir)
         # the lab file given with --config: PUT /config and calibration results are written there
         self.config_path = Path(config_path) if config_path else None
         self.url: str | None = None         # set by cmd_serve, printed when ready
         self.host = host
+        self.port = port
+        self.allowed_hosts = tuple(allowed_hosts)
+        self.access_log = access_log
         self.token = token
         self.require_token = (not is_loopback(host)) if require_token is None else bool(require_token)
         if self.require_token and not token:
@@ -123,10 +133,6 @@ def ready_message(settings: ServerSettings) -> str:
             + (f"; lab twin: {cfg.twin.reset_url}" if cfg.twin else ""))
 
 
-SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
-ALWAYS_ALLOWED_PATHS = frozenset({"/estop"})
-
-
 def same_origin(origin: str | None, host: str | None) -> bool:
     """True when a request carries no Origin (curl, scripts, the CLI) or its
     Origin names this server (the status page).  ``null`` origins (sandboxed
@@ -153,6 +159,7 @@ def read_token(token_file: str | None = None) -> str | None:
 
 # --------------------------------------------------------------------- app
 def create_app(settings: ServerSettings) -> FastAPI:
+    access_log = AccessLog(settings.data_dir / "access.log" if settings.access_log else None)
     store = Store(settings.data_dir / "trials.sqlite")
     hub = Hub()
     state = {"config": settings.config}
@@ -181,6 +188,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
             await asyncio.to_thread(jobs.shutdown)
             await asyncio.to_thread(manager.shutdown)
             store.close()
+            access_log.close()
 
     app = FastAPI(title="GRF server", version="0.1.0", lifespan=lifespan,
                   description="Run GRF cooperative-transport trials on e-pucks (hardware), "
@@ -191,12 +199,20 @@ def create_app(settings: ServerSettings) -> FastAPI:
     def auth(request: Request) -> None:
         if not settings.require_token:
             return
-        got = request.headers.get("x-hil-token") or ""
-        h = request.headers.get("authorization") or ""
-        if h.lower().startswith("bearer "):
-            got = h[7:].strip()
-        if not got or not hmac.compare_digest(got.encode(), settings.token.encode()):
-            raise HTTPException(401, "a valid token is required (Authorization: Bearer <token>)")
+        if not token_ok(presented_token(dict(request.headers)), settings.token):
+            raise HTTPException(401, "a valid token is required (Authorization: Bearer <token>)",
+                                headers={"WWW-Authenticate": "Bearer"})
+
+    @app.exception_handler(Exception)
+    async def _internal_error(request, exc: Exception):       # never a bare text/plain 500
+        return JSONResponse({"detail": f"internal error: {type(exc).__name__}"}, status_code=500)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request, exc: StarletteHTTPException):
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:                           # Allow: every method of the path
+            headers["Allow"] = ", ".join(allowed_methods(app, request.scope))
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=headers)
 
     @app.exception_handler(ManagerError)
     async def _manager_error(request, exc: ManagerError):
@@ -210,30 +226,11 @@ def create_app(settings: ServerSettings) -> FastAPI:
             errs.append(f"{loc}: {e.get('msg')}")
         return JSONResponse({"detail": "; ".join(errs) or "invalid request"}, status_code=422)
 
-    @app.middleware("http")
-    async def _limit_body(request: Request, call_next):
-        if (request.method not in SAFE_METHODS and request.url.path not in ALWAYS_ALLOWED_PATHS
-                and not request.url.path.endswith("/stop")
-                and not same_origin(request.headers.get("origin"), request.headers.get("host"))):
-            # A page from another site in the lab PC's browser must not drive robots
-            # (browsers send Origin on every cross-site POST/PUT).  Stop and e-stop stay open.
-            return JSONResponse({"detail": "cross-origin request refused"}, status_code=403)
-        limit = MAX_UPLOAD_BYTES if request.url.path in ("/recordings", "/calibrations/images") else MAX_BODY_BYTES
-        cl = request.headers.get("content-length")
-        if cl is None and "chunked" in request.headers.get("transfer-encoding", "").lower():
-            # A chunked body has no length to check up front: refuse it rather
-            # than read an unbounded stream into memory.
-            return JSONResponse({"detail": "send a Content-Length (chunked bodies are not accepted)"},
-                                status_code=411)
-        if cl is not None:
-            if not cl.isdigit():
-                return JSONResponse({"detail": "bad Content-Length"}, status_code=400)
-            if int(cl) > limit:
-                return JSONResponse({"detail": f"request body over {limit} bytes"}, status_code=413)
-        try:
-            return await call_next(request)
-        except Exception as e:             # never a bare 500 page
-            return JSONResponse({"detail": f"internal error: {type(e).__name__}"}, status_code=500)
+    app.add_middleware(GuardMiddleware, policy=HostPolicy(settings.port, settings.allowed_hosts),
+                       require_token=settings.require_token, token=settings.token, access_log=access_log,
+                       max_body=MAX_BODY_BYTES, max_upload=MAX_UPLOAD_BYTES,
+                       upload_paths=("/recordings", "/calibrations/images"))
+    install_openapi(app, settings.require_token)
 
     # -------------------------------------------------------------- page
     app.mount("/static", StaticFiles(directory=str(STATIC)), name="static")
@@ -401,14 +398,14 @@ def create_app(settings: ServerSettings) -> FastAPI:
     def list_jobs(limit: int = Query(100, ge=1, le=1000)):
         return _jsonable(store.jobs(limit))
 
-    @app.get("/calibrations/{job_id}", summary="one calibration run (progress, result)")
+    @app.get("/calibrations/{job_id:int}", summary="one calibration run (progress, result)")
     def get_job(job_id: int = _id()):
         j = store.job(job_id)
         if j is None:
             raise HTTPException(404, f"no calibration run {job_id}")
         return _jsonable(j)
 
-    @app.post("/calibrations/{job_id}/cancel", response_model=Ok, dependencies=[Depends(auth)])
+    @app.post("/calibrations/{job_id:int}/cancel", response_model=Ok, dependencies=[Depends(auth)])
     async def cancel_job(job_id: int = _id()):
         if store.job(job_id) is None:
             raise HTTPException(404, f"no calibration run {job_id}")
@@ -548,10 +545,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
     # --------------------------------------------------------- websocket
     @app.websocket("/ws")
     async def ws(websocket: WebSocket, trial: Optional[int] = None):
-        if not same_origin(websocket.headers.get("origin"), websocket.headers.get("host")):
-            await websocket.close(code=1008)      # policy violation: another site's page
-            return
-        await websocket.accept()
+        # Host, Origin and token were checked by GuardMiddleware.
+        await websocket.accept(subprotocol=ws_subprotocol(websocket.scope.get("subprotocols")))
         q: asyncio.Queue = asyncio.Queue(maxsize=256)
         hub.subscribers.add(q)
         try:
@@ -593,34 +588,96 @@ def add_serve_parser(sub) -> None:
     s.add_argument("--data", default="out/server", help="folder for trials.sqlite and trial files")
     s.add_argument("--token-file", help="file holding the API token (or set HIL_TOKEN)")
     s.add_argument("--require-token", action="store_true", help="require the token even on loopback")
+    s.add_argument("--allowed-host", action="append", default=[], metavar="NAME[:PORT]",
+                   help="a Host name clients use to reach the server, besides 127.0.0.1, localhost "
+                        "and [::1] (repeatable; required when --host is not loopback)")
+    s.add_argument("--max-connections", type=int, default=1000,
+                   help="open connections at most (kept below the open-file limit; default 1000)")
+    s.add_argument("--header-timeout", type=float, default=5.0,
+                   help="seconds a client has to send a request's head (default 5)")
+    s.add_argument("--body-timeout", type=float, default=10.0,
+                   help="seconds without data while a request body is read (default 10)")
     s.set_defaults(func=cmd_serve)
+
+
+def _serve_args_error(args) -> str | None:
+    import math
+    if not 1 <= args.port <= 65535:
+        return f"--port: {args.port} is not a TCP port (1..65535)"
+    for name in ("header_timeout", "body_timeout"):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and 0.1 <= v <= 600):
+            return f"--{name.replace('_', '-')}: {v} is outside 0.1..600 s"
+    if not 16 <= args.max_connections <= 100000:
+        return f"--max-connections: {args.max_connections} is outside 16..100000"
+    for h in args.allowed_host:
+        if not re.fullmatch(r"(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]{1,253})(:[0-9]{1,5})?", h):
+            return f"--allowed-host: {h!r} is not a host name[:port]"
+    if not is_loopback(args.host) and not args.allowed_host:
+        return (f"--host {args.host} listens beyond loopback: name the host clients use "
+                "with --allowed-host NAME[:PORT]")
+    return None
 
 
 def cmd_serve(args) -> int:
     import uvicorn
     from .lab_config import load_lab_config
+    from .server_conn import ConnectionGuard, plan_limits, raise_nofile_limit
+    from .server_lock import DataLock, FolderLocked
+    err = _serve_args_error(args)
+    if err:
+        print(f"hil serve: {err}", file=sys.stderr)
+        return 2
     try:
         cfg = load_lab_config(args.config) if args.config else None
         token = read_token(args.token_file)
-        settings = ServerSettings(cfg, args.data, args.host, token, True if args.require_token else None,
-                                  config_path=args.config)
-        settings.url = f"http://{args.host}:{args.port}"
+        limits = plan_limits(raise_nofile_limit(), args.max_connections)
     except (LabConfigError, OSError, ValueError) as e:
         print(f"hil serve: {e}", file=sys.stderr)
         return 2
-    # A short GIL switch interval keeps the hardware loop's wake-ups prompt
-    # while request handlers run.
-    sys.setswitchinterval(0.001)
+    if (args.require_token or not is_loopback(args.host)) and not token:
+        print("hil serve: a token is required when listening beyond loopback or with --require-token "
+              "(set HIL_TOKEN or HIL_TOKEN_FILE, or bind 127.0.0.1)", file=sys.stderr)
+        return 2
+    # The folder lock comes before anything reads or writes the data folder
+    # (saved configuration, SQLite, start-up recovery of "running" trials).
     try:
-        app = create_app(settings)
-    except StoreError as e:            # a full or read-only data folder: one line, nothing left behind
+        lock = DataLock(args.data).acquire()
+    except FolderLocked as e:
         print(f"hil serve: {e}", file=sys.stderr)
         return 2
-    import signal
-    # uvicorn shuts down gracefully (lifespan: every robot stopped) on SIGINT /
-    # SIGTERM only; a closed terminal (SIGHUP) or SIGQUIT would kill the
-    # server with robots driving.  Route them to the graceful path.
-    for sig in (signal.SIGHUP, signal.SIGQUIT):
-        signal.signal(sig, lambda *_: os.kill(os.getpid(), signal.SIGTERM))
-    uvicorn.run(app, host=args.host, port=args.port, log_level="warning", ws="auto")
-    return 0
+    except OSError as e:
+        print(f"hil serve: data folder {args.data}: cannot take its lock: {describe_storage_error(e)}",
+              file=sys.stderr)
+        return 2
+    started = False
+    try:
+        try:
+            settings = ServerSettings(cfg, args.data, args.host, token, True if args.require_token else None,
+                                      config_path=args.config, port=args.port, allowed_hosts=args.allowed_host)
+            settings.url = f"http://{args.host}:{args.port}"
+        except (LabConfigError, OSError, ValueError) as e:
+            print(f"hil serve: {e}", file=sys.stderr)
+            return 2
+        # A short GIL switch interval keeps the hardware loop's wake-ups prompt
+        # while request handlers run.
+        sys.setswitchinterval(0.001)
+        try:
+            app = create_app(settings)
+        except StoreError as e:            # a full or read-only data folder: one line, nothing left behind
+            print(f"hil serve: {e}", file=sys.stderr)
+            return 2
+        import signal
+        # uvicorn shuts down gracefully (lifespan: every robot stopped) on SIGINT /
+        # SIGTERM only; a closed terminal (SIGHUP) or SIGQUIT would kill the
+        # server with robots driving.  Route them to the graceful path.
+        for sig in (signal.SIGHUP, signal.SIGQUIT):
+            signal.signal(sig, lambda *_: os.kill(os.getpid(), signal.SIGTERM))
+        guard = ConnectionGuard(limits.max_connections, args.header_timeout, args.body_timeout)
+        started = True
+        uvicorn.run(app, host=args.host, port=args.port, log_level="warning", ws="auto",
+                    http=guard.protocol_class(), backlog=limits.backlog, timeout_keep_alive=5,
+                    loop="hil.server_conn:BoundedAcceptLoop")
+        return 0
+    finally:
+        lock.release(remove_created=not started)

@@ -53,7 +53,10 @@ function showStatus() {
 }
 
 function connect() {
-  const ws = new WebSocket((location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/ws");
+  // A browser cannot set headers on a WebSocket: the token rides as a subprotocol (the server picks "hil").
+  const tok = $("token").value || sessionStorage.getItem("hil-token");
+  const ws = new WebSocket((location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/ws",
+                           tok ? ["hil", "hil-token." + tok] : undefined);
   ws.onmessage = (ev) => {
     const m = JSON.parse(ev.data);
     if (m.type === "hello") { if (m.arena) view.arena = [m.arena.width_m, m.arena.height_m]; if (m.active.length) view.trial = m.active[m.active.length - 1].id; }
