@@ -25,6 +25,11 @@ PUSH_RULES = ("occlusion", "towards-goal", "towards-goal-contact")
 # points must not be classified by rounding noise (a heading-dependent
 # rounding flipped the circling direction and made replays diverge).
 COLLINEAR_M2 = 1e-12
+COLLINEAR_CXX_M2 = 1e-7       # the C++ orientation() tolerance
+DBL_EPSILON = 2.220446049250313e-16
+CIRCLING_TESTS = ("per-sample", "current")
+OCCLUSION_TIES = ("cxx", "exact")
+INITIAL_VELOCITIES = ("vmax", "zero")
 
 
 @dataclass(frozen=True)
@@ -54,6 +59,29 @@ class GRFParams:
     # the object's centre, which the spec's robot does not know.
     push_rule: str = "occlusion"
     push_goal_margin_m: float = 0.0
+    # Faithfulness to the authors' C++ (rezeck/grf_transport,
+    # src/grf_colletive_transport.cpp, commit 7e89a67; line numbers of that
+    # commit).  Each default is the C++ behaviour; the other value is this
+    # project's earlier reading of the spec.
+    # * circling_test: the circling-direction test (``goCWise``, about lines
+    #   640-680) runs for every sample at the predicted position p' = p + v dt
+    #   (``fof_Ut`` moves the robot first, about lines 400-401), counting only
+    #   object points closer than lambda to p' ("per-sample"); "current": once
+    #   per robot at its current position.
+    circling_test: str = "per-sample"
+    # * occlusion_tie: the push/circle decision (``targetOcclusion``):
+    #   rate = min(cw/(ccw+eps), ccw/(cw+eps)) + eps (eps = DBL_EPSILON) and
+    #   push when rate > rho, so an exact rho (counts 2:5, 4:10, 6:15) pushes
+    #   ("cxx"); "exact": push when min(cw/ccw, ccw/cw) > rho (ties circle).
+    occlusion_tie: str = "cxx"
+    # * collinear_tol: ``orientation(p, q, r)`` counts r as on the line p->q
+    #   when |(q.y-p.y)(r.x-q.x) - (q.x-p.x)(r.y-q.y)| <= 1e-7 (m^2; the front
+    #   segment p->q has length lambda/2).  The earlier value was 1e-12.
+    collinear_tol: float = COLLINEAR_CXX_M2
+    # * initial_velocity: the robots' velocity before the first tick (the
+    #   first chains' start), (vmax, vmax) in the C++ constructor (about lines
+    #   74-75), "vmax"; "zero" is the earlier (0, 0).
+    initial_velocity: str = "vmax"
 
     def __post_init__(self):
         if self.saturation not in ("linf", "euclidean"):
@@ -63,6 +91,12 @@ class GRFParams:
         for name in ("sensing_radius_m", "horizon_s", "vmax_mps", "mass", "proposal_std_mps"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        for name, allowed in (("circling_test", CIRCLING_TESTS), ("occlusion_tie", OCCLUSION_TIES),
+                              ("initial_velocity", INITIAL_VELOCITIES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}")
+        if not 0 <= self.collinear_tol < 1e-3:
+            raise ValueError(f"collinear_tol must be in [0, 1e-3), got {self.collinear_tol}")
         if self.push_goal_margin_m < 0:
             raise ValueError(f"push_goal_margin_m must be >= 0, got {self.push_goal_margin_m}")
         if self.n_proposals < 1:
@@ -74,6 +108,13 @@ class GRFParams:
     @property
     def keep_index(self) -> int:
         return int(self.keep_from * (self.n_proposals + 1))
+
+
+def initial_velocities(n_robots: int, params: GRFParams) -> np.ndarray:
+    """(N, 2) velocities before the first tick: (vmax, vmax) as in the C++
+    constructor (``initial_velocity="vmax"``), or zero."""
+    v = params.vmax_mps if params.initial_velocity == "vmax" else 0.0
+    return np.full((n_robots, 2), v)
 
 
 # Potential constants (eps, eps0, r0, alpha, q1, q2) from the spec.
@@ -138,29 +179,54 @@ def compact(points: np.ndarray, hit: np.ndarray):
     return points[rows, order], hit[rows, order]
 
 
-def circling_clockwise(sensing: Sensing) -> np.ndarray:
-    """Circling direction per robot: the front segment test (spec step 2).
+def orientation_val(px, py, qx, qy, rx, ry):
+    """The C++ ``orientation(p, q, r)`` value, in its own operation order:
+    (q.y - p.y)(r.x - q.x) - (q.x - p.x)(r.y - q.y).  Positive: r is right of
+    p -> q (clockwise); |val| <= tol: collinear (counts for both sides)."""
+    return (qy - py) * (rx - qx) - (qx - px) * (ry - qy)
 
-    The "clockwise count" is the number of object points right of the front
-    segment (the robot's heading): an object on the robot's right means that
-    driving forward goes clockwise around it.  Clockwise when that count is >=
-    the counter-clockwise (left) count.  With clockwise, the surface gradient
-    is ``o_k+1 - o_k`` in beam order (beams go counter-clockwise from the
+
+def front_points(px, py, headings, lam):
+    """End of the front segment: p + (cos theta, sin theta) * lambda * 0.5 (C++ ``goCWise``)."""
+    return px + np.cos(headings) * lam * 0.5, py + np.sin(headings) * lam * 0.5
+
+
+def circling_clockwise(sensing: Sensing, params: GRFParams | None = None) -> np.ndarray:
+    """Circling direction per robot at its current position (spec step 2;
+    ``circling_test="current"``; the default runs it per sample, see
+    :func:`energies`).
+
+    The front segment goes from the robot along its heading, length lambda/2;
+    the clockwise count is the number of object points right of it (the C++
+    ``orientation`` value > 0).  Clockwise when that count is >= the
+    counter-clockwise (left) count; a collinear point counts for both, which
+    leaves the comparison as it is.  With clockwise, the surface gradient is
+    ``o_k+1 - o_k`` in beam order (beams go counter-clockwise from the
     heading), which points forward along the surface: the robot keeps its
-    heading while circling.  (Counting the left side as clockwise makes the
-    gradient point backwards and a differential-drive robot turns on the spot
-    forever: the direction flips with every half turn.)
+    heading while circling.
     """
-    p = sensing.positions[:, None, :]
-    hx, hy = np.cos(sensing.headings)[:, None], np.sin(sensing.headings)[:, None]
-    d = sensing.object_points - p
-    cross = hx * d[..., 1] - hy * d[..., 0]
-    hit = sensing.object_hit
-    # Beam 0 runs along the heading: its point is on the segment (cross = 0
-    # up to rounding) and belongs to neither side.
-    left = (hit & (cross > COLLINEAR_M2)).sum(axis=1)
-    right = (hit & (cross < -COLLINEAR_M2)).sum(axis=1)
-    return right >= left
+    P = params or GRFParams()
+    lam, tol = P.sensing_radius_m, P.collinear_tol
+    px, py = sensing.positions[:, 0:1], sensing.positions[:, 1:2]
+    qx, qy = front_points(px, py, sensing.headings[:, None], lam)
+    ox, oy = sensing.object_points[..., 0], sensing.object_points[..., 1]
+    val = orientation_val(px, py, qx, qy, ox, oy)
+    dx, dy = px - ox, py - oy
+    near = sensing.object_hit & (np.sqrt(dx * dx + dy * dy) + 1e-9 < lam)
+    cw = (near & (val >= -tol)).sum(axis=1)
+    ccw = (near & (val <= tol)).sum(axis=1)
+    return cw >= ccw
+
+
+def occlusion_pushes(cw, ccw, params: GRFParams):
+    """Push (True) or circle from the counts of object points on either side
+    of robot -> goal (C++ ``targetOcclusion``)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if params.occlusion_tie == "cxx":
+            rate = np.minimum(cw / (ccw + DBL_EPSILON), ccw / (cw + DBL_EPSILON)) + DBL_EPSILON
+            return (cw > 0) & (ccw > 0) & (rate > params.rho)
+        rate = np.minimum(cw / ccw, ccw / cw)
+        return (cw > 0) & (ccw > 0) & ~(rate <= params.rho)
 
 
 def _segment_sum(values: np.ndarray, starts: np.ndarray, n_rows: int, rows: np.ndarray) -> np.ndarray:
@@ -194,8 +260,7 @@ def _nearest_points(op: np.ndarray, pos: np.ndarray, rows: np.ndarray, starts: n
     return op[order[starts]]
 
 
-def energies(sensing: Sensing, samples: np.ndarray, params: GRFParams,
-             clockwise: np.ndarray | None = None):
+def energies(sensing: Sensing, samples: np.ndarray, params: GRFParams):
     """U(v) for every robot and sample.
 
     samples (N, S, 2) holonomic velocities.  Returns (U (N, S), pushing (N, S)).
@@ -268,22 +333,39 @@ def energies(sensing: Sensing, samples: np.ndarray, params: GRFParams,
         dx = px[rows] - op[:, None, 0]
         dy = py[rows] - op[:, None, 1]
         r = np.sqrt(dx * dx + dy * dy) + 1e-9                     # (T, S)
-        # 1. push or circle, from the predicted position
+        # 1. push or circle, from the predicted position (C++ targetOcclusion):
+        # points closer than lambda to p' and not farther from the goal than
+        # p' is, classified by the side of p' -> goal.
         gx, gy = g[0] - px, g[1] - py                             # (N, S)
-        rg = np.sqrt(gx * gx + gy * gy)
-        og = np.hypot(op[:, 0] - g[0], op[:, 1] - g[1])           # (T,)
-        cand = (r - 1e-9 <= lam) & (og[:, None] < rg[rows])
-        cross = gx[rows] * (-dy) - gy[rows] * (-dx)               # (g - p') x (o - p')
+        rg = np.sqrt(gx * gx + gy * gy) + 1e-9
+        ogx, ogy = g[0] - op[:, 0], g[1] - op[:, 1]
+        og = np.sqrt(ogx * ogx + ogy * ogy) + 1e-9                # (T,)
+        near = r < lam
+        cand = near & ~(rg[rows] < og[:, None])
+        tol = P.collinear_tol
+        val = orientation_val(px[rows], py[rows], g[0], g[1], op[:, None, 0], op[:, None, 1])
+        # 2. circling direction (C++ goCWise): the front segment from p'
+        # (per sample) or from p ("current"), points closer than lambda to it.
+        if P.circling_test == "per-sample":
+            fx, fy = front_points(px, py, sensing.headings[:, None], lam)       # (N, S)
+            fval = orientation_val(px[rows], py[rows], fx[rows], fy[rows], op[:, None, 0], op[:, None, 1])
+            fnear = near
+        else:
+            x0, y0 = pos[:, 0], pos[:, 1]
+            fx, fy = front_points(x0, y0, sensing.headings, lam)               # (N,)
+            fval = orientation_val(x0[rows], y0[rows], fx[rows], fy[rows], op[:, 0], op[:, 1])[:, None]
+            d0x, d0y = x0[rows] - op[:, 0], y0[rows] - op[:, 1]
+            fnear = (np.sqrt(d0x * d0x + d0y * d0y) + 1e-9 < lam)[:, None]
         cb = coulomb_buckingham(r, *CB_CIRCLE)
         last = np.append(starts[1:], len(rows)) - 1               # flat index of o_{n-1} per robot
         cb[last] = 0.0                                            # the last point starts no pair
-        sums = _segment_sum(np.stack([cand & (cross >= -COLLINEAR_M2), cand & (cross <= COLLINEAR_M2),
-                                      r >= lam, cb], axis=-1),
-                            starts, n, srows)                     # one reduction for all four sums
-        n_left, n_right = sums[..., 0], sums[..., 1]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = np.minimum(n_left / n_right, n_right / n_left)
-        circle = (n_left == 0) | (n_right == 0) | (ratio <= P.rho)
+        fw = np.broadcast_to
+        sums = _segment_sum(np.stack([cand & (val >= -tol), cand & (val <= tol), r >= lam, cb,
+                                      fw(fnear & (fval >= -tol), r.shape), fw(fnear & (fval <= tol), r.shape)],
+                                     axis=-1),
+                            starts, n, srows)                     # one reduction for all six sums
+        circle = ~occlusion_pushes(sums[..., 0], sums[..., 1], P)
+        clockwise = sums[..., 4] >= sums[..., 5]                  # (N, S)
         if P.push_rule != "occlusion":
             c = sensing.object_centre
             if c is None:
@@ -306,13 +388,11 @@ def energies(sensing: Sensing, samples: np.ndarray, params: GRFParams,
         u_push = np.where(push_far, P.lost_energy, coulomb_buckingham(r0, *CB_PUSH))
         far_any = sums[..., 2] > 0
         cb_sum = sums[..., 3]
-        if clockwise is None:
-            clockwise = circling_clockwise(sensing)
-        span = np.zeros((n, 2))
-        span[srows] = op[last] - op[first]                        # sum of (o_k+1 - o_k)
-        span = np.where(clockwise[:, None], span, -span)
+        span = np.zeros((n, 1, 2))
+        span[srows, 0] = op[last] - op[first]                     # sum of (o_k+1 - o_k)
+        span = np.where(clockwise[..., None], span, -span)        # (N, S, 2)
         pairs = np.maximum(count - 1, 0).astype(float)
-        grad = span[:, None, :] - pairs[:, None, None] * samples
+        grad = span - pairs[:, None, None] * samples
         grad = saturate(grad, P.grad_saturation, P.saturation)
         Mo = (m + 0.01 * m * pairs)[:, None]
         u_circle = (cb_sum + kinetic(grad[..., 0] * grad[..., 0] + grad[..., 1] * grad[..., 1] + 1e-9, Mo)
@@ -342,6 +422,8 @@ class Decision:
     pushing: np.ndarray         # (N,) the chosen sample's neighbourhood pushes (mode of the kept chain)
     sees_object: np.ndarray     # (N,) at least 2 object points sensed
     energy: np.ndarray          # (N,) energy of the chain's last state
+    sample_energies: np.ndarray | None = None   # (N, K+1) U of the chain start and every proposal
+    sample_pushing: np.ndarray | None = None    # (N, K+1) whether each sample pushes
 
 
 def proposals(v0: np.ndarray, draws: Draws, params: GRFParams) -> np.ndarray:
@@ -391,20 +473,63 @@ def metropolis_scan(U: np.ndarray, uniform: np.ndarray, temperature: float = 1.0
     return idx.T
 
 
+def _cb_constants(eps, eps0, r0, alpha, q1, q2):
+    """(c1, r0, c2, c3) with CB(r) = c1 (1 - r/r0) - c2 (r0/r)^6 + c3 / r, each
+    folded exactly as :func:`coulomb_buckingham` evaluates it."""
+    return (eps * 6.0 / (alpha - 6.0) * math.exp(alpha), r0, eps * alpha / (alpha - 6.0),
+            q1 * q2 / (FOUR_PI * eps0))
+
+
+def _kernel_params(P: GRFParams):
+    from . import grf_kernel as K
+    reach = P.safezone_m + 2.0 * P.vmax_mps * P.horizon_s
+    f = [P.sensing_radius_m, P.horizon_s, P.safezone_m, P.vmax_mps, P.mass, P.proposal_std_mps, P.rho,
+         P.grad_saturation, P.lost_energy, P.push_goal_margin_m, P.collinear_tol, reach * reach, DBL_EPSILON]
+    for consts in (CB_OBSTACLE, CB_NEIGHBOUR, CB_CIRCLE, CB_PUSH):
+        f.extend(_cb_constants(*consts))
+    i = [K.SAT_LINF if P.saturation == "linf" else K.SAT_EUCLIDEAN, PUSH_RULES.index(P.push_rule),
+         CIRCLING_TESTS.index(P.circling_test), OCCLUSION_TIES.index(P.occlusion_tie), P.keep_index]
+    return np.array(f), np.array(i, dtype=np.int64)
+
+
+def _choose_kernel(sensing: Sensing, current: np.ndarray, params: GRFParams, draws: Draws) -> Decision:
+    from . import grf_kernel as K
+    n, s = len(current), params.n_proposals + 1
+    if params.push_rule != "occlusion" and sensing.object_centre is None and (sensing.object_hit.sum(1) >= 2).any():
+        raise ValueError(f"push_rule {params.push_rule!r} needs the object's centre in the sensing")
+    fparams, iparams = _kernel_params(params)
+    with np.errstate(divide="ignore"):
+        threshold = -params.temperature * np.log(draws.uniform)   # as metropolis_scan
+    centre = sensing.object_centre if sensing.object_centre is not None else np.zeros(2)
+    U, push = np.empty((n, s)), np.empty((n, s), bool)
+    vel, share, last_e = np.empty((n, 2)), np.empty(n), np.empty(n)
+    K.choose_kernel(sensing.positions, np.cos(sensing.headings), np.sin(sensing.headings),
+                    sensing.object_points, sensing.object_hit, sensing.obstacle_points, sensing.obstacle_hit,
+                    sensing.neighbours, sensing.neighbour_velocities, sensing.goal, centre,
+                    current, np.ascontiguousarray(draws.noise, float), threshold, fparams, iparams,
+                    U, push, vel, share, last_e)
+    return Decision(vel, share > 0.5, sensing.object_hit.sum(axis=1) >= 2, last_e, U, push)
+
+
 def choose_velocities(sensing: Sensing, current: np.ndarray, params: GRFParams,
                       rng: np.random.Generator | None = None,
-                      draws: Draws | None = None) -> Decision:
+                      draws: Draws | None = None, backend: str | None = None) -> Decision:
     """One control tick for every robot.
 
     ``current`` (N, 2) are the robots' current holonomic velocities (the
     chains' starts).  Random numbers come from ``rng`` (or pre-drawn ``draws``).
+    ``backend``: "auto" (default: the compiled kernel of :mod:`hil.grf_kernel`
+    where numba is available), "kernel" or "numpy" (the reference below).
     """
+    from . import grf_kernel
     current = np.asarray(current, float).reshape(-1, 2)
     n = len(current)
     if draws is None:
         if rng is None:
             raise ValueError("choose_velocities needs rng or draws")
         draws = draw(rng, n, params)
+    if grf_kernel.use_kernel(backend):
+        return _choose_kernel(sensing, current, params, draws)
     samples = proposals(current, draws, params)
     U, pushing = energies(sensing, samples, params)
     idx = metropolis_scan(U, draws.uniform, params.temperature)
@@ -414,4 +539,4 @@ def choose_velocities(sensing: Sensing, current: np.ndarray, params: GRFParams,
     v = saturate(v, params.vmax_mps, params.saturation)
     push_share = pushing[rows, kept].mean(axis=1)
     count = sensing.object_hit.sum(axis=1)
-    return Decision(v, push_share > 0.5, count >= 2, U[np.arange(n), idx[:, -1]])
+    return Decision(v, push_share > 0.5, count >= 2, U[np.arange(n), idx[:, -1]], U, pushing)

@@ -9,6 +9,8 @@ and beams:
   obstacles).  A beam that hits nothing gives no point.
 * neighbours: every other robot within the sensing radius whose line of sight
   crosses no outline (walls, obstacles or the object);
+* the compiled kernel (:mod:`hil.grf_kernel`) computes the same where numba
+  is available; this module's numpy code is the reference and the fallback;
 * neighbour velocities: by default the velocity the controller last chose for
   that robot (``velocities`` passed in); :class:`VelocityEstimator` estimates
   them from the pose history instead.
@@ -20,6 +22,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from . import grf_kernel
 
 N_BEAMS = 63
 BEAM_STEP_RAD = 0.1
@@ -130,12 +134,14 @@ def segments_cross(p: np.ndarray, q: np.ndarray, segments: np.ndarray) -> np.nda
 
 def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
           object_segments: np.ndarray, obstacle_segments: np.ndarray,
-          goal, sensing_radius: float, object_centre=None) -> Sensing:
+          goal, sensing_radius: float, object_centre=None, backend: str | None = None) -> Sensing:
     """Emulate every robot's sensing.
 
     ``object_segments`` are the pushed object's outline edges in the world frame
     (empty once the object is delivered and counts as an obstacle: pass its edges
     in ``obstacle_segments`` then).  ``velocities`` are what neighbours report.
+    ``backend``: "auto" (default: the compiled kernel where numba is
+    available), "kernel" or "numpy" (the reference); both give the same result.
     """
     positions = np.asarray(positions, float).reshape(-1, 2)
     headings = np.asarray(headings, float).reshape(-1)
@@ -144,6 +150,17 @@ def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
     n_obj = len(object_segments)
     all_segments = np.concatenate([np.asarray(object_segments, float).reshape(-1, 2, 2),
                                    np.asarray(obstacle_segments, float).reshape(-1, 2, 2)])
+    velocities = np.asarray(velocities, float).reshape(n, 2)
+    goal = np.asarray(goal, float)
+    centre = None if object_centre is None else np.asarray(object_centre, float).reshape(2)
+    if grf_kernel.use_kernel(backend):
+        obj_pts, obs_pts = np.empty((n, N_BEAMS, 2)), np.empty((n, N_BEAMS, 2))
+        obj_hit, obs_hit = np.empty((n, N_BEAMS), bool), np.empty((n, N_BEAMS), bool)
+        neighbours = np.empty((n, n), bool)
+        grf_kernel.sense_kernel(positions, dirs, np.ascontiguousarray(all_segments), n_obj,
+                                float(sensing_radius), obj_pts, obj_hit, obs_pts, obs_hit, neighbours)
+        return Sensing(positions, headings, obj_pts, obj_hit, obs_pts, obs_hit, neighbours,
+                       velocities, goal, centre)
     if len(all_segments):
         t = beam_params(positions, dirs, sensing_radius, all_segments)   # one batch for both kinds
     else:
@@ -152,7 +169,8 @@ def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
     obs_pts, obs_hit = _closest(positions, dirs, t[..., n_obj:])
 
     diff = positions[None, :, :] - positions[:, None, :]
-    dist = np.hypot(diff[..., 0], diff[..., 1])
+    # the C++ euclidean(): sqrt(dx^2 + dy^2) + 1e-9, neighbour when <= lambda
+    dist = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1]) + 1e-9
     near = (dist <= sensing_radius) & ~np.eye(n, dtype=bool)
     neighbours = np.zeros((n, n), bool)
     if near.any():
@@ -162,8 +180,7 @@ def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
         neighbours[ii[vis], jj[vis]] = True
         neighbours[jj[vis], ii[vis]] = True
     return Sensing(positions, headings, obj_pts, obj_hit, obs_pts, obs_hit, neighbours,
-                   np.asarray(velocities, float).reshape(n, 2), np.asarray(goal, float),
-                   None if object_centre is None else np.asarray(object_centre, float).reshape(2))
+                   velocities, goal, centre)
 
 
 class VelocityEstimator:

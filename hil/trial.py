@@ -19,7 +19,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from .grf_controller import GRFParams, choose_velocities
+from .grf_controller import GRFParams, choose_velocities, initial_velocities
 from .mocap_emulation import VelocityEstimator, sense
 from .model import Frame, outline_segments, transform
 from .scenarios import Scenario
@@ -121,7 +121,7 @@ class TrialRunner:
         self._stop_reason = "stopped"
         self._requests: list[tuple[str, object]] = []
         self._lock = threading.Lock()
-        self.velocities = np.zeros((self.n, 2))
+        self.velocities = initial_velocities(self.n, self.params)
         self.last_seen = np.full(self.n, -np.inf)   # never seen: stale
         self._last_pose: tuple[np.ndarray, np.ndarray] | None = None   # last known robot poses
         self.estimator = VelocityEstimator(self.n) if options.neighbour_velocities == "estimated" else None
