@@ -1,79 +1,96 @@
-"""Controller tick (emulated sensing + MH sampling, all robots) at N = 20 and
-N = 100 robots.  Goals: <= 5 ms and <= 30 ms (median).  Baseline in the same
-run: the plain loop-per-robot oracle of the spec at N = 20 (ratio printed).
+"""One full controller tick (emulated sensing + MH sampling, all robots) at
+N = 5, 20, 100, 1000 robots, compiled kernel and numpy reference interleaved
+in one run (tick by tick, same scenes, same draws).
+
+Scene set of issue 15: robots clustered round a 0.5 x 0.4 m box at yaw 0.3
+(centre distances 0.3-1.5 m, uniform over the annulus' area), three small box
+obstacles, a 4 x 4 m walled arena, goal (1.7, 0), spec simulation constants.
+Goals (kernel median): <= 0.15 / 0.7 / 4 / 85 ms, the authors' C++ core
+(g++ -O2, one thread) on this machine kind.  Prints the medians, the spread
+(p10-p90) and the kernel / numpy ratio per N with its spread over scenes;
+exits 1 when a goal is missed.
 
     python bench/bench_controller.py [--quick]
 """
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+from hil import grf_kernel
+from hil.grf_controller import GRFParams, choose_velocities, draw
+from hil.mocap_emulation import sense
+from hil.model import Arena, outline_segments, rectangle, transform
 
-from hil.grf_controller import GRFParams, choose_velocities, draw  # noqa: E402
-from hil.mocap_emulation import sense  # noqa: E402
-from hil.model import Arena, outline_segments, rectangle, transform  # noqa: E402
-
-GOALS_MS = {20: 5.0, 100: 30.0}
+GOALS_MS = {5: 0.15, 20: 0.7, 100: 4.0, 1000: 85.0}
+GOAL = (1.7, 0.0)
+OBSTACLES = ((-1.2, 1.1, 0.4), (1.0, -1.2, 1.1), (1.3, 1.2, -0.5))   # (x, y, yaw) of 0.2 x 0.2 m boxes
 
 
-def scene(n: int, seed: int = 0):
-    """n robots in a ring 0.3-0.8 m around a 0.4 x 0.5 m object in a 4 x 4 m arena."""
+def scene(n: int, seed: int):
     rng = np.random.default_rng(seed)
-    arena = Arena(4.0, 4.0)
-    obj = transform(rectangle(0.4, 0.5), 0.0, 0.0, 0.3)
+    arena = Arena(4.0, 4.0, tuple(transform(rectangle(0.2, 0.2), *o) for o in OBSTACLES))
+    obj = transform(rectangle(0.5, 0.4), 0.0, 0.0, 0.3)
     ang = rng.uniform(0, 2 * np.pi, n)
-    rad = rng.uniform(0.3, 0.8, n)
+    rad = np.sqrt(rng.uniform(0.3 ** 2, 1.5 ** 2, n))
     pos = np.c_[rad * np.cos(ang), rad * np.sin(ang)]
     yaw = rng.uniform(-np.pi, np.pi, n)
     vel = rng.uniform(-0.06, 0.06, (n, 2))
     return pos, yaw, vel, outline_segments(obj), arena.obstacle_segments()
 
 
-def time_ticks(n: int, reps: int, params: GRFParams, choose) -> list[float]:
-    """Wall ms of sensing + ``choose(sensing, velocities, draws)`` per tick."""
-    pos, yaw, vel, obj, obs = scene(n)
-    rng = np.random.default_rng(1)
-    out = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        s = sense(pos, yaw, vel, obj, obs, (1.7, 0.0), params.sensing_radius_m)
-        choose(s, vel, draw(rng, n, params))
-        out.append((time.perf_counter() - t) * 1e3)
-    return out
-
-
-def tick_ms(n: int, reps: int, params: GRFParams) -> list[float]:
-    return time_ticks(n, reps, params, lambda s, v, d: choose_velocities(s, v, params, draws=d))
-
-
-def oracle_ms(n: int, reps: int, params: GRFParams) -> list[float]:
-    import grf_oracle
-    return time_ticks(n, reps, params, lambda s, v, d: grf_oracle.choose(s, v, params, d.noise, d.uniform))
+def one_tick(backend, sc, params, d):
+    pos, yaw, vel, obj, obs = sc
+    t = time.perf_counter()
+    s = sense(pos, yaw, vel, obj, obs, GOAL, params.sensing_radius_m, backend=backend)
+    dec = choose_velocities(s, vel, params, draws=d, backend=backend)
+    return (time.perf_counter() - t) * 1e3, dec.velocities
 
 
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
+    if not grf_kernel.AVAILABLE:
+        print("bench_controller: numba is not importable, no kernel to time", file=sys.stderr)
+        return 1
     params = GRFParams()
-    reps = 30 if args.quick else 200
+    print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
     ok = True
-    tick_ms(20, 5, params)  # warm up
-    base = np.median(oracle_ms(20, 2 if args.quick else 5, params))
     for n, goal in GOALS_MS.items():
-        ts = tick_ms(n, reps if n <= 20 else reps // 4, params)
-        med, p90 = np.median(ts), np.percentile(ts, 90)
+        n_scenes = 5 if n == 1000 else 20
+        reps = (2 if n == 1000 else 10) if args.quick else (6 if n == 1000 else 40)
+        scenes = [scene(n, seed) for seed in range(n_scenes)]
+        rng = np.random.default_rng(1)
+        one_tick("kernel", scenes[0], params, draw(rng, n, params))      # compile / load the cache
+        tk, tn, ratio, same = [], [], [], True
+        for sc in scenes:
+            ks, ns = [], []
+            for r in range(reps):
+                d = draw(rng, n, params)
+                # alternate the order so that neither path always runs first
+                order = ("kernel", "numpy") if r % 2 == 0 else ("numpy", "kernel")
+                out = {b: one_tick(b, sc, params, d) for b in order}
+                ks.append(out["kernel"][0])
+                ns.append(out["numpy"][0])
+                same &= bool(np.abs(out["kernel"][1] - out["numpy"][1]).max() <= 1e-12)
+            tk += ks
+            tn += ns
+            ratio.append(np.median(ks) / np.median(ns))
+        med = float(np.median(tk))
         hit = med <= goal
-        ok &= hit
-        extra = f", {base / med:.0f}x faster than the loop oracle ({base:.0f} ms)" if n == 20 else ""
-        print(f"controller tick N={n:3d}: median {med:.2f} ms, p90 {p90:.2f} ms "
-              f"(goal <= {goal} ms: {'met' if hit else 'MISSED'}){extra}")
+        ok &= hit and same
+        print(f"N={n:4d}: kernel median {med:7.3f} ms (p10 {np.percentile(tk, 10):.3f}, p90 "
+              f"{np.percentile(tk, 90):.3f}); numpy median {np.median(tn):7.3f} ms (p10 "
+              f"{np.percentile(tn, 10):.3f}, p90 {np.percentile(tn, 90):.3f}); kernel/numpy "
+              f"{np.median(ratio):.3f} (scenes: {min(ratio):.3f}-{max(ratio):.3f}); "
+              f"{len(tk)} ticks on {n_scenes} scenes; velocities equal: {same}; "
+              f"goal <= {goal} ms: {'met' if hit else 'MISSED'}", flush=True)
+    print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     return 0 if ok else 1
 
 

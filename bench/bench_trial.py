@@ -1,14 +1,16 @@
-"""A 5-robot fallback trial (real-robot scenario) in simulated time: simulated
-seconds per wall second, median over repeated runs.  Goal: >= 50x real time.
-
-Runs the direct plant path and, when available, the byte path through the
-in-process loopback link (same bytes as a real e-puck link).
+"""Fallback trials in simulated time: simulated seconds per wall second,
+median over repeated runs.  Goals over the loopback link (the byte path of a
+real e-puck link, in process): 5 robots (real-robot scenario) >= 150x real
+time, 20 robots (scalability-20) >= 40x.  The direct plant path runs beside
+it, interleaved seed by seed, and the load average is printed (the machine
+may be shared: the per-CPU-second figure is printed too).
 
     python bench/bench_trial.py [--quick] [--link direct|loopback|both]
 """
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 
@@ -18,12 +20,12 @@ from hil.fallback import run_fallback_trial
 from hil.scenarios import get_scenario
 from hil.trial import TrialOptions
 
-GOAL_X = 50.0
+GOALS_X = {"real-robot": 150.0, "scalability-20": 40.0}   # scenario -> goal over the loopback link
 
 
-def speed(link: str, seed: int, sim_s: float) -> tuple[float, float]:
+def speed(scenario: str, link: str, seed: int, sim_s: float) -> tuple[float, float]:
     """(sim-s per wall-s, sim-s per CPU-s of this process)."""
-    scn = get_scenario("real-robot")
+    scn = get_scenario(scenario)
     t, c = time.perf_counter(), time.process_time()
     r = run_fallback_trial(scn, TrialOptions(seed=seed, max_time_s=sim_s, stop_on_delivery=False), link=link)
     return r.sim_time_s / (time.perf_counter() - t), r.sim_time_s / (time.process_time() - c)
@@ -35,35 +37,42 @@ def main() -> int:
     ap.add_argument("--link", default="both", choices=["direct", "loopback", "both"])
     args = ap.parse_args()
     links = ["direct", "loopback"] if args.link == "both" else [args.link]
-    runs, sim_s = (3, 60.0) if args.quick else (5, 300.0)
+    runs, sim_s = (3, 60.0) if args.quick else (7, 200.0)
     ok = True
-    # Interleaved (seed by seed, link by link) so that every link sees the same
-    # phases of a shared machine; the ratio to the direct path is printed too.
-    res: dict[str, list] = {link: [] for link in links}
-    for seed in range(runs):
+    print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
+    speed("real-robot", links[0], 99, 5.0)          # warm up (imports, compiled kernels)
+    for scenario, goal in GOALS_X.items():
+        # Interleaved (seed by seed, link by link) so that every link sees the
+        # same phases of a shared machine; the ratio to the direct path too.
+        res: dict[str, list] = {link: [] for link in links}
+        for seed in range(runs):
+            for link in links:
+                if res[link] is None:
+                    continue
+                try:
+                    res[link].append(speed(scenario, link, seed, sim_s))
+                except (ImportError, ValueError) as e:
+                    print(f"{link}: not available ({e})")
+                    res[link] = None
+                    ok = False
         for link in links:
             if res[link] is None:
                 continue
-            try:
-                res[link].append(speed(link, seed, sim_s))
-            except (ImportError, ValueError) as e:
-                print(f"{link}: not available ({e})")
-                res[link] = None
-                ok = False
-    for link in links:
-        if res[link] is None:
-            continue
-        xs = [b[0] for b in res[link]]
-        cpu = float(np.median([b[1] for b in res[link]]))
-        med = float(np.median(xs))
-        hit = med >= GOAL_X
-        ok &= hit
-        print(f"5-robot fallback trial, link {link}: median {med:.0f}x real time over {runs} runs of "
-              f"{sim_s:.0f} sim-s (min {min(xs):.0f}x, max {max(xs):.0f}x; goal >= {GOAL_X:.0f}x: "
-              f"{'met' if hit else 'MISSED'}); per CPU second of this process: {cpu:.0f}x")
-        if link != "direct" and res.get("direct"):
-            ratio = float(np.median([b[0] / d[0] for b, d in zip(res[link], res["direct"])]))
-            print(f"  {link} / direct, same seeds back to back: median {ratio:.2f}")
+            xs = [b[0] for b in res[link]]
+            cpu = float(np.median([b[1] for b in res[link]]))
+            med = float(np.median(xs))
+            line = (f"{scenario} ({get_scenario(scenario).n_robots} robots), link {link}: median {med:.0f}x "
+                    f"real time over {runs} runs of {sim_s:.0f} sim-s (min {min(xs):.0f}x, max {max(xs):.0f}x); "
+                    f"per CPU second of this process: {cpu:.0f}x")
+            if link == "loopback":
+                hit = med >= goal
+                ok &= hit
+                line += f"; goal >= {goal:.0f}x: {'met' if hit else 'MISSED'}"
+            print(line, flush=True)
+            if link != "direct" and res.get("direct"):
+                ratio = float(np.median([b[0] / d[0] for b, d in zip(res[link], res["direct"])]))
+                print(f"  {link} / direct, same seeds back to back: median {ratio:.2f}")
+    print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     return 0 if ok else 1
 
 

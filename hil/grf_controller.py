@@ -12,6 +12,7 @@ or where commands go.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, replace
 
@@ -480,6 +481,7 @@ def _cb_constants(eps, eps0, r0, alpha, q1, q2):
             q1 * q2 / (FOUR_PI * eps0))
 
 
+@functools.lru_cache(maxsize=64)
 def _kernel_params(P: GRFParams):
     from . import grf_kernel as K
     reach = P.safezone_m + 2.0 * P.vmax_mps * P.horizon_s
@@ -495,20 +497,26 @@ def _kernel_params(P: GRFParams):
 def _choose_kernel(sensing: Sensing, current: np.ndarray, params: GRFParams, draws: Draws) -> Decision:
     from . import grf_kernel as K
     n, s = len(current), params.n_proposals + 1
-    if params.push_rule != "occlusion" and sensing.object_centre is None and (sensing.object_hit.sum(1) >= 2).any():
+    sees = np.count_nonzero(sensing.object_hit, axis=1) >= 2
+    if params.push_rule != "occlusion" and sensing.object_centre is None and sees.any():
         raise ValueError(f"push_rule {params.push_rule!r} needs the object's centre in the sensing")
     fparams, iparams = _kernel_params(params)
     with np.errstate(divide="ignore"):
-        threshold = -params.temperature * np.log(draws.uniform)   # as metropolis_scan
-    centre = sensing.object_centre if sensing.object_centre is not None else np.zeros(2)
+        threshold = np.log(draws.uniform)
+        threshold *= -params.temperature                           # as metropolis_scan
+    centre = sensing.object_centre if sensing.object_centre is not None else _NO_CENTRE
     U, push = np.empty((n, s)), np.empty((n, s), bool)
-    vel, share, last_e = np.empty((n, 2)), np.empty(n), np.empty(n)
-    K.choose_kernel(sensing.positions, np.cos(sensing.headings), np.sin(sensing.headings),
-                    sensing.object_points, sensing.object_hit, sensing.obstacle_points, sensing.obstacle_hit,
-                    sensing.neighbours, sensing.neighbour_velocities, sensing.goal, centre,
-                    current, np.ascontiguousarray(draws.noise, float), threshold, fparams, iparams,
-                    U, push, vel, share, last_e)
-    return Decision(vel, share > 0.5, sensing.object_hit.sum(axis=1) >= 2, last_e, U, push)
+    out = np.empty((n, 4))                                         # vx, vy, push share, last energy
+    c = np.ascontiguousarray
+    K.choose_kernel(c(sensing.positions), np.cos(sensing.headings), np.sin(sensing.headings),
+                    c(sensing.object_points), c(sensing.object_hit), c(sensing.obstacle_points),
+                    c(sensing.obstacle_hit), c(sensing.neighbours), c(sensing.neighbour_velocities, float),
+                    c(sensing.goal, float), c(centre, float), c(current), c(draws.noise, float), c(threshold),
+                    fparams, iparams, U, push, out)
+    return Decision(out[:, 0:2], out[:, 2] > 0.5, sees, out[:, 3], U, push)
+
+
+_NO_CENTRE = np.zeros(2)
 
 
 def choose_velocities(sensing: Sensing, current: np.ndarray, params: GRFParams,

@@ -36,10 +36,19 @@ CIRCLE_PER_SAMPLE, CIRCLE_CURRENT = 0, 1
 TIE_CXX, TIE_EXACT = 0, 1
 
 
+_ENV_BACKEND: list[str] = []     # HIL_GRF_BACKEND, read once
+
+
 def use_kernel(backend: str | None) -> bool:
     """Whether to run the compiled kernel for ``backend`` (None: the
-    HIL_GRF_BACKEND environment variable, default "auto")."""
-    b = backend or os.environ.get(BACKEND_ENV, "auto")
+    HIL_GRF_BACKEND environment variable, read once; default "auto")."""
+    if backend is None:
+        if not _ENV_BACKEND:
+            _ENV_BACKEND.append(os.environ.get(BACKEND_ENV, "auto"))
+        backend = _ENV_BACKEND[0]
+    b = backend
+    if b == "auto":
+        return AVAILABLE
     if b not in BACKENDS:
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {b!r}")
     if b == "kernel" and not AVAILABLE:
@@ -136,11 +145,12 @@ if AVAILABLE:
 
     @_jit
     def choose_kernel(pos, cos_h, sin_h, obj_pts, obj_hit, obs_pts, obs_hit, nb, nb_vel, goal, centre,
-                      current, noise, threshold, fparams, iparams, u_out, push_out, vel_out, push_share_out,
-                      energy_out):
+                      current, noise, threshold, fparams, iparams, u_out, push_out, out):
         """Energies of every robot's 61 samples, the Metropolis-Hastings scan
         and the output, robot by robot.  fparams / iparams: see
-        :func:`hil.grf_controller._kernel_params`."""
+        :func:`hil.grf_controller._kernel_params`.  Fills u_out, push_out
+        (N, K+1) and out (N, 4): chosen vx, vy, share of pushing samples in
+        the kept chain, energy of the chain's last state."""
         lam, dt, safe, vmax, mass = fparams[0], fparams[1], fparams[2], fparams[3], fparams[4]
         std, rho, grad_sat, lost_e, margin = fparams[5], fparams[6], fparams[7], fparams[8], fparams[9]
         tol, reach2, eps = fparams[10], fparams[11], fparams[12]
@@ -351,6 +361,6 @@ if AVAILABLE:
                 if push_out[i, idx[k]]:
                     pc += 1
             n_kept = n_s - keep
-            vel_out[i, 0], vel_out[i, 1] = _saturate(mx / n_kept, my / n_kept, vmax, sat_mode)
-            push_share_out[i] = pc / n_kept
-            energy_out[i] = u[idx[n_s - 1]]
+            out[i, 0], out[i, 1] = _saturate(mx / n_kept, my / n_kept, vmax, sat_mode)
+            out[i, 2] = pc / n_kept
+            out[i, 3] = u[idx[n_s - 1]]

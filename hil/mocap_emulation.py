@@ -56,10 +56,17 @@ class Sensing:
         return len(self.positions)
 
 
+_BEAM_OFFSETS = BEAM_STEP_RAD * np.arange(N_BEAMS)
+
+
 def beam_directions(headings: np.ndarray, n_beams: int = N_BEAMS) -> np.ndarray:
     """(N, B, 2) unit vectors of every robot's beams."""
-    ang = np.asarray(headings, float)[:, None] + BEAM_STEP_RAD * np.arange(n_beams)[None, :]
-    return np.stack([np.cos(ang), np.sin(ang)], axis=-1)
+    offsets = _BEAM_OFFSETS if n_beams == N_BEAMS else BEAM_STEP_RAD * np.arange(n_beams)
+    ang = np.asarray(headings, float)[:, None] + offsets[None, :]
+    out = np.empty(ang.shape + (2,))
+    out[..., 0] = np.cos(ang)
+    out[..., 1] = np.sin(ang)
+    return out
 
 
 def beam_params(origins: np.ndarray, directions: np.ndarray, length: float,
@@ -154,11 +161,12 @@ def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
     goal = np.asarray(goal, float)
     centre = None if object_centre is None else np.asarray(object_centre, float).reshape(2)
     if grf_kernel.use_kernel(backend):
-        obj_pts, obs_pts = np.empty((n, N_BEAMS, 2)), np.empty((n, N_BEAMS, 2))
-        obj_hit, obs_hit = np.empty((n, N_BEAMS), bool), np.empty((n, N_BEAMS), bool)
+        pts = np.empty((2, n, N_BEAMS, 2))
+        hits = np.empty((2, n, N_BEAMS), bool)
+        obj_pts, obs_pts, obj_hit, obs_hit = pts[0], pts[1], hits[0], hits[1]
         neighbours = np.empty((n, n), bool)
-        grf_kernel.sense_kernel(positions, dirs, np.ascontiguousarray(all_segments), n_obj,
-                                float(sensing_radius), obj_pts, obj_hit, obs_pts, obs_hit, neighbours)
+        grf_kernel.sense_kernel(np.ascontiguousarray(positions), dirs, all_segments, n_obj, float(sensing_radius),
+                                obj_pts, obj_hit, obs_pts, obs_hit, neighbours)
         return Sensing(positions, headings, obj_pts, obj_hit, obs_pts, obs_hit, neighbours,
                        velocities, goal, centre)
     if len(all_segments):

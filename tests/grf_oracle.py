@@ -223,10 +223,11 @@ def chain(sensing, i, v0, P, noise, uniform):
     return vs, es
 
 
-def choose(sensing, current, P, noise, uniform, with_energy=False):
-    """Chosen velocities of every robot, robot by robot, step by step."""
+def choose(sensing, current, P, noise, uniform, with_energy=False, robots=None):
+    """Chosen velocities of every robot (or of the listed ``robots``), robot
+    by robot, step by step."""
     out, last_e = [], []
-    for i in range(sensing.n_robots):
+    for i in (range(sensing.n_robots) if robots is None else robots):
         v0 = (float(current[i][0]), float(current[i][1]))
         vs, es = chain(sensing, i, v0, P, noise, uniform)
         kept = vs[P.keep_index:]
