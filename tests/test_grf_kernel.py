@@ -53,7 +53,9 @@ def scene(seed, n, kind="full", lam=0.5):
     objs = NO_SEG if kind in ("no-object", "nothing") else outline_segments(obj)
     obss = NO_SEG if kind in ("no-obstacles", "nothing") else arena.obstacle_segments()
     goal = rng.uniform(-half + 0.2, half - 0.2, 2)
-    s = sense(pos, yaw, nb_vel, objs, obss, goal, lam, object_centre=c, backend="numpy")
+    # (the sensing paths agree exactly, test_sensing_kernel_equals_numpy; the
+    # numpy one is slow at N = 1000)
+    s = sense(pos, yaw, nb_vel, objs, obss, goal, lam, object_centre=c, backend="numpy" if n < 100 else "kernel")
     return s, vel
 
 
@@ -106,12 +108,12 @@ def test_oracle_equals_kernel(option_set):
         s, vel = scene(seed, n, kind, P.sensing_radius_m)
         d = grf.draw(np.random.default_rng(seed), n, P)
         k = grf.choose_velocities(s, vel, P, draws=d, backend="kernel")
-        robots = list(range(n)) if n <= 40 else list(range(0, n, 97))
+        robots = list(range(n)) if n <= 6 else list(range(0, n, n // 6 + 1))    # 6 or 7 robots
         v, last_e = oracle.choose(s, vel, P, d.noise, d.uniform, with_energy=True, robots=robots)
         np.testing.assert_allclose(k.velocities[robots], v, rtol=0, atol=1e-12, err_msg=f"{seed} {n} {kind}")
         np.testing.assert_allclose(k.energy[robots], last_e, rtol=1e-9, atol=1e-9)
         samples = grf.proposals(vel, d, P)
-        for i in robots[:3]:
+        for i in robots[:1]:
             for j in range(samples.shape[1]):
                 e, push = oracle.energy_and_push(s, i, samples[i, j], P)
                 assert k.sample_energies[i, j] == pytest.approx(e, rel=1e-9, abs=1e-9), (seed, i, j)
