@@ -55,7 +55,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
-    if not grf_kernel.AVAILABLE:
+    if not grf_kernel.available():
         print("bench_controller: numba is not importable, no kernel to time", file=sys.stderr)
         return 1
     params = GRFParams()

@@ -508,7 +508,7 @@ def _choose_kernel(sensing: Sensing, current: np.ndarray, params: GRFParams, dra
     U, push = np.empty((n, s)), np.empty((n, s), bool)
     out = np.empty((n, 4))                                         # vx, vy, push share, last energy
     c = np.ascontiguousarray
-    K.choose_kernel(c(sensing.positions), np.cos(sensing.headings), np.sin(sensing.headings),
+    K.jit().choose_kernel(c(sensing.positions), np.cos(sensing.headings), np.sin(sensing.headings),
                     c(sensing.object_points), c(sensing.object_hit), c(sensing.obstacle_points),
                     c(sensing.obstacle_hit), c(sensing.neighbours), c(sensing.neighbour_velocities, float),
                     c(sensing.goal, float), c(centre, float), c(current), c(draws.noise, float), c(threshold),

@@ -165,7 +165,7 @@ def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
         hits = np.empty((2, n, N_BEAMS), bool)
         obj_pts, obs_pts, obj_hit, obs_hit = pts[0], pts[1], hits[0], hits[1]
         neighbours = np.empty((n, n), bool)
-        grf_kernel.sense_kernel(np.ascontiguousarray(positions), dirs, all_segments, n_obj, float(sensing_radius),
+        grf_kernel.jit().sense_kernel(np.ascontiguousarray(positions), dirs, all_segments, n_obj, float(sensing_radius),
                                 obj_pts, obj_hit, obs_pts, obs_hit, neighbours)
         return Sensing(positions, headings, obj_pts, obj_hit, obs_pts, obs_hit, neighbours,
                        velocities, goal, centre)

@@ -19,7 +19,7 @@ from hil.model import Arena, outline_segments, rectangle, regular_polygon, trans
 
 import grf_oracle as oracle
 
-pytestmark = pytest.mark.skipif(not grf_kernel.AVAILABLE, reason="numba is not importable: no kernel to test")
+pytestmark = pytest.mark.skipif(not grf_kernel.available(), reason="numba is not importable: no kernel to test")
 
 NO_SEG = np.zeros((0, 2, 2))
 SIZES = [1, 2, 3, 5, 8, 12, 20, 40]          # robots per scene, cycled; one scene has 1000
@@ -159,8 +159,8 @@ def test_sensing_kernel_equals_numpy(seed):
 
 def test_public_entry_points_pick_the_kernel_by_default(monkeypatch):
     calls = []
-    real = grf_kernel.choose_kernel
-    monkeypatch.setattr(grf_kernel, "choose_kernel", lambda *a: calls.append(1) or real(*a))
+    real = grf_kernel.jit().choose_kernel
+    monkeypatch.setattr(grf_kernel.jit(), "choose_kernel", lambda *a: calls.append(1) or real(*a))
     s, vel = scene(3, 5)
     grf.choose_velocities(s, vel, GRFParams(), np.random.default_rng(0))
     assert calls
@@ -176,7 +176,7 @@ def test_numpy_fallback_where_numba_is_missing():
         "import numpy as np\n"
         "from hil import grf_kernel, grf_controller as grf\n"
         "from hil.mocap_emulation import sense\n"
-        "assert not grf_kernel.AVAILABLE\n"
+        "assert not grf_kernel.available()\n"
         "s = sense(np.array([[0.0, 0.0], [0.2, 0.1]]), np.array([0.0, 1.0]), np.zeros((2, 2)),\n"
         "          np.array([[[0.3, -1.0], [0.3, 1.0]]]), np.zeros((0, 2, 2)), (1.0, 0.0), 0.5)\n"
         "d = grf.draw(np.random.default_rng(4), 2, grf.GRFParams())\n"
@@ -195,6 +195,33 @@ def test_numpy_fallback_where_numba_is_missing():
     d = grf.draw(np.random.default_rng(4), 2, GRFParams())
     k = grf.choose_velocities(s, np.zeros((2, 2)), GRFParams(), draws=d, backend="kernel")
     np.testing.assert_allclose(np.array(eval(lines[0])), k.velocities, rtol=0, atol=1e-12)
+
+
+def test_numba_is_imported_only_when_a_kernel_runs():
+    """Processes that never run the controller (server, CLI tools) do not pay
+    numba's import."""
+    code = ("import sys\nimport hil.trial, hil.grf_server\nprint('numba' in sys.modules)\n"
+            "from hil import grf_kernel\ngrf_kernel.available()\nprint('numba' in sys.modules)\n")
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False", "True"]
+
+
+@pytest.mark.parametrize("neighbour_velocities", ["commanded", "estimated"])
+def test_a_trial_is_the_same_on_both_paths(monkeypatch, neighbour_velocities):
+    from hil.fallback import run_fallback_trial
+    from hil.scenarios import get_scenario
+    from hil.trial import TrialOptions
+    runs = {}
+    for backend in ("numpy", "kernel"):
+        monkeypatch.setattr(grf_kernel, "_ENV_BACKEND", [backend])
+        runs[backend] = run_fallback_trial(get_scenario("real-robot"), TrialOptions(
+            seed=5, max_time_s=15.0, neighbour_velocities=neighbour_velocities))
+    a, b = (np.array(runs[k].chosen_velocities) for k in ("numpy", "kernel"))
+    assert a.shape == b.shape and len(a) >= 100
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+    assert runs["numpy"].final_distance_m == runs["kernel"].final_distance_m
 
 
 # ------------------------------------------------------------- faithfulness
