@@ -7,8 +7,9 @@ Scene set of issue 15: robots clustered round a 0.5 x 0.4 m box at yaw 0.3
 obstacles, a 4 x 4 m walled arena, goal (1.7, 0), spec simulation constants.
 Goals (kernel median): <= 0.15 / 0.7 / 4 / 85 ms, the authors' C++ core
 (g++ -O2, one thread) on this machine kind.  Prints the medians, the spread
-(p10-p90) and the kernel / numpy ratio per N with its spread over scenes;
-exits 1 when a goal is missed.
+(p10-p90), the kernel / numpy ratio per N with its spread over scenes, and
+the ticking thread's CPU time (what a tick costs when the machine is shared);
+exits 1 when a goal (on the wall-clock median) is missed.
 
     python bench/bench_controller.py [--quick]
 """
@@ -44,11 +45,12 @@ def scene(n: int, seed: int):
 
 
 def one_tick(backend, sc, params, d):
+    """(wall ms, CPU ms of this thread, chosen velocities) of one tick."""
     pos, yaw, vel, obj, obs = sc
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.thread_time()
     s = sense(pos, yaw, vel, obj, obs, GOAL, params.sensing_radius_m, backend=backend)
     dec = choose_velocities(s, vel, params, draws=d, backend=backend)
-    return (time.perf_counter() - t) * 1e3, dec.velocities
+    return (time.perf_counter() - t) * 1e3, (time.thread_time() - c) * 1e3, dec.velocities
 
 
 def main() -> int:
@@ -67,7 +69,7 @@ def main() -> int:
         scenes = [scene(n, seed) for seed in range(n_scenes)]
         rng = np.random.default_rng(1)
         one_tick("kernel", scenes[0], params, draw(rng, n, params))      # compile / load the cache
-        tk, tn, ratio, same = [], [], [], True
+        tk, tn, ck, cn, ratio, same = [], [], [], [], [], True
         for sc in scenes:
             ks, ns = [], []
             for r in range(reps):
@@ -77,7 +79,9 @@ def main() -> int:
                 out = {b: one_tick(b, sc, params, d) for b in order}
                 ks.append(out["kernel"][0])
                 ns.append(out["numpy"][0])
-                same &= bool(np.abs(out["kernel"][1] - out["numpy"][1]).max() <= 1e-12)
+                ck.append(out["kernel"][1])
+                cn.append(out["numpy"][1])
+                same &= bool(np.abs(out["kernel"][2] - out["numpy"][2]).max() <= 1e-12)
             tk += ks
             tn += ns
             ratio.append(np.median(ks) / np.median(ns))
@@ -90,6 +94,9 @@ def main() -> int:
               f"{np.median(ratio):.3f} (scenes: {min(ratio):.3f}-{max(ratio):.3f}); "
               f"{len(tk)} ticks on {n_scenes} scenes; velocities equal: {same}; "
               f"goal <= {goal} ms: {'met' if hit else 'MISSED'}", flush=True)
+        print(f"        CPU time of the ticking thread: kernel median {np.median(ck):.3f} ms "
+              f"(p90 {np.percentile(ck, 90):.3f}), numpy {np.median(cn):.3f} ms; ratio "
+              f"{np.median(ck) / np.median(cn):.3f}", flush=True)
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     return 0 if ok else 1
 

@@ -51,15 +51,25 @@ def compare(a: Path, b: Path) -> None:
             d = (tb - ta) if ta is not None and tb is not None else None
             if d is not None:
                 diffs.append(d)
-            print(f"  {k[1]} | {ta} | {tb} | {d if d is None else round(d, 1)}")
+            fmt = lambda x: "-" if x is None else f"{x:.1f}"   # noqa: E731
+            print(f"  {k[1]} | {fmt(ta)} | {fmt(tb)} | {fmt(d)}")
         da = sum(A[k]["delivered"] for k in keys)
         db = sum(B[k]["delivered"] for k in keys)
         ta = [A[k]["transport_time_s"] for k in keys if A[k]["delivered"]]
         tb = [B[k]["transport_time_s"] for k in keys if B[k]["delivered"]]
         print(f"  delivered {da}/{len(keys)} -> {db}/{len(keys)}; mean transport "
               f"{np.mean(ta) if ta else float('nan'):.1f} -> {np.mean(tb) if tb else float('nan'):.1f} s; "
-              f"paired difference mean {np.mean(diffs) if diffs else float('nan'):+.1f} s, "
-              f"median {np.median(diffs) if diffs else float('nan'):+.1f} s over {len(diffs)} pairs")
+              f"paired difference mean {np.mean(diffs) if diffs else float('nan'):+.1f} s"
+              f"{ci(diffs)}, median {np.median(diffs) if diffs else float('nan'):+.1f} s over {len(diffs)} pairs")
+
+
+def ci(diffs) -> str:
+    """' +- half-width (95 % t interval)' of the mean paired difference."""
+    if len(diffs) < 2:
+        return ""
+    from scipy import stats
+    half = stats.t.ppf(0.975, len(diffs) - 1) * np.std(diffs, ddof=1) / np.sqrt(len(diffs))
+    return f" +- {half:.1f} (95 % t interval)"
 
 
 def main() -> int:

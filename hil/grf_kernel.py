@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import os
 
-import numpy as np
-
 # "auto" (kernel where numba imports), "numpy" (the reference path) or "kernel".
 BACKEND_ENV = "HIL_GRF_BACKEND"
 BACKENDS = ("auto", "numpy", "kernel")
@@ -40,6 +38,7 @@ def jit():
 
 def available() -> bool:
     return jit() is not None
+
 
 # integer codes of the options
 SAT_LINF, SAT_EUCLIDEAN = 0, 1
