@@ -1,10 +1,14 @@
 """The GRF controller: Coulomb-Buckingham potentials, kinetic terms and
 Metropolis-Hastings sampling of each robot's holonomic velocity.
 
-Faithful to ``grf_controller_spec.md``.  Vectorised as DESIGN.md decision 3
-says: every proposal is drawn around the robot's current velocity, so the
-energies of all robots x 61 samples are one numpy batch, and only the 60-step
-accept/reject scan is sequential (vectorised over robots).
+Faithful to ``grf_controller_spec.md`` and, where the spec leaves it open or
+reads differently, to the authors' C++ (see the faithfulness fields of
+:class:`GRFParams`).  Vectorised as DESIGN.md decision 3 says: every proposal
+is drawn around the robot's current velocity, so the energies of all robots x
+61 samples are one numpy batch, and only the 60-step accept/reject scan is
+sequential (vectorised over robots).  This numpy code is the reference; the
+compiled kernel (:mod:`hil.grf_kernel`) computes the same and is what
+:func:`choose_velocities` runs by default where numba is available.
 
 :func:`choose_velocities` is a pure function of (sensing, current velocities,
 parameters, numpy Generator).  It knows nothing about where poses come from
