@@ -285,6 +285,9 @@ def create_app(settings: ServerSettings) -> FastAPI:
                 d["link"] = _jsonable(hw.io.health().get(r.name))
             except Exception:
                 pass
+        elif manager.standby.link_health(r.name) is not None:
+            d["link"] = _jsonable(manager.standby.link_health(r.name))   # the health panel's open link
+            d["standby"] = True
         elif r.name in robot_pings:
             d["link"] = robot_pings[r.name]
         return d
@@ -313,7 +316,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
     async def ping(name: str = PathParam(..., max_length=64)):
         r = _robot(name)
         st = _robot_status(r)
-        if st["in_trial"] is not None:
+        if st["in_trial"] is not None or st.get("standby"):
             return st
         from .links import ping_robot
         try:
@@ -542,10 +545,30 @@ def create_app(settings: ServerSettings) -> FastAPI:
         d = manager.uploads_dir()
         return sorted(p.name for p in d.glob("*.csv")) if d.is_dir() else []
 
+    @app.get("/recordings/{name}", summary="an uploaded recording's rigid bodies and how a replay maps them")
+    def recording_info(name: str = PathParam(..., max_length=68)):
+        if not name_re.match(name):
+            raise HTTPException(422, "name: letters, digits, _ and - then .csv")
+        p = manager.uploads_dir() / name
+        if not p.is_file():
+            raise HTTPException(404, f"no uploaded recording {name}")
+        try:
+            from .sources.motive_csv import MotiveCsvSource
+            with MotiveCsvSource(str(p)) as src:
+                bodies = list(src.metadata.rigid_bodies)
+        except Exception as e:
+            raise HTTPException(422, f"not a readable Motive CSV: {type(e).__name__}: {e}")
+        # the replay's body map (TrialManager.create): "object" is the object, every other body a robot
+        return {"name": name, "bytes": p.stat().st_size, "rigid_bodies": bodies,
+                "body_map": {b: ("object" if b == "object" else "robot") for b in bodies}}
+
     # --------------------------------------------------------- websocket
+    HEALTH_EVERY_S = 0.25
+
     @app.websocket("/ws")
-    async def ws(websocket: WebSocket, trial: Optional[int] = None):
+    async def ws(websocket: WebSocket, trial: Optional[int] = None, health: bool = False):
         # Host, Origin and token were checked by GuardMiddleware.
+        # health=1 (the status page): also a "health" message every 0.25 s (hil/live_health.py)
         await websocket.accept(subprotocol=ws_subprotocol(websocket.scope.get("subprotocols")))
         q: asyncio.Queue = asyncio.Queue(maxsize=256)
         hub.subscribers.add(q)
@@ -556,8 +579,17 @@ def create_app(settings: ServerSettings) -> FastAPI:
                                        "arena": _jsonable(state["config"].arena.model_dump())})
             recv = asyncio.ensure_future(websocket.receive())
             get = asyncio.ensure_future(q.get())
+            beat = asyncio.ensure_future(asyncio.to_thread(manager.health)) if health else None
             while True:
-                done, _ = await asyncio.wait({recv, get}, return_when=asyncio.FIRST_COMPLETED)
+                done, _ = await asyncio.wait({t for t in (recv, get, beat) if t is not None},
+                                             return_when=asyncio.FIRST_COMPLETED)
+                if beat is not None and beat in done:
+                    try:
+                        hmsg = _jsonable(beat.result())
+                    except Exception as e:           # a health figure failed: say so, keep going
+                        hmsg = {"type": "health", "error": f"{type(e).__name__}: {e}"}
+                    await websocket.send_json(hmsg)
+                    beat = asyncio.ensure_future(_later(HEALTH_EVERY_S, manager.health))
                 if recv in done:
                     m = recv.result()
                     if m.get("type") == "websocket.disconnect":
@@ -572,11 +604,16 @@ def create_app(settings: ServerSettings) -> FastAPI:
             pass
         finally:
             hub.subscribers.discard(q)
-            for t in (locals().get("recv"), locals().get("get")):
+            for t in (locals().get("recv"), locals().get("get"), locals().get("beat")):
                 if t is not None:
                     t.cancel()
 
     return app
+
+
+async def _later(delay_s: float, fn):
+    await asyncio.sleep(delay_s)
+    return await asyncio.to_thread(fn)
 
 
 # --------------------------------------------------------------------- CLI

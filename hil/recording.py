@@ -1,7 +1,22 @@
-"""Rerun ``.rrd`` recording of a trial: arena, robots coloured by state, the
-object, sensed points, chosen velocities and the distance-to-goal plot."""
+"""Rerun recording of a trial: arena, robots coloured by state, the object,
+sensed points, chosen velocities and the distance-to-goal plot.
+
+The recording goes to an ``.rrd`` file and, when asked, also to a live gRPC
+stream served by rerun itself (:class:`rerun.GrpcServerSink`) on loopback, so
+a viewer can watch the trial while it runs::
+
+    rerun --connect rerun+http://127.0.0.1:<port>/proxy
+
+Both sinks are fed by the same ``log`` calls: the live stream carries exactly
+the entities of the file.  The server buffers what was logged (up to
+``LIVE_MEMORY_LIMIT``) so a viewer that connects late still gets the trial
+from its start.  Logging never blocks the trial loop (rerun encodes and sends
+in its own threads).
+"""
 from __future__ import annotations
 
+import logging
+import socket
 from pathlib import Path
 
 import numpy as np
@@ -18,16 +33,57 @@ STATE_COLOURS = {
     "lost": (255, 0, 255),
 }
 STATE_ORDER = ("searching", "sees_object", "touching", "dead", "lost")
+LIVE_MEMORY_LIMIT = "256MiB"     # what the live server keeps for late viewers (static data always)
+log = logging.getLogger(__name__)
+
+
+def free_loopback_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+
+
+def live_url(host: str, port: int) -> str:
+    return f"rerun+http://{host}:{int(port)}/proxy"
 
 
 class TrialRecorder:
-    """Writes a trial to an ``.rrd`` file as it runs (flushed on close)."""
+    """Writes a trial to an ``.rrd`` file as it runs (flushed on close) and/or
+    serves it live over gRPC on ``serve`` = (host, port).
 
-    def __init__(self, path: str | Path, name: str, recording_id: str | None = None):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+    ``live_url`` is the URL a viewer connects to (None when not serving, or
+    when the port could not be bound: the file is written all the same and
+    ``live_error`` says why)."""
+
+    def __init__(self, path: str | Path | None, name: str, recording_id: str | None = None,
+                 serve: tuple[str, int] | None = None):
+        self.path = Path(path) if path is not None else None
+        self.live_url: str | None = None
+        self.live_error: str | None = None
         self.rec = rr.RecordingStream("grf_hil", recording_id=recording_id)
-        self.rec.save(str(self.path))
+        sinks = []
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(str(self.path)))
+        if serve is not None:
+            host, port = serve
+            for attempt in range(3):       # the port may have been taken since it was chosen
+                try:
+                    self.rec.set_sinks(*sinks, rr.GrpcServerSink(bind_ip=host, port=int(port),
+                                                                 server_memory_limit=LIVE_MEMORY_LIMIT))
+                    self.live_url = live_url(host, port)
+                    break
+                except RuntimeError as e:
+                    self.live_error = str(e)
+                    port = free_loopback_port(host)
+            if self.live_url is None:
+                log.warning("live rerun stream not served: %s", self.live_error)
+        if self.live_url is None:
+            if sinks:
+                self.rec.set_sinks(*sinks)
+            else:                          # live only, and it failed: nowhere to go (never buffer)
+                import os
+                self.rec.set_sinks(rr.FileSink(os.devnull, write_footer=False))
         self.rec.log("info", rr.TextDocument(f"trial {name}"), static=True)
 
     def arena(self, arena: Arena, goals) -> None:

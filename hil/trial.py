@@ -49,6 +49,7 @@ class TrialOptions:
     neighbour_velocities: str = "commanded"  # or "estimated" (from the pose history)
     stale_after_s: float = 0.5
     record_path: Path | None = None          # rerun .rrd recording
+    live_rerun: tuple[str, int] | None = None   # also serve the recording live over gRPC on (host, port)
     poses_csv: Path | None = None            # every frame's poses as a Motive-style 1.23 CSV
     poses_csv_decimals: int = 9
     progress: Callable[[float, float], None] | None = None   # (t, distance to goal)
@@ -128,9 +129,11 @@ class TrialRunner:
         if options.neighbour_velocities not in ("commanded", "estimated"):
             raise ValueError("neighbour_velocities must be 'commanded' or 'estimated'")
         self.recorder = None
-        if options.record_path is not None:
+        self.live_rerun_url: str | None = None
+        if options.record_path is not None or options.live_rerun is not None:
             from .recording import TrialRecorder
-            self.recorder = TrialRecorder(options.record_path, scenario.name)
+            self.recorder = TrialRecorder(options.record_path, scenario.name, serve=options.live_rerun)
+            self.live_rerun_url = self.recorder.live_url
             self.recorder.arena(scenario.arena, scenario.goals)
         self.poses_writer = None
         if options.poses_csv is not None:
@@ -337,7 +340,9 @@ class TrialRunner:
                 self.status = self._take_tick_events(
                     {"t": t, "distance_to_goal_m": dist, "object": [ob.x, ob.y, ob.yaw],
                      "robots": pos.tolist(), "states": states, "goal": goal.tolist(),
-                     "delivered": delivered})
+                     "delivered": delivered,
+                     "roles": self._roles(decision.pushing, decision.sees_object,
+                                          self.task.dead, stale | ~seen, lost)})
                 if self.on_tick:
                     self.on_tick(self.status)
                 if self.recorder:
@@ -422,6 +427,15 @@ class TrialRunner:
         if last is None or frame.t <= last[0]:
             return 0.0
         return math.hypot(ob.x - last[1], ob.y - last[2]) / (frame.t - last[0])
+
+    @staticmethod
+    def _roles(pushing, sees, failed, held, lost) -> list[str]:
+        """What each robot does this tick, for the status page's legend:
+        lost (link), failed, held (pose stale or missing: commanded still),
+        pushing, circling (sees the object, not pushing) or searching."""
+        return ["lost" if ls else "failed" if f else "held" if h else "pushing" if p else
+                "circling" if s else "searching"
+                for p, s, f, h, ls in zip(pushing, sees, failed, held, lost)]
 
     @staticmethod
     def _states(sees, touching, inactive, lost):

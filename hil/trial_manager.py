@@ -152,6 +152,8 @@ class TrialRequest(BaseModel):
         None, min_length=1, max_length=65,
         description="replay: recorded rigid body (or bone) name -> robot name / 'object', as `hil replay --map`")
     record_rrd: StrictBool = True
+    live_rerun: Optional[StrictBool] = Field(None, description="serve the rerun recording live on 127.0.0.1 "
+                                             "while the trial runs (default: hardware trials and paced ones)")
     start: StrictBool = False
 
     @field_serializer("controller")
@@ -309,6 +311,7 @@ class TrialHandle:
         self.lock = threading.Lock()
         self.store_error: str | None = None   # the first write the store refused
         self.final: dict | None = None        # ended_by / error / summary once ended (the row may lack them)
+        self.latest = None           # hardware: the pose reader (for the health panel)
 
     # records ------------------------------------------------------------
     def open_csv(self, bodies: list[str]):
@@ -357,7 +360,18 @@ class TrialHandle:
                     from .model import transform
                     msg["outline"] = transform(self.scn.obj.outline, *ob).round(4).tolist()
                 msg["arena"] = [self.scn.arena.width_m, self.scn.arena.height_m]
+                msg["scene"] = self.scene()
                 self.m.hub.publish(msg)
+
+    _scene = None
+
+    def scene(self) -> dict:
+        """What the status page draws beside the ticks: waypoints and obstacles."""
+        if self._scene is None:
+            self._scene = {"waypoints": [list(map(float, g)) for g in self.scn.goals],
+                           "obstacles": [np.round(o, 4).tolist() for o in self.scn.arena.obstacles],
+                           "robot_names": list(self.robot_names or [])}
+        return self._scene
 
     def set_state(self, state: str, **f) -> None:
         """The row first: a reader that sees the new state here finds its
@@ -503,6 +517,15 @@ class NullIO:
         pass
 
 
+def live_rerun_target(req: TrialRequest) -> tuple[str, int] | None:
+    """Where a trial serves its live rerun stream: loopback, a free port; None when off."""
+    on = req.live_rerun if req.live_rerun is not None else (req.mode == "hardware" or bool(req.realtime_factor))
+    if not on:
+        return None
+    from .recording import free_loopback_port
+    return ("127.0.0.1", free_loopback_port())
+
+
 def _frame_msg(frame):
     return (frame.t, frame.index, {k: (b.x, b.y, b.yaw, b.valid) for k, b in frame.bodies.items()})
 
@@ -535,7 +558,8 @@ def child_main(spec: dict, out_q, ctrl) -> None:
     try:
         scn = spec["scenario"]
         opts = TrialOptions(seed=spec["seed"], max_time_s=spec.get("max_time_s"),
-                            record_path=Path(spec["record_path"]) if spec.get("record_path") else None)
+                            record_path=Path(spec["record_path"]) if spec.get("record_path") else None,
+                            live_rerun=tuple(spec["live_rerun"]) if spec.get("live_rerun") else None)
         closers = []
         plant = None
         if spec["mode"] == "fallback":
@@ -598,6 +622,8 @@ def child_main(spec: dict, out_q, ctrl) -> None:
         clock.interrupted = runner.stopping
         if spec["mode"] == "replay":
             runner_ref["r"] = runner
+        if runner.live_rerun_url:
+            out_q.put(("live", runner.live_rerun_url, None))
         info = {}
 
         def on_tick(status):
@@ -695,6 +721,13 @@ class TrialManager:
         self.handles: dict[int, TrialHandle] = {}
         self._lock = threading.Lock()
         self._ctx = mp.get_context("spawn")
+        from .live_health import StandbyMonitor
+        self.standby = StandbyMonitor(get_config)   # links + pose source for the health panel while idle
+
+    def health(self) -> dict:
+        """The status page's ``health`` message (:mod:`hil.live_health`)."""
+        from .live_health import health_message
+        return health_message(self)
 
     def trial_dir(self, trial_id: int) -> Path:
         return self.data_dir / "trials" / str(int(trial_id))
@@ -725,6 +758,7 @@ class TrialManager:
         return out
 
     def shutdown(self, timeout_s: float = 5.0) -> None:
+        self.standby.close()
         hs = [h for h in self.handles.values() if h.state in ("created", "starting", "running")]
         for h in hs:
             h.stop("server shutdown")
@@ -842,6 +876,8 @@ class TrialManager:
                 raise Conflict(f"trial {trial_id} is {h.state}, not created")
             self._check_slot(h.mode)
             h.state = "starting"
+        if h.mode == "hardware":
+            self.standby.release()    # the trial opens the ports itself; resumed in _finish
         h.set_state("starting", started_at=time.time())
         target = self._run_hardware if h.mode == "hardware" else self._run_child
         h.thread = threading.Thread(target=target, args=(h,), name=f"trial-{trial_id}", daemon=True)
@@ -890,10 +926,18 @@ class TrialManager:
                 h.event("E-STOP")      # never raises: the e-stop answers whatever the disk
         idle_stop = False
         if self.running_hardware() is None:
+            self.standby.estop()      # latched stop on the health panel's open links, at once
             robots = self.get_config().robots
             if robots:
                 from .links import stop_robots
-                threading.Thread(target=stop_robots, args=(robots,), daemon=True).start()
+
+                def stop_idle():
+                    self.standby.release()     # free the ports, then stop every robot afresh
+                    try:
+                        stop_robots(robots)
+                    finally:
+                        self.standby.resume()
+                threading.Thread(target=stop_idle, daemon=True).start()
                 idle_stop = True
         return {"trials": hit, "configured_robots_stop_sent": idle_stop,
                 "handled_in_ms": (time.monotonic() - t0) * 1e3}
@@ -921,6 +965,8 @@ class TrialManager:
             stats = h.extra.get("pose_source_stats")
             if callable(stats):
                 out["pose_source"] = stats()
+        out["live_rerun_url"] = (h.extra.get("live_rerun_url")
+                                 if h is not None and out["state"] in ("starting", "running") else None)
         return out
 
     # ------------------------------------------------------------ runners
@@ -954,12 +1000,20 @@ class TrialManager:
         h.set_state(state, ended_at=time.time(), ended_by=ended_by or ("error" if error else state),
                     summary=_jsonable(summary) if summary else None, error=error)
         h.event(f"ended: {state} ({ended_by or error})")
+        if h.mode == "hardware":
+            self.standby.resume()
         if summary is not None:
             import json
             try:
                 (h.dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
             except OSError as e:
                 h._store_failed(StoreError(f"summary.json: {describe_storage_error(e)}"))
+
+    def _announce_live(self, h: TrialHandle, url: str | None) -> None:
+        if url:
+            h.extra["live_rerun_url"] = url
+            h.event(f"live rerun stream: rerun --connect {url}")
+            self.hub.publish({"type": "live", "trial": h.id, "live_rerun_url": url})
 
     def _run_hardware(self, h: TrialHandle) -> None:
         from .links import open_robot_links
@@ -978,6 +1032,7 @@ class TrialManager:
                 h.event("lab twin reset: robots and object at their start poses")
             latest = open_lab_frames(cfg)      # marker mounts applied (hil calibrate robots)
             h.extra["pose_source_stats"] = getattr(latest.source, "stats", None)  # rate, latency (NatNet)
+            h.latest = latest
             group = open_robot_links(robots)
             io = LinkIO(group, names, lockstep=False)
             h.io = io
@@ -1002,8 +1057,10 @@ class TrialManager:
             h.open_csv(names)
             opts = TrialOptions(seed=h.req.seed, max_time_s=h.scn.max_time_s,
                                 stale_after_s=cfg.pose_source.stale_after_s,
-                                record_path=(h.dir / "trial.rrd") if h.req.record_rrd else None)
+                                record_path=(h.dir / "trial.rrd") if h.req.record_rrd else None,
+                                live_rerun=live_rerun_target(h.req))
             runner = TrialRunner(h.scn, frames, io, None, opts, robot_names=names, calibration=cal)
+            self._announce_live(h, runner.live_rerun_url)
             # rows are written by a writer thread: a stalled disk or database
             # delays the record, not the commands (hil/tick_writer.py)
             writer = TickWriter(h.record_ticks, lambda e: runner.stop(f"recording failed: {e}"),
@@ -1052,7 +1109,8 @@ class TrialManager:
                 "replay_csv": h.extra.get("replay_csv"), "robot_names": h.robot_names,
                 "body_map": h.req.body_map,
                 # the lab's fitted plant constants (``hil sim2real --fit --config``)
-                "plant": h.cfg.plant.constants() if h.cfg is not None and h.cfg.plant else {}}
+                "plant": h.cfg.plant.constants() if h.cfg is not None and h.cfg.plant else {},
+                "live_rerun": live_rerun_target(h.req)}
         try:
             h.open_csv(h.robot_names)
             proc = self._ctx.Process(target=child_main, args=(spec, out_q, child), daemon=True,
@@ -1087,6 +1145,8 @@ class TrialManager:
                     elif kind == "running":
                         h.set_state("running")
                         h.event("running")
+                    elif kind == "live":
+                        self._announce_live(h, a)
                     else:
                         end = (kind, a, b)
                 h.record_ticks(ticks, publish_every)

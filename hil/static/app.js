@@ -1,25 +1,89 @@
-// GRF server status page: live arena over the WebSocket, trial controls, e-stop.
+// GRF server status page: the arena live over the WebSocket (with its legend and
+// plots), robot health, trial controls for every mode, the trial list, e-stop.
 "use strict";
 const $ = (id) => document.getElementById(id);
-const COLOURS = { searching: "#508cff", sees_object: "#ffc800", touching: "#28c83c", dead: "#787878", lost: "#ff00ff" };
-const view = { arena: [2, 2], last: null, trial: null, ticks: 0 };
+const view = {
+  arena: [2, 2], obstacles: [], idle: null, last: null, trial: null, ticks: 0,
+  series: { trial: null, t: [], dist: [], speed: [] }, health: null, healthAt: 0, healthCount: 0,
+  liveRerun: {}, mode: "live",
+};
 window.grfView = view;   // for tests and the curious
 
-function headers() {
-  const h = { "Content-Type": "application/json" };
-  const tok = $("token").value || sessionStorage.getItem("hil-token");
-  if (tok) { h["Authorization"] = "Bearer " + tok; sessionStorage.setItem("hil-token", tok); }
-  return h;
+// ----------------------------------------------------------------- symbols
+// What each robot does (TrialRunner._roles); older servers send only states.
+const ROLES = {
+  pushing:   { fill: "#28c83c", label: "pushing the object" },
+  circling:  { fill: "#ffc800", label: "circling (sees the object)" },
+  searching: { fill: "#508cff", label: "searching" },
+  held:      { hollow: "#666", label: "held still (pose stale / not tracked)" },
+  failed:    { fill: "#555", cross: "#fff", label: "failed (stopped for good)" },
+  lost:      { fill: "#ff00ff", ring: "#800080", label: "link lost" },
+};
+const FROM_STATE = { touching: "pushing", sees_object: "circling", searching: "searching", dead: "failed", lost: "lost" };
+const LEGEND = [
+  ...Object.entries(ROLES).map(([k, r]) => ({ key: k, label: r.label, draw: (g, x, y, s) => robotSymbol(g, x, y, s, k) })),
+  { key: "object", label: "object (tracked pose)", draw: (g, x, y, s) => { g.fillStyle = "rgba(255,120,0,0.6)"; g.strokeStyle = "#c85a00"; g.fillRect(x - s, y - s * 0.6, 2 * s, 1.2 * s); g.strokeRect(x - s, y - s * 0.6, 2 * s, 1.2 * s); } },
+  { key: "goal", label: "goal (current)", draw: (g, x, y, s) => goalSymbol(g, x, y, s) },
+  { key: "waypoint", label: "waypoint (numbered)", draw: (g, x, y, s) => waypointSymbol(g, x, y, s * 0.8, 1) },
+  { key: "obstacle", label: "obstacle", draw: (g, x, y, s) => { g.fillStyle = "#5a5a5a"; g.fillRect(x - s, y - s, 2 * s, 2 * s); } },
+  { key: "arena", label: "arena walls", draw: (g, x, y, s) => { g.strokeStyle = "#999"; g.lineWidth = 2; g.strokeRect(x - s, y - s, 2 * s, 2 * s); } },
+];
+
+function robotSymbol(g, x, y, r, role) {
+  const st = ROLES[role] || ROLES.searching;
+  g.beginPath(); g.arc(x, y, r, 0, 2 * Math.PI);
+  if (st.hollow) { g.fillStyle = "#fff"; g.fill(); g.lineWidth = Math.max(2, r / 3); g.strokeStyle = st.hollow; g.stroke(); }
+  else { g.fillStyle = st.fill; g.fill(); }
+  if (st.ring) { g.beginPath(); g.arc(x, y, r * 1.45, 0, 2 * Math.PI); g.lineWidth = 2; g.strokeStyle = st.ring; g.setLineDash([3, 2]); g.stroke(); g.setLineDash([]); }
+  if (st.cross) {
+    const d = r * 0.6; g.strokeStyle = st.cross; g.lineWidth = 2; g.beginPath();
+    g.moveTo(x - d, y - d); g.lineTo(x + d, y + d); g.moveTo(x + d, y - d); g.lineTo(x - d, y + d); g.stroke();
+  }
+}
+function goalSymbol(g, x, y, r) {
+  g.fillStyle = "rgba(255,60,60,0.30)"; g.beginPath(); g.arc(x, y, r, 0, 2 * Math.PI); g.fill();
+  g.strokeStyle = "#d22"; g.lineWidth = 2; g.beginPath(); g.arc(x, y, r, 0, 2 * Math.PI); g.stroke();
+  g.beginPath(); g.moveTo(x - r * 0.4, y); g.lineTo(x + r * 0.4, y); g.moveTo(x, y - r * 0.4); g.lineTo(x, y + r * 0.4); g.stroke();
+}
+function waypointSymbol(g, x, y, r, n) {
+  g.strokeStyle = "#b00"; g.lineWidth = 2; g.beginPath();
+  g.moveTo(x - r, y - r); g.lineTo(x + r, y + r); g.moveTo(x + r, y - r); g.lineTo(x - r, y + r); g.stroke();
+  g.fillStyle = "#b00"; g.font = "11px sans-serif"; g.fillText(String(n), x + r + 2, y - r);
 }
 
-async function api(method, path, body) {
-  const r = await fetch(path, { method, headers: headers(), body: body === undefined ? undefined : JSON.stringify(body) });
-  const data = await r.json().catch(() => ({}));
-  if (!r.ok) { $("message").textContent = `${method} ${path}: ${r.status} ${data.detail || ""}`; throw new Error(data.detail); }
-  $("message").textContent = "";
-  return data;
+function buildLegend() {
+  const ul = $("legend"); ul.innerHTML = "";
+  for (const e of LEGEND) {
+    const li = document.createElement("li"); li.dataset.key = e.key;
+    const c = document.createElement("canvas"); c.width = 26; c.height = 22;
+    e.draw(c.getContext("2d"), 13, 11, 7);
+    li.appendChild(c); li.appendChild(document.createTextNode(e.label)); ul.appendChild(li);
+  }
 }
 
+// ---------------------------------------------------------------- geometry
+function outlineOf(shape, size, vertices) {
+  let v;
+  const reg = (n, r, ph) => [...Array(n).keys()].map((k) => [r * Math.cos(ph + 2 * Math.PI * k / n), r * Math.sin(ph + 2 * Math.PI * k / n)]);
+  const s = Array.isArray(size) ? size : [size];
+  if (shape === "rectangle") { const [w, h] = s; v = [[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]]; }
+  else if (shape === "octagon") v = reg(8, s[0], Math.PI / 8);
+  else if (shape === "triangle") v = reg(3, s[0], Math.PI / 2);
+  else v = (vertices || []).map((p) => [p[0], p[1]]);
+  if (v.length < 3) return null;
+  // centre on the area centroid, as hil.model.ObjectSpec does
+  let a = 0, cx = 0, cy = 0;
+  v.forEach(([x0, y0], i) => { const [x1, y1] = v[(i + 1) % v.length]; const c = x0 * y1 - x1 * y0; a += c; cx += (x0 + x1) * c; cy += (y0 + y1) * c; });
+  if (Math.abs(a) < 1e-12) return v;
+  cx /= 3 * a; cy /= 3 * a;
+  return v.map(([x, y]) => [x - cx, y - cy]);
+}
+function transform(outline, [px, py, yaw]) {
+  const c = Math.cos(yaw), s = Math.sin(yaw);
+  return outline.map(([x, y]) => [px + c * x - s * y, py + s * x + c * y]);
+}
+
+// ------------------------------------------------------------------ arena
 function draw() {
   const c = $("arena"), g = c.getContext("2d");
   const [w, h] = view.arena;
@@ -28,23 +92,116 @@ function draw() {
   g.clearRect(0, 0, c.width, c.height);
   g.strokeStyle = "#999"; g.lineWidth = 2;
   g.strokeRect(X(-w / 2), Y(h / 2), w * s, h * s);
-  const m = view.last;
+  const m = view.last, idle = view.idle;
+  const scene = (m && m.scene) || idle || {};
+  const poly = (pts) => { g.beginPath(); pts.forEach(([x, y], i) => (i ? g.lineTo(X(x), Y(y)) : g.moveTo(X(x), Y(y)))); g.closePath(); };
+  g.fillStyle = "#5a5a5a";
+  for (const o of scene.obstacles || []) { poly(o); g.fill(); }
+  const wps = scene.waypoints || [];
+  if (wps.length > 1) wps.forEach(([x, y], i) => waypointSymbol(g, X(x), Y(y), 6, i + 1));
+  const goal = (m && m.goal) || (wps.length ? wps[0] : null);
+  if (goal) goalSymbol(g, X(goal[0]), Y(goal[1]), 0.1 * s);
+  const outline = m ? m.outline : idle && idle.outline;
+  if (outline) {
+    g.fillStyle = "rgba(255,120,0,0.6)"; g.strokeStyle = "#c85a00"; g.lineWidth = 1.5;
+    poly(outline); g.fill(); g.stroke();
+  }
   if (!m) return;
-  if (m.goal) {
-    g.fillStyle = "rgba(255,60,60,0.35)";
-    g.beginPath(); g.arc(X(m.goal[0]), Y(m.goal[1]), 0.1 * s, 0, 2 * Math.PI); g.fill();
-  }
-  if (m.outline) {
-    g.fillStyle = "rgba(255,120,0,0.6)"; g.beginPath();
-    m.outline.forEach(([x, y], i) => (i ? g.lineTo(X(x), Y(y)) : g.moveTo(X(x), Y(y))));
-    g.closePath(); g.fill();
-  }
+  const roles = m.roles || (m.states || []).map((st) => FROM_STATE[st] || "searching");
+  const names = (m.scene && m.scene.robot_names) || [];
   (m.robots || []).forEach(([x, y], i) => {
-    g.fillStyle = COLOURS[(m.states || [])[i]] || "#508cff";
-    g.beginPath(); g.arc(X(x), Y(y), Math.max(3, 0.035 * s), 0, 2 * Math.PI); g.fill();
+    robotSymbol(g, X(x), Y(y), Math.max(4, 0.035 * s), roles[i]);
+    if (names[i]) { g.fillStyle = "#222"; g.font = "10px sans-serif"; g.fillText(names[i], X(x) + 8, Y(y) - 8); }
   });
 }
 
+// ------------------------------------------------------------------ plots
+function plot(canvasId, ts, ys, colour, unit) {
+  const c = $(canvasId), g = c.getContext("2d");
+  g.clearRect(0, 0, c.width, c.height);
+  const L = 38, R = 6, T = 6, B = 16, W = c.width - L - R, H = c.height - T - B;
+  g.strokeStyle = "#bbb"; g.lineWidth = 1; g.strokeRect(L, T, W, H);
+  g.fillStyle = "#555"; g.font = "10px sans-serif";
+  if (!ts.length) { g.fillText("no trial running", L + 8, T + H / 2); return; }
+  const t0 = ts[0], t1 = Math.max(ts[ts.length - 1], t0 + 1);
+  const finite = ys.filter(Number.isFinite);
+  const y1 = Math.max(1e-6, ...finite) * 1.05, y0 = Math.min(0, ...finite);
+  const X = (t) => L + (t - t0) / (t1 - t0) * W, Y = (y) => T + H - (y - y0) / (y1 - y0) * H;
+  g.fillText(y1.toFixed(y1 < 1 ? 2 : 0), 2, T + 8); g.fillText(y0.toFixed(0), 2, T + H);
+  g.fillText(`${t0.toFixed(0)} s`, L, c.height - 3); g.fillText(`${t1.toFixed(0)} s`, L + W - 24, c.height - 3);
+  g.strokeStyle = colour; g.lineWidth = 1.5; g.beginPath();
+  let started = false;
+  ts.forEach((t, i) => { if (!Number.isFinite(ys[i])) return; if (started) g.lineTo(X(t), Y(ys[i])); else { g.moveTo(X(t), Y(ys[i])); started = true; } });
+  g.stroke();
+  const last = finite[finite.length - 1];
+  if (last !== undefined) { g.fillStyle = colour; g.fillText(`${last.toFixed(unit === "m" ? 3 : 1)} ${unit}`, L + W - 60, T + 12); }
+}
+function addToSeries(m) {
+  const S = view.series;
+  if (S.trial !== m.trial) { S.trial = m.trial; S.t = []; S.dist = []; S.speed = []; S.prev = null; }
+  if (S.t.length && m.t <= S.t[S.t.length - 1]) return;
+  let v = NaN;
+  if (S.prev && m.object && m.t > S.prev.t) v = Math.hypot(m.object[0] - S.prev.o[0], m.object[1] - S.prev.o[1]) / (m.t - S.prev.t) * 1000;
+  if (m.object) S.prev = { t: m.t, o: m.object };
+  S.t.push(m.t); S.dist.push(m.distance_to_goal_m == null ? NaN : m.distance_to_goal_m); S.speed.push(v);
+  if (S.t.length > 5000) { S.t.shift(); S.dist.shift(); S.speed.shift(); }
+}
+function drawPlots() {
+  const S = view.series;
+  plot("plot-dist", S.t, S.dist, "#c22", "m");
+  plot("plot-speed", S.t, S.speed, "#2261c2", "mm/s");
+}
+
+// ----------------------------------------------------------------- health
+const fmt = (v, d = 1, unit = "") => (v == null || !Number.isFinite(v) ? "–" : v.toFixed(d) + unit);
+function showHealth(m) {
+  view.health = m; view.healthAt = performance.now(); view.healthCount += 1;
+  if (m.error && !m.robots) { $("health-error").textContent = m.error; return; }
+  $("health-source").textContent = m.source === "trial" ? `(trial ${m.trial})` : m.source === "standby" ? "(standby: links open, no trial)" : "(not connected)";
+  const tb = $("health").tBodies[0];
+  tb.innerHTML = "";
+  for (const r of m.robots || []) {
+    const tr = document.createElement("tr");
+    tr.dataset.robot = r.name; tr.dataset.link = r.link;
+    const cells = [
+      r.name, r.link + (r.estopped ? " (e-stopped)" : ""),
+      fmt(r.latency_ms, 1, " ms"),
+      r.battery_v == null ? "–" : `${r.battery_v.toFixed(2)} V${r.battery_low ? " LOW" : ""}`,
+      r.pose_age_s == null ? "not seen" : fmt(r.pose_age_s * 1000, 0, " ms"),
+      `${r.tracking}`,
+      r.speeds ? `${r.speeds[0]} / ${r.speeds[1]}` : "–",
+      r.trial_state || (r.in_trial ? "" : "idle"),
+    ];
+    cells.forEach((text, i) => {
+      const td = document.createElement("td"); td.textContent = text;
+      if (i === 1) td.className = "link";
+      if (i === 3 && r.battery_low) td.className = "warn";
+      if (i === 4 && (r.pose_age_s == null || r.pose_age_s > 0.5)) td.className = "warn";
+      tr.appendChild(td);
+    });
+    if (r.last_error && r.link !== "ok") tr.title = r.last_error;
+    if (r.extra) tr.title = (tr.title ? tr.title + "\n" : "") + Object.entries(r.extra).map(([k, v]) => `${k}: ${v}`).join(", ");
+    tb.appendChild(tr);
+  }
+  const p = m.pose_source || {};
+  const ps = $("pose-source");
+  ps.textContent = p.kind === "none" || !p.kind ? "pose source: none configured"
+    : `pose source ${p.kind}: ${fmt(p.rate_hz, 1, " frames/s")}, last frame ${fmt(p.last_frame_age_ms, 0, " ms")} ago` +
+      (p.latency_ms != null ? `, latency ${fmt(p.latency_ms, 1, " ms")}` : "") +
+      (p.rejected_datagrams ? `, ${p.rejected_datagrams} datagrams rejected` : "");
+  ps.className = p.kind && p.kind !== "none" && (p.last_frame_age_ms == null || p.last_frame_age_ms > 500) ? "warn" : "";
+  $("health-error").textContent = m.error || "";
+  for (const [id, url] of Object.entries(m.live_rerun || {})) view.liveRerun[id] = url;
+  showLiveRerun();
+}
+
+function showLiveRerun() {
+  const url = view.trial != null ? view.liveRerun[view.trial] : null;
+  $("live-rerun").hidden = !url;
+  if (url) $("live-rerun-cmd").textContent = `rerun --connect ${url}`;
+}
+
+// ----------------------------------------------------------------- status
 function showStatus() {
   const m = view.last;
   $("status").textContent = m
@@ -52,55 +209,233 @@ function showStatus() {
     : "no trial running";
 }
 
+function headers(extra) {
+  const h = Object.assign({ "Content-Type": "application/json" }, extra || {});
+  const tok = $("token").value || sessionStorage.getItem("hil-token");
+  if (tok) { h["Authorization"] = "Bearer " + tok; sessionStorage.setItem("hil-token", tok); }
+  return h;
+}
+async function api(method, path, body, raw) {
+  const r = await fetch(path, { method, headers: headers(raw ? { "Content-Type": "text/csv" } : null),
+                                body: raw ? body : body === undefined ? undefined : JSON.stringify(body) });
+  const data = await r.json().catch(() => ({}));
+  if (!r.ok) { $("message").textContent = `${method} ${path}: ${r.status} ${data.detail || ""}`; throw new Error(data.detail); }
+  $("message").textContent = "";
+  return data;
+}
+const getJSON = (p) => fetch(p).then((r) => (r.ok ? r.json() : Promise.reject(new Error(`${p}: ${r.status}`))));
+
+// --------------------------------------------------------------- websocket
 function connect() {
   // A browser cannot set headers on a WebSocket: the token rides as a subprotocol (the server picks "hil").
   const tok = $("token").value || sessionStorage.getItem("hil-token");
-  const ws = new WebSocket((location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/ws",
+  const ws = new WebSocket((location.protocol === "https:" ? "wss://" : "ws://") + location.host + "/ws?health=1",
                            tok ? ["hil", "hil-token." + tok] : undefined);
+  ws.onopen = () => { $("conn").dataset.state = "open"; $("conn").textContent = "live"; };
   ws.onmessage = (ev) => {
     const m = JSON.parse(ev.data);
-    if (m.type === "hello") { if (m.arena) view.arena = [m.arena.width_m, m.arena.height_m]; if (m.active.length) view.trial = m.active[m.active.length - 1].id; }
-    else if (m.type === "tick") {
+    if (m.type === "hello") {
+      if (m.arena) view.arena = [m.arena.width_m, m.arena.height_m];
+      if (m.active.length) view.trial = m.active[m.active.length - 1].id;
+    } else if (m.type === "tick") {
       if (m.arena) view.arena = m.arena;
       view.last = m; view.trial = m.trial; view.ticks += 1;
-      showStatus(); draw();
-    } else if (m.type === "state") { refreshTrials(); if (m.trial === view.trial) $("status").dataset.state = m.state; }
+      addToSeries(m); showStatus(); draw(); drawPlots(); showLiveRerun();
+    } else if (m.type === "health") {
+      showHealth(m);
+    } else if (m.type === "live") {
+      view.liveRerun[m.trial] = m.live_rerun_url; showLiveRerun();
+    } else if (m.type === "state") {
+      refreshTrials();
+      if (m.trial === view.trial) $("status").dataset.state = m.state;
+      if (["finished", "stopped", "estopped", "failed", "aborted"].includes(m.state)) {
+        delete view.liveRerun[m.trial]; showLiveRerun();
+      }
+    }
   };
-  ws.onclose = () => setTimeout(connect, 1000);
+  ws.onclose = () => { $("conn").dataset.state = "closed"; $("conn").textContent = "reconnecting…"; setTimeout(connect, 1000); };
 }
 
+// -------------------------------------------------------------- idle scene
+async function loadIdleScene() {
+  try {
+    const cfg = await getJSON("/config");
+    const a = cfg.arena || {};
+    view.arena = [a.width_m || 2, a.height_m || 2];
+    const o = (cfg.objects || [])[0];
+    const base = o ? outlineOf(o.shape, o.size, o.vertices) : null;
+    view.idle = {
+      obstacles: a.obstacles || [],
+      waypoints: a.waypoints && a.waypoints.length ? a.waypoints : a.goal ? [a.goal] : [],
+      outline: base ? transform(base, o.pose || [0, 0, 0]) : null,
+    };
+    draw();
+  } catch (e) { /* server restarting */ }
+}
+
+// ------------------------------------------------------------------ trials
 async function refreshTrials() {
   try {
-    const ts = await fetch("/trials?limit=10").then((r) => r.json());
+    const ts = await getJSON("/trials?limit=20");
     $("trials").innerHTML = "";
     for (const t of ts) {
       const li = document.createElement("li");
       li.textContent = `#${t.id} ${t.mode} ${t.state}${t.ended_by ? " (" + t.ended_by + ")" : ""}`;
       li.dataset.state = t.state; li.dataset.id = t.id;
+      const final = ["finished", "stopped", "estopped", "failed", "aborted"].includes(t.state);
+      if (final) {
+        const b = document.createElement("button"); b.textContent = "replay"; b.type = "button";
+        b.onclick = () => chooseReplayOf(t.id);
+        li.appendChild(b);
+        for (const [f, label] of [["poses.csv", "poses"], ["recording.rrd", ".rrd"]]) {
+          const a = document.createElement("a"); a.href = `/trials/${t.id}/${f}`; a.textContent = label; li.appendChild(a);
+        }
+      }
       $("trials").appendChild(li);
+    }
+    const sel = $("replay-of"), keep = sel.value;
+    sel.innerHTML = "";
+    for (const t of ts.filter((t) => ["finished", "stopped", "estopped"].includes(t.state))) {
+      const o = document.createElement("option"); o.value = t.id; o.textContent = `#${t.id} ${t.mode} (${t.ended_by || t.state})`; sel.appendChild(o);
+    }
+    if (keep) sel.value = keep;
+  } catch (e) { /* server restarting */ }
+}
+
+async function refreshRecordings(pick) {
+  try {
+    const names = await getJSON("/recordings");
+    const sel = $("recording"), keep = pick || sel.value;
+    sel.innerHTML = "";
+    for (const n of names) { const o = document.createElement("option"); o.value = o.textContent = n; sel.appendChild(o); }
+    if (keep && names.includes(keep)) sel.value = keep;
+  } catch (e) { /* none yet */ }
+}
+
+async function showBodyMap() {
+  const box = $("body-map");
+  try {
+    let bodies = null, robots = [];
+    if ($("replay-kind").value === "recording") {
+      if (!$("recording").value) { box.textContent = "no uploaded recording: upload a Motive CSV"; return; }
+      const info = await getJSON(`/recordings/${encodeURIComponent($("recording").value)}`);
+      bodies = info.rigid_bodies;
+      robots = bodies.filter((b) => b !== "object");
+    } else {
+      if (!$("replay-of").value) { box.textContent = "no finished trial to replay"; return; }
+      const st = await getJSON(`/trials/${$("replay-of").value}`);
+      robots = st.robot_names || (st.request && st.request.robot_names) || [];
+      bodies = robots.length ? [...robots, "object"] : null;
+      if (!bodies) { box.textContent = `trial ${st.id}: its poses.csv names its bodies (the robots and "object")`; return; }
+    }
+    box.textContent = "";
+    const h = document.createElement("div"); h.textContent = "body map (rigid body → role):"; box.appendChild(h);
+    for (const b of bodies) {
+      const d = document.createElement("div"); d.dataset.body = b;
+      d.textContent = b === "object" ? `${b} → the object` : `${b} → robot ${robots.indexOf(b)}`;
+      box.appendChild(d);
+    }
+    if (!bodies.includes("object")) { const d = document.createElement("div"); d.className = "warn"; d.textContent = "no 'object' body: this recording cannot be replayed"; box.appendChild(d); }
+  } catch (e) { box.textContent = String(e.message || e); }
+}
+
+function chooseReplayOf(id) {
+  switchView("new");
+  $("mode").value = "replay"; showModeFields();
+  $("replay-kind").value = "trial"; showReplayKind();
+  $("replay-of").value = String(id);
+  showBodyMap();
+}
+
+// -------------------------------------------------------------- the form
+function showModeFields() {
+  const mode = $("mode").value;
+  for (const el of document.querySelectorAll("#trial-form .modes")) el.hidden = !el.classList.contains(mode);
+  $("live-rerun-on").checked = mode === "hardware" || mode === "fallback";
+  if (mode === "replay") { refreshRecordings(); showBodyMap(); }
+}
+function showReplayKind() {
+  const rec = $("replay-kind").value === "recording";
+  for (const el of document.querySelectorAll(".replay-recording")) el.hidden = !rec;
+  for (const el of document.querySelectorAll(".replay-trial")) el.hidden = rec;
+  showBodyMap();
+}
+
+async function loadRobots() {
+  try {
+    const rs = await getJSON("/robots");
+    const box = $("robot-names");
+    box.innerHTML = rs.length ? "" : "none configured (PUT /config)";
+    for (const r of rs) {
+      const l = document.createElement("label");
+      const c = document.createElement("input"); c.type = "checkbox"; c.checked = true; c.value = r.name; c.className = "robot-name";
+      l.appendChild(document.createTextNode(`${r.name} (${r.protocol}, ${r.tracking})`)); l.appendChild(c);
+      box.appendChild(l);
     }
   } catch (e) { /* server restarting */ }
 }
 
+function trialRequest() {
+  const mode = $("mode").value;
+  const req = { mode, seed: +$("seed").value || 0, start: true };
+  if (mode !== "replay") req.scenario = $("scenario").value;
+  if ($("max-time").value) req.max_time_s = +$("max-time").value;
+  if (mode !== "hardware" && +$("speed").value > 0) req.realtime_factor = +$("speed").value;
+  if (mode === "fallback" && $("robots").value) req.robots = +$("robots").value;
+  if (mode === "hardware") {
+    const names = [...document.querySelectorAll(".robot-name")].filter((c) => c.checked).map((c) => c.value);
+    if (names.length) req.robot_names = names;
+  }
+  if (mode !== "replay" && $("goal-x").value !== "" && $("goal-y").value !== "") req.goal = [+$("goal-x").value, +$("goal-y").value];
+  if (mode === "replay") {
+    if ($("replay-kind").value === "recording") req.recording = $("recording").value;
+    else req.replay_of = +$("replay-of").value;
+  }
+  req.live_rerun = $("live-rerun-on").checked;
+  return req;
+}
+
+// ------------------------------------------------------------------ views
+function switchView(name) {
+  view.mode = name;
+  for (const t of document.querySelectorAll(".tab")) t.classList.toggle("active", t.dataset.view === name);
+  for (const v of document.querySelectorAll(".view")) v.classList.toggle("active", v.id === `view-${name}`);
+  if (name === "trials") refreshTrials();
+  if (name === "new") loadRobots();
+}
+
 async function init() {
-  const sc = await fetch("/scenarios").then((r) => r.json());
-  for (const n of sc) { const o = document.createElement("option"); o.textContent = n; $("scenario").appendChild(o); }
-  $("scenario").value = "real-robot";
+  buildLegend();
+  for (const t of document.querySelectorAll(".tab")) t.onclick = () => switchView(t.dataset.view);
+  $("mode").onchange = showModeFields;
+  $("replay-kind").onchange = showReplayKind;
+  $("recording").onchange = showBodyMap;
+  $("replay-of").onchange = showBodyMap;
+  $("upload").onchange = async () => {
+    const f = $("upload").files[0];
+    if (!f) return;
+    const r = await api("POST", `/recordings?name=${encodeURIComponent(f.name)}`, await f.arrayBuffer(), true);
+    $("message").textContent = `uploaded ${r.name}: ${r.rigid_bodies.length} rigid bodies`;
+    await refreshRecordings(r.name); showBodyMap();
+  };
   $("start").onclick = async () => {
-    const req = { mode: $("mode").value, scenario: $("scenario").value, seed: +$("seed").value || 0, start: true };
-    if ($("robots").value && req.mode === "fallback") req.robots = +$("robots").value;
-    if (+$("speed").value > 0) req.realtime_factor = +$("speed").value;
-    if (req.mode === "hardware") delete req.realtime_factor;
-    const r = await api("POST", "/trials", req);
-    view.trial = r.id; refreshTrials();
+    const r = await api("POST", "/trials", trialRequest());
+    view.trial = r.id; refreshTrials(); switchView("live");
   };
   $("stop").onclick = () => view.trial && api("POST", `/trials/${view.trial}/stop`);
+  $("copy-rerun").onclick = () => navigator.clipboard && navigator.clipboard.writeText($("live-rerun-cmd").textContent);
   $("estop").onclick = async () => {
     const r = await fetch("/estop", { method: "POST" }).then((r) => r.json());
     $("message").textContent = `E-STOP sent (trials ${r.trials.join(", ") || "none"})`;
     refreshTrials();
   };
-  draw(); connect(); refreshTrials();
+  showModeFields(); showReplayKind();
+  draw(); drawPlots(); connect(); refreshTrials(); loadIdleScene(); loadRobots();
+  try {
+    const sc = await getJSON("/scenarios");
+    for (const n of sc) { const o = document.createElement("option"); o.textContent = n; $("scenario").appendChild(o); }
+    $("scenario").value = "real-robot";
+  } catch (e) { /* server restarting */ }
   setInterval(refreshTrials, 3000);
 }
 init();

@@ -1,0 +1,274 @@
+"""Robot health for the status page (the WebSocket's ``health`` message).
+
+Per robot: link state (ok / lost / reconnecting), round-trip latency,
+battery (volts, low warning), pose age and tracking name, commanded wheel
+speeds; for the pose source: its kind, frame rate and the age of its last
+frame (and whatever the source itself reports, e.g. NatNet latency).
+
+Built only from what the parts already expose: a running hardware trial's
+links (``LinkIO.health()``) and pose reader (:class:`hil.hardware.LatestFrame`),
+or, when no hardware trial runs, a :class:`StandbyMonitor` that keeps the
+configured robots' links and the pose source open while a status page
+watches, so a lab sees that every robot answers and is tracked before it
+presses start.  The monitor only ever sends stop and battery polls; it lets go
+of every port before a hardware trial opens them (and on e-stop), and closes
+itself a few seconds after the last page stopped watching.
+"""
+from __future__ import annotations
+
+import collections
+import math
+import threading
+import time
+
+BATTERY_V_PER_RAW = 1.0 / 819.2     # e-puck2 firmware's battery scale (reference/epuck_protocol.md)
+BATTERY_LOW_RAW = 2900              # "low" in the firmware; off at 2600
+LINK_STATES = {"connected": "ok", "lost": "lost", "connecting": "reconnecting",
+               "reconnecting": "reconnecting", "closed": "closed"}
+STANDBY_KEEPALIVE_S = 0.25          # a dropped link is noticed within ~0.4 s while idle
+STANDBY_IDLE_CLOSE_S = 5.0          # no page watching for this long: let the ports go
+
+
+def _num(x):
+    return x if isinstance(x, (int, float)) and math.isfinite(x) else None
+
+
+def link_entry(h: dict | None) -> dict:
+    """Panel fields of one link's ``health()`` dict (None: no link)."""
+    if not h:
+        return {"link": "none"}
+    raw = h.get("battery_raw")
+    out = {"link": LINK_STATES.get(h.get("state"), h.get("state") or "none"),
+           "link_state": h.get("state"), "estopped": bool(h.get("estopped")),
+           "latency_ms": _num(h.get("latency_ms_median")), "latency_ms_p99": _num(h.get("latency_ms_p99")),
+           "battery_v": round(raw * BATTERY_V_PER_RAW, 2) if isinstance(raw, (int, float)) else None,
+           "battery_low": bool(isinstance(raw, (int, float)) and raw < BATTERY_LOW_RAW),
+           "battery_age_s": _num(h.get("battery_age_s")),
+           "speeds": list(h.get("last_speeds") or (0, 0)), "last_error": h.get("last_error") or "",
+           "reconnects": h.get("reconnects"), "timeouts": h.get("timeouts")}
+    # fields other parts may add (packet rate, radio quality, ...): passed on as they are
+    for k, v in h.items():
+        if k not in out and k not in ("name", "url", "state", "last_speeds") and isinstance(v, (int, float, str)):
+            out.setdefault("extra", {})[k] = _num(v) if isinstance(v, float) else v
+    return out
+
+
+class PoseWatch:
+    """Frame rate and per-body last-seen times of a :class:`LatestFrame`, by sampling it."""
+
+    def __init__(self, latest, window_s: float = 2.0):
+        self.latest, self.window_s = latest, window_s
+        self._counts: collections.deque = collections.deque()
+        self._seen: dict[str, float] = {}
+
+    def sample(self, kind: str) -> dict:
+        lf = self.latest
+        now = time.monotonic()
+        with lf._lock:
+            f, recv, n = lf._latest, lf._recv_t, lf.frames_received
+        self._counts.append((now, n))
+        while len(self._counts) > 2 and now - self._counts[0][0] > self.window_s:
+            self._counts.popleft()
+        t0, n0 = self._counts[0]
+        rate = (n - n0) / (now - t0) if now - t0 > 0.2 else None
+        if f is not None:
+            for name, b in f.bodies.items():
+                if b.valid:
+                    self._seen[name] = max(self._seen.get(name, 0.0), recv)
+        out = {"kind": kind, "frames_received": n, "rate_hz": None if rate is None else round(rate, 1),
+               "last_frame_age_ms": None if f is None else round((now - recv) * 1e3, 1)}
+        src = lf.source
+        for attr in ("latency_ms", "rejected_datagrams", "bad_datagrams"):
+            v = getattr(src, attr, None)
+            if isinstance(v, (int, float)):
+                out[attr] = _num(v)
+        extra = getattr(src, "health", None)
+        if callable(extra):
+            try:
+                out.update({k: v for k, v in extra().items() if isinstance(v, (int, float, str, type(None)))})
+            except Exception:
+                pass
+        return out
+
+    def age_s(self, body: str) -> float | None:
+        t = self._seen.get(body)
+        return None if t is None else round(time.monotonic() - t, 3)
+
+
+def robot_entries(robots, links: dict, watch: PoseWatch | None, in_trial: int | None) -> list[dict]:
+    out = []
+    for r in robots:
+        e = {"name": r.name, "tracking": r.tracking_name(), "protocol": r.protocol, "in_trial": in_trial,
+             **link_entry(links.get(r.name))}
+        e["pose_age_s"] = watch.age_s(r.name) if watch is not None else None
+        out.append(e)
+    return out
+
+
+class StandbyMonitor:
+    """The configured robots' links and pose source, open while a page watches
+    and no hardware trial runs (see module doc)."""
+
+    def __init__(self, get_config):
+        self.get_config = get_config
+        self._lock = threading.RLock()
+        self._cfg = None
+        self.group = None
+        self.latest = None
+        self.watch: PoseWatch | None = None
+        self.error: str | None = None
+        self._paused = 0
+        self._touched = 0.0
+        self._reaper: threading.Timer | None = None
+
+    # --------------------------------------------------------- lifecycle
+    def touch(self) -> None:
+        """A page is watching: open (or keep open) the links and the pose source."""
+        with self._lock:
+            self._touched = time.monotonic()
+            cfg = self.get_config()
+            if self._cfg is not None and cfg is not self._cfg:
+                self._close()                 # the configuration changed
+            if self._paused or self.group is not None:
+                return
+            self._open(cfg)
+
+    def _open(self, cfg) -> None:
+        from .epuck_link import LinkGroup, open_link
+        self._cfg, self.error = cfg, None
+        links, errs = [], []
+        for r in cfg.robots:
+            try:
+                links.append(open_link(r.port, r.protocol, r.name, require_exists=False,
+                                       keepalive_s=STANDBY_KEEPALIVE_S))
+            except Exception as e:
+                errs.append(f"{r.name}: {e}")
+        self.group = LinkGroup(links)
+        if cfg.pose_source.kind != "none":
+            try:
+                from .sources.factory import open_lab_frames
+                self.latest = open_lab_frames(cfg)      # as a hardware trial reads it
+                self.watch = PoseWatch(self.latest)
+            except Exception as e:
+                errs.append(f"pose source: {type(e).__name__}: {e}")
+        self.error = "; ".join(errs) or None
+        self._arm_reaper()
+
+    def _arm_reaper(self) -> None:
+        def reap():
+            with self._lock:
+                if self.group is not None and time.monotonic() - self._touched >= STANDBY_IDLE_CLOSE_S:
+                    self._close()
+                elif self.group is not None:
+                    self._arm_reaper()
+        self._reaper = threading.Timer(1.0, reap)
+        self._reaper.daemon = True
+        self._reaper.start()
+
+    def _close(self) -> None:
+        group, latest = self.group, self.latest
+        self.group = self.latest = self.watch = None
+        self._cfg = None
+        if self._reaper is not None:
+            self._reaper.cancel()
+        if group is not None:
+            group.close(timeout_s=2.0)         # stop to every robot, then close
+        if latest is not None:
+            latest.close()
+
+    def release(self) -> None:
+        """Let every port go now (a hardware trial is about to open them); stays
+        closed until :meth:`resume`."""
+        with self._lock:
+            self._paused += 1
+            self._close()
+
+    def resume(self) -> None:
+        with self._lock:
+            self._paused = max(0, self._paused - 1)
+
+    def estop(self) -> None:
+        """Latched stop on the monitor's links (returns at once)."""
+        g = self.group
+        if g is not None:
+            g.estop()
+
+    def close(self) -> None:
+        with self._lock:
+            self._paused += 1
+            self._close()
+
+    # ------------------------------------------------------------ status
+    def link_health(self, name: str) -> dict | None:
+        g = self.group
+        if g is None or name not in g.links:
+            return None
+        return g[name].health()
+
+    def health(self) -> dict | None:
+        with self._lock:
+            g, cfg, watch = self.group, self._cfg, self.watch
+            if g is None or cfg is None:
+                return None
+            links = g.health()
+            pose = watch.sample(cfg.pose_source.kind) if watch is not None else {"kind": cfg.pose_source.kind}
+            return {"source": "standby", "trial": None, "error": self.error,
+                    "robots": robot_entries(cfg.robots, links, watch, None), "pose_source": pose}
+
+
+def trial_health(h, cfg) -> dict:
+    """Health of a running hardware trial (its handle ``h``)."""
+    links = {}
+    if h.io is not None and hasattr(h.io, "health"):
+        try:
+            links = h.io.health()
+        except Exception:
+            links = {}
+    watch = getattr(h, "pose_watch", None)
+    if watch is None and getattr(h, "latest", None) is not None:
+        watch = h.pose_watch = PoseWatch(h.latest)
+    pose = watch.sample(cfg.pose_source.kind) if watch is not None else {"kind": cfg.pose_source.kind}
+    names = h.robot_names or []
+    robots = [cfg.robot(n) for n in names]
+    entries = robot_entries(robots, links, watch, h.id)
+    runner = h.runner
+    if runner is not None and getattr(h, "latest", None) is not None:
+        # exact ages from the trial's own bookkeeping (frame times)
+        with h.latest._lock:
+            f, recv = h.latest._latest, h.latest._recv_t
+        if f is not None:
+            extra = time.monotonic() - recv
+            for i, e in enumerate(entries):
+                seen = float(runner.last_seen[i]) if i < len(runner.last_seen) else -math.inf
+                e["pose_age_s"] = round(f.t - seen + extra, 3) if math.isfinite(seen) else None
+    states = (h.status or {}).get("states") or []
+    for i, e in enumerate(entries):
+        e["trial_state"] = states[i] if i < len(states) else None
+    return {"source": "trial", "trial": h.id, "error": None, "robots": entries, "pose_source": pose}
+
+
+def health_message(manager) -> dict:
+    """The ``health`` WebSocket message: the running hardware trial's figures,
+    else the standby monitor's (opened by this call when a page watches)."""
+    cfg = manager.get_config()
+    msg = {"type": "health", "wall_time": time.time(), "live_rerun": {}}
+    for h in list(manager.handles.values()):
+        url = h.extra.get("live_rerun_url")
+        if url and h.state in ("starting", "running"):
+            msg["live_rerun"][str(h.id)] = url
+    hw = manager.running_hardware()
+    if hw is not None:
+        body = trial_health(hw, hw.cfg or cfg)
+    else:
+        standby = manager.standby
+        body = None
+        if cfg.robots or cfg.pose_source.kind != "none":
+            standby.touch()
+            body = standby.health()
+        if body is None:
+            body = {"source": "none", "trial": None, "error": standby.error,
+                    "robots": [{"name": r.name, "tracking": r.tracking_name(), "protocol": r.protocol,
+                                "in_trial": None, "link": "none", "pose_age_s": None} for r in cfg.robots],
+                    "pose_source": {"kind": cfg.pose_source.kind}}
+    msg.update(body)
+    return msg
