@@ -241,7 +241,8 @@ def trial_health(h, cfg) -> dict:
             for i, e in enumerate(entries):
                 seen = float(runner.last_seen[i]) if i < len(runner.last_seen) else -math.inf
                 e["pose_age_s"] = round(f.t - seen + extra, 3) if math.isfinite(seen) else None
-    states = (h.status or {}).get("states") or []
+    status = h.status or {}
+    states = status.get("roles") or status.get("states") or []
     for i, e in enumerate(entries):
         e["trial_state"] = states[i] if i < len(states) else None
     return {"source": "trial", "trial": h.id, "error": None, "robots": entries, "pose_source": pose}

@@ -30,6 +30,7 @@ const { chromium } = require('playwright-core');
     page.on('pageerror', (e) => { out.pageerror = String(e); });
     await page.goto(url);
     await page.waitForFunction(() => document.querySelectorAll('#scenario option').length > 0);
+    await page.click('.tab[data-view="new"]');
     await page.fill('#robots', '4');
     await page.fill('#speed', '2');
     await page.click('#start');
