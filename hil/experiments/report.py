@@ -174,38 +174,63 @@ def stacked_traces(traces: list[dict[str, np.ndarray]], period_s: float = 1.0):
 
 
 def plot_experiment(groups: dict[str, list[dict]], path: Path, title: str) -> Path | None:
-    """Distance to goal and object speed over time, mean and 95 % band per condition."""
-    import matplotlib
+    """Small multiples, one panel per condition: the object's distance to goal
+    (mean and 95 % band over runs, left axis) and its speed (right axis); the
+    other conditions' mean distances in light grey behind, so any panel
+    compares with the rest.  Readable with a dozen conditions: every curve has
+    its own panel and no legend covers data."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    if not any(groups.values()):
+    stacked = {c: stacked_traces(tr) for c, tr in groups.items()}
+    stacked = {c: v for c, v in stacked.items() if len(v[0])}
+    if not stacked:
         return None
-    fig = Figure(figsize=(9, 6.5), layout="constrained")
+    n = len(stacked)
+    ncols = min(4, n)
+    nrows = math.ceil(n / ncols)
+    fig = Figure(figsize=(3.1 * ncols + 0.6, 2.5 * nrows + 0.7), layout="constrained")
     FigureCanvasAgg(fig)
-    ax_d, ax_v = fig.subplots(2, 1, sharex=True)
-    cmap = matplotlib.colormaps["tab20" if len(groups) > 10 else "tab10"]
-    for k, (cond, traces) in enumerate(groups.items()):
-        grid, dist, speed = stacked_traces(traces)
-        if not len(grid):
-            continue
-        color = cmap(k % cmap.N)
-        for ax, data in ((ax_d, dist), (ax_v, speed * 100.0)):
-            m, h = mean_ci_along(data)
-            ax.plot(grid, m, color=color, lw=1.4, label=f"{cond} (n = {len(data)})")
-            ok = np.isfinite(h)
-            if ok.any():
-                ax.fill_between(grid, np.where(ok, m - h, m), np.where(ok, m + h, m),
-                                color=color, alpha=0.2, lw=0)
-    ax_d.set_ylabel("object distance to goal (m)")
-    ax_v.set_ylabel("object speed (cm/s)")
-    ax_v.set_xlabel("time (s)")
-    ax_d.set_ylim(bottom=0)
-    ax_v.set_ylim(bottom=0)
-    for ax in (ax_d, ax_v):
+    axes = fig.subplots(nrows, ncols, sharex=True, sharey=True, squeeze=False)
+    means = {c: mean_ci_along(d)[0] for c, (g, d, v) in stacked.items()}
+    grids = {c: g for c, (g, d, v) in stacked.items()}
+    d_top = max(float(np.nanmax(d)) for _, d, _ in stacked.values()) * 1.05 or 1.0
+    v_top = max(float(np.nanmax(v)) for _, _, v in stacked.values()) * 100.0 * 1.1 or 1.0
+    D_COL, V_COL = "#1f4e9c", "#d9730d"
+    twins = []
+    for k, (cond, (grid, dist, speed)) in enumerate(stacked.items()):
+        ax = axes[k // ncols][k % ncols]
+        for other, m in means.items():
+            if other != cond:
+                ax.plot(grids[other], m, color="0.82", lw=0.8, zorder=1)
+        m, h = mean_ci_along(dist)
+        ok = np.isfinite(h)
+        if ok.any():
+            ax.fill_between(grid, np.where(ok, m - h, m), np.where(ok, m + h, m), color=D_COL, alpha=0.2, lw=0,
+                            zorder=2)
+        ax.plot(grid, m, color=D_COL, lw=1.6, zorder=3)
+        tw = ax.twinx()
+        twins.append(tw)
+        vm, _ = mean_ci_along(speed * 100.0)
+        tw.plot(grid, vm, color=V_COL, lw=0.9, alpha=0.9)
+        tw.set_ylim(0, v_top)
+        tw.tick_params(axis="y", labelsize=7, colors=V_COL)
+        if k % ncols != ncols - 1 and k != n - 1:
+            tw.set_yticklabels([])
+        ax.set_title(f"{cond}  (n = {len(dist)})", fontsize=8.5)
         ax.grid(alpha=0.3)
-    ax_d.legend(fontsize=7, ncol=2 if len(groups) > 6 else 1)
-    ax_d.set_title(title + " — mean and 95 % CI over runs", fontsize=10)
+        ax.tick_params(labelsize=7)
+        ax.set_ylim(0, d_top)
+    for k in range(n, nrows * ncols):            # empty cells of the last row
+        axes[k // ncols][k % ncols].set_visible(False)
+    for r in range(nrows):
+        axes[r][0].set_ylabel("distance to goal (m)", fontsize=8, color=D_COL)
+    for c in range(ncols):
+        axes[nrows - 1][c].set_xlabel("time (s)", fontsize=8)
+    if twins:
+        twins[min(ncols, n) - 1].set_ylabel("object speed (cm/s)", fontsize=8, color=V_COL)
+    fig.suptitle(f"{title}: distance to goal (blue, mean and 95 % CI over runs), object speed (orange, mean); "
+                 "grey: the other conditions", fontsize=9)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     return path
