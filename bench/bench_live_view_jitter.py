@@ -73,7 +73,9 @@ def one_trial(c: httpx.Client, port: int, tmp: Path, seconds: float, live: bool,
                                   daemon=True)
         reader.start()
     print(f"trial {k}: live={live}", file=sys.stderr, flush=True)
-    tid = c.post("/trials", json={"mode": "hardware", "goal": [0.65, 0.0], "max_time_s": 600,
+    # goals alternate sides so the twin's object (which stays where a trial left it) is never delivered
+    goal = [0.65, 0.3] if k % 2 == 0 else [-0.65, -0.3]
+    tid = c.post("/trials", json={"mode": "hardware", "goal": goal, "max_time_s": 600,
                                   "live_rerun": live, "start": True}).json()["id"]
     while (st := c.get(f"/trials/{tid}").json())["state"] != "running":
         if st["state"] in ("failed", "stopped"):
@@ -138,17 +140,25 @@ def main() -> int:
             for kind in ("without", "with"):
                 jit, cnt = one_trial(c, http_port, tmp, args.seconds, kind == "with", k)
                 k += 1
+                print(f"  {kind}: {jit}", file=sys.stderr, flush=True)
+                if jit["n"] < 0.8 * args.seconds * 10:
+                    print(f"  (trial {k - 1} ended early, {jit['n']} ticks: not counted)", file=sys.stderr)
+                    continue
                 res[kind].append(jit)
                 if kind == "with":
                     counts = cnt
         out = {}
+        if not res["with"] or not res["without"]:
+            print("no complete trial of one kind", file=sys.stderr)
+            return 1
         for kind, js in res.items():
             # the trials report percentiles, not samples: the median trial's p99 (and the worst)
             out[kind] = {"trials": len(js), "ticks": sum(j["n"] for j in js),
                          "p50_ms": round(float(np.median([j["p50_ms"] for j in js])), 3),
                          "p99_ms_worst_trial": round(max(j["p99_ms"] for j in js), 3),
                          "p99_ms_median_trial": round(float(np.median([j["p99_ms"] for j in js])), 3),
-                         "max_ms": round(max(j["max_ms"] for j in js), 3)}
+                         "max_ms": round(max(j["max_ms"] for j in js), 3),
+                         "p99_ms_each": [round(j["p99_ms"], 3) for j in js]}
         added = out["with"]["p99_ms_median_trial"] - out["without"]["p99_ms_median_trial"]
         out["added_p99_ms"] = round(added, 3)
         out["ws_messages_last_trial"] = counts

@@ -1,0 +1,62 @@
+"""Robot health figures (hil/live_health.py): the panel fields of a link's
+health, and the standby monitor that keeps links and the pose source open
+while idle and lets go of every port when asked (before a hardware trial)."""
+from __future__ import annotations
+
+import socket
+import time
+
+from hil.lab_config import parse_lab_config
+from hil.live_health import StandbyMonitor, link_entry
+from sim_fallback.lab_sim import LabSim
+from test_server_util import free_port, lab_world, wait_for
+
+
+def test_link_entry_fields():
+    e = link_entry({"name": "e1", "state": "connected", "latency_ms_median": 4.2, "latency_ms_p99": 9.0,
+                    "battery_raw": 2800, "battery_age_s": 0.3, "last_speeds": (120, -40), "estopped": False,
+                    "packets_per_s": 9.5, "radio": "bt"})
+    assert e["link"] == "ok" and e["latency_ms"] == 4.2 and e["speeds"] == [120, -40]
+    assert e["battery_v"] == round(2800 / 819.2, 2) and e["battery_low"]
+    assert e["extra"]["packets_per_s"] == 9.5 and e["extra"]["radio"] == "bt"   # fields added elsewhere pass on
+    assert link_entry({"state": "lost", "battery_raw": 3400})["link"] == "lost"
+    assert not link_entry({"state": "lost", "battery_raw": 3400})["battery_low"]
+    assert link_entry({"state": "connecting"})["link"] == "reconnecting"
+    assert link_entry(None) == {"link": "none"}
+
+
+def test_standby_monitor_opens_reports_and_releases():
+    pose_port = free_port(socket.SOCK_DGRAM)
+    with LabSim(lab_world(3, pose_port)) as sim:
+        cfg = parse_lab_config(sim.lab_config(pose_port))
+        mon = StandbyMonitor(lambda: cfg)
+        try:
+            mon.touch()
+            h = wait_for(lambda: (lambda h: h if h and all(r["link"] == "ok" and r["battery_v"] for r in h["robots"])
+                                  and (h["pose_source"]["rate_hz"] or 0) > 20 else None)(
+                (mon.touch(), time.sleep(0.1), mon.health())[2]), 10, what="standby health")
+            assert [r["name"] for r in h["robots"]] == ["e1", "e2", "e3"]
+            assert all(r["pose_age_s"] is not None and r["pose_age_s"] < 0.5 for r in h["robots"])
+            sim.robots["e2"].drop_link()
+            wait_for(lambda: mon.health()["robots"][1]["link"] == "lost", 1.0, what="e2 lost within 1 s")
+            sim.robots["e2"].restore_link()
+            wait_for(lambda: mon.health()["robots"][1]["link"] == "ok", 5.0, what="e2 back")
+            # the monitor only stops robots: nothing ever drove
+            assert all(s == (0, 0) for s in sim.commanded().values())
+            mon.release()                       # a hardware trial is about to open the ports
+            assert mon.health() is None and mon.group is None and mon.latest is None
+            mon.touch()                         # paused: stays closed until resume
+            assert mon.health() is None
+            # the pose port is free again: a trial's source can bind it
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.bind(("127.0.0.1", pose_port))
+            s.settimeout(1.0)
+            assert s.recv(65507)                # and gets the twin's datagrams (nobody else reads them)
+            s.close()
+            mon.resume()
+            mon.touch()
+            assert mon.health() is not None
+        finally:
+            mon.close()
+        assert mon.health() is None
