@@ -339,20 +339,20 @@ async function showBodyMap() {
   } catch (e) { box.textContent = String(e.message || e); }
 }
 
-function chooseReplayOf(id) {
+async function chooseReplayOf(id) {
   switchView("new");
-  $("mode").value = "replay"; showModeFields();
-  $("replay-kind").value = "trial"; showReplayKind();
+  $("mode").value = "replay"; $("replay-kind").value = "trial";
+  await refreshTrials();
   $("replay-of").value = String(id);
-  showBodyMap();
+  await showModeFields(); showReplayKind();
 }
 
 // -------------------------------------------------------------- the form
-function showModeFields() {
+async function showModeFields() {
   const mode = $("mode").value;
   for (const el of document.querySelectorAll("#trial-form .modes")) el.hidden = !el.classList.contains(mode);
-  $("live-rerun-on").checked = mode === "hardware" || mode === "fallback";
-  if (mode === "replay") { refreshRecordings(); showBodyMap(); }
+  $("live-rerun-on").checked = true;
+  if (mode === "replay") { await refreshRecordings(); await showBodyMap(); }
 }
 function showReplayKind() {
   const rec = $("replay-kind").value === "recording";
