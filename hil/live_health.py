@@ -53,6 +53,12 @@ def link_entry(h: dict | None) -> dict:
     return out
 
 
+def latest_frame(lf):
+    """(newest frame or None, its monotonic receive time, frames received) of a
+    :class:`hil.hardware.LatestFrame` (read without its lock: three plain reads)."""
+    return getattr(lf, "_latest", None), getattr(lf, "_recv_t", 0.0), getattr(lf, "frames_received", 0)
+
+
 class PoseWatch:
     """Frame rate and per-body last-seen times of a :class:`LatestFrame`, by sampling it."""
 
@@ -60,12 +66,11 @@ class PoseWatch:
         self.latest, self.window_s = latest, window_s
         self._counts: collections.deque = collections.deque()
         self._seen: dict[str, float] = {}
+        self._pose: dict[str, list] = {}      # last valid pose per body (role name)
 
     def sample(self, kind: str) -> dict:
-        lf = self.latest
+        f, recv, n = latest_frame(self.latest)
         now = time.monotonic()
-        with lf._lock:
-            f, recv, n = lf._latest, lf._recv_t, lf.frames_received
         self._counts.append((now, n))
         while len(self._counts) > 2 and now - self._counts[0][0] > self.window_s:
             self._counts.popleft()
@@ -75,9 +80,10 @@ class PoseWatch:
             for name, b in f.bodies.items():
                 if b.valid:
                     self._seen[name] = max(self._seen.get(name, 0.0), recv)
+                    self._pose[name] = [round(b.x, 4), round(b.y, 4), round(b.yaw, 4)]
         out = {"kind": kind, "frames_received": n, "rate_hz": None if rate is None else round(rate, 1),
                "last_frame_age_ms": None if f is None else round((now - recv) * 1e3, 1)}
-        src = lf.source
+        src = getattr(self.latest, "source", None)
         for attr in ("latency_ms", "rejected_datagrams", "bad_datagrams"):
             v = getattr(src, attr, None)
             if isinstance(v, (int, float)):
@@ -90,6 +96,9 @@ class PoseWatch:
                 pass
         return out
 
+    def pose(self, body: str) -> list | None:
+        return self._pose.get(body)
+
     def age_s(self, body: str) -> float | None:
         t = self._seen.get(body)
         return None if t is None else round(time.monotonic() - t, 3)
@@ -101,6 +110,7 @@ def robot_entries(robots, links: dict, watch: PoseWatch | None, in_trial: int | 
         e = {"name": r.name, "tracking": r.tracking_name(), "protocol": r.protocol, "in_trial": in_trial,
              **link_entry(links.get(r.name))}
         e["pose_age_s"] = watch.age_s(r.name) if watch is not None else None
+        e["pose"] = watch.pose(r.name) if watch is not None else None
         out.append(e)
     return out
 
@@ -213,7 +223,8 @@ class StandbyMonitor:
             links = g.health()
             pose = watch.sample(cfg.pose_source.kind) if watch is not None else {"kind": cfg.pose_source.kind}
             return {"source": "standby", "trial": None, "error": self.error,
-                    "robots": robot_entries(cfg.robots, links, watch, None), "pose_source": pose}
+                    "robots": robot_entries(cfg.robots, links, watch, None), "pose_source": pose,
+                    "object_pose": watch.pose("object") if watch is not None else None}
 
 
 def trial_health(h, cfg) -> dict:
@@ -234,8 +245,7 @@ def trial_health(h, cfg) -> dict:
     runner = h.runner
     if runner is not None and getattr(h, "latest", None) is not None:
         # exact ages from the trial's own bookkeeping (frame times)
-        with h.latest._lock:
-            f, recv = h.latest._latest, h.latest._recv_t
+        f, recv, _ = latest_frame(h.latest)
         if f is not None:
             extra = time.monotonic() - recv
             for i, e in enumerate(entries):

@@ -114,6 +114,7 @@ def test_health_panel_link_loss_legend_estop(tmp_path):
     h = out["idle_health"]
     assert h["source"] == "standby" and [r["name"] for r in h["robots"]] == ["e1", "e2", "e3", "e4"]
     assert all(r["battery_v"] and r["latency_ms"] is not None for r in h["robots"])
+    assert all(len(r["pose"]) == 3 for r in h["robots"]) and h["object_pose"]     # drawn on the idle map
     assert 20 < h["pose_source"]["rate_hz"] < 80                 # the twin streams at 50 Hz
     # link loss shown within 1 s, both idle and during the trial, and recovery
     assert out["standby_lost_s"] < 1.0 and out["trial_lost_s"] < 1.0, out

@@ -16,6 +16,7 @@ const ROLES = {
   circling:  { fill: "#ffc800", label: "circling (sees the object)" },
   searching: { fill: "#508cff", label: "searching" },
   held:      { hollow: "#666", label: "held still (pose stale / not tracked)" },
+  idle:      { hollow: "#508cff", label: "no trial: tracked pose (standby)" },
   failed:    { fill: "#555", cross: "#fff", label: "failed (stopped for good)" },
   lost:      { fill: "#ff00ff", ring: "#800080", label: "link lost" },
 };
@@ -101,10 +102,20 @@ function draw() {
   if (wps.length > 1) wps.forEach(([x, y], i) => waypointSymbol(g, X(x), Y(y), 6, i + 1));
   const goal = (m && m.goal) || (wps.length ? wps[0] : null);
   if (goal) goalSymbol(g, X(goal[0]), Y(goal[1]), 0.1 * s);
-  const outline = m ? m.outline : idle && idle.outline;
+  // no trial: where the pose source sees the robots and the object (standby health)
+  const hs = !m && view.health && view.health.source === "standby" ? view.health : null;
+  let outline = m ? m.outline : idle && idle.outline;
+  if (hs && hs.object_pose && view.idleBase) outline = transform(view.idleBase, hs.object_pose);
   if (outline) {
     g.fillStyle = "rgba(255,120,0,0.6)"; g.strokeStyle = "#c85a00"; g.lineWidth = 1.5;
     poly(outline); g.fill(); g.stroke();
+  }
+  if (hs) {
+    for (const r of hs.robots || []) {
+      if (!r.pose) continue;
+      robotSymbol(g, X(r.pose[0]), Y(r.pose[1]), Math.max(4, 0.035 * s), r.link === "ok" ? "idle" : "lost");
+      g.fillStyle = "#222"; g.font = "10px sans-serif"; g.fillText(r.name, X(r.pose[0]) + 8, Y(r.pose[1]) - 8);
+    }
   }
   if (!m) return;
   const roles = m.roles || (m.states || []).map((st) => FROM_STATE[st] || "searching");
@@ -191,6 +202,7 @@ function showHealth(m) {
       (p.rejected_datagrams ? `, ${p.rejected_datagrams} datagrams rejected` : "");
   ps.className = p.kind && p.kind !== "none" && (p.last_frame_age_ms == null || p.last_frame_age_ms > 500) ? "warn" : "";
   $("health-error").textContent = m.error || "";
+  if (!view.last && m.source === "standby") draw();
   for (const [id, url] of Object.entries(m.live_rerun || {})) view.liveRerun[id] = url;
   showLiveRerun();
 }
@@ -264,6 +276,7 @@ async function loadIdleScene() {
     view.arena = [a.width_m || 2, a.height_m || 2];
     const o = (cfg.objects || [])[0];
     const base = o ? outlineOf(o.shape, o.size, o.vertices) : null;
+    view.idleBase = base;
     view.idle = {
       obstacles: a.obstacles || [],
       waypoints: a.waypoints && a.waypoints.length ? a.waypoints : a.goal ? [a.goal] : [],
