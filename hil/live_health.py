@@ -29,6 +29,10 @@ STANDBY_KEEPALIVE_S = 0.25          # a dropped link is noticed within ~0.4 s wh
 STANDBY_IDLE_CLOSE_S = 5.0          # no page watching for this long: let the ports go
 
 
+SHOWN = frozenset({"name", "url", "state", "last_speeds", "protocol", "latency_ms_median", "latency_ms_p99",
+                   "battery_raw", "battery_age_s", "last_error", "reconnects", "timeouts", "estopped"})
+
+
 def _num(x):
     return x if isinstance(x, (int, float)) and math.isfinite(x) else None
 
@@ -48,7 +52,7 @@ def link_entry(h: dict | None) -> dict:
            "reconnects": h.get("reconnects"), "timeouts": h.get("timeouts")}
     # fields other parts may add (packet rate, radio quality, ...): passed on as they are
     for k, v in h.items():
-        if k not in out and k not in ("name", "url", "state", "last_speeds") and isinstance(v, (int, float, str)):
+        if k not in out and k not in SHOWN and isinstance(v, (int, float, str)):
             out.setdefault("extra", {})[k] = _num(v) if isinstance(v, float) else v
     return out
 
@@ -57,6 +61,35 @@ def latest_frame(lf):
     """(newest frame or None, its monotonic receive time, frames received) of a
     :class:`hil.hardware.LatestFrame` (read without its lock: three plain reads)."""
     return getattr(lf, "_latest", None), getattr(lf, "_recv_t", 0.0), getattr(lf, "frames_received", 0)
+
+
+FULL_HEALTH_EVERY_S = 1.0           # latency percentiles etc.: at most this often (they sort 1000 samples)
+
+
+class LinkHealthCache:
+    """A link group's ``health()`` figures, recomputed in full at most every
+    ``FULL_HEALTH_EVERY_S``; in between only each link's state and e-stop
+    flag are read afresh (cheap), so a dropped link shows at once while the
+    hardware loop's thread seldom waits for the GIL behind the panel."""
+
+    def __init__(self):
+        self._group = None
+        self._t = -math.inf
+        self._full: dict = {}
+
+    def get(self, group) -> dict:
+        now = time.monotonic()
+        if group is not self._group or now - self._t >= FULL_HEALTH_EVERY_S:
+            self._group, self._t = group, now
+            self._full = group.health()
+            return self._full
+        out = {}
+        for name, h in self._full.items():
+            link = group.links.get(name)
+            if link is not None:
+                h = dict(h, state=link.state, estopped=getattr(link, "_estopped", h.get("estopped")))
+            out[name] = h
+        return out
 
 
 class PoseWatch:
@@ -130,6 +163,7 @@ class StandbyMonitor:
         self._paused = 0
         self._touched = 0.0
         self._reaper: threading.Timer | None = None
+        self._links = LinkHealthCache()
 
     # --------------------------------------------------------- lifecycle
     def touch(self) -> None:
@@ -220,7 +254,7 @@ class StandbyMonitor:
             g, cfg, watch = self.group, self._cfg, self.watch
             if g is None or cfg is None:
                 return None
-            links = g.health()
+            links = self._links.get(g)
             pose = watch.sample(cfg.pose_source.kind) if watch is not None else {"kind": cfg.pose_source.kind}
             return {"source": "standby", "trial": None, "error": self.error,
                     "robots": robot_entries(cfg.robots, links, watch, None), "pose_source": pose,
@@ -230,9 +264,13 @@ class StandbyMonitor:
 def trial_health(h, cfg) -> dict:
     """Health of a running hardware trial (its handle ``h``)."""
     links = {}
-    if h.io is not None and hasattr(h.io, "health"):
+    group = getattr(h.io, "group", None)
+    if group is not None and hasattr(group, "links"):
+        cache = getattr(h, "link_health_cache", None)
+        if cache is None:
+            cache = h.link_health_cache = LinkHealthCache()
         try:
-            links = h.io.health()
+            links = cache.get(group)
         except Exception:
             links = {}
     watch = getattr(h, "pose_watch", None)
