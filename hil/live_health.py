@@ -6,7 +6,7 @@ speeds; for the pose source: its kind, frame rate and the age of its last
 frame (and whatever the source itself reports, e.g. NatNet latency).
 
 Built only from what the parts already expose: a running hardware trial's
-links (``LinkIO.health()``) and pose reader (:class:`hil.hardware.LatestFrame`),
+links (``LinkIO.health()``) and pose reader (:class:`hil.sources.latest.LatestFrame`),
 or, when no hardware trial runs, a :class:`StandbyMonitor` that keeps the
 configured robots' links and the pose source open while a status page
 watches, so a lab sees that every robot answers and is tracked before it
@@ -59,7 +59,7 @@ def link_entry(h: dict | None) -> dict:
 
 def latest_frame(lf):
     """(newest frame or None, its monotonic receive time, frames received) of a
-    :class:`hil.hardware.LatestFrame` (read without its lock: three plain reads)."""
+    :class:`hil.sources.latest.LatestFrame` (read without its lock: three plain reads)."""
     return getattr(lf, "_latest", None), getattr(lf, "_recv_t", 0.0), getattr(lf, "frames_received", 0)
 
 
