@@ -40,7 +40,7 @@ SCRIPT = r"""
     page.on('console', (m) => { if (m.type() === 'error') out.errors.push(m.text()); });
     await page.goto(url);
     // idle: every robot answers over its standby link, the pose source streams
-    await page.waitForFunction(() => { const rows = [...document.querySelectorAll('#health tbody tr')]; return rows.length === 4 && rows.every((r) => r.dataset.link === 'ok') && /frames\/s/.test(document.getElementById('pose-source').textContent) && window.grfView.health.pose_source.rate_hz > 0; }, null, { timeout: 20000 });
+    await page.waitForFunction(() => { const rows = [...document.querySelectorAll('#health tbody tr')]; return rows.length === 4 && rows.every((r) => r.dataset.link === 'ok') && /frames\/s/.test(document.getElementById('pose-source').textContent) && window.grfView.health.pose_source.rate_hz > 0 && window.grfView.health.robots.every((r) => r.battery_v && r.latency_ms != null); }, null, { timeout: 20000 });
     out.legend = await page.evaluate(() => [...document.querySelectorAll('#legend li')].map((li) => li.dataset.key));
     out.idle_painted = await page.evaluate(() => { const c = document.getElementById('arena'); const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data; let n = 0; for (let i = 0; i < d.length; i += 4) if (d[i] > 200 && d[i + 1] > 80 && d[i + 1] < 160 && d[i + 2] < 90) n++; return n; });  // orange object pixels
     out.idle_health = await page.evaluate(() => window.grfView.health);
