@@ -121,7 +121,7 @@ class PoseWatch:
             v = getattr(src, attr, None)
             if isinstance(v, (int, float)):
                 out[attr] = _num(v)
-        extra = getattr(src, "health", None)
+        extra = getattr(src, "stats", None) or getattr(src, "health", None)   # NatNet: stats()
         if callable(extra):
             try:
                 out.update({k: v for k, v in extra().items() if isinstance(v, (int, float, str, type(None)))})
