@@ -546,7 +546,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         return sorted(p.name for p in d.glob("*.csv")) if d.is_dir() else []
 
     @app.get("/recordings/{name}", summary="an uploaded recording's rigid bodies and how a replay maps them")
-    def recording_info(name: str = PathParam(..., max_length=68)):
+    def recording_info(name: str = PathParam(..., max_length=68, pattern=r"^[A-Za-z0-9_-]{1,64}\.csv$")):
         if not name_re.match(name):
             raise HTTPException(422, "name: letters, digits, _ and - then .csv")
         p = manager.uploads_dir() / name
