@@ -97,6 +97,7 @@ _BOUNDS: dict[tuple[str, str], tuple[float, float, bool, bool]] = {
     ("controller", "grad_saturation"): (0.0, 1e6, True, False),
     ("controller", "lost_energy"): (0.0, 1e9, False, False),
     ("controller", "push_goal_margin_m"): (0.0, 1.0, False, False),
+    ("controller", "collinear_tol"): (0.0, 1e-3, False, True),
     ("plant", "physics_dt_s"): (0.0, 0.1, True, False),
     ("plant", "traction_force_n"): (0.0, 100.0, True, False),
     ("plant", "traction_torque_nm"): (0.0, 10.0, True, False),
