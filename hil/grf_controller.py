@@ -36,6 +36,32 @@ CIRCLING_TESTS = ("per-sample", "current")
 OCCLUSION_TIES = ("cxx", "exact")
 INITIAL_VELOCITIES = ("vmax", "zero")
 
+# Controller profiles (issue 16).  "paper-sim": the authors' simulation code
+# (src/grf_colletive_transport.cpp, as the spec describes it); "paper-real":
+# their real-robot node (src/real.cpp + src/real.h; read at commit 04ee916,
+# the only one the code search holds -- the issue cites 7e89a67).  Setting a
+# profile (``with_(profile=...)``) sets these constants; explicit keys given
+# with it override them.
+PROFILES = ("paper-sim", "paper-real")
+PROFILE_CONSTANTS = {
+    "paper-sim": dict(sensing_radius_m=0.5, horizon_s=0.5, safezone_m=0.15, vmax_mps=0.06, mass=8000.0,
+                      n_proposals=60, proposal_std_mps=0.05, keep_from=0.6, rho=0.4, grad_saturation=1.0,
+                      lost_energy=1000.0, initial_velocity="vmax", control_rate_hz=10.0),
+    # real.cpp, the constructor Controller::Controller (L6-20): sensing 0.30,
+    # safezone 0.15, mass 7.0, vmax 0.30, dt 0.01; initial velocity (vmax,
+    # vmax) (L49-51); metropolisHastings(): 100 proposals N(v, 0.05) per
+    # axis, burn-in int(0.6 * 101) = 60; targetOcclusion(): push when rate >
+    # 0.5; fof_Ust(): 10000 when a same-type neighbour is beyond sensing;
+    # main(): ros::Rate rate(15).  (Function names are given where the line
+    # numbers of the stored copy are only approximate.)
+    "paper-real": dict(sensing_radius_m=0.30, horizon_s=0.01, safezone_m=0.15, vmax_mps=0.30, mass=7.0,
+                       n_proposals=100, proposal_std_mps=0.05, keep_from=0.6, rho=0.5, grad_saturation=1.0,
+                       lost_energy=10000.0, initial_velocity="vmax", control_rate_hz=15.0),
+}
+# The wheel mapping each profile's node uses (wheel_mapping.MAPPINGS); None:
+# the scenario's / lab's.  real.cpp update(): the e-puck mapping.
+PROFILE_MAPPING = {"paper-sim": None, "paper-real": "epuck"}
+
 
 @dataclass(frozen=True)
 class GRFParams:
@@ -87,6 +113,13 @@ class GRFParams:
     #   first chains' start), (vmax, vmax) in the C++ constructor (about lines
     #   74-75), "vmax"; "zero" is the earlier (0, 0).
     initial_velocity: str = "vmax"
+    # The controller profile (PROFILES): "paper-real" switches the energies to
+    # the real-robot node's rules (see :func:`energies_real`); its constants
+    # come from PROFILE_CONSTANTS when it is set with :meth:`with_`.
+    profile: str = "paper-sim"
+    # Control ticks per second in the fallback (the plant's clock); hardware
+    # trials run at the lab's tick_rate_hz.  The real node runs at 15 Hz.
+    control_rate_hz: float = 10.0
 
     def __post_init__(self):
         if self.saturation not in ("linf", "euclidean"):
@@ -106,9 +139,30 @@ class GRFParams:
             raise ValueError(f"push_goal_margin_m must be >= 0, got {self.push_goal_margin_m}")
         if self.n_proposals < 1:
             raise ValueError("n_proposals must be >= 1")
+        if self.profile not in PROFILES:
+            raise ValueError(f"profile must be one of {', '.join(PROFILES)}, got {self.profile!r}")
+        if not 1.0 <= self.control_rate_hz <= 50.0:
+            raise ValueError(f"control_rate_hz must be in [1, 50], got {self.control_rate_hz}")
+        if self.profile == "paper-real":
+            for name, value in (("push_rule", "occlusion"), ("circling_test", "per-sample")):
+                if getattr(self, name) != value:
+                    raise ValueError(f"{name} {getattr(self, name)!r} is not available with profile "
+                                     f"'paper-real' (its node has {value!r} only)")
 
     def with_(self, **kw) -> "GRFParams":
+        """A copy with ``kw`` replaced.  A new ``profile`` first brings its
+        constants (PROFILE_CONSTANTS); the other keys then override them."""
+        prof = kw.get("profile", self.profile)
+        if prof != self.profile:
+            if prof not in PROFILES:
+                raise ValueError(f"profile must be one of {', '.join(PROFILES)}, got {prof!r}")
+            kw = {**PROFILE_CONSTANTS[prof], **kw}
         return replace(self, **kw)
+
+    @property
+    def mapping(self) -> str | None:
+        """The wheel mapping the profile's node uses (None: the scenario's)."""
+        return PROFILE_MAPPING[self.profile]
 
     @property
     def keep_index(self) -> int:
@@ -273,6 +327,8 @@ def energies(sensing: Sensing, samples: np.ndarray, params: GRFParams):
     batch costs what the robots actually sense.
     """
     P = params
+    if P.profile == "paper-real":
+        return energies_real(sensing, samples, P)
     lam, dt, vmax, m = P.sensing_radius_m, P.horizon_s, P.vmax_mps, P.mass
     pos = sensing.positions
     n, s = samples.shape[:2]
@@ -407,6 +463,169 @@ def energies(sensing: Sensing, samples: np.ndarray, params: GRFParams):
     return u_obs + u_obj + u_nb, pushing
 
 
+# ------------------------------------------------------- paper-real energies
+# Potential constants of real.cpp (eps, eps0, r0, alpha, q1, q2) and the
+# distance scale each one is applied at.
+CB_REAL_OBSTACLE = (0.04, 0.04, 0.8, 1.0, 16.0, 1.0)        # fof_Us: CB(dist * 1.5; ...)
+CB_REAL_NEIGHBOUR = (0.04, 0.04, 0.8, 1.0, 16.0, -1.0)      # fof_Ust: CB(dist * 1.1; ..., 16 I, -1), I = +1
+CB_REAL_PUSH = (0.04, 0.04, 0.8, 1.0, -8000000.0, 1.0)      # fof_Ut, factor >= 5: CB(dist * factor; ...)
+CB_REAL_CIRCLE = (0.04, 0.04, 0.8, 1.0, -64.0, 1.0)         # fof_Ut, else: CB(dist * factor * 1.8; ...)
+REAL_OBSTACLE_SCALE = 1.5
+REAL_NEIGHBOUR_SCALE = 1.1
+REAL_CIRCLE_SCALE = 1.8
+REAL_OBJECT_MASS_PER_PAIR = 18.8       # fof_Ut: object_mass (from 0) += 18.8 * mass per point pair
+REAL_NEIGHBOUR_SATURATION = 1.0        # fof_Ust: saturation(group_vrel, 1.0)
+REAL_PUSH_FACTOR, REAL_CIRCLE_FACTOR, REAL_NO_SIDE_FACTOR = 5.0, 2.2, 1.2   # targetOcclusion
+
+
+def real_beams(headings):
+    """(object beam directions (N, 63, 2), obstacle beam directions (N, 32, 2))
+    of the real node: getObjectPoints steps 0.1 rad, getObstaclesPoints 0.2
+    rad, both from the heading."""
+    from .mocap_emulation import N_OBSTACLE_BEAMS_REAL, OBSTACLE_BEAM_STEP_REAL, beam_directions
+    return beam_directions(headings), beam_directions(headings, N_OBSTACLE_BEAMS_REAL, OBSTACLE_BEAM_STEP_REAL)
+
+
+def _cast_at(pred, dirs, lam, segments):
+    """Beams from every sample's p' (N, S, 2) along the robot's beams (N, B, 2):
+    points (N, S, B, 2) and hits (N, S, B)."""
+    from .mocap_emulation import cast_beams
+    n, s = pred.shape[:2]
+    b = dirs.shape[1]
+    d = np.broadcast_to(dirs[:, None], (n, s, b, 2)).reshape(n * s, b, 2)
+    pts, hit = cast_beams(pred.reshape(n * s, 2), d, lam, np.asarray(segments, float).reshape(-1, 2, 2))
+    return pts.reshape(n, s, b, 2), hit.reshape(n, s, b)
+
+
+def real_factor(cw, ccw, params: GRFParams):
+    """targetOcclusion's factor from the side counts: no point on one side
+    1.2; rate > rho (0.5) 5.0 (push); else 2.2."""
+    cw, ccw = np.asarray(cw, float), np.asarray(ccw, float)
+    push = occlusion_pushes(cw, ccw, params)
+    return np.where((cw == 0) | (ccw == 0), REAL_NO_SIDE_FACTOR, np.where(push, REAL_PUSH_FACTOR, REAL_CIRCLE_FACTOR))
+
+
+def energies_real(sensing: Sensing, samples: np.ndarray, params: GRFParams):
+    """U(v) of the real-robot node (real.cpp fof_Us + fof_Ut + fof_Ust) for
+    every robot and sample: (U (N, S), pushing (N, S)).
+
+    Differences from the simulation rules (:func:`energies`), each from real.cpp:
+    * fof_Us: obstacle points are cast again from p' = p + v dt, 32 beams
+      0.2 rad apart; a point at dist <= 0.5 safezone adds CB(1.5 dist).
+    * fof_Ut: object points are cast again from p' (63 beams; the points
+      passed in are ignored); points at >= lambda from p' are skipped, not
+      priced 1e3; targetOcclusion and goCWise run at p' on those points;
+      factor >= 5 (push): U = CB(factor dist_i) of the first point in range,
+      returned at once; else every point in range adds CB(1.8 factor dist_i)
+      and, when the next beam's point (wrapping 62 -> 0) is in range too, the
+      pair adds its surface step to the gradient and 18.8 mass to the object
+      mass (which starts at 0); the gradient saturates at 1.0.
+    * fof_Ust: CB(1.1 dist), 10000 for the whole term when a neighbour (all
+      robots are one type) is beyond lambda; the relative velocity sum
+      saturates at 1.0.
+    Sums run in the C++ order (beams, then neighbours ascending), so the
+    compiled kernel agrees to the last bits.
+    """
+    P = params
+    if sensing.object_segments is None or sensing.obstacle_segments is None:
+        raise ValueError("profile 'paper-real' needs the outlines in the sensing (mocap_emulation.sense gives them)")
+    lam, dt, vmax, m, safe = P.sensing_radius_m, P.horizon_s, P.vmax_mps, P.mass, P.safezone_m
+    pos = sensing.positions
+    n, s = samples.shape[:2]
+    sx, sy = samples[..., 0], samples[..., 1]
+    pred = pos[:, None, :] + samples * dt                        # (N, S, 2)
+    px, py = pred[..., 0], pred[..., 1]
+    keep_speed = vmax - (sx * sx + sy * sy)
+    dirs_obj, dirs_obs = real_beams(sensing.headings)
+
+    # --- fof_Us
+    u_obs = np.zeros((n, s))
+    if len(sensing.obstacle_segments):
+        pts, hit = _cast_at(pred, dirs_obs, lam, sensing.obstacle_segments)
+        for b in range(pts.shape[2]):
+            dx, dy = pts[:, :, b, 0] - px, pts[:, :, b, 1] - py
+            r = np.sqrt(dx * dx + dy * dy) + 1e-9
+            add = hit[:, :, b] & (r <= 0.5 * safe)
+            if add.any():
+                u_obs += np.where(add, coulomb_buckingham(np.where(add, r * REAL_OBSTACLE_SCALE, 1.0),
+                                                          *CB_REAL_OBSTACLE), 0.0)
+
+    # --- fof_Ut
+    u_obj = np.zeros((n, s))
+    pushing = np.zeros((n, s), bool)
+    if len(sensing.object_segments):
+        pts, hit = _cast_at(pred, dirs_obj, lam, sensing.object_segments)
+        nb_ = pts.shape[2]
+        ox, oy = pts[..., 0], pts[..., 1]                          # (N, S, B)
+        dx, dy = ox - px[..., None], oy - py[..., None]
+        r = np.where(hit, np.sqrt(dx * dx + dy * dy) + 1e-9, np.inf)
+        inr = r < lam
+        tol = P.collinear_tol
+        g0, g1 = sensing.goal[0], sensing.goal[1]
+        gx, gy = g0 - px, g1 - py
+        rg = (np.sqrt(gx * gx + gy * gy) + 1e-9)[..., None]
+        ogx, ogy = g0 - ox, g1 - oy
+        og = np.sqrt(ogx * ogx + ogy * ogy) + 1e-9
+        cand = inr & ~(rg < og)
+        val = orientation_val(px[..., None], py[..., None], g0, g1, ox, oy)
+        cw = (cand & (val >= -tol)).sum(axis=2)
+        ccw = (cand & (val <= tol)).sum(axis=2)
+        factor = real_factor(cw, ccw, P)                          # (N, S)
+        fx, fy = front_points(px, py, sensing.headings[:, None], lam)
+        fval = orientation_val(px[..., None], py[..., None], fx[..., None], fy[..., None], ox, oy)
+        cwise = (inr & (fval >= -tol)).sum(axis=2) >= (inr & (fval <= tol)).sum(axis=2)
+        pushing = factor >= REAL_PUSH_FACTOR
+        first = np.argmax(inr, axis=2)                           # the first point in range (beam order)
+        r_first = np.take_along_axis(np.where(inr, r, 1.0), first[..., None], axis=2)[..., 0]
+        u_push = coulomb_buckingham(r_first * factor, *CB_REAL_PUSH)
+        ut = np.zeros((n, s))
+        gx_, gy_ = np.zeros((n, s)), np.zeros((n, s))
+        mo = np.zeros((n, s))
+        for b in range(nb_):
+            c = (b + 1) % nb_
+            here = inr[..., b]
+            if not here.any():
+                continue
+            ut += np.where(here, coulomb_buckingham(np.where(here, r[..., b] * factor * REAL_CIRCLE_SCALE, 1.0),
+                                                    *CB_REAL_CIRCLE), 0.0)
+            pair = here & inr[..., c]
+            if not pair.any():
+                continue
+            dvx = np.where(cwise, ox[..., c] - ox[..., b], ox[..., b] - ox[..., c])
+            dvy = np.where(cwise, oy[..., c] - oy[..., b], oy[..., b] - oy[..., c])
+            gx_ = np.where(pair, gx_ + (dvx - sx), gx_)
+            gy_ = np.where(pair, gy_ + (dvy - sy), gy_)
+            mo = np.where(pair, mo + REAL_OBJECT_MASS_PER_PAIR * m, mo)
+        grad = saturate(np.stack([gx_, gy_], axis=-1), P.grad_saturation, P.saturation)
+        # Ut += KE(group_speed, object_mass) + KE(object_mass, vmax - my_speed)
+        u_circle = ut + (0.5 * (grad[..., 0] * grad[..., 0] + grad[..., 1] * grad[..., 1] + 1e-9) * mo
+                         + 0.5 * mo * keep_speed)
+        u_obj = np.where(pushing, u_push, u_circle)
+
+    # --- fof_Ust (neighbours ascending, as getAllRobotsNeighborns lists them)
+    u_nb = np.zeros((n, s))
+    lost = np.zeros((n, s), bool)
+    vrx, vry = np.zeros((n, s)), np.zeros((n, s))
+    M = np.full((n, s), m)
+    nb = sensing.neighbours
+    vel = np.asarray(sensing.neighbour_velocities, float)
+    for i in np.flatnonzero(nb.any(axis=1)):
+        for j in np.flatnonzero(nb[i]):
+            qx, qy = pos[j, 0] + vel[j, 0] * dt, pos[j, 1] + vel[j, 1] * dt
+            dx, dy = qx - px[i], qy - py[i]
+            r = np.sqrt(dx * dx + dy * dy) + 1e-9
+            lost[i] |= r > lam
+            u_nb[i] += coulomb_buckingham(r * REAL_NEIGHBOUR_SCALE, *CB_REAL_NEIGHBOUR)
+            mid = (r < lam) & (r > safe)
+            vrx[i] = np.where(mid, vrx[i] + (vel[j, 0] - sx[i]), vrx[i])
+            vry[i] = np.where(mid, vry[i] + (vel[j, 1] - sy[i]), vry[i])
+            M[i] = np.where(mid, M[i] + m, M[i])
+    vr = saturate(np.stack([vrx, vry], axis=-1), REAL_NEIGHBOUR_SATURATION, P.saturation)
+    u_nb = u_nb + (0.5 * (vr[..., 0] * vr[..., 0] + vr[..., 1] * vr[..., 1] + 1e-9) * M + 0.5 * M * keep_speed)
+    u_nb = np.where(lost, P.lost_energy, u_nb)
+    return u_obs + u_obj + u_nb, pushing
+
+
 # ------------------------------------------------------------------ sampling
 @dataclass
 class Draws:
@@ -498,8 +717,46 @@ def _kernel_params(P: GRFParams):
     return np.array(f), np.array(i, dtype=np.int64)
 
 
+@functools.lru_cache(maxsize=16)
+def _kernel_params_real(P: GRFParams):
+    from . import grf_kernel as K
+    f = [P.sensing_radius_m, P.horizon_s, P.safezone_m, P.vmax_mps, P.mass, P.proposal_std_mps, P.rho,
+         P.grad_saturation, P.lost_energy, P.collinear_tol, DBL_EPSILON, REAL_OBSTACLE_SCALE,
+         REAL_NEIGHBOUR_SCALE, REAL_CIRCLE_SCALE, REAL_OBJECT_MASS_PER_PAIR, REAL_NEIGHBOUR_SATURATION,
+         REAL_PUSH_FACTOR, REAL_CIRCLE_FACTOR, REAL_NO_SIDE_FACTOR]
+    for consts in (CB_REAL_OBSTACLE, CB_REAL_NEIGHBOUR, CB_REAL_PUSH, CB_REAL_CIRCLE):
+        f.extend(_cb_constants(*consts))
+    i = [K.SAT_LINF if P.saturation == "linf" else K.SAT_EUCLIDEAN, OCCLUSION_TIES.index(P.occlusion_tie),
+         P.keep_index]
+    return np.array(f), np.array(i, dtype=np.int64)
+
+
+def _choose_kernel_real(sensing: Sensing, current: np.ndarray, params: GRFParams, draws: Draws) -> Decision:
+    from . import grf_kernel as K
+    if sensing.object_segments is None or sensing.obstacle_segments is None:
+        raise ValueError("profile 'paper-real' needs the outlines in the sensing (mocap_emulation.sense gives them)")
+    n, s = len(current), params.n_proposals + 1
+    fparams, iparams = _kernel_params_real(params)
+    with np.errstate(divide="ignore"):
+        threshold = np.log(draws.uniform)
+        threshold *= -params.temperature
+    dirs_obj, dirs_obs = real_beams(sensing.headings)
+    U, push = np.empty((n, s)), np.empty((n, s), bool)
+    out = np.empty((n, 4))
+    c = np.ascontiguousarray
+    K.jit().choose_kernel_real(c(sensing.positions), np.cos(sensing.headings), np.sin(sensing.headings),
+                               dirs_obj, dirs_obs, c(np.asarray(sensing.object_segments, float).reshape(-1, 2, 2)),
+                               c(np.asarray(sensing.obstacle_segments, float).reshape(-1, 2, 2)),
+                               c(sensing.neighbours), c(sensing.neighbour_velocities, float), c(sensing.goal, float),
+                               c(current), c(draws.noise, float), c(threshold), fparams, iparams, U, push, out)
+    sees = np.count_nonzero(sensing.object_hit, axis=1) >= 2
+    return Decision(out[:, 0:2], out[:, 2] > 0.5, sees, out[:, 3], U, push)
+
+
 def _choose_kernel(sensing: Sensing, current: np.ndarray, params: GRFParams, draws: Draws) -> Decision:
     from . import grf_kernel as K
+    if params.profile == "paper-real":
+        return _choose_kernel_real(sensing, current, params, draws)
     n, s = len(current), params.n_proposals + 1
     sees = np.count_nonzero(sensing.object_hit, axis=1) >= 2
     if params.push_rule != "occlusion" and sensing.object_centre is None and sees.any():

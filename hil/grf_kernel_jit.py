@@ -315,3 +315,195 @@ def choose_kernel(pos, cos_h, sin_h, obj_pts, obj_hit, obs_pts, obs_hit, nb, nb_
         out[i, 0], out[i, 1] = _saturate(mx / n_kept, my / n_kept, vmax, sat_mode)
         out[i, 2] = pc / n_kept
         out[i, 3] = u[idx[n_s - 1]]
+
+
+@_jit
+def _cast(ox, oy, dx, dy, segs, lo, hi, radius):
+    """Closest hit (t along the unit beam) of one beam on segs[lo:hi], inf
+    when it misses; the arithmetic of sense_kernel and of mocap_emulation."""
+    best = np.inf
+    for m in range(lo, hi):
+        ax, ay = segs[m, 0, 0], segs[m, 0, 1]
+        ex, ey = segs[m, 1, 0] - ax, segs[m, 1, 1] - ay
+        wx, wy = ax - ox, ay - oy
+        denom = dx * ey - dy * ex
+        t = (wx * ey - wy * ex) / denom
+        sp = (wx * dy - wy * dx) / denom
+        if abs(denom) > 1e-12 and t >= 0.0 and t <= radius and sp >= 0.0 and sp <= 1.0:
+            if t < best:
+                best = t
+    return best
+
+
+@_jit
+def choose_kernel_real(pos, cos_h, sin_h, obj_dirs, obs_dirs, obj_segs, obs_segs, nb, nb_vel, goal,
+                       current, noise, threshold, fparams, iparams, u_out, push_out, out):
+    """The ``paper-real`` profile (real.cpp fof_Us + fof_Ut + fof_Ust, see
+    :func:`hil.grf_controller.energies_real`): beams cast again from every
+    sample's p'; then the scan and the output as :func:`choose_kernel`.
+    fparams / iparams: see :func:`hil.grf_controller._kernel_params_real`."""
+    lam, dt, safe, vmax, mass = fparams[0], fparams[1], fparams[2], fparams[3], fparams[4]
+    std, rho, grad_sat, lost_e, tol, eps = fparams[5], fparams[6], fparams[7], fparams[8], fparams[9], fparams[10]
+    obs_scale, nb_scale, circ_scale, mass_pair, nb_sat = fparams[11], fparams[12], fparams[13], fparams[14], fparams[15]
+    f_push, f_circ, f_side = fparams[16], fparams[17], fparams[18]
+    cb_obs = fparams[19:23]
+    cb_nb = fparams[23:27]
+    cb_push = fparams[27:31]
+    cb_circ = fparams[31:35]
+    sat_mode, tie, keep = iparams[0], iparams[1], iparams[2]
+    n = pos.shape[0]
+    n_ob = obj_dirs.shape[1]
+    n_os = obs_dirs.shape[1]
+    n_obj_seg = obj_segs.shape[0]
+    n_obs_seg = obs_segs.shape[0]
+    k_prop = noise.shape[1]
+    n_s = k_prop + 1
+    g0, g1 = goal[0], goal[1]
+    sx = np.empty(n_s)
+    sy = np.empty(n_s)
+    u = np.empty(n_s)
+    opx = np.empty(n_ob)
+    opy = np.empty(n_ob)
+    rr = np.empty(n_ob)
+    inr = np.empty(n_ob, np.bool_)
+    idx = np.empty(n_s, np.int64)
+    for i in range(n):
+        x0, y0 = pos[i, 0], pos[i, 1]
+        sx[0], sy[0] = current[i, 0], current[i, 1]
+        for k in range(k_prop):
+            sx[k + 1], sy[k + 1] = _saturate(current[i, 0] + std * noise[i, k, 0],
+                                             current[i, 1] + std * noise[i, k, 1], vmax, sat_mode)
+        for s in range(n_s):
+            vx, vy = sx[s], sy[s]
+            qx = x0 + vx * dt
+            qy = y0 + vy * dt
+            keep_speed = vmax - (vx * vx + vy * vy)
+            # --- fof_Us: 32 beams from p'
+            us = 0.0
+            if n_obs_seg > 0:
+                for b in range(n_os):
+                    dx, dy = obs_dirs[i, b, 0], obs_dirs[i, b, 1]
+                    t = _cast(qx, qy, dx, dy, obs_segs, 0, n_obs_seg, lam)
+                    if t < np.inf:
+                        ddx = (qx + dx * t) - qx
+                        ddy = (qy + dy * t) - qy
+                        r = np.sqrt(ddx * ddx + ddy * ddy) + 1e-9
+                        if r <= 0.5 * safe:
+                            us += _cb(r * obs_scale, cb_obs[0], cb_obs[1], cb_obs[2], cb_obs[3])
+            # --- fof_Ut: 63 beams from p'
+            ut = 0.0
+            push = False
+            if n_obj_seg > 0:
+                fx = qx + cos_h[i] * lam * 0.5
+                fy = qy + sin_h[i] * lam * 0.5
+                gx, gy = g0 - qx, g1 - qy
+                rg = np.sqrt(gx * gx + gy * gy) + 1e-9
+                cw, ccw, fcw, fccw = 0.0, 0.0, 0.0, 0.0
+                first = -1
+                for b in range(n_ob):
+                    dx, dy = obj_dirs[i, b, 0], obj_dirs[i, b, 1]
+                    t = _cast(qx, qy, dx, dy, obj_segs, 0, n_obj_seg, lam)
+                    inr[b] = False
+                    if t < np.inf:
+                        ox = qx + dx * t
+                        oy = qy + dy * t
+                        opx[b], opy[b] = ox, oy
+                        ddx, ddy = ox - qx, oy - qy
+                        r = np.sqrt(ddx * ddx + ddy * ddy) + 1e-9
+                        rr[b] = r
+                        if r < lam:
+                            inr[b] = True
+                            if first < 0:
+                                first = b
+                            ogx, ogy = g0 - ox, g1 - oy
+                            og = np.sqrt(ogx * ogx + ogy * ogy) + 1e-9
+                            if not rg < og:
+                                val = (g1 - qy) * (ox - g0) - (g0 - qx) * (oy - g1)
+                                if val >= -tol:
+                                    cw += 1.0
+                                if val <= tol:
+                                    ccw += 1.0
+                            fval = (fy - qy) * (ox - fx) - (fx - qx) * (oy - fy)
+                            if fval >= -tol:
+                                fcw += 1.0
+                            if fval <= tol:
+                                fccw += 1.0
+                if tie == TIE_CXX:
+                    rate = min(cw / (ccw + eps), ccw / (cw + eps)) + eps
+                    pushes = cw > 0.0 and ccw > 0.0 and rate > rho
+                else:
+                    rate = min(cw / ccw, ccw / cw)
+                    pushes = cw > 0.0 and ccw > 0.0 and not rate <= rho
+                if cw == 0.0 or ccw == 0.0:
+                    factor = f_side
+                elif pushes:
+                    factor = f_push
+                else:
+                    factor = f_circ
+                push = factor >= f_push
+                if push:
+                    ut = _cb(rr[first] * factor, cb_push[0], cb_push[1], cb_push[2], cb_push[3])
+                else:
+                    cwise = fcw >= fccw
+                    gdx, gdy, mo = 0.0, 0.0, 0.0
+                    for b in range(n_ob):
+                        if not inr[b]:
+                            continue
+                        ut += _cb(rr[b] * factor * circ_scale, cb_circ[0], cb_circ[1], cb_circ[2], cb_circ[3])
+                        c = (b + 1) % n_ob
+                        if not inr[c]:
+                            continue
+                        if cwise:
+                            dvx, dvy = opx[c] - opx[b], opy[c] - opy[b]
+                        else:
+                            dvx, dvy = opx[b] - opx[c], opy[b] - opy[c]
+                        gdx = gdx + (dvx - vx)
+                        gdy = gdy + (dvy - vy)
+                        mo = mo + mass_pair * mass
+                    gdx, gdy = _saturate(gdx, gdy, grad_sat, sat_mode)
+                    ut = ut + (0.5 * (gdx * gdx + gdy * gdy + 1e-9) * mo + 0.5 * mo * keep_speed)
+            push_out[i, s] = push
+            # --- fof_Ust, neighbours ascending
+            ust = 0.0
+            lost = False
+            vrx, vry, mg = 0.0, 0.0, mass
+            for j in range(n):
+                if not nb[i, j]:
+                    continue
+                njx = pos[j, 0] + nb_vel[j, 0] * dt
+                njy = pos[j, 1] + nb_vel[j, 1] * dt
+                ddx, ddy = njx - qx, njy - qy
+                r = np.sqrt(ddx * ddx + ddy * ddy) + 1e-9
+                if r > lam:
+                    lost = True
+                ust += _cb(r * nb_scale, cb_nb[0], cb_nb[1], cb_nb[2], cb_nb[3])
+                if r < lam and r > safe:
+                    vrx = vrx + (nb_vel[j, 0] - vx)
+                    vry = vry + (nb_vel[j, 1] - vy)
+                    mg = mg + mass
+            if lost:
+                ust = lost_e
+            else:
+                vrx, vry = _saturate(vrx, vry, nb_sat, sat_mode)
+                ust = ust + (0.5 * (vrx * vrx + vry * vry + 1e-9) * mg + 0.5 * mg * keep_speed)
+            u[s] = us + ut + ust
+            u_out[i, s] = u[s]
+        # --- Metropolis-Hastings scan: accept when dE < -T log u
+        cur = 0
+        cur_e = u[0]
+        idx[0] = 0
+        for k in range(1, n_s):
+            if u[k] < cur_e + threshold[i, k - 1]:
+                cur = k
+                cur_e = u[k]
+            idx[k] = cur
+        mx, my, pc = 0.0, 0.0, 0
+        for k in range(keep, n_s):
+            mx += sx[idx[k]]
+            my += sy[idx[k]]
+            if push_out[i, idx[k]]:
+                pc += 1
+        n_kept = n_s - keep
+        out[i, 0], out[i, 1] = _saturate(mx / n_kept, my / n_kept, vmax, sat_mode)
+        out[i, 2] = pc / n_kept
+        out[i, 3] = u[idx[n_s - 1]]

@@ -27,6 +27,10 @@ from . import grf_kernel
 
 N_BEAMS = 63
 BEAM_STEP_RAD = 0.1
+# real.cpp getObstaclesPoints(): laser_res 0.2 -> beams at 0, 0.2, .., 6.2 rad
+# (32) from the heading; getObjectPoints() uses LASER_RESOLUTION 0.1 (63).
+N_OBSTACLE_BEAMS_REAL = 32
+OBSTACLE_BEAM_STEP_REAL = 0.2
 
 
 @dataclass
@@ -50,6 +54,11 @@ class Sensing:
     # The object's centre, for controller options that use it (the spec's
     # robot does not); None when not given.
     object_centre: np.ndarray | None = None
+    # The outlines the beams were cast on, world frame (M, 2, 2): the
+    # ``paper-real`` controller profile casts its beams again from each
+    # sample's predicted position (real.cpp fof_Ut / fof_Us).
+    object_segments: np.ndarray | None = None
+    obstacle_segments: np.ndarray | None = None
 
     @property
     def n_robots(self) -> int:
@@ -59,9 +68,9 @@ class Sensing:
 _BEAM_OFFSETS = BEAM_STEP_RAD * np.arange(N_BEAMS)
 
 
-def beam_directions(headings: np.ndarray, n_beams: int = N_BEAMS) -> np.ndarray:
-    """(N, B, 2) unit vectors of every robot's beams."""
-    offsets = _BEAM_OFFSETS if n_beams == N_BEAMS else BEAM_STEP_RAD * np.arange(n_beams)
+def beam_directions(headings: np.ndarray, n_beams: int = N_BEAMS, step: float = BEAM_STEP_RAD) -> np.ndarray:
+    """(N, B, 2) unit vectors of every robot's beams (``heading + k * step``)."""
+    offsets = _BEAM_OFFSETS if (n_beams, step) == (N_BEAMS, BEAM_STEP_RAD) else step * np.arange(n_beams)
     ang = np.asarray(headings, float)[:, None] + offsets[None, :]
     out = np.empty(ang.shape + (2,))
     out[..., 0] = np.cos(ang)
@@ -168,7 +177,7 @@ def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
         grf_kernel.jit().sense_kernel(np.ascontiguousarray(positions), dirs, all_segments, n_obj, float(sensing_radius),
                                 obj_pts, obj_hit, obs_pts, obs_hit, neighbours)
         return Sensing(positions, headings, obj_pts, obj_hit, obs_pts, obs_hit, neighbours,
-                       velocities, goal, centre)
+                       velocities, goal, centre, all_segments[:n_obj], all_segments[n_obj:])
     if len(all_segments):
         t = beam_params(positions, dirs, sensing_radius, all_segments)   # one batch for both kinds
     else:
@@ -188,7 +197,7 @@ def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
         neighbours[ii[vis], jj[vis]] = True
         neighbours[jj[vis], ii[vis]] = True
     return Sensing(positions, headings, obj_pts, obj_hit, obs_pts, obs_hit, neighbours,
-                   velocities, goal, centre)
+                   velocities, goal, centre, all_segments[:n_obj], all_segments[n_obj:])
 
 
 class VelocityEstimator:
