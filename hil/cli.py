@@ -50,6 +50,9 @@ def cmd_demo(args) -> int:
         return 0
     overrides = {"n_robots": args.robots} if args.robots is not None else {}
     scn = get_scenario(args.scenario, **overrides)   # ScenarioError: one line, exit 2
+    if args.controller_profile:       # the profile's constants; the scenario's arena, object, goal
+        from dataclasses import replace
+        scn = replace(scn, params=scn.params.with_(profile=args.controller_profile))
     out = args.out
     max_time = args.max_time if args.max_time is not None else scn.max_time_s
     progress, close_bar = _progress_bar(max_time, not args.quiet)
@@ -137,6 +140,9 @@ def build_parser() -> Parser:
                    help="poses from the plant, or through the virtual camera and the ArUco tracker")
     d.add_argument("--realtime", action="store_true", help="run on wall time at 10 Hz instead of simulated time")
     d.add_argument("--quiet", action="store_true", help="no progress bar")
+    d.add_argument("--controller-profile", default=None, choices=["paper-sim", "paper-real"],
+                   help="controller profile: paper-sim (the authors' simulation code) or paper-real "
+                        "(their real-robot node, src/real.cpp); default: the scenario's")
     d.set_defaults(func=cmd_demo)
 
     r = sub.add_parser("replay", help="replay a recorded Motive CSV through sensing and the controller")

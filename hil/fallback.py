@@ -8,6 +8,8 @@ one of the byte paths through e-puck links and virtual e-pucks (see
 """
 from __future__ import annotations
 
+import dataclasses
+import math
 
 import numpy as np
 
@@ -59,12 +61,29 @@ def with_constants(scn: Scenario, settings: PlantSettings, c: dict) -> tuple[Sce
     return scn, replace(settings, **kw)
 
 
+def control_period_s(scn: Scenario) -> float:
+    """The fallback's control period: the controller profile's rate
+    (10 Hz paper-sim, 15 Hz paper-real: real.cpp main(), ros::Rate rate(15))."""
+    return 1.0 / scn.params.control_rate_hz
+
+
+def plant_settings_for(scn: Scenario, settings: PlantSettings) -> PlantSettings:
+    """``settings`` with a physics step that divides the control period (the
+    plant advances whole steps per tick), never longer than the configured
+    step: 20 ms at 10 Hz (unchanged), 1/60 s (4 per tick) at 15 Hz."""
+    period = control_period_s(scn)
+    k = max(1, math.ceil(period / settings.physics_dt_s - 1e-9))
+    dt = period / k
+    return settings if abs(dt - settings.physics_dt_s) < 1e-12 else dataclasses.replace(settings, physics_dt_s=dt)
+
+
 def build_plant(scn: Scenario, seed: int, settings: PlantSettings = PlantSettings(),
                 robot_poses: np.ndarray | None = None, **plant_kw) -> Plant:
     if robot_poses is None:
         rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[0])
         robot_poses = place_robots(scn, rng)
-    return Plant(scn.arena, scn.obj, scn.object_pose, robot_poses, scn.robot_spec, settings, **plant_kw)
+    return Plant(scn.arena, scn.obj, scn.object_pose, robot_poses, scn.robot_spec,
+                 plant_settings_for(scn, settings), **plant_kw)
 
 
 def run_fallback_trial(scn: Scenario, options: TrialOptions = TrialOptions(),
@@ -88,7 +107,7 @@ def run_fallback_trial(scn: Scenario, options: TrialOptions = TrialOptions(),
     else:
         from .link_io import open_fallback_links
         io = open_fallback_links(plant, link, protocol, lockstep=not realtime)
-    clock = (WallClock if realtime else SimClock)(0.1, advance=plant.step)
+    clock = (WallClock if realtime else SimClock)(control_period_s(scn), advance=plant.step)
     try:
         runner = TrialRunner(scn, frames, io, clock, options)
         if runner_hook:

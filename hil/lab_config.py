@@ -273,6 +273,14 @@ class PlantModel(_Strict):
         return {k: v for k, v in self.model_dump().items() if v is not None}
 
 
+class ControllerDefaultsModel(_Strict):
+    """Controller defaults of this lab's trials; a trial request's controller
+    section overrides them."""
+    profile: Optional[Literal["paper-sim", "paper-real"]] = Field(
+        None, description="controller profile of every trial of this lab (None: the scenario's): "
+                          "paper-sim (the authors' simulation code) or paper-real (their real-robot node)")
+
+
 class LabConfig(_Strict):
     name: str = Field("lab", max_length=64)
     arena: ArenaModel = Field(default_factory=ArenaModel)
@@ -281,6 +289,7 @@ class LabConfig(_Strict):
     pose_source: PoseSourceModel = Field(default_factory=PoseSourceModel)
     tick_rate_hz: float = Field(10.0, ge=1, le=50)
     mapping: Literal["sim", "epuck"] = "sim"
+    controller: ControllerDefaultsModel = Field(default_factory=ControllerDefaultsModel)
     camera: Optional[CameraFilesModel] = None     # written by ``hil calibrate camera|arena``
     markers: Optional[MarkersModel] = None
     twin: Optional[TwinModel] = None              # written by ``python -m sim_fallback.lab_sim --write-lab``

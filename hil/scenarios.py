@@ -101,7 +101,7 @@ def scenario_from_dict(name: str, d: dict) -> Scenario:
         spec_name = r.get("spec", "epuck1")
         if spec_name not in ROBOT_SPECS:
             raise ScenarioError(f"scenario {name!r}: robots.spec must be one of {sorted(ROBOT_SPECS)}")
-        params = GRFParams(**(d.get("controller") or {}))
+        params = GRFParams().with_(**(d.get("controller") or {}))   # a profile first, then its keys
         gc = d.get("goal_change")
         fl = d.get("failures")
         scn = Scenario(
@@ -116,7 +116,9 @@ def scenario_from_dict(name: str, d: dict) -> Scenario:
         )
     except KeyError as e:
         raise ScenarioError(f"scenario {name!r}: missing field {e.args[0]!r}") from None
-    except TypeError as e:
+    except (TypeError, ValueError) as e:
+        if isinstance(e, ScenarioError):
+            raise
         raise ScenarioError(f"scenario {name!r}: {e}") from None
     for g in scn.goals:
         if not arena.contains(*g):

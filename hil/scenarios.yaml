@@ -4,7 +4,8 @@
 #
 # Units: metres, seconds, kilograms, radians.  The arena is centred on (0, 0).
 # object.pose is [x, y, yaw]; object.size is [w, h] for rectangles and the
-# circumradius for octagons / triangles.  controller: GRFParams overrides.
+# circumradius for octagons / triangles.  controller: GRFParams overrides;
+# `profile: paper-sim | paper-real` first brings that profile's constants.
 # robots.placement: robots placed uniformly at random (seeded) inside
 # robots.region ([xmin, ymin, xmax, ymax], default the whole arena), clear of
 # walls, obstacles, the object and each other.
@@ -15,7 +16,8 @@ _sim_base:
   object: {shape: rectangle, size: [0.4, 0.5], mass_kg: 0.2, friction: 0.5, pose: [-0.85, 0.0, 0.0]}
   goal: [0.85, 0.0]
   robots: {count: 10, spec: epuck1}
-  controller: {sensing_radius_m: 0.5, horizon_s: 0.5, vmax_mps: 0.06, mass: 8000.0}
+  # The simulation code's constants: lambda 0.5, dt 0.5, vmax 0.06, mass 8000.
+  controller: {profile: paper-sim}
   mapping: sim
   max_time_s: 1200.0
 
@@ -26,10 +28,16 @@ real-robot:
   goal: [0.65, 0.0]
   robots: {count: 5, spec: epuck1}
   # The spec's simulation constants with lambda 0.3 (grf_controller_spec.md, "Plant notes").
-  controller: {sensing_radius_m: 0.3, horizon_s: 0.5, vmax_mps: 0.06, mass: 8000.0}
+  controller: {profile: paper-sim, sensing_radius_m: 0.3}
   mapping: sim
   max_time_s: 900.0
   paper_transport_time_s: 448
+real-robot-paper-real:
+  base: real-robot
+  description: "the paper's e-puck run with the authors' real-robot node (src/real.cpp): profile paper-real"
+  # lambda 0.30, safe zone 0.15, mass 7, vmax 0.30, dt 0.01, 100 proposals,
+  # 15 Hz, the e-puck wheel mapping (hil/grf_controller.py PROFILE_CONSTANTS).
+  controller: {profile: paper-real}
 
 scalability-2:
   base: _sim_base

@@ -319,7 +319,8 @@ class TrialRunner:
                 v = np.where(inactive[:, None], 0.0, chosen_v)
                 self.velocities = v
                 chosen.append(v)
-                steps = holonomic_to_steps(v, yaw, scn.robot_spec, scn.mapping, P.vmax_mps, self.calibration)
+                steps = holonomic_to_steps(v, yaw, scn.robot_spec, P.mapping or scn.mapping, P.vmax_mps,
+                                           self.calibration)   # the profile's node mapping first
                 steps[inactive] = 0
                 self.io.command(steps)
 

@@ -109,6 +109,10 @@ class ControllerRequest(BaseModel):
     saturation: Optional[Literal["linf", "euclidean"]] = None
     push_rule: Optional[Literal["occlusion", "towards-goal", "towards-goal-contact"]] = None
     push_goal_margin_m: Optional[float] = Field(None, ge=0, le=10)
+    profile: Optional[Literal["paper-sim", "paper-real"]] = Field(
+        None, description="controller profile: paper-sim (the authors' simulation code) or paper-real (their "
+                          "real-robot node); brings that profile's constants, which the other fields override "
+                          "(default: the lab's controller.profile, else the scenario's)")
 
     def overrides(self) -> dict:
         return self.model_dump(exclude_none=True)
@@ -201,13 +205,18 @@ def build_scenario(req: TrialRequest, cfg: LabConfig | None):
             kw["goals"] = tuple((float(x), float(y)) for x, y in req.waypoints)
         elif req.goal is not None:
             kw["goals"] = ((float(req.goal[0]), float(req.goal[1])),)
-        over = req.controller.overrides()
-        if over:
+        ctrl = req.controller.overrides()
+        if cfg is not None and cfg.controller.profile is not None:
+            ctrl.setdefault("profile", cfg.controller.profile)     # the lab's default profile
+        if ctrl:
             known_p = {f.name for f in dc_fields(GRFParams)}
-            for k in over:
+            for k in ctrl:
                 if k not in known_p:
                     raise Invalid(f"controller.{k}: not a controller parameter (known: {sorted(known_p)})")
-            kw["params"] = replace(scn.params, **over)
+            try:
+                kw["params"] = scn.params.with_(**ctrl)             # a profile brings its constants
+            except (TypeError, ValueError) as e:
+                raise Invalid(f"controller: {e}") from None
         if req.max_time_s is not None:
             kw["max_time_s"] = float(req.max_time_s)
         scn = replace(scn, **kw)
@@ -550,7 +559,8 @@ def child_main(spec: dict, out_q, ctrl) -> None:
                 from .link_io import open_fallback_links
                 io = open_fallback_links(plant, "loopback", "epuck1-binary", lockstep=True)
             closers.append(io.close)
-            clock = PacedSimClock(0.1, plant.step, spec.get("realtime_factor"))
+            from .fallback import control_period_s
+            clock = PacedSimClock(control_period_s(scn), plant.step, spec.get("realtime_factor"))
             names = [f"r{i}" for i in range(scn.n_robots)]
             last = {}
 

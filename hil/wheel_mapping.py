@@ -6,6 +6,7 @@ Per-robot calibration (wheel speed factors, effective axle) is applied here:
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -33,9 +34,12 @@ def unicycle(v: np.ndarray, headings: np.ndarray, mode: str, vmax: float):
         linear = np.minimum(speed, vmax)
         angular = 2.0 * e
     elif mode == "epuck":
-        big = np.abs(e) > np.deg2rad(5.0)
+        # rezeck/grf_transport src/real.cpp update(): |err| > pi/36: linear
+        # 0.045, angular 3.6 err / 3; else linear clamp(0.25 |v|, 0.045,
+        # 0.075), angular 1.4 err / 3 (the spec rounds it to 0.467).
+        big = np.abs(e) > math.pi / 36.0
         linear = np.where(big, 0.045, np.clip(0.25 * speed, 0.045, 0.075))
-        angular = np.where(big, 1.2 * e, 0.467 * e)
+        angular = np.where(big, 3.6 * e / 3.0, 1.4 * e / 3.0)
     else:
         raise ValueError(f"unknown wheel mapping {mode!r}; choose one of {MAPPINGS}")
     # A zero velocity means "stand still", not "drive at the minimum speed".

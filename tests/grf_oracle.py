@@ -194,7 +194,155 @@ def object_points(sensing, i):
             if sensing.object_hit[i, k]]
 
 
+# ------------------------------------------------ the real-robot node (real.cpp)
+# Written from a reading of src/real.cpp (read at commit 04ee916): fof_Us,
+# fof_Ut, fof_Ust, targetOcclusion, goCWise, getObjectPoints,
+# getObstaclesPoints, getSegmentIntersection, doIntersect, onSegment, with
+# the constructor's constants (in GRFParams' paper-real profile).
+
+def on_segment(p, q, r):
+    return min(p[0], r[0]) <= q[0] <= max(p[0], r[0]) and min(p[1], r[1]) <= q[1] <= max(p[1], r[1])
+
+
+def do_intersect(p1, q1, p2, q2, tol):
+    o1, o2 = orientation(p1, q1, p2, tol), orientation(p1, q1, q2, tol)
+    o3, o4 = orientation(p2, q2, p1, tol), orientation(p2, q2, q1, tol)
+    if o1 != o2 and o3 != o4:
+        return True
+    return ((o1 == 0 and on_segment(p1, p2, q1)) or (o2 == 0 and on_segment(p1, q2, q1))
+            or (o3 == 0 and on_segment(p2, p1, q2)) or (o4 == 0 and on_segment(p2, q1, q2)))
+
+
+def segment_intersection(p1, q1, p2, q2, tol):
+    """getSegmentIntersection: the crossing point of two segments, or None."""
+    if not do_intersect(p1, q1, p2, q2, tol):
+        return None
+    a1, b1 = q1[1] - p1[1], p1[0] - q1[0]
+    c1 = a1 * p1[0] + b1 * p1[1]
+    a2, b2 = q2[1] - p2[1], p2[0] - q2[0]
+    c2 = a2 * p2[0] + b2 * p2[1]
+    det = a1 * b2 - a2 * b1
+    if abs(det) < DBL_EPSILON:
+        return None
+    return ((b2 * c1 - b1 * c2) / det, (a1 * c2 - a2 * c1) / det)
+
+
+def laser_points(p, theta, rng, res, segments, tol):
+    """getObjectPoints / getObstaclesPoints: one point per beam (step 0, res,
+    .. < 2 pi, accumulated as the C++ loop does), the closest crossing of the
+    segments, or the beam's end when it crosses none."""
+    out = []
+    step = 0.0
+    while step < 2.0 * math.pi:
+        end = (p[0] + rng * math.cos(step + theta), p[1] + rng * math.sin(step + theta))
+        best, best_d = end, rng
+        for a, b in segments:
+            o = segment_intersection(p, end, tuple(a), tuple(b), tol)
+            if o is not None:
+                d = euclidean(p, o)
+                if d < best_d:
+                    best, best_d = o, d
+        out.append(best)
+        step += res
+    return out
+
+
+def real_target_occlusion(p, goal, points, P):
+    lam, tol = P.sensing_radius_m, P.collinear_tol
+    to_goal = euclidean(p, goal)
+    cw = ccw = 0
+    for o in points:
+        if euclidean(p, o) >= lam or to_goal < euclidean(o, goal):
+            continue
+        w = orientation(p, goal, o, tol)
+        if w in (0, 1):
+            cw += 1
+        if w in (0, 2):
+            ccw += 1
+    if cw == 0 or ccw == 0:
+        return 1.2
+    if P.occlusion_tie == "cxx":
+        rate = min(cw / (ccw + DBL_EPSILON), ccw / (cw + DBL_EPSILON)) + DBL_EPSILON
+        return 5.0 if rate > P.rho else 2.2
+    return 2.2 if min(cw / ccw, ccw / cw) <= P.rho else 5.0
+
+
+def real_fof_us(sensing, i, q, P):
+    pts = laser_points(q, float(sensing.headings[i]), P.sensing_radius_m, 0.2, sensing.obstacle_segments,
+                       P.collinear_tol)
+    u = 0.0
+    for o in pts:
+        d = euclidean(q, o)
+        if d <= 0.5 * P.safezone_m:
+            u += cb(d * 1.5, 0.04, 0.04, 0.8, 1.0, 16.0, 1.0)
+    return u
+
+
+def real_fof_ut(sensing, i, q, v, P):
+    """Returns (energy, pushing)."""
+    lam, m, vmax = P.sensing_radius_m, P.mass, P.vmax_mps
+    theta = float(sensing.headings[i])
+    objs = laser_points(q, theta, lam, 0.1, sensing.object_segments, P.collinear_tol)
+    factor = real_target_occlusion(q, tuple(sensing.goal), objs, P)
+    cwise = go_cwise(q, theta, objs, P)
+    u = 0.0
+    grad = [0.0, 0.0]
+    mo = 0.0
+    n = len(objs)
+    for k in range(n):
+        a, b = objs[k], objs[(k + 1) % n]
+        if euclidean(q, a) >= lam:
+            continue
+        if factor >= 5:
+            return u + cb(euclidean(q, a) * factor, 0.04, 0.04, 0.8, 1.0, -8000000.0, 1.0), True
+        u += cb(euclidean(q, a) * factor * 1.8, 0.04, 0.04, 0.8, 1.0, -64.0, 1.0)
+        if euclidean(q, b) >= lam:
+            continue
+        d = (b[0] - a[0], b[1] - a[1]) if cwise else (a[0] - b[0], a[1] - b[1])
+        grad[0] += d[0] - v[0]
+        grad[1] += d[1] - v[1]
+        mo += 18.8 * m
+    gs = saturation(grad, 1.0, P.saturation)
+    speed = gs[0] * gs[0] + gs[1] * gs[1] + 1.0e-9
+    return u + (ke(speed, mo) + ke(mo, vmax - (v[0] * v[0] + v[1] * v[1]))), factor >= 5
+
+
+def real_fof_ust(sensing, i, q, v, P):
+    lam, dt, m, vmax = P.sensing_radius_m, P.horizon_s, P.mass, P.vmax_mps
+    u = 0.0
+    vrel = [0.0, 0.0]
+    M = m
+    for j in range(sensing.n_robots):
+        if not sensing.neighbours[i, j]:
+            continue
+        vj = sensing.neighbour_velocities[j]
+        pj = sensing.positions[j]
+        d = euclidean(q, (pj[0] + vj[0] * dt, pj[1] + vj[1] * dt))
+        I = 1.0                          # one robot type
+        if I < 0 and d > P.safezone_m:
+            continue
+        if I > 0 and d > lam:
+            return 10000.0
+        u += cb(d * 1.1, 0.04, 0.04, 0.8, 1.0, 16.0 * I, -1.0)
+        if I > 0 and d < lam and d > P.safezone_m:
+            vrel[0] += vj[0] - v[0]
+            vrel[1] += vj[1] - v[1]
+            M += m
+    vr = saturation(vrel, 1.0, P.saturation)
+    speed = vr[0] * vr[0] + vr[1] * vr[1] + 1.0e-9
+    return u + (ke(speed, M) + ke(M, vmax - (v[0] * v[0] + v[1] * v[1])))
+
+
+def real_energy_and_push(sensing, i, v, P):
+    p = sensing.positions[i]
+    q = (p[0] + v[0] * P.horizon_s, p[1] + v[1] * P.horizon_s)
+    u_t, pushing = real_fof_ut(sensing, i, q, v, P)
+    return real_fof_us(sensing, i, q, P) + u_t + real_fof_ust(sensing, i, q, v, P), pushing
+
+
 def energy_and_push(sensing, i, v, P):
+    if getattr(P, "profile", "paper-sim") == "paper-real":
+        return real_energy_and_push(sensing, i, v, P)
     p = sensing.positions[i]
     q = (p[0] + v[0] * P.horizon_s, p[1] + v[1] * P.horizon_s)   # fof_*: the robot moved first
     u_t, pushing = fof_ut(sensing, i, q, v, object_points(sensing, i), P)
@@ -230,7 +378,7 @@ def choose(sensing, current, P, noise, uniform, with_energy=False, robots=None):
     for i in (range(sensing.n_robots) if robots is None else robots):
         v0 = (float(current[i][0]), float(current[i][1]))
         vs, es = chain(sensing, i, v0, P, noise, uniform)
-        kept = vs[P.keep_index:]
+        kept = vs[int(P.keep_from * len(vs)):]          # burnin = (int)(0.6 * chain size)
         mean = (sum(c[0] for c in kept) / len(kept), sum(c[1] for c in kept) / len(kept))
         out.append(saturation(mean, P.vmax_mps, P.saturation))
         last_e.append(es[-1])

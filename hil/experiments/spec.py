@@ -9,7 +9,7 @@ import math
 import typing
 from dataclasses import dataclass
 
-from ..grf_controller import GRFParams
+from ..grf_controller import PROFILES, GRFParams
 from ..scenarios import list_scenarios
 from ..trial import TrialOptions
 
@@ -77,7 +77,8 @@ SECTIONS: dict[str, type] = {"controller": GRFParams, "plant": PlantSettings, "t
 # Trial options that the sweep itself owns.
 _TRIAL_RESERVED = {"seed", "record_path", "progress"}
 _CHOICES = {("trial", "neighbour_velocities"): ("commanded", "estimated"),
-            ("controller", "saturation"): ("linf", "euclidean")}
+            ("controller", "saturation"): ("linf", "euclidean"),
+            ("controller", "profile"): PROFILES}
 
 
 # Bounds of every numeric ``--set`` key: (low, high, low open, high open).
