@@ -137,7 +137,8 @@ class TrialRunner:
             from .sources.motive_csv import MotiveCsvWriter
             Path(options.poses_csv).parent.mkdir(parents=True, exist_ok=True)
             self.poses_writer = MotiveCsvWriter(options.poses_csv, self.names + ["object"],
-                                                take_name=scenario.name, frame_rate_hz=10.0,
+                                                take_name=scenario.name,
+                                                frame_rate_hz=1.0 / getattr(clock, "period_s", 0.1),
                                                 decimals=options.poses_csv_decimals)
         self.status: dict = {}
         self.on_tick: Callable[[dict], None] | None = None

@@ -436,3 +436,27 @@ def test_demo_controller_profile_option(tmp_path):
                           "--out", str(tmp_path / "bad")], capture_output=True, text=True, env=env, timeout=120)
     assert bad.returncode == 2 and "--controller-profile" in bad.stderr and "Traceback" not in bad.stderr
     assert not (tmp_path / "bad").exists()
+
+
+def test_rest_api_runs_a_paper_real_trial_on_a_real_server(tmp_path):
+    """POST /trials with controller.profile through a real uvicorn: the
+    fallback trial runs at the node's 15 Hz (16 ticks in 1 s, 11 with
+    paper-sim); a bad profile is a 422 naming it; the lab file's
+    controller.profile is accepted by PUT /config."""
+    from test_server_util import Server, wait_ended
+    with Server(tmp_path / "data", env={"PYTHONPATH": str(ROOT)}) as srv:
+        c = srv.client()
+        ticks = {}
+        for prof in ("paper-real", "paper-sim"):
+            r = c.post("/trials", json={"mode": "fallback", "controller": {"profile": prof}, "max_time_s": 1.0,
+                                        "seed": 2, "start": True, "record_rrd": False})
+            assert r.status_code == 201, r.text
+            st = wait_ended(c, r.json()["id"], timeout_s=120)
+            assert st["state"] == "finished", st
+            ticks[prof] = st["summary"]["ticks_recorded"]
+        assert ticks == {"paper-real": 16, "paper-sim": 11}
+        r = c.post("/trials", json={"mode": "fallback", "controller": {"profile": "paper-lab"}})
+        assert r.status_code == 422 and "profile" in r.text
+        r = c.put("/config", json={"controller": {"profile": "paper-real"}})
+        assert r.status_code == 200 and r.json()["controller"]["profile"] == "paper-real"
+        assert c.put("/config", json={"controller": {"profile": "x"}}).status_code == 422
