@@ -407,12 +407,16 @@ def test_experiment_set_profile():
 
 
 def test_rest_request_and_lab_configuration_select_a_profile():
+    from pydantic import ValidationError
+
     from hil.lab_config import LabConfigError, parse_lab_config
     from hil.trial_manager import Invalid, TrialRequest, build_scenario
     scn = build_scenario(TrialRequest(controller={"profile": "paper-real"}), None)
     assert scn.params == REAL
-    with pytest.raises(Invalid, match="profile"):
-        build_scenario(TrialRequest(controller={"profile": "paper-lab"}), None)
+    with pytest.raises(ValidationError, match="profile"):        # the request model bounds it
+        TrialRequest(controller={"profile": "paper-lab"})
+    with pytest.raises(Invalid, match="push_rule"):               # a combination the profile refuses
+        build_scenario(TrialRequest(controller={"profile": "paper-real", "push_rule": "towards-goal"}), None)
     lab = parse_lab_config({"controller": {"profile": "paper-real"}})
     assert build_scenario(TrialRequest(), lab).params == REAL
     # the request's own profile wins over the lab's
