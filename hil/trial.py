@@ -140,7 +140,8 @@ class TrialRunner:
             from .sources.motive_csv import MotiveCsvWriter
             Path(options.poses_csv).parent.mkdir(parents=True, exist_ok=True)
             self.poses_writer = MotiveCsvWriter(options.poses_csv, self.names + ["object"],
-                                                take_name=scenario.name, frame_rate_hz=10.0,
+                                                take_name=scenario.name,
+                                                frame_rate_hz=1.0 / getattr(clock, "period_s", 0.1),
                                                 decimals=options.poses_csv_decimals)
         self.status: dict = {}
         self.on_tick: Callable[[dict], None] | None = None
@@ -322,7 +323,8 @@ class TrialRunner:
                 v = np.where(inactive[:, None], 0.0, chosen_v)
                 self.velocities = v
                 chosen.append(v)
-                steps = holonomic_to_steps(v, yaw, scn.robot_spec, scn.mapping, P.vmax_mps, self.calibration)
+                steps = holonomic_to_steps(v, yaw, scn.robot_spec, P.mapping or scn.mapping, P.vmax_mps,
+                                           self.calibration)   # the profile's node mapping first
                 steps[inactive] = 0
                 self.io.command(steps)
 
