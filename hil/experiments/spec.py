@@ -99,6 +99,7 @@ _BOUNDS: dict[tuple[str, str], tuple[float, float, bool, bool]] = {
     ("controller", "lost_energy"): (0.0, 1e9, False, False),
     ("controller", "push_goal_margin_m"): (0.0, 1.0, False, False),
     ("controller", "collinear_tol"): (0.0, 1e-3, False, True),
+    ("controller", "control_rate_hz"): (1.0, 50.0, False, False),
     ("plant", "physics_dt_s"): (0.0, 0.1, True, False),
     ("plant", "traction_force_n"): (0.0, 100.0, True, False),
     ("plant", "traction_torque_nm"): (0.0, 10.0, True, False),
