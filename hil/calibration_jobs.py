@@ -34,7 +34,7 @@ from typing import Any, Callable, Optional
 
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, ValidationError
 
 from .lab_config import NAME_PATTERN, LabConfig, format_validation_error
 from .store import Store
@@ -87,10 +87,10 @@ RobotName = Annotated[str, Field(pattern=NAME_PATTERN)]
 
 class BoardParams(_Params):
     squares: str = Field("9x6", pattern=r"^[1-9][0-9]?x[1-9][0-9]?$", description="squares across x down")
-    square_mm: float = Field(30.0, gt=1, le=500)
-    marker_mm: float = Field(22.0, gt=1, le=500)
+    square_mm: StrictFloat = Field(30.0, gt=1, le=500)
+    marker_mm: StrictFloat = Field(22.0, gt=1, le=500)
     dictionary: str = Field("DICT_5X5_100", pattern=r"^DICT_[A-Z0-9_]{1,26}$")
-    legacy: bool = Field(False, description="board printed with OpenCV < 4.6")
+    legacy: StrictBool = Field(False, description="board printed with OpenCV < 4.6")
 
 
 class CameraParams(BoardParams):
@@ -99,9 +99,9 @@ class CameraParams(BoardParams):
     images: Optional[list[ImageName]] = Field(None, min_length=1, max_length=200,
                                               description="uploaded image names (POST /calibrations/images); "
                                                           "none: capture from the configured camera")
-    views: int = Field(20, ge=4, le=100, description="configured camera: board views to capture")
-    max_frames: int = Field(3000, ge=10, le=100000, description="configured camera: give up after this many frames")
-    min_views: int = Field(6, ge=3, le=100)
+    views: StrictInt = Field(20, ge=4, le=100, description="configured camera: board views to capture")
+    max_frames: StrictInt = Field(3000, ge=10, le=100000, description="configured camera: give up after this many frames")
+    min_views: StrictInt = Field(6, ge=3, le=100)
 
 
 class ArenaParams(_Params):
@@ -109,8 +109,8 @@ class ArenaParams(_Params):
     configured camera (or in uploaded images), with ``camera.intrinsics``."""
     images: Optional[list[ImageName]] = Field(None, min_length=1, max_length=20,
                                               description="uploaded image names; none: the configured camera")
-    frames: int = Field(3, ge=1, le=30, description="configured camera: frames to average")
-    threshold_mm: float = Field(5.0, gt=0, le=100, description="warn above this marker residual")
+    frames: StrictInt = Field(3, ge=1, le=30, description="configured camera: frames to average")
+    threshold_mm: StrictFloat = Field(5.0, gt=0, le=100, description="warn above this marker residual")
 
 
 class RobotsParams(_Params):
@@ -120,8 +120,8 @@ class RobotsParams(_Params):
 
 
 class SelftestParams(_Params):
-    steps: int = Field(5, ge=1, le=100)
-    step_s: float = Field(0.05, ge=0, le=1)
+    steps: StrictInt = Field(5, ge=1, le=100)
+    step_s: StrictFloat = Field(0.05, ge=0, le=1)
 
 
 class AnyParams(BaseModel):

@@ -23,7 +23,8 @@ from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, ValidationError, field_validator,
+                      model_validator)
 
 PROTOCOLS = ("epuck1-text", "epuck1-binary", "epuck2", "epuck2-wifi")
 NAME_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,31}$"
@@ -34,30 +35,32 @@ class LabConfigError(ValueError):
 
 
 class _Strict(BaseModel):
-    # every float finite (NaN / inf refused), unknown keys refused
+    # every float finite (NaN / inf refused), unknown keys refused; numbers and
+    # booleans are Strict* types: ``false`` is not 0, ``"1"`` is not 1, 1.0 is
+    # not an int (an int is a fine float, so YAML ``width_m: 2`` loads)
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 COORD = 100.0          # |x|, |y| of any position in metres (an arena is at most 100 m wide)
-XY = tuple[Annotated[float, Field(ge=-COORD, le=COORD)], Annotated[float, Field(ge=-COORD, le=COORD)]]
-ANGLE = Annotated[float, Field(ge=-100.0, le=100.0)]     # radians, any winding but bounded
-POSE = tuple[Annotated[float, Field(ge=-COORD, le=COORD)], Annotated[float, Field(ge=-COORD, le=COORD)], ANGLE]
+XY = tuple[Annotated[StrictFloat, Field(ge=-COORD, le=COORD)], Annotated[StrictFloat, Field(ge=-COORD, le=COORD)]]
+ANGLE = Annotated[StrictFloat, Field(ge=-100.0, le=100.0)]     # radians, any winding but bounded
+POSE = tuple[Annotated[StrictFloat, Field(ge=-COORD, le=COORD)], Annotated[StrictFloat, Field(ge=-COORD, le=COORD)], ANGLE]
 FILE_NAME = Field(None, min_length=1, max_length=512)
 
 
 class FloorMarkerModel(_Strict):
     """A fixed marker at a surveyed arena position (written by ``hil calibrate arena``)."""
-    id: int = Field(..., ge=0, le=100000)
-    x: float = Field(..., ge=-COORD, le=COORD)
-    y: float = Field(..., ge=-COORD, le=COORD)
-    yaw: float = Field(1.5707963267948966, ge=-100, le=100)
-    side_m: float = Field(0.08, gt=0, le=1)
-    height_m: float = Field(0.0, ge=0, le=3)
+    id: StrictInt = Field(..., ge=0, le=100000)
+    x: StrictFloat = Field(..., ge=-COORD, le=COORD)
+    y: StrictFloat = Field(..., ge=-COORD, le=COORD)
+    yaw: StrictFloat = Field(1.5707963267948966, ge=-100, le=100)
+    side_m: StrictFloat = Field(0.08, gt=0, le=1)
+    height_m: StrictFloat = Field(0.0, ge=0, le=3)
 
 
 class ArenaModel(_Strict):
-    width_m: float = Field(2.0, gt=0, le=100)
-    height_m: float = Field(2.0, gt=0, le=100)
+    width_m: StrictFloat = Field(2.0, gt=0, le=100)
+    height_m: StrictFloat = Field(2.0, gt=0, le=100)
     obstacles: list[Annotated[list[XY], Field(min_length=3, max_length=256)]] = Field(
         default_factory=list, max_length=64)
     goal: Optional[XY] = None
@@ -68,12 +71,12 @@ class ArenaModel(_Strict):
 class ObjectModel(_Strict):
     name: str = Field("object", pattern=NAME_PATTERN)
     rigid_body: Optional[str] = Field(None, max_length=64, description="tracking name of the object")
-    marker_id: Optional[int] = Field(None, ge=0, le=100000)
+    marker_id: Optional[StrictInt] = Field(None, ge=0, le=100000)
     shape: Literal["rectangle", "octagon", "triangle", "polygon"] = "rectangle"
-    size: Optional[list[float]] = Field(default_factory=lambda: [0.14, 0.48], min_length=1, max_length=2)
+    size: Optional[list[StrictFloat]] = Field(default_factory=lambda: [0.14, 0.48], min_length=1, max_length=2)
     vertices: Optional[list[XY]] = Field(None, min_length=3, max_length=256)
-    mass_kg: float = Field(0.55, gt=0, le=1000)
-    friction: float = Field(0.5, ge=0, le=5)
+    mass_kg: StrictFloat = Field(0.55, gt=0, le=1000)
+    friction: StrictFloat = Field(0.5, ge=0, le=5)
     pose: POSE = (0.0, 0.0, 0.0)
 
     @field_validator("size")
@@ -102,20 +105,20 @@ class ObjectModel(_Strict):
 class CalibrationModel(_Strict):
     """Wheel constants (``hil calibrate robots``): actual m/s per nominal m/s of
     each wheel, and the effective axle length; the fit figures of that run."""
-    left_factor: float = Field(1.0, gt=0.2, lt=5)
-    right_factor: float = Field(1.0, gt=0.2, lt=5)
-    axle_m: Optional[float] = Field(None, gt=0.01, lt=1)
-    fit_rms_position_mm: Optional[float] = Field(None, ge=0, le=1000)
-    fit_rms_heading_deg: Optional[float] = Field(None, ge=0, le=360)
+    left_factor: StrictFloat = Field(1.0, gt=0.2, lt=5)
+    right_factor: StrictFloat = Field(1.0, gt=0.2, lt=5)
+    axle_m: Optional[StrictFloat] = Field(None, gt=0.01, lt=1)
+    fit_rms_position_mm: Optional[StrictFloat] = Field(None, ge=0, le=1000)
+    fit_rms_heading_deg: Optional[StrictFloat] = Field(None, ge=0, le=360)
 
 
 class MarkerMountModel(_Strict):
     """Where a robot's marker sits (``hil calibrate robots``): offset from the
     wheel axis in the robot frame, heading offset, height above the floor."""
-    offset_x_m: float = Field(0.0, ge=-0.1, le=0.1)
-    offset_y_m: float = Field(0.0, ge=-0.1, le=0.1)
-    heading_offset_rad: float = Field(0.0, ge=-3.2, le=3.2)
-    height_m: float = Field(0.05, ge=0, le=1)
+    offset_x_m: StrictFloat = Field(0.0, ge=-0.1, le=0.1)
+    offset_y_m: StrictFloat = Field(0.0, ge=-0.1, le=0.1)
+    heading_offset_rad: StrictFloat = Field(0.0, ge=-3.2, le=3.2)
+    height_m: StrictFloat = Field(0.05, ge=0, le=1)
 
 
 class CameraFilesModel(_Strict):
@@ -134,9 +137,9 @@ ARUCO_DICTIONARIES = tuple(f"DICT_{g}_{n}" for g in ("4X4", "5X5", "6X6", "7X7")
 class MarkersModel(_Strict):
     dictionary: str = Field("DICT_4X4_100", max_length=32,
                             description="a predefined OpenCV ArUco/AprilTag dictionary by name")
-    robot_side_m: float = Field(0.045, gt=0, le=0.5)
-    robot_height_m: float = Field(0.05, ge=0, le=1)
-    object_side_m: float = Field(0.05, gt=0, le=0.5, description="side of the object's marker")
+    robot_side_m: StrictFloat = Field(0.045, gt=0, le=0.5)
+    robot_height_m: StrictFloat = Field(0.05, ge=0, le=1)
+    object_side_m: StrictFloat = Field(0.05, gt=0, le=0.5, description="side of the object's marker")
     robot_ids: Optional[str] = Field(None, max_length=256, pattern=r"^[0-9, -]*$",
                                      description="robot marker ids in use, e.g. '10-14' (camera calibration)")
 
@@ -155,13 +158,13 @@ class LinkTimingModel(_Strict):
     """A robot's link timing; a field left out takes its protocol's default
     (hil.epuck_link.LINK_DEFAULTS, where the reasoning is written down)."""
 
-    timeout_s: Optional[float] = Field(None, ge=0.02, le=10.0,
+    timeout_s: Optional[StrictFloat] = Field(None, ge=0.02, le=10.0,
                                        description="request/reply: no reply this long = lost; "
                                                    "WiFi: no sensor packet this long = lost")
-    confirm_timeout_s: Optional[float] = Field(None, ge=0.02, le=10.0,
+    confirm_timeout_s: Optional[StrictFloat] = Field(None, ge=0.02, le=10.0,
                                                description="WiFi: re-send a command the sensor stream "
                                                            "has not shown applied within this")
-    keepalive_s: Optional[float] = Field(None, ge=0.05, le=10.0,
+    keepalive_s: Optional[StrictFloat] = Field(None, ge=0.05, le=10.0,
                                          description="poll a robot that got no command for this long")
 
     def link_options(self) -> dict:
@@ -171,7 +174,7 @@ class LinkTimingModel(_Strict):
 class RobotModel(_Strict):
     name: str = Field(..., pattern=NAME_PATTERN)
     rigid_body: Optional[str] = Field(None, max_length=64)
-    marker_id: Optional[int] = Field(None, ge=0, le=100000)
+    marker_id: Optional[StrictInt] = Field(None, ge=0, le=100000)
     protocol: Literal["epuck1-text", "epuck1-binary", "epuck2", "epuck2-wifi"] = "epuck1-binary"
     port: str = Field(..., min_length=1, max_length=256,
                       description="device path (/dev/rfcomm0), pty path or socket://host:port")
@@ -198,10 +201,10 @@ class FloorTransformModel(_Strict):
     """Motion capture -> arena floor (see :class:`hil.sources.motive_csv.FloorTransform`):
     Y-up (Motive's default) or Z-up, then scale, rotation and offset."""
     up_axis: Literal["Y", "Z"] = "Y"
-    offset_x_m: float = Field(0.0, ge=-100, le=100, allow_inf_nan=False)
-    offset_y_m: float = Field(0.0, ge=-100, le=100, allow_inf_nan=False)
-    rotation_rad: float = Field(0.0, ge=-7, le=7, allow_inf_nan=False)
-    scale: float = Field(1.0, gt=0, le=1000, allow_inf_nan=False)
+    offset_x_m: StrictFloat = Field(0.0, ge=-100, le=100, allow_inf_nan=False)
+    offset_y_m: StrictFloat = Field(0.0, ge=-100, le=100, allow_inf_nan=False)
+    rotation_rad: StrictFloat = Field(0.0, ge=-7, le=7, allow_inf_nan=False)
+    scale: StrictFloat = Field(1.0, gt=0, le=1000, allow_inf_nan=False)
 
 
 class PoseSourceModel(_Strict):
@@ -209,21 +212,21 @@ class PoseSourceModel(_Strict):
     device: Optional[str] = Field(None, max_length=512,
                                   description="camera: a cv2.VideoCapture index ('0'), URL or video file")
     host: str = Field("127.0.0.1", max_length=253)
-    port: int = Field(5005, ge=1, le=65535)
+    port: StrictInt = Field(5005, ge=1, le=65535)
     server_address: Optional[str] = Field(None, max_length=253, description="NatNet: Motive's address")
     local_interface: Optional[str] = Field(
         None, max_length=253, description="NatNet: this machine's address on Motive's network "
                                           "(default 127.0.0.1 for a loopback server, else any)")
-    multicast: bool = Field(False, description="NatNet: Motive's transmission type is multicast "
+    multicast: StrictBool = Field(False, description="NatNet: Motive's transmission type is multicast "
                                                "(default unicast)")
     multicast_address: str = Field("239.255.42.99", max_length=15, description="NatNet: multicast group")
-    command_port: int = Field(1510, ge=1, le=65535, description="NatNet: Motive's command port")
-    data_port: int = Field(1511, ge=1, le=65535, description="NatNet: Motive's data port (multicast)")
-    keepalive_s: float = Field(1.0, ge=0.1, le=10, description="NatNet unicast: keep-alive period")
+    command_port: StrictInt = Field(1510, ge=1, le=65535, description="NatNet: Motive's command port")
+    data_port: StrictInt = Field(1511, ge=1, le=65535, description="NatNet: Motive's data port (multicast)")
+    keepalive_s: StrictFloat = Field(1.0, ge=0.1, le=10, description="NatNet unicast: keep-alive period")
     key_file: Optional[str] = Field(None, max_length=1024,
                                     description="udp-json: file with the shared key; datagrams must be "
                                                 "signed with it (HMAC-SHA256)")
-    stale_after_s: float = Field(0.5, gt=0, le=10)
+    stale_after_s: StrictFloat = Field(0.5, gt=0, le=10)
     floor_transform: Optional[FloorTransformModel] = Field(
         None, description="mocap (NatNet, Motive CSV replay): Motive frame -> arena floor")
 
@@ -244,8 +247,8 @@ class TwinModel(_Strict):
     before every hardware trial the server asks it to put robots and object
     back at their start poses (``POST reset_url``, loopback only)."""
     reset_url: str = Field(..., max_length=256, description="http://127.0.0.1:PORT/reset")
-    reset_before_trial: bool = True
-    reset_timeout_s: float = Field(2.0, gt=0, le=30)
+    reset_before_trial: StrictBool = True
+    reset_timeout_s: StrictFloat = Field(2.0, gt=0, le=30)
 
     @field_validator("reset_url")
     @classmethod
@@ -264,9 +267,9 @@ class TwinModel(_Strict):
 class PlantModel(_Strict):
     """Plant constants of this lab's fallback (``hil sim2real --fit --config`` writes them):
     fallback trials of the lab use them instead of the defaults."""
-    traction_force_n: Optional[float] = Field(None, gt=0, le=10, description="most a robot's wheels push (N)")
-    object_friction: Optional[float] = Field(None, gt=0, le=2, description="object ground friction mu")
-    robot_object_friction: Optional[float] = Field(None, ge=0, le=2,
+    traction_force_n: Optional[StrictFloat] = Field(None, gt=0, le=10, description="most a robot's wheels push (N)")
+    object_friction: Optional[StrictFloat] = Field(None, gt=0, le=2, description="object ground friction mu")
+    robot_object_friction: Optional[StrictFloat] = Field(None, ge=0, le=2,
                                                    description="contact friction robot-object")
 
     def constants(self) -> dict:
@@ -287,7 +290,7 @@ class LabConfig(_Strict):
     objects: list[ObjectModel] = Field(default_factory=lambda: [ObjectModel()], min_length=1, max_length=8)
     robots: list[RobotModel] = Field(default_factory=list, max_length=64)
     pose_source: PoseSourceModel = Field(default_factory=PoseSourceModel)
-    tick_rate_hz: float = Field(10.0, ge=1, le=50)
+    tick_rate_hz: StrictFloat = Field(10.0, ge=1, le=50)
     mapping: Literal["sim", "epuck"] = "sim"
     controller: ControllerDefaultsModel = Field(default_factory=ControllerDefaultsModel)
     camera: Optional[CameraFilesModel] = None     # written by ``hil calibrate camera|arena``

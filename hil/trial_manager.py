@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Annotated, Callable, Literal, Optional
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, field_serializer
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, field_serializer
 
 from .lab_config import LabConfig, ObjectModel
 from .store import Store, StoreError, describe_storage_error
@@ -83,32 +83,32 @@ class Unavailable(ManagerError):
 # JSON NaN / Infinity / 1e999 are refused (allow_inf_nan=False), counts are
 # strict integers (``true`` is not 1), sizes and coordinates have sane ranges.
 _STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
-Coord = Annotated[float, Field(ge=-1000.0, le=1000.0, allow_inf_nan=False)]   # m
-Yaw = Annotated[float, Field(ge=-10.0, le=10.0, allow_inf_nan=False)]          # rad
+Coord = Annotated[StrictFloat, Field(ge=-1000.0, le=1000.0, allow_inf_nan=False)]   # m
+Yaw = Annotated[StrictFloat, Field(ge=-10.0, le=10.0, allow_inf_nan=False)]          # rad
 XY = tuple[Coord, Coord]
-Size = Annotated[float, Field(gt=0.0, le=100.0, allow_inf_nan=False)]          # m
+Size = Annotated[StrictFloat, Field(gt=0.0, le=100.0, allow_inf_nan=False)]          # m
 Name = Annotated[str, Field(min_length=1, max_length=64)]
 
 
 class ControllerRequest(BaseModel):
     """Overrides of the GRF controller constants (:class:`hil.grf_controller.GRFParams`)."""
     model_config = _STRICT
-    sensing_radius_m: Optional[float] = Field(None, gt=0, le=5, description="lambda")
-    horizon_s: Optional[float] = Field(None, gt=0, le=10, description="dt of the prediction")
-    safezone_m: Optional[float] = Field(None, ge=0, le=2)
-    vmax_mps: Optional[float] = Field(None, gt=0, le=1)
-    mass: Optional[float] = Field(None, gt=0, le=1e9)
+    sensing_radius_m: Optional[StrictFloat] = Field(None, gt=0, le=5, description="lambda")
+    horizon_s: Optional[StrictFloat] = Field(None, gt=0, le=10, description="dt of the prediction")
+    safezone_m: Optional[StrictFloat] = Field(None, ge=0, le=2)
+    vmax_mps: Optional[StrictFloat] = Field(None, gt=0, le=1)
+    mass: Optional[StrictFloat] = Field(None, gt=0, le=1e9)
     n_proposals: Optional[StrictInt] = Field(None, ge=1, le=1000)
-    proposal_std_mps: Optional[float] = Field(None, gt=0, le=1)
-    keep_from: Optional[float] = Field(None, ge=0, lt=1,
+    proposal_std_mps: Optional[StrictFloat] = Field(None, gt=0, le=1)
+    keep_from: Optional[StrictFloat] = Field(None, ge=0, lt=1,
                                        description="fraction of the chain dropped (at least one sample kept)")
-    temperature: Optional[float] = Field(None, gt=0, le=1e6)
-    rho: Optional[float] = Field(None, ge=0, le=1)
-    grad_saturation: Optional[float] = Field(None, gt=0, le=1e6)
-    lost_energy: Optional[float] = Field(None, ge=0, le=1e9)
+    temperature: Optional[StrictFloat] = Field(None, gt=0, le=1e6)
+    rho: Optional[StrictFloat] = Field(None, ge=0, le=1)
+    grad_saturation: Optional[StrictFloat] = Field(None, gt=0, le=1e6)
+    lost_energy: Optional[StrictFloat] = Field(None, ge=0, le=1e9)
     saturation: Optional[Literal["linf", "euclidean"]] = None
     push_rule: Optional[Literal["occlusion", "towards-goal", "towards-goal-contact"]] = None
-    push_goal_margin_m: Optional[float] = Field(None, ge=0, le=10)
+    push_goal_margin_m: Optional[StrictFloat] = Field(None, ge=0, le=10)
     profile: Optional[Literal["paper-sim", "paper-real"]] = Field(
         None, description="controller profile: paper-sim (the authors' simulation code) or paper-real (their "
                           "real-robot node); brings that profile's constants, which the other fields override "
@@ -123,8 +123,8 @@ class ObjectRequest(BaseModel):
     shape: Literal["rectangle", "octagon", "triangle", "polygon"] = "rectangle"
     size: Optional[list[Size]] = Field(None, min_length=1, max_length=2)
     vertices: Optional[list[XY]] = Field(None, min_length=3, max_length=256)
-    mass_kg: float = Field(0.55, gt=0, le=1000)
-    friction: float = Field(0.5, ge=0, le=5)
+    mass_kg: StrictFloat = Field(0.55, gt=0, le=1000)
+    friction: StrictFloat = Field(0.5, ge=0, le=5)
     pose: tuple[Coord, Coord, Yaw] = (0.0, 0.0, 0.0)
 
 
@@ -144,8 +144,8 @@ class TrialRequest(BaseModel):
                                               description="hardware: configured robots to use (default all)")
     controller: ControllerRequest = Field(default_factory=ControllerRequest)
     seed: StrictInt = Field(0, ge=0, le=2**31 - 1)
-    max_time_s: Optional[float] = Field(None, gt=0, le=7200)
-    realtime_factor: Optional[float] = Field(None, ge=MIN_REALTIME_FACTOR, le=1000,
+    max_time_s: Optional[StrictFloat] = Field(None, gt=0, le=7200)
+    realtime_factor: Optional[StrictFloat] = Field(None, ge=MIN_REALTIME_FACTOR, le=1000,
                                              description="fallback/replay: pace to wall time x factor "
                                                          "(None: as fast as possible)")
     link: Literal["direct", "loopback"] = "loopback"

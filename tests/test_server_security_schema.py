@@ -12,13 +12,9 @@ import pytest
 from test_server_util import ROOT, Server
 
 TOKEN = "tok-schema-3d9a"
-# Failures that belong to request models owned elsewhere: lax coercion in
-# LabConfig and the calibration parameter models (``false`` taken as 0.0 for
-# a float field), and an intermittent one in TrialRequest.
-# Listed so that this test stays strict about everything else; empty it once
-# those models refuse every schema-violating value.
-KNOWN_ELSEWHERE = {("PUT /config", "ST201"), ("POST /trials", "ST201"), ("POST /calibrations/camera", "ST201"),
-                   ("POST /calibrations/arena", "ST201"), ("POST /calibrations/robots", "ST201")}
+# Failures tolerated here (none: every request model refuses every
+# schema-violating value, e.g. ``false`` for a number).
+KNOWN_ELSEWHERE: set = set()
 
 
 def test_openapi_declares_auth_and_documents_errors(tmp_path):
