@@ -10,6 +10,7 @@ tmpfs (real ENOSPC; needs mount rights, skipped otherwise) and RLIMIT_FSIZE
 (the kernel's file size limit, always)."""
 from __future__ import annotations
 
+import errno
 import os
 import resource
 import signal
@@ -218,14 +219,21 @@ def test_read_only_data_folder_at_start_is_one_line_exit_2(tmpfs):
 
 
 def _fill(folder: Path) -> Path:
+    """Fill the file system of ``folder`` to the last byte.  Unbuffered writes
+    (``os.write``): a buffered file would raise ENOSPC again when closed."""
     filler = folder / "filler"
-    with open(filler, "wb") as f:
-        try:
-            while True:
-                f.write(b"\0" * 65536)
-                f.flush()
-        except OSError:
-            pass
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    try:
+        size = 65536
+        while size:
+            try:
+                os.write(fd, b"\0" * size)
+            except OSError as e:
+                if e.errno != errno.ENOSPC:
+                    raise
+                size //= 2                      # then the last partial pages
+    finally:
+        os.close(fd)
     return filler
 
 
