@@ -31,6 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field, StrictInt
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.websockets import WebSocketDisconnect
 
+from .cli_args import in_file, number
 from .calibration_jobs import (IMAGE_NAME_PATTERN, IMAGES_DIR, KINDS, ArenaParams, CameraParams, JobManager,
                                RobotsParams, validate_params)
 from .lab_config import LabConfig, LabConfigError, is_loopback, parse_lab_config, save_lab_config
@@ -620,39 +621,50 @@ async def _later(delay_s: float, fn):
 def add_serve_parser(sub) -> None:
     s = sub.add_parser("serve", help="run the GRF server (REST API, status page, live WebSocket)")
     s.add_argument("--host", default="127.0.0.1", help="address to bind (default loopback only)")
-    s.add_argument("--port", type=int, default=8000)
-    s.add_argument("--config", help="lab configuration YAML")
+    s.add_argument("--port", type=number(1, 65535, integer=True), default=8000)
+    s.add_argument("--config", type=in_file, help="lab configuration YAML")
     s.add_argument("--data", default="out/server", help="folder for trials.sqlite and trial files")
-    s.add_argument("--token-file", help="file holding the API token (or set HIL_TOKEN)")
+    s.add_argument("--token-file", type=in_file, help="file holding the API token (or set HIL_TOKEN)")
     s.add_argument("--require-token", action="store_true", help="require the token even on loopback")
     s.add_argument("--allowed-host", action="append", default=[], metavar="NAME[:PORT]",
                    help="a Host name clients use to reach the server, besides 127.0.0.1, localhost "
                         "and [::1] (repeatable; required when --host is not loopback)")
-    s.add_argument("--max-connections", type=int, default=1000,
+    s.add_argument("--max-connections", type=number(16, 100000, integer=True), default=1000,
                    help="open connections at most (kept below the open-file limit; default 1000)")
-    s.add_argument("--header-timeout", type=float, default=5.0,
+    s.add_argument("--header-timeout", type=number(0.1, 600), default=5.0,
                    help="seconds a client has to send a request's head (default 5)")
-    s.add_argument("--body-timeout", type=float, default=10.0,
+    s.add_argument("--body-timeout", type=number(0.1, 600), default=10.0,
                    help="seconds without data while a request body is read (default 10)")
     s.set_defaults(func=cmd_serve)
 
 
 def _serve_args_error(args) -> str | None:
-    import math
-    if not 1 <= args.port <= 65535:
-        return f"--port: {args.port} is not a TCP port (1..65535)"
-    for name in ("header_timeout", "body_timeout"):
-        v = getattr(args, name)
-        if not (math.isfinite(v) and 0.1 <= v <= 600):
-            return f"--{name.replace('_', '-')}: {v} is outside 0.1..600 s"
-    if not 16 <= args.max_connections <= 100000:
-        return f"--max-connections: {args.max_connections} is outside 16..100000"
+    # numbers and files are checked by their argparse types (hil.cli_args)
     for h in args.allowed_host:
         if not re.fullmatch(r"(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9.-]{1,253})(:[0-9]{1,5})?", h):
             return f"--allowed-host: {h!r} is not a host name[:port]"
     if not is_loopback(args.host) and not args.allowed_host:
         return (f"--host {args.host} listens beyond loopback: name the host clients use "
                 "with --allowed-host NAME[:PORT]")
+    return _bind_error(args.host, args.port)
+
+
+def _bind_error(host: str, port: int) -> str | None:
+    """Why ``host:port`` cannot be listened on (in use, not an address of this
+    machine), found by binding it once before anything else runs."""
+    import socket
+    try:               # numeric addresses only: a name is never looked up here (no DNS)
+        infos = socket.getaddrinfo("127.0.0.1" if host == "localhost" else host, port,
+                                   type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE | socket.AI_NUMERICHOST)
+    except (socket.gaierror, UnicodeError):
+        return None                                    # a host name: uvicorn resolves and reports it
+    family, _, _, _, addr = infos[0]
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)     # as uvicorn does
+        try:
+            s.bind(addr)
+        except OSError as e:
+            return f"--host {host} --port {port}: cannot listen: {e.strerror or e}"
     return None
 
 

@@ -269,3 +269,34 @@ def test_interrupted_demo_stops_the_robots_before_writing_the_summary(tmp_path, 
     assert "stop" in order and order[-1] == ("write", "interrupted")
     assert order.index("stop") < len(order) - 1
     assert json.loads((tmp_path / "o" / "summary.json").read_text())["ended_by"] == "interrupted"
+
+
+# ---------------------------------------------------------------- hil serve
+@pytest.mark.parametrize("args, named", [
+    (["--port", "99999"], "--port"),
+    (["--port", "0"], "--port"),
+    (["--port", "http"], "--port"),
+    (["--max-connections", "3"], "--max-connections"),
+    (["--max-connections", "1e3"], "--max-connections"),
+    (["--header-timeout", "nan"], "--header-timeout"),
+    (["--body-timeout", "-1"], "--body-timeout"),
+    (["--config", "no-such-lab.yaml"], "--config"),
+    (["--token-file", "no-such-token"], "--token-file"),
+    (["--host", "0.0.0.0"], "--allowed-host"),
+    (["--allowed-host", "^^"], "--allowed-host"),
+])
+def test_serve_bad_argument_is_one_line_and_writes_nothing(tmp_path, args, named):
+    p = hil("serve", "--data", tmp_path / "data", *args, cwd=tmp_path, timeout=30)
+    assert_one_line_error(p, "hil serve", named)
+    assert listing(tmp_path) == set()
+
+
+def test_serve_on_a_port_in_use_is_one_line_exit_2(tmp_path):
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        p = hil("serve", "--data", tmp_path / "data", "--port", port, cwd=tmp_path, timeout=30)
+    assert_one_line_error(p, "hil serve", "--port", str(port), "in use")
+    assert listing(tmp_path) == set()
