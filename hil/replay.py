@@ -211,27 +211,12 @@ def floor_transform_of(cfg) -> FloorTransform:
 def lab_scenario(scn: Scenario, cfg, robots: list[str]) -> Scenario:
     """``scn`` (controller, time limit) in the lab's world: its arena,
     obstacles, object, goal / waypoints, mapping and robot spec."""
-    from .model import ObjectSpec, as_outline
-    from .scenarios import ROBOT_SPECS
+    from .scenarios import lab_world
     a = cfg.arena
-    arena = Arena(float(a.width_m), float(a.height_m), tuple(as_outline(o) for o in a.obstacles))
-    o = cfg.objects[0]
-    size = o.size
-    if o.shape != "rectangle" and size is not None:
-        size = size[0]
     try:
-        obj = ObjectSpec.make(o.shape, size, o.mass_kg, o.friction, o.vertices)
+        kw = lab_world(cfg, robots)
     except (ValueError, TypeError) as e:
         raise ReplayError(f"objects[0]: {e}") from None
-    kw = {"arena": arena, "obj": obj, "object_pose": tuple(o.pose), "mapping": cfg.mapping}
-    if a.waypoints:
-        kw["goals"] = tuple((float(x), float(y)) for x, y in a.waypoints)
-    elif a.goal is not None:
-        kw["goals"] = ((float(a.goal[0]), float(a.goal[1])),)
-    specs = {r.name: r.spec for r in cfg.robots}
-    spec = next((specs[r] for r in robots if r in specs), None)
-    if spec is not None:
-        kw["robot_spec"] = ROBOT_SPECS[spec]
     scn = replace(scn, **kw)
     for g in scn.goals:
         if not scn.arena.contains(*g):

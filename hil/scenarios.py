@@ -133,6 +133,31 @@ def get_scenario(name: str, **overrides) -> Scenario:
     return replace(scn, **overrides) if overrides else scn
 
 
+def lab_world(cfg, robots) -> dict:
+    """The :class:`Scenario` fields a lab configuration (:class:`hil.lab_config.LabConfig`)
+    defines, for a trial of the configured ``robots`` (names): the arena with its
+    obstacles, the object and its pose, the mapping, the goals (the lab's
+    waypoints, else its goal, if it has any) and the robot spec of the first
+    configured robot among ``robots``.  ValueError on an object that cannot be made."""
+    a = cfg.arena
+    o = cfg.objects[0]
+    size = o.size
+    if o.shape != "rectangle" and size is not None:
+        size = size[0]
+    kw = {"arena": Arena(float(a.width_m), float(a.height_m), tuple(as_outline(p) for p in a.obstacles)),
+          "obj": ObjectSpec.make(o.shape, size, o.mass_kg, o.friction, o.vertices),
+          "object_pose": tuple(o.pose), "mapping": cfg.mapping}
+    if a.waypoints:
+        kw["goals"] = tuple((float(x), float(y)) for x, y in a.waypoints)
+    elif a.goal is not None:
+        kw["goals"] = ((float(a.goal[0]), float(a.goal[1])),)
+    specs = {r.name: r.spec for r in cfg.robots}
+    spec = next((specs[r] for r in robots if r in specs), None)
+    if spec is not None:
+        kw["robot_spec"] = ROBOT_SPECS[spec]
+    return kw
+
+
 def place_robots(scn: Scenario, rng: np.random.Generator, n: int | None = None,
                  clearance_m: float = 0.05, max_tries: int = 20000) -> np.ndarray:
     """(n, 3) random robot poses clear of walls, obstacles, object and each other."""

@@ -34,7 +34,7 @@ from typing import Annotated, Callable, Literal, Optional
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, field_serializer
 
-from .lab_config import LabConfig, ObjectModel
+from .lab_config import LabConfig
 from .store import Store, StoreError, describe_storage_error
 from .tick_writer import TickWriter
 
@@ -131,7 +131,8 @@ class ObjectRequest(BaseModel):
 class TrialRequest(BaseModel):
     """A trial to create.  Fallback: a named scenario (default ``real-robot``)
     with optional overrides; hardware: the lab's arena, object and robots with
-    the goal / waypoints / controller of the request (or of ``scenario``);
+    the goal / waypoints of the request (else the lab's, else ``scenario``'s)
+    and the controller of the request (or of ``scenario``);
     replay: the poses of ``replay_of`` (a trial id) or ``recording`` (an upload)."""
     model_config = _STRICT
     mode: Literal["hardware", "fallback", "replay"] = "fallback"
@@ -168,8 +169,8 @@ class TrialRequest(BaseModel):
 def build_scenario(req: TrialRequest, cfg: LabConfig | None):
     """The :class:`~hil.scenarios.Scenario` of a request (Invalid on bad input)."""
     from .grf_controller import GRFParams
-    from .model import Arena, ObjectSpec, as_outline
-    from .scenarios import ROBOT_SPECS, ScenarioError, get_scenario, list_scenarios
+    from .model import ObjectSpec
+    from .scenarios import ScenarioError, get_scenario, lab_world, list_scenarios
 
     name = req.scenario or "real-robot"
     if name not in list_scenarios():
@@ -188,14 +189,10 @@ def build_scenario(req: TrialRequest, cfg: LabConfig | None):
             if bad or len(set(names)) != len(names):
                 raise Invalid(f"robot_names: {bad or names} are not distinct configured robots "
                               f"(configured: {sorted(known)})")
-            a = cfg.arena
-            kw["arena"] = Arena(a.width_m, a.height_m, tuple(as_outline(o) for o in a.obstacles))
-            o: ObjectModel = cfg.objects[0]
-            kw["obj"] = ObjectSpec.make(o.shape, _size(o.shape, o.size), o.mass_kg, o.friction, o.vertices)
-            kw["object_pose"] = tuple(o.pose)
+            # the lab's arena, object, mapping, robot spec and goal / waypoints
+            # (the request's goal / waypoints, below, come first)
+            kw.update(lab_world(cfg, names))
             kw["n_robots"] = len(names)
-            kw["robot_spec"] = ROBOT_SPECS[cfg.robot(names[0]).spec]
-            kw["mapping"] = cfg.mapping
         elif req.robots is not None:
             kw["n_robots"] = req.robots
         if req.object is not None:
