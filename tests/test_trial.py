@@ -182,23 +182,38 @@ def test_cli_demo_signal_ends_in_stop(tmp_path, sig):
     import signal
     import time
     import os
+    import json
     p = subprocess.Popen([sys.executable, "-m", "hil.cli", "demo", "--realtime", "--link", "pty",
-                          "--no-record", "--quiet", "--out", str(tmp_path)],
+                          "--quiet", "--max-time", "120", "--out", str(tmp_path)],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          env=dict(os.environ, PYTHONFAULTHANDLER="1"),
                          # started as a background job would be: SIGINT ignored
                          # (it must still stop the robots)
                          preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
-    time.sleep(3.0)
-    p.send_signal(getattr(signal, sig))
     try:
-        out, err = p.communicate(timeout=30)
-    except subprocess.TimeoutExpired:
-        # A hang is a failure; make it say where (faulthandler dumps every
-        # thread's stack on SIGABRT).
-        p.send_signal(signal.SIGABRT)
-        out, err = p.communicate(timeout=10)
-        pytest.fail(f"hil demo still running 30 s after {sig}; its threads:\n{err[-6000:]}")
+        # ready when the robots are driven: the trial's poses file has rows
+        # (a fixed delay lost the race on a loaded machine: the signal came
+        # before the demo had installed its handlers)
+        poses = tmp_path / "poses.csv"
+        deadline = time.monotonic() + 90
+        while not (poses.exists() and poses.read_text().count("\n") > 12):
+            if p.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"hil demo did not start driving robots (exit {p.poll()})")
+            time.sleep(0.1)
+        p.send_signal(getattr(signal, sig))
+        try:
+            out, err = p.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            # A hang is a failure; make it say where (faulthandler dumps every
+            # thread's stack on SIGABRT).
+            p.send_signal(signal.SIGABRT)
+            out, err = p.communicate(timeout=10)
+            pytest.fail(f"hil demo still running 30 s after {sig}; its threads:\n{err[-6000:]}")
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
     assert p.returncode == 130, err
-    assert "every robot was sent stop" in err
-    assert not (tmp_path / "summary.json").exists()
+    assert "every robot was sent stop" in err and "Traceback" not in err, err
+    s = json.loads((tmp_path / "summary.json").read_text())
+    assert s["ended_by"] == "interrupted", s
