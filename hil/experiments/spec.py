@@ -97,7 +97,6 @@ _BOUNDS: dict[tuple[str, str], tuple[float, float, bool, bool]] = {
     ("controller", "rho"): (0.0, 1.0, False, False),
     ("controller", "grad_saturation"): (0.0, 1e6, True, False),
     ("controller", "lost_energy"): (0.0, 1e9, False, False),
-    ("controller", "collinear_tol"): (0.0, 1e-3, False, True),     # GRFParams: [0, 1e-3)
     ("controller", "push_goal_margin_m"): (0.0, 1.0, False, False),
     ("controller", "collinear_tol"): (0.0, 1e-3, False, True),
     ("controller", "control_rate_hz"): (1.0, 50.0, False, False),
