@@ -114,6 +114,24 @@ def cmd_camera(args) -> int:
 
 
 # -------------------------------------------------------------------- arena
+def _live_frames(cfg, live: str, n: int, config_path) -> list:
+    """``n`` grey frames from ``--live SOURCE``, or (``--live`` alone) from the
+    lab file's ``pose_source.device`` (the camera the server tracks with)."""
+    from hil.calibration_jobs import _grab
+    if live == "":
+        dev = cfg.pose_source.device
+        if not dev:
+            raise CalibrationError(f"{config_path}: pose_source.device: no camera configured "
+                                   "(give --live SOURCE or --images)")
+        what = f"{config_path}: pose_source.device {dev!r}"
+    else:
+        dev, what = live, f"--live {live!r}"
+    try:
+        return _grab(int(dev) if dev.isdigit() else dev, n)
+    except ValueError as e:
+        raise CalibrationError(f"{what}: {str(e).split(': ', 1)[-1]}") from None
+
+
 def cmd_arena(args) -> int:
     from .arena import calibrate_floor_images, save_floor
     from .lab_config import check_arena, floor_markers, load_config, update_config
@@ -142,18 +160,21 @@ def cmd_arena(args) -> int:
         images = [cam.render({}) for _ in range(3)]
         intr = cam.intrinsics if not args.camera else _intrinsics(args.camera)
     else:
-        if not args.images:
-            raise CalibrationError("give --images FILES (or --virtual)")
+        if not args.images and args.live is None:
+            raise CalibrationError("give --images FILES, --live (the configured camera) or --virtual")
         cam_file = args.camera or (cfg.camera.intrinsics if cfg.camera else None)
         if not cam_file:
             raise CalibrationError("no camera intrinsics: give --camera FILE or run `hil calibrate camera` first")
         intr = _intrinsics(cam_file, "--camera" if args.camera else f"{args.config}: camera.intrinsics")
-        import cv2
-        files = _expand(args.images)
-        images = [cv2.imread(f, cv2.IMREAD_GRAYSCALE) for f in files]
-        unread = [f for f, im in zip(files, images) if im is None]
-        if unread:
-            raise CalibrationError(f"not an image (cannot be read): {', '.join(unread[:5])}")
+        if args.live is not None:
+            images = _live_frames(cfg, args.live, args.frames, args.config)
+        else:
+            import cv2
+            files = _expand(args.images)
+            images = [cv2.imread(f, cv2.IMREAD_GRAYSCALE) for f in files]
+            unread = [f for f, im in zip(files, images) if im is None]
+            if unread:
+                raise CalibrationError(f"not an image (cannot be read): {', '.join(unread[:5])}")
     result = calibrate_floor_images(images, markers, intr, dictionary, threshold_mm=args.threshold_mm)
     print(result.report())
     if args.virtual:
@@ -290,6 +311,9 @@ def add_calibrate_parser(sub) -> None:
     p.add_argument("--config", required=True, help="lab configuration YAML (arena section)")
     p.add_argument("--images", nargs="+", help="camera image(s) showing the floor markers")
     p.add_argument("--virtual", action="store_true", help="use a virtual-camera image of the configured arena")
+    p.add_argument("--live", nargs="?", const="", metavar="SOURCE",
+                   help="frames from a camera (index or URL); alone: the config's pose_source.device")
+    p.add_argument("--frames", type=number(1, 100, integer=True), default=3, help="live: frames to use")
     p.add_argument("--camera", help="intrinsics file (default: the config's camera.intrinsics)")
     p.add_argument("--out", default=str(DEFAULT_DIR / "floor.yaml"))
     p.add_argument("--threshold-mm", type=number(0, 1000, lo_open=True), default=5.0,

@@ -222,8 +222,7 @@ def check_arena(cfg: Mapping, min_floor_markers: int = 4) -> list[str]:
         goals = [("waypoint %d" % k, p) for k, p in enumerate(a["waypoints"])]
     elif a.get("goal") is not None:
         goals = [("goal", a["goal"])]
-    else:
-        problems.append("arena has neither goal nor waypoints")
+    # no goal is fine: the trial request names it (hil serve takes such a file)
     for name, g in goals:
         try:
             g = (float(g[0]), float(g[1]))

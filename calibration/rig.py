@@ -18,8 +18,10 @@ from __future__ import annotations
 
 import math
 import time
+import threading
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from hil.model import Arena, RobotSpec
@@ -209,6 +211,39 @@ class LiveRig(_TrackedRig):
         self.marker_height_m = marker_height_m
         self.object_outline = object_outline
         self._next = None
+        # A live camera is read in a thread that keeps only the newest frame:
+        # reading one buffered frame per tick would watch the robots through a
+        # queue of old frames (seconds behind on an MJPEG stream, stamped "now").
+        self._newest, self._used = None, -1
+        self._cond = threading.Condition()
+        self._reader = None
+        if not getattr(source, "is_file", True):
+            self._reader = threading.Thread(target=self._read_frames, name="camera-rig", daemon=True)
+            self._reader.start()
+
+    def _read_frames(self) -> None:
+        while True:
+            try:
+                item = self.source.read()
+            except (OSError, ValueError, cv2.error):
+                item = None
+            with self._cond:
+                self._newest = item if item is not None else self._newest
+                self._cond.notify_all()
+            if item is None:
+                return
+
+    def _next_image(self, timeout_s: float = 2.0):
+        if self._reader is None:
+            return self.source.read()
+        with self._cond:
+            self._cond.wait_for(lambda: (self._newest is not None and self._newest[1] != self._used)
+                                or not self._reader.is_alive(), timeout_s)
+            item = self._newest
+            if item is None or item[1] == self._used:
+                return None
+            self._used = item[1]
+            return item
 
     @staticmethod
     def candidate_registry(candidate_ids, floor_markers, side_m=0.045, height_m=0.05) -> MarkerRegistry:
@@ -220,7 +255,7 @@ class LiveRig(_TrackedRig):
         return reg
 
     def observe(self):
-        item = self.source.read()
+        item = self._next_image()
         if item is None:
             raise OSError("the camera delivered no frame")
         t, idx, image = item
@@ -243,3 +278,5 @@ class LiveRig(_TrackedRig):
         finally:
             self.group.close()
             self.source.close()
+            if self._reader is not None:
+                self._reader.join(2.0)

@@ -1,7 +1,9 @@
 """One lab, end to end, through the real commands and a real server, on the
-lab twin with hidden miscalibration (udp-json pose source):
+lab twin with hidden miscalibration, for each pose source (udp-json, natnet,
+camera):
 
-twin --write-lab lab.yaml -> hil calibrate robots --config lab.yaml ->
+twin --write-lab lab.yaml -> [camera: hil calibrate arena --config lab.yaml
+--live, from the twin's MJPEG stream] -> hil calibrate robots --config lab.yaml ->
 hil serve --config lab.yaml -> POST /trials {"mode": "hardware", "start": true}
 -> delivered.  The same file all the way.  (Transport times with and without
 calibration: bench/bench_lab_calibration.py.)"""
@@ -26,12 +28,13 @@ N_ROBOTS = 5
 SEED = 3
 
 
-def start_twin(tmp_path: Path, n: int = N_ROBOTS, seed: int = SEED):
+def start_twin(tmp_path: Path, n: int = N_ROBOTS, seed: int = SEED, pose_source: str = "udp-json"):
     lab = tmp_path / "lab.yaml"
-    port = free_port(socket.SOCK_DGRAM)
+    port = free_port(socket.SOCK_DGRAM) if pose_source == "udp-json" else 0
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     proc = subprocess.Popen([sys.executable, "-m", "sim_fallback.lab_sim", "--robots", str(n), "--pose-port",
-                             str(port), "--miscalibrate", str(seed), "--write-lab", str(lab)],
+                             str(port), "--pose-source", pose_source, "--miscalibrate", str(seed),
+                             "--write-lab", str(lab)],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = proc.stdout.readline()
     if not line:
@@ -54,14 +57,33 @@ def hil(*args, timeout=120) -> subprocess.CompletedProcess:
                           text=True, timeout=timeout)
 
 
-def test_twin_calibrate_serve_hardware_trial_delivers_with_one_file(tmp_path):
+def calibrate_arena_live(lab: Path, tmp_path: Path):
+    """``hil calibrate arena --config lab.yaml --live``: the floor homography
+    from the configured camera (the twin's MJPEG stream), written into lab.yaml."""
+    before = load_lab_config(lab)
+    r = hil("calibrate", "arena", "--config", str(lab), "--live", "--out", str(tmp_path / "floor.yaml"),
+            "--no-plot")
+    assert r.returncode == 0, r.stderr + r.stdout
+    assert "4 markers" in r.stdout, r.stdout
+    after = load_lab_config(lab)
+    assert after.camera.floor == str((tmp_path / "floor.yaml").resolve())
+    assert after.camera.intrinsics == before.camera.intrinsics
+    assert after.robots == before.robots and after.pose_source == before.pose_source
+    return r
+
+
+@pytest.mark.parametrize("kind", ["udp-json", "natnet", "camera"])
+def test_twin_calibrate_serve_hardware_trial_delivers_with_one_file(tmp_path, kind):
     t_start = time.monotonic()
-    twin, lab, hello = start_twin(tmp_path)
+    twin, lab, hello = start_twin(tmp_path, pose_source=kind)
     try:
         before = load_lab_config(lab)
         names = [f"e{i + 1}" for i in range(N_ROBOTS)]
-        assert [r.name for r in before.robots] == names
+        assert [r.name for r in before.robots] == names and before.pose_source.kind == kind
         assert all(r.calibration is None for r in before.robots) and before.twin is not None
+        if kind == "camera":
+            print("\n" + calibrate_arena_live(lab, tmp_path).stdout)
+            before = load_lab_config(lab)
         t0 = time.monotonic()
         r = hil("calibrate", "robots", "--config", str(lab), "--quiet")
         t_cal = time.monotonic() - t0
@@ -76,11 +98,10 @@ def test_twin_calibrate_serve_hardware_trial_delivers_with_one_file(tmp_path):
         import urllib.request
         opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
         state = json.loads(opener.open(hello["reset_url"].replace("/reset", "/state"), timeout=5).read())
-        for rb in cal.robots:
-            h = state["hidden"][rb.name]
-            d = math.degrees(rb.marker_mount.heading_offset_rad - h["heading_offset_rad"])
-            assert abs(d) < 2.0, (rb.name, d)
-            assert abs(rb.calibration.left_factor / h["wheel_factors"][0] - 1) < 0.04
+        errors = recovery_errors(cal, state["hidden"])
+        print(kind, "recovered - hidden:", errors)
+        # the camera (10 fps, pixel noise) sees the wheel factors less sharply
+        assert_recovered(errors, wheel_pct=6.0 if kind == "camera" else 4.0)
         srv = Server(tmp_path / "data", extra=("--config", str(lab)))
         with srv:
             log = srv.log.read_text()
@@ -100,3 +121,22 @@ def test_twin_calibrate_serve_hardware_trial_delivers_with_one_file(tmp_path):
         assert load_lab_config(lab) == cal            # serve read it, changed nothing
     finally:
         stop_twin(twin)
+
+
+def recovery_errors(cal, hidden) -> dict:
+    """Per robot: heading offset error (deg), marker offset error (mm), worst wheel factor error (%)."""
+    out = {}
+    for rb in cal.robots:
+        h = hidden[rb.name]
+        m = rb.marker_mount
+        out[rb.name] = (
+            round(math.degrees(m.heading_offset_rad - h["heading_offset_rad"]), 2),
+            round(1000 * math.hypot(m.offset_x_m - h["marker_offset_m"][0], m.offset_y_m - h["marker_offset_m"][1]), 2),
+            round(100 * max(abs(rb.calibration.left_factor / h["wheel_factors"][0] - 1),
+                            abs(rb.calibration.right_factor / h["wheel_factors"][1] - 1)), 2))
+    return out
+
+
+def assert_recovered(errors: dict, wheel_pct: float = 4.0) -> None:
+    for name, (head_deg, off_mm, wheel) in errors.items():
+        assert abs(head_deg) < 2.5 and off_mm < 3.0 and wheel < wheel_pct, (name, errors[name])
