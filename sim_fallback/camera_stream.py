@@ -158,7 +158,9 @@ class MjpegStream:
     def _serve_snapshot(self, h) -> None:
         self._count(1)
         try:
-            _, jpg = self._wait_frame(0)
+            with self._cond:
+                seq = self._seq
+            _, jpg = self._wait_frame(seq)
         finally:
             self._count(-1)
         if jpg is None:
@@ -176,7 +178,8 @@ class MjpegStream:
         h.send_header("Cache-Control", "no-cache")
         h.end_headers()
         self._count(1)
-        seq = 0
+        with self._cond:     # first frame: one rendered after this client came (the cached one
+            seq = self._seq  # may be from before a reset, while nobody watched)
         try:
             while not self._stop.is_set():
                 seq, jpg = self._wait_frame(seq)

@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+import urllib.request
 
 import numpy as np
 import yaml
@@ -130,3 +131,33 @@ def test_camera_rig_observes_the_newest_frame_not_a_buffered_one():
     finally:
         rig.close()
     assert cam.closed and not threading.active_count() > 50
+
+
+def test_mjpeg_stream_never_serves_a_frame_older_than_the_client():
+    """While nobody watches, the twin's stream renders nothing and keeps its
+    last frame; a new client (a trial opening the camera after a reset) must
+    get a frame rendered after it connected, not that stale one (a stale frame
+    showed the delivered object: the next trial "delivered" in 0.0 s)."""
+    import cv2
+    from sim_fallback.camera_stream import MjpegStream
+    level = {"v": 40}
+    with MjpegStream(lambda: np.full((120, 160), level["v"], np.uint8), fps=20) as st:
+        cap = cv2.VideoCapture(st.url, cv2.CAP_FFMPEG)
+        assert cap.isOpened()
+        ok, img = cap.read()
+        assert ok and abs(float(img.mean()) - 40) < 3
+        cap.release()
+        deadline = time.monotonic() + 5
+        while st.clients and time.monotonic() < deadline:
+            time.sleep(0.02)
+        time.sleep(0.2)
+        level["v"] = 200                      # the world changed while nobody watched
+        cap = cv2.VideoCapture(st.url, cv2.CAP_FFMPEG)
+        try:
+            ok, img = cap.read()
+            assert ok and abs(float(img.mean()) - 200) < 3, img.mean()
+        finally:
+            cap.release()
+        with urllib.request.urlopen(f"http://127.0.0.1:{st.port}/snapshot.jpg", timeout=5) as r:
+            pass
+    assert r.status == 200
