@@ -90,7 +90,12 @@ def main() -> int:
         ok = [t for t in times if t is not None]
         means[label] = statistics.mean(ok) if ok else float("inf")
         print(f"{label:14s} {len(ok):>4d}/{len(times):<4d} {means[label]:17.1f}")
-    good = all(t is not None for t in out["calibrated"]) and means["calibrated"] < means["uncalibrated"]
+    # a trial "delivered" within 1 s started at the goal (a stale pose after the reset): not a delivery
+    suspect = [t for ts in out.values() for t in ts if t is not None and t < 1.0]
+    if suspect:
+        print(f"{len(suspect)} trial(s) delivered in under 1 s: the trial saw the object at the goal at its start")
+    good = (all(t is not None for t in out["calibrated"]) and not suspect
+            and means["calibrated"] < means["uncalibrated"])
     print("goal (calibrated trials deliver, faster than uncalibrated):", "met" if good else "MISSED")
     return 0 if good else 1
 
