@@ -159,6 +159,29 @@ def read_token(token_file: str | None = None) -> str | None:
 
 
 # --------------------------------------------------------------------- app
+async def _receive(request: Request, d, name: str, max_bytes: int, what: str):
+    """Stream a request body into a unique temp file in ``d`` (413 past ``max_bytes``,
+    422 when empty; the temp file is removed on any error).  Returns (temp path, size)."""
+    import uuid
+    d.mkdir(parents=True, exist_ok=True)
+    tmp = d / f".{name}.{uuid.uuid4().hex}.part"
+    size = 0
+    try:
+        with open(tmp, "wb") as f:
+            async for chunk in request.stream():
+                size += len(chunk)
+                if size > max_bytes:
+                    raise HTTPException(413, f"{what} over {max_bytes} bytes")
+                f.write(chunk)
+        if size == 0:
+            raise HTTPException(422, "empty upload")
+    except BaseException:
+        if tmp.exists():
+            tmp.unlink()
+        raise
+    return tmp, size
+
+
 def create_app(settings: ServerSettings) -> FastAPI:
     access_log = AccessLog(settings.data_dir / "access.log" if settings.access_log else None)
     store = Store(settings.data_dir / "trials.sqlite")
@@ -379,19 +402,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
         if not image_re.fullmatch(name) or "\n" in name:
             raise HTTPException(422, "name: letters, digits, _ and - then .png/.jpg/.jpeg/.bmp/.tif/.tiff")
         d = settings.data_dir / IMAGES_DIR
-        d.mkdir(parents=True, exist_ok=True)
-        import uuid
-        tmp = d / f".{name}.{uuid.uuid4().hex}.part"
-        size = 0
+        tmp, size = await _receive(request, d, name, MAX_IMAGE_BYTES, "image")
         try:
-            with open(tmp, "wb") as f:
-                async for chunk in request.stream():
-                    size += len(chunk)
-                    if size > MAX_IMAGE_BYTES:
-                        raise HTTPException(413, f"image over {MAX_IMAGE_BYTES} bytes")
-                    f.write(chunk)
-            if size == 0:
-                raise HTTPException(422, "empty upload")
             os.replace(tmp, d / name)
         finally:
             if tmp.exists():
@@ -516,19 +528,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
         if not name_re.fullmatch(name):
             raise HTTPException(422, "name: letters, digits, _ and - then .csv")
         d = manager.uploads_dir()
-        d.mkdir(parents=True, exist_ok=True)
-        import uuid
-        tmp = d / f".{name}.{uuid.uuid4().hex}.part"
-        size = 0
+        tmp, size = await _receive(request, d, name, MAX_UPLOAD_BYTES, "upload")
         try:
-            with open(tmp, "wb") as f:
-                async for chunk in request.stream():
-                    size += len(chunk)
-                    if size > MAX_UPLOAD_BYTES:
-                        raise HTTPException(413, f"upload over {MAX_UPLOAD_BYTES} bytes")
-                    f.write(chunk)
-            if size == 0:
-                raise HTTPException(422, "empty upload")
             try:
                 from .sources.motive_csv import MotiveCsvSource
                 with MotiveCsvSource(str(tmp)) as s:
