@@ -1,7 +1,7 @@
 """The whole set of the paper's experiments, as a user runs them: one
 ``hil experiment NAME --runs R --workers W --out OUT/NAME`` per experiment, in
 a row.  Prints each experiment's wall time and simulated seconds per wall
-second, the total, and exits 1 when the total misses the goal (<= 60 min for
+second, the total, and exits 1 when the total misses the goal (<= 20 min for
 30 runs each on this 2-core machine).
 
     python bench/bench_sweep.py --out out/sweep                  # 30 runs each, all cores
@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 EXPERIMENTS = ["real-robot", "scalability", "adaptability", "waypoints", "robustness"]
-GOAL_S_FOR_30 = 3600.0
+GOAL_S_FOR_30 = 1200.0  # issue 15: the whole set, 30 runs each, 2 workers, <= 20 min
 
 
 def sim_seconds(folder: Path) -> tuple[float, int]:

@@ -95,6 +95,33 @@ def _saturate(x, y, bound, mode):
     return x * scale, y * scale
 
 @_jit
+def _mh_output(i, u, sx, sy, threshold, keep, push_out, idx, out, vmax, sat_mode):
+    """Robot i's Metropolis-Hastings scan over its sample energies u (accept
+    when dE < -T log u, the threshold row holding -T log u) and its output:
+    the saturated mean of the kept chain, the chain's push fraction and the
+    energy of the last kept sample (both kernels share it)."""
+    n_s = u.shape[0]
+    cur = 0
+    cur_e = u[0]
+    idx[0] = 0
+    for k in range(1, n_s):
+        if u[k] < cur_e + threshold[i, k - 1]:
+            cur = k
+            cur_e = u[k]
+        idx[k] = cur
+    mx, my, pc = 0.0, 0.0, 0
+    for k in range(keep, n_s):
+        mx += sx[idx[k]]
+        my += sy[idx[k]]
+        if push_out[i, idx[k]]:
+            pc += 1
+    n_kept = n_s - keep
+    out[i, 0], out[i, 1] = _saturate(mx / n_kept, my / n_kept, vmax, sat_mode)
+    out[i, 2] = pc / n_kept
+    out[i, 3] = u[idx[n_s - 1]]
+
+
+@_jit
 def choose_kernel(pos, cos_h, sin_h, obj_pts, obj_hit, obs_pts, obs_hit, nb, nb_vel, goal, centre,
                   current, noise, threshold, fparams, iparams, u_out, push_out, out):
     """Energies of every robot's 61 samples, the Metropolis-Hastings scan
@@ -295,26 +322,7 @@ def choose_kernel(pos, cos_h, sin_h, obj_pts, obj_hit, obs_pts, obs_hit, nb, nb_
                 u_nb = nb_u[s] + 0.5 * (vrx * vrx + vry * vry + 1e-9) * m_g + 0.5 * keep_speed[s] * m_g
             u[s] = u[s] + u_nb
             u_out[i, s] = u[s]
-        # --- Metropolis-Hastings scan: accept when dE < -T log u
-        cur = 0
-        cur_e = u[0]
-        idx[0] = 0
-        for k in range(1, n_s):
-            if u[k] < cur_e + threshold[i, k - 1]:
-                cur = k
-                cur_e = u[k]
-            idx[k] = cur
-        # --- output: mean of the kept chain, saturated
-        mx, my, pc = 0.0, 0.0, 0
-        for k in range(keep, n_s):
-            mx += sx[idx[k]]
-            my += sy[idx[k]]
-            if push_out[i, idx[k]]:
-                pc += 1
-        n_kept = n_s - keep
-        out[i, 0], out[i, 1] = _saturate(mx / n_kept, my / n_kept, vmax, sat_mode)
-        out[i, 2] = pc / n_kept
-        out[i, 3] = u[idx[n_s - 1]]
+        _mh_output(i, u, sx, sy, threshold, keep, push_out, idx, out, vmax, sat_mode)
 
 
 @_jit
@@ -488,22 +496,4 @@ def choose_kernel_real(pos, cos_h, sin_h, obj_dirs, obs_dirs, obj_segs, obs_segs
                 ust = ust + (0.5 * (vrx * vrx + vry * vry + 1e-9) * mg + 0.5 * mg * keep_speed)
             u[s] = us + ut + ust
             u_out[i, s] = u[s]
-        # --- Metropolis-Hastings scan: accept when dE < -T log u
-        cur = 0
-        cur_e = u[0]
-        idx[0] = 0
-        for k in range(1, n_s):
-            if u[k] < cur_e + threshold[i, k - 1]:
-                cur = k
-                cur_e = u[k]
-            idx[k] = cur
-        mx, my, pc = 0.0, 0.0, 0
-        for k in range(keep, n_s):
-            mx += sx[idx[k]]
-            my += sy[idx[k]]
-            if push_out[i, idx[k]]:
-                pc += 1
-        n_kept = n_s - keep
-        out[i, 0], out[i, 1] = _saturate(mx / n_kept, my / n_kept, vmax, sat_mode)
-        out[i, 2] = pc / n_kept
-        out[i, 3] = u[idx[n_s - 1]]
+        _mh_output(i, u, sx, sy, threshold, keep, push_out, idx, out, vmax, sat_mode)

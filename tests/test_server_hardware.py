@@ -2,7 +2,6 @@
 UDP): e-stop latency, one hardware trial at a time, SIGKILL and recovery."""
 from __future__ import annotations
 
-import json
 import sqlite3
 import threading
 import time
@@ -11,17 +10,15 @@ import pytest
 from websockets.sync.client import connect
 
 from sim_fallback.lab_sim import LabSim
-from test_server_util import (Server, csv_rows, free_port, lab_world, recv_json, robots_moving, trial_state,
+from test_server_util import (Server, csv_rows, free_port, lab_twin, lab_world, recv_json, robots_moving, trial_state,
                               wait_ended, wait_for, ws_url)
 import socket
 
 
 @pytest.fixture
-def lab(tmp_path):
-    port = free_port(socket.SOCK_DGRAM)
-    sim = LabSim(lab_world(3, port)).start()
-    yield sim, sim.lab_config(pose_port=port)
-    sim.close()
+def lab():
+    with lab_twin(3) as twin:
+        yield twin
 
 
 def test_hardware_trial_estop_within_one_tick_and_second_refused(lab, tmp_path):

@@ -10,10 +10,9 @@ import subprocess
 import sys
 import time
 
-import httpx
 import pytest
 
-from test_server_util import ROOT, Server, free_port, lab_world, robots_moving, trial_state, wait_for
+from test_server_util import ROOT, Server, free_port, lab_twin, robots_moving, trial_state, wait_for
 
 TOKEN = "tok-5f1e0c2a9b7d-secret"
 EVIL = "rebind.attacker.example"
@@ -22,7 +21,7 @@ EVIL = "rebind.attacker.example"
 def ws_handshake(port: int, host: str, origin: str | None = None, extra: dict | None = None) -> int:
     """Raw WebSocket opening handshake; returns the HTTP status (101 = accepted)."""
     key = base64.b64encode(os.urandom(16)).decode()
-    lines = [f"GET /ws HTTP/1.1", f"Host: {host}", "Upgrade: websocket", "Connection: Upgrade",
+    lines = ["GET /ws HTTP/1.1", f"Host: {host}", "Upgrade: websocket", "Connection: Upgrade",
              f"Sec-WebSocket-Key: {key}", "Sec-WebSocket-Version: 13"]
     if origin:
         lines.append(f"Origin: {origin}")
@@ -136,12 +135,9 @@ def test_access_log_names_who_what_when_and_never_the_token(tmp_path):
 
 
 @pytest.fixture
-def lab(tmp_path):
-    from sim_fallback.lab_sim import LabSim
-    port = free_port(socket.SOCK_DGRAM)
-    sim = LabSim(lab_world(3, port)).start()
-    yield sim, sim.lab_config(pose_port=port)
-    sim.close()
+def lab():
+    with lab_twin(3) as twin:
+        yield twin
 
 
 def test_second_server_on_the_same_folder_touches_nothing(lab, tmp_path):

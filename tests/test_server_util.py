@@ -8,6 +8,7 @@ import socket
 import subprocess
 import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import httpx
@@ -116,6 +117,19 @@ def csv_rows(path_or_text) -> int:
 def lab_world(n_robots: int, pose_port: int) -> dict:
     from sim_fallback.lab_sim import default_world
     return default_world(n_robots, pose_port)
+
+
+@contextmanager
+def lab_twin(n_robots: int = 3):
+    """The lab twin with n robots on ptys and poses over loopback UDP, running;
+    yields (twin, its lab configuration as a dict) and closes it after."""
+    from sim_fallback.lab_sim import LabSim
+    port = free_port(socket.SOCK_DGRAM)
+    sim = LabSim(lab_world(n_robots, port)).start()
+    try:
+        yield sim, sim.lab_config(pose_port=port)
+    finally:
+        sim.close()
 
 
 def ws_url(server: Server, trial: int | None = None) -> str:
