@@ -325,10 +325,57 @@ async function refreshRecordings(pick) {
   } catch (e) { /* none yet */ }
 }
 
+// The replay's body map as the user gives it (YAML or JSON text; empty: null).
+// JSON, a YAML flow mapping ({Robot1: r0, Box: object}) or "name: role" lines
+// (# comments, quotes); anything else is an Error naming the line.
+function parseBodyMap(text) {
+  const src = (text || "").replace(/^\uFEFF/, "").trim();
+  if (!src) return null;
+  const unq = (v) => { v = v.trim(); const q = v[0]; return (q === '"' || q === "'") && v.endsWith(q) && v.length > 1 ? v.slice(1, -1) : v; };
+  let map;
+  try { map = JSON.parse(src); } catch (e) { map = undefined; }
+  if (map === undefined) {
+    map = {};
+    let body = src;
+    const flow = body.startsWith("{") && body.endsWith("}");
+    const items = flow ? body.slice(1, -1).split(",") : body.split(/\r?\n/);
+    items.forEach((raw, i) => {
+      const line = raw.replace(/\s+#.*$|^#.*$/, "").trim();
+      if (!line || line === "---") return;
+      const m = line.match(/^("[^"]*"|'[^']*'|[^:]+?)\s*:\s*(.+)$/);
+      if (!m) throw new Error(`body map ${flow ? "entry" : "line"} ${i + 1}: "${line}" is not "recorded body: role"`);
+      const k = unq(m[1]);
+      if (Object.prototype.hasOwnProperty.call(map, k)) throw new Error(`body map: "${k}" given twice`);
+      map[k] = unq(m[2]);
+    });
+  }
+  if (map === null || typeof map !== "object" || Array.isArray(map)) throw new Error("body map: give a mapping of recorded body → robot name or object");
+  const keys = Object.keys(map);
+  if (!keys.length) throw new Error("body map: empty");
+  for (const k of keys) {
+    if (typeof map[k] !== "string" || !map[k]) throw new Error(`body map: "${k}" must map to a robot name or object`);
+  }
+  return map;
+}
+
 async function showBodyMap() {
   const box = $("body-map");
   try {
     let bodies = null, robots = [];
+    let given = null;
+    try { given = parseBodyMap($("body-map-text").value); } catch (e) { box.textContent = e.message; box.dataset.error = "1"; return; }
+    delete box.dataset.error;
+    if (given) {
+      box.textContent = "";
+      const h = document.createElement("div"); h.textContent = "body map given (rigid body → role):"; box.appendChild(h);
+      for (const [b, role] of Object.entries(given)) {
+        const d = document.createElement("div"); d.dataset.body = b;
+        d.textContent = role === "object" ? `${b} → the object` : `${b} → robot ${role}`;
+        box.appendChild(d);
+      }
+      if (!Object.values(given).includes("object")) { const d = document.createElement("div"); d.className = "warn"; d.textContent = "no body mapped to 'object': the server will refuse it"; box.appendChild(d); }
+      return;
+    }
     if ($("replay-kind").value === "recording") {
       if (!$("recording").value) { box.textContent = "no uploaded recording: upload a Motive CSV"; return; }
       const info = await getJSON(`/recordings/${encodeURIComponent($("recording").value)}`);
@@ -348,7 +395,7 @@ async function showBodyMap() {
       d.textContent = b === "object" ? `${b} → the object` : `${b} → robot ${robots.indexOf(b)}`;
       box.appendChild(d);
     }
-    if (!bodies.includes("object")) { const d = document.createElement("div"); d.className = "warn"; d.textContent = "no 'object' body: this recording cannot be replayed"; box.appendChild(d); }
+    if (!bodies.includes("object")) { const d = document.createElement("div"); d.className = "warn"; d.textContent = "no 'object' body: give a body map below saying which body is the object"; box.appendChild(d); }
   } catch (e) { box.textContent = String(e.message || e); }
 }
 
@@ -403,6 +450,8 @@ function trialRequest() {
   if (mode === "replay") {
     if ($("replay-kind").value === "recording") req.recording = $("recording").value;
     else req.replay_of = +$("replay-of").value;
+    const map = parseBodyMap($("body-map-text").value);     // throws with the line at fault
+    if (map) req.body_map = map;
   }
   req.live_rerun = $("live-rerun-on").checked;
   return req;
@@ -431,8 +480,18 @@ async function init() {
     $("message").textContent = `uploaded ${r.name}: ${r.rigid_bodies.length} rigid bodies`;
     await refreshRecordings(r.name); showBodyMap();
   };
+  $("body-map-text").oninput = showBodyMap;
+  $("body-map-file").onchange = async () => {
+    const f = $("body-map-file").files[0];
+    if (!f) return;
+    if (f.size > 1 << 20) { $("message").textContent = `${f.name}: over 1 MiB; not a body map`; return; }
+    $("body-map-text").value = await f.text();
+    showBodyMap();
+  };
   $("start").onclick = async () => {
-    const r = await api("POST", "/trials", trialRequest());
+    let req;
+    try { req = trialRequest(); } catch (e) { $("message").textContent = e.message; return; }
+    const r = await api("POST", "/trials", req);
     view.trial = r.id; refreshTrials(); switchView("live");
   };
   $("stop").onclick = () => view.trial && api("POST", `/trials/${view.trial}/stop`);
