@@ -3,47 +3,45 @@ live rerun stream (with a viewer connected) add to a hardware trial's tick
 jitter.
 
 The lab twin (virtual e-pucks on ptys, poses over loopback UDP) and
-``hil serve`` run as processes on 127.0.0.1.  Hardware trials at 10 Hz run
-in turns, ``--rounds`` times each:
+``hil serve`` run as processes on 127.0.0.1 (``lab_server.LabServer``).
+Hardware trials at 10 Hz alternate in one run, ``--rounds`` pairs, the order
+swapped every round (without, with, with, without, ...):
 
 * **without**: ``live_rerun: false``, no WebSocket client;
-* **with**: ``live_rerun: true``, a ``/ws?health=1`` client reading every
-  message, and rerun's viewer binary (``rerun --save``, analytics off)
+* **with** (``--parts``, default all three): ``ws``: a ``/ws?health=1`` client
+  reading every message, as the status page; ``stream``: ``live_rerun: true``;
+  ``viewer``: rerun's viewer binary (``rerun --save``, analytics off)
   connected to the live stream.
 
-Tick jitter = lateness of each tick start against its 10 Hz deadline (the
-trial's WallClock).  Target: p99 (all ticks of a kind pooled) with <= p99
-without + 1 ms.  Exit status 1 if missed.
+Tick jitter = lateness of each tick start against its 10 Hz deadline, read
+from each recorded tick (tick k starts at k x 0.1 s on the trial's
+WallClock); the first ``--warmup-s`` of every trial (links, viewer start-up)
+are left out of both kinds alike.  Figure: the median over a kind's trials of
+each trial's p99 (also the p99 of all its ticks pooled).  Target: with <=
+without + ``--budget-ms`` (1 ms).  Exit status 1 if missed.  The load
+average is printed beside each trial: the figures mean little on a loaded
+machine without it.
 
-    python bench/bench_live_view_jitter.py [--seconds 20] [--rounds 2]
+    python bench/bench_live_view_jitter.py [--seconds 15] [--rounds 4] [--parts ws,stream,viewer]
 """
 from __future__ import annotations
 
 import argparse
 import json
 import os
-import signal
-import socket
 import subprocess
 import sys
-import tempfile
 import threading
 import time
-from pathlib import Path
 
-import httpx
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+from lab_server import LabServer, free_port, load_average, proc_cpu_s
+
+PARTS = ("ws", "stream", "viewer")
 
 
-def free_port(kind=socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def viewer_env(tmp: Path) -> dict:
+def viewer_env(tmp) -> dict:
     cfg = tmp / "xdg-config" / "rerun"
     cfg.mkdir(parents=True, exist_ok=True)
     (cfg / "analytics.json").write_text(json.dumps({
@@ -64,119 +62,102 @@ def ws_reader(url: str, stop: threading.Event, counts: dict) -> None:
             counts[m.get("type")] = counts.get(m.get("type"), 0) + 1
 
 
-def one_trial(c: httpx.Client, port: int, tmp: Path, seconds: float, live: bool, k: int) -> tuple[dict, dict]:
+def one_trial(lab: LabServer, seconds: float, parts: set, k: int, warmup_s: float) -> dict:
     stop = threading.Event()
     counts: dict = {}
     reader = viewer = None
-    if live:
-        reader = threading.Thread(target=ws_reader, args=(f"ws://127.0.0.1:{port}/ws?health=1", stop, counts),
-                                  daemon=True)
+    if "ws" in parts:
+        reader = threading.Thread(target=ws_reader, args=(f"ws://127.0.0.1:{lab.http_port}/ws?health=1", stop,
+                                                          counts), daemon=True)
         reader.start()
-    print(f"trial {k}: live={live}", file=sys.stderr, flush=True)
+    load0 = load_average()
     # goals alternate sides so the twin's object (which stays where a trial left it) is never delivered
-    goal = [0.65, 0.3] if k % 2 == 0 else [-0.65, -0.3]
-    tid = c.post("/trials", json={"mode": "hardware", "goal": goal, "max_time_s": 600,
-                                  "live_rerun": live, "start": True}).json()["id"]
-    while (st := c.get(f"/trials/{tid}").json())["state"] != "running":
-        if st["state"] in ("failed", "stopped"):
-            raise RuntimeError(f"trial {tid} {st['state']}: {st['error']}")
-        time.sleep(0.05)
-    if live:
-        url = st["live_rerun_url"]
+    st = lab.start_hardware([0.65, 0.3] if k % 2 == 0 else [-0.65, -0.3], live_rerun="stream" in parts)
+    tid = st["id"]
+    saved = lab.tmp / f"viewer-{k}.rrd"
+    if "viewer" in parts:
         viewer = subprocess.Popen([sys.executable, "-m", "rerun_cli", "--bind", "127.0.0.1", "--port",
-                                   str(free_port()), "--save", str(tmp / f"viewer-{k}.rrd"), url],
-                                  env=viewer_env(tmp), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                   str(free_port()), "--save", str(saved), st["live_rerun_url"]],
+                                  env=viewer_env(lab.tmp), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    cpu0, t0 = lab.server_cpu_s(), time.monotonic()
     time.sleep(seconds)
-    c.post(f"/trials/{tid}/stop")
-    while (st := c.get(f"/trials/{tid}").json())["state"] in ("starting", "running"):
-        time.sleep(0.05)
+    counts["server_cpu_pct"] = round(100 * (lab.server_cpu_s() - cpu0) / (time.monotonic() - t0), 1)
+    if viewer is not None and viewer.poll() is None:
+        counts["viewer_cpu_pct"] = round(100 * proc_cpu_s(viewer.pid, children=True) / (time.monotonic() - t0), 1)
+    st = lab.stop(tid)
     stop.set()
     if viewer is not None:
         try:
             viewer.wait(10)
         except subprocess.TimeoutExpired:
             viewer.kill()
-        counts["viewer_rrd_bytes"] = (tmp / f"viewer-{k}.rrd").stat().st_size if (tmp / f"viewer-{k}.rrd").exists() else 0
+        counts["viewer_rrd_bytes"] = saved.stat().st_size if saved.exists() else 0
     if reader is not None:
         reader.join(2)
-    return st["summary"]["tick_jitter"], counts
+    late = lab.tick_lateness_ms(tid)
+    steady = late[int(warmup_s * 10):]
+    whole = ((st.get("summary") or {}).get("tick_jitter") or {}).get("p99_ms")
+    worst = sorted(range(late.size), key=lambda i: -late[i])[:4]
+    counts["worst_ticks_ms"] = {int(i): round(float(late[i]), 1) for i in sorted(worst)}
+    return {"trial": tid, "ticks": int(steady.size), "late_ms": steady, "state": st["state"],
+            "error": st.get("error"),
+            "p99_ms": float(np.percentile(steady, 99)) if steady.size else float("nan"),
+            "p99_ms_whole_trial": float("nan") if whole is None else whole,
+            "load": f"{load0} -> {load_average()}", "counts": counts}
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seconds", type=float, default=20.0, help="per trial")
-    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--seconds", type=float, default=15.0, help="per trial")
+    ap.add_argument("--rounds", type=int, default=4, help="pairs of trials (without + with)")
     ap.add_argument("--robots", type=int, default=5)
+    ap.add_argument("--parts", default=",".join(PARTS), help="what 'with' adds: ws, stream, viewer")
+    ap.add_argument("--warmup-s", type=float, default=3.0, help="left out at the start of every trial")
     ap.add_argument("--budget-ms", type=float, default=1.0)
     args = ap.parse_args()
-    if not (0 < args.seconds <= 120 and 1 <= args.rounds <= 5):
-        ap.error("seconds in (0, 120], rounds in [1, 5]")
-    tmp = Path(tempfile.mkdtemp(prefix="bench-live-"))
-    pose_port, http_port = free_port(socket.SOCK_DGRAM), free_port()
-    lab_yaml = tmp / "lab.yaml"
-    procs = []
-    try:
-        sim = subprocess.Popen([sys.executable, "-m", "sim_fallback.lab_sim", "--robots", str(args.robots),
-                                "--pose-port", str(pose_port), "--write-lab", str(lab_yaml)],
-                               cwd=ROOT, stdout=subprocess.PIPE, text=True)
-        procs.append(sim)
-        json.loads(sim.stdout.readline())
-        srv = subprocess.Popen([sys.executable, "-m", "hil.cli", "serve", "--port", str(http_port),
-                                "--data", str(tmp / "data"), "--config", str(lab_yaml)], cwd=ROOT)
-        procs.append(srv)
-        c = httpx.Client(base_url=f"http://127.0.0.1:{http_port}", timeout=10.0)
-        for _ in range(300):
-            try:
-                if c.get("/api").status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.1)
-        # the lab twin's robots drift between trials: each trial starts where the last ended,
-        # which is fine for timing (nothing here depends on the transport)
-        res = {"without": [], "with": []}
-        counts = {}
+    parts = set(p for p in args.parts.split(",") if p)
+    if not (0 < args.seconds <= 120 and 1 <= args.rounds <= 10 and 0 <= args.warmup_s < args.seconds):
+        ap.error("seconds in (0, 120], rounds in [1, 10], warmup-s in [0, seconds)")
+    if not parts or not parts <= set(PARTS) or ("viewer" in parts and "stream" not in parts):
+        ap.error(f"--parts: some of {', '.join(PARTS)} (viewer needs stream)")
+    res: dict = {"without": [], "with": []}
+    with LabServer(args.robots, prefix="bench-live-") as lab:
         k = 0
-        for _ in range(args.rounds):
-            for kind in ("without", "with"):
-                jit, cnt = one_trial(c, http_port, tmp, args.seconds, kind == "with", k)
+        for r in range(args.rounds):
+            for kind in (("without", "with") if r % 2 == 0 else ("with", "without")):
+                one = one_trial(lab, args.seconds, parts if kind == "with" else set(), k, args.warmup_s)
                 k += 1
-                print(f"  {kind}: {jit}", file=sys.stderr, flush=True)
-                if jit["n"] < 0.8 * args.seconds * 10:
-                    print(f"  (trial {k - 1} ended early, {jit['n']} ticks: not counted)", file=sys.stderr)
+                print(f"trial {one['trial']} {kind}: p99 {one['p99_ms']:.2f} ms over {one['ticks']} ticks "
+                      f"(whole trial {one['p99_ms_whole_trial']:.2f} ms), load {one['load']} {one['counts']}",
+                      file=sys.stderr, flush=True)
+                if one["ticks"] < 0.8 * (args.seconds - args.warmup_s) * 10:
+                    print(f"  (ended early, {one['state']} {one['error'] or ''}: not counted)", file=sys.stderr)
                     continue
-                res[kind].append(jit)
-                if kind == "with":
-                    counts = cnt
-        out = {}
-        if not res["with"] or not res["without"]:
-            print("no complete trial of one kind", file=sys.stderr)
-            return 1
-        for kind, js in res.items():
-            # the trials report percentiles, not samples: the median trial's p99 (and the worst)
-            out[kind] = {"trials": len(js), "ticks": sum(j["n"] for j in js),
-                         "p50_ms": round(float(np.median([j["p50_ms"] for j in js])), 3),
-                         "p99_ms_worst_trial": round(max(j["p99_ms"] for j in js), 3),
-                         "p99_ms_median_trial": round(float(np.median([j["p99_ms"] for j in js])), 3),
-                         "max_ms": round(max(j["max_ms"] for j in js), 3),
-                         "p99_ms_each": [round(j["p99_ms"], 3) for j in js]}
-        added = out["with"]["p99_ms_median_trial"] - out["without"]["p99_ms_median_trial"]
-        out["added_p99_ms"] = round(added, 3)
-        out["ws_messages_last_trial"] = counts
-        out["robots"] = args.robots
-        print(json.dumps(out))
-        ok = added <= args.budget_ms
-        print(f"tick jitter p99 without {out['without']['p99_ms_median_trial']:.3f} ms, with WebSocket + live "
-              f"rerun viewer {out['with']['p99_ms_median_trial']:.3f} ms: +{added:.3f} ms "
-              f"(budget {args.budget_ms} ms): {'OK' if ok else 'MISSED'}")
-        return 0 if ok else 1
-    finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
+                res[kind].append(one)
+    if not res["with"] or not res["without"]:
+        print("no complete trial of one kind", file=sys.stderr)
+        return 1
+    out = {"parts": sorted(parts), "robots": args.robots, "seconds": args.seconds, "warmup_s": args.warmup_s}
+    for kind, ts in res.items():
+        pooled = np.concatenate([t["late_ms"] for t in ts])
+        out[kind] = {"trials": len(ts), "ticks": int(pooled.size),
+                     "p99_ms_median_trial": round(float(np.median([t["p99_ms"] for t in ts])), 3),
+                     "p99_ms_pooled": round(float(np.percentile(pooled, 99)), 3),
+                     "p50_ms_pooled": round(float(np.percentile(pooled, 50)), 3),
+                     "max_ms": round(float(pooled.max()), 3),
+                     "p99_ms_each": [round(t["p99_ms"], 3) for t in ts],
+                     "load_each": [t["load"] for t in ts]}
+    added = out["with"]["p99_ms_median_trial"] - out["without"]["p99_ms_median_trial"]
+    out["added_p99_ms"] = round(added, 3)
+    out["added_p99_ms_pooled"] = round(out["with"]["p99_ms_pooled"] - out["without"]["p99_ms_pooled"], 3)
+    out["last_with_trial_counts"] = res["with"][-1]["counts"]
+    print(json.dumps(out))
+    ok = added <= args.budget_ms
+    print(f"tick jitter p99 (median of trials) without {out['without']['p99_ms_median_trial']:.3f} ms, with "
+          f"{'+'.join(sorted(parts))} {out['with']['p99_ms_median_trial']:.3f} ms: {added:+.3f} ms "
+          f"(pooled {out['added_p99_ms_pooled']:+.3f} ms; budget {args.budget_ms} ms; load average now "
+          f"{load_average()}): {'OK' if ok else 'MISSED'}")
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

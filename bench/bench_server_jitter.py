@@ -1,10 +1,11 @@
 """Bench: a hardware-mode trial's tick jitter while the server answers status requests.
 
 Starts the lab simulator (virtual e-pucks on ptys, poses over loopback UDP)
-and ``hil serve`` as processes on 127.0.0.1, runs a hardware trial at 10 Hz,
-and hits ``GET /trials/{id}`` at ``--rate`` requests per second for
-``--seconds`` (bounded: at most rate x seconds requests, loopback only).
-Optionally a fallback trial (simulated time, its own process) runs beside it.
+and ``hil serve`` as processes on 127.0.0.1 (``lab_server.LabServer``), runs
+a hardware trial at 10 Hz, and hits ``GET /trials/{id}`` at ``--rate``
+requests per second for ``--seconds`` (bounded: at most rate x seconds
+requests, loopback only).  Optionally a fallback trial (simulated time, its
+own process) runs beside it.
 
 Target: tick jitter p99 <= 10 ms (lateness of each tick start against its
 10 Hz deadline, measured by the trial's WallClock).  Exit status 1 if missed.
@@ -15,24 +16,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import signal
-import socket
-import subprocess
 import sys
-import tempfile
 import time
-from pathlib import Path
 
-import httpx
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port(kind=socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from lab_server import LabServer, load_average
 
 
 def main() -> int:
@@ -45,35 +32,14 @@ def main() -> int:
     args = ap.parse_args()
     if not (0 < args.rate <= 500 and 0 < args.seconds <= 120):
         ap.error("rate must be in (0, 500] and seconds in (0, 120]")
-    tmp = Path(tempfile.mkdtemp(prefix="bench-server-"))
-    pose_port, http_port = free_port(socket.SOCK_DGRAM), free_port()
-    lab_yaml = tmp / "lab.yaml"
-    procs = []
-    try:
-        sim = subprocess.Popen([sys.executable, "-m", "sim_fallback.lab_sim", "--robots", str(args.robots),
-                                "--pose-port", str(pose_port), "--write-lab", str(lab_yaml)],
-                               cwd=ROOT, stdout=subprocess.PIPE, text=True)
-        procs.append(sim)
-        ports = json.loads(sim.stdout.readline())["ports"]
-        srv = subprocess.Popen([sys.executable, "-m", "hil.cli", "serve", "--port", str(http_port),
-                                "--data", str(tmp / "data"), "--config", str(lab_yaml)], cwd=ROOT)
-        procs.append(srv)
-        url = f"http://127.0.0.1:{http_port}"
-        c = httpx.Client(base_url=url, timeout=5.0)
-        for _ in range(300):
-            try:
-                if c.get("/api").status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.1)
-        tid = c.post("/trials", json={"mode": "hardware", "goal": [0.65, 0.0], "max_time_s": 600,
-                                      "start": True}).json()["id"]
-        while c.get(f"/trials/{tid}").json()["state"] != "running":
-            time.sleep(0.05)
+    with LabServer(args.robots) as lab:
+        c = lab.c
+        tid = lab.start_hardware([0.65, 0.0])["id"]
         fb = None
         if args.with_fallback:
             fb = c.post("/trials", json={"mode": "fallback", "max_time_s": 3000, "start": True}).json()["id"]
         time.sleep(1.0)
+        load0 = load_average()
         n_max = int(args.rate * args.seconds)
         period = 1.0 / args.rate
         lat = []
@@ -88,31 +54,22 @@ def main() -> int:
             if r.status_code != 200:
                 print(f"status request {k}: {r.status_code}", file=sys.stderr)
         load_s = time.monotonic() - t0
-        c.post(f"/trials/{tid}/stop")
         if fb:
             c.post(f"/trials/{fb}/stop")
-        while (st := c.get(f"/trials/{tid}").json())["state"] in ("starting", "running"):
-            time.sleep(0.05)
-        jit = st["summary"]["tick_jitter"]
+        jit = lab.stop(tid)["summary"]["tick_jitter"]
         lat.sort()
         res = {"requests": len(lat), "achieved_rate_hz": round(len(lat) / load_s, 1),
                "request_ms_p50": round(lat[len(lat) // 2] * 1e3, 2),
                "request_ms_p99": round(lat[int(len(lat) * 0.99)] * 1e3, 2),
                "ticks": jit["n"], "tick_jitter_ms_p50": round(jit["p50_ms"], 3),
                "tick_jitter_ms_p99": round(jit["p99_ms"], 3), "tick_jitter_ms_max": round(jit["max_ms"], 3),
-               "with_fallback": bool(fb), "robots": len(ports)}
+               "with_fallback": bool(fb), "robots": len(lab.ports),
+               "load_average": f"{load0} -> {load_average()}"}
         print(json.dumps(res))
         ok = jit["p99_ms"] <= args.target_ms
-        print(f"tick jitter p99 {jit['p99_ms']:.2f} ms (target <= {args.target_ms} ms): {'OK' if ok else 'MISSED'}")
+        print(f"tick jitter p99 {jit['p99_ms']:.2f} ms (target <= {args.target_ms} ms, load average "
+              f"{res['load_average']}): {'OK' if ok else 'MISSED'}")
         return 0 if ok else 1
-    finally:
-        for p in reversed(procs):
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-                try:
-                    p.wait(10)
-                except subprocess.TimeoutExpired:
-                    p.kill()
 
 
 if __name__ == "__main__":

@@ -35,6 +35,7 @@ from .cli_args import in_file, number
 from .calibration_jobs import (IMAGE_NAME_PATTERN, IMAGES_DIR, KINDS, ArenaParams, CameraParams, JobManager,
                                RobotsParams, validate_params)
 from .lab_config import LabConfig, LabConfigError, is_loopback, parse_lab_config, save_lab_config
+from .live_health import HealthCadence
 from .server_guard import AccessLog, GuardMiddleware, HostPolicy, presented_token, token_ok, ws_subprotocol
 from .server_openapi import allowed_methods, install_openapi
 from .store import Store, StoreError, describe_storage_error
@@ -565,15 +566,21 @@ def create_app(settings: ServerSettings) -> FastAPI:
                 "body_map": {b: ("object" if b == "object" else "robot") for b in bodies}}
 
     # --------------------------------------------------------- websocket
-    HEALTH_EVERY_S = 0.25
+    def health_text() -> str:          # in a worker thread: figures and their JSON
+        try:
+            return json.dumps(_jsonable(manager.health()), separators=(",", ":"))
+        except Exception as e:           # a health figure failed: say so, keep going
+            return json.dumps({"type": "health", "error": f"{type(e).__name__}: {e}"})
 
     @app.websocket("/ws")
     async def ws(websocket: WebSocket, trial: Optional[int] = None, health: bool = False):
         # Host, Origin and token were checked by GuardMiddleware.
-        # health=1 (the status page): also a "health" message every 0.25 s (hil/live_health.py)
+        # health=1 (the status page): also a "health" message about every 0.25 s,
+        # during a hardware trial right after one of its ticks (live_health.HealthCadence)
         await websocket.accept(subprotocol=ws_subprotocol(websocket.scope.get("subprotocols")))
         q: asyncio.Queue = asyncio.Queue(maxsize=256)
         hub.subscribers.add(q)
+        loop = asyncio.get_running_loop()
         try:
             active = [{"id": h.id, "mode": h.mode, "state": h.state} for h in manager.handles.values()
                       if h.state in ("created", "starting", "running")]
@@ -581,17 +588,19 @@ def create_app(settings: ServerSettings) -> FastAPI:
                                        "arena": _jsonable(state["config"].arena.model_dump())})
             recv = asyncio.ensure_future(websocket.receive())
             get = asyncio.ensure_future(q.get())
-            beat = asyncio.ensure_future(asyncio.to_thread(manager.health)) if health else None
+            # beat: the health message being computed ("compute") or the timer before the next ("timer")
+            beat = asyncio.ensure_future(asyncio.to_thread(health_text)) if health else None
+            beat_kind, cadence = "compute", HealthCadence(loop.time())
             while True:
                 done, _ = await asyncio.wait({t for t in (recv, get, beat) if t is not None},
                                              return_when=asyncio.FIRST_COMPLETED)
                 if beat is not None and beat in done:
-                    try:
-                        hmsg = _jsonable(beat.result())
-                    except Exception as e:           # a health figure failed: say so, keep going
-                        hmsg = {"type": "health", "error": f"{type(e).__name__}: {e}"}
-                    await websocket.send_json(hmsg)
-                    beat = asyncio.ensure_future(_later(HEALTH_EVERY_S, manager.health))
+                    if beat_kind == "compute":
+                        await websocket.send_text(beat.result())
+                        wait_s = cadence.sent(loop.time(), manager.running_hardware() is not None)
+                        beat, beat_kind = asyncio.ensure_future(asyncio.sleep(wait_s)), "timer"
+                    else:
+                        beat, beat_kind = asyncio.ensure_future(asyncio.to_thread(health_text)), "compute"
                 if recv in done:
                     m = recv.result()
                     if m.get("type") == "websocket.disconnect":
@@ -602,6 +611,9 @@ def create_app(settings: ServerSettings) -> FastAPI:
                     get = asyncio.ensure_future(q.get())
                     if trial is None or msg.get("trial") == trial:
                         await websocket.send_json(msg)
+                    if beat_kind == "timer" and cadence.after(msg, loop.time()):
+                        beat.cancel()
+                        beat, beat_kind = asyncio.ensure_future(asyncio.to_thread(health_text)), "compute"
         except (WebSocketDisconnect, RuntimeError):
             pass
         finally:
@@ -611,11 +623,6 @@ def create_app(settings: ServerSettings) -> FastAPI:
                     t.cancel()
 
     return app
-
-
-async def _later(delay_s: float, fn):
-    await asyncio.sleep(delay_s)
-    return await asyncio.to_thread(fn)
 
 
 # --------------------------------------------------------------------- CLI

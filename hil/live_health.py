@@ -296,6 +296,34 @@ def trial_health(h, cfg) -> dict:
     return {"source": "trial", "trial": h.id, "error": None, "robots": entries, "pose_source": pose}
 
 
+class HealthCadence:
+    """When the status page's next ``health`` message is made (about every
+    0.25 s).  While a hardware trial runs, right after one of its tick
+    messages (the first at least ``AFTER_TICK_S`` after the last health
+    message), i.e. while the trial loop is busy with that tick: a timer of its
+    own would now and then fall on the moment the loop wakes for its next
+    deadline, and the loop's thread would then wait for the GIL behind the
+    panel (tick jitter).  A timer only when no hardware trial runs
+    (``EVERY_S``) or its ticks stop coming (``STALL_S``)."""
+
+    EVERY_S = 0.25
+    AFTER_TICK_S = 0.2
+    STALL_S = 0.5
+
+    def __init__(self, now: float):
+        self.last = now
+
+    def sent(self, now: float, hardware_running: bool) -> float:
+        """A health message went out at ``now``: seconds until the timer makes the next."""
+        self.last = now
+        return self.STALL_S if hardware_running else self.EVERY_S
+
+    def after(self, msg: dict, now: float) -> bool:
+        """True when ``msg`` (just sent) should bring the next health message now."""
+        return (msg.get("type") == "tick" and msg.get("mode") == "hardware"
+                and now - self.last >= self.AFTER_TICK_S)
+
+
 def health_message(manager) -> dict:
     """The ``health`` WebSocket message: the running hardware trial's figures,
     else the standby monitor's (opened by this call when a page watches)."""

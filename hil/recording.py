@@ -12,11 +12,21 @@ the entities of the file.  The server buffers what was logged (up to
 ``LIVE_MEMORY_LIMIT``) so a viewer that connects late still gets the trial
 from its start.  Logging never blocks the trial loop (rerun encodes and sends
 in its own threads).
+
+When rerun's threads do that work is chosen, not left to its batcher's own
+timer: :meth:`TrialRecorder.tick` starts a flush itself right after a tick's
+entities, at most every ``FLUSH_EVERY_S`` of wall time.  On a hardware trial
+the encoding, the file writes, the live server's sends and a connected
+viewer's reading then all happen while the loop is busy with its tick, not
+while it sleeps towards the next deadline, when another busy thread on the
+machine's few cores would delay its wake-up (the tick jitter).
 """
 from __future__ import annotations
 
 import logging
 import socket
+import time
+from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +44,8 @@ STATE_COLOURS = {
 }
 STATE_ORDER = ("searching", "sees_object", "touching", "dead", "lost")
 LIVE_MEMORY_LIMIT = "256MiB"     # what the live server keeps for late viewers (static data always)
+FLUSH_EVERY_S = 0.2              # a flush after a tick, at most this often (rerun's own timer: 0.2 s)
+BATCHER_SAFETY_TICK_S = 60.0     # rerun's timer, only for data logged outside ticks (set-up, events)
 log = logging.getLogger(__name__)
 
 
@@ -60,7 +72,10 @@ class TrialRecorder:
         self.path = Path(path) if path is not None else None
         self.live_url: str | None = None
         self.live_error: str | None = None
-        self.rec = rr.RecordingStream("grf_hil", recording_id=recording_id)
+        # flushes come from tick() (see the module doc); rerun's timer is only a safety net
+        self.rec = rr.RecordingStream("grf_hil", recording_id=recording_id, batcher_config=rr.ChunkBatcherConfig(
+            flush_tick=timedelta(seconds=BATCHER_SAFETY_TICK_S), flush_num_bytes=2 << 20))
+        self._flushed = -float("inf")
         sinks = []
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -110,6 +125,10 @@ class TrialRecorder:
         rec.log("robots/velocity", rr.Arrows2D(vectors=np.asarray(velocities) * 5.0, origins=positions))
         rec.log("plots/distance_to_goal_m", rr.Scalars(distance_to_goal))
         rec.log("plots/object_speed_mps", rr.Scalars(object_speed))
+        now = time.monotonic()
+        if now - self._flushed >= FLUSH_EVERY_S:
+            self._flushed = now
+            rec.flush(timeout_sec=0)         # started now, done by rerun's threads meanwhile
 
     def event(self, t: float, text: str) -> None:
         self.rec.set_time("sim_time", duration=float(t))

@@ -7,7 +7,7 @@ import socket
 import time
 
 from hil.lab_config import parse_lab_config
-from hil.live_health import StandbyMonitor, link_entry
+from hil.live_health import HealthCadence, StandbyMonitor, link_entry
 from sim_fallback.lab_sim import LabSim
 from test_server_util import free_port, lab_world, wait_for
 
@@ -60,3 +60,19 @@ def test_standby_monitor_opens_reports_and_releases():
         finally:
             mon.close()
         assert mon.health() is None
+
+
+def test_health_cadence_follows_the_hardware_trials_ticks():
+    """During a hardware trial the next health message comes right after a tick
+    (never on a timer of its own that could fall on the loop's wake-up); a
+    timer only when no hardware trial runs or its ticks stop."""
+    c = HealthCadence(0.0)
+    assert c.sent(0.0, hardware_running=False) == HealthCadence.EVERY_S == 0.25     # idle: the timer
+    assert c.sent(10.0, hardware_running=True) == HealthCadence.STALL_S == 0.5     # a trial: ticks, else this
+    hw = {"type": "tick", "trial": 3, "mode": "hardware"}
+    assert not c.after(hw, 10.1)                 # too soon after the last one
+    assert c.after(hw, 10.25) and c.after(hw, 10.3)
+    assert not c.after({"type": "tick", "trial": 4, "mode": "fallback"}, 11.0)   # only the hardware loop's
+    assert not c.after({"type": "state", "trial": 3, "state": "running"}, 11.0)
+    c.sent(10.3, hardware_running=True)
+    assert not c.after(hw, 10.4) and c.after(hw, 10.55)
