@@ -15,8 +15,9 @@ swapped every round (without, with, with, without, ...):
 
 Tick jitter = lateness of each tick start against its 10 Hz deadline, read
 from each recorded tick (tick k starts at k x 0.1 s on the trial's
-WallClock); the first ``--warmup-s`` of every trial (links, viewer start-up)
-are left out of both kinds alike.  Figure: the median over a kind's trials of
+WallClock); a first 5 s trial (the server's warm-up) and the first
+``--warmup-s`` of every trial (links, viewer start-up) are left out of both
+kinds alike.  The server's CPU share (and the viewer's) is printed per trial.  Figure: the median over a kind's trials of
 each trial's p99 (also the p99 of all its ticks pooled).  Target: with <=
 without + ``--budget-ms`` (1 ms).  Exit status 1 if missed.  The load
 average is printed beside each trial: the figures mean little on a loaded
@@ -122,7 +123,12 @@ def main() -> int:
         ap.error(f"--parts: some of {', '.join(PARTS)} (viewer needs stream)")
     res: dict = {"without": [], "with": []}
     with LabServer(args.robots, prefix="bench-live-") as lab:
-        k = 0
+        # a first trial warms the server up (imports, the compiled kernel): it can run seconds
+        # late and catch up for longer than --warmup-s; not counted
+        one = one_trial(lab, 5.0, set(), 0, 0.0)
+        print(f"warm-up trial {one['trial']}: not counted (worst {one['counts']['worst_ticks_ms']})",
+              file=sys.stderr, flush=True)
+        k = 1
         for r in range(args.rounds):
             for kind in (("without", "with") if r % 2 == 0 else ("with", "without")):
                 one = one_trial(lab, args.seconds, parts if kind == "with" else set(), k, args.warmup_s)
