@@ -93,6 +93,34 @@ def scan_ints(line: bytes, n: int) -> list[int]:
     return out + [0] * (n - len(out))
 
 
+def _set_body_led(r, v: int) -> None:
+    r.body_led = r._led(r.body_led, v)
+
+
+def _set_front_led(r, v: int) -> None:
+    r.front_led = r._led(r.front_led, v)
+
+
+# command letter -> (history record, what it does to the robot); D and P are also binary
+_SETTERS = {"D": (C.SetSpeed, lambda r, left, right: r._set_speeds(left, right)),
+            "P": (C.SetSteps, lambda r, left, right: r._set_counters(left, right)),
+            "L": (C.SetLed, lambda r, n, v: r._ring_led(n, v)),
+            "B": (C.SetBodyLed, _set_body_led),
+            "F": (C.SetFrontLed, _set_front_led)}
+# text setters: how many %d the firmware's sscanf reads, the acknowledgement line
+_TEXT_SETTERS = {"D": (2, b"d\r\n"), "P": (2, b"p\r\n"), "L": (2, b"l\r\n"),
+                 "B": (1, b"b\r\n"), "F": (1, b"f\r\n")}
+# text readers: history record, the answer
+_TEXT_READERS = {
+    "E": (C.GetSpeed, lambda r: f"e,{r.raw_speeds[0]},{r.raw_speeds[1]}\r\n".encode()),  # raw, unclamped
+    "Q": (C.GetSteps, lambda r: C.encode_text_reply(C.Steps(*r.step_counters()))),
+    "N": (C.GetProximity, lambda r: C.encode_text_reply(C.Proximity(tuple(r.proximity)))),
+    "O": (C.GetAmbient, lambda r: C.encode_text_reply(C.Ambient(tuple(r.ambient)))),
+    "b": (C.GetBattery, lambda r: C.encode_text_reply(C.Battery(int(r.battery_raw)))),
+    "V": (C.GetVersion, lambda r: b"".join(VERSION_LINES)),
+}
+
+
 class SercomFirmware:
     """One robot's SerCom loop.  ``robot`` is the :class:`VirtualEpuck` it drives."""
 
@@ -178,14 +206,11 @@ class SercomFirmware:
 
     def _binary(self, what: str, args: bytes) -> None:
         r, a = self.robot, self._answer
-        if what == "D":
-            left, right = _I16x2.unpack(args)
-            r._log(C.SetSpeed(left, right))
-            r._set_speeds(left, right)
-        elif what == "P":
-            left, right = _I16x2.unpack(args)
-            r._log(C.SetSteps(left, right))
-            r._set_counters(left, right)
+        if what in ("D", "P"):                   # the same setters as the text commands
+            record, apply = _SETTERS[what]
+            values = _I16x2.unpack(args)
+            r._log(record(*values))
+            apply(r, *values)
         elif what == "L":
             r._log(C.SetLed(args[0], args[1]))
             if args[0] == 8:
@@ -229,58 +254,25 @@ class SercomFirmware:
     # ----------------------------------------------------------------- text
     def _text(self, line: bytes) -> bytes:
         r = self.robot
-        first = line[:1]
-        letter = first.decode("latin-1")
+        letter = line[:1].decode("latin-1")
         if letter not in ("b", "g"):
             letter = letter.upper()
-        if letter == "D":
-            left, right = scan_ints(line, 2)
-            r._log(C.SetSpeed(left, right))
-            r._set_speeds(left, right)
-            return b"d\r\n"
-        if letter == "E":
-            r._log(C.GetSpeed())
-            return f"e,{r.raw_speeds[0]},{r.raw_speeds[1]}\r\n".encode()
-        if letter == "P":
-            left, right = scan_ints(line, 2)
-            r._log(C.SetSteps(left, right))
-            r._set_counters(left, right)
-            return b"p\r\n"
-        if letter == "Q":
-            r._log(C.GetSteps())
-            return C.encode_text_reply(C.Steps(*r.step_counters()))
+        if letter in _TEXT_SETTERS:
+            n, ack = _TEXT_SETTERS[letter]
+            record, apply = _SETTERS[letter]
+            values = scan_ints(line, n)
+            r._log(record(*values))
+            apply(r, *values)
+            return ack
+        if letter in _TEXT_READERS:
+            record, reply = _TEXT_READERS[letter]
+            r._log(record())
+            return reply(r)
         if letter == "S":
             r._log(C.Stop())
             r._set_speeds(0, 0)
             r._ring_led(8, 0)
             return b"s\r\n"
-        if letter == "L":
-            n, v = scan_ints(line, 2)
-            r._log(C.SetLed(n, v))
-            r._ring_led(n, v)
-            return b"l\r\n"
-        if letter == "B":
-            (v,) = scan_ints(line, 1)
-            r._log(C.SetBodyLed(v))
-            r.body_led = r._led(r.body_led, v)
-            return b"b\r\n"
-        if letter == "F":
-            (v,) = scan_ints(line, 1)
-            r._log(C.SetFrontLed(v))
-            r.front_led = r._led(r.front_led, v)
-            return b"f\r\n"
-        if letter == "N":
-            r._log(C.GetProximity())
-            return C.encode_text_reply(C.Proximity(tuple(r.proximity)))
-        if letter == "O":
-            r._log(C.GetAmbient())
-            return C.encode_text_reply(C.Ambient(tuple(r.ambient)))
-        if letter == "b":
-            r._log(C.GetBattery())
-            return C.encode_text_reply(C.Battery(int(r.battery_raw)))
-        if letter == "V":
-            r._log(C.GetVersion())
-            return b"".join(VERSION_LINES)
         if letter == "R":
             r._log(C.Reset())
             r._reboot()
