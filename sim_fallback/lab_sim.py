@@ -71,7 +71,7 @@ real lab presents, on loopback only:
 
 As a process::
 
-    python -m sim_fallback.lab_sim [world.yaml] [--robots 5] [--miscalibrate 3] [--pose-source udp-json|natnet|camera] --write-lab lab.yaml
+    python -m sim_fallback.lab_sim [world.yaml] [--robots 5] [--miscalibrate 3] [--pose-source udp-json|natnet|camera] [--realtime] --write-lab lab.yaml
 
 prints ``{"ports": {...}, "reset_url": "..."}`` on one line once serving,
 writes a lab configuration for ``hil serve --config lab.yaml`` (atomically,
@@ -97,7 +97,7 @@ from hil.sources.udp_json import read_pose_key, sign_pose_datagram
 from hil.model import EPUCK1, EPUCK2, Arena, BodyPose, ObjectSpec, as_outline
 from sim_fallback.plant import Plant, PlantSettings
 from sim_fallback.radio import PROFILES, radio_for
-from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, serve_pty, serve_tcp
+from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, run_as_hardware, serve_pty, serve_tcp
 
 FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2",
             "epuck2-wifi": "epuck2-wifi"}
@@ -570,6 +570,10 @@ def main(argv=None) -> int:
                                            "(the lab configuration then names it)")
     p.add_argument("--radio", choices=PROFILES, help="every robot's radio (default: the world's, "
                                                       "else realistic)")
+    p.add_argument("--realtime", action="store_true",
+                   help="run as hardware does: every thread of the twin in the real-time round-robin "
+                        "class, so other load on the machine cannot silence the robots "
+                        "(sim_fallback.virtual_epuck.run_as_hardware)")
     p.add_argument("--status-every", type=float, default=0.0,
                    help="print robots' commanded speeds as JSON every N s (0: never)")
     args = p.parse_args(argv)
@@ -586,6 +590,9 @@ def main(argv=None) -> int:
         world["radio"] = args.radio
         for r in world.get("robots", []):
             r.pop("radio", None)
+    if args.realtime and not run_as_hardware(whole_process=True):
+        print("lab_sim: --realtime: the system refused the real-time class; running at normal priority",
+              file=sys.stderr)
     try:
         sim = LabSim(world, plant_settings(world.get("plant")), pose_key_file=args.pose_key_file,
                      pose_source=args.pose_source).start()

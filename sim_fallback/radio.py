@@ -20,7 +20,12 @@ Profiles (:data:`PROFILES`):
   body in separate writes 1 ms apart.  The lab twin uses it.
 
 Stalls stay below the links' default loss thresholds (0.5 s) on purpose: a
-stall is a slow link, not a lost one; a real drop is ``drop_link()``.
+stall is a slow link, not a lost one; a real drop is ``drop_link()``.  A stall
+is the link's, not one direction's: both directions of a robot's link share
+one :class:`StallClock` (:meth:`RadioModel.link`), bytes handed over during a
+stall arrive after it, and the next stall comes no sooner than one longest
+stall after the last one ended -- so a request and its answer together meet
+at most one stall (two independent stalls could add up past 0.5 s).
 """
 from __future__ import annotations
 
@@ -58,34 +63,67 @@ class RadioModel:
     def with_seed(self, seed: int) -> "RadioModel":
         return replace(self, seed=int(seed))
 
-    def channel(self, key: str) -> "RadioChannel":
-        """A seeded timing source for one endpoint direction (``key`` names it)."""
-        return RadioChannel(self, random.Random(zlib.crc32(f"{self.seed}:{key}".encode())))
+    def _rng(self, key: str) -> random.Random:
+        return random.Random(zlib.crc32(f"{self.seed}:{key}".encode()))
+
+    def channel(self, key: str, stalls: "StallClock | None" = None) -> "RadioChannel":
+        """A seeded timing source for one endpoint direction (``key`` names it);
+        ``stalls`` shared with the other direction (default: its own)."""
+        return RadioChannel(self, self._rng(key), stalls or StallClock(self, self._rng(key + ":stalls")))
+
+    def link(self, key: str) -> tuple["RadioChannel", "RadioChannel"]:
+        """(PC -> robot, robot -> PC) channels of one robot's link, sharing its stalls."""
+        stalls = StallClock(self, self._rng(f"{key}:stalls"))
+        return self.channel(f"{key}:up", stalls), self.channel(f"{key}:down", stalls)
+
+
+class StallClock:
+    """When one link stalls: a stall starts on a transfer with ``stall_probability``,
+    lasts ``stall_s``, holds every transfer of the link (both directions) handed
+    over before it ends, and is followed by at least one longest stall without one."""
+
+    def __init__(self, model: RadioModel, rng: random.Random) -> None:
+        self.m, self.rng = model, rng
+        self.until = -math.inf           # the current (or last) stall ends then
+        self._quiet_until = -math.inf    # no new stall before this
+        self.count = 0
+
+    def hold(self, now: float) -> float:
+        """The earliest time a transfer handed over at ``now`` may arrive."""
+        m = self.m
+        if m.stall_probability and now >= self._quiet_until and self.rng.random() < m.stall_probability:
+            self.count += 1
+            self.until = now + self.rng.uniform(*m.stall_s)
+            self._quiet_until = self.until + m.stall_s[1]
+        return self.until if now < self.until else now
 
 
 class RadioChannel:
     """Draws delivery times for one direction of one link, in order."""
 
-    def __init__(self, model: RadioModel, rng: random.Random) -> None:
+    def __init__(self, model: RadioModel, rng: random.Random, stalls: StallClock) -> None:
         self.m, self.rng = model, rng
+        self.stall_clock = stalls
         self._last = 0.0                 # deliveries never overtake each other
-        self.stalls = 0
 
-    def latency(self) -> float:
+    @property
+    def stalls(self) -> int:
+        return self.stall_clock.count
+
+    def latency(self, now: float = 0.0) -> float:
+        """Transit time of a transfer handed over at ``now``: log-normal, plus
+        the wait for a stall of the link in progress (or starting now)."""
         m = self.m
         if m.latency_median_s <= 0:
             d = 0.0
         else:
             d = m.latency_median_s * math.exp(m.latency_sigma * self.rng.gauss(0.0, 1.0))
-        if m.stall_probability and self.rng.random() < m.stall_probability:
-            self.stalls += 1
-            d += self.rng.uniform(*m.stall_s)
-        return d
+        return d + self.stall_clock.hold(now) - now
 
     def schedule(self, now: float, data: bytes) -> list[tuple[float, bytes]]:
         """(delivery time, piece) for ``data`` handed over at ``now``."""
         m = self.m
-        t = max(now + self.latency(), self._last)
+        t = max(now + self.latency(now), self._last)
         if m.fragment_bytes is None:
             pieces = [data]
         else:

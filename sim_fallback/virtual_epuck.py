@@ -70,6 +70,47 @@ BATTERY_FULL_RAW = 3400     # ~4.15 V at raw / 819.2 (UNVERIFIED scale)
 BATTERY_LOW_RAW = 2700      # ~3.3 V
 
 
+def run_as_hardware(whole_process: bool = False) -> bool:
+    """Put the calling thread (``whole_process``: every thread the process has),
+    and every thread and process started from it afterwards, in the real-time
+    round-robin class (SCHED_RR, lowest priority 1): a process
+    that plays robots (and their radios) then runs as robots do, on their own
+    processors, whatever else loads the machine.  On a shared machine a twin at
+    normal priority got no CPU at all for 0.5-1.8 s at a time (measured by
+    bench/bench_twin_radio.py --probe), and every robot fell silent at once,
+    which no real robot does.  The PC side (``hil serve``) must not be started
+    this way (see :func:`run_as_pc`): its stalls are real ones.  False (and
+    nothing changed) where the system refuses it."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(1))
+    except (AttributeError, OSError):
+        return False
+    if whole_process:               # threads started before (numpy's BLAS workers, ...)
+        for tid in os.listdir("/proc/self/task"):
+            try:
+                os.sched_setscheduler(int(tid), os.SCHED_RR, os.sched_param(1))
+            except OSError:
+                pass
+    return True
+
+
+def run_as_pc() -> None:
+    """The normal time-sharing class again (a ``preexec_fn`` for the server a
+    :func:`run_as_hardware` process starts)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError):
+        pass
+
+
+def is_hardware_thread(native_id: int | None = None) -> bool:
+    """Whether a thread (default: the calling one) runs in the class :func:`run_as_hardware` sets."""
+    try:
+        return os.sched_getscheduler(native_id or 0) == os.SCHED_RR
+    except (AttributeError, OSError):
+        return False
+
+
 class WheelPort(Protocol):
     def set_wheel_speeds(self, left_steps_per_s: float, right_steps_per_s: float) -> None: ...
 
@@ -302,18 +343,17 @@ class VirtualEpuck:
 
     def drop_link(self) -> None:
         """The link dies: the robot stops hearing and answering (TCP: closed)."""
-        self.link_up = False
-        with self._lock:
-            eps = list(self._endpoints)
-        for ep in eps:
-            ep.link_changed(False)
+        self._link(False)
 
     def restore_link(self) -> None:
-        self.link_up = True
+        self._link(True)
+
+    def _link(self, up: bool) -> None:
+        self.link_up = up
         with self._lock:
             eps = list(self._endpoints)
         for ep in eps:
-            ep.link_changed(True)
+            ep.link_changed(up)
 
     def inject_garbage(self, data: bytes, before_next_reply: bool = False) -> None:
         """Garbage towards the PC: now, or glued in front of the next reply."""
@@ -469,8 +509,17 @@ class ServerLoop:
         self._seq = itertools.count()
         self._closed = False
         self.errors: list[BaseException] = []
+        # how late timers ran: the worst, and (monotonic time, seconds late) of each
+        # run more than LATE_S late -- a twin that stalls shows here, not as a radio fault
+        self.max_lateness_s = 0.0
+        self.late: collections.deque = collections.deque(maxlen=1000)
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
+
+    LATE_S = 0.1
+
+    def timer_count(self) -> int:
+        return len(self._timers)
 
     def in_loop(self) -> bool:
         return threading.current_thread() is self._thread
@@ -542,8 +591,14 @@ class ServerLoop:
                 due = []
                 with self._lock:
                     while self._timers and self._timers[0][0] <= now:
-                        due.append(heapq.heappop(self._timers)[2])
-                for fn in due:
+                        due.append(heapq.heappop(self._timers))
+                if due:
+                    late = now - due[0][0]
+                    if late > self.max_lateness_s:
+                        self.max_lateness_s = late
+                    if late > self.LATE_S:
+                        self.late.append((now, late))
+                for _, _, fn in due:
                     self._guard(fn)
             for key, mask in events:
                 h = key.data
@@ -591,8 +646,7 @@ class _StreamEndpoint:
         self._writer_on = False
         self.closed = False
         radio = robot.radio
-        self._down = radio.channel(f"{robot.name}:down")     # robot -> PC
-        self._up = radio.channel(f"{robot.name}:up")         # PC -> robot
+        self._up, self._down = radio.link(robot.name)        # PC -> robot, robot -> PC
         self._gen = 0                  # bumped when the link drops: in-flight bytes vanish
         self._streaming = False
         self.write_sizes: collections.deque = collections.deque(maxlen=10_000)   # robot-side send() sizes

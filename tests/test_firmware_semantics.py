@@ -232,9 +232,9 @@ def test_radio_latency_is_seeded_per_robot_and_realistic():
     a = REALISTIC_BT.with_seed(3).channel("e1:down")
     b = REALISTIC_BT.with_seed(3).channel("e1:down")
     c = REALISTIC_BT.with_seed(3).channel("e2:down")
-    da = [a.latency() for _ in range(3000)]
-    assert da == [b.latency() for _ in range(3000)]
-    assert da != [c.latency() for _ in range(3000)]
+    da = [a.latency(k * 0.05) for k in range(3000)]       # a transfer every 50 ms
+    assert da == [b.latency(k * 0.05) for k in range(3000)]
+    assert da != [c.latency(k * 0.05) for k in range(3000)]
     s = sorted(da)
     med, p99 = s[1500], s[2970]
     print(f"realistic Bluetooth one-way latency: median {med * 1e3:.1f} ms, p99 {p99 * 1e3:.1f} ms, "
@@ -266,3 +266,32 @@ def test_realistic_radio_delivers_bytes_in_fragments_over_a_pty(no_leaks):
     assert len(got) == C.SensorPacket.SIZE
     assert len(reads) > 2, reads                          # not one piece: fragments
     assert 0.005 <= rtt <= 1.0
+
+
+def test_a_request_and_its_answer_meet_at_most_one_stall():
+    """A stall is the link's: both directions share it, and the next one comes
+    no sooner than one longest stall later -- two independent stalls (one on
+    the request, one on the answer) used to add up past the 0.5 s loss
+    threshold (0.2 + 0.2 s here)."""
+    m = RadioModel(name="stally", stall_probability=1.0, stall_s=(0.2, 0.2))
+    up, down = m.link("e1")
+    rtts = []
+    now = 0.0
+    for _ in range(200):
+        (t_robot, _), = up.schedule(now, b"-D")
+        (t_pc, _), = down.schedule(t_robot, b"d")
+        rtts.append(t_pc - now)
+        now = t_pc + 0.01
+    assert max(rtts) == pytest.approx(0.2)                # one stall, never two
+    assert up.stalls == down.stalls > 0                   # one clock for the link
+    # realistic Bluetooth: 100k exchanges at 10 Hz, every round trip below the threshold
+    up, down = REALISTIC_BT.with_seed(5).link("e2")
+    worst, now = 0.0, 0.0
+    for _ in range(100_000):
+        t_robot = up.schedule(now, b"x" * 12)[-1][0]
+        t_pc = down.schedule(t_robot, b"y" * 103)[-1][0]
+        worst = max(worst, t_pc - now)
+        now += 0.1
+    print(f"realistic Bluetooth: worst round trip of 100k exchanges {worst * 1000:.0f} ms, "
+          f"{up.stalls} stalls")
+    assert worst < 0.5 and up.stalls > 100
