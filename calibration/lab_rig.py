@@ -91,7 +91,11 @@ class SourceRig:
         self.last_frame = f
         self.last_poses = {n: (b.x, b.y, b.yaw) for n, b in f.bodies.items()
                            if n in self.expected.values() and b.valid}
-        return time.monotonic() - self._t0, dict(self.last_poses)
+        now = time.monotonic()
+        newest, t_recv = self.latest.newest_received()
+        # stamped when the frame arrived (not when it is read: up to a pose period later)
+        t = t_recv if newest is f and f.bodies and 0 < t_recv <= now else now
+        return t - self._t0, dict(self.last_poses)
 
     def step(self, commands):
         if self._next is None:
@@ -100,6 +104,7 @@ class SourceRig:
         if lost:
             raise LinkInterrupted(f"link lost to {', '.join(lost)}")
         self.group.send_all({nm: commands.get(nm, (0, 0)) for nm in self.robot_names}, wait=False)
+        self.last_command_t = time.monotonic() - self._t0    # observe()'s time base
         self._next += self.dt_s
         now = time.monotonic()
         if self._next < now:            # late: start the next tick from now, never a burst of short ones

@@ -265,6 +265,7 @@ class LiveRig(_TrackedRig):
         if self._next is None:
             self._next = time.monotonic()
         self.group.send_all({nm: commands.get(nm, (0, 0)) for nm in self.robot_names}, wait=False)
+        self.last_command_t = time.monotonic()     # the frames' grab clock (VideoFrameSource)
         self._next += self.dt_s
         time.sleep(max(0.0, self._next - time.monotonic()))
         return self.observe()

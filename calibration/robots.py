@@ -14,8 +14,11 @@ Then :func:`calibration.robot_fit.fit_robot` fits all unknowns to the whole
 track at once.  A robot whose marker does not move (or if several move) is
 a :class:`CalibrationError`: the robots are stopped and nothing is written.
 
-Timing (10 Hz): spin 2.5 s, straight 1.5 s out + 1.5 s back, short pauses:
-~6.5 s of driving per robot.
+Timing (10 Hz): spin 2.5 s, straight 1.5 s out + 1.5 s back, a 0.5 s pause
+after each (the robot at rest: poses that no timing jitter blurs): ~7.5 s of
+driving per robot.  On wall time the rig reports when each command left
+(``rig.last_command_t``); the fit times the drive from those, not from when
+the frames were read.
 """
 from __future__ import annotations
 
@@ -40,7 +43,7 @@ class RoutinePlan:
     spin_s: float = 2.5
     straight_steps_per_s: int = 600
     straight_s: float = 1.5
-    pause_s: float = 0.2
+    pause_s: float = 0.5
     min_turn_deg: float = 20.0      # identification: the driven marker must turn this much
     moved_deg: float = 5.0          # ... and no other marker may turn / move more than
     moved_m: float = 0.01
@@ -137,12 +140,14 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
                 try:
                     if bar is not None:
                         bar.set_postfix_str(name)
-                    ts, cmds, track = [t_now], [], [dict(poses)]
+                    ts, cmds, track, sent = [t_now], [], [dict(poses)], []
 
                     def run(cmd, n):
                         nonlocal t_now, poses
                         for _ in range(n):
                             t_now, poses = rig.step({name: cmd})
+                            # when the command left (wall-time rigs), on the observations' time base
+                            sent.append(getattr(rig, "last_command_t", None))
                             ts.append(t_now)
                             cmds.append(cmd)
                             track.append(dict(poses))
@@ -205,7 +210,8 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
                     run((-sign * st, -sign * st), n_go)
                     run((0, 0), n_pause)
                     obs = np.array([p.get(mid, (np.nan, np.nan, np.nan)) for p in track], float)
-                    log = DriveLog(np.array(ts, float), np.array(cmds, float), obs)
+                    t_cmd = np.array(sent, float) if sent and None not in sent else None
+                    log = DriveLog(np.array(ts, float), np.array(cmds, float), obs, t_cmd)
                     try:
                         fit = fit_robot(log, rig.spec, height_m=rig.marker_height_m)
                     except ValueError as e:

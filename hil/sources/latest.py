@@ -85,6 +85,32 @@ class LatestFrame:
             time.sleep(0.01)
         return False
 
+    def wait_for(self, accept, timeout_s: float, poll_s: float = 0.01) -> Frame | None:
+        """The newest frame once ``accept(frame)`` is true for it (checked as frames
+        arrive), or None when none is within ``timeout_s``."""
+        deadline = self._mono() + timeout_s
+        seen = -1
+        while True:
+            with self._lock:
+                f, n = self._latest, self.frames_received
+            if f is not None and n != seen:
+                seen = n
+                if accept(f):
+                    return f
+            if self._mono() >= deadline:
+                return None
+            time.sleep(poll_s)
+
+    def newest(self) -> Frame | None:
+        """The newest frame received (None before the first), however old."""
+        with self._lock:
+            return self._latest
+
+    def newest_received(self) -> tuple[Frame | None, float]:
+        """The newest frame and when it was received (``monotonic`` time; 0 before the first)."""
+        with self._lock:
+            return self._latest, self._recv_t
+
     def __call__(self) -> Frame:
         with self._lock:
             f, recv = self._latest, self._recv_t
