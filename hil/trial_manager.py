@@ -721,6 +721,43 @@ def _end_child(proc, out_q, timeout_s: float = 5.0) -> None:
 
 
 # ------------------------------------------------------------------ manager
+RESET_SEEN_TIMEOUT_S = 5.0    # after a twin reset: how long a trial waits for a frame showing it
+RESET_SEEN_TOLERANCE_M = 0.05
+
+
+def wait_reset_seen(latest, reset: dict, kind: str = "pose",
+                    timeout_s: float = RESET_SEEN_TIMEOUT_S, tol_m: float = RESET_SEEN_TOLERANCE_M):
+    """After a lab-twin reset, the frame a trial may start from: one whose object
+    is within ``tol_m`` of where the twin's answer says it put it.  A frame from
+    before the reset (a camera frame rendered before it, a datagram still on its
+    way) shows the object where the last trial left it, e.g. at the goal: the
+    trial would "deliver" in 0.0 s.  RuntimeError when no such frame comes in
+    ``timeout_s``; a twin whose answer gives no object pose is not checked."""
+    obj = reset.get("object") if isinstance(reset, dict) else None
+    try:
+        ox, oy = float(obj[0]), float(obj[1])
+    except (TypeError, ValueError, IndexError, KeyError):
+        return latest.newest()
+    if not (math.isfinite(ox) and math.isfinite(oy)):
+        return latest.newest()
+
+    def off(f):
+        b = f.bodies.get("object")
+        if b is None or not b.valid or not (math.isfinite(b.x) and math.isfinite(b.y)):
+            return None
+        return math.hypot(b.x - ox, b.y - oy)
+
+    f = latest.wait_for(lambda f: (off(f) is not None and off(f) <= tol_m), timeout_s)
+    if f is not None:
+        return f
+    last = latest.newest()
+    d = off(last) if last is not None else None
+    where = (f"{d:.2f} m from where the twin put it ({ox:.2f}, {oy:.2f})" if d is not None
+             else "no object at all")
+    raise RuntimeError(f"the {kind} source still shows {where} {timeout_s:.0f} s after the lab twin reset: "
+                       "a pose from before the reset, not starting the trial")
+
+
 class TrialManager:
     def __init__(self, store: Store, data_dir: Path, get_config: Callable[[], LabConfig], hub: Hub | None = None):
         self.store, self.data_dir, self.get_config = store, Path(data_dir), get_config
@@ -1035,9 +1072,10 @@ class TrialManager:
         summary = error = None
         try:
             robots = [cfg.robot(n) for n in names]
-            if reset_twin(cfg) is not None:
+            reset = reset_twin(cfg)
+            if reset is not None:
                 h.event("lab twin reset: robots and object at their start poses")
-            latest = open_lab_frames(cfg)      # marker mounts applied (hil calibrate robots)
+            latest = open_lab_frames(cfg)      # opened after the reset; marker mounts applied
             h.extra["pose_source_stats"] = getattr(latest.source, "stats", None)  # rate, latency (NatNet)
             h.latest = latest
             group = open_robot_links(robots)
@@ -1054,6 +1092,9 @@ class TrialManager:
                        "check pose_source.key_file)" if rejected else "")
                 raise RuntimeError(f"no poses from the {cfg.pose_source.kind} source on "
                                    f"{cfg.pose_source.host}:{cfg.pose_source.port}{why}")
+            if reset is not None:
+                wait_reset_seen(latest, reset, cfg.pose_source.kind)
+                h.event("poses show the reset: the object is at its start pose")
             last = {}
 
             def frames():

@@ -8,9 +8,18 @@ so the lab configuration's ``pose_source.device`` is just that URL.
 ``GET /snapshot.jpg`` returns the newest frame.
 
 Frames come from ``render()`` (e.g. :class:`sim_fallback.virtual_camera.VirtualCamera`
-on the plant's poses) at ``fps`` in a thread of their own, only while a client
+on the plant's poses) at ``fps`` in a thread of their own, each sent
+``latency_s`` after its render began (a camera's exposure -> network delay;
+default 0: as soon as it is encoded), only while a client
 is connected; every client gets the newest frame (a slow client skips
 frames, it never delays the others).  Only loopback addresses are served.
+
+Freshness: every frame carries the time its render *started* (the world is
+read after that).  A client is only ever served frames that started after it
+connected, and :meth:`MjpegStream.discard_before` (the twin's reset calls it)
+drops every frame started earlier, also one still being rendered: a render
+begun before a reset (while the previous trial's client was still counted)
+must never reach the next trial as its first frame.
 
     stream = MjpegStream(lambda: cam.render(poses())).start()
     stream.url   # http://127.0.0.1:PORT/stream.mjpg
@@ -18,7 +27,9 @@ frames, it never delays the others).  Only loopback addresses are served.
 """
 from __future__ import annotations
 
+import collections
 import ipaddress
+import math
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -40,7 +51,7 @@ class MjpegStream:
     encode time."""
 
     def __init__(self, render: Callable[[], np.ndarray], host: str = "127.0.0.1", port: int = 0,
-                 fps: float = 30.0, quality: int = 90, path: str = "/stream.mjpg"):
+                 fps: float = 30.0, quality: int = 90, path: str = "/stream.mjpg", latency_s: float = 0.0):
         try:
             loop = ipaddress.ip_address(host).is_loopback
         except ValueError:
@@ -51,7 +62,11 @@ class MjpegStream:
             raise ValueError(f"fps must be in [0.5, 120], got {fps}")
         if not (10 <= int(quality) <= 100):
             raise ValueError(f"quality must be in [10, 100], got {quality}")
+        if not (0.0 <= float(latency_s) <= 2.0):
+            raise ValueError(f"latency_s must be in [0, 2] s, got {latency_s}")
         self.render = render
+        self.latency_s = float(latency_s)   # a frame leaves this long after its render began
+        self._pending: collections.deque = collections.deque()
         self.fps = float(fps)
         self.quality = int(quality)
         self.path = path
@@ -61,7 +76,10 @@ class MjpegStream:
         self.render_s: float | None = None
         self.clients = 0
         self._jpeg: bytes | None = None
+        self._jpeg_t = -math.inf      # monotonic time the newest frame's render started
+        self._not_before = -math.inf  # frames started earlier are never served (discard_before)
         self._seq = 0
+        self.frames_discarded = 0
         self._cond = threading.Condition()
         self._stop = threading.Event()
         stream = self
@@ -124,15 +142,20 @@ class MjpegStream:
         period = 1.0 / self.fps
         nxt = time.monotonic()
         while not self._stop.is_set():
+            now = time.monotonic()
+            while self._pending and self._pending[0][0] <= now:     # the camera's own delay
+                _, t_start, jpg = self._pending.popleft()
+                self._publish(t_start, jpg)
+            due = self._pending[0][0] if self._pending else math.inf
             if self.clients == 0 and self._jpeg is not None:
-                self._stop.wait(0.05)        # nobody watching: do not render
+                self._stop.wait(min(0.05, due - now))     # nobody watching: do not render
                 nxt = time.monotonic()
                 continue
-            now = time.monotonic()
             if now < nxt:
-                self._stop.wait(nxt - now)
+                self._stop.wait(min(nxt, due) - now)
                 continue
             nxt = max(nxt + period, now)
+            t_start = time.monotonic()      # the world is read after this instant
             t0 = time.perf_counter()
             try:
                 jpg = self._encode()
@@ -140,15 +163,38 @@ class MjpegStream:
                 self.render_errors += 1
                 continue
             self.render_s = time.perf_counter() - t0
-            with self._cond:
-                self._jpeg = jpg
-                self._seq += 1
-                self.frames_rendered += 1
-                self._cond.notify_all()
+            if self.latency_s > 0:
+                self._pending.append((t_start + self.latency_s, t_start, jpg))
+            else:
+                self._publish(t_start, jpg)
 
-    def _wait_frame(self, after: int, timeout_s: float = 2.0):
+    def _publish(self, t_start: float, jpg: bytes) -> None:
         with self._cond:
-            self._cond.wait_for(lambda: self._seq > after or self._stop.is_set(), timeout_s)
+            if t_start < self._not_before:       # begun before a reset: never served
+                self.frames_discarded += 1
+                return
+            self._jpeg, self._jpeg_t = jpg, t_start
+            self._seq += 1
+            self.frames_rendered += 1
+            self._cond.notify_all()
+
+    def discard_before(self, t: float | None = None) -> None:
+        """Never serve a frame whose render started before monotonic time ``t``
+        (default: now), including the cached one and one being rendered."""
+        with self._cond:
+            self._not_before = max(self._not_before, time.monotonic() if t is None else float(t))
+            if self._jpeg_t < self._not_before:
+                self._jpeg, self._jpeg_t = None, -math.inf
+
+    def _wait_frame(self, after: int, not_before: float, timeout_s: float = 2.0):
+        """(seq, jpeg) of a frame newer than ``after`` whose render started at or
+        after ``not_before``; jpeg None on timeout / stop."""
+        with self._cond:
+            ok = self._cond.wait_for(lambda: (self._seq > after and self._jpeg is not None
+                                              and self._jpeg_t >= not_before) or self._stop.is_set(),
+                                     timeout_s)
+            if not ok or self._stop.is_set():
+                return after, None
             return self._seq, self._jpeg
 
     def _count(self, d: int) -> None:
@@ -156,11 +202,12 @@ class MjpegStream:
             self.clients += d
 
     def _serve_snapshot(self, h) -> None:
+        t_client = time.monotonic()
         self._count(1)
         try:
             with self._cond:
                 seq = self._seq
-            _, jpg = self._wait_frame(seq)
+            _, jpg = self._wait_frame(seq, t_client)
         finally:
             self._count(-1)
         if jpg is None:
@@ -177,12 +224,16 @@ class MjpegStream:
         h.send_header("Content-Type", f"multipart/x-mixed-replace; boundary={BOUNDARY}")
         h.send_header("Cache-Control", "no-cache")
         h.end_headers()
+        # every frame this client gets was begun after it connected: the cached one
+        # may be from before a reset (while nobody watched), and so may one being
+        # rendered for a client that is just going away
+        t_client = time.monotonic()
         self._count(1)
-        with self._cond:     # first frame: one rendered after this client came (the cached one
-            seq = self._seq  # may be from before a reset, while nobody watched)
+        with self._cond:
+            seq = self._seq
         try:
             while not self._stop.is_set():
-                seq, jpg = self._wait_frame(seq)
+                seq, jpg = self._wait_frame(seq, t_client)
                 if jpg is None or self._stop.is_set():
                     continue
                 h.wfile.write(f"--{BOUNDARY}\r\nContent-Type: image/jpeg\r\n"

@@ -20,8 +20,10 @@ values.  The lab configuration the twin writes holds none of it.
 
 Reset: ``POST http://127.0.0.1:PORT/reset`` (``twin.reset_url`` in the lab
 configuration it writes; the server asks for it before every hardware trial)
-stops every robot and puts robots and object back at their start poses.
-``GET /state`` shows the true poses and the hidden values.
+stops every robot and puts robots and object back at their start poses;
+its answer gives the object's pose (``"object": [x, y, yaw]``), and no pose
+read before it leaves the twin afterwards (a datagram, a NatNet frame, a
+camera frame).  ``GET /state`` shows the true poses and the hidden values.
 
 World description (dict or YAML file)::
 
@@ -65,7 +67,8 @@ real lab presents, on loopback only:
   on the object (id 60), lens distortion, blur, noise) as an MJPEG stream on
   ``http://127.0.0.1:PORT/stream.mjpg`` (:mod:`sim_fallback.camera_stream`).
   World section ``camera: {dictionary: DICT_4X4_100, fps: 10, image_size:
-  [1920, 1080], robot_side_m: 0.045}``.  ``--write-lab`` also writes the
+  [1920, 1080], robot_side_m: 0.045, latency_s: 0}`` (``latency_s``: each
+  frame leaves that long after the world was read, as an IP camera's delay).  ``--write-lab`` also writes the
   camera's intrinsics and floor homography (its factory calibration) next to
   the lab file; ``hil calibrate arena`` can replace the floor file.
 
@@ -331,8 +334,8 @@ class LabSim:
             bodies["object"] = BodyPose(float(ox), float(oy), float(oa))
             with cam_lock:
                 return self.camera.render(bodies)
-        self.camera_stream = MjpegStream(render, port=int(c.get("port", 0)),
-                                         fps=float(c.get("fps", 10.0))).start()
+        self.camera_stream = MjpegStream(render, port=int(c.get("port", 0)), fps=float(c.get("fps", 10.0)),
+                                         latency_s=float(c.get("latency_s", 0.0))).start()
 
     def write_camera_files(self, lab_path: str) -> dict:
         """The virtual camera's intrinsics and floor homography next to ``lab_path``;
@@ -369,7 +372,11 @@ class LabSim:
             p.space.reindex_shapes_for_body(ob)
             self.resets += 1
             t = p.time_s
-        return {"reset": True, "resets": self.resets, "t": t}
+        if self.camera_stream is not None:
+            self.camera_stream.discard_before()    # no frame rendered before the reset is served
+        # where the object is now, in the floor frame the pose sources report: the
+        # server waits for a frame that shows it there (never a pose from before)
+        return {"reset": True, "resets": self.resets, "t": t, "object": [ox, oy, oa]}
 
     def state(self) -> dict:
         with self._lock:
@@ -410,17 +417,21 @@ class LabSim:
             states = self.plant.robot_states()
             ox, oy, oa = self.plant.object_state()
             t = self.plant.time_s
+            resets = self.resets
         bodies = {str(r.get("tracking", r["name"])): [float(v) for v in self.marker_pose(i, x, y, a)]
                   for i, (r, (x, y, a)) in enumerate(zip(self.robots_cfg, states))}
         bodies[self.object_tracking] = [float(ox), float(oy), float(oa)]
         msg = json.dumps({"t": round(t, 6), "frame": self.frames_sent, "bodies": bodies}).encode()
         if self._pose_key is not None:
             msg = sign_pose_datagram(msg, self._pose_key)
-        try:
-            self._sock.sendto(msg, self.poses_to)
-            self.frames_sent += 1
-        except OSError:
-            pass
+        with self._lock:
+            if self.resets != resets:   # read before a reset that came meanwhile: drop it
+                return
+            try:                        # sent under the lock: no datagram read before a
+                self._sock.sendto(msg, self.poses_to)     # reset leaves after it
+                self.frames_sent += 1
+            except OSError:
+                pass
 
     # -------------------------------------------------------------- queries
     def commanded(self) -> dict[str, tuple[float, float]]:

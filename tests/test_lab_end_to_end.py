@@ -28,12 +28,23 @@ N_ROBOTS = 5
 SEED = 3
 
 
-def start_twin(tmp_path: Path, n: int = N_ROBOTS, seed: int = SEED, pose_source: str = "udp-json"):
+def start_twin(tmp_path: Path, n: int = N_ROBOTS, seed: int | None = SEED, pose_source: str = "udp-json",
+               world: dict | None = None):
+    """The twin in its own process (seed None: no hidden miscalibration; ``world``:
+    extra world sections over the default world, e.g. ``{"camera": {...}}``)."""
     lab = tmp_path / "lab.yaml"
     port = free_port(socket.SOCK_DGRAM) if pose_source == "udp-json" else 0
     env = dict(os.environ, PYTHONPATH=str(ROOT))
-    proc = subprocess.Popen([sys.executable, "-m", "sim_fallback.lab_sim", "--robots", str(n), "--pose-port",
-                             str(port), "--pose-source", pose_source, "--miscalibrate", str(seed),
+    mis = ["--miscalibrate", str(seed)] if seed is not None else []
+    args = []
+    if world:
+        import yaml
+        from sim_fallback.lab_sim import default_world
+        w = {**default_world(n, port), **world}
+        (tmp_path / "world.yaml").write_text(yaml.safe_dump(w))
+        args = [str(tmp_path / "world.yaml")]
+    proc = subprocess.Popen([sys.executable, "-m", "sim_fallback.lab_sim", *args, "--robots", str(n), "--pose-port",
+                             str(port), "--pose-source", pose_source, *mis,
                              "--write-lab", str(lab)],
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = proc.stdout.readline()
@@ -141,3 +152,36 @@ def recovery_errors(cal, hidden) -> dict:
 def assert_recovered(errors: dict, wheel_pct: float = 4.0) -> None:
     for name, (head_deg, off_mm, wheel) in errors.items():
         assert abs(head_deg) < 2.5 and off_mm < 3.0 and wheel < wheel_pct, (name, errors[name])
+
+
+def test_camera_trial_after_a_delivered_one_starts_from_the_reset(tmp_path):
+    """Two camera trials in a row on one server: the first delivers, the twin is
+    reset, the second must transport the object again.  Before the fix it
+    "delivered" in 0.0 s: its first camera frame had been rendered before the
+    reset and showed the object at the goal.  (No hidden miscalibration, so no
+    robot calibration is needed; a goal 0.55 m from the start keeps it short.  The
+    camera sends each frame 0.3 s after it read the world, as an IP camera does:
+    a frame of the old world is then always on its way when the reset comes.)"""
+    twin, lab, _ = start_twin(tmp_path, seed=None, pose_source="camera", world={"camera": {"latency_s": 0.3}})
+    try:
+        with Server(tmp_path / "data", extra=("--config", str(lab))) as srv:
+            c = srv.client()
+            got = []
+            for k in range(2):
+                # the second trial is asked for the moment the first has ended
+                tid = c.post("/trials", json={"mode": "hardware", "start": True, "goal": [0.1, 0.0],
+                                              "max_time_s": 120}).json()["id"]
+                st = wait_ended(c, tid, 200)
+                s = st["summary"]
+                events = [e["text"] for e in c.get(f"/trials/{tid}/events").json()]
+                got.append((s["delivered"], s["transport_time_s"], s["ended_by"]))
+                print(f"camera trial {k + 1}: {s['ended_by']}, transport {s['transport_time_s']} s, "
+                      f"final distance {s['final_distance_m']}")
+                assert any("lab twin reset" in e for e in events)
+                assert s["delivered"], (k, s, events[-5:])
+            # both moved the object 0.55 m: at the robots' top speed (0.13 m/s) no
+            # faster than ~4 s, never 0.0 s
+            for delivered, t, _ in got:
+                assert t is not None and t > 5.0, got
+    finally:
+        stop_twin(twin)
