@@ -214,6 +214,7 @@ class LabSim:
         self.object_start = tuple(float(v) for v in o.get("pose", (0, 0, 0)))
         self.plant = Plant(self.arena, self.obj, self.object_start, poses, spec, settings, wheel_factors=wf)
         self.resets = 0
+        self._loop_t0, self._steps, self.physics_behind_max_s = 0.0, 0, 0.0
         self.reset_port = int(world.get("reset_port", 0))
         self._http = None
         self.dt = settings.physics_dt_s
@@ -382,8 +383,11 @@ class LabSim:
         with self._lock:
             states = self.plant.robot_states().tolist()
             obj = list(self.plant.object_state())
+            behind = (time.monotonic() - self._loop_t0 - self._steps * self.dt) if self._loop_t0 else None
         return {"robots": {r["name"]: s for r, s in zip(self.robots_cfg, states)}, "object": obj,
-                "commanded": self.commanded(), "hidden": self.hidden, "resets": self.resets}
+                "commanded": self.commanded(), "hidden": self.hidden, "resets": self.resets,
+                "physics_behind_s": behind, "physics_behind_max_s": self.physics_behind_max_s,
+                "speed_log": {n: list(log)[-400:] for n, log in self.speed_log.items()}}
 
     def marker_pose(self, i: int, x: float, y: float, a: float) -> tuple[float, float, float]:
         """What a tracker sees of robot i at wheel-axis pose (x, y, a): its marker."""
@@ -395,13 +399,14 @@ class LabSim:
 
     # ---------------------------------------------------------------- loop
     def _run(self) -> None:
-        t0 = time.monotonic()
+        t0 = self._loop_t0 = time.monotonic()
         k = 0
         next_pose = t0
         while not self._stop.is_set():
             with self._lock:
                 self.plant.step(self.dt)
-            k += 1
+                k = self._steps = k + 1
+            self.physics_behind_max_s = max(self.physics_behind_max_s, time.monotonic() - t0 - k * self.dt)
             now = time.monotonic()
             if now >= next_pose and self.pose_source == "udp-json":
                 self._send_poses()
