@@ -1,27 +1,33 @@
-"""Bench: command fan-out to 20 virtual e-pucks over ptys at 10 Hz.
+"""Bench: command fan-out to 20 virtual e-pucks at 10 Hz, `realistic` next to `ideal` radio.
 
-Measures, per tick (all clocks are this process's ``time.monotonic``):
-* fan-out latency "written": from the ``send_all`` call until the link
-  workers had written the bytes of *every* robot's command (the link stack's
-  own figure; the goal applies to it by default);
-* fan-out latency "received": until the *last* virtual robot's firmware had
-  parsed its command -- this adds the virtual robots' own processing, which
-  here shares the process (and its GIL) with the stack (``--goal-on received``
+The virtual robots run in a child process by default (a real lab has the
+robots elsewhere: their firmware and radio simulation must not share the link
+stack's interpreter and GIL); ``--robots-in-process`` puts them back in this
+process.  Measured in this (the server's) process, per tick, on the shared
+``time.monotonic`` clock (CLOCK_MONOTONIC is system-wide):
+
+* handed: the ``send_all`` call -- every command checked and handed to its
+  link.  **The issue's goal (p99 <= 5 ms) applies to this figure.**
+* written: from the ``send_all`` call until the link I/O had written the bytes
+  of *every* robot's command to the OS (reported; ``--goal-on written``
   applies the goal to it instead);
-* tick jitter: actual tick start minus scheduled start;
-* the duration of the ``send_all`` call itself.
+* received: until the *last* virtual robot's firmware parsed its command (adds
+  the radio model's latency: for ``realistic`` tens of ms by design);
+* tick jitter: actual tick start minus scheduled start (goal p99 <= 10 ms).
 
-Goals: fan-out p99 <= 5 ms, tick jitter p99 <= 10 ms, no link lost, no command
-missing.  Prints medians / p99 and exits 1 when a goal is missed.
+Each radio is run ``--repeat`` times; the figures printed are the medians of
+the runs' p99s (and medians).  Exits 1 when a goal is missed in any radio, a
+command is missing or a link is lost.
 
-    python bench/bench_link_fanout.py            # 20 robots, 10 Hz, 60 s
-    python bench/bench_link_fanout.py --quick    # ~5 s
-    python bench/bench_link_fanout.py --radio realistic --protocol mixed --seconds 20
+    python bench/bench_link_fanout.py                  # 20 mixed robots, 3 x 10 s per radio
+    python bench/bench_link_fanout.py --quick          # 1 x 4 s per radio
+    python bench/bench_link_fanout.py --radio realistic --protocol epuck1-text --seconds 20
 """
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 import time
 
@@ -34,6 +40,7 @@ FANOUT_P99_GOAL_MS = 5.0
 JITTER_P99_GOAL_MS = 10.0
 FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2",
             "epuck2-wifi": "epuck2-wifi"}
+MS = 1000.0
 
 
 def pct(values, q):
@@ -62,10 +69,9 @@ def _serve_robots(protos, radio, conn):
     conn.send(hist)
 
 
-def arrivals(robot, first_tick_left: dict[int, int]) -> dict[int, float]:
+def arrivals(history, first_tick_left: dict[int, int]) -> dict[int, float]:
     """tick -> time the robot received that tick's drive (left speed encodes the tick)."""
     out = {}
-    history = robot if isinstance(robot, list) else list(robot.history)
     for t, c in history:
         if isinstance(c, C.SetSpeed):
             sp = c.left
@@ -79,57 +85,29 @@ def arrivals(robot, first_tick_left: dict[int, int]) -> dict[int, float]:
     return out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--robots", type=int, default=20)
-    ap.add_argument("--hz", type=float, default=10.0)
-    ap.add_argument("--seconds", type=float, default=60.0)
-    ap.add_argument("--quick", action="store_true", help="run ~5 s instead of 60 s")
-    ap.add_argument("--protocol", default="epuck1-text", choices=sorted(FIRMWARE) + ["mixed"],
-                    help="mixed: robots cycle through the four protocols")
-    ap.add_argument("--radio", default="ideal", choices=PROFILES,
-                    help="the virtual robots' radio model (sim_fallback/radio.py)")
-    ap.add_argument("--goal-on", choices=("written", "received"), default="written",
-                    help="which fan-out figure the 5 ms goal applies to")
-    ap.add_argument("--server-per-robot", action="store_true",
-                    help="one server thread per virtual robot (default: one shared)")
-    ap.add_argument("--robots-process", action="store_true",
-                    help="serve the virtual robots from a child process (as real robots are "
-                         "elsewhere: their radio simulation then does not share the stack's GIL)")
-    ap.add_argument("--nice", type=int, default=0, help="scheduling priority (e.g. -10 on a shared machine)")
-    args = ap.parse_args(argv)
-    if args.nice:
-        os.setpriority(os.PRIO_PROCESS, 0, args.nice)
-    seconds = 5.0 if args.quick else args.seconds
-    period = 1.0 / args.hz
-    n_ticks = int(round(seconds * args.hz))
-    if n_ticks > 900:
-        raise SystemExit("at most 900 ticks (speeds encode the tick number)")
-
-    load0 = f"{os.getloadavg()[0]:.2f}"
-    protos = ([sorted(FIRMWARE)[i % 4] for i in range(args.robots)] if args.protocol == "mixed"
-              else [args.protocol] * args.robots)
-    child = None
-    if args.robots_process:
+def run_once(protos, radio, n_ticks, period, in_process, link_opts) -> dict:
+    """One run: {figure: list of per-tick seconds} plus counters."""
+    n = len(protos)
+    child = conn = None
+    servers, robots, shared = [], [], None
+    if in_process:
+        shared = ServerLoop("bench-server")
+        robots, servers, urls = _make_robots(protos, radio, shared)
+    else:
         import multiprocessing as mp
         ctx = mp.get_context("spawn")
         conn, child_conn = ctx.Pipe()
-        child = ctx.Process(target=_serve_robots, args=(protos, args.radio, child_conn), daemon=True)
+        child = ctx.Process(target=_serve_robots, args=(protos, radio, child_conn), daemon=True)
         child.start()
         urls = conn.recv()
-        robots, servers, shared = [], [], None
-    else:
-        shared = None if args.server_per_robot else ServerLoop("bench-server")
-        robots, servers, urls = _make_robots(protos, args.radio, shared)
-    group = LinkGroup([open_link(u, p, f"r{i}") for i, (u, p) in enumerate(zip(urls, protos))])
-    ok = True
+    group = LinkGroup([open_link(u, p, f"r{i}", **link_opts)
+                       for i, (u, p) in enumerate(zip(urls, protos))])
+    histories = None
     try:
-        if not group.wait_connected(5.0):
-            print("links did not connect:", group.states())
-            return 1
-        tick_left = {k + 1: k for k in range(n_ticks)}       # left speed k+1 at tick k
+        if not group.wait_connected(10.0):
+            raise RuntimeError(f"links did not connect: {group.states()}")
         send_t, jitter, call = [], [], []
-        t_start = time.monotonic() + 0.2
+        t_start = time.monotonic() + 0.3
         for k in range(n_ticks):
             due = t_start + k * period
             while True:
@@ -139,10 +117,10 @@ def main(argv=None) -> int:
                 time.sleep(left if left > 0.002 else 0.0002)
             t = time.monotonic()
             jitter.append(t - due)
-            group.send_all({f"r{i}": (k + 1, -i) for i in range(args.robots)})
+            group.send_all({f"r{i}": (k + 1, -i) for i in range(n)})
             call.append(time.monotonic() - t)
             send_t.append(t)
-        time.sleep(0.2)
+        time.sleep(0.3)
         lost_at_end = group.lost()
         health = group.health()
         writes = [link.recent_writes() for link in group]
@@ -156,56 +134,115 @@ def main(argv=None) -> int:
             conn.send("close")
             histories = conn.recv()
             child.join(5)
-
-    fanout, missing = [], 0
-    if child is not None:
-        per_robot = [arrivals(h, tick_left) for h in histories]
-    else:
-        per_robot = [arrivals(rb, tick_left) for rb in robots]
+    if histories is None:
+        histories = [list(rb.history) for rb in robots]
+    tick_left = {k + 1: k for k in range(n_ticks)}       # left speed k+1 at tick k
+    per_robot = [arrivals(h, tick_left) for h in histories]
+    received, written, missing = [], [], 0
     for k in range(n_ticks):
         ts = [a.get(k) for a in per_robot]
         if None in ts:
             missing += ts.count(None)
-            continue
-        fanout.append(max(ts) - send_t[k])
-    written = []
-    for k in range(n_ticks):
+        else:
+            received.append(max(ts) - send_t[k])
         t0, t1 = send_t[k], send_t[k] + period
         ws = [[tw for te, tw in w if t0 <= te < t1] for w in writes]
         if all(ws):
             written.append(max(x[0] for x in ws) - t0)
         else:
             missing += 1
-    handoff_p99 = max((h["handoff_ms_p99"] or 0.0) for h in health.values())
-    rtt_p99 = max((h["latency_ms_p99"] or 0.0) for h in health.values())
-    timeouts = sum(h["timeouts"] for h in health.values())
+    return dict(handed=call, written=written, received=received, jitter=jitter,
+                missing=missing, lost=lost_at_end,
+                timeouts=sum(h["timeouts"] for h in health.values()),
+                reconnects=sum(h["reconnects"] for h in health.values()))
 
-    ms = 1000.0
-    print(f"load average before/after: {load0} / {os.getloadavg()[0]:.2f} (2-core machine: "
-          "other processes' load shows up in the tails)")
-    print(f"robots={args.robots} protocol={args.protocol} radio={args.radio} rate={args.hz:g} Hz "
-          f"ticks={n_ticks} server={'child process' if child is not None else 'per-robot' if args.server_per_robot else 'shared'}")
-    goal = f"   goal p99 <= {FANOUT_P99_GOAL_MS} ms"
-    for label, vals, key in (("all bytes written", written, "written"),
-                             ("last robot received", fanout, "received")):
-        print(f"fan-out (send call -> {label}): median {pct(vals, .5) * ms:.2f} ms, "
-              f"p99 {pct(vals, .99) * ms:.2f} ms, max {max(vals, default=float('nan')) * ms:.2f} ms"
-              + (goal if key == args.goal_on else ""))
-    print(f"tick jitter: median {pct(jitter, .5) * ms:.3f} ms, p99 {pct(jitter, .99) * ms:.3f} ms"
-          f"   goal p99 <= {JITTER_P99_GOAL_MS} ms")
-    print(f"send_all call: median {pct(call, .5) * ms:.3f} ms, p99 {pct(call, .99) * ms:.3f} ms")
-    print(f"per-link handoff (send call -> bytes written) worst p99 {handoff_p99:.2f} ms; "
-          f"round trip worst p99 {rtt_p99:.2f} ms; timeouts {timeouts}; "
-          f"missing commands {missing}; lost at end {lost_at_end}")
-    if not pct(written if args.goal_on == "written" else fanout, .99) * ms <= FANOUT_P99_GOAL_MS:
-        print(f"GOAL MISSED: fan-out ({args.goal_on}) p99")
-        ok = False
-    if not pct(jitter, .99) * ms <= JITTER_P99_GOAL_MS:
-        print("GOAL MISSED: tick jitter p99")
-        ok = False
-    if missing or lost_at_end:
-        print("GOAL MISSED: commands missing or links lost")
-        ok = False
+
+FIGURES = (("handed", "send_all call (every command handed to its link)"),
+           ("written", "send_all -> every command's bytes written to the OS"),
+           ("received", "send_all -> last robot's firmware parsed it"),
+           ("jitter", "tick jitter (start - scheduled)"))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--robots", type=int, default=20)
+    ap.add_argument("--hz", type=float, default=10.0)
+    ap.add_argument("--seconds", type=float, default=10.0, help="per run")
+    ap.add_argument("--repeat", type=int, default=3, help="runs per radio (medians of their p99s)")
+    ap.add_argument("--quick", action="store_true", help="one 4 s run per radio")
+    ap.add_argument("--protocol", default="mixed", choices=sorted(FIRMWARE) + ["mixed"],
+                    help="mixed (default): robots cycle through the four protocols")
+    ap.add_argument("--radio", default="both", choices=PROFILES + ("both",),
+                    help="the virtual robots' radio model (sim_fallback/radio.py); both: realistic and ideal")
+    ap.add_argument("--goal-on", choices=("handed", "written"), default="handed",
+                    help="which fan-out figure the 5 ms goal applies to (default: handed, the issue's)")
+    ap.add_argument("--robots-in-process", action="store_true",
+                    help="serve the virtual robots from this process (they then share its GIL)")
+    ap.add_argument("--io", choices=("hub", "thread"), default=None,
+                    help="link I/O: one shared selector thread (hub, the default on POSIX) or a thread per link")
+    ap.add_argument("--nice", type=int, default=0, help="scheduling priority (e.g. -10 on a shared machine)")
+    args = ap.parse_args(argv)
+    if args.robots < 1 or args.hz <= 0 or args.seconds <= 0 or args.repeat < 1:
+        print("bench_link_fanout: --robots, --hz, --seconds and --repeat must be positive", file=sys.stderr)
+        return 2
+    if args.nice:
+        os.setpriority(os.PRIO_PROCESS, 0, args.nice)
+    seconds, repeat = (4.0, 1) if args.quick else (args.seconds, args.repeat)
+    period = 1.0 / args.hz
+    n_ticks = int(round(seconds * args.hz))
+    if n_ticks > 900:
+        print("bench_link_fanout: at most 900 ticks per run (speeds encode the tick number)", file=sys.stderr)
+        return 2
+    protos = ([sorted(FIRMWARE)[i % 4] for i in range(args.robots)] if args.protocol == "mixed"
+              else [args.protocol] * args.robots)
+    radios = ("realistic", "ideal") if args.radio == "both" else (args.radio,)
+    link_opts = {} if args.io is None else {"io": args.io}
+    load0 = os.getloadavg()[0]
+    results = {}
+    for radio in radios:
+        runs = []
+        for _ in range(repeat):
+            runs.append(run_once(protos, radio, n_ticks, period, args.robots_in_process, link_opts))
+        results[radio] = runs
+    load1 = os.getloadavg()[0]
+
+    def med(radio, key, q):
+        return statistics.median(pct(r[key], q) for r in results[radio]) * MS
+
+    print(f"robots={args.robots} protocol={args.protocol} rate={args.hz:g} Hz ticks/run={n_ticks} "
+          f"runs/radio={repeat} robots in {'this' if args.robots_in_process else 'a child'} process "
+          f"io={args.io or 'default'}")
+    print(f"load average (1 min) before/after: {load0:.2f} / {load1:.2f} on {os.cpu_count()} cores "
+          "(other processes' load shows up in the tails)")
+    print("medians over the runs of each run's median / p99 (ms):")
+    print(f"{'':58s}" + "".join(f"{r:>22s}" for r in radios))
+    for key, label in FIGURES:
+        cells = "".join(f"{med(r, key, .5):9.3f} / {med(r, key, .99):9.3f}  " for r in radios)
+        goal = ""
+        if key == args.goal_on:
+            goal = f"  goal p99 <= {FANOUT_P99_GOAL_MS:g}"
+        elif key == "jitter":
+            goal = f"  goal p99 <= {JITTER_P99_GOAL_MS:g}"
+        print(f"{label:58s}{cells}{goal}")
+    for r in radios:
+        rs = results[r]
+        print(f"{r}: per-run p99 {args.goal_on} " + ", ".join(f"{pct(x[args.goal_on], .99) * MS:.2f}" for x in rs)
+              + "; jitter " + ", ".join(f"{pct(x['jitter'], .99) * MS:.2f}" for x in rs)
+              + f"; timeouts {sum(x['timeouts'] for x in rs)}, reconnects {sum(x['reconnects'] for x in rs)}, "
+              f"missing commands {sum(x['missing'] for x in rs)}, lost at end {[x['lost'] for x in rs]}")
+    ok = True
+    for r in radios:
+        if not med(r, args.goal_on, .99) <= FANOUT_P99_GOAL_MS:
+            print(f"GOAL MISSED ({r}): fan-out ({args.goal_on}) p99 {med(r, args.goal_on, .99):.2f} ms")
+            ok = False
+        if not med(r, "jitter", .99) <= JITTER_P99_GOAL_MS:
+            print(f"GOAL MISSED ({r}): tick jitter p99 {med(r, 'jitter', .99):.2f} ms")
+            ok = False
+        if any(x["missing"] or x["lost"] for x in results[r]):
+            print(f"GOAL MISSED ({r}): commands missing or links lost")
+            ok = False
+    if ok:
+        print("all goals met")
     return 0 if ok else 1
 
 

@@ -1,4 +1,5 @@
-"""Robot links: e-puck protocols over pyserial transports, one worker per robot.
+"""Robot links: e-puck protocols over pyserial transports, one worker per robot
+(all on one shared I/O thread by default).
 
 Public API (what the trial runner uses)::
 
@@ -44,9 +45,17 @@ Public API (what the trial runner uses)::
 
 Semantics:
 
-* Every link has a worker thread.  ``command_speeds`` only puts the command in
-  a one-slot mailbox (latest command wins) and wakes the worker, so a slow or
-  dead link never delays the caller or the other links.
+* Every link has a worker: its conversation with the robot, written as a
+  generator (:mod:`hil.link_hub`).  ``io="hub"`` (the default for ports with
+  a file descriptor: ptys, ``/dev/rfcomm*``, ``socket://``) runs every link's
+  worker on one shared I/O thread that waits on all ports with ``selectors``
+  and never blocks on one port (non-blocking writes with a per-link outgoing
+  buffer; opening a port runs in a helper thread); ``io="thread"`` gives the
+  link its own thread (the default for in-process loopback and ports without
+  a descriptor).  ``command_speeds`` only puts the command in a one-slot
+  mailbox (latest command wins) and wakes the worker, so a slow or dead link
+  never delays the caller or the other links; ``LinkGroup.send_all`` wakes
+  the hub once per tick.
 * A command is refused (returns 0) unless the link is ``connected`` and not
   e-stopped: nothing queued while a link is down is ever sent later.
 * A newer command handed over while an earlier reply is awaited is written
@@ -88,6 +97,7 @@ from typing import Callable, Iterable, Mapping, Protocol
 import serial
 
 from hil import epuck_codec as C
+from hil.link_hub import CALL, IDLE, READ, Hub, Task, deferred_wakes, run_here
 
 PROTOCOLS = ("epuck1-text", "epuck1-binary", "epuck2", "epuck2-wifi")
 STATES = ("connecting", "connected", "lost", "closed")
@@ -185,6 +195,11 @@ class SerialTransport:
         except (serial.SerialException, ValueError, OSError) as e:
             raise LinkError(f"cannot open {url!r}: {e}") from e
         self._fd = None
+        # io="hub" links: writes never wait; what the OS does not take now is
+        # kept here and flushed by the hub when the port is writable
+        self.buffer_writes = False
+        self._out = bytearray()
+        self._out_t = 0.0
         try:
             fd = self._port.fileno()
             if isinstance(fd, int) and not os.get_blocking(fd):
@@ -203,6 +218,9 @@ class SerialTransport:
             except (serial.SerialException, OSError, ValueError) as e:
                 raise self._err("write to", e) from e
             return
+        if self.buffer_writes:
+            self._write_buffered(data)
+            return
         view = memoryview(data)
         deadline = time.monotonic() + self.write_timeout_s
         try:
@@ -219,6 +237,44 @@ class SerialTransport:
                 select.select([], [self._fd], [], left)
         except OSError as e:
             raise self._err("write to", e) from e
+
+    def _write_buffered(self, data: bytes) -> None:
+        if self._out:
+            self._out += data
+            self.flush()
+            return
+        try:
+            n = os.write(self._fd, data)
+        except BlockingIOError:
+            n = 0
+        except OSError as e:
+            raise self._err("write to", e) from e
+        if n < len(data):
+            self._out += data[n:]
+            self._out_t = time.monotonic()
+
+    def fileno(self) -> int | None:
+        """The non-blocking descriptor (None: pyserial does the I/O)."""
+        return self._fd
+
+    def out_deadline(self) -> float | None:
+        """Buffered writes: when the oldest unwritten byte times out (None: nothing buffered)."""
+        return self._out_t + self.write_timeout_s if self._out else None
+
+    def flush(self) -> None:
+        """Buffered writes: hand the OS what it takes; LinkTimeout when bytes
+        have waited longer than the write timeout."""
+        if not self._out:
+            return
+        try:
+            n = os.write(self._fd, self._out)
+        except BlockingIOError:
+            n = 0
+        except OSError as e:
+            raise self._err("write to", e) from e
+        del self._out[:n]
+        if self._out and time.monotonic() - self._out_t > self.write_timeout_s:
+            raise LinkTimeout(f"write to {self.url!r} timed out")
 
     def read(self, timeout_s: float) -> bytes:
         try:
@@ -443,7 +499,8 @@ class EpuckLink:
                  max_steps_per_s: int | None = None, max_retries: int = 3,
                  history: int = 1000, inline: bool = False,
                  command_ttl_s: float | None = 0.5, battery_poll_s: float = 5.0,
-                 confirm_timeout_s: float | None = None, confirm: str = "state") -> None:
+                 confirm_timeout_s: float | None = None, confirm: str = "state",
+                 io: str | None = None) -> None:
         check_protocol(protocol)
         defaults = LINK_DEFAULTS[protocol]
         if timeout_s is None:
@@ -454,6 +511,10 @@ class EpuckLink:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
         if confirm not in ("state", "packet"):
             raise ValueError(f"confirm must be 'state' or 'packet', got {confirm!r}")
+        if io is None:      # the shared I/O hub where the port has a descriptor to select on
+            io = "hub" if url != "loopback" and os.name == "posix" else "thread"
+        if io not in ("hub", "thread"):
+            raise ValueError(f"io must be 'hub' or 'thread', got {io!r}")
         # e-puck2 WiFi (threaded worker): the sensor stream is read continuously
         self.streaming = protocol == "epuck2-wifi" and not inline
         self.confirm = confirm
@@ -500,6 +561,10 @@ class EpuckLink:
         self.command_ttl_s = command_ttl_s
         self._last_cmd_t = time.monotonic()
         self.inline = bool(inline)
+        self.io = "inline" if self.inline else io
+        self._task: Task | None = None
+        self._thread = None
+        self._done = threading.Event()
         self._inline_lock = threading.RLock()   # one exchange at a time (e-stop from another thread)
         self._next_connect_t = 0.0
         self._stream_t0 = time.monotonic()
@@ -516,7 +581,7 @@ class EpuckLink:
         self._count["pipelined"] = 0
         if self.streaming:
             self._count.update(packets=0, confirmed=0, resent=0, superseded=0, skipped_bytes=0)
-        if not self.inline:
+        if self.io == "thread":
             # the worker's reads return early when a command arrives, so a new
             # command is written at once, even while an earlier reply is awaited
             self._wake_r, self._wake_w = os.pipe()
@@ -527,8 +592,10 @@ class EpuckLink:
             # No worker: every command is one exchange in the caller's thread.
             # For in-process loopback in simulated time (lockstep): the same
             # bytes and codecs, without a thread hand-off per robot per tick.
-            self._thread = None
-            self._connect_once()
+            self._sync(self._connect_once())
+        elif self.io == "hub":
+            # the conversation runs on the shared I/O thread (hil.link_hub)
+            self._task = Hub.start(Task(self._run_g(), self._current_transport, self._task_ended))
         else:
             self._thread = threading.Thread(target=self._run, name=f"epuck-link-{name}", daemon=True)
             self._thread.start()
@@ -568,7 +635,9 @@ class EpuckLink:
 
     def _wake(self) -> None:
         # caller holds self._cv (the pipe is closed under it)
-        if self._wake_w is not None:
+        if self._task is not None:
+            self._task.wake()
+        elif self._wake_w is not None:
             try:
                 os.write(self._wake_w, b"x")
             except (BlockingIOError, OSError):
@@ -582,12 +651,12 @@ class EpuckLink:
             with self._cv:
                 job, self._pending = self._pending, None
             if job is not None and self._tr is not None:
-                self._run_job(job)
+                self._sync(self._run_job(job))
 
     def _inline_reconnect(self) -> None:
         """Inline links: reopen a lost port, at most once per back-off period."""
         if self._tr is None and not self._closing and time.monotonic() >= self._next_connect_t:
-            if not self._connect_once():
+            if not self._sync(self._connect_once()):
                 self._next_connect_t = time.monotonic() + self.backoff_initial_s
 
     def _request_stop(self) -> int:
@@ -655,7 +724,7 @@ class EpuckLink:
         """Figures for the status page (latencies in ms)."""
         with self._cv:
             now = time.monotonic()
-            return dict(name=self.name, protocol=self.protocol, url=self.url,
+            return dict(name=self.name, protocol=self.protocol, url=self.url, io=self.io,
                         state=self._state, estopped=self._estopped,
                         latency_ms_median=_percentile_ms(self._rtt.values(), 0.5),
                         latency_ms_p99=_percentile_ms(self._rtt.values(), 0.99),
@@ -699,13 +768,15 @@ class EpuckLink:
             self._cv.notify_all()
             self._wake()
         if self.inline:
-            self._shutdown()
+            self._sync(self._shutdown())
         elif wait:
             self.join(timeout_s)
 
     def join(self, timeout_s: float = 1.0) -> None:
         if self._thread is not None and threading.current_thread() is not self._thread:
             self._thread.join(timeout_s)
+        elif self._task is not None and not self._task.in_hub():
+            self._done.wait(timeout_s)
 
     def __enter__(self):
         return self
@@ -717,28 +788,143 @@ class EpuckLink:
         return f"<EpuckLink {self.name} {self.protocol} {self.url or ''} {self._state}>"
 
     # --------------------------------------------------------------- worker
-    def _run(self) -> None:
+    # The conversation with the robot is written as generators that yield what
+    # they wait for (hil.link_hub: READ, IDLE, CALL).  A driver runs them: the
+    # link's own thread (io="thread"), the caller's thread (inline links), or
+    # the shared I/O hub (io="hub"), which waits on every link's port at once.
+    def _sync(self, gen):
+        """Run a worker generator to its end in this thread."""
+        return run_here(gen, self._read, self._idle)
+
+    def _run(self) -> None:                 # io="thread": the link's own worker thread
+        self._sync(self._run_g())
+
+    def _current_transport(self):
+        return self._tr
+
+    def _task_ended(self, err: BaseException | None) -> None:
+        """io="hub": the conversation finished (or crashed, after its stop)."""
+        if err is not None:
+            import traceback
+            self._last_error = f"worker crashed: {err!r}"
+            traceback.print_exception(type(err), err, err.__traceback__)
+        if self._state != "closed":          # crashed before its own release
+            self._release()
+        self._done.set()
+
+    def _run_g(self):
+        """The worker: (re)connect with back-off, then one step after another
+        until closed; stop the robot on the way out, whatever happened."""
         if self.streaming:
-            return self._run_stream()
+            connect, step, shutdown = self._stream_connect, self._stream_step, self._stream_shutdown
+        else:
+            connect, step, shutdown = self._connect_once, self._job_step, self._shutdown
         backoff = self.backoff_initial_s
         try:
             while not self._closing:
                 if self._tr is None:
-                    if self._connect_once():
+                    if (yield from connect()):
                         backoff = self.backoff_initial_s
                         continue
-                    with self._cv:
-                        self._cv.wait_for(lambda: self._closing, backoff)
+                    yield from self._sleep(backoff)
                     backoff = min(backoff * 2, self.backoff_max_s)
                     continue
-                job = self._take_job()
-                if job is not None:
-                    self._run_job(job)
+                yield from step()
         except BaseException as e:          # a bug must not leave a robot driving
             self._last_error = f"worker crashed: {e!r}"
             raise
         finally:
-            self._shutdown()
+            yield from shutdown()
+
+    def _sleep(self, seconds: float):
+        deadline = time.monotonic() + seconds
+        while not self._closing:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            yield (IDLE, left)
+
+    def _idle(self, timeout_s: float | None) -> None:
+        """io="thread": wait for a wake-up (the pipe is written on every
+        command and on close) or ``timeout_s``."""
+        fd = self._wake_r
+        if fd is None:                       # inline: nobody else to wait for
+            return
+        try:
+            select.select([fd], [], [], timeout_s)
+            while os.read(fd, 4096):
+                pass
+        except (BlockingIOError, OSError, ValueError):
+            pass
+
+    def _read(self, timeout_s: float) -> bytes:
+        """Thread and inline links: what arrived within ``timeout_s``; returns
+        early (maybe b"") when woken by a new command."""
+        tr = self._tr
+        rw = getattr(tr, "read_wake", None)
+        if rw is not None and self._wake_r is not None:
+            return rw(timeout_s, self._wake_r)
+        if self._wake_r is not None:           # no wake-up on this transport: short slices
+            return tr.read(min(timeout_s, 0.003))
+        return tr.read(timeout_s)
+
+    def _attach(self, tr) -> None:
+        self._tr = tr
+        if self.io == "hub" and hasattr(tr, "buffer_writes"):
+            tr.buffer_writes = True          # the hub never waits for one port's writes
+
+    def _open(self):
+        """Open the port (blocking: on the hub this runs in a helper thread);
+        False when it failed (the link is then lost)."""
+        try:
+            tr = yield (CALL, self._connect)
+        except Exception as e:
+            with self._cv:
+                self._count["errors"] += 1
+                self._last_error = f"open failed: {e}"
+                self._set_state("lost")
+            return False
+        self._attach(tr)
+        return True
+
+    def _connected(self) -> None:
+        with self._cv:
+            if self._ever_connected:
+                self._count["reconnects"] += 1
+            self._ever_connected = True
+            self._speeds = (0, 0)
+            self._failed_seq = self._seq
+            self._set_state("connected")
+
+    def _close_transport(self, tr) -> None:
+        """Close a port.  On the hub in a helper thread: closing a tty with
+        unsent output can wait for it (up to the tty's closing_wait, 30 s), and
+        the hub must not stop serving the other links meanwhile."""
+        if tr is None:
+            return
+        if self.io == "hub":
+            threading.Thread(target=_close_quietly, args=(tr,), name="epuck-link-close",
+                             daemon=True).start()
+        else:
+            _close_quietly(tr)
+
+    def _release(self) -> None:
+        """Worker exit (after the final stop): close the port and the wake-up
+        pipe, mark the link closed."""
+        tr, self._tr = self._tr, None
+        self._close_transport(tr)
+        with self._cv:                  # _wake() writes under the same lock
+            for fd in (self._wake_r, self._wake_w):
+                if fd is not None:
+                    try:
+                        os.close(fd)
+                    except OSError:
+                        pass
+            self._wake_r = self._wake_w = None
+            self._state = "closed"
+            self._cv.notify_all()
+        _OPEN_LINKS.discard(self)
+        self._done.set()
 
     # ------------------------------------------------- e-puck2 WiFi stream
     # The robot streams a sensor packet every loop of its socket task after the
@@ -747,54 +933,35 @@ class EpuckLink:
     # port is open), keeps the latest state with its arrival time, judges a
     # command applied from the step counters the stream reports, and marks the
     # link lost when no packet came for timeout_s.
-    def _run_stream(self) -> None:
-        backoff = self.backoff_initial_s
+    def _stream_step(self):
         try:
-            while not self._closing:
-                if self._tr is None:
-                    if self._stream_connect():
-                        backoff = self.backoff_initial_s
-                        continue
-                    with self._cv:
-                        self._cv.wait_for(lambda: self._closing, backoff)
-                    backoff = min(backoff * 2, self.backoff_max_s)
-                    continue
-                try:
-                    self._stream_step()
-                except LinkError as e:
-                    self._lose(e)
-        except BaseException as e:          # a bug must not leave a robot driving
-            self._last_error = f"worker crashed: {e!r}"
-            raise
-        finally:
-            self._stream_shutdown()
-
-    def _stream_step(self) -> None:
-        now = time.monotonic()
-        with self._cv:
-            job, wait = self._due_job(now)
-        if job is not None:
-            kind, seq, left, right, t_enq = job
-            if kind == "poll":
-                left, right = self._last_req
-            self._stream_write(kind, seq, left, right, None if kind == "poll" else t_enq)
-            wait = 0.0
-        deadlines = [self._stream_loss_deadline()]
-        o = self._outstanding
-        if o is not None:
-            deadlines.append(o["t_write"] + self.confirm_timeout_s)
-        if wait is not None:
-            deadlines.append(now + wait)
-        timeout = max(0.0, min(deadlines) - time.monotonic())
-        self._stream_read(timeout)
-        now = time.monotonic()
-        if now >= self._stream_loss_deadline():
-            raise LinkTimeout(f"{self.name}: no sensor packet for {self.timeout_s * 1000:.0f} ms")
-        o = self._outstanding
-        if o is not None and now >= o["t_write"] + self.confirm_timeout_s:
-            # not shown applied: send it again (every request carries the actuators)
-            self._count["resent"] += 1
-            self._stream_write(o["kind"], o["seq"], o["left"], o["right"], None, resend=True)
+            now = time.monotonic()
+            with self._cv:
+                job, wait = self._due_job(now)
+            if job is not None:
+                kind, seq, left, right, t_enq = job
+                if kind == "poll":
+                    left, right = self._last_req
+                self._stream_write(kind, seq, left, right, None if kind == "poll" else t_enq)
+                wait = 0.0
+            deadlines = [self._stream_loss_deadline()]
+            o = self._outstanding
+            if o is not None:
+                deadlines.append(o["t_write"] + self.confirm_timeout_s)
+            if wait is not None:
+                deadlines.append(now + wait)
+            timeout = max(0.0, min(deadlines) - time.monotonic())
+            yield from self._stream_read(timeout)
+            now = time.monotonic()
+            if now >= self._stream_loss_deadline():
+                raise LinkTimeout(f"{self.name}: no sensor packet for {self.timeout_s * 1000:.0f} ms")
+            o = self._outstanding
+            if o is not None and now >= o["t_write"] + self.confirm_timeout_s:
+                # not shown applied: send it again (every request carries the actuators)
+                self._count["resent"] += 1
+                self._stream_write(o["kind"], o["seq"], o["left"], o["right"], None, resend=True)
+        except LinkError as e:
+            self._lose(e)
 
     def _stream_loss_deadline(self) -> float:
         return max(self._latest_t or 0.0, self._stream_t0) + self.timeout_s
@@ -820,13 +987,8 @@ class EpuckLink:
             return
         self._outstanding = dict(kind=kind, seq=seq, left=left, right=right, t_write=t0, t_first=t0)
 
-    def _stream_read(self, timeout_s: float) -> None:
-        tr = self._tr
-        rw = getattr(tr, "read_wake", None)
-        if rw is not None:
-            data = rw(timeout_s, self._wake_r)
-        else:                                 # in-process loopback: poll in short slices
-            data = tr.read(min(timeout_s, 0.002))
+    def _stream_read(self, timeout_s: float):
+        data = yield (READ, timeout_s)
         if not data:
             return
         before = self._decoder.skipped_bytes
@@ -876,16 +1038,9 @@ class EpuckLink:
                 self._count["stops_acked"] += 1
             self._cv.notify_all()
 
-    def _stream_open(self) -> bool:
-        try:
-            tr = self._connect()
-        except Exception as e:
-            with self._cv:
-                self._count["errors"] += 1
-                self._last_error = f"open failed: {e}"
-                self._set_state("lost")
+    def _stream_open(self):
+        if not (yield from self._open()):
             return False
-        self._tr = tr
         self._decoder = self._dialect.new_decoder()     # fresh port: fresh parser
         self._prev_pkt = None
         self._outstanding = None
@@ -895,9 +1050,10 @@ class EpuckLink:
             self._pkt_times.clear()
         return True
 
-    def _stream_until_confirmed(self, seq: int, deadline: float) -> bool:
+    def _stream_until_confirmed(self, seq: int, deadline: float):
         while time.monotonic() < deadline:
-            self._stream_read(max(0.0, min(deadline, self._stream_loss_deadline()) - time.monotonic()))
+            yield from self._stream_read(max(0.0, min(deadline, self._stream_loss_deadline())
+                                             - time.monotonic()))
             if self._acked_seq >= seq:
                 return True
             now = time.monotonic()
@@ -909,89 +1065,56 @@ class EpuckLink:
                 self._stream_write(o["kind"], o["seq"], o["left"], o["right"], None, resend=True)
         return False
 
-    def _stream_connect(self) -> bool:
+    def _stream_connect(self):
         """Open, send a stop, wait until the stream shows it applied."""
-        if not self._stream_open():
+        if not (yield from self._stream_open()):
             return False
         try:
             with self._cv:
                 self._seq += 1
                 seq = self._seq
             self._stream_write("stop", seq, 0, 0, None)
-            if not self._stream_until_confirmed(seq, time.monotonic() + self.timeout_s
-                                                + 2 * self.confirm_timeout_s):
+            if not (yield from self._stream_until_confirmed(
+                    seq, time.monotonic() + self.timeout_s + 2 * self.confirm_timeout_s)):
                 raise LinkTimeout(f"{self.name}: stop not shown applied by the sensor stream")
         except LinkError as e:
             self._lose(e)
             return False
-        with self._cv:
-            if self._ever_connected:
-                self._count["reconnects"] += 1
-            self._ever_connected = True
-            self._speeds = (0, 0)
-            self._failed_seq = self._seq
-            self._set_state("connected")
+        self._connected()
         return True
 
-    def _stream_shutdown(self) -> None:
+    def _stream_shutdown(self):
         try:
             if self._tr is None:
-                self._stream_connect()      # sends a stop and waits for it
+                yield from self._stream_connect()      # sends a stop and waits for it
             else:
                 with self._cv:
                     self._seq += 1
                     seq = self._seq
                 try:
                     self._stream_write("stop", seq, 0, 0, None)
-                    if not self._stream_until_confirmed(seq, time.monotonic() + self.timeout_s):
+                    if not (yield from self._stream_until_confirmed(seq, time.monotonic() + self.timeout_s)):
                         self._last_error = "final stop not shown applied by the sensor stream"
                 except LinkError as e:
                     self._last_error = f"final stop failed: {e}"
         except Exception as e:
             self._last_error = f"final stop failed: {e!r}"
         finally:
-            tr, self._tr = self._tr, None
-            if tr is not None:
-                try:
-                    tr.close()
-                except Exception:
-                    pass
-            with self._cv:                  # _wake() writes under the same lock
-                for fd in (self._wake_r, self._wake_w):
-                    if fd is not None:
-                        try:
-                            os.close(fd)
-                        except OSError:
-                            pass
-                self._wake_r = self._wake_w = None
-                self._state = "closed"
-                self._cv.notify_all()
-            _OPEN_LINKS.discard(self)
+            self._release()
 
-    def _connect_once(self) -> bool:
-        try:
-            tr = self._connect()
-        except Exception as e:
-            with self._cv:
-                self._count["errors"] += 1
-                self._last_error = f"open failed: {e}"
-                self._set_state("lost")
+    # ------------------------------------------- request/reply (the others)
+    def _connect_once(self):
+        if not (yield from self._open()):
             return False
-        self._tr = tr
         self._dirty = True               # fresh port: drain before the first write
         try:
-            self._exchange(self._dialect.stop())
+            yield from self._exchange(self._dialect.stop())
         except LinkError as e:
             self._lose(e)
             return False
         with self._cv:
-            if self._ever_connected:
-                self._count["reconnects"] += 1
-            self._ever_connected = True
             self._count["stops_acked"] += 1
-            self._speeds = (0, 0)
-            self._failed_seq = self._seq
-            self._set_state("connected")
+        self._connected()
         return True
 
     def _set_state(self, state: str) -> None:
@@ -1031,16 +1154,21 @@ class EpuckLink:
     def _speeds_for_deadman(self):
         return self._last_req if self.streaming else self._speeds
 
-    def _take_job(self):
-        with self._cv:
-            while not self._closing:
+    def _job_step(self):
+        """Wait for the next job (command, deadman stop, keep-alive) and run it."""
+        while not self._closing:
+            with self._cv:
                 job, wait = self._due_job(time.monotonic())
-                if job is not None:
-                    return job
-                self._cv.wait(wait)
-        return None
+            if job is not None:
+                yield from self._run_job(job)
+                return
+            try:
+                yield (IDLE, wait)
+            except LinkError as e:          # hub: an earlier write the OS never took
+                self._lose(e)
+                return
 
-    def _run_job(self, job) -> None:
+    def _run_job(self, job):
         kind, seq, left, right, t_enq = job
         if kind == "drive":
             ex = self._dialect.drive(left, right)
@@ -1050,7 +1178,7 @@ class EpuckLink:
             ex = self._dialect.poll(self._speeds)
         try:
             # inline (lockstep) links: exactly one exchange per command, as before
-            self._exchange(ex, t_enq if kind != "poll" else None, job=None if self.inline else job)
+            yield from self._exchange(ex, t_enq if kind != "poll" else None, job=None if self.inline else job)
         except LinkError as e:
             self._lose(e)
             return
@@ -1095,15 +1223,6 @@ class EpuckLink:
             self._pending = None
             return job
 
-    def _read(self, timeout_s: float) -> bytes:
-        tr = self._tr
-        rw = getattr(tr, "read_wake", None)
-        if rw is not None and self._wake_r is not None:
-            return rw(timeout_s, self._wake_r)
-        if self._wake_r is not None:           # no wake-up on this transport: short slices
-            return tr.read(min(timeout_s, 0.003))
-        return tr.read(timeout_s)
-
     def _exchange(self, ex: _Exchange, t_enqueued: float | None = None, job=None):
         """Write one request and read until it is acknowledged (or raise).
 
@@ -1141,7 +1260,7 @@ class EpuckLink:
                 deadline = outstanding[0] + self.timeout_s
                 # read first: a preempted worker must not time out on a reply
                 # that is already waiting
-                data = self._read(max(0.0, deadline - time.monotonic()))
+                data = yield (READ, max(0.0, deadline - time.monotonic()))
                 if not data:
                     if time.monotonic() >= deadline:
                         raise LinkTimeout(f"{self.name}: no acknowledgement within "
@@ -1181,45 +1300,32 @@ class EpuckLink:
             self._failed_seq = self._seq
             self._set_state("lost")
         tr, self._tr = self._tr, None       # stop writing: close, reopen later
-        if tr is not None:
-            try:
-                tr.close()
-            except Exception:
-                pass
+        self._close_transport(tr)
 
-    def _shutdown(self) -> None:
+    def _shutdown(self):
         """Worker exit: stop the robot (reconnecting once if needed), close."""
         try:
             if self._tr is None:
-                self._connect_once()        # sends and awaits a stop
+                yield from self._connect_once()        # sends and awaits a stop
             else:
                 try:
-                    self._exchange(self._dialect.stop())
+                    yield from self._exchange(self._dialect.stop())
                 except LinkError:
                     try:                     # one more chance
-                        self._exchange(self._dialect.stop())
+                        yield from self._exchange(self._dialect.stop())
                     except LinkError as e:
                         self._last_error = f"final stop not acknowledged: {e}"
         except Exception as e:
             self._last_error = f"final stop failed: {e!r}"
         finally:
-            tr, self._tr = self._tr, None
-            if tr is not None:
-                try:
-                    tr.close()
-                except Exception:
-                    pass
-            with self._cv:                  # _wake() writes under the same lock
-                for fd in (self._wake_r, self._wake_w):
-                    if fd is not None:
-                        try:
-                            os.close(fd)
-                        except OSError:
-                            pass
-                self._wake_r = self._wake_w = None
-                self._state = "closed"
-                self._cv.notify_all()
-            _OPEN_LINKS.discard(self)
+            self._release()
+
+
+def _close_quietly(tr) -> None:
+    try:
+        tr.close()
+    except Exception:
+        pass
 
 
 class _Ring:
@@ -1252,7 +1358,7 @@ def open_link(url: str, protocol: str, name: str, *, robot=None, **opts) -> Epuc
     Transport options: ``baudrate`` (115200), ``write_timeout_s`` (0.1),
     ``require_exists`` (True: a missing device path is an error now).  Link
     options: see :class:`EpuckLink` (``timeout_s``, ``backoff_initial_s``,
-    ``backoff_max_s``, ``keepalive_s``, ``max_steps_per_s``).  Returns at once;
+    ``backoff_max_s``, ``keepalive_s``, ``max_steps_per_s``, ``io``).  Returns at once;
     the worker connects in the background (see ``state`` / ``wait_connected``)."""
     check_protocol(protocol)
     if url == "loopback":
@@ -1325,7 +1431,8 @@ class LinkGroup:
                 checked[n] = self.links[n].check_speeds(l, r)
             except (TypeError, ValueError) as e:
                 raise type(e)(f"robot {n}: {e}") from None
-        seqs = {n: self.links[n].command_speeds(l, r) for n, (l, r) in checked.items()}
+        with deferred_wakes():          # hub links: one wake-up for the whole tick
+            seqs = {n: self.links[n].command_speeds(l, r) for n, (l, r) in checked.items()}
         if not wait:
             return None
         deadline = time.monotonic() + (self._default_wait() if timeout_s is None else timeout_s)
@@ -1334,7 +1441,8 @@ class LinkGroup:
 
     def stop_all(self, wait_ack: bool = True, timeout_s: float = 0.5) -> dict[str, bool]:
         """Stop every robot; {name: acknowledged}."""
-        seqs = {link.name: link.request_stop() for link in self}
+        with deferred_wakes():
+            seqs = {link.name: link.request_stop() for link in self}
         if not wait_ack:
             return {n: False for n in seqs}
         deadline = time.monotonic() + timeout_s
@@ -1343,8 +1451,9 @@ class LinkGroup:
 
     def estop(self) -> None:
         """Latched stop of every robot, from any thread; returns at once."""
-        for link in self:
-            link.estop()
+        with deferred_wakes():
+            for link in self:
+                link.estop()
 
     def release_estop(self) -> None:
         for link in self:
