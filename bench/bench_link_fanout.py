@@ -17,7 +17,9 @@ process.  Measured in this (the server's) process, per tick, on the shared
 
 Each radio is run ``--repeat`` times; the figures printed are the medians of
 the runs' p99s (and medians).  Exits 1 when a goal is missed in any radio, a
-command is missing or a link is lost.
+written command never reached its robot or a link is lost at the end.
+Commands superseded in a link's one-slot mailbox (latest wins, e.g. behind a
+radio stall) are counted and printed, not failed.
 
     python bench/bench_link_fanout.py                  # 20 mixed robots, 3 x 10 s per radio
     python bench/bench_link_fanout.py --quick          # 1 x 4 s per radio
@@ -138,21 +140,23 @@ def run_once(protos, radio, n_ticks, period, in_process, link_opts) -> dict:
         histories = [list(rb.history) for rb in robots]
     tick_left = {k + 1: k for k in range(n_ticks)}       # left speed k+1 at tick k
     per_robot = [arrivals(h, tick_left) for h in histories]
-    received, written, missing = [], [], 0
+    # a command is "superseded" when a newer one replaced it in the link's
+    # one-slot mailbox before it was written (latest wins: a robot behind a
+    # stalled radio gets the newest command, not a backlog); "dropped" when it
+    # was written but the robot never parsed it.
+    received, written, superseded, dropped = [], [], 0, 0
     for k in range(n_ticks):
-        ts = [a.get(k) for a in per_robot]
-        if None in ts:
-            missing += ts.count(None)
-        else:
-            received.append(max(ts) - send_t[k])
-        t0, t1 = send_t[k], send_t[k] + period
+        t0, t1 = send_t[k], (send_t[k + 1] if k + 1 < n_ticks else send_t[k] + period)
         ws = [[tw for te, tw in w if t0 <= te < t1] for w in writes]
+        ts = [a.get(k) for a in per_robot]
+        superseded += sum(1 for x in ws if not x)
+        dropped += sum(1 for x, t in zip(ws, ts) if x and t is None)
         if all(ws):
             written.append(max(x[0] for x in ws) - t0)
-        else:
-            missing += 1
+        if None not in ts:
+            received.append(max(ts) - send_t[k])
     return dict(handed=call, written=written, received=received, jitter=jitter,
-                missing=missing, lost=lost_at_end,
+                superseded=superseded, dropped=dropped, lost=lost_at_end,
                 timeouts=sum(h["timeouts"] for h in health.values()),
                 reconnects=sum(h["reconnects"] for h in health.values()))
 
@@ -229,7 +233,8 @@ def main(argv=None) -> int:
         print(f"{r}: per-run p99 {args.goal_on} " + ", ".join(f"{pct(x[args.goal_on], .99) * MS:.2f}" for x in rs)
               + "; jitter " + ", ".join(f"{pct(x['jitter'], .99) * MS:.2f}" for x in rs)
               + f"; timeouts {sum(x['timeouts'] for x in rs)}, reconnects {sum(x['reconnects'] for x in rs)}, "
-              f"missing commands {sum(x['missing'] for x in rs)}, lost at end {[x['lost'] for x in rs]}")
+              f"superseded commands {sum(x['superseded'] for x in rs)} (latest wins), "
+              f"dropped {sum(x['dropped'] for x in rs)}, lost at end {[x['lost'] for x in rs]}")
     ok = True
     for r in radios:
         if not med(r, args.goal_on, .99) <= FANOUT_P99_GOAL_MS:
@@ -238,8 +243,8 @@ def main(argv=None) -> int:
         if not med(r, "jitter", .99) <= JITTER_P99_GOAL_MS:
             print(f"GOAL MISSED ({r}): tick jitter p99 {med(r, 'jitter', .99):.2f} ms")
             ok = False
-        if any(x["missing"] or x["lost"] for x in results[r]):
-            print(f"GOAL MISSED ({r}): commands missing or links lost")
+        if any(x["dropped"] or x["lost"] for x in results[r]):
+            print(f"GOAL MISSED ({r}): commands written but never received, or links lost")
             ok = False
     if ok:
         print("all goals met")
