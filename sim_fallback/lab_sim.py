@@ -20,8 +20,10 @@ values.  The lab configuration the twin writes holds none of it.
 
 Reset: ``POST http://127.0.0.1:PORT/reset`` (``twin.reset_url`` in the lab
 configuration it writes; the server asks for it before every hardware trial)
-stops every robot and puts robots and object back at their start poses.
-``GET /state`` shows the true poses and the hidden values.
+stops every robot and puts robots and object back at their start poses;
+its answer gives the object's pose (``"object": [x, y, yaw]``), and no pose
+read before it leaves the twin afterwards (a datagram, a NatNet frame, a
+camera frame).  ``GET /state`` shows the true poses and the hidden values.
 
 World description (dict or YAML file)::
 
@@ -65,13 +67,14 @@ real lab presents, on loopback only:
   on the object (id 60), lens distortion, blur, noise) as an MJPEG stream on
   ``http://127.0.0.1:PORT/stream.mjpg`` (:mod:`sim_fallback.camera_stream`).
   World section ``camera: {dictionary: DICT_4X4_100, fps: 10, image_size:
-  [1920, 1080], robot_side_m: 0.045}``.  ``--write-lab`` also writes the
+  [1920, 1080], robot_side_m: 0.045, latency_s: 0}`` (``latency_s``: each
+  frame leaves that long after the world was read, as an IP camera's delay).  ``--write-lab`` also writes the
   camera's intrinsics and floor homography (its factory calibration) next to
   the lab file; ``hil calibrate arena`` can replace the floor file.
 
 As a process::
 
-    python -m sim_fallback.lab_sim [world.yaml] [--robots 5] [--miscalibrate 3] [--pose-source udp-json|natnet|camera] --write-lab lab.yaml
+    python -m sim_fallback.lab_sim [world.yaml] [--robots 5] [--miscalibrate 3] [--pose-source udp-json|natnet|camera] [--realtime] --write-lab lab.yaml
 
 prints ``{"ports": {...}, "reset_url": "..."}`` on one line once serving,
 writes a lab configuration for ``hil serve --config lab.yaml`` (atomically,
@@ -97,7 +100,7 @@ from hil.sources.udp_json import read_pose_key, sign_pose_datagram
 from hil.model import EPUCK1, EPUCK2, Arena, BodyPose, ObjectSpec, as_outline
 from sim_fallback.plant import Plant, PlantSettings
 from sim_fallback.radio import PROFILES, radio_for
-from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, serve_pty, serve_tcp
+from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, run_as_hardware, serve_pty, serve_tcp
 
 FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2",
             "epuck2-wifi": "epuck2-wifi"}
@@ -211,6 +214,7 @@ class LabSim:
         self.object_start = tuple(float(v) for v in o.get("pose", (0, 0, 0)))
         self.plant = Plant(self.arena, self.obj, self.object_start, poses, spec, settings, wheel_factors=wf)
         self.resets = 0
+        self._loop_t0, self._steps, self.physics_behind_max_s = 0.0, 0, 0.0
         self.reset_port = int(world.get("reset_port", 0))
         self._http = None
         self.dt = settings.physics_dt_s
@@ -331,8 +335,8 @@ class LabSim:
             bodies["object"] = BodyPose(float(ox), float(oy), float(oa))
             with cam_lock:
                 return self.camera.render(bodies)
-        self.camera_stream = MjpegStream(render, port=int(c.get("port", 0)),
-                                         fps=float(c.get("fps", 10.0))).start()
+        self.camera_stream = MjpegStream(render, port=int(c.get("port", 0)), fps=float(c.get("fps", 10.0)),
+                                         latency_s=float(c.get("latency_s", 0.0))).start()
 
     def write_camera_files(self, lab_path: str) -> dict:
         """The virtual camera's intrinsics and floor homography next to ``lab_path``;
@@ -369,14 +373,21 @@ class LabSim:
             p.space.reindex_shapes_for_body(ob)
             self.resets += 1
             t = p.time_s
-        return {"reset": True, "resets": self.resets, "t": t}
+        if self.camera_stream is not None:
+            self.camera_stream.discard_before()    # no frame rendered before the reset is served
+        # where the object is now, in the floor frame the pose sources report: the
+        # server waits for a frame that shows it there (never a pose from before)
+        return {"reset": True, "resets": self.resets, "t": t, "object": [ox, oy, oa]}
 
     def state(self) -> dict:
         with self._lock:
             states = self.plant.robot_states().tolist()
             obj = list(self.plant.object_state())
+            behind = (time.monotonic() - self._loop_t0 - self._steps * self.dt) if self._loop_t0 else None
         return {"robots": {r["name"]: s for r, s in zip(self.robots_cfg, states)}, "object": obj,
-                "commanded": self.commanded(), "hidden": self.hidden, "resets": self.resets}
+                "commanded": self.commanded(), "hidden": self.hidden, "resets": self.resets,
+                "physics_behind_s": behind, "physics_behind_max_s": self.physics_behind_max_s,
+                "speed_log": {n: list(log)[-400:] for n, log in self.speed_log.items()}}
 
     def marker_pose(self, i: int, x: float, y: float, a: float) -> tuple[float, float, float]:
         """What a tracker sees of robot i at wheel-axis pose (x, y, a): its marker."""
@@ -388,13 +399,14 @@ class LabSim:
 
     # ---------------------------------------------------------------- loop
     def _run(self) -> None:
-        t0 = time.monotonic()
+        t0 = self._loop_t0 = time.monotonic()
         k = 0
         next_pose = t0
         while not self._stop.is_set():
             with self._lock:
                 self.plant.step(self.dt)
-            k += 1
+                k = self._steps = k + 1
+            self.physics_behind_max_s = max(self.physics_behind_max_s, time.monotonic() - t0 - k * self.dt)
             now = time.monotonic()
             if now >= next_pose and self.pose_source == "udp-json":
                 self._send_poses()
@@ -410,17 +422,21 @@ class LabSim:
             states = self.plant.robot_states()
             ox, oy, oa = self.plant.object_state()
             t = self.plant.time_s
+            resets = self.resets
         bodies = {str(r.get("tracking", r["name"])): [float(v) for v in self.marker_pose(i, x, y, a)]
                   for i, (r, (x, y, a)) in enumerate(zip(self.robots_cfg, states))}
         bodies[self.object_tracking] = [float(ox), float(oy), float(oa)]
         msg = json.dumps({"t": round(t, 6), "frame": self.frames_sent, "bodies": bodies}).encode()
         if self._pose_key is not None:
             msg = sign_pose_datagram(msg, self._pose_key)
-        try:
-            self._sock.sendto(msg, self.poses_to)
-            self.frames_sent += 1
-        except OSError:
-            pass
+        with self._lock:
+            if self.resets != resets:   # read before a reset that came meanwhile: drop it
+                return
+            try:                        # sent under the lock: no datagram read before a
+                self._sock.sendto(msg, self.poses_to)     # reset leaves after it
+                self.frames_sent += 1
+            except OSError:
+                pass
 
     # -------------------------------------------------------------- queries
     def commanded(self) -> dict[str, tuple[float, float]]:
@@ -570,6 +586,10 @@ def main(argv=None) -> int:
                                            "(the lab configuration then names it)")
     p.add_argument("--radio", choices=PROFILES, help="every robot's radio (default: the world's, "
                                                       "else realistic)")
+    p.add_argument("--realtime", action="store_true",
+                   help="run as hardware does: every thread of the twin in the real-time round-robin "
+                        "class, so other load on the machine cannot silence the robots "
+                        "(sim_fallback.virtual_epuck.run_as_hardware)")
     p.add_argument("--status-every", type=float, default=0.0,
                    help="print robots' commanded speeds as JSON every N s (0: never)")
     args = p.parse_args(argv)
@@ -586,6 +606,9 @@ def main(argv=None) -> int:
         world["radio"] = args.radio
         for r in world.get("robots", []):
             r.pop("radio", None)
+    if args.realtime and not run_as_hardware(whole_process=True):
+        print("lab_sim: --realtime: the system refused the real-time class; running at normal priority",
+              file=sys.stderr)
     try:
         sim = LabSim(world, plant_settings(world.get("plant")), pose_key_file=args.pose_key_file,
                      pose_source=args.pose_source).start()
