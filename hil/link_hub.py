@@ -149,7 +149,7 @@ class Hub:
         self._signalled = False
         self._closed = False
         self._count = 0
-        self.errors: list[BaseException] = []
+        self.errors: collections.deque = collections.deque(maxlen=100)   # the latest, for diagnosis
         self._tasks: list[Task] = []
         self._new: collections.deque = collections.deque()
         self._woken: collections.deque = collections.deque()
