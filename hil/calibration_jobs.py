@@ -55,6 +55,34 @@ class JobContext:
         self.data_dir = Path(data_dir) if data_dir is not None else out_dir.parent.parent
         self._get_config, self._update_config = get_config, update_config
         self.cancelled = threading.Event()
+        self.kind: str | None = None
+        self.robot_names: set[str] = set()   # the robots this job drives (their ports are its own)
+        self._groups: list = []
+        self._estopped = False
+        self._glock = threading.Lock()
+        self.ended = threading.Event()       # set when the job's thread has finished
+
+    def hold_links(self, group) -> None:
+        """The links this job drives robots through: an e-stop latches a stop
+        on them at once (at once here, when the e-stop came first)."""
+        with self._glock:
+            self._groups.append(group)
+            late = self._estopped
+        if late:
+            group.estop()
+
+    def estop(self) -> None:
+        """Cancel the job and latch a stop on every link it holds (returns at once)."""
+        with self._glock:
+            self._estopped = True
+            self.cancelled.set()
+            groups = list(self._groups)
+        for g in groups:
+            g.estop()
+
+    @property
+    def estopped(self) -> bool:
+        return self._estopped
 
     def progress(self, fraction: float, message: str = "") -> None:
         self.store.update_job(self.job_id, progress=max(0.0, min(1.0, float(fraction))), message=message)
@@ -289,6 +317,10 @@ def _robots(p: RobotsParams, ctx: JobContext) -> dict:
         if done % 5 == 0 or done == total:
             ctx.progress(done / total, f"driving {robot}")
     try:
+        if getattr(rig, "group", None) is not None:
+            ctx.hold_links(rig.group)       # POST /estop latches a stop on these very links
+        if ctx.cancelled.is_set():
+            raise JobCancelled()
         res = calibrate_robots(rig, names=names, on_tick=on_tick)
     finally:
         rig.close()
@@ -302,6 +334,7 @@ register("selftest", _selftest, SelftestParams)
 register("camera", _camera, CameraParams)
 register("arena", _arena, ArenaParams)
 register("robots", _robots, RobotsParams)
+DRIVES_ROBOTS = {"robots"}        # kinds that open the configured robots' links and drive them
 
 
 class JobManager:
@@ -316,7 +349,8 @@ class JobManager:
         return [j for j, t in self.threads.items() if t.is_alive()
                 and (kind is None or (self.store.job(j) or {}).get("kind") == kind)]
 
-    def start(self, kind: str, params) -> int:
+    def start(self, kind: str, params, on_end: Callable[[], None] | None = None) -> int:
+        """Start a job; ``on_end()`` is called when it has ended, however it ended."""
         fn = KINDS.get(kind)
         if fn is None:
             raise KeyError(kind)
@@ -325,6 +359,9 @@ class JobManager:
         job_id = self.store.create_job(kind, stored)
         ctx = JobContext(self.store, job_id, self.data_dir / "calibrations" / str(job_id), self.data_dir,
                          self.get_config, self.update_config)
+        ctx.kind = kind
+        if kind in DRIVES_ROBOTS:
+            ctx.robot_names = set(getattr(p, "robots", None) or [r.name for r in ctx.config().robots])
         ctx.out_dir.mkdir(parents=True, exist_ok=True)
         self.contexts[job_id] = ctx
         arg = stored if isinstance(p, AnyParams) else p
@@ -336,10 +373,15 @@ class JobManager:
                 extra = {"progress": 1.0} if state == "finished" else {}
                 self.store.update_job(job_id, state=state, result=result, ended_at=time.time(), **extra)
             except JobCancelled:
-                self.store.update_job(job_id, state="cancelled", message="cancelled (robots stopped)",
+                why = "E-STOP" if ctx.estopped else "cancelled"
+                self.store.update_job(job_id, state="cancelled", message=f"{why} (robots stopped)",
                                       ended_at=time.time())
             except Exception as e:
                 self.store.update_job(job_id, state="failed", message=_message(e), ended_at=time.time())
+            finally:
+                ctx.ended.set()
+                if on_end is not None:
+                    on_end()
         t = threading.Thread(target=run, name=f"job-{job_id}", daemon=True)
         self.threads[job_id] = t
         t.start()
@@ -351,6 +393,28 @@ class JobManager:
             return False
         ctx.cancelled.set()
         return True
+
+    def estop(self) -> tuple[list[int], set[str]]:
+        """E-stop: cancel every running job and latch a stop on every link a
+        job drives through (at once, from any thread).  Returns the jobs hit
+        and the robots they drive: those robots' ports are the jobs' own (a
+        second connection would race their replies), so nobody else opens them."""
+        hit, held = [], set()
+        for job_id, ctx in list(self.contexts.items()):
+            if ctx.ended.is_set():
+                continue
+            ctx.estop()
+            hit.append(job_id)
+            held |= ctx.robot_names
+        return hit, held
+
+    def driving(self) -> list[int]:
+        """Jobs of a robot-driving kind that have not ended (no store read)."""
+        return [j for j, c in list(self.contexts.items()) if c.kind in DRIVES_ROBOTS and not c.ended.is_set()]
+
+    def driven_robots(self) -> set[str]:
+        """The robots that jobs not yet ended drive (their links are the jobs' own)."""
+        return set().union(*[c.robot_names for c in list(self.contexts.values()) if not c.ended.is_set()])
 
     def shutdown(self, timeout_s: float = 5.0) -> None:
         """Cancel every job and wait for it (a robots job stops its robots)."""

@@ -32,8 +32,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.websockets import WebSocketDisconnect
 
 from .cli_args import in_file, number
-from .calibration_jobs import (IMAGE_NAME_PATTERN, IMAGES_DIR, KINDS, ArenaParams, CameraParams, JobManager,
-                               RobotsParams, validate_params)
+from .calibration_jobs import (DRIVES_ROBOTS, IMAGE_NAME_PATTERN, IMAGES_DIR, KINDS, ArenaParams, CameraParams,
+                               JobManager, RobotsParams, validate_params)
 from .lab_config import LabConfig, LabConfigError, is_loopback, parse_lab_config, save_lab_config
 from .live_health import HealthCadence
 from .server_guard import AccessLog, GuardMiddleware, HostPolicy, presented_token, token_ok, ws_subprotocol
@@ -78,6 +78,8 @@ class Ok(BaseModel):
 
 class EstopResult(BaseModel):
     trials: list[int]
+    calibrations: list[int] = Field(default_factory=list, description="calibration jobs cancelled "
+                                                                         "(their links latched a stop)")
     configured_robots_stop_sent: bool
     handled_in_ms: float
 
@@ -200,6 +202,11 @@ def create_app(settings: ServerSettings) -> FastAPI:
             return new
 
     jobs = JobManager(store, settings.data_dir, lambda: state["config"], update_config)
+    # a robots calibration and a hardware trial never both drive the robots;
+    # POST /estop cancels the jobs and latches a stop on their own links
+    manager.robots_busy = lambda: ("a robot calibration is running: the robots are busy"
+                                   if jobs.driving() else None)
+    manager.estop_hooks.append(jobs.estop)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -212,6 +219,11 @@ def create_app(settings: ServerSettings) -> FastAPI:
         finally:
             await asyncio.to_thread(jobs.shutdown)
             await asyncio.to_thread(manager.shutdown)
+            # uvicorn re-raises SIGTERM / SIGINT once the lifespan is over: the
+            # process then dies without atexit hooks, so any link still open
+            # (a job or ping that outlived its timeout) is stopped and closed here
+            from .epuck_link import _close_open_links
+            await asyncio.to_thread(_close_open_links)
             store.close()
             access_log.close()
 
@@ -343,6 +355,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
         st = _robot_status(r)
         if st["in_trial"] is not None or st.get("standby"):
             return st
+        if r.name in jobs.driven_robots():     # a second connection would race the job's link
+            raise HTTPException(409, "a robot calibration is driving this robot: its link is busy")
         from .links import ping_robot
         try:
             h = await asyncio.to_thread(ping_robot, r)
@@ -356,13 +370,11 @@ def create_app(settings: ServerSettings) -> FastAPI:
     async def job_kinds():
         return sorted(KINDS)
 
-    def _start_job(kind: str, params) -> Created:
-        if kind == "robots":
-            if manager.running_hardware() is not None:
-                raise HTTPException(409, "a hardware trial is running: the robots are busy")
-            if jobs.running("robots"):
-                raise HTTPException(409, "a robot calibration is already running")
+    async def _start_job(kind: str, params) -> Created:
         try:
+            if kind in DRIVES_ROBOTS:   # checked and started under the trial slot's lock, off the event loop
+                return Created(id=await asyncio.to_thread(
+                    manager.start_robot_job, lambda on_end: jobs.start(kind, params, on_end)))
             return Created(id=jobs.start(kind, params))
         except ValueError as e:
             raise HTTPException(422, str(e))
@@ -378,22 +390,22 @@ def create_app(settings: ServerSettings) -> FastAPI:
         except (TypeError, ValueError) as e:
             raise HTTPException(422, str(e) if isinstance(e, ValueError) and "params." in str(e)
                                 else "params: must be JSON")
-        return _start_job(req.kind, req.params)
+        return await _start_job(req.kind, req.params)
 
     @app.post("/calibrations/camera", response_model=Created, status_code=201, dependencies=[Depends(auth)],
               summary="camera intrinsics from uploaded board images or the configured camera")
     async def start_camera(params: CameraParams = Body(default_factory=CameraParams)):
-        return _start_job("camera", params)
+        return await _start_job("camera", params)
 
     @app.post("/calibrations/arena", response_model=Created, status_code=201, dependencies=[Depends(auth)],
               summary="floor homography from the surveyed floor markers, seen by the configured camera")
     async def start_arena(params: ArenaParams = Body(default_factory=ArenaParams)):
-        return _start_job("arena", params)
+        return await _start_job("arena", params)
 
     @app.post("/calibrations/robots", response_model=Created, status_code=201, dependencies=[Depends(auth)],
               summary="drive the configured robots one at a time and fit their calibration")
     async def start_robots(params: RobotsParams = Body(default_factory=RobotsParams)):
-        return _start_job("robots", params)
+        return await _start_job("robots", params)
 
     image_re = re.compile(IMAGE_NAME_PATTERN)
 

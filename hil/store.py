@@ -306,6 +306,10 @@ class Store:
         r["result"] = json.loads(r["result"]) if r["result"] else None
         return r
 
+    def active_jobs(self) -> list[dict]:
+        """Jobs recorded as running (after a crash: left running), oldest first."""
+        return self._all("SELECT id, kind FROM jobs WHERE state='running' ORDER BY id")
+
     def abort_left_running(self) -> list[dict]:
         """Mark trials and jobs left active by a crash as aborted; return the trials."""
         left = self.active_trials()

@@ -767,6 +767,12 @@ class TrialManager:
         self._ctx = mp.get_context("spawn")
         from .live_health import StandbyMonitor
         self.standby = StandbyMonitor(get_config)   # links + pose source for the health panel while idle
+        # Robots driven outside trials (the server's calibration jobs):
+        # ``robots_busy()`` says why a hardware trial may not start now (None:
+        # it may); each e-stop hook latches a stop on the links it drives
+        # through and returns (what it hit, the robot names it holds).
+        self.robots_busy: Callable[[], str | None] = lambda: None
+        self.estop_hooks: list[Callable[[], tuple[list, set]]] = []
 
     def health(self) -> dict:
         """The status page's ``health`` message (:mod:`hil.live_health`)."""
@@ -781,22 +787,33 @@ class TrialManager:
 
     # ---------------------------------------------------------- lifecycle
     def recover(self) -> dict:
-        """After a crash: abort trials left running; stop every configured robot."""
+        """After a crash: abort trials and jobs left running; stop every
+        configured robot when any was (a calibration job drives robots too,
+        and the firmware has no watchdog: a robot keeps its last command)."""
+        jobs_left: list = []
         try:
+            jobs_left = self.store.active_jobs()
             left = self.store.abort_left_running()
         except StoreError as e:
             # the records cannot be fixed now; the robots can still be stopped
             left, err = None, str(e)
-        out = {"aborted": [t["id"] for t in left or ()], "stopped": {}}
+        out = {"aborted": [t["id"] for t in left or ()], "aborted_jobs": [j["id"] for j in jobs_left],
+               "stopped": {}}
         if left is None:
             out["error"] = err
-        if left or left is None:
+        if left or jobs_left or left is None:
             from .links import stop_robots
             robots = self.get_config().robots
             out["stopped"] = stop_robots(robots) if robots else {}
             for t in left or ():
                 try:
                     self.store.event(t["id"], f"stop sent to configured robots: {out['stopped']}")
+                except StoreError:
+                    pass
+            for j in jobs_left:
+                try:
+                    self.store.update_job(j["id"], message="server restarted: aborted; stop sent to "
+                                                           f"configured robots: {out['stopped']}")
                 except StoreError:
                     pass
         return out
@@ -898,6 +915,30 @@ class TrialManager:
             if other is not None:
                 raise Conflict(f"hardware trial {other.id} is {other.state}: "
                                "only one hardware trial may run at a time")
+            busy = self.robots_busy()
+            if busy:
+                raise Conflict(busy)
+
+    def start_robot_job(self, start: Callable[[Callable[[], None]], int]) -> int:
+        """Start something that drives the configured robots outside a trial
+        (``start(on_end)``, e.g. a robots calibration job), unless a hardware
+        trial runs or is starting or the robots are busy: checked under the
+        lock a trial's start holds while it claims the slot, so the two never
+        both get the robots.  The health panel's standby links let go of the
+        ports first, for the job's whole run (``on_end`` gives them back)."""
+        self.standby.release()
+        try:
+            with self._lock:
+                hw = self.running_hardware()
+                if hw is not None:
+                    raise Conflict(f"hardware trial {hw.id} is {hw.state}: the robots are busy")
+                busy = self.robots_busy()
+                if busy:
+                    raise Conflict(busy)
+                return start(self.standby.resume)
+        except BaseException:
+            self.standby.resume()
+            raise
 
     def handle(self, trial_id: int) -> TrialHandle:
         h = self.handles.get(trial_id)
@@ -965,13 +1006,23 @@ class TrialManager:
             if h.state in ("starting", "running"):
                 h.estop()
                 hit.append(h.id)
+        jobs, held = [], set()
+        for hook in list(self.estop_hooks):   # calibration jobs: cancelled, stop latched on their links
+            try:
+                j, names = hook()
+            except Exception:
+                continue
+            jobs += list(j)
+            held |= set(names)
         for h in list(self.handles.values()):
             if h.id in hit:
                 h.event("E-STOP")      # never raises: the e-stop answers whatever the disk
-        idle_stop = False
+        idle_stop = bool(held)
         if self.running_hardware() is None:
             self.standby.estop()      # latched stop on the health panel's open links, at once
-            robots = self.get_config().robots
+            # a job's robots are stopped by its own latched links: a second
+            # connection to their ports would race those links' replies
+            robots = [r for r in self.get_config().robots if r.name not in held]
             if robots:
                 from .links import stop_robots
 
@@ -983,7 +1034,7 @@ class TrialManager:
                         self.standby.resume()
                 threading.Thread(target=stop_idle, daemon=True).start()
                 idle_stop = True
-        return {"trials": hit, "configured_robots_stop_sent": idle_stop,
+        return {"trials": hit, "calibrations": jobs, "configured_robots_stop_sent": idle_stop,
                 "handled_in_ms": (time.monotonic() - t0) * 1e3}
 
     def status(self, trial_id: int) -> dict:
