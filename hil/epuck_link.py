@@ -1182,6 +1182,10 @@ class EpuckLink:
             self._set_state("lost")
         tr, self._tr = self._tr, None       # stop writing: close, reopen later
         if tr is not None:
+            try:                            # no reply is awaited, but the robot may still hear a stop
+                tr.write(self._dialect.stop().request)   # (lost replies; a port that cannot reopen)
+            except Exception:
+                pass
             try:
                 tr.close()
             except Exception:
