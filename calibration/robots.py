@@ -168,8 +168,8 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
                         yaws = [p[mid][2] for p in track if mid in p]
                         if a is None or len(yaws) < 3:
                             continue
-                        total = float(np.sum(np.abs(wrap_angle(np.diff(yaws)))))
-                        if math.degrees(total) >= plan.min_turn_deg:
+                        turned_rad = float(np.sum(np.abs(wrap_angle(np.diff(yaws)))))
+                        if math.degrees(turned_rad) >= plan.min_turn_deg:
                             turned.append(mid)
                         elif _moved(a, after.get(mid), plan.moved_deg, plan.moved_m):
                             others.append(mid)
@@ -190,8 +190,12 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
                     if others:
                         warnings.append(f"while {name} spun, markers {others} moved too")
                     unassigned.discard(mid)
-                    # straight out and back, towards the freer side
-                    x, y, yaw = poses[mid]
+                    # straight out and back, towards the freer side, from where
+                    # the marker was last seen (the last pause frame may miss it)
+                    last = next((p[mid] for p in reversed(track) if mid in p), None)
+                    if last is None:
+                        raise CalibrationError(f"robot {name!r}: its marker {mid!r} was lost from view")
+                    x, y, yaw = last
                     dist = plan.straight_steps_per_s * rig.spec.metres_per_step * plan.straight_s
                     free = {sg: rig.clearance_m((x, y), (x + sg * dist * math.cos(yaw), y + sg * dist * math.sin(yaw)),
                                                 exclude_id=mid) for sg in (1, -1)}
