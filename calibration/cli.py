@@ -46,17 +46,8 @@ def _expand(patterns) -> list[str]:
 
 def _intrinsics(path, what: str = "--camera"):
     """Camera intrinsics from ``path``; a missing or unreadable file is a CalibrationError."""
-    from hil.sources.camera_model import CameraIntrinsics
-    p = Path(path)
-    if not p.is_file():
-        raise CalibrationError(f"{what} {p}: no such file (calibrate the camera first: hil calibrate camera)")
-    try:
-        return CameraIntrinsics.load(p)
-    except CalibrationError:
-        raise
-    except Exception as e:  # noqa: BLE001 - OpenCV / YAML errors of a bad file, shown in one line
-        raise CalibrationError(f"{what} {p}: not a readable camera intrinsics file "
-                               f"({type(e).__name__})") from None
+    from .lab_config import read_camera_file
+    return read_camera_file(path, what, "intrinsics")
 
 
 def _virtual_camera(arena=(2.0, 2.0), floor_markers=None, seed=0):
@@ -191,6 +182,18 @@ def cmd_arena(args) -> int:
 
 # ------------------------------------------------------------------- robots
 def cmd_robots(args) -> int:
+    import sys
+    try:
+        return _cmd_robots(args)
+    except KeyboardInterrupt:
+        # Ctrl-C / SIGTERM (hil.cli turns it into KeyboardInterrupt): the
+        # routine's and the rig's `finally` sent stop on every link first
+        print("hil calibrate robots: interrupted; every robot was sent stop; nothing written",
+              file=sys.stderr)
+        return 130
+
+
+def _cmd_robots(args) -> int:
     from .lab_config import load_config, store_robot_results
     from .robots import RoutinePlan, calibrate_robots
     if not args.fallback and not args.config:

@@ -52,7 +52,7 @@ from .errors import CalibrationError
 
 __all__ = ["example_config", "load_config", "write_config", "update_config", "floor_markers", "check_arena",
            "robot_mounts", "wheel_calibrations", "robot_marker_ids", "mount_to_dict",
-           "store_robot_results", "wheels_to_dict", "as_config"]
+           "store_robot_results", "wheels_to_dict", "as_config", "read_camera_file"]
 
 
 def example_config(width_m: float = 2.0, height_m: float = 2.0) -> dict:
@@ -131,6 +131,28 @@ def store_robot_results(path, section: Mapping[str, Mapping]) -> Path:
 
 def _plain(cfg) -> dict:
     return lab_config_dict(cfg) if isinstance(cfg, LabConfig) else dict(cfg or {})
+
+
+# ----------------------------------------------------------- camera files
+_CAMERA_FILES = {"intrinsics": ("camera intrinsics", "hil calibrate camera"),
+                 "floor": ("floor homography", "hil calibrate arena")}
+
+
+def read_camera_file(path, what: str, kind: str = "intrinsics"):
+    """The camera intrinsics (``kind`` "intrinsics") or floor homography
+    ("floor") in ``path``; a missing or unreadable file is a CalibrationError
+    naming ``what`` (an argument or a lab-file field) and the file."""
+    from hil.sources.camera_model import CameraIntrinsics, FloorHomography
+    name, how = _CAMERA_FILES[kind]
+    p = Path(path)
+    if not p.is_file():
+        raise CalibrationError(f"{what} {p}: no such file (calibrate first: {how})")
+    try:
+        return (CameraIntrinsics if kind == "intrinsics" else FloorHomography).load(p)
+    except CalibrationError:
+        raise
+    except Exception as e:  # noqa: BLE001 - OpenCV / YAML errors of a bad file, shown in one line
+        raise CalibrationError(f"{what} {p}: not a readable {name} file ({type(e).__name__})") from None
 
 
 # ------------------------------------------------------------------ arena

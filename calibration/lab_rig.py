@@ -156,8 +156,7 @@ def _camera_rig(cfg: LabConfig, names, marker_ids=None):
     from hil.links import open_robot_links
     from hil.scenarios import ROBOT_SPECS
     from hil.sources.aruco_tracker import ArucoTracker, VideoFrameSource
-    from hil.sources.camera_model import CameraIntrinsics, FloorHomography
-    from .lab_config import floor_markers
+    from .lab_config import floor_markers, read_camera_file
     from .rig import LiveRig
     if cfg.camera is None or not cfg.camera.intrinsics or not cfg.camera.floor:
         raise CalibrationError("camera.intrinsics / camera.floor: calibrate the camera and the arena first")
@@ -171,8 +170,9 @@ def _camera_rig(cfg: LabConfig, names, marker_ids=None):
         raise CalibrationError("markers.robot_ids: give the robot marker ids in use (e.g. 10-14)")
     side, height = (mk.robot_side_m, mk.robot_height_m) if mk else (0.045, 0.05)
     reg = LiveRig.candidate_registry(cand, floor_markers(cfg), side, height)
-    tracker = ArucoTracker(reg, CameraIntrinsics.load(cfg.camera.intrinsics),
-                           FloorHomography.load(cfg.camera.floor), (cfg.arena.width_m, cfg.arena.height_m),
+    tracker = ArucoTracker(reg, read_camera_file(cfg.camera.intrinsics, "camera.intrinsics", "intrinsics"),
+                           read_camera_file(cfg.camera.floor, "camera.floor", "floor"),
+                           (cfg.arena.width_m, cfg.arena.height_m),
                            dictionary=mk.dictionary if mk else "DICT_4X4_100")
     dev = cfg.pose_source.device
     source = VideoFrameSource(int(dev) if dev.isdigit() else dev, tracker).open()

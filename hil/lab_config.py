@@ -193,6 +193,20 @@ class RobotModel(_Strict):
             raise ValueError("give exactly one of rigid_body or marker_id")
         return self
 
+    @model_validator(mode="after")
+    def _spec_within_protocol(self):
+        # the wheel mapping clamps to the spec's limit, the link refuses above
+        # the protocol's: a spec faster than its protocol would fail a trial at
+        # its first saturated turn (README "Safety")
+        from .epuck_link import MAX_STEPS_PER_S
+        from .model import EPUCK1, EPUCK2
+        spec_max = {"epuck1": EPUCK1, "epuck2": EPUCK2}[self.spec].max_steps_per_s
+        if spec_max > MAX_STEPS_PER_S[self.protocol]:
+            raise ValueError(f"robot {self.name!r}: spec {self.spec} drives up to {spec_max} steps/s but "
+                             f"protocol {self.protocol} accepts at most {MAX_STEPS_PER_S[self.protocol]}: "
+                             "give spec epuck1 (or an epuck2 protocol)")
+        return self
+
     def tracking_name(self) -> str:
         return self.rigid_body if self.rigid_body is not None else str(self.marker_id)
 
@@ -312,6 +326,11 @@ class LabConfig(_Strict):
             if tn in tracked:
                 raise ValueError(f"tracking name {tn!r} is given to both {tracked[tn]!r} and {r.name!r}")
             tracked[tn] = r.name
+        specs = {r.spec for r in self.robots}
+        if len(specs) > 1:       # trials and the calibration drive every robot with one spec (the first's)
+            odd = next(r for r in self.robots if r.spec != self.robots[0].spec)
+            raise ValueError(f"robots: {odd.name!r} has spec {odd.spec} but {self.robots[0].name!r} has "
+                             f"{self.robots[0].spec}: every robot of a lab drives with one spec")
         ports = [r.port for r in self.robots]
         dup = {p for p in ports if ports.count(p) > 1}
         if dup:

@@ -17,6 +17,9 @@ def _fixed(items: list[str]) -> dict:
             out[k] = float(v)
         except ValueError:
             raise Sim2RealError(f"--fix {it!r}: {v!r} is not a number") from None
+        lo, hi = FIT_PARAMS[k]
+        if not (math.isfinite(out[k]) and lo <= out[k] <= hi):
+            raise Sim2RealError(f"--fix {it!r}: must be a number in [{lo}, {hi}]")
     return out
 
 
@@ -65,6 +68,8 @@ def cmd_sim2real(args) -> int:
         bad = [p for p in params if p not in FIT_PARAMS]
         if bad or not params:
             raise Sim2RealError(f"--params {args.params!r}: names from {', '.join(FIT_PARAMS)}")
+        if args.fit and not [p for p in params if p not in fixed]:
+            raise Sim2RealError(f"--fix: every constant of --params {args.params!r} is fixed: nothing to fit")
         body_map = None
         calibration = None
         scn = get_scenario(args.scenario) if args.scenario else None
@@ -77,6 +82,7 @@ def cmd_sim2real(args) -> int:
         recs = [load_recording(p, body_map) for p in args.recording]
         scn0 = scenario_for(recs[0], scn)
         out = Path(args.out)
+        created = not out.exists()
         try:
             out.mkdir(parents=True, exist_ok=True)
         except OSError as e:
@@ -105,8 +111,19 @@ def cmd_sim2real(args) -> int:
     fit = wf = None
     refit = []
     if args.fit:
-        fit = fit_plant(recs, scn, settings, fixed=fixed, params=params, max_evals=args.max_evals,
-                        progress=progress, calibration=calibration)
+        try:
+            fit = fit_plant(recs, scn, settings, fixed=fixed, params=params, max_evals=args.max_evals,
+                            progress=progress, calibration=calibration)
+        except Sim2RealError as e:        # e.g. no tick with a robot touching the object
+            if bar is not None:
+                bar.close()
+            if created:
+                try:
+                    out.rmdir()            # nothing written: leave no empty --out folder behind
+                except OSError:
+                    pass
+            print(f"{prog}: {e}", file=sys.stderr)
+            return 2
     if bar is not None:
         bar.close()
     sims = closed_loop_runs(rec, scn, settings, seeds)

@@ -159,8 +159,13 @@ class BodyMap:
             is_file = p.is_file()
         except OSError:
             is_file = False
-        text = p.read_text(encoding="utf-8") if is_file else str(source)
         where = str(p) if is_file else "<yaml text>"
+        try:
+            text = p.read_text(encoding="utf-8") if is_file else str(source)
+        except UnicodeDecodeError:
+            raise BodyMapError(f"{where}: not a text (UTF-8) file") from None
+        except OSError as exc:
+            raise BodyMapError(f"{where}: cannot read: {exc.strerror or exc}") from None
         try:
             data = yaml.safe_load(text)
         except yaml.YAMLError as exc:
