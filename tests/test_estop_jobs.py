@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,20 +15,16 @@ import pytest
 from websockets.sync.client import connect
 
 from hil.lab_config import load_lab_config, parse_lab_config, save_lab_config
-from sim_fallback.lab_sim import LabSim, default_world
-from test_server_util import (ROOT, Server, free_port, robots_moving, trial_state, wait_ended, wait_for)
+from test_server_util import ROOT, Server, lab_twin, robots_moving, trial_state, wait_ended, wait_for
 
 
 @pytest.fixture
 def twin(tmp_path):
-    port = free_port(socket.SOCK_DGRAM)
-    w = default_world(2, port)
-    w["miscalibration"] = {"seed": 3}
-    sim = LabSim(w).start()
-    lab = tmp_path / "lab.yaml"
-    save_lab_config(parse_lab_config(sim.lab_config(pose_port=port)), lab)
-    yield sim, lab
-    sim.close()
+    """The lab twin (2 robots) and its lab file (the server writes results there)."""
+    with lab_twin(2) as (sim, cfg):
+        lab = tmp_path / "lab.yaml"
+        save_lab_config(parse_lab_config(cfg), lab)
+        yield sim, lab
 
 
 def _job(c, jid) -> dict:
@@ -97,7 +92,9 @@ def test_hardware_trial_start_and_robots_job_exclude_each_other(twin, tmp_path):
         assert c.post(f"/trials/{tid}/start").status_code == 200
         r = c.post("/calibrations/robots", json={})
         assert r.status_code == 409 and "hardware trial" in r.json()["detail"], r.text
-        wait_for(lambda: trial_state(c, tid)["ticks"] > 3, 20, what="trial ticks")
+        st = wait_for(lambda: (lambda st: st if st["ticks"] > 3 or st["state"] not in ("starting", "running")
+                               else None)(trial_state(c, tid)), 30, what="trial ticks")
+        assert st["state"] == "running", (st["state"], st["error"], c.get(f"/trials/{tid}/events").json())
         r = c.post("/calibrations", json={"kind": "robots", "params": {}})
         assert r.status_code == 409, r.text
         assert c.post(f"/trials/{tid}/stop").status_code == 200
