@@ -13,7 +13,10 @@ Kinds (parameters: the pydantic models below, shown in the OpenAPI document):
 * ``robots``: drives the configured robots through their links, one at a
   time with the others stopped, watched by the configured pose source, and
   writes each robot's ``calibration`` and ``marker_mount``.  Every way out
-  (error, cancel, server shutdown) ends in stop on every link.
+  (error, cancel, server shutdown) ends in stop on every link; an e-stop
+  (:meth:`JobManager.estop`) also latches the stop on the job's own links at
+  once.  The server starts it only while no hardware trial holds the robots
+  (:meth:`hil.trial_manager.TrialManager.start_robot_job`).
 * ``selftest``: a short job reporting progress (checks the plumbing).
 
 Parameters never name files on the server: images are upload names (checked
