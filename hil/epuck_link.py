@@ -1300,6 +1300,11 @@ class EpuckLink:
             self._failed_seq = self._seq
             self._set_state("lost")
         tr, self._tr = self._tr, None       # stop writing: close, reopen later
+        if tr is not None:
+            try:                            # no reply is awaited, but the robot may still hear a stop
+                tr.write(self._dialect.stop().request)   # (lost replies; a port that cannot reopen);
+            except Exception:                            # non-blocking on the hub
+                pass
         self._close_transport(tr)
 
     def _shutdown(self):
