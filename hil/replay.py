@@ -30,7 +30,7 @@ from typing import Mapping
 import numpy as np
 
 from .clock import SimClock
-from .fallback import DirectPlantIO, build_plant
+from .fallback import DirectPlantIO, build_plant, control_period_s
 from .model import Arena, Frame
 from .scenarios import Scenario
 from .sources.base import BodyMap, BodyMapError
@@ -299,10 +299,10 @@ def replay(path: str | Path, scn: Scenario, map_path: str | Path | Mapping | Non
         io = open_fallback_links(plant, link, protocol, lockstep=True)
     try:
         if closed_loop:
-            runner = TrialRunner(scn, lambda: plant.frame(robots), io, SimClock(0.1, plant.step), options,
-                                 robots)
+            runner = TrialRunner(scn, lambda: plant.frame(robots), io,
+                                 SimClock(control_period_s(scn), plant.step), options, robots)
         else:
-            clock = SimClock(0.1)
+            clock = SimClock(control_period_s(scn))      # the controller profile's rate
             frames = RecordedFrames(plan.source(), plan.body_map, clock)
             opts = replace(options, stop_on_delivery=False, max_time_s=float("inf"))
             runner = TrialRunner(scn, frames, io, clock, opts, robots)

@@ -20,6 +20,20 @@ def _fixed(items: list[str]) -> dict:
     return out
 
 
+def _latency(text: str) -> float | None:
+    """``--latency``: ``auto`` (fitted) or seconds in [0, 0.1]."""
+    from .sim2real import LATENCY_MAX_S, Sim2RealError
+    if text == "auto":
+        return None
+    try:
+        v = float(text)
+    except ValueError:
+        raise Sim2RealError(f"--latency {text!r}: 'auto' or seconds (0..{LATENCY_MAX_S})") from None
+    if not (0.0 <= v <= LATENCY_MAX_S):
+        raise Sim2RealError(f"--latency {text!r}: must be 0..{LATENCY_MAX_S} s")
+    return v
+
+
 def _lab(path, scn):
     """The lab's scenario (arena, object, robots, mapping as a hardware trial builds it),
     its robots as r0.. in configuration order, and their wheel calibration."""
@@ -57,9 +71,12 @@ def cmd_sim2real(args) -> int:
     try:
         if not (1 <= args.seeds <= 100):
             raise Sim2RealError(f"--seeds {args.seeds}: must be 1..100")
+        if not (20 <= args.max_ticks <= 5000):
+            raise Sim2RealError(f"--max-ticks {args.max_ticks}: must be 20..5000")
         if not (10 <= args.max_evals <= 2000):
             raise Sim2RealError(f"--max-evals {args.max_evals}: must be 10..2000")
         fixed = _fixed(args.fix)
+        latency = _latency(args.latency)
         params = [p.strip() for p in args.params.split(",") if p.strip()]
         from .sim2real import FIT_PARAMS
         bad = [p for p in params if p not in FIT_PARAMS]
@@ -90,7 +107,8 @@ def cmd_sim2real(args) -> int:
     bar = None
     if show:
         from tqdm import tqdm
-        bar = tqdm(total=args.max_evals if args.fit else args.seeds, file=sys.stderr,
+        total = args.max_evals + (40 if latency is None else 0) + (20 if args.sensitivity else 0)
+        bar = tqdm(total=total if args.fit else args.seeds, file=sys.stderr,
                    desc="fitting" if args.fit else "fallback runs")
 
     def progress(n, loss=None):
@@ -106,7 +124,8 @@ def cmd_sim2real(args) -> int:
     refit = []
     if args.fit:
         fit = fit_plant(recs, scn, settings, fixed=fixed, params=params, max_evals=args.max_evals,
-                        progress=progress, calibration=calibration)
+                        max_ticks=args.max_ticks, progress=progress, calibration=calibration, latency_s=latency,
+                        with_sensitivity=args.sensitivity)
     if bar is not None:
         bar.close()
     sims = closed_loop_runs(rec, scn, settings, seeds)
@@ -127,7 +146,7 @@ def cmd_sim2real(args) -> int:
             f"fallback {tt} s")
     if fit is not None:
         c = ", ".join(f"{k}={v:.3g}" for k, v in fit.constants.items())
-        line += f"; fitted {c}"
+        line += f"; fitted {c} (command latency {fit.latency_s * 1000:.0f} ms)"
     print(f"{line}; report in {out / 'report.md'}")
     return 0
 
@@ -143,11 +162,21 @@ def add_sim2real_parser(sub) -> None:
     s.add_argument("--out", default="out/sim2real")
     s.add_argument("--seeds", type=int, default=3, help="fallback runs from the first frame (1..100)")
     s.add_argument("--fit", action="store_true", help="fit traction force and frictions (scipy.optimize)")
-    s.add_argument("--params", default="traction_force_n,robot_object_friction",
-                   help="constants to fit (comma-separated; the object's ground friction is held at the "
-                        "lab's value unless named here: the recordings decide only its ratio to traction)")
+    s.add_argument("--params", default="traction_force_n,object_friction,robot_object_friction",
+                   help="constants to fit (comma-separated; default all three).  The ratio of traction "
+                        "to ground friction is decided sharply, their common scale only by the object's "
+                        "transients: record trials with different numbers of robots, or hold one with --fix")
     s.add_argument("--fix", action="append", metavar="NAME=VALUE",
                    help="hold a constant at a measured value during the fit (repeatable)")
+    s.add_argument("--latency", default="auto", metavar="auto|SECONDS",
+                   help="the command latency of the one-step model: how late a tick's wheel command "
+                        "reaches the robots after the pose it was computed from (pose age + controller "
+                        "+ radio); 'auto' fits it (default), a number holds it (0..0.1 s)")
+    s.add_argument("--sensitivity", action="store_true",
+                   help="also report how sharply the recordings decide each constant (the loss's "
+                        "curvature at the fit, about 20 more evaluations)")
     s.add_argument("--max-evals", type=int, default=150)
+    s.add_argument("--max-ticks", type=int, default=400,
+                   help="contact ticks per recording the fit uses (evenly thinned; 20..5000)")
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_sim2real)

@@ -92,7 +92,12 @@ def _table(real: SimRun, runs: Sequence[SimRun], label: str) -> list[str]:
     for s in runs:
         m = min(len(s.t), len(real.t))
         err = np.hypot(*(s.obj[:m, :2] - real.obj[:m, :2]).T)
-        at = {tt: (float(err[int(tt / 0.1)]) if int(tt / 0.1) < m else None) for tt in (10, 30, 60)}
+        t = np.asarray(real.t[:m])
+
+        def at_time(tt):
+            i = int(np.searchsorted(t, tt - 1e-6))
+            return float(err[i]) if i < m else None
+        at = {tt: at_time(tt) for tt in (10, 30, 60)}
         out.append(f"| {label} | {s.seed} | {_fmt(s.first_contact_s)} | {_fmt(s.transport_time_s)} | "
                    f"{_fmt(at[10], 3)} | {_fmt(at[30], 3)} | {_fmt(at[60], 3)} | {float(err.max()):.3f} |")
     return out
@@ -125,9 +130,27 @@ def write_report(out: Path, rec_path: Path, real: SimRun, sims: Sequence[SimRun]
         for k, v in fit.constants.items():
             lines.append(f"| `{k}` | {v:.4g}{'' if k in fit.fitted else ' (fixed)'} | "
                          f"{constants.get(k, float('nan')):.4g} |")
-        lines += ["", "While robots push quasi-statically the recording fixes the ratio of traction "
-                  "force to ground friction, not each alone: fix one from a measurement "
-                  "(`--fix object_friction=...`) to read the other."]
+        lines += ["", f"Command latency of the one-step model: {fit.latency_s * 1000:.0f} ms "
+                  f"({'fitted' if fit.latency_fitted else 'given'}): a tick's wheel command reaches the "
+                  "robots this long after the pose it was computed from (pose age, controller, radio)."]
+        if fit.sensitivity:
+            sens = fit.sensitivity
+            lines += ["", "### How sharply the recordings decide each constant", "",
+                      "Rise of the mean one-step loss for a 10 % change at the fit (loss at the fit "
+                      f"{sens['loss_m2'] * 1e6:.4f} mm^2):", "",
+                      "| change | loss rise (mm^2) | relative |", "|---|---:|---:|"]
+            for p, r in sens["rise_10pct_each"].items():
+                lines.append(f"| `{p}` alone | {r * 1e6:.4f} | {r / sens['loss_m2']:.2%} |")
+            for d in sens["directions"]:
+                vec = ", ".join(f"{v:+.2f} {p}" for v, p in zip(d["vector"], sens["params"]))
+                lines.append(f"| along ({vec}) | {d['rise_10pct'] * 1e6:.4f} | "
+                             f"{d['rise_10pct'] / sens['loss_m2']:.2%} |")
+            lines += ["", "(directions: the eigenvectors of the loss's curvature in log space; the "
+                      "weakest one is the combination the recordings decide least.)"]
+        lines += ["", "While robots push quasi-statically only the ratio of traction force to ground "
+                  "friction decides whether the object moves; the object's acceleration when two or "
+                  "three robots push decides each alone.  Record trials with different numbers of "
+                  "robots, or fix one from a measurement (`--fix object_friction=...`)."]
     if wheel_factors is not None:
         lines += ["", "## Wheel factors (least squares on free driving)", "",
                   "| robot | left | right |", "|---|---:|---:|"]

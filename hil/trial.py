@@ -81,6 +81,10 @@ class TrialResult:
     waypoints_reached_s: list[float] = field(default_factory=list)
     failed_robots: list[int] = field(default_factory=list)
     goal_changed_at_s: float | None = None
+    # the controller the trial ran: its profile (paper-sim / paper-real) and the
+    # rate of the trial's clock (what `hil sim2real` replays a recording with)
+    controller_profile: str | None = None
+    control_rate_hz: float | None = None
     ticks: list[TickMetrics] = field(default_factory=list, repr=False)
     chosen_velocities: list[np.ndarray] = field(default_factory=list, repr=False)
     events: list[dict] = field(default_factory=list, repr=False)   # see TrialRunner._emit
@@ -383,11 +387,19 @@ class TrialRunner:
                 ended_by=ended_by, final_distance_m=dist,
                 waypoints_reached_s=list(self.task.waypoints_reached),
                 failed_robots=[int(i) for i in np.flatnonzero(self.task.dead)],
-                goal_changed_at_s=self.task.goal_changed_at, ticks=ticks,
+                goal_changed_at_s=self.task.goal_changed_at,
+                controller_profile=self.params.profile, control_rate_hz=self._control_rate_hz(),
+                ticks=ticks,
                 chosen_velocities=chosen, events=list(self.events))
         return self.result
 
     # -------------------------------------------------------------- helpers
+    def _control_rate_hz(self) -> float | None:
+        period = getattr(self.clock, "period_s", None)
+        if isinstance(period, (int, float)) and period > 0 and math.isfinite(period):
+            return round(1.0 / float(period), 6)
+        return None
+
     def stopping(self) -> bool:
         """True once a stop (or e-stop) has been asked for (clocks poll it)."""
         return self._stop.is_set()

@@ -57,7 +57,7 @@ def test_fit_recovers_hidden_constants_with_friction_measured(lab_recording):
     out, _, _ = lab_recording
     rec = load_recording(out)
     fit = fit_plant([rec], get_scenario("real-robot"), fixed={"object_friction": 0.35},
-                    max_evals=45, max_ticks=300)
+                    max_evals=45, max_ticks=300, latency_s=0.0)      # lockstep: no latency
     assert fit.fitted == ["traction_force_n", "robot_object_friction"]
     assert fit.constants["traction_force_n"] == pytest.approx(1.1, rel=0.10)
     assert fit.constants["robot_object_friction"] == pytest.approx(0.5, rel=0.10)
@@ -85,6 +85,8 @@ def _cli(*args, cwd=None):
     (["{rec}", "--fix", "object_friction=abc"], "not a number"),
     (["{rec}", "--seeds", "0"], "--seeds"),
     (["{rec}", "--map", "{missing}"], "--map"),
+    (["{rec}", "--latency", "abc"], "--latency"),
+    (["{rec}", "--latency", "0.5"], "--latency"),
 ])
 def test_cli_bad_input_is_one_line(lab_recording, tmp_path, args, needle):
     out_dir = tmp_path / "out"
