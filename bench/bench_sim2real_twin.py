@@ -95,6 +95,9 @@ def main() -> int:
     ap.add_argument("--max-time", type=float, default=300.0)
     ap.add_argument("--max-evals", type=int, default=120)
     ap.add_argument("--max-ticks", type=int, default=250, help="contact ticks per recording in the fit")
+    ap.add_argument("--recordings", type=Path, default=None,
+                    help="reuse the recorded trials of an earlier run (its data folder) instead of "
+                         "recording new ones (the twin still runs the new seeds)")
     ap.add_argument("--params", default="traction_force_n,object_friction,robot_object_friction")
     ap.add_argument("--latency", default="auto")
     ap.add_argument("--lab-object-friction", type=float, default=0.5,
@@ -145,12 +148,18 @@ def main() -> int:
         if server.returncode is not None:
             print("hil serve did not start:\n" + (work / "server.log").read_text()[-2000:], file=sys.stderr)
             return 1
-        print(f"work folder {work}; recording {len(args.record_seeds)} hardware trials on the twin; {load()}",
-              flush=True)
+        print(f"work folder {work}; {load()}", flush=True)
         t0 = time.monotonic()
-        counts = [args.record_robots[i % len(args.record_robots)] for i in range(len(args.record_seeds))]
-        recorded = run_trials(url, args.record_seeds, args.max_time, [centre_robots(world, k) for k in counts])
-        dirs = [str(work / "data" / "trials" / str(r["id"])) for r in recorded]
+        if args.recordings is not None:
+            dirs = sorted((str(d) for d in (args.recordings / "trials").iterdir() if (d / "poses.csv").is_file()),
+                          key=lambda d: int(Path(d).name))
+            counts = [json.loads((Path(d) / "summary.json").read_text())["robots"] for d in dirs]
+            print(f"  reusing {len(dirs)} recorded trials of {args.recordings} (robots {counts})", flush=True)
+        else:
+            counts = [args.record_robots[i % len(args.record_robots)] for i in range(len(args.record_seeds))]
+            recorded = run_trials(url, args.record_seeds, args.max_time,
+                                  [centre_robots(world, k) for k in counts])
+            dirs = [str(work / "data" / "trials" / str(r["id"])) for r in recorded]
         # the report (and the new seeds' fallback runs) start from a five-robot recording
         first_full = next((d for d, k in zip(dirs, counts) if k == len(world["robots"])), dirs[0])
         dirs = [first_full] + [d for d in dirs if d != first_full]
