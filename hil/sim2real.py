@@ -300,10 +300,11 @@ def one_step_residuals(rec: Recording, cmds: np.ndarray, scn: Scenario, settings
     """Per tick: squared error (m^2) of the predicted object pose (yaw weighted by the
     object's size) plus a fifth of the robots' squared position errors.
 
-    The plant starts in the recorded state at tick k (poses; velocities from the
-    previous frame); the command of tick k reaches the robots ``latency_s`` into the
-    tick (pose age, the controller's time and the radio's latency), the command of
-    tick k - 1 running until then."""
+    The plant starts in the recorded state at tick k: its poses, and (``warmup``) the
+    velocities the model itself reaches over tick k - 1 started from that tick's
+    recorded poses, else differences of the frames k - 1 and k.  The command of tick k
+    reaches the robots ``latency_s`` into the tick (pose age, the controller's time and
+    the radio's latency), the command of tick k - 1 running until then."""
     scn = scenario_for(rec, scn)
     r_obj = float(np.hypot(*scn.obj.outline.T).mean())
     out = np.empty(len(ticks))
