@@ -250,6 +250,27 @@ class TrialRunner:
                 out[i] = "pose stale"
         return out
 
+    def warm_up(self) -> None:
+        """Run the sensing and the controller once on a made-up scene (the
+        trial's robots round its object at the arena's centre), with their own
+        random numbers: loads the compiled kernels (numba's cache) before the
+        wall clock starts, so a fresh server's first tick is not 0.5-1 s late
+        while robots drive on tick 0's command.  Changes no trial state."""
+        scn, P = self.scn, self.params
+        n = self.n
+        ang = np.linspace(0.0, 2.0 * np.pi, n, endpoint=False)
+        r = 0.5 * P.sensing_radius_m + 0.1
+        pos = np.stack([r * np.cos(ang), r * np.sin(ang)], axis=1)
+        yaw = ang + np.pi
+        obj_segs = outline_segments(transform(scn.obj.outline, 0.0, 0.0, 0.0))
+        goal = np.array([1.0, 0.0])
+        obstacles = scn.arena.obstacle_segments()
+        sensing = sense(pos, yaw, np.zeros((n, 2)), obj_segs, obstacles, goal, P.sensing_radius_m,
+                        object_centre=np.zeros(2))
+        choose_velocities(sensing, np.zeros((n, 2)), P, np.random.default_rng(0))
+        sense(pos, yaw, np.zeros((n, 2)), np.zeros((0, 2, 2)), np.concatenate([obstacles, obj_segs]),
+              goal, P.sensing_radius_m)
+
     def run(self) -> TrialResult:
         wall0 = time.perf_counter()
         max_time = self.opt.max_time_s if self.opt.max_time_s is not None else self.scn.max_time_s

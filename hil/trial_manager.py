@@ -1172,6 +1172,7 @@ class TrialManager:
                 runner.stop(h.extra["stop_requested"])
             h.set_state("running")
             h.event("running")
+            runner.warm_up()               # compiled kernels loaded before the clock starts
             # the wall clock starts now (the recorder's set-up above takes a while)
             runner.clock = h.clock = WallClock(1.0 / cfg.tick_rate_hz)
             result = runner.run()
