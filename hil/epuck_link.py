@@ -952,16 +952,20 @@ class EpuckLink:
                 deadlines.append(now + wait)
             timeout = max(0.0, min(deadlines) - time.monotonic())
             yield from self._stream_read(timeout)
-            now = time.monotonic()
-            if now >= self._stream_loss_deadline():
-                raise LinkTimeout(f"{self.name}: no sensor packet for {self.timeout_s * 1000:.0f} ms")
-            o = self._outstanding
-            if o is not None and now >= o["t_write"] + self.confirm_timeout_s:
-                # not shown applied: send it again (every request carries the actuators)
-                self._count["resent"] += 1
-                self._stream_write(o["kind"], o["seq"], o["left"], o["right"], None, resend=True)
+            self._stream_watch(time.monotonic())
         except LinkError as e:
             self._lose(e)
+
+    def _stream_watch(self, now: float) -> None:
+        """After a read of the stream: LinkTimeout when no sensor packet came
+        for the loss time; the outstanding command sent again when no packet
+        has shown it applied in time (every request carries the actuators)."""
+        if now >= self._stream_loss_deadline():
+            raise LinkTimeout(f"{self.name}: no sensor packet for {self.timeout_s * 1000:.0f} ms")
+        o = self._outstanding
+        if o is not None and now >= o["t_write"] + self.confirm_timeout_s:
+            self._count["resent"] += 1
+            self._stream_write(o["kind"], o["seq"], o["left"], o["right"], None, resend=True)
 
     def _stream_loss_deadline(self) -> float:
         return max(self._latest_t or 0.0, self._stream_t0) + self.timeout_s
@@ -1056,13 +1060,7 @@ class EpuckLink:
                                              - time.monotonic()))
             if self._acked_seq >= seq:
                 return True
-            now = time.monotonic()
-            if now >= self._stream_loss_deadline():
-                raise LinkTimeout(f"{self.name}: no sensor packet for {self.timeout_s * 1000:.0f} ms")
-            o = self._outstanding
-            if o is not None and now >= o["t_write"] + self.confirm_timeout_s:
-                self._count["resent"] += 1
-                self._stream_write(o["kind"], o["seq"], o["left"], o["right"], None, resend=True)
+            self._stream_watch(time.monotonic())
         return False
 
     def _stream_connect(self):
