@@ -95,6 +95,18 @@ def _saturate(x, y, bound, mode):
     return x * scale, y * scale
 
 @_jit
+def _occlusion_pushes(cw, ccw, tie, rho, eps):
+    """The push/circle decision from the two side counts (both kernels):
+    TIE_CXX as the C++ (``rate = min(cw/(ccw+eps), ccw/(cw+eps)) + eps``,
+    push when ``rate > rho``), TIE_EXACT with ties circling."""
+    if tie == TIE_CXX:
+        rate = min(cw / (ccw + eps), ccw / (cw + eps)) + eps
+        return cw > 0.0 and ccw > 0.0 and rate > rho
+    rate = min(cw / ccw, ccw / cw)
+    return cw > 0.0 and ccw > 0.0 and not rate <= rho
+
+
+@_jit
 def _mh_output(i, u, sx, sy, threshold, keep, push_out, idx, out, vmax, sat_mode):
     """Robot i's Metropolis-Hastings scan over its sample energies u (accept
     when dE < -T log u, the threshold row holding -T log u) and its output:
@@ -254,12 +266,7 @@ def choose_kernel(pos, cos_h, sin_h, obj_pts, obj_hit, obs_pts, obs_hit, nb, nb_
                                 fcw += 1.0
                             if fval <= tol:
                                 fccw += 1.0
-                if tie == TIE_CXX:
-                    rate = min(cw / (ccw + eps), ccw / (cw + eps)) + eps
-                    push = cw > 0.0 and ccw > 0.0 and rate > rho
-                else:
-                    rate = min(cw / ccw, ccw / cw)
-                    push = cw > 0.0 and ccw > 0.0 and not rate <= rho
+                push = _occlusion_pushes(cw, ccw, tie, rho, eps)
                 if push and push_rule != PUSH_OCCLUSION:
                     if push_rule == PUSH_TOWARDS_GOAL:
                         cx, cy = c0 - qx, c1 - qy
@@ -436,12 +443,7 @@ def choose_kernel_real(pos, cos_h, sin_h, obj_dirs, obs_dirs, obj_segs, obs_segs
                                 fcw += 1.0
                             if fval <= tol:
                                 fccw += 1.0
-                if tie == TIE_CXX:
-                    rate = min(cw / (ccw + eps), ccw / (cw + eps)) + eps
-                    pushes = cw > 0.0 and ccw > 0.0 and rate > rho
-                else:
-                    rate = min(cw / ccw, ccw / cw)
-                    pushes = cw > 0.0 and ccw > 0.0 and not rate <= rho
+                pushes = _occlusion_pushes(cw, ccw, tie, rho, eps)
                 if cw == 0.0 or ccw == 0.0:
                     factor = f_side
                 elif pushes:
