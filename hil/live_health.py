@@ -59,8 +59,11 @@ def link_entry(h: dict | None) -> dict:
 
 def latest_frame(lf):
     """(newest frame or None, its monotonic receive time, frames received) of a
-    :class:`hil.sources.latest.LatestFrame` (read without its lock: three plain reads)."""
-    return getattr(lf, "_latest", None), getattr(lf, "_recv_t", 0.0), getattr(lf, "frames_received", 0)
+    :class:`hil.sources.latest.LatestFrame` (frame and time read together, under its lock)."""
+    if lf is None or not hasattr(lf, "newest_received"):
+        return None, 0.0, 0
+    f, recv = lf.newest_received()
+    return f, recv, getattr(lf, "frames_received", 0)
 
 
 FULL_HEALTH_EVERY_S = 1.0           # latency percentiles etc.: at most this often (they sort 1000 samples)

@@ -138,7 +138,11 @@ class TrialRunner:
             from .recording import TrialRecorder
             self.recorder = TrialRecorder(options.record_path, scenario.name, serve=options.live_rerun)
             self.live_rerun_url = self.recorder.live_url
-            self.recorder.arena(scenario.arena, scenario.goals)
+            if options.record_path is None and self.live_rerun_url is None:
+                self.recorder.close()      # live only, and the stream could not be served:
+                self.recorder = None       # no per-tick logging to nowhere
+            else:
+                self.recorder.arena(scenario.arena, scenario.goals)
         self.poses_writer = None
         if options.poses_csv is not None:
             from .sources.motive_csv import MotiveCsvWriter
