@@ -511,8 +511,11 @@ class EpuckLink:
             raise ValueError(f"timeout_s must be positive, got {timeout_s}")
         if confirm not in ("state", "packet"):
             raise ValueError(f"confirm must be 'state' or 'packet', got {confirm!r}")
-        if io is None:      # the shared I/O hub where the port has a descriptor to select on
-            io = "hub" if url != "loopback" and os.name == "posix" else "thread"
+        if io is None:      # the shared I/O hub where the port has a descriptor to select on:
+            # device paths and socket://; other pyserial URLs (rfc2217://, loop://, ...) have
+            # none, and their blocking writes would hold every other link on the hub
+            io = "hub" if os.name == "posix" and (url.startswith("socket://") or "://" not in url) \
+                and url != "loopback" else "thread"
         if io not in ("hub", "thread"):
             raise ValueError(f"io must be 'hub' or 'thread', got {io!r}")
         # e-puck2 WiFi (threaded worker): the sensor stream is read continuously
