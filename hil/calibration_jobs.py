@@ -349,8 +349,14 @@ class JobManager:
         self.threads: dict[int, threading.Thread] = {}
 
     def running(self, kind: str | None = None) -> list[int]:
-        return [j for j, t in self.threads.items() if t.is_alive()
-                and (kind is None or (self.store.job(j) or {}).get("kind") == kind)]
+        return [j for j, t in list(self.threads.items()) if t.is_alive()
+                and (kind is None or self._kind(j) == kind)]
+
+    def _kind(self, j: int) -> str | None:
+        """A job's kind: from its context in memory (no store read on the event
+        loop), else from the store."""
+        c = self.contexts.get(j)
+        return c.kind if c is not None else (self.store.job(j) or {}).get("kind")
 
     def start(self, kind: str, params, on_end: Callable[[], None] | None = None) -> int:
         """Start a job; ``on_end()`` is called when it has ended, however it ended."""
