@@ -6,14 +6,17 @@ Reading
 are found from the header rows (Type, Name, ID, optional Parent, the
 Rotation/Position row and the axis row), never by position: 1.21's unlabelled
 header rows, 1.23's ``,Type`` / ``,Name`` / ``,ID`` labels, an extra ``Parent``
-row and a leading ``TimeCode`` column are all accepted.  The data rows are
-streamed in chunks of ``chunk_lines`` lines (a large take is never loaded whole);
-chunks are parsed by pyarrow's streaming CSV reader (in a worker thread, a block
-ahead), falling back, chunk by chunk, to an exact line-by-line parse for
-anything Arrow cannot read (blank or comma-only lines, quoted cells, rows of
-another width, TimeCode columns, errors), so that errors report the line and
-column of what cannot be read (:class:`MotiveCsvError`).  Both paths give
-identical frames.
+row and a leading ``TimeCode`` column are all accepted; header labels, kinds
+(``Rotation``/``Position``) and axis letters (``X``, ``w``...) in any case.  An
+export with no asset columns is refused: "this file holds no rigid bodies or
+markers".  The data rows are streamed in chunks of ``chunk_lines`` lines from a
+memory map of the file (a large take is never read into memory whole); chunks
+are parsed by a compiled scanner of plain decimal cells
+(:mod:`hil.sources.motive_rows`, exact: the same floats as ``float()``),
+falling back, chunk by chunk, to an exact line-by-line parse for anything else
+(blank or comma-only lines, quoted cells, spaces, short rows, errors), so that
+errors report the line and column of what cannot be read
+(:class:`MotiveCsvError`).  Both paths give identical frames.
 
 * Rigid bodies become ``Frame.bodies[name] = BodyPose(x, y, yaw, valid)``.
   A rigid body with any blank pose cell (Motive writes lost tracking as blank
@@ -24,9 +27,12 @@ identical frames.
 * ``Length Units`` Meters, Centimeters or Millimeters; output is metres.
 * Markers (``Marker``, ``Rigid Body Marker``, ``Bone Marker``, ``Unlabeled``)
   are optional point data: with ``include_points=True`` frames are
-  :class:`MotiveFrame` (a ``Frame`` subclass) with ``markers`` and
-  ``rigid_body_markers`` dicts of name -> (x, y, height) in floor metres, or
-  None when blank.
+  :class:`MotiveFrame` (a ``Frame`` subclass) with ``markers`` (``Marker`` and
+  ``Unlabeled``), ``rigid_body_markers`` and ``bone_markers`` dicts of name ->
+  (x, y, height) in floor metres, or None when blank (a skeleton export names
+  each marker twice, as a ``Bone Marker`` and as a labelled ``Marker``: one in
+  each dict).
+* Skeleton bones (``Bone``) read like rigid bodies with ``include_bones=True``.
 * ``Frame.t`` is the file's time column, ``Frame.index`` its frame number
   (exports may be non-contiguous; nothing is renumbered).
 
@@ -60,9 +66,8 @@ import io
 import itertools
 import math
 import os
-import queue
+import mmap
 import re
-import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Iterable, Iterator, Sequence
@@ -72,7 +77,7 @@ from hil.model import BodyPose, Frame
 from hil.sources.base import Clock, PoseSource
 from hil.sources.motive_floor import _UNIT_SCALE, FloorTransform, yaw_from_euler, yaw_from_quaternion
 from hil.sources.motive_header import (
-    ColumnGroup, MotiveCsvError, MotiveMetadata, _Header, _open_text, read_motive_metadata,
+    ColumnGroup, MotiveCsvError, MotiveMetadata, read_header, read_motive_metadata,
 )
 from hil.sources.motive_writer import MotiveCsvWriter, write_motive_csv
 
@@ -90,6 +95,7 @@ class MotiveFrame(Frame):
 
     markers: dict = field(default_factory=dict)
     rigid_body_markers: dict = field(default_factory=dict)
+    bone_markers: dict = field(default_factory=dict)
 
 
 @dataclass
@@ -105,71 +111,28 @@ class PoseBlock:
     valid: np.ndarray  # (n, k) bool
     markers: dict = field(default_factory=dict)            # name -> (n, 3) or absent
     rigid_body_markers: dict = field(default_factory=dict)
+    bone_markers: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.frame)
 
 
 # ------------------------------------------------------- data-row plumbing
-_EOL = re.compile(rb"\r\n?|\n")  # the line ends of Python's universal newlines
-
-
 class _LineCursor:
     """A forward-only position in a file: ``line`` lines and ``offset`` bytes consumed.
 
     Lines end as Python's universal newlines end them (``\n``, ``\r\n`` or ``\r``),
-    so line numbers agree with the text-mode header parse.  :meth:`skip_to` scans
-    bytes (C speed); :meth:`take` decodes lines for the exact parser."""
-
-    _BLOCK = 1 << 20
+    as the header reader and the scanner count them.  :meth:`take` decodes lines
+    for the exact parser."""
 
     def __init__(self, path: str):
         self._f = open(path, "rb")
         self.line = 0
         self.offset = 0
 
-    def skip_to(self, line: int) -> None:
-        f = self._f
-        while self.line < line:
-            f.seek(self.offset)
-            want = self._BLOCK if line - self.line > 64 else self._BLOCK >> 4
-            buf = f.read(want)
-            if not buf:
-                return
-            eof = len(buf) < want
-            if buf.endswith(b"\r") and not eof:
-                nxt = f.read(1)
-                if nxt == b"\n":
-                    buf += nxt  # keep a CRLF that straddles the read together
-            need = line - self.line
-            if need <= 64:      # a few lines (the header): stop scanning at the last one needed
-                count, last = 0, 0
-                for m in _EOL.finditer(buf):
-                    count, last = count + 1, m.end()
-                    if count == need:
-                        self.line += need
-                        self.offset += last
-                        return
-                if count:
-                    self.line += count
-                    self.offset += last
-                    continue
-            ends = _EOL.findall(buf)
-            if not ends:
-                self.offset += len(buf)  # (part of) one long line, or a last line with no EOL
-                if eof:
-                    self.line += 1
-                    return
-                continue
-            if len(ends) < need:
-                self.line += len(ends)
-                self.offset += max(buf.rfind(b"\n"), buf.rfind(b"\r")) + 1
-                continue
-            for i, m in enumerate(_EOL.finditer(buf)):
-                if i == need - 1:
-                    self.line += need
-                    self.offset += m.end()
-                    return
+    def seek(self, line: int, offset: int) -> None:
+        """Stand at byte ``offset``, the start of line ``line`` + 1 (found by the caller)."""
+        self.line, self.offset = line, offset
 
     def take(self, n: int) -> list[str]:
         """The next ``n`` lines (fewer at the end), line ends kept."""
@@ -186,83 +149,6 @@ class _LineCursor:
 
     def close(self) -> None:
         self._f.close()
-
-
-class _Prefetch:
-    """Run a generator in a worker thread, a few items ahead of the consumer.
-
-    pyarrow parses with the GIL released, so the next Arrow block is parsed while
-    this thread turns the previous one into poses.  Exceptions are re-raised in
-    the consumer; :meth:`close` stops and joins the worker."""
-
-    _END = object()
-
-    def __init__(self, gen, depth: int = 2):
-        self._gen = gen
-        self._q: queue.Queue = queue.Queue(depth)
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="motive-csv-arrow", daemon=True)
-        self._thread.start()
-
-    def _put(self, item) -> bool:
-        while not self._stop.is_set():
-            try:
-                self._q.put(item, timeout=0.05)
-                return True
-            except queue.Full:
-                pass
-        return False
-
-    def _run(self):
-        try:
-            for item in self._gen:
-                if not self._put((True, item)):
-                    break
-        except BaseException as e:  # noqa: BLE001 - handed to the consumer
-            self._put((False, e))
-        finally:
-            self._gen.close()
-            self._put((True, self._END))
-
-    def __iter__(self):
-        return self
-
-    def __next__(self):
-        if self._thread is None:
-            raise StopIteration
-        ok, item = self._q.get()
-        if not ok:
-            self.close()
-            raise item
-        if item is self._END:
-            self.close()
-            raise StopIteration
-        return item
-
-    def close(self) -> None:
-        if self._thread is None:
-            return
-        self._stop.set()
-        while self._thread.is_alive():
-            try:
-                self._q.get(timeout=0.05)
-            except queue.Empty:
-                pass
-        self._thread.join()
-        self._thread = None
-
-
-_ARROW = None
-
-
-def _arrow():
-    """pyarrow and pyarrow.csv, imported on first use (the fast data-row path)."""
-    global _ARROW
-    if _ARROW is None:
-        import pyarrow
-        import pyarrow.csv
-        _ARROW = (pyarrow, pyarrow.csv)
-    return _ARROW
 
 
 # ------------------------------------------------------------ the reader
@@ -287,13 +173,7 @@ class MotiveCsvSource(PoseSource):
             raise ValueError(f"speed must be positive, got {speed}")
         self.speed = float(speed)
         self.chunk_lines = max(1, int(chunk_lines))
-        self._file = _open_text(self.path)
-        try:
-            self._hdr = _Header(self.path, iter(self._file))
-            self.metadata = self._hdr.parse()
-        except BaseException:
-            self._file.close()
-            raise
+        self._hdr, self.metadata, self._data_offset = read_header(self.path)
         self._started = False
         self._cursor: _LineCursor | None = None
         self._setup_columns()
@@ -303,29 +183,27 @@ class MotiveCsvSource(PoseSource):
         h, md = self._hdr, self.metadata
         self._unit = _UNIT_SCALE[md.length_units.lower()]
         self._quat = md.rotation_type == "Quaternion"
-        cols = [h.lead["frame"], h.lead["time"]]
-        self._body_cols = []
         bodies = h.bodies + (h.bones if self.include_bones else [])
         self._names = tuple(n for n, _ in bodies)
         self.body_names = self._names   # the bodies of every frame / block, in column order
-        for _, g in bodies:
-            rot = [g.col("Rotation", a) for a in ("XYZW" if self._quat else "XYZ")]
-            pos = [g.col("Position", a) for a in "XYZ"]
-            self._body_cols.append((rot, pos))
-            cols += rot + pos
-        self._point_groups = []
-        if self.include_points:
-            for g in h.rbm + h.mk:
-                self._point_groups.append(g)
-                cols += [g.col("Position", a) for a in "XYZ"]
+        axes = "XYZW" if self._quat else "XYZ"
+        rot = [[g.col("Rotation", a) for a in axes] for _, g in bodies]
+        pos = [[g.col("Position", a) for a in "XYZ"] for _, g in bodies]
+        # point groups by the PoseBlock / MotiveFrame dict they fill, in column order
+        self._point_groups = [("rigid_body_markers", h.rbm), ("bone_markers", h.bmk),
+                              ("markers", h.mk)] if self.include_points else []
+        pts = [[g.col("Position", a) for a in "XYZ"] for _, gs in self._point_groups for g in gs]
+        lead = [h.lead["frame"], h.lead["time"]]
         # unique, sorted list of columns to read, and where each lands
-        self._use = sorted(set(cols))
+        self._use = sorted(set(lead + [c for r in rot + pos + pts for c in r]))
         self._pos = {c: i for i, c in enumerate(self._use)}
         self._need = max(self._use) + 1
-        self._numeric_only = not self.metadata.has_timecode
-        # Arrow block: about one chunk of rows (bytes per row guessed from the width)
-        self.arrow_block_size = int(min(max(self.chunk_lines * self.metadata.n_columns * 10, 1 << 16),
-                                        1 << 22))
+
+        def where(rows, width):
+            return np.array([[self._pos[c] for c in r] for r in rows], np.intp).reshape(len(rows), width)
+        self._rot_ix, self._pos_ix, self._pt_ix = where(rot, len(axes)), where(pos, 3), where(pts, 3)
+        self._f_ix, self._t_ix = self._pos[lead[0]], self._pos[lead[1]]
+        self._numeric_only = True   # False: every chunk by the exact parser (tests compare the two)
 
     # parsing
     def _parse_slow(self, lines: Sequence[str], first_line: int):
@@ -370,34 +248,33 @@ class MotiveCsvSource(PoseSource):
                                  line_numbers[i] if line_numbers else None, col + 1)
 
     def _block(self, arr: np.ndarray) -> PoseBlock:
-        p, u, tf = self._pos, self._unit, self.transform
-        frame = arr[:, p[self._hdr.lead["frame"]]].astype(np.int64)
-        t = arr[:, p[self._hdr.lead["time"]]].copy()
-        n, k = len(arr), len(self._body_cols)
-        xs, ys, yaws = np.empty((n, k)), np.empty((n, k)), np.empty((n, k))
-        valid = np.empty((n, k), bool)
-        order = self.metadata.rotation_type
-        for b, (rot, pos) in enumerate(self._body_cols):
-            r = [arr[:, p[c]] for c in rot]
-            X, Y, Z = (arr[:, p[c]] * u for c in pos)
-            if self._quat:
-                yaw_up = yaw_from_quaternion(*r, up_axis=tf.up_axis)
-            else:
-                yaw_up = yaw_from_euler(*r, order=order.upper(), up_axis=tf.up_axis)
-            ok = np.isfinite(X) & np.isfinite(Y) & np.isfinite(Z)
-            for c in r:
-                ok &= np.isfinite(c)
-            x, y, yaw, _ = tf.to_floor(X, Y, Z, yaw_up)
-            yaw = np.pi - np.mod(np.pi - yaw, 2 * np.pi)
-            x[~ok] = y[~ok] = yaw[~ok] = np.nan
-            xs[:, b], ys[:, b], yaws[:, b], valid[:, b] = x, y, yaw, ok
-        blk = PoseBlock(self._names, frame, t, xs, ys, yaws, valid)
-        for g in self._point_groups:
-            X, Y, Z = (arr[:, p[g.col("Position", a)]] * u for a in "XYZ")
-            x, y, _, h = tf.to_floor(X, Y, Z, 0.0)
-            pts = np.stack([x, y, h], axis=1)
-            (blk.rigid_body_markers if g.type.lower() == "rigid body marker"
-             else blk.markers)[g.name] = pts
+        """Rows (n, len(_use)) -> poses of every body and points of every marker at once."""
+        u, tf = self._unit, self.transform
+        frame = arr[:, self._f_ix].astype(np.int64)
+        t = arr[:, self._t_ix].copy()
+        R = arr[:, self._rot_ix]          # (n, k, 4 or 3)
+        P = arr[:, self._pos_ix] * u      # (n, k, 3) metres
+        if self._quat:
+            yaw_up = yaw_from_quaternion(R[..., 0], R[..., 1], R[..., 2], R[..., 3], up_axis=tf.up_axis)
+        else:
+            yaw_up = yaw_from_euler(R[..., 0], R[..., 1], R[..., 2],
+                                    order=self.metadata.rotation_type.upper(), up_axis=tf.up_axis)
+        valid = np.isfinite(P).all(axis=2) & np.isfinite(R).all(axis=2)
+        x, y, yaw, _ = tf.to_floor(P[..., 0], P[..., 1], P[..., 2], yaw_up)
+        yaw = np.pi - np.mod(np.pi - yaw, 2 * np.pi)
+        lost = ~valid
+        x[lost] = y[lost] = yaw[lost] = np.nan
+        blk = PoseBlock(self._names, frame, t, x, y, yaw, valid)
+        if self._point_groups:
+            Q = arr[:, self._pt_ix] * u   # (n, m, 3)
+            qx, qy, _, qh = tf.to_floor(Q[..., 0], Q[..., 1], Q[..., 2], 0.0)
+            pts = np.stack([qx, qy, qh], axis=2)
+            i = 0
+            for attr, gs in self._point_groups:
+                d = getattr(blk, attr)
+                for g in gs:
+                    d[g.name] = pts[:, i]
+                    i += 1
         return blk
 
     def iter_blocks(self) -> Iterator[PoseBlock]:
@@ -419,116 +296,61 @@ class MotiveCsvSource(PoseSource):
             raise MotiveCsvError("the data rows are not UTF-8 text (a binary file?)",
                                  self.path) from None
 
-    def _arrays_exact(self) -> Iterator[np.ndarray]:
-        """Chunks parsed line by line from the header's text stream."""
-        f = self._file
-        line_no = self._hdr.lineno + 1
-        while True:
-            lines = list(itertools.islice(f, self.chunk_lines))
-            if not lines:
-                return
-            yield self._parse_slow(lines, line_no)
-            line_no += len(lines)
-
-    def _arrays_fast(self) -> Iterator[np.ndarray]:
-        """Chunks parsed by pyarrow's streaming CSV reader, the exact parser as fallback.
-
-        Quoting is off and empty lines are kept (as all-null rows), so Arrow row i
-        of a run is line i of that run: chunks are cut on the same line boundaries
-        as the exact path.  A chunk with a blank/non-finite frame or time (blank
-        line, only commas, a real error) is re-parsed exactly; on an Arrow error
-        (a cell it cannot convert, a row with a different column count, quotes...)
-        the chunk where it stopped is parsed exactly and a new Arrow run starts at
-        the next chunk.  So every error is the exact parser's: file, line, column.
-        """
-        pa, pacsv = _arrow()
-        C, use = self.chunk_lines, self._use
-        first_line = self._hdr.lineno + 1  # file line number of data line 0
+    def _cursor_at_data(self) -> _LineCursor:
         if self._cursor is None:
             self._cursor = _LineCursor(self.path)
-        cur = self._cursor
-        cur.skip_to(self._hdr.lineno)
-        base = cur.line
-        size = os.path.getsize(self.path)
-        f_col, t_col = self._pos[self._hdr.lead["frame"]], self._pos[self._hdr.lead["time"]]
-        names = [f"f{c}" for c in use]
-        parse_opts = pacsv.ParseOptions(delimiter=",", quote_char=False, escape_char=False,
-                                        newlines_in_values=False, ignore_empty_lines=False)
-        convert_opts = pacsv.ConvertOptions(
-            column_types={n: pa.float64() for n in names}, include_columns=names,
-            null_values=[""], strings_can_be_null=False, quoted_strings_can_be_null=False)
-        block_size = self.arrow_block_size
+            self._cursor.seek(self._hdr.lineno, self._data_offset)
+        return self._cursor
 
-        def exact(k):
-            cur.skip_to(base + k * C)
-            return self._parse_slow(cur.take(C), first_line + k * C)
-
-        def good(a):
-            return bool(np.isfinite(a[f_col]).all() and np.isfinite(a[t_col]).all())
-
-        k = 0  # next chunk to yield
+    def _arrays_exact(self) -> Iterator[np.ndarray]:
+        """Chunks parsed line by line."""
+        cur = self._cursor_at_data()
         while True:
-            cur.skip_to(base + k * C)
-            if cur.line < base + k * C or cur.offset >= size:
+            first = cur.line + 1
+            lines = cur.take(self.chunk_lines)
+            if not lines:
                 return
-            src = pa.OSFile(self.path)
-            batches = None
-            try:
-                src.seek(cur.offset)
-                pending: list[np.ndarray] = []  # (n_use, rows) arrays, < C rows in all
-                n_pending = 0
-                failed = False
-                big = size - cur.offset > 2 * block_size
-                batches = self._arrow_batches(src, pacsv, block_size, parse_opts, convert_opts, big)
-                if big:
-                    # parse the next block in a worker thread while this one becomes poses;
-                    # a short file is parsed inline (a thread costs more than it saves)
-                    batches = _Prefetch(batches)
-                for a in batches:
-                    if a is None:
-                        failed = True
-                        break
-                    pending.append(a)
-                    n_pending += a.shape[1]
-                    while n_pending >= C:
-                        cat = pending[0] if len(pending) == 1 else np.concatenate(pending, axis=1)
-                        chunk, rest = cat[:, :C], cat[:, C:]
-                        pending, n_pending = ([rest], rest.shape[1]) if rest.shape[1] else ([], 0)
-                        yield chunk.T if good(chunk) else exact(k)
-                        k += 1
-                if not failed:
-                    if n_pending:
-                        cat = pending[0] if len(pending) == 1 else np.concatenate(pending, axis=1)
-                        yield cat.T if good(cat) else exact(k)
-                    return
-            finally:
-                if batches is not None:
-                    batches.close()
-                src.close()
-            yield exact(k)  # where Arrow stopped; then a new Arrow run from the next chunk
-            k += 1
+            yield self._parse_slow(lines, first)
 
-    @staticmethod
-    def _arrow_batches(src, pacsv, block_size, parse_opts, convert_opts, threads=True):
-        """(n_use, rows) float arrays from an Arrow CSV run; None (then stop) on an Arrow error.
-        ``threads``: Arrow's thread pool (a short file is faster without)."""
-        pa, _ = _arrow()
-        reader = None
+    def _arrays_fast(self) -> Iterator[np.ndarray]:
+        """Chunks parsed by the compiled scanner (:mod:`hil.sources.motive_rows`) from a
+        memory map of the file, the exact parser as fallback.
+
+        The scanner reads chunk k (data lines k*C .. (k+1)*C - 1) when every line of
+        it holds only plain decimals or empty cells and a frame number and a time;
+        otherwise (a blank line, quotes, spaces, a short row, a real error...) the
+        exact parser reads that same chunk, and the scanner goes on from the next.
+        So every error is the exact parser's: file, line, column."""
+        from hil.sources.motive_rows import scan_rows   # numba: only when data rows are read
+        C = self.chunk_lines
+        cur = self._cursor_at_data()
+        line, pos = cur.line, cur.offset
+        with open(self.path, "rb") as f:
+            size = os.fstat(f.fileno()).st_size
+            if size <= pos:
+                return
+            mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        buf = None
         try:
-            reader = pacsv.open_csv(
-                src, read_options=pacsv.ReadOptions(use_threads=threads, block_size=block_size,
-                                                    autogenerate_column_names=True),
-                parse_options=parse_opts, convert_options=convert_opts)
-            for batch in reader:
-                a = np.empty((batch.num_columns, batch.num_rows))
-                for j, col in enumerate(batch.columns):
-                    a[j] = col.to_numpy(zero_copy_only=False)
-                yield a
-        except pa.ArrowException:
-            yield None
+            buf = np.frombuffer(mm, np.uint8)
+            slots = np.full(self._need, -1, np.int64)
+            slots[self._use] = np.arange(len(self._use))
+            # a row has at least one byte per cell: no chunk needs more rows than this
+            out = np.empty((min(C, (size - pos) // self._need + 1), len(self._use)))
+            fc, tc = self._f_ix, self._t_ix
+            while pos < size:
+                rows, end, ok = scan_rows(buf, pos, C, slots, out)
+                a = out[:rows]
+                if ok and np.isfinite(a[:, fc]).all() and np.isfinite(a[:, tc]).all():
+                    yield a
+                    line, pos = line + rows, end
+                    continue
+                cur.seek(line, pos)
+                yield self._parse_slow(cur.take(C), line + 1)
+                line, pos = cur.line, cur.offset
         finally:
-            if reader is not None:
-                reader.close()
+            del buf   # the map cannot close while an array looks into it
+            mm.close()
 
     def _frames(self) -> Iterator[Frame]:
         names = self._names
@@ -546,12 +368,14 @@ class MotiveCsvSource(PoseSource):
             if points:
                 mk = {n: a.tolist() for n, a in blk.markers.items()}
                 rb = {n: a.tolist() for n, a in blk.rigid_body_markers.items()}
+                bm = {n: a.tolist() for n, a in blk.bone_markers.items()}
             for i, poses in enumerate(rows):
                 bodies = dict(zip(names, poses))
                 if points:
                     frame = MotiveFrame(ts[i], bodies, fr[i],
                                         markers={n: _pt(a[i]) for n, a in mk.items()},
-                                        rigid_body_markers={n: _pt(a[i]) for n, a in rb.items()})
+                                        rigid_body_markers={n: _pt(a[i]) for n, a in rb.items()},
+                                        bone_markers={n: _pt(a[i]) for n, a in bm.items()})
                 else:
                     frame = plain_frame(ts[i], bodies, fr[i])
                 if clock is not None:
@@ -563,7 +387,6 @@ class MotiveCsvSource(PoseSource):
                 yield frame
 
     def _close(self) -> None:
-        self._file.close()
         if self._cursor is not None:
             self._cursor.close()
 

@@ -5,10 +5,12 @@ describes the format versions and header layouts accepted).
 """
 from __future__ import annotations
 
+import codecs
 import csv
+import itertools
 import os
 from dataclasses import dataclass
-from typing import IO, Iterator
+from typing import Iterator
 
 from hil.sources.motive_floor import _UNIT_SCALE
 
@@ -69,6 +71,7 @@ class MotiveMetadata:
     n_columns: int
     header_lines: int  # number of lines before the first data row
     bones: tuple[str, ...] = ()   # skeleton bones (Type "Bone"): poses like rigid bodies
+    bone_markers: tuple[str, ...] = ()  # where a skeleton puts its markers (Type "Bone Marker")
 
     def describe(self) -> str:
         """What the export holds, in words ("3 rigid bodies (a, b, c), 12 markers")."""
@@ -79,6 +82,7 @@ class MotiveMetadata:
         for one, many, ns in (("rigid body", "rigid bodies", self.rigid_bodies),
                               ("bone", "bones", self.bones),
                               ("rigid-body marker", "rigid-body markers", self.rigid_body_markers),
+                              ("bone marker", "bone markers", self.bone_markers),
                               ("marker", "markers", self.markers)):
             if ns:
                 parts.append(f"{len(ns)} {one if len(ns) == 1 else many}{names(list(ns))}")
@@ -91,10 +95,65 @@ _LEADING = {"frame": "frame", "time (seconds)": "time", "time": "time", "timecod
 _LABELS = {"type", "name", "id", "parent"}
 _MARKER_TYPES = {"marker", "rigid body marker", "bone marker", "unlabeled", "unlabeled marker"}
 _KIND_WORDS = ("position", "rotation", "marker", "error", "quality")
+_KINDS = {"rotation": "Rotation", "position": "Position"}   # read in any case
+
+
+def _needs_strip(line: str) -> bool:
+    """Could a cell of ``line`` have white space around it?  Cheap and conservative:
+    any non-ASCII or non-printable character (tabs...) or a space next to a comma,
+    a quote or an end of the line says yes."""
+    return (not line.isascii() or not line.isprintable() or line[:1] == " " or line[-1:] == " "
+            or ", " in line or " ," in line or '" ' in line or ' "' in line)
 
 
 def _csv_row(line: str) -> list[str]:
-    return next(csv.reader([line])) if line.strip() else []
+    """The cells of one header line, stripped of surrounding white space."""
+    if not line.strip():
+        return []
+    cells = next(csv.reader([line])) if '"' in line else line.split(",")
+    return [c.strip() for c in cells] if _needs_strip(line) else cells
+
+
+class _ByteLines:
+    """The lines of a binary file as UTF-8 text, line ends (universal newlines)
+    dropped; ``offset``: the bytes consumed by the lines returned so far (so the
+    data rows start at ``offset`` once the header is read)."""
+
+    _READ = 1 << 16
+
+    def __init__(self, f):
+        self._f = f
+        self._buf = b""
+        self._at = 0
+        self._eof = False
+        self._check = codecs.getincrementaldecoder("utf-8")()
+        self.offset = 0
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> str:
+        while True:
+            buf, at = self._buf, self._at
+            nl = buf.find(b"\n", at)
+            cr = buf.find(b"\r", at, nl if nl >= 0 else len(buf))
+            end = cr if cr >= 0 else nl
+            # a CR at the end of what was read may be the first half of a CRLF
+            if end >= 0 and (end + 1 < len(buf) or self._eof or cr < 0):
+                after = end + 2 if cr >= 0 and buf[end + 1:end + 2] == b"\n" else end + 1
+                self._at = after
+                self.offset += after - at
+                return buf[at:end].decode("utf-8")
+            if self._eof:
+                if at >= len(buf):
+                    raise StopIteration
+                self._at = len(buf)
+                self.offset += len(buf) - at
+                return buf[at:].decode("utf-8")
+            more = self._f.read(self._READ)
+            self._check.decode(more, final=not more)  # not UTF-8: fail here, as a text file would
+            self._eof = not more
+            self._buf, self._at = buf[at:] + more, 0
 
 
 def _num(raw: dict, key: str, kind=float):
@@ -129,6 +188,46 @@ class _Header:
         return MotiveCsvError(msg, self.path, line if line is not None else self.lineno, column)
 
     def parse(self) -> MotiveMetadata:
+        raw, version = self._row1()
+        rows, axis = self._header_rows()
+        axis_line = self.lineno
+        lead, n_lead = self._lead(axis, axis_line)
+        width = max(len(axis), *(len(c) for _, c in rows))
+        if not any(c.strip() for c in axis[n_lead:]) and \
+                not any(c.strip() for _, cells in rows for c in cells[n_lead:]):
+            raise self.err("this file holds no rigid bodies or markers (no asset columns after "
+                           "Frame and Time): export them from Motive", line=axis_line,
+                           column=n_lead + 1)
+        labelled, kind_row = self._which_rows(rows, n_lead, axis_line)
+        groups = _groups(labelled, kind_row[1], axis, n_lead, width)
+        rot_type = raw.get("Rotation Type") or ""
+        units = raw.get("Length Units") or "Meters"
+        if units.lower() not in _UNIT_SCALE:
+            raise self.err(f"unknown Length Units {units!r}", line=1)
+        if rot_type and rot_type != "Quaternion" and sorted(rot_type.upper()) != ["X", "Y", "Z"]:
+            raise self.err(f"unknown Rotation Type {rot_type!r}", line=1)
+        bodies, bones, rbm, bmk, mk = self._assets(groups, rot_type, axis_line)
+        if not rot_type:
+            rot_type = "Quaternion" if any(g.col("Rotation", "W") is not None for _, g in bodies + bones) \
+                else "XYZ"
+        self.lead, self.bodies, self.bones = lead, bodies, bones
+        self.rbm, self.bmk, self.mk = rbm, bmk, mk
+        return MotiveMetadata(
+            path=self.path, format_version=version, take_name=raw.get("Take Name"),
+            capture_frame_rate=_num(raw, "Capture Frame Rate"),
+            export_frame_rate=_num(raw, "Export Frame Rate"),
+            capture_start_time=raw.get("Capture Start Time"),
+            total_frames_in_take=_num(raw, "Total Frames in Take", int),
+            total_exported_frames=_num(raw, "Total Exported Frames", int),
+            rotation_type=rot_type, length_units=units,
+            coordinate_space=raw.get("Coordinate Space"), raw=raw,
+            rigid_bodies=tuple(n for n, _ in bodies),
+            rigid_body_markers=tuple(g.name for g in rbm), markers=tuple(g.name for g in mk),
+            groups=tuple(groups), has_timecode="timecode" in lead, n_columns=width,
+            header_lines=axis_line, bones=tuple(n for n, _ in bones),
+            bone_markers=tuple(g.name for g in bmk))
+
+    def _row1(self) -> tuple[dict, str]:
         first = self._next()
         if first is None:
             raise self.err("empty file: no Motive header", line=1)
@@ -144,26 +243,27 @@ class _Header:
         version = raw.get("Format Version", "")
         if not version:
             raise self.err("row 1 has no 'Format Version' value", line=1, column=2)
+        return raw, version
 
-        # header rows until the axis row (cell 'Frame' among the first columns)
+    def _header_rows(self) -> tuple[list[tuple[int, list[str]]], list[str]]:
+        """The rows after row 1 up to the axis row (a cell 'Frame', any case, among the
+        first columns), and the axis row's cells."""
         rows: list[tuple[int, list[str]]] = []
-        axis = None
         while True:
             line = self._next()
             if line is None:
                 raise self.err("file ends inside the header: no axis row (Frame,Time,...) found",
                                line=self.lineno + 1, column=1)
             cells = _csv_row(line)
-            if not any(c.strip() for c in cells) and not rows:
+            if not rows and not any(c.strip() for c in cells):
                 continue  # row 2 (empty or only commas)
-            if any(c.strip() == "Frame" for c in cells[:3]):
-                axis = [c.strip() for c in cells]
-                break
+            if any(c.strip().lower() == "frame" for c in cells[:3]):
+                return rows, [c.strip() for c in cells]
             rows.append((self.lineno, cells))
             if len(rows) > 8:
                 raise self.err("no axis row (Frame,Time,...) within the header", column=1)
-        axis_line = self.lineno
 
+    def _lead(self, axis: list[str], axis_line: int) -> tuple[dict[str, int], int]:
         lead: dict[str, int] = {}
         n_lead = 0
         for j, c in enumerate(axis):
@@ -177,8 +277,10 @@ class _Header:
         if "time" not in lead:
             raise self.err("axis row has no 'Time' column after 'Frame'", line=axis_line,
                            column=lead["frame"] + 2)
+        return lead, n_lead
 
-        # which header row is which
+    def _which_rows(self, rows, n_lead: int, axis_line: int):
+        """{type, name, id[, parent]: (line, cells)} and the Rotation/Position row."""
         labelled: dict[str, tuple[int, list[str]]] = {}
         unlabelled: list[tuple[int, list[str]]] = []
         for ln, cells in rows:
@@ -194,8 +296,7 @@ class _Header:
             raise self.err("missing header row naming Rotation/Position columns "
                            "(expected just before the axis row)", line=axis_line, column=1)
         if labelled:
-            need = ["type", "name", "id"]
-            missing = [k for k in need if k not in labelled]
+            missing = [k for k in ("type", "name", "id") if k not in labelled]
             if missing:
                 raise self.err(f"missing header row {missing[0].upper() if missing[0] == 'id' else missing[0].title()!r}",
                                line=axis_line, column=n_lead)
@@ -211,92 +312,81 @@ class _Header:
                 raise self.err("too many header rows", line=unlabelled[4][0], column=1)
             for key, r in zip(["type", "name", "id", "parent"], unlabelled):
                 labelled[key] = r
+        return labelled, kind_row
 
-        width = max(len(axis), *(len(c) for _, c in rows))
-
-        def cell(key, j):
-            r = labelled.get(key)
-            if r is None:
-                return ""
-            cells = r[1]
-            return cells[j].strip() if j < len(cells) else ""
-
-        kind_cells = kind_row[1]
-        groups: list[ColumnGroup] = []
-        cur_key, cur_cols = None, {}
-        for j in range(n_lead, width):
-            typ = cell("type", j)
-            if not typ:
-                continue  # padding
-            key = (typ, cell("name", j), cell("id", j), cell("parent", j))
-            kind = kind_cells[j].strip() if j < len(kind_cells) else ""
-            ax = axis[j] if j < len(axis) else ""
-            if key != cur_key or (kind, ax) in cur_cols:
-                if cur_key is not None:
-                    groups.append(ColumnGroup(*cur_key, cur_cols))
-                cur_key, cur_cols = key, {}
-            cur_cols[(kind, ax)] = j
-        if cur_key is not None:
-            groups.append(ColumnGroup(*cur_key, cur_cols))
-
-        rot_type = raw.get("Rotation Type") or ""
-        units = raw.get("Length Units") or "Meters"
-        if units.lower() not in _UNIT_SCALE:
-            raise self.err(f"unknown Length Units {units!r}", line=1)
-        if rot_type and rot_type != "Quaternion" and sorted(rot_type.upper()) != ["X", "Y", "Z"]:
-            raise self.err(f"unknown Rotation Type {rot_type!r}", line=1)
-
-        bodies, bones, rbm, mk = [], [], [], []
+    def _assets(self, groups, rot_type: str, axis_line: int):
+        """Rigid bodies and bones ((name, group): every pose column checked), rigid-body
+        markers, bone markers and markers (groups with a Position X, Y, Z)."""
+        bodies, bones, rbm, bmk, mk = [], [], [], [], []
         used = set()
+        marker_lists = {"rigid body marker": rbm, "bone marker": bmk}
         for g in groups:
             t = g.type.lower()
+            cols = g.columns
             if t in ("rigid body", "bone"):
                 name = g.name if g.name not in used else f"{g.name}#{g.id}"
                 used.add(name)
-                for ax in "XYZ":
-                    if g.col("Position", ax) is None:
-                        raise self.err(f"{t} {g.name!r} has no Position {ax} column",
-                                       line=axis_line, column=min(g.columns.values()) + 1)
                 want = "XYZW" if (rot_type or "Quaternion") == "Quaternion" else "XYZ"
                 if not rot_type:
-                    want = "XYZW" if g.col("Rotation", "W") is not None else "XYZ"
-                for ax in want:
-                    if g.col("Rotation", ax) is None:
-                        raise self.err(f"{t} {g.name!r} has no Rotation {ax} column",
-                                       line=axis_line, column=min(g.columns.values()) + 1)
+                    want = "XYZW" if ("Rotation", "W") in cols else "XYZ"
+                missing = [("Position", a) for a in "XYZ" if ("Position", a) not in cols] + \
+                    [("Rotation", a) for a in want if ("Rotation", a) not in cols]
+                if missing:
+                    raise self.err(f"{t} {g.name!r} has no {' '.join(missing[0])} column",
+                                   line=axis_line, column=min(cols.values()) + 1)
                 (bodies if t == "rigid body" else bones).append((name, g))
-            elif t in _MARKER_TYPES and all(g.col("Position", a) is not None for a in "XYZ"):
-                (rbm if t == "rigid body marker" else mk).append(g)
-        if not rot_type:
-            rot_type = "Quaternion" if any(g.col("Rotation", "W") is not None for _, g in bodies + bones) \
-                else "XYZ"
-
-        self.lead = lead
-        self.bodies = bodies
-        self.bones = bones
-        self.rbm = rbm
-        self.mk = mk
-        return MotiveMetadata(
-            path=self.path, format_version=version, take_name=raw.get("Take Name"),
-            capture_frame_rate=_num(raw, "Capture Frame Rate"),
-            export_frame_rate=_num(raw, "Export Frame Rate"),
-            capture_start_time=raw.get("Capture Start Time"),
-            total_frames_in_take=_num(raw, "Total Frames in Take", int),
-            total_exported_frames=_num(raw, "Total Exported Frames", int),
-            rotation_type=rot_type, length_units=units,
-            coordinate_space=raw.get("Coordinate Space"), raw=raw,
-            rigid_bodies=tuple(n for n, _ in bodies),
-            rigid_body_markers=tuple(g.name for g in rbm), markers=tuple(g.name for g in mk),
-            groups=tuple(groups), has_timecode="timecode" in lead, n_columns=width,
-            header_lines=axis_line, bones=tuple(n for n, _ in bones))
+            elif t in _MARKER_TYPES and ("Position", "X") in cols and ("Position", "Y") in cols \
+                    and ("Position", "Z") in cols:
+                marker_lists.get(t, mk).append(g)
+        return bodies, bones, rbm, bmk, mk
 
 
-def _open_text(path) -> IO[str]:
-    # utf-8-sig drops a BOM; newline=None folds CRLF/CR to LF
-    return open(path, "r", encoding="utf-8-sig", newline=None)
+def _padded(cells: list[str], width: int) -> list[str]:
+    return cells[:width] + [""] * (width - len(cells))
+
+
+def _groups(labelled, kind_cells, axis, n_lead: int, width: int) -> list[ColumnGroup]:
+    """Consecutive columns of one asset (same Type, Name, ID, Parent), each
+    (kind, axis) once, as groups; kinds and axes in canonical case."""
+    empty = [""] * width
+    T, N, I, P = (_padded(labelled[k][1], width) if k in labelled else empty
+                  for k in ("type", "name", "id", "parent"))
+    K, A = _padded(kind_cells, width), _padded(axis, width)
+    canon = {k: _KINDS.get(k.lower(), k) for k in set(K)}
+    if any(k != v for k, v in canon.items()):
+        K = [canon[k] for k in K]
+    if any(a != a.upper() for a in set(A)):
+        A = [a.upper() for a in A]
+    keys = list(zip(T, N, I, P))
+    groups: list[ColumnGroup] = []
+    for key, run in itertools.groupby(range(n_lead, width), keys.__getitem__):
+        if not key[0]:
+            continue  # padding
+        js = list(run)
+        a, b = js[0], js[-1] + 1
+        cols = dict(zip(zip(K[a:b], A[a:b]), js))
+        if len(cols) == b - a:
+            groups.append(ColumnGroup(*key, cols))
+            continue
+        cols = {}   # a (kind, axis) repeats: a new asset of the same name starts there
+        for j in js:
+            if (K[j], A[j]) in cols:
+                groups.append(ColumnGroup(*key, cols))
+                cols = {}
+            cols[(K[j], A[j])] = j
+        groups.append(ColumnGroup(*key, cols))
+    return groups
+
+
+def read_header(path: str | os.PathLike) -> tuple[_Header, MotiveMetadata, int]:
+    """The parsed header, its metadata and the byte offset of the first data line."""
+    with open(path, "rb") as f:
+        lines = _ByteLines(f)
+        hdr = _Header(str(path), lines)
+        md = hdr.parse()
+        return hdr, md, lines.offset
 
 
 def read_motive_metadata(path: str | os.PathLike) -> MotiveMetadata:
     """Read only the header of a Motive CSV export."""
-    with _open_text(path) as f:
-        return _Header(str(path), iter(f)).parse()
+    return read_header(path)[1]

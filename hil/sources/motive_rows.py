@@ -10,19 +10,37 @@ decimals, and for those it is exact: a decimal with mantissa m <= 2**53 and k <=
 fraction digits is m / 10**k, one correctly rounded IEEE division of two exactly
 representable numbers, which is the value ``float()`` gives for the same text.
 
-Lines end as Python's universal newlines end them (``\\n``, ``\\r\\n``, ``\\r``),
+Imported on first use by the reader (numba's start-up is paid only by a process
+that reads a Motive CSV's data rows).  Lines end as Python's universal newlines end them (``\\n``, ``\\r\\n``, ``\\r``),
 so the scanner's line count is the text-mode reader's.
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 _POW10 = np.array([10.0 ** k for k in range(23)])
 _MAX_EXACT = 1 << 53
 _COMMA, _CR, _LF, _DOT, _MINUS, _QUOTE = 44, 13, 10, 46, 45, 34
+_jit = numba.njit(cache=True, nogil=True, error_model="numpy")
 
 
-def _scan_rows(buf, pos, n_lines, slots, out, pow10):
+@_jit
+def _skip_cell(buf, pos, n):
+    """Past one unused cell: (position of the byte after it, that byte or LF at the end,
+    ok).  Quotes (the exact parser splits such a line differently) and non-ASCII bytes
+    (it decodes UTF-8) are left to the exact parser."""
+    while pos < n:
+        c = buf[pos]
+        if c == _COMMA or c == _CR or c == _LF:
+            return pos, c, True
+        if c == _QUOTE or c >= 128:
+            return pos, c, False
+        pos += 1
+    return pos, _LF, True
+
+
+def _scan_rows(buf, pos, n_lines, slots, out, pow10=_POW10):
     """Parse up to ``n_lines`` lines of ``buf`` (uint8) from byte ``pos``.
 
     ``slots[j]``: the output column of file column j, or -1 to skip it; every
@@ -36,60 +54,65 @@ def _scan_rows(buf, pos, n_lines, slots, out, pow10):
     while row < n_lines and pos < n:
         j = 0
         while True:  # one cell per turn
-            c = buf[pos] if pos < n else _LF
-            neg = False
-            if c == _MINUS:
-                neg = True
-                pos += 1
-                c = buf[pos] if pos < n else _LF
-            m = 0
-            nd = 0
-            k = 0
-            dot = False
-            while True:
-                if 48 <= c <= 57:
-                    if nd == 18:
-                        return row, pos, False
-                    m = m * 10 + (c - 48)
-                    nd += 1
-                    if dot:
-                        k += 1
-                elif c == _DOT and not dot:
-                    dot = True
-                else:
-                    break
-                pos += 1
-                c = buf[pos] if pos < n else _LF
-            # c: the byte after the cell (or LF at the end of the buffer)
-            if c != _COMMA and c != _CR and c != _LF:
-                return row, pos, False
-            if nd == 0:
-                if neg or dot:
-                    return row, pos, False
-                v = np.nan
-            else:
-                if m > _MAX_EXACT or k > 22:
-                    return row, pos, False
-                v = m / pow10[k]
-                if neg:
-                    v = -v
             s = slots[j]
-            if s >= 0:
-                out[row, s] = v
+            if s < 0:
+                pos, c, ok = _skip_cell(buf, pos, n)
+                if not ok:
+                    return row, pos, False
+            else:
+                c = buf[pos] if pos < n else _LF
+                neg = False
+                if c == _MINUS:
+                    neg = True
+                    pos += 1
+                    c = buf[pos] if pos < n else _LF
+                m = 0
+                nd = 0
+                k = 0
+                dot = False
+                while True:
+                    if 48 <= c <= 57:
+                        if nd == 18:
+                            return row, pos, False
+                        m = m * 10 + (c - 48)
+                        nd += 1
+                        if dot:
+                            k += 1
+                    elif c == _DOT and not dot:
+                        dot = True
+                    else:
+                        break
+                    pos += 1
+                    c = buf[pos] if pos < n else _LF
+                # c: the byte after the cell (or LF at the end of the buffer)
+                if c != _COMMA and c != _CR and c != _LF:
+                    return row, pos, False
+                if nd == 0:
+                    if neg or dot:
+                        return row, pos, False
+                    out[row, s] = np.nan
+                else:
+                    if m > _MAX_EXACT or k > 22:
+                        return row, pos, False
+                    v = m / pow10[k]
+                    out[row, s] = -v if neg else v
             j += 1
             if c != _COMMA:
                 break           # end of line
             pos += 1
             if j == need:      # every needed cell read: skip the rest of the line
+                # (quotes after the needed cells cannot move them: the exact parser's
+                # csv split agrees with a comma split up to the first quote; only
+                # non-ASCII bytes go to it, for it to check they are UTF-8)
+                high = 0
                 while pos < n:
                     c = buf[pos]
                     if c == _CR or c == _LF:
                         break
-                    if c == _QUOTE:
-                        return row, pos, False
+                    high |= c
                     pos += 1
-                if pos >= n:
-                    c = _LF
+                if high >= 128:
+                    return row, pos, False
                 break
         if j < need:
             return row, pos, False
@@ -103,13 +126,4 @@ def _scan_rows(buf, pos, n_lines, slots, out, pow10):
     return row, pos, True
 
 
-_JIT = None
-
-
-def scan_rows(buf: np.ndarray, pos: int, n_lines: int, slots: np.ndarray, out: np.ndarray):
-    """The compiled :func:`_scan_rows` (numba, cached on disk; compiled on first use)."""
-    global _JIT
-    if _JIT is None:
-        import numba
-        _JIT = numba.njit(cache=True, nogil=True, error_model="numpy")(_scan_rows)
-    return _JIT(buf, pos, n_lines, slots, out, _POW10)
+scan_rows = _jit(_scan_rows)
