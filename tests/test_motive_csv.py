@@ -849,3 +849,47 @@ def test_binary_file_is_a_clear_error(tmp_path):
     p.write_bytes(b"Format Version,1.23\n\n" + bytes(range(128, 256)) * 64)
     with pytest.raises(MotiveCsvError, match="not UTF-8 text"):
         MotiveCsvSource(p)
+
+
+# ------------------------------------------- real files refused with misleading messages
+def _lower_axis_letters(text: str, eol: str) -> str:
+    lines = text.split(eol)
+    i = next(k for k, ln in enumerate(lines) if ln.startswith("Frame,"))
+    lines[i] = ",".join(c if k < 2 else c.lower() for k, c in enumerate(lines[i].split(",")))
+    return eol.join(lines)
+
+
+def test_axis_letters_in_lower_case_read_as_upper(tmp_path):
+    p, q = tmp_path / "upper.csv", tmp_path / "lower.csv"
+    make_csv(p, markers=("m1",), rows=_messy_rows(np.random.default_rng(3), 40))
+    q.write_text(_lower_axis_letters(p.read_text(), "\n"))
+    assert ",x,y,z,w," in q.read_text()
+    for points in (False, True):
+        _assert_same_frames(_read(q, include_points=points), _read(p, include_points=points))
+    kinds = q.read_text().replace(",Rotation,", ",rotation,").replace(",Position,", ",POSITION,")
+    q.write_text(kinds)
+    _assert_same_frames(_read(q, include_points=True), _read(p, include_points=True))
+
+
+@needs_real
+def test_real_export_with_a_lower_case_w_parses_exactly(tmp_path):
+    q = tmp_path / "decar_w.csv"
+    q.write_bytes(DECAR.read_bytes().replace(b"Frame,Time (Seconds),X,Y,Z,W,", b"Frame,Time (Seconds),X,Y,Z,w,", 1))
+    assert read_motive_metadata(q).rigid_bodies == ("RigidBody",)
+    _assert_same_frames(_read(q, include_points=True), _read(DECAR, include_points=True))
+
+
+@pytest.mark.parametrize("header", [
+    ["", "Frame,Time (Seconds)"],                                    # nothing between row 1 and the axis row
+    ["", ",Type", ",Name", ",ID", ",", "Frame,Time (Seconds)"],      # the rows, but no asset in them
+    [",,,,", ",Type,,,", ",Name,,,", ",ID,,,", ",,,,", "Frame,Time (Seconds),,,"],   # padded with commas
+])
+def test_export_without_assets_says_so(tmp_path, header):
+    p = tmp_path / "empty.csv"
+    p.write_text("\r\n".join(["Format Version,1.23,Take Name,empty,Rotation Type,Quaternion"] + header
+                             + ["0,0.000000", "1,0.008333"]) + "\r\n")
+    with pytest.raises(MotiveCsvError, match="this file holds no rigid bodies or markers") as ei:
+        MotiveCsvSource(p)
+    assert str(p) in str(ei.value) and "missing header row" not in str(ei.value)
+    with pytest.raises(MotiveCsvError, match="no rigid bodies or markers"):
+        read_motive_metadata(p)

@@ -192,7 +192,7 @@ class _Header:
         rows, axis = self._header_rows()
         axis_line = self.lineno
         lead, n_lead = self._lead(axis, axis_line)
-        width = max(len(axis), *(len(c) for _, c in rows))
+        width = max([len(axis)] + [len(c) for _, c in rows])
         if not any(c.strip() for c in axis[n_lead:]) and \
                 not any(c.strip() for _, cells in rows for c in cells[n_lead:]):
             raise self.err("this file holds no rigid bodies or markers (no asset columns after "
