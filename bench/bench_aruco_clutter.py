@@ -53,7 +53,7 @@ def clutter_run(dictionary: str, frames: int, seed: int) -> dict:
         img = clutter_image(rng, (1920, 1080), dictionary)
         res = tr.process_detailed(img, 0.1 * k)
         lat.append(res.latency_s)
-        det += sum(d.body in res.fit_rms for d in res.detections)   # markers in a tracked pose
+        det += sum(d.body in res.fit_rms_m for d in res.detections)   # markers in a tracked pose
         cand += len(res.detections)                                # before the rigid-fit check
         valid += sum(b.valid for b in res.frame.bodies.values())
         rescued += tr.last_rescued

@@ -15,10 +15,21 @@ arrays streamed in chunks (``MotiveCsvSource.iter_blocks``), on:
 * ``real``: /work/shared/testdata/motive/motive_1_23_decar.csv (a real
   marker-heavy export), when present (repeated to 20 passes per run, it is
   short);
-* and, for reference, file -> ``Frame`` objects on the narrow file.
+* ``skeleton``: a Motive 1.25 skeleton export of our own writer
+  (tests/motive_skeleton_export.py) shaped like a real one: 767 columns, 51
+  bones, 54 bone markers, 54 labelled and 28 unlabelled markers, millimetres;
+  a long take (10,000 frames; 3,000 with --quick) and a short one of 31 frames
+  (the length of the public real export of this shape; 50 passes per run: the
+  cost of opening a 767-column header counts), each with bones
+  (``include_bones``) and with every marker too (``include_points``);
+* and, for reference, file -> ``Frame`` objects on the narrow file, and a raw
+  pass over the long skeleton file's bytes (read + count commas: what the
+  machine does at C speed right now, to read the figures against).
 
-Goal: the poses figures (narrow, wide, real) >= 100,000 frames/s (median);
-the wide file with every marker parsed is reported beside them.  Two figures
+Goals: the poses figures (narrow, wide, real) >= 100,000 frames/s (median);
+the long skeleton take >= 50,000 frames/s with bones and >= 20,000 with every
+marker; the wide file with every marker and the short skeleton take are
+reported beside them.  Two figures
 per line: by wall clock, and per second of CPU time used by this process (all
 its threads: Arrow's and the prefetch worker).  On the shared 2-core machine
 wall-clock figures depend on what else runs (the load average is printed);
@@ -33,6 +44,7 @@ from __future__ import annotations
 import argparse
 import io
 import math
+import os
 import statistics
 import sys
 import tempfile
@@ -44,7 +56,11 @@ import numpy as np
 from hil.sources.motive_csv import MotiveCsvSource, MotiveCsvWriter
 
 GOAL_FPS = 100_000
+GOAL_SKELETON = {"skeleton bones": 50_000, "skeleton + points": 20_000}
 REAL_WIDE = Path("/work/shared/testdata/motive/motive_1_23_decar.csv")
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+from motive_skeleton_export import make_skeleton_export  # noqa: E402  (our own writer)
 
 
 def make_file(path: Path, n_frames: int, n_bodies: int, seed: int = 0,
@@ -155,15 +171,23 @@ def make_wide_file(path: Path, n_frames: int, seed: int = 0, block: int = 4000) 
     return n + 2
 
 
-def time_blocks(path: Path, include_points: bool = False, passes: int = 1) -> tuple[float, float, int]:
+def time_blocks(path: Path, include_points: bool = False, passes: int = 1,
+                include_bones: bool = False) -> tuple[float, float, int]:
     """(wall s, CPU s of this process (all its threads), frames) of ``passes`` parses."""
     t0, c0 = time.perf_counter(), time.process_time()
     n = 0
     for _ in range(passes):
-        with MotiveCsvSource(path, include_points=include_points) as src:
+        with MotiveCsvSource(path, include_points=include_points, include_bones=include_bones) as src:
             for blk in src.iter_blocks():
                 n += len(blk)
     return time.perf_counter() - t0, time.process_time() - c0, n
+
+
+def time_raw(path: Path, frames: int) -> tuple[float, float, int]:
+    """A C-speed pass over the file's bytes (the reference): read, count commas."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    path.read_bytes().count(b",")
+    return time.perf_counter() - t0, time.process_time() - c0, frames
 
 
 def time_frames(path: Path) -> tuple[float, float, int]:
@@ -203,7 +227,6 @@ def main(argv=None) -> int:
     runs = args.runs or (3 if args.quick else 5)
 
     results: dict[str, tuple[float, float]] = {}
-    import os
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     with tempfile.TemporaryDirectory() as d:
         narrow, wide = Path(d) / "narrow.csv", Path(d) / "wide.csv"
@@ -238,12 +261,37 @@ def main(argv=None) -> int:
         else:
             print(f"real: {REAL_WIDE} not present; skipped")
         measure("narrow frames (objects, reference)", lambda: time_frames(narrow), max(1, runs // 2), n_frames)
+        skeleton(Path(d), 3_000 if args.quick else 10_000, runs, results, info)
     k = 0 if args.clock == "wall" else 1
-    missed = [name for name, v in results.items() if v[k] < GOAL_FPS]
+    goals = {name: GOAL_SKELETON.get(name, GOAL_FPS) for name in results}
+    missed = [name for name, v in results.items() if v[k] < goals[name]]
     unit = "frames/s (wall clock)" if args.clock == "wall" else "frames per CPU-second"
-    print(f"goal: poses >= {GOAL_FPS:,} {unit} -> {'MET' if not missed else 'MISSED: ' + ', '.join(missed)}"
-          f"; with every marker: " + ", ".join(f"{n} {v[k]:,.0f}" for n, v in info.items()))
+    print(f"goals ({unit}): " + ", ".join(f"{n} >= {g:,}" for n, g in goals.items()) + " -> "
+          + ("MET" if not missed else "MISSED: " + ", ".join(missed))
+          + "; reported: " + ", ".join(f"{n} {v[k]:,.0f}" for n, v in info.items()))
+    print(f"load average {os.getloadavg()[0]:.1f} at the end")
     return 0 if not missed else 1
+
+
+def skeleton(d: Path, n_long: int, runs: int, results: dict, info: dict) -> None:
+    """The 767-column skeleton export: a long take and a 31-frame one."""
+    long_p, short_p = d / "skeleton.csv", d / "skeleton31.csv"
+    make_skeleton_export(long_p, n_long)
+    make_skeleton_export(short_p, 31)
+    print(f"skeleton: 767 columns (51 bones, 54 bone markers, 82 markers); {n_long} frames, "
+          f"{long_p.stat().st_size / 1e6:.1f} MB, and 31 frames, {short_p.stat().st_size / 1e3:.0f} kB")
+    info["raw bytes pass (reference)"] = measure("skeleton: read + count commas (reference)",
+                                                 lambda: time_raw(long_p, n_long), runs, n_long)
+    results["skeleton bones"] = measure(f"skeleton {n_long} frames (bones)",
+                                        lambda: time_blocks(long_p, False, 1, True), runs, n_long)
+    results["skeleton + points"] = measure(f"skeleton {n_long} frames (+ points)",
+                                           lambda: time_blocks(long_p, True, 1, True), runs, n_long)
+    passes = 50
+    for label, pts in (("short skeleton bones", False), ("short skeleton + points", True)):
+        mw, mc = measure(f"skeleton 31 frames (bones{' + points' if pts else ''}), {passes} passes",
+                         lambda: time_blocks(short_p, pts, passes, True), runs, 31 * passes)
+        info[label] = (mw, mc)
+        print(f"{'':34} = {31 / mc * 1e3:.2f} ms of CPU per open of a 31-frame take")
 
 
 if __name__ == "__main__":

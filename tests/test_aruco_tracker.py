@@ -337,3 +337,87 @@ def test_downscaled_detection_with_large_markers():
         assert f.bodies[n].valid
         assert math.hypot(f.bodies[n].x - t.x, f.bodies[n].y - t.y) < 0.002
         assert abs(float(wrap_angle(f.bodies[n].yaw - t.yaw))) < math.radians(1.0)
+
+
+# ------------------------------------------------ real-looking photos (ChArUco, 640x480)
+# Our own renders of OpenCV's tutorial ChArUco board (tests/aruco_photos.py): perspective,
+# lens distortion, blur, noise, uneven light and shadows, partial occlusion, JPEG.
+from aruco_photos import TUTORIAL_BOARD, charuco_photo, photo_camera  # noqa: E402
+
+
+def _photo_tracker(seed: int, rvec, tvec) -> ArucoTracker:
+    """A tracker for one photo: every board marker a body; the "floor" is the board plane."""
+    reg = MarkerRegistry()
+    board = TUTORIAL_BOARD.cv_board()
+    ids = np.asarray(board.getIds()).ravel()
+    for i in ids:
+        reg.add_robot(f"m{int(i)}", int(i), side_m=TUTORIAL_BOARD.marker_m, height_m=0.0)
+    cam = photo_camera(seed, 0.0, 0.0)          # the photo's K and distortion
+    obj = np.concatenate([np.asarray(o, float).reshape(4, 3) for o in board.getObjPoints()])
+    px, _ = cv2.projectPoints(obj.reshape(-1, 1, 3), np.asarray(rvec, float), np.asarray(tvec, float),
+                              cam.K, cam.dist)
+    intr = cam.intrinsics
+    floor = obj[:, :2] * [1.0, -1.0]   # the board's y runs down its image: a right-handed floor
+    H = FloorHomography.from_correspondences(intr.undistort_points(px.reshape(-1, 2)), floor)
+    return ArucoTracker(reg, intr, H, dictionary=TUTORIAL_BOARD.dictionary)
+
+
+def _plain_ids(img) -> set[int]:
+    det = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250),
+                                  cv2.aruco.DetectorParameters())
+    return set(normalise_ids(det.detectMarkers(img)[1]).tolist())
+
+
+@pytest.mark.parametrize("seeds", [range(0, 20), range(20, 40)], ids=["photos 0-19", "photos 20-39"])
+def test_every_marker_plain_opencv_finds_on_photos_is_tracked(seeds):
+    missed = {}
+    n_plain = 0
+    for seed in seeds:
+        img, rvec, tvec = charuco_photo(seed)
+        want = _plain_ids(img)
+        n_plain += len(want)
+        res = _photo_tracker(seed, rvec, tvec).process_detailed(img, 0.0)
+        got = {d.marker_id for d in res.detections}
+        assert not res.rejected.get("bad_fit")
+        if want - got:
+            missed[seed] = (sorted(want - got), res.rejected)
+    assert n_plain > 200          # the photos do show markers
+    assert missed == {}
+
+
+def test_a_marker_opencv_reads_with_corrected_bits_is_not_unconfirmed():
+    """The miss mechanism: in photo 0, marker 11 is no marker for the fast first pass
+    (its small threshold window does not close the outline); the rescue pass re-reads
+    the candidate, but OpenCV's default detector itself reads it only by correcting
+    bits (errorCorrectionRate 0.6 of DICT_6X6_250's capacity).  Trusting only reads
+    with no corrected bit, the tracker threw it away as "rescue_unconfirmed" on every
+    frame: a body carrying it would never be tracked."""
+    img, rvec, tvec = charuco_photo(0)
+    tr = _photo_tracker(0, rvec, tvec)
+    assert 11 in _plain_ids(img)
+    assert 11 not in normalise_ids(tr.detector.detectMarkers(img)[1])          # first pass
+    strict = cv2.aruco.DetectorParameters()
+    strict.errorCorrectionRate = 0.0
+    det0 = cv2.aruco.ArucoDetector(tr.dictionary, strict)
+    assert 11 not in normalise_ids(det0.detectMarkers(img)[1])    # read only with corrected bits
+    res = tr.process_detailed(img, 0.0)
+    assert 11 in {d.marker_id for d in res.detections}
+    assert 11 not in res.rejected.get("rescue_unconfirmed", [])
+    assert res.frame.bodies["m11"].valid
+
+
+@pytest.mark.parametrize("name", ["DICT_4X4_100", "DICT_6X6_250", "DICT_APRILTAG_36h11"])
+def test_no_marker_of_a_dictionary_looks_flat_to_the_candidate_screen(name):
+    from hil.sources.aruco_tracker import _has_cells_of_two_shades, aruco_dictionary
+    d = aruco_dictionary(name)
+    n = d.markerSize + 2
+    cell = 4
+    quad = np.array([[8, 8], [8 + n * cell, 8], [8 + n * cell, 8 + n * cell], [8, 8 + n * cell]], float) - 0.5
+    for i in range(0, d.bytesList.shape[0], 7):
+        img = np.full((n * cell + 16, n * cell + 16), 230, np.uint8)
+        img[8:8 + n * cell, 8:8 + n * cell] = cv2.aruco.generateImageMarker(d, i, n * cell, borderBits=1) // 255 * 200 + 20
+        img = cv2.GaussianBlur(img, (0, 0), 1.0)
+        assert _has_cells_of_two_shades(img, quad, d.markerSize), (name, i)
+    flat = np.full_like(img, 230)
+    flat[8:8 + n * cell, 8:8 + n * cell] = 25          # a chessboard square
+    assert not _has_cells_of_two_shades(cv2.GaussianBlur(flat, (0, 0), 1.0), quad, d.markerSize)

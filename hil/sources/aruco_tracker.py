@@ -5,8 +5,9 @@ Pipeline per image (``ArucoTracker.process``):
 1. ``cv2.aruco.ArucoDetector`` (OpenCV 5 API) on the grey image, inside the
    image region where the arena appears, with sub-pixel corner refinement
    (CORNER_REFINE_CONTOUR line fits; the larger floor markers get
-   ``cv2.cornerSubPix`` during floor calibration).  Rejected candidates are
-   re-read in small crops with a second parameter set.  ``ids`` may come back
+   ``cv2.cornerSubPix`` during floor calibration).  Candidates it could not
+   read are re-read in small crops (the rescue pass, :mod:`hil.sources.aruco_rescue`).
+   ``ids`` may come back
    shaped (N,) (OpenCV 5) or (N, 1) (4.x): both are accepted.
 2. Unregistered ids and ids seen twice in one image are dropped.
 3. Corners are undistorted with the calibrated intrinsics
@@ -43,6 +44,9 @@ import cv2
 import numpy as np
 
 from hil.model import Arena, BodyPose, Frame
+from hil.sources.aruco_rescue import (RescuePass, _has_cells_of_two_shades,  # noqa: F401
+                                      fast_detector_parameters, normalise_ids,
+                                      rescue_detector_parameters)
 from hil.sources.camera_model import (CameraIntrinsics, FloorHomography, FloorMarker,
                                       MarkerMount)
 
@@ -71,53 +75,6 @@ def aruco_dictionary(dictionary) -> "cv2.aruco.Dictionary":
                              + ", ".join(sorted(n for n in DICTIONARY_NAMES if n == n.upper())))
         dictionary = ids[key]
     return cv2.aruco.getPredefinedDictionary(int(dictionary))
-
-
-def normalise_ids(ids) -> np.ndarray:
-    """``ids`` from detectMarkers -> int array (N,).  Accepts None, (N,), (N, 1)."""
-    if ids is None:
-        return np.zeros(0, dtype=np.int64)
-    return np.asarray(ids).reshape(-1).astype(np.int64)
-
-
-def fast_detector_parameters(window_px: int = 5) -> "cv2.aruco.DetectorParameters":
-    """Detector parameters tuned for a 1920x1080 overhead view of a 2 x 2 m
-    arena with ~20-25 px markers (figures in bench/bench_aruco.py):
-
-    * one adaptive-threshold pass with a small window (5 px) instead of three
-      (3, 13, 23): ~1/3 of the thresholding + contour time; small windows
-      also found more of the small blurred markers than 11-15 px ones;
-    * perspectiveRemovePixelPerCell 8 (default 4): reads the bits of small,
-      blurred, 45-degree-rotated markers reliably (4 missed ~10 % of them);
-    * CORNER_REFINE_CONTOUR: line fits to the marker contour; with small
-      markers it gives ~2-3x lower heading / position error than
-      CORNER_REFINE_SUBPIX, whose window (relative to the ~4 px cell) is tiny.
-
-    The few markers this single pass misses are mostly among the detector's
-    rejected candidates; :class:`ArucoTracker` re-reads those in small crops
-    with :func:`rescue_detector_parameters`.
-    """
-    p = cv2.aruco.DetectorParameters()
-    p.adaptiveThreshWinSizeMin = int(window_px)
-    p.adaptiveThreshWinSizeMax = int(window_px)
-    p.adaptiveThreshWinSizeStep = 10
-    p.perspectiveRemovePixelPerCell = 8
-    p.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_CONTOUR
-    return p
-
-
-def rescue_detector_parameters() -> "cv2.aruco.DetectorParameters":
-    """Second look at rejected candidates, in small crops: threshold windows
-    7, 15, 23 and errorCorrectionRate 1.0 (DICT_4X4_100 can correct 1 bit:
-    its markers are >= 3 bits apart, so a 1-bit correction cannot turn one
-    id into another; the default rate 0.6 corrects none).  On the bench scene
-    this lifts the detection rate from ~96.5 % to ~99.8 % for ~1-1.5 ms."""
-    p = fast_detector_parameters(7)
-    p.adaptiveThreshWinSizeMax = 23
-    p.adaptiveThreshWinSizeStep = 8
-    p.errorCorrectionRate = 1.0
-    p.minMarkerPerimeterRate = 0.1  # relative to the crop (~2x the marker)
-    return p
 
 
 # ----------------------------------------------------------------- registry
@@ -248,7 +205,7 @@ def _rigid_fit(model: np.ndarray, obs: np.ndarray):
 
 
 # ------------------------------------------------------------------ tracker
-class ArucoTracker:
+class ArucoTracker(RescuePass):
     """Camera images -> :class:`hil.model.Frame` of floor poses.
 
     Parameters
@@ -275,19 +232,14 @@ class ArucoTracker:
         arena (plus margin) appears, computed from the homography and the
         intrinsics -- about half the pixels of a 16:9 frame over a square
         arena; None: the whole image; or an (x0, y0, x1, y1) pixel box.
-    rescue_rejected : re-read the detector's rejected candidates in small
-        crops with :func:`rescue_detector_parameters` (at most
-        ``max_rescue`` per image); recovers most markers the fast single
-        threshold pass misses for ~1 ms.  The rescue pass reads with a
-        permissive bit-error correction, so what it finds is trusted only
-        for a configured id (a body marker or a floor marker) and, for a
-        body marker read with corrected bits, only within
-        ``rescue_radius_m`` (plus the marker's offset on the body) of where
-        that body was last tracked, at most ``rescue_max_age_s`` before;
-        anything else is rejected ("rescue_unconfirmed"), so a body never
-        tracked is never rescued from a corrected read.  A rescued marker
-        that the same re-read without bit correction reads exactly counts as
-        a first-pass detection.
+    rescue_rejected : the rescue pass (:mod:`hil.sources.aruco_rescue`): candidate
+        quads the first pass did not read are re-read in small crops (at most
+        ``max_rescue`` per image).  A read with no more bit correction than the
+        first pass allows (by :func:`rescue_detector_parameters` or OpenCV's
+        default detector) counts as a first-pass detection; one that needs the
+        permissive correction counts only for a configured body marker within
+        ``rescue_radius_m`` (plus the marker's offset) of where that body was
+        tracked at most ``rescue_max_age_s`` before, else "rescue_unconfirmed".
     max_fit_rms_frac : reject a body whose rigid-fit residual exceeds this
         fraction of its marker side (a mangled detection).
     report_missing : registered bodies not seen appear with valid=False (their
@@ -323,20 +275,9 @@ class ArucoTracker:
         self.max_fit_rms_frac = float(max_fit_rms_frac)
         self.rescue_rejected = bool(rescue_rejected)
         self.max_rescue = int(max_rescue)
-        rp = rescue_params if rescue_params is not None else rescue_detector_parameters()
-        self.rescue_detector = cv2.aruco.ArucoDetector(self.dictionary, rp)
-        # the same re-read without bit-error correction: a marker it reads exactly
-        # is as trustworthy as one of the first pass
-        exact = cv2.aruco.DetectorParameters()
-        for name in dir(rp):
-            if not name.startswith("_"):
-                try:
-                    setattr(exact, name, getattr(rp, name))
-                except (AttributeError, TypeError):
-                    pass
-        exact.errorCorrectionRate = 0.0
-        self.exact_detector = cv2.aruco.ArucoDetector(self.dictionary, exact)
+        self._init_rescue(rescue_params if rescue_params is not None else rescue_detector_parameters())
         self.last_rescued = 0
+        self.last_rescue_reads = 0   # crops re-read by the last rescue pass
         self.detect_errors = 0   # OpenCV assertions inside detectMarkers (frame or crop skipped)
         self.rescue_radius_m = float(rescue_radius_m)
         self.rescue_max_age_s = float(rescue_max_age_s)
@@ -469,56 +410,13 @@ class ArucoTracker:
         out = [np.asarray(c, np.float64).reshape(4, 2) for c in corners]
         self.last_rescued = 0
         self._rescued_ids = set()
-        if self.rescue_rejected and rejected is not None and len(rejected):
-            out, ids = self._rescue(gray, rejected, out, ids)
+        if self.rescue_rejected:
+            cands = [np.asarray(r, np.float64).reshape(4, 2) for r in (rejected if rejected is not None else ())]
+            if self.half_scale_candidates:
+                cands += self._half_scale_candidates(gray)
+            if cands:
+                out, ids = self._rescue(gray, cands, out, ids)
         return out, ids
-
-    def _rescue(self, gray, rejected, corners, ids):
-        """Re-read rejected candidate quads in crops around them; only configured
-        ids are kept (the position check follows in :meth:`process_detailed`)."""
-        have = set(int(i) for i in ids)
-        configured = set(self.registry.markers) | set(self.registry.floor_markers)
-        corrected: set[int] = set()
-        h, w = gray.shape[:2]
-        extra_c, extra_i = [], []
-        for r in list(rejected)[: self.max_rescue]:
-            q = np.asarray(r, np.float64).reshape(4, 2)
-            lo, hi = q.min(axis=0), q.max(axis=0)
-            pad = max(8.0, 0.5 * float(np.max(hi - lo)))
-            x0, y0 = max(int(lo[0] - pad), 0), max(int(lo[1] - pad), 0)
-            x1, y1 = min(int(hi[0] + pad) + 1, w), min(int(hi[1] + pad) + 1, h)
-            if x1 - x0 < 8 or y1 - y0 < 8:
-                continue
-            try:
-                c2, i2, _ = self.rescue_detector.detectMarkers(np.ascontiguousarray(gray[y0:y1, x0:x1]))
-            except cv2.error:   # e.g. CORNER_REFINE_CONTOUR's line fit on a degenerate crop
-                self.detect_errors += 1
-                continue
-            centre = q.mean(axis=0)
-            for c, i in zip(c2, normalise_ids(i2)):
-                c = np.asarray(c, np.float64).reshape(4, 2) + [x0, y0]
-                # the marker found must be the candidate, not a neighbour
-                if int(i) in have or np.linalg.norm(c.mean(axis=0) - centre) > 0.25 * pad + 2:
-                    continue
-                if int(i) not in configured:
-                    continue
-                crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
-                try:
-                    exact_ids = normalise_ids(self.exact_detector.detectMarkers(crop)[1])
-                except cv2.error:
-                    self.detect_errors += 1
-                    exact_ids = ()
-                if int(i) not in exact_ids:
-                    corrected.add(int(i))
-                have.add(int(i))
-                extra_c.append(c)
-                extra_i.append(int(i))
-        if extra_i:
-            self.last_rescued = len(extra_i)
-            self._rescued_ids = corrected
-            corners = corners + extra_c
-            ids = np.concatenate([ids, np.asarray(extra_i, np.int64)])
-        return corners, ids
 
     def undistort(self, pts) -> np.ndarray:
         p = np.asarray(pts, np.float64).reshape(-1, 2)
@@ -647,16 +545,6 @@ class ArucoTracker:
         result = TrackResult(frame, latency, detections, rejected, fit_rms)
         self.last_result = result
         return result
-
-    def _rescue_plausible(self, spec: MarkerSpec, floor_corners, t: float) -> bool:
-        """A rescued marker counts only near where its body was last tracked, recently."""
-        last = self._last_tracked.get(spec.body)
-        if last is None or not (0.0 <= t - last[0] <= self.rescue_max_age_s):
-            return False
-        m = self.mount_for(spec)
-        cx, cy = np.asarray(floor_corners, float).mean(axis=0)
-        reach = self.rescue_radius_m + math.hypot(m.offset_x_m, m.offset_y_m)
-        return math.hypot(cx - last[1], cy - last[2]) <= reach
 
     def latency_summary(self) -> dict[str, float]:
         """Processing time over the recent frames: median, p99, max (seconds)."""
