@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, HealthCheck, strategies as st
 
+import hil.sources.motive_rows  # noqa: F401  (numba loaded: the compiled scanner reads even short files)
 from hil.model import BodyPose, Frame
 from hil.sources.motive_csv import (
     FloorTransform, MotiveCsvError, MotiveCsvSource, MotiveCsvWriter, MotiveFrame,
@@ -579,7 +580,7 @@ def test_writer_with_transform_round_trip(tmp_path):
             assert g.bodies[nm].y == pytest.approx(f.bodies[nm].y, abs=1e-6)
 
 
-# ------------------------------------------- fast (pyarrow) path vs exact path
+# ------------------------------------------- fast (compiled scanner) path vs exact path
 def _same_float(a, b):
     return a == b or (math.isnan(a) and math.isnan(b))
 
@@ -893,3 +894,29 @@ def test_export_without_assets_says_so(tmp_path, header):
     assert str(p) in str(ei.value) and "missing header row" not in str(ei.value)
     with pytest.raises(MotiveCsvError, match="no rigid bodies or markers"):
         read_motive_metadata(p)
+
+
+def test_without_numba_or_for_a_short_file_the_exact_parser_reads_it(tmp_path):
+    """numba unimportable: the exact parser reads every chunk (the same frames);
+    a short file in a process that has not loaded numba: no numba import for it."""
+    import os
+    import subprocess
+    import sys
+    p = tmp_path / "s.csv"
+    make_csv(p, rows=_messy_rows(np.random.default_rng(5), 50), markers=("m1",))
+    want = [(f.index, f.t, sorted((n, b.x, b.y, b.yaw, b.valid) for n, b in f.bodies.items()))
+            for f in _read(p, include_points=True)]
+    code = ("import sys{block}\n"
+            "from hil.sources.motive_csv import MotiveCsvSource\n"
+            "with MotiveCsvSource(sys.argv[1], include_points=True) as s:\n"
+            "    got = [(f.index, f.t, sorted((n, b.x, b.y, b.yaw, b.valid) for n, b in f.bodies.items())) for f in s]\n"
+            "print(repr(got))\nprint('numba' in sys.modules and sys.modules['numba'] is not None)\n")
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    for block in ("; sys.modules['numba'] = None", ""):
+        out = subprocess.run([sys.executable, "-c", code.format(block=block), str(p)], capture_output=True,
+                             text=True, env=env, timeout=120)
+        assert out.returncode == 0, out.stderr
+        lines = out.stdout.splitlines()
+        assert eval(lines[0], {"nan": math.nan}) == want or \
+            repr(eval(lines[0], {"nan": math.nan})) == repr(want)
+        assert lines[1] == "False"

@@ -59,8 +59,9 @@ def rescue_detector_parameters() -> "cv2.aruco.DetectorParameters":
     """Second look at rejected candidates, in small crops: threshold windows
     7, 15, 23 and errorCorrectionRate 1.0 (DICT_4X4_100 can correct 1 bit:
     its markers are >= 3 bits apart, so a 1-bit correction cannot turn one
-    id into another; the default rate 0.6 corrects none).  On the bench scene
-    this lifts the detection rate from ~96.5 % to ~99.8 % for ~1-1.5 ms."""
+    id into another; the default rate 0.6 corrects none).  Figures (the
+    rescue pass as a whole): bench/bench_aruco_photos.py on 640x480 photos,
+    bench/bench_aruco.py on the 1920x1080 lab scene."""
     p = fast_detector_parameters(7)
     p.adaptiveThreshWinSizeMax = 23
     p.adaptiveThreshWinSizeStep = 8

@@ -12,8 +12,11 @@ export with no asset columns is refused: "this file holds no rigid bodies or
 markers".  The data rows are streamed in chunks of ``chunk_lines`` lines from a
 memory map of the file (a large take is never read into memory whole); chunks
 are parsed by a compiled scanner of plain decimal cells
-(:mod:`hil.sources.motive_rows`, exact: the same floats as ``float()``),
-falling back, chunk by chunk, to an exact line-by-line parse for anything else
+(:mod:`hil.sources.motive_rows`, exact: the same floats as ``float()``; used
+once numba is loaded, or for 8 MB of data rows or more, which pay for
+numba's start-up; without numba, or for a short file in a process that has not
+loaded it, every chunk goes to the exact parser), falling back, chunk by
+chunk, to an exact line-by-line parse for anything else
 (blank or comma-only lines, quoted cells, spaces, short rows, errors), so that
 errors report the line and column of what cannot be read
 (:class:`MotiveCsvError`).  Both paths give identical frames.
@@ -67,7 +70,7 @@ import itertools
 import math
 import os
 import mmap
-import re
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Iterable, Iterator, Sequence
@@ -321,13 +324,16 @@ class MotiveCsvSource(PoseSource):
         otherwise (a blank line, quotes, spaces, a short row, a real error...) the
         exact parser reads that same chunk, and the scanner goes on from the next.
         So every error is the exact parser's: file, line, column."""
-        from hil.sources.motive_rows import scan_rows   # numba: only when data rows are read
         C = self.chunk_lines
         cur = self._cursor_at_data()
         line, pos = cur.line, cur.offset
         with open(self.path, "rb") as f:
             size = os.fstat(f.fileno()).st_size
             if size <= pos:
+                return
+            scan_rows = _scanner(size - pos)
+            if scan_rows is None:
+                yield from self._arrays_exact()
                 return
             mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
         buf = None
@@ -389,6 +395,24 @@ class MotiveCsvSource(PoseSource):
     def _close(self) -> None:
         if self._cursor is not None:
             self._cursor.close()
+
+
+SCANNER_MIN_BYTES = 8 << 20
+
+
+def _scanner(data_bytes: int):
+    """The compiled row scanner, when it pays: numba already loaded (a process that
+    runs the controller has it) or at least ``SCANNER_MIN_BYTES`` of data rows
+    (numba's start-up, about 1.5 s here, is then less than the exact parser's
+    time).  None otherwise, and where numba does not import: the exact parser
+    reads every chunk (the same frames, slower)."""
+    if "numba" not in sys.modules and data_bytes < SCANNER_MIN_BYTES:
+        return None
+    try:
+        from hil.sources.motive_rows import scan_rows
+    except ImportError:
+        return None
+    return scan_rows
 
 
 def _is_plain(cls, sample: tuple) -> bool:
