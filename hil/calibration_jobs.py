@@ -291,7 +291,7 @@ def _arena(p: ArenaParams, ctx: JobContext) -> dict:
         raise ValueError("the arena definition is inconsistent: " + "; ".join(problems))
     if cfg.camera is None or not cfg.camera.intrinsics:
         raise ValueError("camera.intrinsics: run the camera calibration first")
-    intr = CameraIntrinsics.load(cfg.camera.intrinsics)
+    intr = CameraIntrinsics.load(cfg.checked_file("camera.intrinsics"))
     ctx.progress(0.1, "reading the floor markers")
     images = _read_images(ctx, p.images) if p.images else _grab(_device(cfg), p.frames)
     dictionary = cfg.markers.dictionary if cfg.markers else "DICT_4X4_100"

@@ -97,6 +97,7 @@ from typing import Callable, Iterable, Mapping, Protocol
 import serial
 
 from hil import epuck_codec as C
+from hil.device_policy import check_port_at_open
 from hil.link_hub import CALL, IDLE, READ, Hub, Task, deferred_wakes, run_here
 
 PROTOCOLS = ("epuck1-text", "epuck1-binary", "epuck2", "epuck2-wifi")
@@ -190,7 +191,7 @@ class SerialTransport:
         self.url = url
         self.write_timeout_s = write_timeout_s
         try:
-            self._port = serial.serial_for_url(url, baudrate=baudrate, timeout=0,
+            self._port = serial.serial_for_url(check_port_at_open(url), baudrate=baudrate, timeout=0,
                                                write_timeout=write_timeout_s, **serial_kwargs)
         except (serial.SerialException, ValueError, OSError) as e:
             raise LinkError(f"cannot open {url!r}: {e}") from e

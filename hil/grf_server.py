@@ -34,7 +34,7 @@ from starlette.websockets import WebSocketDisconnect
 from .cli_args import in_file, number
 from .calibration_jobs import (DRIVES_ROBOTS, IMAGE_NAME_PATTERN, IMAGES_DIR, KINDS, ArenaParams, CameraParams,
                                JobManager, RobotsParams, validate_params)
-from .lab_config import LabConfig, LabConfigError, is_loopback, parse_lab_config, save_lab_config
+from .lab_config import LabConfig, LabConfigError, is_loopback, lab_folders, parse_lab_config, save_lab_config
 from .live_health import HealthCadence
 from .server_guard import AccessLog, GuardMiddleware, HostPolicy, presented_token, token_ok, ws_subprotocol
 from .server_openapi import allowed_methods, install_openapi
@@ -111,7 +111,7 @@ class ServerSettings:
                              "(set HIL_TOKEN or HIL_TOKEN_FILE, or bind 127.0.0.1)")
         saved = self.data_dir / "lab_config.json"
         if config is None and saved.is_file():
-            config = parse_lab_config(json.loads(saved.read_text()))
+            config = parse_lab_config(json.loads(saved.read_text()), lab_folders(self.config_path, self.data_dir))
         self.config = config or LabConfig()
 
     def save_config(self, cfg: LabConfig) -> Path:
@@ -291,7 +291,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
              summary="replace the lab configuration")
     async def put_config(cfg: dict[str, Any] = Body(...)):
         try:
-            new = parse_lab_config(cfg)
+            new = parse_lab_config(cfg, lab_folders(settings.config_path, settings.data_dir))
         except LabConfigError as e:
             raise HTTPException(422, str(e))
         if manager.running_hardware() is not None:
@@ -306,7 +306,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
     @app.post("/config/validate", response_model=ValidateResult, summary="check a lab configuration")
     async def validate_config(cfg: dict[str, Any] = Body(...)):
         try:
-            parse_lab_config(cfg)
+            parse_lab_config(cfg, lab_folders(settings.config_path, settings.data_dir))
             return ValidateResult(valid=True)
         except LabConfigError as e:
             return ValidateResult(valid=False, errors=str(e))
@@ -698,7 +698,7 @@ def cmd_serve(args) -> int:
         print(f"hil serve: {err}", file=sys.stderr)
         return 2
     try:
-        cfg = load_lab_config(args.config) if args.config else None
+        cfg = load_lab_config(args.config, args.data) if args.config else None
         token = read_token(args.token_file)
         limits = plan_limits(raise_nofile_limit(), args.max_connections)
     except (LabConfigError, OSError, ValueError) as e:

@@ -23,8 +23,10 @@ from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 import yaml
-from pydantic import (BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, ValidationError, field_validator,
-                      model_validator)
+from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, StrictBool, StrictFloat, StrictInt, ValidationError,
+                      ValidationInfo, field_validator, model_validator)
+
+from . import device_policy
 
 PROTOCOLS = ("epuck1-text", "epuck1-binary", "epuck2", "epuck2-wifi")
 NAME_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,31}$"
@@ -298,6 +300,26 @@ class ControllerDefaultsModel(_Strict):
                           "paper-sim (the authors' simulation code) or paper-real (their real-robot node)")
 
 
+class AllowModel(_Strict):
+    """What the lab's robot ports and hosts may be beyond the defaults
+    (:mod:`hil.device_policy`): device path patterns and hosts."""
+    port_patterns: list[str] = Field(default_factory=list, max_length=32,
+                                     description="extra robot port globs, absolute under /dev/ (e.g. /dev/ttyBT*)")
+    hosts: list[str] = Field(default_factory=list, max_length=64,
+                             description="hosts beyond loopback: addresses, networks (10.0.0.0/24) or names "
+                                         "(robot socket:// and rfc2217:// URLs, NatNet server, udp-json senders)")
+
+    @field_validator("port_patterns")
+    @classmethod
+    def _patterns(cls, v):
+        return [device_policy.check_port_pattern(p) for p in v]
+
+    @field_validator("hosts")
+    @classmethod
+    def _hosts(cls, v):
+        return [device_policy.check_host_entry(h) for h in v]
+
+
 class LabConfig(_Strict):
     name: str = Field("lab", max_length=64)
     arena: ArenaModel = Field(default_factory=ArenaModel)
@@ -311,6 +333,55 @@ class LabConfig(_Strict):
     markers: Optional[MarkersModel] = None
     twin: Optional[TwinModel] = None              # written by ``python -m sim_fallback.lab_sim --write-lab``
     plant: Optional[PlantModel] = None            # written by ``hil sim2real --fit --config``
+    allow: Optional[AllowModel] = None            # robot ports and hosts beyond the defaults
+    # the folders files named here must lie in (the lab file's, the data folder); None: not known
+    _folders: Optional[tuple[Path, ...]] = PrivateAttr(None)
+
+    @model_validator(mode="after")
+    def _devices_allowed(self, info: ValidationInfo):
+        """Robot ports, hosts and files against :mod:`hil.device_policy`."""
+        pats, hosts = (self.allow.port_patterns, self.allow.hosts) if self.allow else ((), ())
+        for i, r in enumerate(self.robots):
+            device_policy.check_port(r.port, pats, hosts, f"robots[{i}].port")
+        ps = self.pose_source
+        device_policy.check_bind_host(ps.host, hosts, "pose_source.host")
+        if ps.server_address is not None:
+            device_policy.check_host(ps.server_address, hosts, "pose_source.server_address")
+        if ps.local_interface is not None:
+            device_policy.check_bind_host(ps.local_interface, hosts, "pose_source.local_interface")
+        if ps.device and "://" in ps.device:
+            from urllib.parse import urlsplit
+            try:
+                host = urlsplit(ps.device).hostname
+            except ValueError:
+                host = None
+            device_policy.check_host(host or "", hosts, "pose_source.device: host")
+        folders = (info.context or {}).get("folders") if info is not None else None
+        if folders is not None:
+            self._folders = tuple(Path(f) for f in folders if f is not None)
+            for what, value in self._named_files():
+                device_policy.check_file(value, self._folders, what)
+        device_policy.allow(pats, hosts)
+        return self
+
+    def _named_files(self):
+        if self.pose_source.key_file:
+            yield "pose_source.key_file", self.pose_source.key_file
+        if self.camera is not None:
+            for k in ("intrinsics", "floor"):
+                if getattr(self.camera, k):
+                    yield f"camera.{k}", getattr(self.camera, k)
+
+    def checked_file(self, what: str) -> str:
+        """The file a field names (``pose_source.key_file``, ``camera.intrinsics``,
+        ``camera.floor``), checked again against the lab's folders right before it
+        is read (symlinks resolved); its path as given when the folders are not known."""
+        value = dict(self._named_files()).get(what)
+        if value is None:
+            raise LabConfigError(f"{what}: not set")
+        if self._folders is None:
+            return value
+        return str(device_policy.check_file(value, self._folders, what))
 
     @model_validator(mode="after")
     def _unique(self):
@@ -365,7 +436,11 @@ def format_validation_error(e: ValidationError, prefix: str = "") -> str:
     parts = []
     for err in e.errors():
         loc = ".".join(str(x) for x in err.get("loc", ()) if x != "__root__")
-        parts.append(f"{prefix}{loc or '<root>'}: {err.get('msg')}")
+        msg = str(err.get("msg"))
+        if not loc and isinstance((err.get("ctx") or {}).get("error"), device_policy.PolicyError):
+            parts.append(f"{prefix}{msg.removeprefix('Value error, ')}")   # names its own field
+            continue
+        parts.append(f"{prefix}{loc or '<root>'}: {msg}")
     return "; ".join(parts)
 
 
@@ -383,7 +458,14 @@ def old_layout_problem(data) -> str | None:
 CONVERT_HINT = "convert it with `python -m hil.lab_config convert FILE` (keeps a .bak copy)"
 
 
-def parse_lab_config(data) -> LabConfig:
+def lab_folders(config_path: str | Path | None, data_dir: str | Path | None) -> tuple[Path, ...]:
+    """The folders a lab's files may lie in: the lab file's and the data folder."""
+    return tuple(Path(p) for p in ((Path(config_path).parent if config_path else None), data_dir) if p is not None)
+
+
+def parse_lab_config(data, folders=None) -> LabConfig:
+    """A validated lab configuration; ``folders``: where the files it names must
+    lie (:func:`lab_folders`; None: not checked, no lab context)."""
     if data is None:
         data = {}
     if not isinstance(data, dict):
@@ -392,7 +474,7 @@ def parse_lab_config(data) -> LabConfig:
     if old:
         raise LabConfigError(f"old calibration layout ({old}); {CONVERT_HINT}")
     try:
-        return LabConfig.model_validate(data)
+        return LabConfig.model_validate(data, context={"folders": folders})
     except ValidationError as e:
         raise LabConfigError(format_validation_error(e)) from None
 
@@ -417,11 +499,12 @@ def _read_yaml(p: Path):
         raise LabConfigError(f"{p}: invalid YAML{where}") from None
 
 
-def load_lab_config(path: str | Path) -> LabConfig:
+def load_lab_config(path: str | Path, data_dir: str | Path | None = None) -> LabConfig:
+    """The lab file at ``path``; the files it names must lie in its folder (or ``data_dir``)."""
     p = Path(path)
     data = _read_yaml(p)
     try:
-        return parse_lab_config(data)
+        return parse_lab_config(data, lab_folders(p, data_dir))
     except LabConfigError as e:
         raise LabConfigError(f"{p}: {str(e).replace('FILE', str(p))}") from None
 
@@ -438,7 +521,7 @@ def save_lab_config(cfg: LabConfig, path: str | Path) -> Path:
     import os
     import tempfile
     p = Path(path)
-    LabConfig.model_validate(cfg.model_dump())      # never write what would not load
+    LabConfig.model_validate(cfg.model_dump(), context={"folders": cfg._folders})   # never write what would not load
     text = yaml.safe_dump(lab_config_dict(cfg), sort_keys=False)
     p.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
@@ -469,7 +552,7 @@ def updated(cfg: LabConfig, **sections) -> LabConfig:
     """``cfg`` with top-level sections replaced (validated; LabConfigError naming the field)."""
     data = cfg.model_dump()
     data.update({k: (v.model_dump() if isinstance(v, BaseModel) else v) for k, v in sections.items()})
-    return parse_lab_config(data)
+    return parse_lab_config(data, cfg._folders)
 
 
 def with_robot_results(cfg: LabConfig, results: dict[str, dict]) -> LabConfig:

@@ -73,7 +73,7 @@ def test_sim2real_map_that_is_not_text(tmp_path):
 def _camera_lab(tmp_path, intrinsics, floor):
     cfg = {"arena": {"width_m": 2.0, "height_m": 2.0},
            "objects": [{"name": "object", "marker_id": 60}],
-           "robots": [{"name": "e1", "marker_id": 10, "port": str(tmp_path / "nope-tty")}],
+           "robots": [{"name": "e1", "marker_id": 10, "port": "/dev/ttyhil-nope"}],
            "markers": {"robot_ids": "10"},
            "pose_source": {"kind": "camera", "device": str(tmp_path / "nope.mjpg")},
            "camera": {"intrinsics": str(intrinsics), "floor": str(floor)}}

@@ -42,7 +42,7 @@ def test_dictionary_by_name():
 
 def _lab_dict(dictionary, side=0.06, n=3):
     return {
-        "robots": [{"name": f"e{i + 1}", "marker_id": 10 + i, "port": f"/dev/null{i}"} for i in range(n)],
+        "robots": [{"name": f"e{i + 1}", "marker_id": 10 + i, "port": f"/dev/ttyhil-null{i}"} for i in range(n)],
         "objects": [{"name": "object", "marker_id": 60}],
         "markers": {"dictionary": dictionary, "robot_side_m": side, "robot_height_m": 0.05,
                     "object_side_m": 0.07},

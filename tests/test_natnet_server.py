@@ -181,7 +181,7 @@ def test_natnet_source_opens_from_the_lab_configuration():
     from hil.hardware import open_pose_source
     with NatNetServer(_provider(2), {1: "epuck1", 2: "object"}) as srv:
         cfg = parse_lab_config({
-            "robots": [{"name": "e1", "rigid_body": "epuck1", "port": "/dev/null"}],
+            "robots": [{"name": "e1", "rigid_body": "epuck1", "port": "/dev/ttyhil-null"}],
             "objects": [{"name": "object", "rigid_body": "object"}],
             "pose_source": {"kind": "natnet", "server_address": LOOPBACK, "local_interface": LOOPBACK,
                             "command_port": srv.command_port, "keepalive_s": 0.5}})

@@ -29,7 +29,7 @@ def lab(tmp_path, video):
     w.release()
     cam.intrinsics.save(tmp_path / "camera.yaml")
     cam.floor_homography().save(tmp_path / "floor.yaml")
-    robots = [{"name": n, "marker_id": i, "port": f"/dev/null{i}"} for n, i in IDS.items()]
+    robots = [{"name": n, "marker_id": i, "port": f"/dev/ttyhil-null{i}"} for n, i in IDS.items()]
     return {"camera": {"intrinsics": str(tmp_path / "camera.yaml"), "floor": str(tmp_path / "floor.yaml")},
             "markers": {"robot_side_m": cam.robot_marker_side_m, "robot_height_m": 0.05},
             "objects": [{"name": "object", "marker_id": 60}], "robots": robots,

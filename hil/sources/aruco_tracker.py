@@ -809,9 +809,9 @@ def tracker_from_lab_config(cfg, intrinsics: CameraIntrinsics | None = None,
         reg.add_floor_marker(FloorMarker(fm.id, fm.x, fm.y, fm.yaw, fm.side_m, fm.height_m))
     cam = cfg.camera
     if intrinsics is None and cam is not None and cam.intrinsics:
-        intrinsics = CameraIntrinsics.load(cam.intrinsics)
+        intrinsics = CameraIntrinsics.load(cfg.checked_file("camera.intrinsics"))
     if homography is None and cam is not None and cam.floor:
-        homography = FloorHomography.load(cam.floor)
+        homography = FloorHomography.load(cfg.checked_file("camera.floor"))
     try:
         d = aruco_dictionary(dictionary)
     except ValueError as e:
