@@ -1127,6 +1127,7 @@ class TrialManager:
             if reset is not None:
                 h.event("lab twin reset: robots and object at their start poses")
             latest = open_lab_frames(cfg)      # opened after the reset; marker mounts applied
+            latest.source.on_alert = h.event   # refused senders, a second sender: the trial's events
             h.extra["pose_source_stats"] = getattr(latest.source, "stats", None)  # rate, latency (NatNet)
             h.latest = latest
             group = open_robot_links(robots)

@@ -58,6 +58,7 @@ class PoseSource(ABC):
     """
 
     _closed: bool = False
+    _on_alert = None
 
     @abstractmethod
     def _frames(self) -> Iterator[Frame]:
@@ -70,6 +71,39 @@ class PoseSource(ABC):
         if self._closed:
             raise ValueError(f"{type(self).__name__} is closed")
         return self._frames()
+
+    # alerts: what a source noticed that its consumer must hear about (refused
+    # senders, a second sender); kept, and handed to ``on_alert`` once set
+    @property
+    def alerts(self) -> list[str]:
+        return list(self.__dict__.get("_alerts", ()))
+
+    def alert(self, text: str) -> None:
+        """Report ``text``: kept in :attr:`alerts` (the last 100) and handed to ``on_alert``."""
+        kept = self.__dict__.setdefault("_alerts", [])
+        kept.append(text)
+        del kept[:-100]
+        cb = self._on_alert
+        if cb is not None:
+            try:
+                cb(text)
+            except Exception:
+                pass
+
+    @property
+    def on_alert(self):
+        return self._on_alert
+
+    @on_alert.setter
+    def on_alert(self, cb) -> None:
+        """A callable(str) (e.g. a trial's event log); alerts so far are handed to it at once."""
+        self._on_alert = cb
+        if cb is not None:
+            for text in self.alerts:
+                try:
+                    cb(text)
+                except Exception:
+                    pass
 
     def close(self) -> None:
         if not self._closed:

@@ -15,17 +15,33 @@ into our :class:`~hil.model.Frame`:
 * Poses go through the same :class:`~hil.sources.motive_csv.FloorTransform`
   as the CSV reader (Motive streams Y-up metres by default).
 
-The client's sockets are driven from one background thread of ours: it
-blocks in ``select`` on the command and data sockets (timeout 0.1 s, no
-polling) and hands each datagram to the client's decoder, so a packet it
-cannot decode is counted in :attr:`NatNetSource.decode_errors` instead of
-killing a receive thread.  ``natnet``'s own loops (``update_sync`` /
-``run_async``) send a keep-alive per received packet or per 0.1 s poll; we
-send one every ``keepalive_s`` (1 s) in unicast, none in multicast, as the
-NatNet SDK does.  Unicast is the default; the data socket that ``natnet``
-opens in unicast mode is bound to an ephemeral port and unused: Motive sends
-unicast frames back to the command socket.  Multicast: frames arrive on the
-data socket bound to the group and data port, joined on ``local_interface``.
+The sockets are ours, not ``natnet``'s (its ``connect`` binds the unicast
+data socket and the multicast command socket to every interface, with
+SO_REUSEADDR, and takes packets from anyone): the command socket is bound to
+``local_interface`` (never 0.0.0.0; from the lab file with no
+``local_interface``, the address this machine reaches the server from), with
+no SO_REUSEADDR; unicast needs no data socket (Motive sends frames back to the
+command socket); multicast binds the group address and ``data_port`` (shared
+with other NatNet clients of this PC, as the SDK does), joins the group on
+``local_interface`` only and, on Linux, takes no group it did not join there
+(IP_MULTICAST_ALL off).  Every datagram whose sender is not the configured
+server address is counted (``packets_refused``, the last sender in
+``refused_from``), reported once per sender and again every 10 s (an event:
+:meth:`PoseSource.alert`, a trial's event log once wired) and never decoded.
+We do the CONNECT / SERVERINFO handshake ourselves and hand the client's
+decoder each accepted datagram; a packet it cannot decode is counted in
+:attr:`NatNetSource.decode_errors` instead of killing a receive thread.  One
+background thread of ours blocks in ``select`` (no polling).  ``natnet``'s own
+loops (``update_sync`` / ``run_async``) send a keep-alive per received packet
+or per 0.1 s poll; we send one every ``keepalive_s`` (1 s) in unicast, none
+in multicast, as the NatNet SDK does.
+
+Frames that arrive before the model definitions (rigid-body names) are held,
+up to :data:`HOLD_FRAMES` of them, and delivered, named, in order as soon as
+the definitions arrive (or keyed by id once ``modeldef_wait_s`` passed with
+none); frames beyond that bound are dropped and counted
+(``frames_dropped_before_names``).  Frames before SERVERINFO (a multicast
+stream already running) are held the same way until the version is known.
 
 Figures (:meth:`NatNetSource.stats`): frames received / dropped, frame rate
 over the last second, Motive's system latency (camera mid-exposure to
@@ -60,6 +76,10 @@ __all__ = ["NatNetSource", "NatNetUnavailable", "NatNetConnectError", "frame_fro
 
 
 RECEIVE_BUFFER_BYTES = 4 << 20  # asked for; the kernel caps it (Linux: net.core.rmem_max)
+HOLD_FRAMES = 512               # frames held back until the model definitions arrive (4 s at 120 Hz)
+REPORT_EVERY_S = 10.0           # a refused sender is reported again (with its count) this often
+IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)   # Linux
+NAT_CONNECT, NAT_SERVERINFO, NAT_FRAMEOFDATA, NAT_KEEPALIVE = 0, 1, 7, 10
 
 
 class NatNetUnavailable(ImportError):
@@ -93,6 +113,33 @@ def _is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+def _is_unspecified(host: str) -> bool:
+    import ipaddress
+    try:
+        return ipaddress.ip_address(host).is_unspecified
+    except ValueError:
+        return host == ""
+
+
+def _resolve(host: str) -> str:
+    """The IPv4 address datagrams from ``host`` carry (what the sender check compares)."""
+    try:
+        return socket.gethostbyname(host)
+    except OSError:
+        raise NatNetConnectError(f"NatNet: cannot resolve the server address {host!r}") from None
+
+
+def _route_address(server: str) -> str:
+    """This machine's address on the way to ``server`` (no packet is sent)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.connect((_resolve(server), 9))
+            return s.getsockname()[0]
+        except OSError:
+            raise NatNetConnectError(f"NatNet: no route to the server {server!r}; set "
+                                     "pose_source.local_interface") from None
 
 
 def frame_from_natnet(df, names: dict[int, str], transform: FloorTransform) -> Frame:
@@ -147,6 +194,7 @@ class NatNetSource(PoseSource):
             raise ValueError(f"keepalive_s must be in [0.05, 10] s, got {keepalive_s}")
         self.server_address, self.local_interface, self.multicast = server, local, mc
         self.command_port, self.data_port = int(command_port), int(data_port)
+        self.multicast_address = multicast_address
         self.transform = transform or FloorTransform()
         self.idle_timeout_s = idle_timeout_s
         self.keepalive_s = float(keepalive_s)
@@ -155,13 +203,19 @@ class NatNetSource(PoseSource):
         self.last_error: BaseException | None = None
         self.frames_received = 0
         self.frames_dropped = 0
-        self.frames_before_names = 0
+        self.frames_before_names = 0          # held back until the model definitions came
+        self.frames_dropped_before_names = 0  # beyond HOLD_FRAMES while waiting for them
+        self.packets_refused = 0              # datagrams from another sender than the server
+        self.refused_from: str | None = None
+        self._refused_seen: dict[str, tuple[float, int]] = {}
         self.keepalives_sent = 0
         self._names_known = threading.Event()
-        self._hold_until = clock() + connect_timeout_s + modeldef_wait_s
+        self._held: deque = deque()           # natnet DataFrames before the model definitions
+        self._early: deque = deque(maxlen=HOLD_FRAMES)   # raw frame packets before SERVERINFO
         self.clock_hz: int | None = None
         self._clock = clock
         self._t_open = clock()
+        self._hold_until = self._t_open + connect_timeout_s + modeldef_wait_s
         self._arrivals: deque[float] = deque(maxlen=4096)
         self._latencies: deque[float] = deque(maxlen=1024)
         self._stamps: deque[tuple[int, int, int]] = deque(maxlen=8192)
@@ -169,44 +223,31 @@ class NatNetSource(PoseSource):
         self._latest: Frame | None = None
         self._stop = threading.Event()
         self._lock = threading.Lock()
+        self._server_ip = _resolve(server)
         if client_factory is None:
             nn = _load_natnet()
             client_factory = nn.NatNetClient
         self._client = client_factory(
-            server_ip_address=server, local_ip_address=local,
+            server_ip_address=self._server_ip, local_ip_address=local,
             multicast_address=multicast_address, command_port=self.command_port,
             data_port=self.data_port, use_multicast=mc)
         self._client.on_data_frame_received_event.handlers.append(self._on_frame)
         self._client.on_data_description_received_event.handlers.append(self._on_desc)
+        self._socks = self._open_sockets()
         try:
-            self._client.connect(timeout=connect_timeout_s)
-        except TimeoutError:
-            raise NatNetConnectError(
-                f"no NatNet server answered at {server}:{command_port} within "
-                f"{connect_timeout_s} s (is Motive streaming, unicast/multicast as configured?)"
-            ) from None
-        self._socks = self._client_sockets()
-        # a large receive buffer: at 120 Hz the default (~90 datagrams on Linux)
-        # overflows when this process is starved for ~0.7 s (seen on a loaded machine)
-        self.receive_buffer_bytes = []
-        for sock in self._socks:
-            try:
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
-                self.receive_buffer_bytes.append(sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
-            except OSError:
-                pass
+            self._connect(connect_timeout_s)
+        except BaseException:
+            self._close_sockets()
+            raise
         info = self._client.server_info
         self.server_name = getattr(info, "application_name", None)
         self.protocol_version = str(self._client.protocol_version)
-        # frames that arrive before the model definitions (names) are received but
-        # not delivered, for at most modeldef_wait_s: a body map keyed by rigid-body
-        # names would otherwise see unnamed bodies first
+        # frames that arrive before the model definitions (names) are held, at most
+        # modeldef_wait_s: a body map keyed by rigid-body names would otherwise see
+        # unnamed bodies first
         self._hold_until = clock() + (modeldef_wait_s if request_modeldef else 0.0)
         if request_modeldef:
             self._client.request_modeldef()
-        # a second CONNECT: natnet consumed the first SERVERINFO itself; this one
-        # reaches our reader, which takes the clock frequency from it
-        self._client.send_request(0)
         self._next_keepalive = clock()
         self._thread = threading.Thread(target=self._run, name="natnet-rx", daemon=True)
         self._thread.start()
@@ -217,26 +258,131 @@ class NatNetSource(PoseSource):
         server = ps.server_address or ps.host
         local = ps.local_interface
         if local is None:
-            local = "127.0.0.1" if _is_loopback(server) else "0.0.0.0"
+            local = "127.0.0.1" if _is_loopback(server) else _route_address(server)
         return cls(server_address=server, local_interface=local, multicast=ps.multicast,
                    multicast_address=ps.multicast_address, command_port=ps.command_port,
                    data_port=ps.data_port, keepalive_s=ps.keepalive_s, **kw)
 
-    def _client_sockets(self):
-        """The client's (data, command) sockets and its message decoder.
-
-        natnet 0.3's receive loops send a keep-alive per packet / per poll, so we
-        read its sockets ourselves and feed its decoder (private names, pinned
-        to natnet 0.3.x; a fake client may offer the same three)."""
+    # sockets ---------------------------------------------------------------
+    def _open_sockets(self) -> list:
+        """Our command socket (and, multicast, data socket), bound to
+        ``local_interface`` only, handed to the client for its requests; its
+        decoder (private names, pinned to natnet 0.3.x)."""
+        local = self.local_interface
+        if _is_unspecified(local):
+            raise ValueError(f"local_interface {local!r} would listen on every interface; give this "
+                             "machine's address on Motive's network")
         c = self._client
         try:
-            data = getattr(c, "_NatNetClient__data_socket")
-            cmd = getattr(c, "_NatNetClient__command_socket")
             self._process = getattr(c, "_NatNetClient__process_message")
         except AttributeError:
-            raise NatNetUnavailable("this 'natnet' version does not expose the sockets the adapter "
-                                    "reads; install 'natnet>=0.3,<0.4'") from None
-        return data, cmd
+            raise NatNetUnavailable("this 'natnet' version does not expose the decoder the adapter "
+                                    "uses; install 'natnet>=0.3,<0.4'") from None
+        socks = []
+        try:
+            cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+            socks.append(cmd)
+            cmd.bind((local, 0))
+            data = None
+            if self.multicast:
+                data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
+                socks.append(data)
+                # the group's port is shared with the other NatNet clients of this PC (as the SDK does)
+                data.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                data.bind((self.multicast_address, self.data_port))
+                data.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
+                                socket.inet_aton(self.multicast_address) + socket.inet_aton(local))
+                try:
+                    data.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
+                except OSError:
+                    pass
+        except OSError as exc:
+            for sk in socks:
+                sk.close()
+            raise NatNetConnectError(f"NatNet: cannot bind to {local}: {exc.strerror or exc}") from None
+        for sk in socks:
+            sk.setblocking(False)
+        setattr(c, "_NatNetClient__command_socket", cmd)
+        setattr(c, "_NatNetClient__data_socket", data if data is not None else cmd)
+        # a large receive buffer: at 120 Hz the default (~90 datagrams on Linux)
+        # overflows when this process is starved for ~0.7 s (seen on a loaded machine)
+        self.receive_buffer_bytes = []
+        for sk in socks:
+            try:
+                sk.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+                self.receive_buffer_bytes.append(sk.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+            except OSError:
+                pass
+        return socks
+
+    def bound_addresses(self) -> list[tuple[str, int]]:
+        """Where each of our sockets is bound (tests, health)."""
+        return [sk.getsockname() for sk in self._socks]
+
+    def _close_sockets(self) -> None:
+        for sk in self._socks:
+            try:
+                sk.close()
+            except OSError:
+                pass
+
+    def _connect(self, timeout_s: float) -> None:
+        """CONNECT until the server's SERVERINFO arrives (only from the server address)."""
+        deadline = self._clock() + timeout_s
+        resend = 0.0
+        while self._client.server_info is None:
+            now = self._clock()
+            if now >= deadline:
+                raise NatNetConnectError(
+                    f"no NatNet server answered at {self.server_address}:{self.command_port} within "
+                    f"{timeout_s} s (is Motive streaming, unicast/multicast as configured?)")
+            if now >= resend:
+                try:
+                    self._client.send_request(NAT_CONNECT)
+                except OSError as exc:
+                    self.last_error = exc
+                resend = now + 0.5
+            try:
+                ready, _, _ = select.select(self._socks, [], [], max(0.0, min(0.05, deadline - now)))
+            except (OSError, ValueError):
+                raise NatNetConnectError("NatNet: sockets closed while connecting") from None
+            for sk in ready:
+                if self._drain(sk) is False:
+                    raise NatNetConnectError("NatNet: socket error while connecting")
+        for data in list(self._early):        # frames that came before the version was known
+            self._early.popleft()
+            self._decode(data)
+
+    def _accept(self, addr) -> bool:
+        # unicast: Motive answers and streams from its command port (a local process
+        # cannot bind that one too); multicast: from its data socket, any port
+        if addr[0] == self._server_ip and (self.multicast or addr[1] == self.command_port):
+            return True
+        self.packets_refused += 1
+        self.refused_from = addr[0]
+        now = self._clock()
+        t_last, n_last = self._refused_seen.get(addr[0], (None, 0))
+        n = n_last + 1
+        if t_last is None or now - t_last >= REPORT_EVERY_S:
+            self._refused_seen[addr[0]] = (now, 0)
+            self.alert(f"NatNet: refused {n} packet(s) from {addr[0]}:{addr[1]}, not the configured "
+                       f"server {self.server_address} (never used)")
+        else:
+            self._refused_seen[addr[0]] = (t_last, n)
+        return False
+
+    def _drain(self, sk) -> bool | None:
+        """Read what is queued on ``sk``; False when the socket failed."""
+        for _ in range(1024):    # drain what is queued, then block again
+            try:
+                data, addr = sk.recvfrom(65536)
+            except (BlockingIOError, InterruptedError, socket.timeout):
+                return None
+            except OSError:
+                return False
+            if data and self._accept(addr):
+                self._packet(data)
+        return None
 
     # callbacks (run in our receive thread)
     def _on_desc(self, desc) -> None:
@@ -245,23 +391,37 @@ class NatNetSource(PoseSource):
                 if rb.name:
                     self.names[int(rb.id_num)] = rb.name
         self._names_known.set()
+        self._release_held()
+
+    def _release_held(self) -> None:
+        while self._held:
+            self._deliver(self._held.popleft())
 
     def _on_frame(self, df) -> None:
-        with self._lock:
-            names = dict(self.names)
-        fr = frame_from_natnet(df, names, self.transform)
         now = self._clock()
         self.frames_received += 1
-        self._arrivals.append((now, fr.t))
         sx = df.suffix
         mid, tx = getattr(sx, "stamp_camera_mid_exposure", None), getattr(sx, "stamp_transmit", None)
         if mid is not None and tx is not None:
             self._stamps.append((time.monotonic_ns(), int(mid), int(tx)))
             if self.clock_hz and tx >= mid:
                 self._latencies.append((tx - mid) / self.clock_hz)
-        if not self._names_known.is_set() and now < self._hold_until:
-            self.frames_before_names += 1
-            return
+        self._arrivals.append((now, float(df.suffix.timestamp)))
+        if not self._names_known.is_set():
+            if now < self._hold_until:
+                self.frames_before_names += 1
+                if len(self._held) >= HOLD_FRAMES:
+                    self._held.popleft()
+                    self.frames_dropped_before_names += 1
+                self._held.append(df)
+                return
+            self._release_held()            # no definitions in time: bodies keyed by id
+        self._deliver(df)
+
+    def _deliver(self, df) -> None:
+        with self._lock:
+            names = dict(self.names)
+        fr = frame_from_natnet(df, names, self.transform)
         self._latest = fr
         while True:
             try:
@@ -279,6 +439,13 @@ class NatNetSource(PoseSource):
             # SERVERINFO's sSender_Server tail: the high-resolution clock frequency
             hz = struct.unpack_from("<Q", data, 4 + 264)[0]
             self.clock_hz = int(hz) if hz > 0 else None
+        elif len(data) >= 2 and data[0] == NAT_FRAMEOFDATA and data[1] == 0 \
+                and self._client.protocol_version is None:
+            self._early.append(data)      # decodable once SERVERINFO gave the version
+            return
+        self._decode(data)
+
+    def _decode(self, data: bytes) -> None:
         try:
             self._process(_packet_buffer(data))
         except Exception as exc:  # a packet natnet could not decode
@@ -287,7 +454,7 @@ class NatNetSource(PoseSource):
 
     def _send_keepalive(self) -> None:
         try:
-            self._client.send_request(10)   # NAT_KEEPALIVE
+            self._client.send_request(NAT_KEEPALIVE)
             self.keepalives_sent += 1
         except OSError as exc:
             self.last_error = exc
@@ -299,21 +466,16 @@ class NatNetSource(PoseSource):
             if not self.multicast and now >= self._next_keepalive:
                 self._send_keepalive()
                 self._next_keepalive = now + self.keepalive_s
+            if self._held and not self._names_known.is_set() and now >= self._hold_until:
+                self._release_held()
             wait = 0.1 if self.multicast else min(0.1, max(0.0, self._next_keepalive - now))
             try:
                 ready, _, _ = select.select(socks, [], [], wait)
             except (OSError, ValueError):
                 return  # sockets closed
-            for s in ready:
-                for _ in range(1024):    # drain what is queued, then block again
-                    try:
-                        data = s.recv(65536)
-                    except (BlockingIOError, InterruptedError, socket.timeout):
-                        break
-                    except OSError:
-                        return
-                    if data:
-                        self._packet(data)
+            for sk in ready:
+                if self._drain(sk) is False:
+                    return
 
     # figures
     def stats(self) -> dict:
@@ -333,6 +495,9 @@ class NatNetSource(PoseSource):
                 "mode": "multicast" if self.multicast else "unicast",
                 "frames_received": self.frames_received, "frames_dropped": self.frames_dropped,
                 "frames_before_names": self.frames_before_names,
+                "frames_dropped_before_names": self.frames_dropped_before_names,
+                "packets_refused": self.packets_refused, "refused_from": self.refused_from,
+                "bound": ", ".join(f"{h}:{p}" for h, p in self.bound_addresses()) if not self._closed else None,
                 "decode_errors": self.decode_errors, "frame_rate_hz": rate,
                 "latency_s": lat[len(lat) // 2] if lat else None,
                 "latency_p99_s": lat[min(len(lat) - 1, int(0.99 * len(lat)))] if lat else None,
@@ -374,6 +539,7 @@ class NatNetSource(PoseSource):
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(timeout=2.0)
+        self._close_sockets()
         self._client.shutdown()
 
 
