@@ -112,11 +112,12 @@ def check_host(host: str, extra: Iterable[str] = (), what: str = "host") -> str:
 def check_bind_host(host: str, extra: Iterable[str] = (), what: str = "host") -> str:
     """A local address to bind to: never the unspecified address (all interfaces)."""
     try:
-        if ipaddress.ip_address(host.strip("[]")).is_unspecified:
-            raise PolicyError(f"{what} {host!r} listens on every interface; give this machine's "
-                              "address on the network the stream comes from")
+        unspecified = ipaddress.ip_address(host.strip("[]")).is_unspecified
     except ValueError:
-        pass
+        unspecified = False
+    if unspecified:
+        raise PolicyError(f"{what} {host!r} listens on every interface; give this machine's "
+                          "address on the network the stream comes from")
     return check_host(host, extra, what)
 
 

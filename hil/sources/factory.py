@@ -30,7 +30,8 @@ __all__ = ["open_pose_source", "open_camera_source", "CameraPoseSource", "open_l
 def open_pose_source(cfg: LabConfig) -> PoseSource:
     ps = cfg.pose_source
     if ps.kind == "udp-json":
-        return UdpJsonSource(ps.host, ps.port, key=read_pose_key(cfg.checked_file("pose_source.key_file")) if ps.key_file else None)
+        return UdpJsonSource(ps.host, ps.port, key=read_pose_key(cfg.checked_file("pose_source.key_file")) if ps.key_file
+                             else None, allowed_hosts=cfg.allow.hosts if cfg.allow else ())
     if ps.kind == "natnet":
         from .natnet_live import NatNetSource
         return NatNetSource.from_config(ps)
