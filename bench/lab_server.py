@@ -60,8 +60,9 @@ def proc_cpu_s(pid: int, children: bool = False) -> float:
 class LabServer:
     """The lab twin and ``hil serve`` (its --config the twin's lab file) in a temp folder."""
 
-    def __init__(self, robots: int = 5, prefix: str = "bench-server-"):
+    def __init__(self, robots: int = 5, prefix: str = "bench-server-", pose_source: str = "udp-json"):
         self.robots = robots
+        self.pose_source = pose_source
         self.tmp = Path(tempfile.mkdtemp(prefix=prefix))
         self.procs: list[subprocess.Popen] = []
         self.ports: dict = {}
@@ -73,7 +74,8 @@ class LabServer:
         try:
             pose_port, lab_yaml = free_port(socket.SOCK_DGRAM), self.tmp / "lab.yaml"
             sim = subprocess.Popen([sys.executable, "-m", "sim_fallback.lab_sim", "--robots", str(self.robots),
-                                    "--pose-port", str(pose_port), "--write-lab", str(lab_yaml)],
+                                    "--pose-port", str(pose_port), "--pose-source", self.pose_source,
+                                    "--write-lab", str(lab_yaml)],
                                    cwd=ROOT, stdout=subprocess.PIPE, text=True)
             self.procs.append(sim)
             self.ports = json.loads(sim.stdout.readline())["ports"]

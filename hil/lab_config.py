@@ -179,7 +179,8 @@ class RobotModel(_Strict):
     marker_id: Optional[StrictInt] = Field(None, ge=0, le=100000)
     protocol: Literal["epuck1-text", "epuck1-binary", "epuck2", "epuck2-wifi"] = "epuck1-binary"
     port: str = Field(..., min_length=1, max_length=256,
-                      description="device path (/dev/rfcomm0), pty path or socket://host:port")
+                      description="device path (/dev/rfcomm0), pty path, socket://host:port or rfc2217://host:port "
+                                  "(checked: hil.device_policy; hosts beyond loopback in allow.hosts)")
     spec: Literal["epuck1", "epuck2"] = "epuck1"
     calibration: Optional[CalibrationModel] = None
     marker_mount: Optional[MarkerMountModel] = None

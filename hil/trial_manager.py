@@ -1114,6 +1114,7 @@ class TrialManager:
         from .links import open_robot_links
         from .link_io import LinkIO
         from .clock import WallClock
+        from .gc_pause import freeze_once
         from .lab_config import wheel_calibrations
         from .sources.factory import open_lab_frames
         from .trial import TrialOptions, TrialRunner
@@ -1174,6 +1175,7 @@ class TrialManager:
             h.set_state("running")
             h.event("running")
             runner.warm_up()               # compiled kernels loaded before the clock starts
+            freeze_once()                  # the start-up heap out of full collections (hil/gc_pause.py)
             # the wall clock starts now (the recorder's set-up above takes a while)
             runner.clock = h.clock = WallClock(1.0 / cfg.tick_rate_hz)
             result = runner.run()

@@ -226,7 +226,7 @@ class NatNetServer:
                  multicast: bool = False, multicast_group: str = "239.255.42.99",
                  rate_hz: float = 120.0, version=(3, 1), client_timeout_s: float = 3.0,
                  app_name: str = "Motive", app_version=(2, 3, 0, 0), with_markers: bool = True,
-                 latency_s: float = 0.004):
+                 latency_s: float = 0.004, modeldef_delay_s: float = 0.0):
         if not _is_loopback(host):
             raise ValueError(f"the NatNet twin serves loopback only, not {host!r}")
         if not (1.0 <= float(rate_hz) <= 1000.0):
@@ -245,6 +245,8 @@ class NatNetServer:
         self.app_name, self.app_version = app_name, tuple(app_version)
         self.with_markers = bool(with_markers)
         self.latency_ns = int(max(0.0, latency_s) * 1e9)
+        # Motive on a busy PC answers REQUEST_MODELDEF while frames already stream
+        self.modeldef_delay_s = float(modeldef_delay_s)
         self.cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.cmd.bind((host, int(command_port)))
         self.command_port = self.cmd.getsockname()[1]
@@ -352,7 +354,13 @@ class NatNetServer:
             with self._lock:                 # (re)subscribes the sender, as a CONNECT does
                 self._clients[addr] = now
         elif msg_id == NAT_REQUEST_MODELDEF:
-            self._reply(encode_modeldef(self.version, self.names), addr)
+            reply = encode_modeldef(self.version, self.names)
+            if self.modeldef_delay_s > 0:
+                t = threading.Timer(self.modeldef_delay_s, self._reply, (reply, addr))
+                t.daemon = True
+                t.start()
+            else:
+                self._reply(reply, addr)
         elif msg_id == NAT_REQUEST:
             text = data[4:4 + size].split(b"\0", 1)[0].decode("utf-8", "replace")
             if text.strip().lower() == "framerate":

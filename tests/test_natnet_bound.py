@@ -213,3 +213,36 @@ def test_a_host_in_another_network_namespace_reaches_no_natnet_socket(natnet_lab
     finally:
         subprocess.run(["ip", "link", "del", host_if], capture_output=True)
         subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+@pytest.mark.parametrize("delay_s", [0.0, 0.4])
+def test_frames_before_the_model_definitions_are_held_then_delivered_named(delay_s):
+    """Issue 25: frames that arrived before MODELDEF were dropped (11-23 per
+    connect); now they are held and delivered, named, in order."""
+    from hil.sources.natnet_live import NatNetSource
+    from sim_fallback.natnet_server import NatNetServer, RigidBodySample
+    names = {1: "epuck1", 2: "object"}
+    srv = NatNetServer(lambda: [RigidBodySample(1, (0.1, 0.05, 0.2)), RigidBodySample(2, (0.3, 0.05, 0.1))],
+                       names, rate_hz=120.0, modeldef_delay_s=delay_s).start()
+    src = None
+    try:
+        src = NatNetSource(server_address="127.0.0.1", local_interface="127.0.0.1",
+                           command_port=srv.command_port, modeldef_wait_s=2.0, max_queue=8192)
+        time.sleep(delay_s + 0.6)
+    finally:
+        srv.close()                        # the stream ends: what was received can all be read
+    try:
+        time.sleep(0.3)
+        frames = []
+        while (f := src.read(0.3)) is not None:
+            frames.append(f)
+        held = src.frames_before_names
+    finally:
+        src.close()
+    if delay_s:
+        assert held >= 0.5 * delay_s * 120, held               # they came before the definitions ...
+    assert getattr(src, "frames_dropped_before_names", 0) == 0
+    assert len(frames) == src.frames_received > 50              # ... and every one was delivered
+    assert all(set(f.bodies) == {"epuck1", "object"} for f in frames)     # named, never "1" / "2"
+    idx = [f.index for f in frames]
+    assert idx == sorted(idx)
