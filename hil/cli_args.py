@@ -27,10 +27,8 @@ __all__ = ["UsageError", "Parser", "number", "out_dir", "in_file", "id_list", "p
            "one_line", "input_errors", "run_command", "command_name", "MAX_ROBOTS", "MAX_SEED",
            "MAX_TIME_S"]
 
-# Bounds shared by the commands (the REST trial request uses the same ones).
-MAX_ROBOTS = 50
-MAX_SEED = 2**31 - 1
-MAX_TIME_S = 86_400.0
+# Bounds shared by the commands and the REST trial request (one module: hil.limits).
+from .limits import MAX_ROBOTS, MAX_SEED, MAX_TIME_S  # noqa: E402
 
 
 class UsageError(Exception):

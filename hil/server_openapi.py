@@ -7,6 +7,7 @@ from __future__ import annotations
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
+from .limits import UPLOAD_NAME_PATTERN
 from .server_guard import SAFE_METHODS, is_stop_request
 
 ERROR_SCHEMA = {"title": "Error", "type": "object", "required": ["detail"],
@@ -32,7 +33,6 @@ CONFLICTS = {("post", "/trials"), ("post", "/trials/{trial_id}/start"), ("post",
              ("post", "/trials/{trial_id}/goal"), ("post", "/trials/{trial_id}/fail"),
              ("get", "/trials/{trial_id}/summary"), ("put", "/config")}
 NOT_FOUND_WITHOUT_PARAM = {("post", "/trials")}         # replay_of names a trial
-UPLOAD_NAME_PATTERN = r"^[A-Za-z0-9_-]{1,64}\.csv$"
 
 
 def install_openapi(app: FastAPI, token_required: bool) -> None:
@@ -46,9 +46,21 @@ def install_openapi(app: FastAPI, token_required: bool) -> None:
     app.openapi = openapi
 
 
+def flat_routes(routes):
+    """Every route of ``routes``, those of included routers too (FastAPI >= 0.16x
+    keeps an included router as one entry holding the router; older versions copy
+    its routes in: both are handled)."""
+    for r in routes:
+        inner = getattr(r, "original_router", None)
+        if inner is not None:
+            yield from flat_routes(inner.routes)
+        else:
+            yield r
+
+
 def _needs_auth(app: FastAPI) -> set[tuple[str, str]]:
     out = set()
-    for r in app.routes:
+    for r in flat_routes(app.routes):
         deps = getattr(r, "dependant", None)
         if deps is None:
             continue
@@ -100,7 +112,7 @@ def complete(doc: dict, app: FastAPI, token_required: bool) -> dict:
 def allowed_methods(app: FastAPI, scope) -> list[str]:
     """Every method the routes of ``scope``'s path accept (for a 405's Allow)."""
     from starlette.routing import Match
-    hits = [r for r in app.router.routes if getattr(r, "methods", None)
+    hits = [r for r in flat_routes(app.router.routes) if getattr(r, "methods", None)
             and r.matches({**scope, "type": "http"})[0] in (Match.FULL, Match.PARTIAL)]
     literal = [r for r in hits if "{" not in r.path]      # /calibrations/arena, not /calibrations/{job_id}
     return sorted({m for r in (literal or hits) for m in r.methods})

@@ -29,10 +29,9 @@ import time
 import traceback
 from dataclasses import fields as dc_fields, replace
 from pathlib import Path
-from typing import Annotated, Callable, Literal, Optional
+from typing import Callable
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, field_serializer
 
 from .lab_config import LabConfig
 from .store import Store, StoreError, describe_storage_error
@@ -42,7 +41,6 @@ MODES = ("hardware", "fallback", "replay")
 MAX_CHILD_TRIALS = 3          # fallback / replay processes at once (2-core lab PCs)
 WRITER_DRAIN_S = 30.0         # how long a hardware trial's end waits for its queued tick rows
 FINAL_STATES = ("finished", "stopped", "estopped", "failed", "aborted")
-MIN_REALTIME_FACTOR = 0.05    # paced trials: at most 20 s of wall time per simulated second
 MAX_SLEEP_SLICE_S = 0.05      # a paced tick sleeps in slices this long, watching for stop
 
 
@@ -79,91 +77,8 @@ class Unavailable(ManagerError):
 
 
 # ----------------------------------------------------------------- requests
-# Every number of a request is finite and bounded (DESIGN.md decision 9):
-# JSON NaN / Infinity / 1e999 are refused (allow_inf_nan=False), counts are
-# strict integers (``true`` is not 1), sizes and coordinates have sane ranges.
-_STRICT = ConfigDict(extra="forbid", allow_inf_nan=False)
-Coord = Annotated[StrictFloat, Field(ge=-1000.0, le=1000.0, allow_inf_nan=False)]   # m
-Yaw = Annotated[StrictFloat, Field(ge=-10.0, le=10.0, allow_inf_nan=False)]          # rad
-XY = tuple[Coord, Coord]
-Size = Annotated[StrictFloat, Field(gt=0.0, le=100.0, allow_inf_nan=False)]          # m
-Name = Annotated[str, Field(min_length=1, max_length=64)]
-
-
-class ControllerRequest(BaseModel):
-    """Overrides of the GRF controller constants (:class:`hil.grf_controller.GRFParams`)."""
-    model_config = _STRICT
-    sensing_radius_m: Optional[StrictFloat] = Field(None, gt=0, le=5, description="lambda")
-    horizon_s: Optional[StrictFloat] = Field(None, gt=0, le=10, description="dt of the prediction")
-    safezone_m: Optional[StrictFloat] = Field(None, ge=0, le=2)
-    vmax_mps: Optional[StrictFloat] = Field(None, gt=0, le=1)
-    mass: Optional[StrictFloat] = Field(None, gt=0, le=1e9)
-    n_proposals: Optional[StrictInt] = Field(None, ge=1, le=1000)
-    proposal_std_mps: Optional[StrictFloat] = Field(None, gt=0, le=1)
-    keep_from: Optional[StrictFloat] = Field(None, ge=0, lt=1,
-                                       description="fraction of the chain dropped (at least one sample kept)")
-    temperature: Optional[StrictFloat] = Field(None, gt=0, le=1e6)
-    rho: Optional[StrictFloat] = Field(None, ge=0, le=1)
-    grad_saturation: Optional[StrictFloat] = Field(None, gt=0, le=1e6)
-    lost_energy: Optional[StrictFloat] = Field(None, ge=0, le=1e9)
-    saturation: Optional[Literal["linf", "euclidean"]] = None
-    push_rule: Optional[Literal["occlusion", "towards-goal", "towards-goal-contact"]] = None
-    push_goal_margin_m: Optional[StrictFloat] = Field(None, ge=0, le=10)
-    profile: Optional[Literal["paper-sim", "paper-real"]] = Field(
-        None, description="controller profile: paper-sim (the authors' simulation code) or paper-real (their "
-                          "real-robot node); brings that profile's constants, which the other fields override "
-                          "(default: the lab's controller.profile, else the scenario's)")
-
-    def overrides(self) -> dict:
-        return self.model_dump(exclude_none=True)
-
-
-class ObjectRequest(BaseModel):
-    model_config = _STRICT
-    shape: Literal["rectangle", "octagon", "triangle", "polygon"] = "rectangle"
-    size: Optional[list[Size]] = Field(None, min_length=1, max_length=2)
-    vertices: Optional[list[XY]] = Field(None, min_length=3, max_length=256)
-    mass_kg: StrictFloat = Field(0.55, gt=0, le=1000)
-    friction: StrictFloat = Field(0.5, ge=0, le=5)
-    pose: tuple[Coord, Coord, Yaw] = (0.0, 0.0, 0.0)
-
-
-class TrialRequest(BaseModel):
-    """A trial to create.  Fallback: a named scenario (default ``real-robot``)
-    with optional overrides; hardware: the lab's arena, object and robots with
-    the goal / waypoints of the request (else the lab's, else ``scenario``'s)
-    and the controller of the request (or of ``scenario``);
-    replay: the poses of ``replay_of`` (a trial id) or ``recording`` (an upload)."""
-    model_config = _STRICT
-    mode: Literal["hardware", "fallback", "replay"] = "fallback"
-    scenario: Optional[str] = Field(None, max_length=64)
-    object: Optional[ObjectRequest] = None
-    goal: Optional[XY] = None
-    waypoints: Optional[list[XY]] = Field(None, min_length=1, max_length=64)
-    robots: Optional[StrictInt] = Field(None, ge=1, le=50, description="fallback: number of robots")
-    robot_names: Optional[list[Name]] = Field(None, min_length=1, max_length=64,
-                                              description="hardware: configured robots to use (default all)")
-    controller: ControllerRequest = Field(default_factory=ControllerRequest)
-    seed: StrictInt = Field(0, ge=0, le=2**31 - 1)
-    max_time_s: Optional[StrictFloat] = Field(None, gt=0, le=7200)
-    realtime_factor: Optional[StrictFloat] = Field(None, ge=MIN_REALTIME_FACTOR, le=1000,
-                                             description="fallback/replay: pace to wall time x factor "
-                                                         "(None: as fast as possible)")
-    link: Literal["direct", "loopback"] = "loopback"
-    replay_of: Optional[StrictInt] = Field(None, ge=1, le=2**31 - 1)
-    recording: Optional[str] = Field(None, pattern=r"^[A-Za-z0-9_-]{1,64}\.csv$")
-    body_map: Optional[dict[Annotated[str, Field(min_length=1, max_length=64)],
-                            Annotated[str, Field(pattern=r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,31}$")]]] = Field(
-        None, min_length=1, max_length=65,
-        description="replay: recorded rigid body (or bone) name -> robot name / 'object', as `hil replay --map`")
-    record_rrd: StrictBool = True
-    live_rerun: Optional[StrictBool] = Field(None, description="serve the rerun recording live on 127.0.0.1 "
-                                             "while the trial runs (default: hardware trials and paced ones)")
-    start: StrictBool = False
-
-    @field_serializer("controller")
-    def _controller_overrides(self, c: ControllerRequest) -> dict:
-        return c.overrides()          # the record keeps only what was set
+# the request models live with the server's other models (hil.api_models)
+from .api_models import ControllerRequest, ObjectRequest, TrialRequest, XY  # noqa: E402,F401
 
 
 def build_scenario(req: TrialRequest, cfg: LabConfig | None):
@@ -759,7 +674,9 @@ def wait_reset_seen(latest, reset: dict, kind: str = "pose",
 
 
 class TrialManager:
-    def __init__(self, store: Store, data_dir: Path, get_config: Callable[[], LabConfig], hub: Hub | None = None):
+    def __init__(self, store: Store, data_dir: Path, get_config: Callable[[], LabConfig], hub: Hub | None = None,
+                 robots_busy: Callable[[], str | None] | None = None,
+                 estop_hooks: tuple[Callable[[], tuple[list, set]], ...] = ()):
         self.store, self.data_dir, self.get_config = store, Path(data_dir), get_config
         self.hub = hub or Hub()
         self.handles: dict[int, TrialHandle] = {}
@@ -771,8 +688,8 @@ class TrialManager:
         # ``robots_busy()`` says why a hardware trial may not start now (None:
         # it may); each e-stop hook latches a stop on the links it drives
         # through and returns (what it hit, the robot names it holds).
-        self.robots_busy: Callable[[], str | None] = lambda: None
-        self.estop_hooks: list[Callable[[], tuple[list, set]]] = []
+        self.robots_busy: Callable[[], str | None] = robots_busy or (lambda: None)
+        self.estop_hooks: tuple[Callable[[], tuple[list, set]], ...] = tuple(estop_hooks)
 
     def health(self) -> dict:
         """The status page's ``health`` message (:mod:`hil.live_health`)."""

@@ -10,14 +10,14 @@ import inspect
 import pytest
 from pydantic import BaseModel, ValidationError
 
-from hil import calibration_jobs, lab_config, trial_manager
+from hil import api_models, calibration_jobs, lab_config, trial_manager
 
 BAD = {"number": [False, True, "1", "0.5"], "integer": [False, True, "1"], "boolean": [0, 1, "true", "yes"]}
 
 
 def _models():
     seen = []
-    for mod in (lab_config, calibration_jobs, trial_manager):
+    for mod in (lab_config, calibration_jobs, trial_manager, api_models):
         for _, cls in inspect.getmembers(mod, inspect.isclass):
             if (issubclass(cls, BaseModel) and cls.__module__ == mod.__name__ and cls.model_fields
                     and cls.model_config.get("extra") == "forbid" and cls not in seen):

@@ -1,0 +1,111 @@
+"""Trials: create, list, control, and their records and files."""
+from __future__ import annotations
+
+import asyncio
+
+from fastapi import APIRouter, Depends, HTTPException, Query
+from fastapi.responses import FileResponse
+
+from ..api_models import Created, FailRequest, GoalRequest, Ok, TrialRequest
+from .context import ServerContext
+from .deps import auth, context, get_manager, path_id, trial_record
+
+router = APIRouter()
+
+
+@router.get("/scenarios", summary="named scenarios")
+async def scenarios():
+    from ..scenarios import list_scenarios
+    return list_scenarios()
+
+
+@router.post("/trials", response_model=Created, status_code=201, dependencies=[Depends(auth)],
+             summary="create a trial (and start it with start: true)")
+async def create_trial(req: TrialRequest, ctx: ServerContext = Depends(context)):
+    busy = ctx.jobs_busy() if req.mode == "hardware" else None
+    if busy:
+        raise HTTPException(409, busy)
+    return Created(id=await asyncio.to_thread(ctx.manager.create, req))
+
+
+@router.get("/trials", summary="trials, newest first")
+def list_trials(limit: int = Query(50, ge=1, le=1000), ctx: ServerContext = Depends(context)):
+    from ..trial_manager import displayed_state
+    out = []
+    for t in ctx.store.trials(limit):
+        h = ctx.manager.handles.get(t["id"])
+        out.append({"id": t["id"], "mode": t["mode"],
+                    "state": displayed_state(t["state"], h.state if h else None),
+                    "created_at": t["created_at"], "ended_by": t["ended_by"]})
+    return out
+
+
+@router.get("/trials/{trial_id}", summary="a trial's status (live while it runs)")
+def trial_status(trial_id: int = path_id(), manager=Depends(get_manager)):
+    from ..trial_manager import _jsonable
+    return _jsonable(manager.status(trial_id))
+
+
+@router.post("/trials/{trial_id}/start", response_model=Ok, dependencies=[Depends(auth)])
+async def start_trial(trial_id: int = path_id(), manager=Depends(get_manager)):
+    manager.start(trial_id)
+    return Ok()
+
+
+@router.post("/trials/{trial_id}/stop", response_model=Ok, summary="stop a trial (no token needed)")
+async def stop_trial(trial_id: int = path_id(), manager=Depends(get_manager)):
+    manager.stop(trial_id)
+    return Ok()
+
+
+@router.post("/trials/{trial_id}/goal", response_model=Ok, dependencies=[Depends(auth)])
+async def goal(req: GoalRequest, trial_id: int = path_id(), manager=Depends(get_manager)):
+    manager.change_goal(trial_id, req.goal)
+    return Ok()
+
+
+@router.post("/trials/{trial_id}/fail", response_model=Ok, dependencies=[Depends(auth)],
+             summary="make a robot fail (it stops for good)")
+async def fail(req: FailRequest, trial_id: int = path_id(), manager=Depends(get_manager)):
+    manager.fail_robot(trial_id, req.robot)
+    return Ok()
+
+
+@router.get("/trials/{trial_id}/metrics", summary="per-tick metrics")
+def metrics(trial_id: int = path_id(), after: int = Query(-1, ge=-1, le=2**31 - 1),
+            limit: int = Query(1000, ge=1, le=100000), rec: dict = Depends(trial_record),
+            ctx: ServerContext = Depends(context)):
+    return ctx.store.metrics(trial_id, after, limit)
+
+
+@router.get("/trials/{trial_id}/events", summary="a trial's events")
+def events(trial_id: int = path_id(), rec: dict = Depends(trial_record), ctx: ServerContext = Depends(context)):
+    from ..trial_manager import _jsonable
+    return _jsonable(ctx.store.events(trial_id))
+
+
+@router.get("/trials/{trial_id}/summary", summary="a finished trial's summary")
+def summary(trial_id: int = path_id(), rec: dict = Depends(trial_record)):
+    if rec["summary"] is None:
+        raise HTTPException(409, f"trial {trial_id} has no summary yet ({rec['state']})")
+    return rec["summary"]
+
+
+def _file(ctx: ServerContext, trial_id: int, name: str, media: str):
+    root = (ctx.settings.data_dir / "trials").resolve()
+    p = (root / str(int(trial_id)) / name).resolve()
+    if root not in p.parents or not p.is_file():
+        raise HTTPException(404, f"trial {trial_id} has no {name}")
+    return FileResponse(p, media_type=media, filename=f"trial-{trial_id}-{name}")
+
+
+@router.get("/trials/{trial_id}/poses.csv", summary="the trial's poses (Motive CSV, every tick)")
+async def poses_csv(trial_id: int = path_id(), rec: dict = Depends(trial_record),
+                    ctx: ServerContext = Depends(context)):
+    return _file(ctx, trial_id, "poses.csv", "text/csv")
+
+
+@router.get("/trials/{trial_id}/recording.rrd", summary="the trial's rerun recording")
+async def recording(trial_id: int = path_id(), rec: dict = Depends(trial_record),
+                    ctx: ServerContext = Depends(context)):
+    return _file(ctx, trial_id, "trial.rrd", "application/octet-stream")
