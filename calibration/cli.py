@@ -60,6 +60,24 @@ def _virtual_camera(arena=(2.0, 2.0), floor_markers=None, seed=0):
                          supersample=4, seed=seed)
 
 
+def _hold_devices(cfg=None, what: str = "", camera: str | None = None):
+    """Take the lock of every device this command opens (the lab's robots and
+    pose input, or one camera) for the rest of the process; a device another
+    process holds is a CalibrationError naming it and the holder's PID."""
+    from hil.device_lock import Device, DeviceLockError, DeviceLocks, camera_device, lab_devices
+    devices = lab_devices(cfg) if cfg is not None else []
+    key = camera_device(camera) if camera is not None else None
+    if key is not None:
+        devices.append(Device(key, f"camera {camera}"))
+    try:
+        _HELD.append(DeviceLocks().acquire(devices))
+    except DeviceLockError as e:
+        raise CalibrationError(f"{what}{e}") from None
+
+
+_HELD: list = []          # device locks of this process (they die with it)
+
+
 # ------------------------------------------------------------------- camera
 def cmd_camera(args) -> int:
     from .camera import calibrate_images, calibrate_views, save_result
@@ -81,6 +99,7 @@ def cmd_camera(args) -> int:
         result = calibrate_views(views, cam.image_size, min_views=args.min_views, rejected_images=rejected)
     elif args.live is not None:
         from .capture import capture_views
+        _hold_devices(camera=str(args.live))
         src = int(args.live) if str(args.live).isdigit() else args.live
         views, _, cov = capture_views(src, spec, n_views=args.views, out_dir=args.save_views,
                                       preview_path=Path(args.out).with_name("capture_preview.png"))
@@ -117,6 +136,7 @@ def _live_frames(cfg, live: str, n: int, config_path) -> list:
         what = f"{config_path}: pose_source.device {dev!r}"
     else:
         dev, what = live, f"--live {live!r}"
+    _hold_devices(camera=dev)
     try:
         return _grab(int(dev) if dev.isdigit() else dev, n)
     except ValueError as e:
@@ -219,6 +239,7 @@ def _cmd_robots(args) -> int:
                                    "or --fallback")
         from .lab_rig import open_config_rig
         cfg = load_config(args.config)
+        _hold_devices(cfg, f"{args.config}: ")      # before any link or pose input opens
         rig = open_config_rig(cfg, marker_ids=args.marker_ids or None)
         print(f"{args.config}: calibrating {', '.join(rig.robot_names)} through their links and the "
               f"{cfg.pose_source.kind} pose source, one at a time")

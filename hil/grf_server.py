@@ -19,7 +19,7 @@ import os
 import re
 import sys
 import threading
-from contextlib import asynccontextmanager
+from contextlib import asynccontextmanager, nullcontext
 from pathlib import Path
 from typing import Any, Optional
 
@@ -34,6 +34,7 @@ from starlette.websockets import WebSocketDisconnect
 from .cli_args import in_file, number
 from .calibration_jobs import (DRIVES_ROBOTS, IMAGE_NAME_PATTERN, IMAGES_DIR, KINDS, ArenaParams, CameraParams,
                                JobManager, RobotsParams, validate_params)
+from .device_lock import DeviceLockError, DeviceLocks, lab_devices
 from .lab_config import LabConfig, LabConfigError, is_loopback, parse_lab_config, save_lab_config
 from .live_health import HealthCadence
 from .server_guard import AccessLog, GuardMiddleware, HostPolicy, presented_token, token_ok, ws_subprotocol
@@ -113,6 +114,7 @@ class ServerSettings:
         if config is None and saved.is_file():
             config = parse_lab_config(json.loads(saved.read_text()))
         self.config = config or LabConfig()
+        self.device_locks: DeviceLocks | None = None     # hil serve: this process owns the lab's devices
 
     def save_config(self, cfg: LabConfig) -> Path:
         """Persist ``cfg``: the --config file in place (atomic), else the data folder's copy."""
@@ -197,7 +199,9 @@ def create_app(settings: ServerSettings) -> FastAPI:
         """Apply ``change`` (LabConfig -> LabConfig) to the server's lab configuration and persist it."""
         with config_lock:
             new = change(state["config"])
-            settings.save_config(new)
+            locks = settings.device_locks      # the new lab's devices are taken before it is saved
+            with locks.moving_to(lab_devices(new)) if locks is not None else nullcontext():
+                settings.save_config(new)
             state["config"] = settings.config = new
             return new
 
@@ -300,6 +304,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
             raise HTTPException(409, "a robot calibration is running: wait for it or cancel it")
         try:
             return await asyncio.to_thread(update_config, lambda _: new)
+        except DeviceLockError as e:
+            raise HTTPException(409, str(e))
         except OSError as e:
             raise HTTPException(507, f"cannot write the lab configuration: {e.strerror or e}")
 
@@ -719,13 +725,18 @@ def cmd_serve(args) -> int:
         print(f"hil serve: data folder {args.data}: cannot take its lock: {describe_storage_error(e)}",
               file=sys.stderr)
         return 2
-    started = False
+    started, settings = False, None
     try:
         try:
             settings = ServerSettings(cfg, args.data, args.host, token, True if args.require_token else None,
                                       config_path=args.config, port=args.port, allowed_hosts=args.allowed_host)
             settings.url = f"http://{args.host}:{args.port}"
         except (LabConfigError, OSError, ValueError) as e:
+            print(f"hil serve: {e}", file=sys.stderr)
+            return 2
+        try:       # every device of the lab, before anything opens one (start-up recovery sends stop)
+            settings.device_locks = DeviceLocks().acquire(lab_devices(settings.config))
+        except DeviceLockError as e:
             print(f"hil serve: {e}", file=sys.stderr)
             return 2
         # A short GIL switch interval keeps the hardware loop's wake-ups prompt
@@ -749,4 +760,6 @@ def cmd_serve(args) -> int:
                     loop="hil.server_conn:BoundedAcceptLoop")
         return 0
     finally:
+        if settings is not None and settings.device_locks is not None:
+            settings.device_locks.release()
         lock.release(remove_created=not started)

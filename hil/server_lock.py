@@ -1,4 +1,8 @@
-"""One server per data folder: an exclusive ``flock`` on ``DATA/.lock``.
+"""One server per data folder: an exclusive ``flock`` on the folder itself
+(a descriptor on the directory), plus one on ``DATA/.lock``, which holds the
+holder's PID.  Deleting ``DATA/.lock`` therefore lets nobody in: the
+folder's own lock stays, and the holder's PID is then read from the kernel
+(``/proc/locks``).
 
 ``hil serve`` takes it before anything else touches the folder (start-up
 recovery, SQLite, the saved lab configuration), so a second server on the
@@ -12,6 +16,8 @@ from __future__ import annotations
 import fcntl
 import os
 from pathlib import Path
+
+from .device_lock import flock_holder_pid, read_pid as _read_pid
 
 LOCK_NAME = ".lock"
 
@@ -32,6 +38,7 @@ class DataLock:
         self.folder = Path(folder)
         self.path = self.folder / LOCK_NAME
         self._fd: int | None = None
+        self._dir_fd: int | None = None
 
     def acquire(self) -> "DataLock":
         """Take the lock or raise :class:`FolderLocked`; any other failure
@@ -39,18 +46,36 @@ class DataLock:
         self._created = [p for p in (self.folder, *self.folder.parents) if not p.exists()][::-1]
         try:
             self.folder.mkdir(parents=True, exist_ok=True)
-            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+            dfd = os.open(self.folder, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
         except OSError:
             self._cleanup()
             raise
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(dfd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            pid = _read_pid(fd)
+            pid = flock_holder_pid(os.fstat(dfd)) or self._file_pid()
+            os.close(dfd)
+            raise FolderLocked(self.folder, pid) from None
+        except BaseException:
+            os.close(dfd)
+            self._cleanup()
+            raise
+        try:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o600)
+        except OSError:
+            os.close(dfd)
+            self._cleanup()
+            raise
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)    # the same lock as older versions take
+        except BlockingIOError:
+            pid = flock_holder_pid(os.fstat(fd)) or _read_pid(fd)
             os.close(fd)
+            os.close(dfd)
             raise FolderLocked(self.folder, pid) from None
         except BaseException:
             os.close(fd)
+            os.close(dfd)
             self._cleanup()
             raise
         try:
@@ -58,10 +83,21 @@ class DataLock:
             os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         except OSError:
             os.close(fd)
+            os.close(dfd)
             self._cleanup()
             raise
-        self._fd = fd
+        self._fd, self._dir_fd = fd, dfd
         return self
+
+    def _file_pid(self) -> int | None:
+        try:
+            fd = os.open(self.path, os.O_RDONLY | os.O_NOFOLLOW | os.O_CLOEXEC)
+        except OSError:
+            return None
+        try:
+            return flock_holder_pid(os.fstat(fd)) or _read_pid(fd)
+        finally:
+            os.close(fd)
 
     def release(self, remove_created: bool = False) -> None:
         """Drop the lock; ``remove_created``: also remove the lock file and the
@@ -74,7 +110,10 @@ class DataLock:
                 pass
             if remove_created:
                 self._cleanup()
-            os.close(fd)            # closing the descriptor drops the flock
+            os.close(fd)            # closing the descriptors drops the flocks
+        if self._dir_fd is not None:
+            dfd, self._dir_fd = self._dir_fd, None
+            os.close(dfd)
 
     def _cleanup(self) -> None:
         created = getattr(self, "_created", [])
@@ -95,10 +134,3 @@ class DataLock:
     def __exit__(self, *exc) -> None:
         self.release()
 
-
-def _read_pid(fd: int) -> int | None:
-    try:
-        text = os.pread(fd, 32, 0).decode("ascii", "replace").strip()
-        return int(text) if text.isdigit() else None
-    except OSError:
-        return None

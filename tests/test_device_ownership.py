@@ -1,0 +1,123 @@
+"""One owner per lab device (issue 21 item 3 and the data lock): a second
+``hil serve`` on the same lab file (another data folder), ``hil calibrate
+robots`` during ``hil serve``, and a second server after ``DATA/.lock`` was
+deleted, all through the real commands on the lab twin: each gets one line
+naming the device (or folder) and the holder's PID, exits 2 and touches
+nothing, while the first server's hardware trial goes on and delivers."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+
+import httpx
+import pytest
+import yaml
+
+from test_server_util import ROOT, Server, lab_twin, robots_moving, trial_state, wait_ended, wait_for
+
+GOAL = [-0.2, 0.0]          # the twin's object starts at (-0.45, 0): a short transport
+
+
+@pytest.fixture
+def lab():
+    with lab_twin(3) as twin:
+        yield twin
+
+
+def run_refused(cmd, timeout_s: float = 30.0) -> subprocess.CompletedProcess | None:
+    """Run ``cmd``; None when it is still running after ``timeout_s`` (it then is killed)."""
+    p = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = p.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.communicate()
+        return None
+    return subprocess.CompletedProcess(cmd, p.returncode, out, err)
+
+
+def test_second_server_on_the_same_lab_file_is_refused_and_touches_nothing(lab, tmp_path):
+    sim, cfg = lab
+    with Server(tmp_path / "data", cfg) as srv:
+        lab_file = srv.cmd[srv.cmd.index("--config") + 1]
+        c = srv.client()
+        tid = c.post("/trials", json={"mode": "hardware", "goal": GOAL, "start": True,
+                                      "max_time_s": 120}).json()["id"]
+        wait_for(lambda: robots_moving(sim) and trial_state(c, tid)["ticks"] > 5, 20, what="robots moving")
+        t0 = time.monotonic()
+        other = tmp_path / "other-data"
+        second = Server(other, extra=("--config", lab_file))
+        p = run_refused(second.cmd)
+        assert p is not None, "the second server started on the first one's robots"
+        lines = p.stderr.strip().splitlines()
+        print("second server:", p.stderr.strip())
+        assert p.returncode == 2 and len(lines) == 1, p.stderr
+        first_port = cfg["robots"][0]["port"]
+        assert first_port in lines[0] and f"process {srv.proc.pid}" in lines[0], lines
+        assert not other.exists()                                  # wrote nothing
+        with pytest.raises(httpx.HTTPError):                       # bound nothing
+            httpx.get(second.url + "/api", timeout=0.5)
+        assert not any(sim.stopped_at(t0).values()), sim.stopped_at(t0)   # no stop reached a robot
+        st = wait_ended(c, tid, 150)
+        assert st["state"] == "finished" and st["summary"]["delivered"], st
+        assert not any("link" in e["text"] and "lost" in e["text"]
+                       for e in c.get(f"/trials/{tid}/events").json())
+
+
+def test_calibrate_robots_during_serve_is_refused_and_touches_nothing(lab, tmp_path):
+    sim, cfg = lab
+    with Server(tmp_path / "data", cfg) as srv:
+        lab_file = srv.cmd[srv.cmd.index("--config") + 1]
+        before = open(lab_file, "rb").read()
+        t0 = time.monotonic()
+        p = run_refused([sys.executable, "-m", "hil.cli", "calibrate", "robots", "--config", lab_file, "--quiet"],
+                        timeout_s=60)
+        assert p is not None, "hil calibrate robots drove the served robots for a minute"
+        print("calibrate robots:", p.stderr.strip())
+        lines = p.stderr.strip().splitlines()
+        assert p.returncode == 2 and len(lines) == 1, p.stderr + p.stdout
+        assert cfg["robots"][0]["port"] in lines[0] and f"process {srv.proc.pid}" in lines[0], lines
+        assert open(lab_file, "rb").read() == before
+        # no wheel command of any kind reached a robot (a link's connect sends stop)
+        assert all(not [e for e in log if e[0] >= t0] for log in sim.speed_log.values())
+        # the server still drives them
+        c = srv.client()
+        tid = c.post("/trials", json={"mode": "hardware", "goal": GOAL, "start": True}).json()["id"]
+        wait_for(lambda: trial_state(c, tid)["ticks"] > 5 and robots_moving(sim), 20, what="trial drives")
+        assert c.post(f"/trials/{tid}/stop").status_code == 200
+        assert wait_ended(c, tid, 20)["state"] == "stopped"
+
+
+def test_deleting_the_data_lock_file_lets_no_second_server_in(tmp_path):
+    data = tmp_path / "data"
+    with Server(data) as srv:
+        (data / ".lock").unlink()
+        second = Server(data)
+        p = run_refused(second.cmd)
+        assert p is not None, "a second server started on the data folder once .lock was deleted"
+        lines = p.stderr.strip().splitlines()
+        print("after rm DATA/.lock:", p.stderr.strip())
+        assert p.returncode == 2 and len(lines) == 1, p.stderr
+        assert str(data) in lines[0] and f"process {srv.proc.pid}" in lines[0], lines
+        assert not (data / ".lock").exists()                     # the refused one wrote nothing
+        assert srv.client().get("/api").status_code == 200
+
+
+def test_put_config_naming_devices_another_server_holds_is_409(lab, tmp_path):
+    sim, cfg = lab
+    with Server(tmp_path / "a", cfg) as first, Server(tmp_path / "b") as second:
+        c = second.client()
+        r = c.put("/config", json=cfg)
+        assert r.status_code == 409, r.text
+        detail = r.json()["detail"]
+        assert cfg["robots"][0]["port"] in detail and f"process {first.proc.pid}" in detail, detail
+        assert c.get("/config").json()["robots"] == []               # nothing changed
+        assert not (tmp_path / "b" / "lab_config.json").exists()
+        # the first one lets its devices go when its lab changes; then the second may take them
+        other = dict(cfg, robots=[], pose_source={"kind": "none"})
+        assert first.client().put("/config", json=other).status_code == 200
+        r = c.put("/config", json=cfg)
+        assert r.status_code == 200, r.text
+        saved = yaml.safe_load((tmp_path / "b" / "lab_config.json").read_text())
+        assert [x["port"] for x in saved["robots"]] == [x["port"] for x in cfg["robots"]]
