@@ -29,7 +29,8 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from .cli_args import in_file, number
-from .lab_config import LabConfig, LabConfigError, is_loopback, parse_lab_config, save_lab_config
+from .device_lock import DeviceLockError, DeviceLocks, lab_devices
+from .lab_config import LabConfig, LabConfigError, is_loopback, lab_folders, parse_lab_config, save_lab_config
 from .routes.uploads import MAX_BODY_BYTES, MAX_IMAGE_BYTES, MAX_UPLOAD_BYTES  # noqa: F401 (the server's limits)
 from .store import StoreError, describe_storage_error
 
@@ -58,8 +59,9 @@ class ServerSettings:
                              "(set HIL_TOKEN or HIL_TOKEN_FILE, or bind 127.0.0.1)")
         saved = self.data_dir / "lab_config.json"
         if config is None and saved.is_file():
-            config = parse_lab_config(json.loads(saved.read_text()))
+            config = parse_lab_config(json.loads(saved.read_text()), lab_folders(self.config_path, self.data_dir))
         self.config = config or LabConfig()
+        self.device_locks: DeviceLocks | None = None     # hil serve: this process owns the lab's devices
 
     def save_config(self, cfg: LabConfig) -> Path:
         """Persist ``cfg``: the --config file in place (atomic), else the data folder's copy."""
@@ -252,7 +254,7 @@ def cmd_serve(args) -> int:
         print(f"hil serve: {err}", file=sys.stderr)
         return 2
     try:
-        cfg = load_lab_config(args.config) if args.config else None
+        cfg = load_lab_config(args.config, args.data) if args.config else None
         token = read_token(args.token_file)
         limits = plan_limits(raise_nofile_limit(), args.max_connections)
     except (LabConfigError, OSError, ValueError) as e:
@@ -273,13 +275,18 @@ def cmd_serve(args) -> int:
         print(f"hil serve: data folder {args.data}: cannot take its lock: {describe_storage_error(e)}",
               file=sys.stderr)
         return 2
-    started = False
+    started, settings = False, None
     try:
         try:
             settings = ServerSettings(cfg, args.data, args.host, token, True if args.require_token else None,
                                       config_path=args.config, port=args.port, allowed_hosts=args.allowed_host)
             settings.url = f"http://{args.host}:{args.port}"
         except (LabConfigError, OSError, ValueError) as e:
+            print(f"hil serve: {e}", file=sys.stderr)
+            return 2
+        try:       # every device of the lab, before anything opens one (start-up recovery sends stop)
+            settings.device_locks = DeviceLocks().acquire(lab_devices(settings.config))
+        except DeviceLockError as e:
             print(f"hil serve: {e}", file=sys.stderr)
             return 2
         # A short GIL switch interval keeps the hardware loop's wake-ups prompt
@@ -303,4 +310,6 @@ def cmd_serve(args) -> int:
                     loop="hil.server_conn:BoundedAcceptLoop")
         return 0
     finally:
+        if settings is not None and settings.device_locks is not None:
+            settings.device_locks.release()
         lock.release(remove_created=not started)

@@ -22,20 +22,23 @@ async def get_config(ctx: ServerContext = Depends(context)):
 @router.put("/config", response_model=LabConfig, dependencies=[Depends(auth), Depends(robots_free)],
             summary="replace the lab configuration")
 async def put_config(cfg: dict[str, Any] = Body(...), ctx: ServerContext = Depends(context)):
+    from ..device_lock import DeviceLockError
     try:
-        new = parse_lab_config(cfg)
+        new = parse_lab_config(cfg, ctx.folders())
     except LabConfigError as e:
         raise HTTPException(422, str(e))
     try:
         return await asyncio.to_thread(ctx.update_config, lambda _: new)
+    except DeviceLockError as e:
+        raise HTTPException(409, str(e))
     except OSError as e:
         raise HTTPException(507, f"cannot write the lab configuration: {e.strerror or e}")
 
 
 @router.post("/config/validate", response_model=ValidateResult, summary="check a lab configuration")
-async def validate_config(cfg: dict[str, Any] = Body(...)):
+async def validate_config(cfg: dict[str, Any] = Body(...), ctx: ServerContext = Depends(context)):
     try:
-        parse_lab_config(cfg)
+        parse_lab_config(cfg, ctx.folders())
         return ValidateResult(valid=True)
     except LabConfigError as e:
         return ValidateResult(valid=False, errors=str(e))

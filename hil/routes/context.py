@@ -3,9 +3,11 @@ calibration managers, the WebSocket hub and the lab configuration in use."""
 from __future__ import annotations
 
 import threading
+from contextlib import nullcontext
 from typing import Callable
 
-from ..lab_config import LabConfig
+from ..device_lock import lab_devices
+from ..lab_config import LabConfig, lab_folders
 
 
 class ServerContext:
@@ -24,6 +26,10 @@ class ServerContext:
     def config(self) -> LabConfig:
         return self._config
 
+    def folders(self):
+        """The folders a lab file's relative paths resolve against (its own, the data folder)."""
+        return lab_folders(self.settings.config_path, self.settings.data_dir)
+
     def config_now(self) -> LabConfig:
         return self._config
 
@@ -31,7 +37,9 @@ class ServerContext:
         """Apply ``change`` (LabConfig -> LabConfig) to the server's lab configuration and persist it."""
         with self._config_lock:
             new = change(self._config)
-            self.settings.save_config(new)
+            locks = self.settings.device_locks      # the new lab's devices are taken before it is saved
+            with locks.moving_to(lab_devices(new)) if locks is not None else nullcontext():
+                self.settings.save_config(new)
             self._config = self.settings.config = new
             return new
 
