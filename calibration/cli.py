@@ -219,6 +219,7 @@ def _cmd_robots(args) -> int:
     if not args.fallback and not args.config:
         raise CalibrationError("give --config LAB.yaml (the lab's robots, camera and arena) "
                                "or --fallback (the pymunk fallback, no hardware)")
+    checks = None                         # the lab file's calibration_checks, else the defaults
     if args.fallback:
         from .rig import FallbackRig
         from .rig import HiddenMiscalibration
@@ -239,12 +240,13 @@ def _cmd_robots(args) -> int:
                                    "or --fallback")
         from .lab_rig import open_config_rig
         cfg = load_config(args.config)
+        checks = cfg.calibration_checks
         _hold_devices(cfg, f"{args.config}: ")      # before any link or pose input opens
         rig = open_config_rig(cfg, marker_ids=args.marker_ids or None)
         print(f"{args.config}: calibrating {', '.join(rig.robot_names)} through their links and the "
               f"{cfg.pose_source.kind} pose source, one at a time")
     try:
-        result = calibrate_robots(rig, RoutinePlan(), progress=not args.quiet)
+        result = calibrate_robots(rig, RoutinePlan(), progress=not args.quiet, checks=checks)
     finally:
         rig.close()
     print(result.report())
@@ -263,9 +265,16 @@ def _cmd_robots(args) -> int:
                   f"right {100 * (r.fit.wheels.right_factor / f[1] - 1):+.2f} %")
     if not args.config:
         print("no --config: results not written")
+        if result.failure():
+            raise CalibrationError(result.failure())
         return 0
-    store_robot_results(args.config, result.config_section())
-    print(f"updated the robots' calibration and marker_mount in {args.config}")
+    section = result.config_section()          # only the robots that passed their checks
+    if section:
+        store_robot_results(args.config, section)
+        print(f"updated the calibration and marker_mount of {', '.join(section)} in {args.config} "
+              f"(the previous file is {args.config}.bak)")
+    if result.failure():
+        raise CalibrationError(result.failure())
     return 0
 
 

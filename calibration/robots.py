@@ -14,6 +14,18 @@ Then :func:`calibration.robot_fit.fit_robot` fits all unknowns to the whole
 track at once.  A robot whose marker does not move (or if several move) is
 a :class:`CalibrationError`: the robots are stopped and nothing is written.
 
+Before any robot is driven, every robot in view must have free room around
+it (:attr:`RoutinePlan.min_free_m` beyond the clearance margin, from the
+other robots, the object and the walls): robots bunched at the object, as a
+trial leaves them, are refused with the names of the robots too close.  A
+result is then checked (:func:`quality_problems`, bounds from the lab file's
+``calibration_checks``): axle within the tolerance of the spec's, wheel
+factors inside the band, fit residual under the bound, and no other body
+(robot or object) moved while this robot drove (it touched one).  A result
+that fails is kept out of :meth:`RobotsCalibration.config_section` and named
+by :meth:`RobotsCalibration.failure`: callers write only the others and end
+failed.
+
 Timing (10 Hz): spin 2.5 s, straight 1.5 s out + 1.5 s back, a 0.5 s pause
 after each (the robot at rest: poses that no timing jitter blurs): ~7.5 s of
 driving per robot.  On wall time the rig reports when each command left
@@ -48,6 +60,7 @@ class RoutinePlan:
     moved_deg: float = 5.0          # ... and no other marker may turn / move more than
     moved_m: float = 0.01
     min_straight_m: float = 0.04
+    min_free_m: float = 0.04        # free room around each robot before driving (beyond the 2 cm margin)
 
 
 @dataclass
@@ -74,12 +87,23 @@ class RobotsCalibration:
     robots: list[RobotResult]
     sim_time_s: float
     warnings: list[str] = field(default_factory=list)
+    rejected: dict[str, list[str]] = field(default_factory=dict)   # robot -> the checks it failed
 
     def by_name(self) -> dict[str, RobotResult]:
         return {r.name: r for r in self.robots}
 
     def config_section(self) -> dict:
-        return {r.name: r.config_entry() for r in self.robots}
+        """The results to write: every robot that passed its checks."""
+        return {r.name: r.config_entry() for r in self.robots if r.name not in self.rejected}
+
+    def failure(self) -> str | None:
+        """One line naming every rejected robot and its failed checks (None: all passed)."""
+        if not self.rejected:
+            return None
+        bad = "; ".join(f"{n}: {', '.join(why)}" for n, why in self.rejected.items())
+        kept = [r.name for r in self.robots if r.name not in self.rejected]
+        return (f"robot calibration failed its checks, not written for {', '.join(self.rejected)} "
+                f"({bad}); {'written for ' + ', '.join(kept) if kept else 'nothing written'}")
 
     def mounts(self) -> dict:
         return {r.name: r.fit.mount for r in self.robots}
@@ -97,7 +121,67 @@ class RobotsCalibration:
                          f"{s['heading_offset_deg']:9.2f} {s['left_factor']:7.4f} {s['right_factor']:7.4f} "
                          f"{s['axle_mm']:8.2f} {s['fit_rms_position_mm']:7.2f}")
         lines += [f"WARNING: {w}" for w in self.warnings]
+        lines += [f"REJECTED {n}: {', '.join(why)}" for n, why in self.rejected.items()]
         return "\n".join(lines)
+
+
+def quality_problems(fit: RobotFit, spec, checks=None) -> list[str]:
+    """The checks ``fit`` fails (empty: it may be written).  ``checks``: the lab
+    file's ``calibration_checks`` (default bounds when None)."""
+    from hil.lab_config import CalibrationChecksModel
+    c = checks if checks is not None else CalibrationChecksModel()
+    out = []
+    axle, want = fit.wheels.axle_m, spec.axle_m
+    if abs(axle / want - 1) > c.axle_tolerance:
+        out.append(f"axle {1000 * axle:.1f} mm is {100 * abs(axle / want - 1):.0f} % off the spec's "
+                   f"{1000 * want:.1f} mm (limit {100 * c.axle_tolerance:.0f} %)")
+    for side, f in (("left", fit.wheels.left_factor), ("right", fit.wheels.right_factor)):
+        if not (c.wheel_factor_min <= f <= c.wheel_factor_max):
+            out.append(f"{side} wheel factor {f:.3f} outside [{c.wheel_factor_min:g}, {c.wheel_factor_max:g}]")
+    if not fit.rms_position_mm <= c.max_fit_rms_mm:
+        out.append(f"fit residual {fit.rms_position_mm:.1f} mm RMS over {c.max_fit_rms_mm:g} mm")
+    return out
+
+
+def _object_pose(rig):
+    f = getattr(rig, "last_frame", None)
+    b = None if f is None else f.bodies.get("object")
+    return (b.x, b.y, b.yaw) if b is not None and b.valid else None
+
+
+def _settled(seq):
+    """A body's pose at one end of a run: the median of its first three sightings."""
+    seen = [p for p in seq if p is not None][:3]
+    if not seen:
+        return None
+    a = np.array(seen, float)
+    return float(np.median(a[:, 0])), float(np.median(a[:, 1])), float(np.median(a[:, 2]))
+
+
+def touched(track, objects, mid, plan: RoutinePlan) -> list[str]:
+    """Bodies other than ``mid`` that moved between the start and the end of
+    a robot's run (it touched them, or something else moved them)."""
+    out = []
+    bodies = {k: [p.get(k) for p in track] for k in set().union(*track) if k != mid}
+    bodies["object"] = list(objects)
+    for k, seq in sorted(bodies.items(), key=lambda kv: str(kv[0])):
+        a, b = _settled(seq), _settled(seq[::-1])
+        if _moved(a, b, plan.moved_deg, plan.moved_m):
+            out.append(f"{'the object' if k == 'object' else 'body ' + repr(k)} moved "
+                       f"{1000 * math.hypot(b[0] - a[0], b[1] - a[1]):.0f} mm")
+    return out
+
+
+def crowded(rig, poses, plan: RoutinePlan) -> list[str]:
+    """Robots in view without ``plan.min_free_m`` of room around them (see module doc)."""
+    names = {v: k for k, v in (getattr(rig, "expected", None) or {}).items()}
+    out = []
+    for mid, (x, y, _) in sorted(poses.items(), key=lambda kv: str(kv[0])):
+        free = rig.clearance_m((x, y), (x, y), exclude_id=mid)
+        if free < plan.min_free_m:
+            who = names.get(mid, f"marker {mid}")
+            out.append(f"{who} ({max(0.0, 1000 * free):.0f} mm)")
+    return out
 
 
 def _moved(a, b, deg, m):
@@ -109,12 +193,13 @@ def _moved(a, b, deg, m):
 
 
 def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progress: bool = False,
-                     on_tick=None) -> RobotsCalibration:
+                     on_tick=None, checks=None) -> RobotsCalibration:
     """Run the routine on every robot of ``rig`` (or ``names``).
 
     ``on_tick(done, total, robot)`` is called after every tick (a job's
     progress); an exception it raises (e.g. cancelled) ends the routine, with
-    every robot stopped."""
+    every robot stopped.  ``checks``: the lab file's ``calibration_checks``
+    (see :func:`quality_problems`)."""
     names = list(names or rig.robot_names)
     dt = rig.dt_s
     n_spin = max(1, int(round(plan.spin_s / dt)))
@@ -128,8 +213,20 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
     unassigned = set(rig.candidate_ids)
     results: list[RobotResult] = []
     warnings: list[str] = []
+    rejected: dict[str, list[str]] = {}
     t_start, poses = rig.observe()
     t_now = t_start
+    tight = crowded(rig, poses, plan)
+    if tight:
+        if bar is not None:
+            bar.close()
+        rig.stop()
+        raise CalibrationError(
+            f"robots too close to drive the calibration: {', '.join(tight)} of free room, each needs "
+            f"{1000 * plan.min_free_m:.0f} mm beyond {1000 * (2 * getattr(rig, 'robot_radius_m', 0.035) + 0.02):.0f} "
+            "mm between "
+            "robot centres (and from the object and the walls): spread them out (or reset the lab twin); "
+            "nothing driven, nothing written")
     done = [0]
     total = ticks_per_robot * len(names)
     try:
@@ -141,6 +238,7 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
                     if bar is not None:
                         bar.set_postfix_str(name)
                     ts, cmds, track, sent = [t_now], [], [dict(poses)], []
+                    objects = [_object_pose(rig)]
 
                     def run(cmd, n):
                         nonlocal t_now, poses
@@ -151,6 +249,7 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
                             ts.append(t_now)
                             cmds.append(cmd)
                             track.append(dict(poses))
+                            objects.append(_object_pose(rig))
                             if bar is not None:
                                 bar.update(1)
                             done[0] += 1
@@ -162,7 +261,7 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
                     run((0, 0), n_pause)
                     # which marker turned?
                     before, after = track[0], track[-1]
-                    turned, others = [], []
+                    turned = []
                     for mid in sorted(unassigned):
                         a = before.get(mid)
                         yaws = [p[mid][2] for p in track if mid in p]
@@ -171,8 +270,6 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
                         turned_rad = float(np.sum(np.abs(wrap_angle(np.diff(yaws)))))
                         if math.degrees(turned_rad) >= plan.min_turn_deg:
                             turned.append(mid)
-                        elif _moved(a, after.get(mid), plan.moved_deg, plan.moved_m):
-                            others.append(mid)
                     if not turned:
                         seen = sorted(m for m in unassigned if m in before)
                         raise CalibrationError(
@@ -187,8 +284,6 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
                     if expected is not None and mid != expected:
                         raise CalibrationError(f"driving robot {name!r} turned body {mid!r}, but the configuration "
                                                f"tracks it as {expected!r}: are two links or rigid bodies swapped?")
-                    if others:
-                        warnings.append(f"while {name} spun, markers {others} moved too")
                     unassigned.discard(mid)
                     # straight out and back, towards the freer side, from where
                     # the marker was last seen (the last pause frame may miss it)
@@ -206,8 +301,9 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
                         # shorten the run to the room there is
                         room = dist + free[sign]
                         if room < plan.min_straight_m:
-                            warnings.append(f"{name}: little free room to drive straight ({room * 1000:.0f} mm)")
-                            room = plan.min_straight_m
+                            raise CalibrationError(
+                                f"robot {name!r}: no room to drive straight ({max(0.0, room) * 1000:.0f} mm "
+                                f"free, needs {plan.min_straight_m * 1000:.0f}); something moved next to it")
                         n_go = max(3, int(n_str * room / dist))
                     run((sign * st, sign * st), n_go)
                     run((0, 0), n_pause)
@@ -221,6 +317,12 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
                     except ValueError as e:
                         raise CalibrationError(f"robot {name!r}: {e}") from None
                     results.append(RobotResult(name, mid, fit, log, sign))
+                    bad = quality_problems(fit, rig.spec, checks)
+                    hit = touched(track, objects, mid, plan)
+                    if hit:
+                        bad.append("touched another body while driven (" + "; ".join(hit) + ")")
+                    if bad:
+                        rejected[name] = bad
                     break
                 except LinkInterrupted as e:
                     unassigned = before_ids
@@ -233,7 +335,7 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
         if bar is not None:
             bar.close()
     for r in results:
-        if r.fit.rms_position_mm > 3.0:
+        if r.fit.rms_position_mm > 3.0 and r.name not in rejected:
             warnings.append(f"{r.name}: the drive model fits its track poorly "
                             f"({r.fit.rms_position_mm:.1f} mm RMS): wheel slip or a collision?")
-    return RobotsCalibration(results, t_now - t_start, warnings)
+    return RobotsCalibration(results, t_now - t_start, warnings, rejected)

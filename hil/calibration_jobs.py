@@ -324,11 +324,14 @@ def _robots(p: RobotsParams, ctx: JobContext) -> dict:
             ctx.hold_links(rig.group)       # POST /estop latches a stop on these very links
         if ctx.cancelled.is_set():
             raise JobCancelled()
-        res = calibrate_robots(rig, names=names, on_tick=on_tick)
+        res = calibrate_robots(rig, names=names, on_tick=on_tick, checks=cfg.calibration_checks)
     finally:
         rig.close()
-    section = res.config_section()
-    ctx.update_config(lambda c: with_robot_results(c, section))
+    section = res.config_section()            # only the robots that passed their checks
+    if section:
+        ctx.update_config(lambda c: with_robot_results(c, section))
+    if res.failure():
+        raise ValueError(res.failure())         # the job ends failed, naming robot and check
     return {"robots": {r.name: {"body": r.marker_id, **r.fit.summary()} for r in res.robots},
             "warnings": res.warnings, "driving_s": res.sim_time_s}
 
@@ -438,4 +441,4 @@ def _message(e: Exception) -> str:
     """A failed job's message: the error's first line, capped (a file's
     content is never part of it: the loaders name only the file and line)."""
     text = str(e).splitlines()[0] if str(e) else ""
-    return f"{type(e).__name__}: {text}"[:300]
+    return f"{type(e).__name__}: {text}"[:600]

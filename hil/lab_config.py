@@ -112,6 +112,15 @@ class CalibrationModel(_Strict):
     fit_rms_heading_deg: Optional[StrictFloat] = Field(None, ge=0, le=360)
 
 
+class CalibrationChecksModel(_Strict):
+    """What a robot calibration result must meet to be written (``hil calibrate
+    robots``, ``POST /calibrations/robots``); a result outside is refused."""
+    wheel_factor_min: StrictFloat = Field(0.8, ge=0.3, le=1.0, description="lowest wheel factor accepted")
+    wheel_factor_max: StrictFloat = Field(1.25, ge=1.0, le=3.0, description="highest wheel factor accepted")
+    axle_tolerance: StrictFloat = Field(0.10, gt=0, le=0.5, description="axle at most this fraction off the spec's")
+    max_fit_rms_mm: StrictFloat = Field(6.0, gt=0, le=100, description="fit residual (RMS position) at most")
+
+
 class MarkerMountModel(_Strict):
     """Where a robot's marker sits (``hil calibrate robots``): offset from the
     wheel axis in the robot frame, heading offset, height above the floor."""
@@ -311,6 +320,7 @@ class LabConfig(_Strict):
     markers: Optional[MarkersModel] = None
     twin: Optional[TwinModel] = None              # written by ``python -m sim_fallback.lab_sim --write-lab``
     plant: Optional[PlantModel] = None            # written by ``hil sim2real --fit --config``
+    calibration_checks: CalibrationChecksModel = Field(default_factory=CalibrationChecksModel)
 
     @model_validator(mode="after")
     def _unique(self):
@@ -434,7 +444,8 @@ def lab_config_dict(cfg: LabConfig) -> dict:
 def save_lab_config(cfg: LabConfig, path: str | Path) -> Path:
     """Write ``cfg`` to ``path`` atomically: a temporary file in the same
     folder, flushed and fsynced, renamed over the old file (a crash leaves the
-    old file or the new one, never half of one)."""
+    old file or the new one, never half of one).  The old file is kept as
+    ``PATH.bak`` first (the file as it was before this write)."""
     import os
     import tempfile
     p = Path(path)
@@ -449,6 +460,7 @@ def save_lab_config(cfg: LabConfig, path: str | Path) -> Path:
             os.fsync(f.fileno())
         if p.exists():
             os.chmod(tmp, p.stat().st_mode & 0o777)
+            _keep_backup(p)
         os.replace(tmp, p)
     except BaseException:
         if os.path.exists(tmp):
@@ -463,6 +475,21 @@ def save_lab_config(cfg: LabConfig, path: str | Path) -> Path:
     except OSError:
         pass
     return p
+
+
+def _keep_backup(p: Path) -> None:
+    """``p`` copied to ``p.bak`` (atomically: a temporary copy renamed)."""
+    import os
+    import shutil
+    import tempfile
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".bak.tmp", dir=p.parent)
+    os.close(fd)
+    try:
+        shutil.copy2(p, tmp)
+        os.replace(tmp, p.with_name(p.name + ".bak"))
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def updated(cfg: LabConfig, **sections) -> LabConfig:

@@ -94,7 +94,9 @@ def test_save_is_atomic_and_never_writes_what_would_not_load(tmp_path, monkeypat
     with pytest.raises(OSError):
         save_lab_config(parse_lab_config(LAB), lab)
     assert load_lab_config(lab).name == "lab2"
-    assert sorted(x.name for x in tmp_path.iterdir()) == ["lab.yaml"]          # no temp file left
+    # no temp file left; lab.yaml.bak is the file before the last write that succeeded
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["lab.yaml", "lab.yaml.bak"]
+    assert (tmp_path / "lab.yaml.bak").read_bytes() == before
     monkeypatch.undo()
     bad = parse_lab_config(LAB)
     object.__setattr__(bad.arena, "width_m", float("nan"))
