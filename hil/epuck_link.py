@@ -1271,12 +1271,14 @@ class EpuckLink:
                     self._observe(rep)
                     if len(outstanding) > 1:           # an older request's reply
                         if self._dialect.answers(rep):
-                            outstanding.popleft()
+                            # its latency runs from its own write (the oldest
+                            # outstanding), not from the newest
+                            self._rtt.add(time.monotonic() - outstanding.popleft())
                         continue
                     verdict = ex.accept(rep)
                     if verdict == "ack":
                         now = time.monotonic()
-                        self._rtt.add(now - t0)
+                        self._rtt.add(now - outstanding[0])
                         self._last_io = now
                         self._count["acked"] += 1
                         if not self._dialect.drain_before_write:

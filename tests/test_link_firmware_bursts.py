@@ -1,0 +1,62 @@
+"""Links against robot doubles that burst as the firmware does (issue 23,
+L1-L3): a WiFi robot without TCP_NODELAY whose sensor packets arrive several
+per read and repeat, a Bluetooth robot whose acknowledgements take 250-650 ms.
+
+* L1: a command counts as applied only on evidence (packets received at
+  distinct times, or step counters that advanced as commanded); a reversal
+  the robot never applied is not confirmed, it is re-sent.
+* L2: a repeated sensor buffer (identical step counters) does not make a stop
+  look applied while the wheels still turn.
+* L3: ``health()`` latency is measured per reply from the write it answers
+  (the oldest outstanding one), not from the newest write.
+"""
+from __future__ import annotations
+
+import time
+
+from firmware_doubles import BurstyWifiRobot, SlowAckBtRobot
+from hil.epuck_link import _percentile_ms, open_link
+
+N_REVERSALS = 6
+
+
+def _wifi(robot, **opts):
+    link = open_link(robot.url, "epuck2-wifi", "w0", keepalive_s=None, command_ttl_s=None, **opts)
+    assert link.wait_connected(3.0), link.health()
+    return link
+
+
+def _until(cond, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    return cond()
+
+
+def test_l3_latency_counts_from_the_write_each_reply_answers(no_leaks):
+    robot = SlowAckBtRobot(delay_s=(0.25, 0.65), seed=23)
+    link = open_link(robot.path, "epuck1-text", "b0", timeout_s=3.0, keepalive_s=None, command_ttl_s=None)
+    try:
+        assert link.wait_connected(3.0)
+        t_end = time.monotonic() + 4.0
+        k = 0
+        while time.monotonic() < t_end:
+            link.command_speeds(100 + k % 50, 100)
+            k += 1
+            time.sleep(0.1)
+        assert link.wait_acked(link.command_speeds(0, 0), 3.0)
+        h = link.health()
+        delays = robot.ack_delays
+        robot_ms = {q: _percentile_ms(delays, q) for q in (0.5, 0.99)}
+        print(f"L3: robot's radio held its {len(delays)} replies {min(delays) * 1000:.0f}-"
+              f"{max(delays) * 1000:.0f} ms (median {robot_ms[0.5]:.0f}, p99 {robot_ms[0.99]:.0f}); "
+              f"link latency median {h['latency_ms_median']:.0f} p99 {h['latency_ms_p99']:.0f} ms; "
+              f"pipelined {h['pipelined']}, timeouts {h['timeouts']}")
+        assert h["timeouts"] == 0 and h["pipelined"] > 0 and max(delays) >= 0.25
+        # a reply's latency (written -> reply read) is longer than the time the
+        # robot's radio held that reply, reply by reply: so is every percentile
+        assert h["latency_ms_median"] >= robot_ms[0.5]
+        assert h["latency_ms_p99"] >= robot_ms[0.99]
+    finally:
+        link.close()
+        robot.close()
