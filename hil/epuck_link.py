@@ -37,9 +37,11 @@ Public API (what the trial runner uses)::
   sensor packets (tag and body in separate sends) until the connection
   closes.  The worker parses the stream continuously (never flushes), keeps
   the latest state with its arrival time (``latest_state()``), judges a
-  command applied when the step counters of two later packets move as the
-  command says (``confirm="state"``; ``"packet"`` = the first packet after
-  the write, for lockstep robots that answer each request once), re-sends a
+  command applied only on evidence bursts and repeated buffers cannot fake
+  (``confirm="state"``, :mod:`hil.link_evidence`: counters that advanced as
+  commanded, or stood still over packets received at distinct times;
+  ``"packet"`` = the first packet after the write, for lockstep robots that
+  answer each request once), re-sends a
   command not shown applied within ``confirm_timeout_s``, and marks the link
   lost when no packet came for ``timeout_s``.  Keep-alive repeats the speeds.
 
@@ -97,6 +99,7 @@ from typing import Callable, Iterable, Mapping, Protocol
 import serial
 
 from hil import epuck_codec as C
+from hil.link_evidence import AppliedEvidence
 from hil.link_hub import CALL, IDLE, READ, Hub, Task, deferred_wakes, run_here
 
 PROTOCOLS = ("epuck1-text", "epuck1-binary", "epuck2", "epuck2-wifi")
@@ -574,7 +577,6 @@ class EpuckLink:
         # stream state (e-puck2 WiFi): latest sensor packet and its arrival time
         self._latest: C.SensorPacket | None = None
         self._latest_t: float | None = None
-        self._prev_pkt: tuple[float, tuple[int, int]] | None = None
         self._pkt_times: collections.deque = collections.deque(maxlen=64)
         self._outstanding: dict | None = None
         self._last_write_t = time.monotonic()
@@ -992,29 +994,21 @@ class EpuckLink:
         if resend and o is not None:
             o["t_write"] = t0
             return
-        self._outstanding = dict(kind=kind, seq=seq, left=left, right=right, t_write=t0, t_first=t0)
+        self._outstanding = dict(kind=kind, seq=seq, left=left, right=right, t_write=t0, t_first=t0,
+                                 evidence=AppliedEvidence(left, right))
 
     def _stream_read(self, timeout_s: float):
         data = yield (READ, timeout_s)
         if not data:
             return
+        t_read = time.monotonic()              # every packet of one read: one receive time
         before = self._decoder.skipped_bytes
         for rep in self._decoder.feed(data):
             if isinstance(rep, C.SensorPacket):
-                self._on_packet(rep, time.monotonic())
+                self._on_packet(rep, t_read)
         self._count["skipped_bytes"] += self._decoder.skipped_bytes - before
 
-    @staticmethod
-    def _wheel_consistent(d: int, v: int, dt: float) -> bool:
-        if v == 0:
-            return abs(d) <= 1
-        if abs(v) * dt < 3:                   # too slow to show within one packet
-            return True
-        return d != 0 and (d > 0) == (v > 0)
-
     def _on_packet(self, pkt: C.SensorPacket, t: float) -> None:
-        prev = self._prev_pkt
-        self._prev_pkt = (t, pkt.steps)
         with self._cv:
             self._latest, self._latest_t = pkt, t
             self._pkt_times.append(t)
@@ -1024,17 +1018,10 @@ class EpuckLink:
             o = self._outstanding
             if o is None or t <= o["t_first"]:
                 return
-            if self.confirm == "state":
-                # two packets after the write: the step counters between them
-                # must move as the command says
-                if prev is None or prev[0] <= o["t_first"]:
-                    return
-                dt = t - prev[0]
-                dl = C.wrap_int16(pkt.steps[0] - prev[1][0])
-                dr = C.wrap_int16(pkt.steps[1] - prev[1][1])
-                if not (self._wheel_consistent(dl, o["left"], dt)
-                        and self._wheel_consistent(dr, o["right"], dt)):
-                    return
+            # "state": only evidence that bursts and repeated buffers cannot
+            # fake (hil.link_evidence); "packet": the first packet after the write
+            if self.confirm == "state" and not o["evidence"].add(t, pkt.steps):
+                return
             self._outstanding = None
             self._rtt.add(t - o["t_first"])
             self._count["acked"] += 1
@@ -1049,7 +1036,6 @@ class EpuckLink:
         if not (yield from self._open()):
             return False
         self._decoder = self._dialect.new_decoder()     # fresh port: fresh parser
-        self._prev_pkt = None
         self._outstanding = None
         self._stream_t0 = time.monotonic()
         with self._cv:

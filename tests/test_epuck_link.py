@@ -12,6 +12,7 @@ import pytest
 
 from hil import epuck_codec as C
 from hil.epuck_link import LinkGroup, check_url, open_link, open_loopback_link
+from hil.link_evidence import STILL_SPAN_S
 from sim_fallback.sercom_firmware import quantise_epuck1
 from sim_fallback.virtual_epuck import IdealWheels, ServerLoop, VirtualEpuck, serve_pty, serve_tcp
 
@@ -142,7 +143,10 @@ def test_commands_reach_the_robot(rigs, protocol, transport):
     assert is_stop(first)                                     # handshake is a stop
     h = rig.group["r0"].health()
     assert h["state"] == "connected" and h["acked"] >= 6 and h["timeouts"] == 0
-    assert h["latency_ms_median"] is not None and h["latency_ms_p99"] < 50
+    # WiFi: "latency" is until the stream shows the command applied; a stopped
+    # wheel is only shown still after STILL_SPAN_S of packets (issue 23, L2)
+    slack_ms = STILL_SPAN_S * 1000 + 100 if protocol == "epuck2-wifi" else 0
+    assert h["latency_ms_median"] is not None and h["latency_ms_p99"] < 50 + slack_ms
     assert h["battery_raw"] is None or h["battery_raw"] == 3400
 
 

@@ -33,6 +33,72 @@ def _until(cond, timeout_s: float) -> bool:
     return cond()
 
 
+def test_l1_a_reversal_the_robot_never_applied_is_not_confirmed(no_leaks):
+    robot = BurstyWifiRobot(period_s=0.01, burst=5)
+    link = _wifi(robot)
+    false_confirms = never_landed = 0
+    try:
+        speed = 300
+        for k in range(N_REVERSALS):
+            robot.deaf = False
+            assert link.wait_acked(link.command_speeds(speed, speed), 1.5), link.health()
+            robot.deaf = True                         # the reversal is lost on the radio
+            resent0 = link.health()["resent"]
+            if link.wait_acked(link.command_speeds(-speed, -speed), 0.6):
+                false_confirms += 1
+            else:
+                assert link.health()["resent"] > resent0      # not shown applied: re-sent
+            robot.deaf = False                        # the radio is back: a re-send lands
+            never_landed += not _until(lambda: robot.speeds == (-speed, -speed), 1.5)
+            speed = -speed
+        h = link.health()
+        print(f"L1: {false_confirms} of {N_REVERSALS} unapplied reversals confirmed, "
+              f"{never_landed} never re-sent; packets {h['packets']}, "
+              f"{sum(robot.sends) / max(1, len(robot.sends)):.0f} per send, resent {h['resent']}")
+        assert false_confirms == never_landed == 0
+    finally:
+        link.close()
+        robot.close()
+
+
+def test_l1_reversals_applied_in_bursts_are_confirmed(no_leaks):
+    robot = BurstyWifiRobot(period_s=0.01, burst=5, repeat=2)
+    link = _wifi(robot)
+    try:
+        speed = 300
+        for _ in range(N_REVERSALS):
+            assert link.wait_acked(link.command_speeds(speed, -speed), 1.5), link.health()
+            assert robot.speeds == (speed, -speed)
+            speed = -speed
+        assert link.wait_acked(link.command_speeds(15, 0), 1.5)      # too slow to show in a burst
+        assert link.stop(wait_ack=True, timeout_s=1.5)
+    finally:
+        link.close()
+        robot.close()
+    assert robot.speeds == (0, 0)
+
+
+def test_l2_a_repeated_buffer_does_not_confirm_a_stop_the_robot_never_applied(no_leaks):
+    robot = BurstyWifiRobot(period_s=0.01, burst=1, repeat=3)
+    link = _wifi(robot)
+    false_stops = never_landed = 0
+    try:
+        for _ in range(N_REVERSALS):
+            robot.deaf = False
+            assert link.wait_acked(link.command_speeds(300, 300), 1.5)
+            robot.deaf = True                         # the stop is lost: the wheels still turn
+            if link.stop(wait_ack=True, timeout_s=0.6):
+                false_stops += 1
+            robot.deaf = False
+            never_landed += not _until(lambda: robot.speeds == (0, 0), 1.5)   # re-sent until it landed
+        print(f"L2: {false_stops} of {N_REVERSALS} unapplied stops confirmed, {never_landed} never "
+              f"re-sent; resent {link.health()['resent']}")
+        assert false_stops == never_landed == 0
+    finally:
+        link.close()
+        robot.close()
+
+
 def test_l3_latency_counts_from_the_write_each_reply_answers(no_leaks):
     robot = SlowAckBtRobot(delay_s=(0.25, 0.65), seed=23)
     link = open_link(robot.path, "epuck1-text", "b0", timeout_s=3.0, keepalive_s=None, command_ttl_s=None)
