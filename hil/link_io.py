@@ -15,12 +15,25 @@ from __future__ import annotations
 
 import numpy as np
 
-from .epuck_link import LinkGroup, open_link, open_loopback_link
+import enum
 
-# CLI protocol name -> the virtual robot's firmware flavour
-FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2",
-            "epuck2-wifi": "epuck2-wifi"}
-LINKS = ("loopback", "pty", "tcp")
+from .epuck_link import LinkGroup, open_link, open_loopback_link
+from .link_dialects import EpuckProtocol
+from .link_state import ConfirmMode
+from .link_transport import LOOPBACK_URL
+
+
+class FallbackLink(str, enum.Enum):
+    """How a fallback trial reaches its virtual e-pucks."""
+    LOOPBACK = LOOPBACK_URL      # in-process, both codecs
+    PTY = "pty"                  # a pty, opened as /dev/rfcomm0 would be
+    TCP = "tcp"                  # socket:// on 127.0.0.1
+
+
+# protocol -> the virtual robot's firmware flavour
+FIRMWARE = {EpuckProtocol.TEXT: "epuck1", EpuckProtocol.BINARY: "epuck1",
+            EpuckProtocol.EPUCK2_BT: "epuck2", EpuckProtocol.EPUCK2_WIFI: "epuck2-wifi"}
+LINKS = tuple(k.value for k in FallbackLink)
 
 
 class LinkIO:
@@ -71,13 +84,14 @@ def open_fallback_links(plant, link: str, protocol: str, lockstep: bool = True,
         raise ValueError(f"link must be one of {LINKS}, got {link!r}")
     if protocol not in FIRMWARE:
         raise ValueError(f"protocol must be one of {sorted(FIRMWARE)}, got {protocol!r}")
-    if protocol == "epuck2-wifi" and link == "pty":
+    link, protocol = FallbackLink(link), EpuckProtocol(protocol)
+    if protocol is EpuckProtocol.EPUCK2_WIFI and link is FallbackLink.PTY:
         raise ValueError("epuck2-wifi is a TCP protocol: use --link tcp or loopback")
     names = names or [f"r{i}" for i in range(plant.n)]
     # Lockstep trials do not need wall-clock keep-alive polls (they would add
     # entries to the robots' command history at wall-clock times).
     # (nor the deadman: simulated time may pause between ticks).
-    opts = {"keepalive_s": None, "command_ttl_s": None, "confirm": "packet"} if lockstep else {}
+    opts = {"keepalive_s": None, "command_ttl_s": None, "confirm": ConfirmMode.PACKET} if lockstep else {}
     if timeout_s is None and lockstep:
         # In simulated time a slow answer must not become a lost robot (it
         # would change the results): wait up to 1 s for each acknowledgement.
@@ -85,7 +99,7 @@ def open_fallback_links(plant, link: str, protocol: str, lockstep: bool = True,
     if timeout_s is not None:
         opts["timeout_s"] = timeout_s
     robots, links, servers = [], [], []
-    loop = ServerLoop() if link != "loopback" else None
+    loop = ServerLoop() if link is not FallbackLink.LOOPBACK else None
     if loop is not None:
         servers.append(loop)
     try:
@@ -97,10 +111,10 @@ def open_fallback_links(plant, link: str, protocol: str, lockstep: bool = True,
             robot = VirtualEpuck(plant.wheel_port(i), protocol=FIRMWARE[protocol], name=nm,
                                  motor_quantisation=False, wifi_stream=not lockstep)
             robots.append(robot)
-            if link == "loopback":
+            if link is FallbackLink.LOOPBACK:
                 # in simulated time the exchange runs in the loop's thread
                 links.append(open_loopback_link(robot, protocol, nm, inline=lockstep, **opts))
-            elif link == "pty":
+            elif link is FallbackLink.PTY:
                 srv = serve_pty(robot, loop)
                 servers.insert(0, srv)
                 links.append(open_link(srv.path, protocol, nm, **opts))

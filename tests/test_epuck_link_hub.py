@@ -186,7 +186,7 @@ def test_a_crashing_conversation_stops_its_robot_and_spares_the_others(robots, c
 
     def broken(left, right):
         raise RuntimeError("a bug in the dialect")
-    bad._dialect.drive = broken
+    bad.dialect.drive = broken
     g.send_all({n: (150, 150) for n in g.links})
     deadline = time.monotonic() + 2.0
     while bad.state != "closed" and time.monotonic() < deadline:

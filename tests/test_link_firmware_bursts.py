@@ -15,7 +15,8 @@ from __future__ import annotations
 import time
 
 from firmware_doubles import BurstyWifiRobot, SlowAckBtRobot
-from hil.epuck_link import _percentile_ms, open_link
+from hil.epuck_link import open_link
+from hil.link_state import percentile_ms
 
 N_REVERSALS = 6
 
@@ -113,7 +114,7 @@ def test_l3_latency_counts_from_the_write_each_reply_answers(no_leaks):
         assert link.wait_acked(link.command_speeds(0, 0), 3.0)
         h = link.health()
         delays = robot.ack_delays
-        robot_ms = {q: _percentile_ms(delays, q) for q in (0.5, 0.99)}
+        robot_ms = {q: percentile_ms(delays, q) for q in (0.5, 0.99)}
         print(f"L3: robot's radio held its {len(delays)} replies {min(delays) * 1000:.0f}-"
               f"{max(delays) * 1000:.0f} ms (median {robot_ms[0.5]:.0f}, p99 {robot_ms[0.99]:.0f}); "
               f"link latency median {h['latency_ms_median']:.0f} p99 {h['latency_ms_p99']:.0f} ms; "
