@@ -17,6 +17,7 @@ from typing import Callable, Protocol
 
 import serial
 
+from hil.device_policy import check_port_at_open
 
 class LinkError(Exception):
     """A transport failed or the robot did not answer."""
@@ -123,7 +124,7 @@ class SerialTransport:
         self.url = url
         self.write_timeout_s = write_timeout_s
         try:
-            self._port = serial.serial_for_url(url, baudrate=baudrate, timeout=0,
+            self._port = serial.serial_for_url(check_port_at_open(url), baudrate=baudrate, timeout=0,
                                                write_timeout=write_timeout_s, **serial_kwargs)
         except (serial.SerialException, ValueError, OSError) as e:
             raise LinkError(f"cannot open {url!r}: {e}") from e
