@@ -1,124 +1,125 @@
 """The e-puck "advanced SerCom" main loop, byte by byte, as the firmware runs it.
 
-Read from GCtronic's public firmware (e-puck1 ``DemoGCtronic-complete/Asercom.c``,
-e-puck2 ``src/epuck1x/Asercom2.c``) and ``../shared/reference/epuck_protocol.md``,
-section "How the real firmware behaves".  What a PC client can notice:
+Written from GCtronic's public firmware (our own code; the citations say where
+each behaviour comes from):
 
-* **Binary commands act as their bytes arrive.**  A byte with the high bit
-  set opens a chain; each command runs as soon as its argument bytes are in
-  (``-D`` sets the speed then), reading commands fill the answer buffer, and
-  the buffer goes out at the closing 0x00.  Until that 0x00 every byte belongs
-  to the chain: text sent after a lost 0x00 is swallowed (ASCII bytes are
-  "silently ignored" opcodes).  A chain with no reading command gets no answer.
-* Binary reading commands and their answer sizes: ``-a`` 6, ``-A`` 12, ``-b`` 2,
-  ``-E`` 4, ``-g`` 6, ``-I`` 3 + image (40 x 40 RGB565 = 3200), ``-M`` 6,
-  ``-N`` 16, ``-O`` 16, ``-Q`` 4, ``-t`` 1, ``-u`` 6; ``-W`` takes 3 argument
-  bytes (I2C write) and answers nothing; e-puck2 adds 0xF7 (19 B), 0xF8 (103 B
-  answer), 0xF6 (12 B).
-* **Text lines are parsed with sscanf**: only the first letter selects the
-  command, ``D``, ``D,100``, ``D,1,2,3`` are all accepted, missing values read
-  as 0, numbers are 16-bit ``int`` (they wrap).  ``E`` echoes the raw ``D``
-  values, unclamped.  ``V`` answers two lines.  ``L,n,v`` with n > 7 sets all
-  ring LEDs.  After leading CR/LF the next byte starts a text line whatever
-  it is.
-* **Speed quantisation (e-puck1)**: the motor timer runs at
-  10000 / floor(10000 / v) steps/s (800 commanded runs at 833).
-* **0xF7 settings bit 2** sets the step counters to the given values; the
-  speeds are left as they are.
+* e-puck1: ``e-puck-library`` ``program/DemoGCtronic-complete/Asercom.c``
+  @4b2b492 (cited ``Asercom.c:LINE``), with ``library/motor_led/
+  advance_one_timer/e_led.c`` and ``e_motors.c``;
+* e-puck2: ``e-puck2_main-processor`` ``src/epuck1x/Asercom2.c`` (the newest
+  stored version, with opcodes 0xEF-0xF8 and binary ``-Y``; cited by its
+  ``case`` label) and its ``epuck1x`` wrapper ``e_motors.c`` @26ac90e.
+
+What a PC client can notice, and this module reproduces:
+
+* **One static variable per sscanf target.**  ``D``, ``P``, ``L``, ``B``/``F``
+  (one shared ``LED_action``), ``T``, ``W``, ``Y``, ``J`` parse with
+  ``sscanf``; a value that is missing or does not parse leaves the variable
+  as it was (Asercom.c:58, 644, 662, 680, 842, 926), so ``D,500,-400`` then ``D`` keeps
+  (500, -400) and ``B,1`` then ``F`` turns the front LED on.  ``E`` prints
+  those variables: after ``S`` (which stops the motors but not the variables,
+  Asercom.c:951-954) it still prints the old speeds.  ``int`` is 16 bits on
+  the e-puck1's dsPIC (values wrap) and 32 bits on the e-puck2's STM32.
+* **Binary chains act as their bytes arrive** and the answer buffer goes out at
+  the closing 0x00 (Asercom.c:257-592); e-puck1 ``-U`` sends its 600-byte
+  microphone buffer at once, before the chain's answer (Asercom.c:523-531).
+* **LED latches are one bit**: ``e_set_led(n > 7, v)`` writes ``v`` into all
+  eight (``L,8,2`` turns them off), ``v > 1`` toggles one LED (e_led.c).
+* **e-puck2**: ``R`` is commented out (no reply, nothing reset); ``P`` and 0xF7
+  settings bit 2 call ``e_set_steps_*``, which the epuck1x wrapper leaves
+  empty (e_motors.c): the counters do not change, but ``E`` echoes the values.
 """
 from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass
 
 from hil import epuck_codec as C
 
-VERSION_LINES = (b"v,Version 1.2.2 August 2008 GCtronic\r\n", b"HW version: 1FFF\r\n")
-IMAGE_MODE, IMAGE_W, IMAGE_H, IMAGE_ZOOM = 1, 40, 40, 8       # RGB565, 40 x 40
-IMAGE_SIZE = IMAGE_W * IMAGE_H * 2
+# ------------------------------------------------------------------ constants
+BANNER = C.BANNER                                   # Asercom.c:117-119
+VERSION = {False: b"v,Version 1.2.2 August 2008 GCtronic\r\n",   # Asercom.c:1013
+           True: b"v,Version 2.0 January 2018 GCtronic\r\n"}     # Asercom2.c case 'V'
+HW_VERSION = {False: 0x1FFF, True: 0xFFFF}          # EEPROM word; e-puck2's ReadEE wrapper reads nothing
+RGB_565_MODE, GREY_SCALE_MODE = 1, 0
+BUFFER_SIZE = 48 * 36 * 2                           # memory.h: DEFAULT_WIDTH * DEFAULT_HEIGHT * 2
+TEXT_LINE_MAX = BUFFER_SIZE
+REBOOT_S = 0.3       # e-puck1 R: reset, bootloader wait, e_acc_calibr(), banner (UNVERIFIED duration)
+CALIBRATE_S = {False: 0.35, True: 0.85}   # K: busy loops (+ 400 + 100 ms sleeps on the e-puck2)
+# the I2C devices a scan finds (register 0 read as a signed char >= 0): e-puck1.3 LSM330
+# accelerometer 0x3C and gyro 0xD4; e-puck2 ToF 0x52 and IMU 0xD0 (plausible values)
+I2C_DEVICES = {False: {0x3C: {0: 0}, 0xD4: {0: 0}}, True: {0x52: {0: 0}, 0xD0: {0: 0}}}
+BATTERY_EMPTY_RAW, BATTERY_FULL_RAW = 2600, 3400
 
-
-@dataclass(frozen=True)
-class Other:
-    """A command the codec has no type for (kept in the robot's history)."""
-
-    what: str
-    args: bytes = b""
+HELP_EPUCK = (   # Asercom.c:709-751 (Bluetooth, e-puck 1.3); Asercom2.c case 'H' (use_bt)
+    ('"A"', "Accelerometer"), ('"B,#"', "Body led 0=off 1=on 2=inverse"), ('"b"', "Battery value"),
+    ('"C"', "Selector position"), ('"D,#,#"', "Set motor speed left,right"),
+    ('"E"', "Get motor speed left,right"), ('"F,#"', "Front led 0=off 1=on 2=inverse"),
+    ('"G"', "IR receiver"), ('"g"', "Gyro"), ('"H"', "Help"), ('"I"', "Get camera parameter"),
+    ('"J,#,#,#,#,#,#"', "Set camera parameter mode,width,heigth,zoom(1,4 or 8),x1,y1"),
+    ('"K"', "Calibrate proximity sensors"), ('"L,#,#"', "Led number,0=off 1=on 2=inverse"),
+    ('"M"', "Floor sensors"), ('"N"', "Proximity"), ('"O"', "Light sensors"),
+    ('"P,#,#"', "Set motor position left,right"), ('"Q"', "Get motor position left,right"),
+    ('"R"', "Reset e-puck"), ('"S"', "Stop e-puck and turn off leds"),
+    ('"T,#"', "Play sound 1-5 else stop sound"), ('"t"', "Temperature"),
+    ('"U"', "Get microphone amplitude"), ('"V"', "Version of SerCom"),
+    ('"W"', "Write I2C (mod,reg,val)"), ('"Y"', "Read I2C val=(mod,reg)"))
+HELP_TEXT = b"\n" + b"".join(f"{k:<18}{v}\r\n".encode() for k, v in HELP_EPUCK)
 
 
 def _neg(letter: str) -> int:
     return (0x100 - ord(letter)) & 0xFF
 
 
-# opcode -> (letter, argument bytes); reading commands are answered by _answer()
-_OPS = {_neg(c): (c, n) for c, n in (("D", 4), ("P", 4), ("L", 2), ("W", 3), ("w", 35),
-                                      ("a", 0), ("A", 0), ("b", 0), ("E", 0), ("g", 0),
-                                      ("I", 0), ("M", 0), ("N", 0), ("O", 0), ("Q", 0),
-                                      ("t", 0), ("u", 0))}
-_EPUCK2_OPS = {C.OP_SET_ACTUATORS: ("F7", C.Actuators.SIZE), C.OP_GET_SENSORS: ("F8", 0),
-               C.OP_SET_RGB: ("F6", 12)}
-_I16x2 = struct.Struct("<hh")
+def wrap(v: int, bits: int) -> int:
+    m = 1 << bits
+    v &= m - 1
+    return v - m if v >= m >> 1 else v
 
 
 def quantise_epuck1(v: float) -> float:
-    """The speed an e-puck1's stepper timer really runs at for command ``v``."""
+    """The speed an e-puck1's stepper timer really runs at for command ``v``
+    (e_motors.c: agenda cycle ``10000 / v`` in integer 0.1 ms ticks)."""
     v = int(v)
     if v == 0:
         return 0.0
     return math.copysign(10000.0 / math.floor(10000.0 / abs(v)), v)
 
 
-def scan_ints(line: bytes, n: int) -> list[int]:
-    """``sscanf(line, "X,%d,%d...")`` as the firmware does it: stop at the first
-    mismatch, missing values are 0, values are 16-bit ints."""
-    out: list[int] = []
+def sscanf_ints(line: bytes, n: int, current: list[int], bits: int = 16) -> list[int]:
+    """``sscanf(line, "X,%d,%d...", ...)``: values assigned up to the first
+    mismatch; the rest keep ``current`` (the firmware's static variables)."""
+    out = list(current)
     i, size = 1, len(line)
-    while len(out) < n:
-        if i >= size or line[i] != 0x2C:           # literal ','
+    for k in range(n):
+        if i >= size or line[i] != 0x2C:            # literal ','
             break
         i += 1
         while i < size and line[i] in b" \t\r\n\v\f":
             i += 1
-        j = i
-        if j < size and line[j] in b"+-":
-            j += 1
-        k = j
-        while k < size and 0x30 <= line[k] <= 0x39:
-            k += 1
-        if k == j:
+        j = i + 1 if i < size and line[i] in b"+-" else i
+        e = j
+        while e < size and 0x30 <= line[e] <= 0x39:
+            e += 1
+        if e == j:
             break
-        out.append(C.wrap_int16(int(line[i:k])))
-        i = k
-    return out + [0] * (n - len(out))
+        out[k] = wrap(int(line[i:e]), bits)
+        i = e
+    return out
 
 
-def _set_body_led(r, v: int) -> None:
-    r.body_led = r._led(r.body_led, v)
-
-
-def _set_front_led(r, v: int) -> None:
-    r.front_led = r._led(r.front_led, v)
-
-
-# command letter -> (history record, what it does to the robot); D and P are also binary
-_SETTERS = {"D": (C.SetSpeed, lambda r, left, right: r._set_speeds(left, right)),
-            "P": (C.SetSteps, lambda r, left, right: r._set_counters(left, right)),
-            "L": (C.SetLed, lambda r, n, v: r._ring_led(n, v)),
-            "B": (C.SetBodyLed, _set_body_led),
-            "F": (C.SetFrontLed, _set_front_led)}
-# text setters: how many %d the firmware's sscanf reads, the acknowledgement line
-_TEXT_SETTERS = {"D": (2, b"d\r\n"), "P": (2, b"p\r\n"), "L": (2, b"l\r\n"),
-                 "B": (1, b"b\r\n"), "F": (1, b"f\r\n")}
-# text readers: history record, the answer
-_TEXT_READERS = {
-    "E": (C.GetSpeed, lambda r: f"e,{r.raw_speeds[0]},{r.raw_speeds[1]}\r\n".encode()),  # raw, unclamped
-    "Q": (C.GetSteps, lambda r: C.encode_text_reply(C.Steps(*r.step_counters()))),
-    "N": (C.GetProximity, lambda r: C.encode_text_reply(C.Proximity(tuple(r.proximity)))),
-    "O": (C.GetAmbient, lambda r: C.encode_text_reply(C.Ambient(tuple(r.ambient)))),
-    "b": (C.GetBattery, lambda r: C.encode_text_reply(C.Battery(int(r.battery_raw)))),
-    "V": (C.GetVersion, lambda r: b"".join(VERSION_LINES)),
-}
+# binary opcodes: letter -> argument bytes (Asercom.c:260-569; Asercom2.c switch ((int8_t)-c))
+_E1_OPS = {"a": 0, "A": 0, "b": 0, "D": 4, "E": 0, "g": 0, "I": 0, "L": 2, "M": 0, "N": 0,
+           "O": 0, "P": 4, "Q": 0, "t": 0, "u": 0, "U": 0, "W": 3, "w": 35}
+_E2_OPS = dict(_E1_OPS, Y=2)
+_E2_EXTRA = {0xF8: ("F8", 0), 0xF7: ("F7", C.Actuators.SIZE), 0xF6: ("F6", 12), 0xF5: ("F5", 0),
+             0xF4: ("F4", 0), 0xF3: ("F3", 0), 0xF2: ("F2", 0), 0xF1: ("F1", 1), 0xF0: ("F0", 1),
+             0xEF: ("EF", 1), 0xEE: ("EE", 0)}
+# fixed-size binary answers of sensors the twin does not model (zeros)
+_ZERO_ANSWERS = {False: {"a": 6, "A": 12, "g": 6, "t": 1, "u": 6, "M": 10},
+                 True: {"a": 6, "A": 12, "g": 6, "t": 1, "u": 6, "M": 8, "F5": 1, "F4": 8,
+                        "F3": 2, "F2": 1, "F1": 1, "F0": 1, "EF": 1}}
+_MIC_BUFFER = 600                                 # Asercom.c:526: e_send_uart1_char(ptr, 600)
 
 
 class SercomFirmware:
@@ -126,9 +127,22 @@ class SercomFirmware:
 
     def __init__(self, robot, epuck2: bool) -> None:
         self.robot = robot
-        self.ops = dict(_OPS)
+        self.epuck2 = bool(epuck2)
+        self.bits = 32 if epuck2 else 16              # sizeof(int) on the STM32 / dsPIC
+        self.ops = {_neg(k): (k, n) for k, n in (_E2_OPS if epuck2 else _E1_OPS).items()}
         if epuck2:
-            self.ops.update(_EPUCK2_OPS)
+            self.ops.update(_E2_EXTRA)
+        # the static variables of run_asercom() (Asercom.c:57-62)
+        self.speed = [0, 0]                 # speedl, speedr
+        self.position = [0, 0]              # positionl, positionr
+        self.led = [0, 0]                   # LED_nbr, LED_action (B and F share LED_action)
+        self.sound = 0
+        self.i2c = [0, 0, 0]                # mod, reg, val
+        self.cam = [RGB_565_MODE, 40, 40, 8, -1, -1]   # mode, width, height, zoom, x1, y1
+        self.cam_size = 40 * 40 * 2
+        self.bus = {a: dict(regs) for a, regs in I2C_DEVICES[self.epuck2].items()}
+        self.pause: tuple[float, bytes] | None = None  # (seconds busy, what it prints after)
+        self.held = bytearray()                         # input that waits while busy
         self.reset()
 
     def reset(self) -> None:
@@ -142,147 +156,382 @@ class SercomFirmware:
     def in_chain(self) -> bool:
         return self._mode in ("chain", "args")
 
+    # ------------------------------------------------------------ the loop
     def feed(self, data: bytes) -> bytes:
-        """Run the loop on ``data``; return what the robot sends back."""
+        """Run the loop on ``data``; return what the robot sends back now.  A
+        command that keeps the firmware busy (``K``) sets :attr:`pause`; the
+        rest of ``data`` waits in :attr:`held`."""
         out = bytearray()
-        for b in data:
-            m = self._mode
-            if m == "args":
-                self._args.append(b)
-                if len(self._args) == self._op[1]:
-                    self._binary(self._op[0], bytes(self._args))
-                    self._mode = "chain"
-                continue
-            if m == "chain":
-                if b == 0:
-                    out += self._answer
-                    self._answer = bytearray()
-                    self._mode = "top"
-                else:
-                    self._opcode(b)
-                continue
-            if m == "text":
-                if b in (0x0D, 0x0A):
-                    line, self._line = bytes(self._line), bytearray()
-                    self._mode = "top"
-                    out += self._text(line)
-                else:
-                    self._line.append(b)
-                    if len(self._line) > C.TEXT_LINE_MAX:   # the firmware's buffer is 3300 B
-                        self._line.clear()
-                continue
-            if m == "skip_crlf":
-                if b in (0x0D, 0x0A):
-                    continue
-                self._line = bytearray([b])
-                self._mode = "text"
-                continue
-            # top level
-            if b >= 0x80:
-                self._answer = bytearray()
-                self._opcode(b)
-                if self._mode == "top":
-                    self._mode = "chain"
-            elif b == 0:
-                continue
-            elif b in (0x0D, 0x0A):
-                self._mode = "skip_crlf"
-            else:
-                self._line = bytearray([b])
-                self._mode = "text"
+        data = bytes(data)
+        for k, b in enumerate(data):
+            if self.pause is not None or self.robot.rebooting:
+                if self.pause is not None:
+                    self.held += data[k:]
+                break
+            out += self._byte(b)
         return bytes(out)
 
-    # --------------------------------------------------------------- binary
-    def _opcode(self, b: int) -> None:
-        op = self.ops.get(b)
-        if op is None:                # ASCII inside a chain, unknown opcodes: ignored
+    def _byte(self, b: int) -> bytes:
+        m = self._mode
+        if m == "args":
+            self._args.append(b)
+            if len(self._args) == self._op[1]:
+                self._mode = "chain"
+                return self._binary(self._op[0], bytes(self._args))
+            return b""
+        if m == "chain":
+            if b == 0:                                 # } while (c); then send the answer
+                out, self._answer = bytes(self._answer), bytearray()
+                self._mode = "top"
+                return out
+            return self._opcode(b)
+        if m == "text":
+            if b in (0x0D, 0x0A):                      # the line ends at CR or LF
+                line, self._line = bytes(self._line), bytearray()
+                self._mode = "top"
+                return self._text(line)
+            self._line.append(b)
+            if len(self._line) > TEXT_LINE_MAX:
+                self._line.clear()
+            return b""
+        if m == "skip_crlf":                           # Asercom.c:594-600: any next byte
+            if b not in (0x0D, 0x0A):
+                self._line = bytearray([b])
+                self._mode = "text"
+            return b""
+        if b >= 0x80:                                  # if (c < 0): binary mode
+            self._answer = bytearray()
             self._mode = "chain"
-            return
+            return self._opcode(b)
+        if b in (0x0D, 0x0A):
+            self._mode = "skip_crlf"
+        elif b != 0:
+            self._line = bytearray([b])
+            self._mode = "text"
+        return b""
+
+    # -------------------------------------------------------------- binary
+    def _opcode(self, b: int) -> bytes:
+        op = self.ops.get(b)
+        if op is None:                                 # default: silently ignored
+            return b""
         if op[1]:
             self._op, self._args, self._mode = op, bytearray(), "args"
-        else:
-            self._mode = "chain"
-            self._binary(op[0], b"")
+            return b""
+        return self._binary(op[0], b"")
 
-    def _binary(self, what: str, args: bytes) -> None:
+    def _arg16(self, args: bytes, k: int) -> int:
+        # (unsigned char) c1 + ((unsigned int) c2 << 8): int16 on the dsPIC, 0..65535 on the STM32
+        v = args[2 * k] | args[2 * k + 1] << 8
+        return v if self.epuck2 else wrap(v, 16)
+
+    def _binary(self, what: str, args: bytes) -> bytes:
+        """One binary command; returns bytes sent at once (only e-puck1 ``-U``)."""
         r, a = self.robot, self._answer
-        if what in ("D", "P"):                   # the same setters as the text commands
-            record, apply = _SETTERS[what]
-            values = _I16x2.unpack(args)
-            r._log(record(*values))
-            apply(r, *values)
-        elif what == "L":
-            r._log(C.SetLed(args[0], args[1]))
-            if args[0] == 8:
-                r.body_led = r._led(r.body_led, args[1])
-            elif args[0] == 9:
-                r.front_led = r._led(r.front_led, args[1])
-            else:
-                r._ring_led(args[0], args[1])
-        elif what == "F7":
-            acts = C.Actuators.decode(args)
-            r._log(C.SetActuators(acts))
-            r._actuators(acts)
-        elif what == "F6":
-            r._log(C.SetRgb(tuple(args)))
-            r.rgb = tuple(args)
-        elif what == "F8":
-            r._log(C.GetSensors())
-            a += r.sensor_packet().encode()
-        elif what == "E":
-            r._log(C.GetSpeed())
-            a += _I16x2.pack(*(C.wrap_int16(v) for v in r.raw_speeds))
-        elif what == "Q":
-            r._log(C.GetSteps())
-            a += _I16x2.pack(*r.step_counters())
-        elif what == "N":
-            r._log(C.GetProximity())
-            a += struct.pack("<8H", *[int(v) & 0xFFFF for v in r.proximity])
-        elif what == "O":
-            r._log(Other("O"))
-            a += struct.pack("<8H", *[int(v) & 0xFFFF for v in r.ambient])
-        elif what == "b":
-            r._log(C.GetBattery())
-            a += struct.pack("<H", int(r.battery_raw) & 0xFFFF)
-        elif what == "I":
-            r._log(Other("I"))
-            a += bytes([IMAGE_MODE, IMAGE_W, IMAGE_H]) + bytes(IMAGE_SIZE)
-        else:                          # a A g M t u (sensor readings the twin does not model), W w
-            r._log(Other(what, args))
-            a += bytes({"a": 6, "A": 12, "g": 6, "M": 6, "t": 1, "u": 6}.get(what, 0))
+        handler = _BINARY.get(what)
+        if handler is not None:
+            return handler(self, r, a, args) or b""
+        n = _ZERO_ANSWERS[self.epuck2].get(what)
+        r._log(_Other(what, args))
+        if n is not None:
+            a += bytes(n)
+        return b""
+
+    def _b_speed(self, r, a, args):                    # Asercom.c:339-358
+        self.speed = [self._arg16(args, 0), self._arg16(args, 1)]
+        r._log(C.SetSpeed(*(wrap(v, 16) for v in self.speed)))
+        r._motors(*self.speed)
+
+    def _b_steps(self, r, a, args):                    # Asercom.c:473-492
+        self.position = [self._arg16(args, 0), self._arg16(args, 1)]
+        r._log(C.SetSteps(*(wrap(v, 16) for v in self.position)))
+        self._set_steps(r, *self.position)
+
+    def _set_steps(self, r, left, right):
+        if not self.epuck2:                            # e-puck2 e_set_steps_*: empty (e_motors.c)
+            r._set_counters(wrap(left, 16), wrap(right, 16))
+
+    def _b_led(self, r, a, args):                      # Asercom.c:395-418 (c1, c2 are chars)
+        n, v = wrap(args[0], 8), wrap(args[1], 8)
+        r._log(C.SetLed(args[0], args[1]))
+        if n == 8:
+            r.body_led = _set1(r.body_led, v)
+        elif n == 9:
+            r.front_led = _set1(r.front_led, v)
+        else:
+            r.e_set_led(n, v)
+
+    def _b_get_speed(self, r, a, args):                # Asercom.c:359-364
+        r._log(C.GetSpeed())
+        a += b"".join(struct.pack("<H", v & 0xFFFF) for v in self.speed)
+
+    def _b_get_steps(self, r, a, args):
+        r._log(C.GetSteps())
+        a += struct.pack("<hh", *r.step_counters())
+
+    def _b_prox(self, r, a, args):
+        r._log(C.GetProximity())
+        a += struct.pack("<8H", *[int(v) & 0xFFFF for v in r.proximity])
+
+    def _b_ambient(self, r, a, args):
+        r._log(C.GetAmbient())
+        a += struct.pack("<8H", *[int(v) & 0xFFFF for v in r.ambient])
+
+    def _b_battery(self, r, a, args):                  # Asercom.c:327-337 (e-puck 1.3: raw)
+        r._log(C.GetBattery())
+        a += struct.pack("<H", int(r.battery_raw) & 0xFFFF)
+
+    def _b_image(self, r, a, args):                    # Asercom.c:385-394
+        r._log(_Other("I"))
+        mode, w, h = self.cam[:3]
+        a += bytes([mode & 0xFF, w & 0xFF, h & 0xFF]) + bytes(self.cam_size)
+
+    def _b_mic_buffer(self, r, a, args):               # Asercom.c:523-531 / Asercom2.c: commented out
+        r._log(_Other("U"))
+        if self.epuck2:
+            return b""
+        a.append(0)                                    # e_last_mic_scan_id
+        return bytes(_MIC_BUFFER)                      # sent at once, before the answer
+
+    def _b_i2c_write(self, r, a, args):                # Asercom.c:533-542
+        r._log(_Other("W", args))
+        self.i2c = [args[0], args[1], args[2]]
+        self._i2c_write(*args)
+
+    def _b_i2c_read(self, r, a, args):                 # Asercom2.c case 'Y' (binary)
+        r._log(_Other("Y", args))
+        self.i2c[:2] = [args[0], args[1]]
+        a.append(self._i2c_read(args[0], args[1]) & 0xFF)
+
+    def _b_rgb_panel(self, r, a, args):                # Asercom.c:543-567: 35 bytes to I2C 176
+        r._log(_Other("w", args))
+
+    def _b_actuators(self, r, a, args):                # Asercom2.c case 0x9 (0xF7)
+        acts = C.Actuators.decode(args)
+        r._log(C.SetActuators(acts))
+        self.speed = [args[1] | args[2] << 8, args[3] | args[4] << 8]   # unsigned on the STM32
+        if acts.settings & 0x04:
+            self._set_steps(r, *self.speed)
+        else:
+            r._motors(*self.speed)
+        r.actuator_leds(acts.leds)
+        r.rgb = tuple(acts.rgb)
+
+    def _b_rgb(self, r, a, args):                      # Asercom2.c case 0xA (0xF6)
+        r._log(C.SetRgb(tuple(args)))
+        r.rgb = tuple(args)
+
+    def _b_sensors(self, r, a, args):                  # Asercom2.c case 0x8 (0xF8): 103 bytes
+        r._log(C.GetSensors())
+        a += r.sensor_packet().encode()
+
+    def _b_compact(self, r, a, args):                  # Asercom2.c case 0x12 (0xEE): 53 bytes
+        r._log(_Other("EE"))
+        left, right = r.step_counters()
+        a += (bytes(10) + struct.pack("<8H", *[int(v) & 0xFFFF for v in r.proximity]) + bytes(10)
+              + struct.pack("<hhH", left, right, int(r.battery_raw) & 0xFFFF)
+              + bytes([0, 0, r.selector & 0xFF]) + bytes(8))
+
+    # ------------------------------------------------------------------ I2C
+    def _i2c_read(self, mod: int, reg: int) -> int:
+        regs = self.bus.get(mod & 0xFF)
+        return -1 if regs is None else wrap(regs.get(reg & 0xFF, 0), 8)
+
+    def _i2c_write(self, mod: int, reg: int, val: int) -> None:
+        regs = self.bus.get(mod & 0xFF)
+        if regs is not None:
+            regs[reg & 0xFF] = val & 0xFF
 
     # ----------------------------------------------------------------- text
     def _text(self, line: bytes) -> bytes:
         r = self.robot
         letter = line[:1].decode("latin-1")
-        if letter not in ("b", "g"):
-            letter = letter.upper()
-        if letter in _TEXT_SETTERS:
-            n, ack = _TEXT_SETTERS[letter]
-            record, apply = _SETTERS[letter]
-            values = scan_ints(line, n)
-            r._log(record(*values))
-            apply(r, *values)
-            return ack
-        if letter in _TEXT_READERS:
-            record, reply = _TEXT_READERS[letter]
-            r._log(record())
-            return reply(r)
-        if letter == "S":
-            r._log(C.Stop())
-            r._set_speeds(0, 0)
-            r._ring_led(8, 0)
-            return b"s\r\n"
-        if letter == "R":
-            r._log(C.Reset())
-            r._reboot()
-            return b"r\r\n" + C.BANNER
-        fixed = {"A": b"a,0,0,0\r\n", "C": f"c,{r.selector}\r\n".encode(), "g": b"g,0,0,0\r\n",
-                 "I": f"i,{IMAGE_MODE},{IMAGE_W},{IMAGE_H},{IMAGE_ZOOM},{IMAGE_SIZE}\r\n".encode(),
-                 "M": b"m,0,0,0\r\n", "T": b"t\r\n", "t": b"t,0\r\n", "U": b"u,0,0,0\r\n",
-                 "W": b"w\r\n"}
-        if letter in fixed:
-            r._log(Other(letter, line))
-            return fixed[letter]
-        r._log(C.UnknownCommand(line))
-        return C.NOT_FOUND_LINE
+        if letter not in ("b", "g"):                   # Asercom.c:611-613
+            letter = letter.upper() if letter.isascii() else letter
+        handler = _TEXT.get(letter)
+        if handler is None:
+            r._log(C.UnknownCommand(line))
+            return C.NOT_FOUND_LINE                    # Asercom.c:1063-1069
+        return handler(self, r, line)
+
+    def _scan(self, line, n, current):
+        return sscanf_ints(line, n, current, self.bits)
+
+    def _t_speed(self, r, line):                       # Asercom.c:661-670
+        self.speed = self._scan(line, 2, self.speed)
+        r._log(C.SetSpeed(*(wrap(v, 16) for v in self.speed)))
+        r._motors(*self.speed)
+        return b"d\r\n"
+
+    def _t_get_speed(self, r, line):                   # Asercom.c:671-678
+        r._log(C.GetSpeed())
+        return f"e,{self.speed[0]},{self.speed[1]}\r\n".encode()
+
+    def _t_steps(self, r, line):                       # Asercom.c:925-934
+        self.position = self._scan(line, 2, self.position)
+        r._log(C.SetSteps(*(wrap(v, 16) for v in self.position)))
+        self._set_steps(r, *self.position)
+        return b"p\r\n"
+
+    def _t_get_steps(self, r, line):
+        r._log(C.GetSteps())
+        return C.encode_text_reply(C.Steps(*r.step_counters()))
+
+    def _t_led(self, r, line):                         # Asercom.c:841-849
+        self.led = self._scan(line, 2, self.led)
+        r._log(C.SetLed(*self.led))
+        r.e_set_led(*self.led)
+        return b"l\r\n"
+
+    def _t_body(self, r, line):                        # Asercom.c:643-651: LED_action
+        self.led[1] = self._scan(line, 1, self.led[1:])[0]
+        r._log(C.SetBodyLed(self.led[1]))
+        r.body_led = _set1(r.body_led, self.led[1])
+        return b"b\r\n"
+
+    def _t_front(self, r, line):                       # Asercom.c:679-687: the same LED_action
+        self.led[1] = self._scan(line, 1, self.led[1:])[0]
+        r._log(C.SetFrontLed(self.led[1]))
+        r.front_led = _set1(r.front_led, self.led[1])
+        return b"f\r\n"
+
+    def _t_stop(self, r, line):                        # Asercom.c:951-960: speedl/speedr kept
+        r._log(C.Stop())
+        r._motors(0, 0)
+        r.e_set_led(8, 0)
+        return b"s\r\n"
+
+    def _t_reset(self, r, line):                       # Asercom.c:943-950; Asercom2.c: commented out
+        r._log(C.Reset())
+        if self.epuck2:
+            return b""
+        r.begin_reboot()
+        return b"r\r\n"
+
+    def _t_battery(self, r, line):                     # Asercom.c:631-642 (e-puck 1.3)
+        r._log(C.GetBattery())
+        raw = int(r.battery_raw)
+        pct = round(100 * (raw - BATTERY_EMPTY_RAW) / (BATTERY_FULL_RAW - BATTERY_EMPTY_RAW))
+        return f"b,{raw} ({max(0, min(100, pct))}%)\r\n".encode()
+
+    def _t_version(self, r, line):                     # Asercom.c:1011-1023
+        r._log(C.GetVersion())
+        return VERSION[self.epuck2] + f"HW version: {HW_VERSION[self.epuck2]:X}\r\n".encode()
+
+    def _t_prox(self, r, line):
+        r._log(C.GetProximity())
+        return C.encode_text_reply(C.Proximity(tuple(r.proximity)))
+
+    def _t_ambient(self, r, line):
+        r._log(C.GetAmbient())
+        return C.encode_text_reply(C.Ambient(tuple(r.ambient)))
+
+    def _t_fixed(self, r, line):
+        letter = line[:1].decode("latin-1")
+        letter = letter if letter in ("b", "g") else letter.upper()
+        r._log(_Other(letter, line))
+        return _FIXED[letter](self, r)
+
+    def _t_sound(self, r, line):                       # Asercom.c:961-988
+        self.sound = self._scan(line, 1, [self.sound])[0]
+        r._log(_Other("T", line))
+        return b"t\r\n"
+
+    def _t_camera(self, r, line):                      # Asercom.c:796-822
+        r._log(_Other("J", line))
+        cam = self._scan(line, 6, self.cam[:4] + [-1, -1])
+        mode, w, h = cam[:3]
+        size = w * h if mode == GREY_SCALE_MODE else w * h * 2
+        limit = BUFFER_SIZE - 3 if self.epuck2 else BUFFER_SIZE     # Asercom2.c: IMAGE_MAX_SIZE
+        if size > limit:
+            cam[:3], size = [RGB_565_MODE, 40, 40], 40 * 40 * 2
+        self.cam, self.cam_size = cam, size
+        return b"j\r\n"
+
+    def _t_calibrate(self, r, line):                   # Asercom.c:823-840: two lines, busy between
+        r._log(_Other("K", line))
+        r.e_set_led(8, 1)
+        self.pause = (CALIBRATE_S[self.epuck2], b"k, Calibration finished\r\n")
+        return b"k, Starting calibration - Remove any object in sensors range\r\n"
+
+    def calibrated(self) -> None:
+        self.robot.e_set_led(8, 0)                     # e_led_clear()
+
+    def _t_i2c_write(self, r, line):                   # Asercom.c:1024-1032
+        self.i2c = self._scan(line, 3, self.i2c)
+        r._log(_Other("W", line))
+        self._i2c_write(*self.i2c)
+        return b"w\r\n"
+
+    def _t_i2c_read(self, r, line):                    # Asercom.c:1033-1049
+        self.i2c[:2] = self._scan(line, 2, self.i2c[:2])
+        r._log(_Other("Y", line))
+        mod, reg = self.i2c[:2]
+        self.i2c[2] = self._i2c_read(mod, reg)
+        return f"y,{mod},{reg}\r\ny,{self.i2c[2]}\r\n".encode()
+
+    def _t_i2c_scan(self, r, line):                    # Asercom.c:1050-1062
+        r._log(_Other("Z", line))
+        out = []
+        for j in range(2, 255, 2):
+            val = self._i2c_read(j, 0)
+            if val >= 0:
+                out.append(f"{j}: {val}\r\n")
+        return "".join(out).encode()
+
+
+def _set1(current: bool, value: int) -> bool:
+    """e_set_body_led / e_set_front_led (e_led.c): ``unsigned value > 1`` toggles."""
+    return (not current) if (value & 0xFFFF) > 1 else bool(value)
+
+
+class _Other:
+    """A command the codec has no type for (kept in the robot's history)."""
+
+    __slots__ = ("what", "args")
+
+    def __init__(self, what: str, args: bytes = b"") -> None:
+        self.what, self.args = what, bytes(args)
+
+    def __eq__(self, other):
+        return isinstance(other, _Other) and (self.what, self.args) == (other.what, other.args)
+
+    def __repr__(self) -> str:
+        return f"Other({self.what!r}, {self.args!r})"
+
+
+Other = _Other
+
+
+# text answers of sensors the twin does not model: plausible zeros, the firmware's format
+_FIXED = {
+    "A": lambda f, r: b"a,0,0,0\r\n",                                     # Asercom.c:615-630
+    "C": lambda f, r: f"c,{r.selector}\r\n".encode(),                     # Asercom.c:652-660
+    "G": lambda f, r: b"g IR check : 0x0, address : 0x0, data : 0x0\r\n",  # Asercom.c:689-694
+    "g": lambda f, r: b"g,0,0,0\r\n",                                     # Asercom.c:696-707
+    "H": lambda f, r: HELP_TEXT,                                          # Asercom.c:709-789
+    "I": lambda f, r: ("i,{},{},{},{},{}\r\n".format(*f.cam[:4], f.cam_size)).encode(),  # :790-795
+    "M": lambda f, r: b"m,0,0,0,0,0\r\n",                                 # Asercom.c:850-896
+    "t": lambda f, r: b"t,0\r\n",                                         # Asercom.c:990-1002
+    "U": lambda f, r: b"u,0,0,0\r\n",                                     # Asercom.c:1003-1010
+}
+
+_TEXT = {"D": SercomFirmware._t_speed, "E": SercomFirmware._t_get_speed,
+         "P": SercomFirmware._t_steps, "Q": SercomFirmware._t_get_steps,
+         "L": SercomFirmware._t_led, "B": SercomFirmware._t_body, "F": SercomFirmware._t_front,
+         "S": SercomFirmware._t_stop, "R": SercomFirmware._t_reset,
+         "b": SercomFirmware._t_battery, "V": SercomFirmware._t_version,
+         "N": SercomFirmware._t_prox, "O": SercomFirmware._t_ambient,
+         "T": SercomFirmware._t_sound, "J": SercomFirmware._t_camera,
+         "K": SercomFirmware._t_calibrate, "W": SercomFirmware._t_i2c_write,
+         "Y": SercomFirmware._t_i2c_read, "Z": SercomFirmware._t_i2c_scan,
+         **{k: SercomFirmware._t_fixed for k in _FIXED}}
+
+_BINARY = {"D": SercomFirmware._b_speed, "P": SercomFirmware._b_steps, "L": SercomFirmware._b_led,
+           "E": SercomFirmware._b_get_speed, "Q": SercomFirmware._b_get_steps,
+           "N": SercomFirmware._b_prox, "O": SercomFirmware._b_ambient,
+           "b": SercomFirmware._b_battery, "I": SercomFirmware._b_image,
+           "U": SercomFirmware._b_mic_buffer, "W": SercomFirmware._b_i2c_write,
+           "Y": SercomFirmware._b_i2c_read, "w": SercomFirmware._b_rgb_panel,
+           "F7": SercomFirmware._b_actuators, "F6": SercomFirmware._b_rgb,
+           "F8": SercomFirmware._b_sensors, "EE": SercomFirmware._b_compact}

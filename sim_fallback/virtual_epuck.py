@@ -60,7 +60,8 @@ from typing import Callable, Protocol
 from hil import epuck_codec as C
 from hil.model import EPUCK1, EPUCK2, RobotSpec
 from sim_fallback.radio import IDEAL, RadioModel
-from sim_fallback.sercom_firmware import SercomFirmware, quantise_epuck1
+from sim_fallback.sercom_firmware import REBOOT_S, SercomFirmware, quantise_epuck1
+from sim_fallback.wifi_firmware import WifiSocketTask
 
 # ------------------------------------------------------------------ constants
 FIRMWARE_OF = {"epuck1": ("epuck1", "sercom"), "epuck1-text": ("epuck1", "sercom"),
@@ -186,6 +187,9 @@ class VirtualEpuck:
         self.wifi_stream = bool(wifi_stream)
         self.wifi_streaming = False        # a 0x80 request has come on this connection
         self.wifi_request_bits = 0
+        # socket_e-puck2.c: a peer that closes before any valid command leaves the
+        # socket task on a dead connection (False: the old twin's accept-again)
+        self.wifi_wedge_on_silent_close = True
         self.selector = 15 if self.framing == "wifi" else 3
         self.battery_raw = BATTERY_FULL_RAW
         self.proximity = [0] * 8
@@ -197,13 +201,15 @@ class VirtualEpuck:
         self._endpoints: list = []
         self._lock = threading.RLock()
         self._step_offset = (0, 0)
+        self._rebooting = False
+        self._paused = False
+        self.reboot_s = REBOOT_S
         self._reset_state()
         self._step_offset = (0, 0)
 
     # -------------------------------------------------------------- state
     def _reset_state(self) -> None:
         self.speeds = (0, 0)               # clamped command (steps/s)
-        self.raw_speeds = (0, 0)           # as received: what E echoes
         self.wheel_speeds = (0.0, 0.0)     # what the motors run at (e-puck1: quantised)
         self.ring_leds = [False] * 8
         self.body_led = False
@@ -212,6 +218,14 @@ class VirtualEpuck:
         self.wheels.set_wheel_speeds(0.0, 0.0)
         self._firmware = SercomFirmware(self, epuck2=self.firmware == "epuck2")
         self._wifi = C.WifiRequestParser()
+        self._wifi_speeds = (0, 0)
+
+    @property
+    def raw_speeds(self) -> tuple[int, int]:
+        """What ``E`` prints: the firmware's static speedl/speedr (Asercom.c:58)."""
+        if self.framing == "wifi":
+            return self._wifi_speeds
+        return tuple(self._firmware.speed)
 
     def step_counters(self) -> tuple[int, int]:
         """int16 step counters: int(cumulative steps) + offset set by P, wrapped."""
@@ -227,8 +241,10 @@ class VirtualEpuck:
         m = self.max_steps_per_s
         return max(-m, min(m, int(v)))
 
-    def _set_speeds(self, left: int, right: int) -> None:
-        self.raw_speeds = (int(left), int(right))
+    def _motors(self, left: int, right: int) -> None:
+        """e_set_speed_left/right: the e-puck1 clamps the int16 value to +-1000
+        (e_motors.c); the e-puck2 wrapper casts to int16_t (epuck1x e_motors.c)."""
+        left, right = C.wrap_int16(int(left)), C.wrap_int16(int(right))
         self.speeds = (self._clamp(left), self._clamp(right))
         if self.motor_quantisation:
             self.wheel_speeds = (quantise_epuck1(self.speeds[0]), quantise_epuck1(self.speeds[1]))
@@ -236,18 +252,69 @@ class VirtualEpuck:
             self.wheel_speeds = (float(self.speeds[0]), float(self.speeds[1]))
         self.wheels.set_wheel_speeds(*self.wheel_speeds)
 
-    def _led(self, current: bool, value: int) -> bool:
-        return (not current) if value >= 2 else bool(value)
+    def _set_speeds(self, left: int, right: int) -> None:   # the WiFi path
+        self._wifi_speeds = (int(left), int(right))
+        self._motors(left, right)
 
-    def _ring_led(self, index: int, value: int) -> None:
-        if index > 7:                       # e_set_led(n > 7, v): all eight
-            self.ring_leds = [self._led(v, value) for v in self.ring_leds]
-        elif index >= 0:
-            self.ring_leds[index] = self._led(self.ring_leds[index], value)
+    def e_set_led(self, number: int, value: int) -> None:
+        """e_led.c e_set_led(unsigned led_number, unsigned value): 0-7 one LED
+        (value > 1 toggles); any other number writes ``value`` into all eight
+        one-bit latches (so 2 turns them off)."""
+        n, v = int(number) & 0xFFFF, int(value) & 0xFFFF
+        if n <= 7:
+            self.ring_leds[n] = (not self.ring_leds[n]) if v > 1 else bool(v)
+        else:
+            self.ring_leds = [bool(v & 1)] * 8
+
+    def actuator_leds(self, bits: int) -> None:
+        """0xF7 / WiFi LED byte: LED1/3/5/7 (ring 0, 2, 4, 6), body, front (Asercom2.c case 0x9)."""
+        for bit, idx in enumerate((0, 2, 4, 6)):
+            self.ring_leds[idx] = bool(bits >> bit & 1)
+        self.body_led = bool(bits & 0x10)
+        self.front_led = bool(bits & 0x20)
 
     def _reboot(self) -> None:
         self._reset_state()
         self._set_counters(0, 0)
+
+    @property
+    def rebooting(self) -> bool:
+        return self._rebooting
+
+    def begin_reboot(self) -> None:
+        """e-puck1 ``R`` (Asercom.c:943-950): RESET() after ``r``; input is lost
+        while the robot boots; the banner comes when it is up, as its own burst."""
+        self._reboot()
+        self._rebooting = True
+        self._after(self.reboot_s, self._booted)
+
+    def _booted(self) -> None:
+        with self._lock:
+            self._rebooting = False
+        self._unsolicited(C.BANNER)
+
+    def _after(self, delay_s: float, fn: Callable[[], None]) -> None:
+        t = threading.Timer(delay_s, fn)
+        t.daemon = True
+        t.start()
+
+    def _schedule_pause(self, fw) -> None:
+        """The firmware is busy (``K``): its input waits; the rest comes later."""
+        if fw.pause is not None and not self._paused:
+            self._paused = True
+            self._after(fw.pause[0], lambda: self._resume(fw))
+
+    def _resume(self, fw) -> None:
+        with self._lock:
+            self._paused = False
+            if fw is not self._firmware or fw.pause is None:
+                return
+            tail, fw.pause = fw.pause[1], None
+            fw.calibrated()
+            held, fw.held = bytes(fw.held), bytearray()
+            out = tail + fw.feed(held)
+            self._schedule_pause(fw)
+        self._unsolicited(out)
 
     def boot_output(self) -> bytes:
         """What the robot prints at power-up (to a PC connected at that moment)."""
@@ -269,8 +336,12 @@ class VirtualEpuck:
             if self.framing == "wifi":
                 for req in self._wifi.feed(data):
                     out += self._wifi_request(req)
+            elif self._rebooting:
+                return b""                         # the UART is not read while it boots
             else:
-                out += self._firmware.feed(data)
+                fw = self._firmware
+                out += fw.feed(data)
+                self._schedule_pause(fw)
             if out and self._prefix_next_reply:
                 out[:0] = self._prefix_next_reply
                 self._prefix_next_reply = b""
@@ -280,20 +351,28 @@ class VirtualEpuck:
         self.history.append((self.clock(), cmd))
 
     def _actuators(self, a: C.Actuators) -> None:
-        if a.settings & 0x04:              # bit2: bytes 1-4 set the step counters
-            self._set_counters(a.left, a.right)
-        else:
-            self._set_speeds(a.left, a.right)
-        for bit, idx in enumerate((0, 2, 4, 6)):
-            self.ring_leds[idx] = bool(a.leds >> bit & 1)
-        self.body_led = bool(a.leds & 0x10)
-        self.front_led = bool(a.leds & 0x20)
+        """uart_set_actuators_state() -> the main processor's 0xF7 handling
+        (Asercom2.c case 0x9): bit 2 calls e_set_steps_*, empty on the e-puck2
+        (epuck1x e_motors.c), so the counters stay; the speeds are not set."""
+        self._wifi_speeds = (a.left, a.right)
+        if not a.settings & 0x04:
+            self._motors(a.left, a.right)
+        self.actuator_leds(a.leds)
         self.rgb = tuple(a.rgb)
 
     def sensor_packet(self) -> C.SensorPacket:
         return C.SensorPacket(proximity=tuple(self.proximity), ambient=tuple(self.ambient),
                               steps=self.step_counters(), battery_raw=int(self.battery_raw),
                               selector=self.selector)
+
+    def _wifi_apply(self, req: C.WifiRequest, log: bool) -> None:
+        """The WiFi socket task hands a command to the main processor."""
+        with self._lock:
+            if log:
+                self._log(req)
+            self._actuators(req.actuators)
+            self.wifi_request_bits = req.request
+            self.wifi_streaming = True
 
     def _wifi_request(self, req: C.WifiRequest) -> bytes:
         self._log(req)
@@ -825,13 +904,22 @@ class TcpServer(_StreamEndpoint):
     """Serve a robot over TCP on a loopback address (``url`` =
     ``socket://HOST:PORT``).  Several WiFi robots can each listen on port 1000
     of their own address (127.0.0.2, 127.0.0.3, ...), as robots on a WiFi
-    network each have their own IP."""
+    network each have their own IP.
+
+    An e-puck2 WiFi robot runs :class:`~sim_fallback.wifi_firmware.WifiSocketTask`
+    as its firmware does: one client at a time (the next waits in the listen
+    backlog), packets only after a valid command, no TCP_NODELAY (``nodelay=True``
+    sets it, as the old twin did).  Other protocols over TCP (a test
+    convenience, no firmware has it) answer each write, with TCP_NODELAY."""
 
     def __init__(self, robot: VirtualEpuck, port: int = 0,
-                 loop: ServerLoop | None = None, host: str = "127.0.0.1") -> None:
+                 loop: ServerLoop | None = None, host: str = "127.0.0.1",
+                 nodelay: bool | None = None) -> None:
         if not str(host).startswith("127."):
             raise ValueError(f"virtual robots listen on loopback only (127.0.0.0/8), got {host!r}")
         super().__init__(robot, loop)
+        self._wifi = robot.framing == "wifi"
+        self.nodelay = (not self._wifi) if nodelay is None else bool(nodelay)
         self._listen = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         self._listen.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
@@ -841,13 +929,15 @@ class TcpServer(_StreamEndpoint):
             if self._own_loop:
                 self.loop.close()
             raise
-        self._listen.listen(4)
+        self._listen.listen(1 if self._wifi else 4)       # socket_e-puck2.c:110
         self._listen.setblocking(False)
         self.host = host
         self.port = self._listen.getsockname()[1]
         self.url = f"socket://{host}:{self.port}"
         self._conn: socket.socket | None = None
+        self.task: WifiSocketTask | None = None
         self.accepted = 0
+        self.tasks: list[WifiSocketTask] = []            # every connection's task (inspection)
         robot._attach(self)
         self.loop.set_reader(self._listen.fileno(), self._on_accept)
 
@@ -856,6 +946,8 @@ class TcpServer(_StreamEndpoint):
         return os.write(fd, data)
 
     def _on_accept(self) -> None:
+        if self._wifi and self._conn is not None and self.robot.link_up:
+            return                     # the socket task is serving a client: the next waits
         try:
             conn, _ = self._listen.accept()
         except (BlockingIOError, OSError):
@@ -865,27 +957,74 @@ class TcpServer(_StreamEndpoint):
             return
         self._drop_conn()
         conn.setblocking(False)
-        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        if self.nodelay:
+            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         self._conn = conn
         self._out_fd = conn.fileno()
         self.accepted += 1
         self.robot.wifi_streaming = False    # the socket task waits for this client's first request
         self.loop.set_reader(conn.fileno(), self._on_readable)
+        if self._wifi:
+            self.loop.set_reader(self._listen.fileno(), None)      # accept() only in state 2
+            self.task = WifiSocketTask(self.robot, self.robot.wifi_wedge_on_silent_close)
+            self.tasks.append(self.task)
+            self._schedule_loop(self.task, self._gen)
+
+    # ------------------------------------------------ the WiFi socket task
+    def _schedule_loop(self, task, gen) -> None:
+        half = self._down.wifi_period() / 2          # a packet every second loop
+        self.loop.call_at(time.monotonic() + half, lambda: self._task_loop(task, gen))
+
+    def _task_loop(self, task, gen) -> None:
+        if self.closed or task is not self.task or gen != self._gen:
+            return
+        if not self.robot.link_up:
+            self._schedule_loop(task, gen)
+            return
+        sends = task.loop()
+        if sends is None:                             # send() failed: back to accept()
+            self._drop_conn()
+            return
+        now = time.monotonic()
+        gap = self.robot.radio.wifi_tag_gap_s
+        for k, piece in enumerate(sends):
+            if self.robot.radio.ideal and gap <= 0:
+                self._enqueue(piece)
+            else:
+                self._send(piece, now + gap * k)
+        self._schedule_loop(task, gen)
 
     def _on_readable(self) -> None:
         conn = self._conn
         if conn is None:
             return
         try:
-            data = conn.recv(4096)
+            data = conn.recv(65536)
         except (BlockingIOError, InterruptedError):
             return
         except OSError:
             data = b""
         if not data:
-            self._drop_conn()
+            if self.task is None:
+                self._drop_conn()
+                return
+            self.task.peer_closed()
+            self.loop.set_reader(conn.fileno(), None)   # the task finds out by itself
             return
-        self._handle_input(data)
+        if self.task is not None:
+            self._task_input(data)
+        else:
+            self._handle_input(data)
+
+    def _task_input(self, data: bytes) -> None:
+        if not self.robot.link_up:
+            return
+        task, gen = self.task, self._gen
+        if self.robot.radio.ideal:
+            task.feed(data)
+            return
+        for t, piece in self._up.schedule(time.monotonic(), data):
+            self.loop.call_at(t, lambda p=piece: self.task is task and self._gen == gen and task.feed(p))
 
     def _on_write_error(self) -> None:
         self._drop_conn()
@@ -893,6 +1032,7 @@ class TcpServer(_StreamEndpoint):
     def _drop_conn(self) -> None:  # loop thread
         conn, self._conn = self._conn, None
         self._gen += 1
+        self.task = None
         if conn is not None:
             self.robot.wifi_streaming = False
             self.loop.set_reader(conn.fileno(), None)
@@ -904,6 +1044,8 @@ class TcpServer(_StreamEndpoint):
                 conn.close()
             except OSError:
                 pass
+        if self._wifi and not self.closed:
+            self.loop.set_reader(self._listen.fileno(), self._on_accept)   # state 2: accept()
 
     def link_changed(self, up: bool) -> None:
         if not up:
@@ -921,7 +1063,7 @@ def serve_pty(robot: VirtualEpuck, loop: ServerLoop | None = None) -> PtyServer:
 
 
 def serve_tcp(robot: VirtualEpuck, port: int = 0, loop: ServerLoop | None = None,
-              host: str = "127.0.0.1") -> TcpServer:
+              host: str = "127.0.0.1", nodelay: bool | None = None) -> TcpServer:
     """Serve ``robot`` on ``host``:``port`` (0: pick a free port; host: a
-    127.x.y.z address)."""
-    return TcpServer(robot, port, loop, host)
+    127.x.y.z address; ``nodelay``: see :class:`TcpServer`)."""
+    return TcpServer(robot, port, loop, host, nodelay)
