@@ -127,6 +127,11 @@ LINK_DEFAULTS = {
     "epuck2-wifi": dict(timeout_s=0.5, keepalive_s=0.5, confirm_timeout_s=0.3),
 }
 _UNSET = object()
+# WiFi "applied" evidence: two packets whose arrivals are at least this far
+# apart.  The robot sets no TCP_NODELAY, so packets arrive in bursts, and the
+# packets of one burst (one read, about 0 s apart) show nothing about time
+# passing (issue 23, L1; minimal fix by the firmware engineer).
+_EVIDENCE_DT_S = 0.008
 
 
 class LinkError(Exception):
@@ -1014,7 +1019,8 @@ class EpuckLink:
 
     def _on_packet(self, pkt: C.SensorPacket, t: float) -> None:
         prev = self._prev_pkt
-        self._prev_pkt = (t, pkt.steps)
+        if prev is None or t - prev[0] >= _EVIDENCE_DT_S:
+            self._prev_pkt = (t, pkt.steps)
         with self._cv:
             self._latest, self._latest_t = pkt, t
             self._pkt_times.append(t)
@@ -1030,6 +1036,8 @@ class EpuckLink:
                 if prev is None or prev[0] <= o["t_first"]:
                     return
                 dt = t - prev[0]
+                if dt < _EVIDENCE_DT_S:                 # same burst: no evidence
+                    return
                 dl = C.wrap_int16(pkt.steps[0] - prev[1][0])
                 dr = C.wrap_int16(pkt.steps[1] - prev[1][1])
                 if not (self._wheel_consistent(dl, o["left"], dt)

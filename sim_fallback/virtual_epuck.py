@@ -354,9 +354,10 @@ class VirtualEpuck:
         """uart_set_actuators_state() -> the main processor's 0xF7 handling
         (Asercom2.c case 0x9): bit 2 calls e_set_steps_*, empty on the e-puck2
         (epuck1x e_motors.c), so the counters stay; the speeds are not set."""
-        self._wifi_speeds = (a.left, a.right)
-        if not a.settings & 0x04:
-            self._motors(a.left, a.right)
+        if a.settings & 0x04:
+            self._wifi_speeds = (a.left, a.right)
+        else:
+            self._set_speeds(a.left, a.right)
         self.actuator_leds(a.leds)
         self.rgb = tuple(a.rgb)
 
@@ -1052,9 +1053,28 @@ class TcpServer(_StreamEndpoint):
             self.loop.call_soon(self._drop_conn)
 
     def _shutdown(self) -> None:
+        if self.task is not None and self._conn is not None and self.robot.link_up:
+            self._drain_task(self.task)
         self._drop_conn()
         self.loop.set_reader(self._listen.fileno(), None)
         self._listen.close()
+
+    def _drain_task(self, task) -> None:
+        """The server stops watching, the robot runs on: the commands it has
+        received are applied by its next reading loops."""
+        try:
+            while True:
+                data = self._conn.recv(65536)
+                if not data:
+                    break
+                task.feed(data)
+        except OSError:
+            pass
+        for _ in range(8):
+            if not task.rx or task.blocked:
+                break
+            task.state = 3
+            task.loop()
 
 
 def serve_pty(robot: VirtualEpuck, loop: ServerLoop | None = None) -> PtyServer:

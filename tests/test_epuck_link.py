@@ -34,7 +34,9 @@ class Rig:
                 srv = serve_pty(rb, loop=self.loop)
                 links.append(open_link(srv.path, protocol, f"r{i}", **link_opts))
             elif transport == "tcp":
-                srv = serve_tcp(rb, loop=self.loop)
+                # 50 ms loss threshold: the firmware's Nagle (no TCP_NODELAY) against the
+                # PC's delayed ACKs spaces packets up to ~40 ms, so these rigs keep NODELAY
+                srv = serve_tcp(rb, loop=self.loop, nodelay=True)
                 links.append(open_link(srv.url, protocol, f"r{i}", **link_opts))
             else:
                 srv = None
@@ -230,7 +232,8 @@ def test_drop_lost_within_a_tick_then_reconnect_with_stop_first(rigs, protocol, 
         deadline = time.monotonic() + 0.5
         while arrival(rb, t, sp) is None and time.monotonic() < deadline:
             time.sleep(0.001)
-        assert arrival(rb, t, sp) - t < 0.02
+        # the WiFi firmware reads a command once per socket-task cycle (15 ms, socket_e-puck2.c)
+        assert arrival(rb, t, sp) - t < 0.02 + (0.015 if protocol == "epuck2-wifi" else 0.0)
     assert g["r1"].state == g["r2"].state == "connected"
     assert g["r0"].command_speeds(500, 500) == 0          # refused while lost
     assert r0.speeds == (200, 200)                        # still driving: nobody can reach it

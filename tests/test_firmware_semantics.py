@@ -44,14 +44,20 @@ def test_version_answers_two_lines():
 
 
 def test_text_parsing_is_as_lenient_as_sscanf():
+    """sscanf into static variables (Asercom.c:58, 662): a value that is
+    missing or does not parse keeps the previous one."""
     r, w = robot()
     assert r.receive(b"D,100,200\r") == b"d\r\n" and r.speeds == (100, 200)
-    assert r.receive(b"D\r") == b"d\r\n" and r.speeds == (0, 0)            # missing values read 0
-    assert r.receive(b"D,100\r") == b"d\r\n" and r.speeds == (100, 0)
+    assert r.receive(b"D\r") == b"d\r\n" and r.speeds == (100, 200)        # missing values: kept
+    assert r.receive(b"D,300\r") == b"d\r\n" and r.speeds == (300, 200)
     assert r.receive(b"D,1,2,3\r") == b"d\r\n" and r.speeds == (1, 2)      # extra values ignored
     assert r.receive(b"D, 50,+60\r") == b"d\r\n" and r.speeds == (50, 60)  # %d skips blanks, takes a sign
-    assert r.receive(b"D,12abc,7\r") == b"d\r\n" and r.speeds == (12, 0)   # stops at the mismatch
-    assert r.receive(b"Dxyz\r") == b"d\r\n" and r.speeds == (0, 0)         # only the letter selects
+    assert r.receive(b"D,12abc,7\r") == b"d\r\n" and r.speeds == (12, 60)  # stops at the mismatch
+    assert r.receive(b"Dxyz\r") == b"d\r\n" and r.speeds == (12, 60)       # only the letter selects
+    assert r.receive(b"P,5,6\r") == b"p\r\n" and r.receive(b"P,9\r") == b"p\r\n"
+    assert r.step_counters() == (9, 6)                                      # P: the same (Asercom.c:926)
+    assert r.receive(b"B,1\r") == b"b\r\n" and r.receive(b"F\r") == b"f\r\n"
+    assert r.front_led                                                      # B and F share LED_action
     assert r.receive(b"S,junk\r") == b"s\r\n"
     assert r.receive(b"D,70000,-5\r") == b"d\r\n"                           # 16-bit int: wraps
     assert r.raw_speeds == (70000 - 65536, -5)
@@ -66,8 +72,18 @@ def test_e_echoes_the_raw_d_values_unclamped():
     assert r.receive(bytes([C.OP_GET_SPEED, 0])) == struct.pack("<hh", 5000, -3000)
 
 
-def test_led_above_7_sets_all_ring_leds():
+def test_e_after_s_prints_the_old_speeds():
+    r, w = robot()
+    r.receive(b"D,300,-300\r")
+    assert r.receive(b"S\r") == b"s\r\n" and r.speeds == (0, 0) and w.speeds == (0.0, 0.0)
+    assert r.receive(b"E\r") == b"e,300,-300\r\n"                          # Asercom.c:951-954, 671
+
+
+def test_led_above_7_writes_every_one_bit_latch():
     r, _ = robot()
+    assert r.receive(b"L,8,2\r") == b"l\r\n" and not any(r.ring_leds)      # 2 & 1 = 0 (e_led.c)
+    assert r.receive(b"L,9,1\r") == b"l\r\n" and all(r.ring_leds)
+    assert r.receive(b"L,8,2\r") == b"l\r\n" and not any(r.ring_leds)      # not a toggle
     assert r.receive(b"L,9,1\r") == b"l\r\n" and all(r.ring_leds)
     assert r.receive(b"L,3,0\r") == b"l\r\n" and r.ring_leds[3] is False
     r.receive(b"S\r")
@@ -103,7 +119,7 @@ def test_a_lost_chain_end_swallows_later_text():
 
 
 @pytest.mark.parametrize("letter,size", [("O", 16), ("a", 6), ("A", 12), ("u", 6), ("g", 6), ("t", 1),
-                                         ("M", 6), ("I", 3 + 40 * 40 * 2), ("N", 16), ("b", 2),
+                                         ("M", 10), ("I", 3 + 40 * 40 * 2), ("U", 601), ("N", 16), ("b", 2),
                                          ("Q", 4), ("E", 4)])
 def test_binary_reading_commands_are_answered_with_the_firmware_sizes(letter, size):
     r, _ = robot()
@@ -134,15 +150,29 @@ def test_epuck1_speed_is_quantised_like_its_stepper_timer():
     assert w2.speeds == (800.0, -333.0)
 
 
-def test_f7_settings_bit2_sets_the_step_counters_and_keeps_the_speeds():
+def test_f7_settings_bit2_keeps_the_speeds_and_the_counters():
+    """Asercom2.c case 0x9 calls e_set_steps_* for bit 2; the epuck1x wrapper's
+    e_set_steps_left/right are empty (e_motors.c), so the counters stay; E
+    echoes the values, as they went into speedl/speedr."""
     r, w = robot("epuck2")
     r.receive(C.encode_binary_chain([C.SetActuators(C.Actuators(left=300, right=-300))]))
     w.steps = (1000.0, 2000.0)
-    r.receive(C.encode_binary_chain([C.SetActuators(C.Actuators(left=7, right=-9, settings=0x04))]))
+    out = r.receive(C.encode_binary_chain([C.SetActuators(C.Actuators(left=7, right=-9, settings=0x04)),
+                                           C.GetSpeed()]))
+    assert out == struct.pack("<hh", 7, -9)
     assert r.speeds == (300, -300)
-    assert r.step_counters() == (7, -9)
+    assert r.step_counters() == (1000, 2000)
     pkt = C.SensorPacket.decode(r.receive(C.encode_binary_chain([C.GetSensors()])))
-    assert pkt.steps == (7, -9)
+    assert pkt.steps == (1000, 2000)
+
+
+def test_epuck2_binary_sizes_and_argument_bytes():
+    r, _ = robot("epuck2")
+    assert len(r.receive(bytes([0x100 - ord("M"), 0]))) == 8                # 3 ground + 1 cliff
+    assert r.receive(bytes([0x100 - ord("U"), 0])) == b""                    # commented out
+    # 0xF1/0xF0/0xEF take one argument byte: a 0 there does not end the chain
+    assert len(r.receive(bytes([0xF1, 0, 0xF0, 0, 0xEF, 0, 0xF5, 0xF4, 0xF3, 0xF2, 0]))) == 3 + 1 + 8 + 2 + 1
+    assert len(r.receive(bytes([0x100 - ord("Y"), 0x52, 0, 0]))) == 1
 
 
 # ------------------------------------------------------------------ banner

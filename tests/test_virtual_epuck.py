@@ -50,7 +50,7 @@ def test_reply_formats_exact():
     assert text(r, b"F,1\r") == b"f\r\n"
     assert text(r, b"N\r") == b"n,0,0,0,0,0,0,0,0\r\n"
     assert text(r, b"O\r") == b"o,0,0,0,0,0,0,0,0\r\n"
-    assert text(r, b"b\r") == b"b,3400\r\n"
+    assert text(r, b"b\r") == b"b,3400 (100%)\r\n"        # Asercom.c:633: raw and percentage
     assert text(r, b"V\r").startswith(b"v,Version ")
     assert text(r, b"S\r") == b"s\r\n"
     assert text(r, b"X\r") == b"z,Command not found\r\n"
@@ -88,14 +88,27 @@ def test_clamp_follows_robot_spec():
 
 
 def test_banner_at_boot_and_after_reset():
+    """R (Asercom.c:943-950): ``r`` now; the robot reboots (input is lost
+    meanwhile) and prints the banner when it is up, as its own burst."""
     r, w = robot()
     assert r.boot_output() == C.BANNER
+    later = []
+    r._unsolicited = later.append                # what the robot sends by itself
     text(r, b"D,100,100\r")
     text(r, b"L,9,1\r")
-    assert text(r, b"R\r") == b"r\r\n" + C.BANNER
+    assert text(r, b"R\r") == b"r\r\n"
     assert r.speeds == (0, 0) and w.speeds == (0.0, 0.0)
     assert not any(r.ring_leds)
-    assert robot("epuck2")[0].boot_output() == b""
+    assert text(r, b"V\r") == b""                 # booting: the UART is not read
+    deadline = time.monotonic() + 3
+    while not later and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert later == [C.BANNER]
+    assert text(r, b"E\r") == b"e,0,0\r\n"        # static variables reset by the reboot
+    e2 = robot("epuck2")[0]
+    assert e2.boot_output() == b""
+    assert text(e2, b"D,5,5\r") == b"d\r\n" and text(e2, b"R\r") == b""   # commented out (Asercom2.c)
+    assert e2.speeds == (5, 5)
 
 
 def test_step_counters_follow_wheels_and_wrap():
@@ -131,7 +144,7 @@ def test_leds():
 def test_battery_settable_low():
     r, _ = robot()
     r.set_low_battery(2600)
-    assert text(r, b"b\r") == b"b,2600\r\n"
+    assert text(r, b"b\r") == b"b,2600 (0%)\r\n"
     assert r.receive(C.encode_binary_chain([C.GetBattery()])) == (2600).to_bytes(2, "little")
 
 

@@ -94,7 +94,9 @@ def test_links_refuse_and_never_encode_a_bad_command(no_leaks, protocol, transpo
                 servers.append(srv)
                 links.append(open_link(srv.path, protocol, f"r{i}", timeout_s=0.05))
             else:
-                srv = serve_tcp(rb, loop=loop)
+                # 50 ms loss threshold: the firmware's Nagle (no TCP_NODELAY) against the
+                # PC's delayed ACKs spaces packets up to ~40 ms, so these rigs keep NODELAY
+                srv = serve_tcp(rb, loop=loop, nodelay=True)
                 servers.append(srv)
                 links.append(open_link(srv.url, protocol, f"r{i}", timeout_s=0.05))
         group = LinkGroup(links)
