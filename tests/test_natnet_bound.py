@@ -15,7 +15,7 @@ import uuid
 
 import pytest
 
-from test_server_util import Server, free_port, lab_world, trial_state, wait_for
+from test_server_util import Server, free_port, health_message, lab_world, trial_state, wait_for
 
 GOAL = [0.65, 0.0]
 
@@ -119,8 +119,9 @@ def test_spoofed_natnet_frames_are_refused_and_reported(natnet_lab, tmp_path):
         assert ps["frames_received"] > 100
         events = [e["text"] for e in c.get(f"/trials/{tid}/events").json()]
         assert any("refused" in e and "127.0.0.2" in e for e in events), events
-        health = c.get("/trials/{}".format(tid)).json()["pose_source"]
-        assert health["bound"].startswith("127.0.0.1:")
+        assert st["pose_source"]["bound"].startswith("127.0.0.1:")
+        health = health_message(srv)["pose_source"]           # the status page's health panel
+        assert health["packets_refused"] >= ps["packets_refused"] and health["refused_from"] == "127.0.0.2"
         c.post(f"/trials/{tid}/stop")
 
 

@@ -138,3 +138,15 @@ def ws_url(server: Server, trial: int | None = None) -> str:
 
 def recv_json(ws, timeout_s: float):
     return json.loads(ws.recv(timeout=timeout_s))
+
+
+def health_message(server: "Server", timeout_s: float = 10.0) -> dict:
+    """The next ``health`` message of the status page's WebSocket (``/ws?health=1``)."""
+    from websockets.sync.client import connect
+    with connect(f"ws://127.0.0.1:{server.port}/ws?health=1") as ws:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            m = json.loads(ws.recv(timeout=timeout_s))
+            if m.get("type") == "health" and m.get("source") is not None:
+                return m
+    raise AssertionError("no health message")

@@ -11,7 +11,7 @@ import time
 
 import pytest
 
-from test_server_util import Server, lab_twin, trial_state, wait_for
+from test_server_util import Server, health_message, lab_twin, trial_state, wait_for
 
 GOAL = [0.65, 0.0]
 
@@ -89,6 +89,8 @@ def test_pose_port_is_exclusive_and_a_second_sender_is_refused_and_reported(tmp_
             events = [e["text"] for e in c.get(f"/trials/{tid}/events").json()]
             assert any("second sender" in e for e in events), events
             assert any("unsigned" in e for e in events), events
+            health = health_message(srv)["pose_source"]       # the status page's health panel
+            assert health["other_sender_datagrams"] >= ps["other_sender_datagrams"], health
             c.post(f"/trials/{tid}/stop")
 
 
