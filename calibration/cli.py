@@ -173,7 +173,7 @@ def cmd_arena(args) -> int:
     else:
         if not args.images and args.live is None:
             raise CalibrationError("give --images FILES, --live (the configured camera) or --virtual")
-        cam_file = args.camera or (cfg.camera.intrinsics if cfg.camera else None)
+        cam_file = args.camera or (cfg.checked_file("camera.intrinsics") if cfg.camera and cfg.camera.intrinsics else None)
         if not cam_file:
             raise CalibrationError("no camera intrinsics: give --camera FILE or run `hil calibrate camera` first")
         intr = _intrinsics(cam_file, "--camera" if args.camera else f"{args.config}: camera.intrinsics")

@@ -170,8 +170,8 @@ def _camera_rig(cfg: LabConfig, names, marker_ids=None):
         raise CalibrationError("markers.robot_ids: give the robot marker ids in use (e.g. 10-14)")
     side, height = (mk.robot_side_m, mk.robot_height_m) if mk else (0.045, 0.05)
     reg = LiveRig.candidate_registry(cand, floor_markers(cfg), side, height)
-    tracker = ArucoTracker(reg, read_camera_file(cfg.camera.intrinsics, "camera.intrinsics", "intrinsics"),
-                           read_camera_file(cfg.camera.floor, "camera.floor", "floor"),
+    tracker = ArucoTracker(reg, read_camera_file(cfg.checked_file("camera.intrinsics"), "camera.intrinsics", "intrinsics"),
+                           read_camera_file(cfg.checked_file("camera.floor"), "camera.floor", "floor"),
                            (cfg.arena.width_m, cfg.arena.height_m),
                            dictionary=mk.dictionary if mk else "DICT_4X4_100")
     dev = cfg.pose_source.device

@@ -392,7 +392,10 @@ class LabConfig(_Strict):
             raise LabConfigError(f"{what}: not set")
         if self._folders is None:
             return value
-        return str(device_policy.check_file(value, self._folders, what))
+        try:
+            return str(device_policy.check_file(value, self._folders, what))
+        except device_policy.PolicyError as e:
+            raise LabConfigError(str(e)) from None
 
     @model_validator(mode="after")
     def _unique(self):

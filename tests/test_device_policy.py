@@ -224,3 +224,24 @@ def test_link_open_refuses_what_the_policy_refuses(tmp_path, victim):
         with pytest.raises(LinkError):
             SerialTransport(url)
     assert victim.read_text() == "precious\n"
+
+
+def test_files_are_checked_again_right_before_they_are_read(tmp_path):
+    """A key file swapped for a symlink out of the lab folder after the lab file
+    was loaded: the read is refused with the same one line (LabConfigError)."""
+    from hil.lab_config import LabConfigError, load_lab_config
+    key = tmp_path / "pose.key"
+    key.write_text("k" * 32)
+    lab = tmp_path / "lab.yaml"
+    lab.write_text(yaml.safe_dump({"pose_source": {"kind": "udp-json", "key_file": "pose.key"},
+                                   "camera": {"intrinsics": "cam.yaml"}}))
+    cfg = load_lab_config(lab)
+    assert cfg.checked_file("pose_source.key_file") == str(key)          # relative: from the lab's folder
+    assert cfg.checked_file("camera.intrinsics") == str(tmp_path / "cam.yaml")
+    key.unlink()
+    key.symlink_to("/etc/hostname")
+    with pytest.raises(LabConfigError, match="inside the lab file's folder"):
+        cfg.checked_file("pose_source.key_file")
+    from hil.sources.factory import open_pose_source
+    with pytest.raises(LabConfigError, match="inside the lab file's folder"):
+        open_pose_source(cfg)
