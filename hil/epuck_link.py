@@ -164,16 +164,17 @@ class EpuckLink:
 
     def __init__(self, name: str, protocol: str, connect: Callable[[], Transport], *,
                  url: str = "", **options) -> None:
-        self.protocol = check_protocol(protocol)
-        self.options = LinkOptions.resolve(self.protocol, url, **options)
+        kind = check_protocol(protocol)
+        self.protocol = kind.value              # plain strings in the public figures
+        self.options = LinkOptions.resolve(kind, url, **options)
         self.name, self.url = name, url
         self._connect = connect
-        self.dialect = dialect_for(self.protocol)
+        self.dialect = dialect_for(kind)
         self.st = LinkState(self.options)
         self.st.wake = self._wake
         self.tr: Transport | None = None
         # e-puck2 WiFi (threaded worker): the sensor stream is read continuously
-        self.streaming = self.protocol is EpuckProtocol.EPUCK2_WIFI and not self.inline
+        self.streaming = kind is EpuckProtocol.EPUCK2_WIFI and not self.inline
         self.conversation = WifiStream(self) if self.streaming else RequestReply(self)
         self._task: Task | None = None
         self._thread = None
@@ -197,7 +198,7 @@ class EpuckLink:
     # ------------------------------------------------------------ caller API
     @property
     def state(self) -> str:
-        return self.st.status
+        return self.st.status.value
 
     @property
     def estopped(self) -> bool:
@@ -306,7 +307,7 @@ class EpuckLink:
         with self.st.cv:
             now = time.monotonic()
             stream = self.conversation.health(now) if self.streaming else {}
-            return dict(name=self.name, protocol=self.protocol, url=self.url, io=self.io,
+            return dict(name=self.name, protocol=self.protocol, url=self.url, io=self.io.value,
                         **self.st.figures(now), **stream, **self.st.count)
 
     def latest_state(self) -> tuple[float, C.SensorPacket] | None:

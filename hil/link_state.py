@@ -248,7 +248,7 @@ class LinkState:
     def figures(self, now: float) -> dict:
         """health()'s common part (caller holds cv)."""
         rtt, handoff = self.rtt.values(), self.handoff.values()
-        return dict(state=self.status, estopped=self.estopped,
+        return dict(state=self.status.value, estopped=self.estopped,
                     latency_ms_median=percentile_ms(rtt, 0.5), latency_ms_p99=percentile_ms(rtt, 0.99),
                     handoff_ms_median=percentile_ms(handoff, 0.5),
                     handoff_ms_p99=percentile_ms(handoff, 0.99),
