@@ -594,7 +594,7 @@ class LinkGroup:
         """Links that cannot carry commands: lost, or closed under a running
         trial (a crashed worker stopped its robot and ended)."""
         return [n for n, l in self.links.items()
-                if l.state == "lost" or (l.state == "closed" and not self._closing)]
+                if l.state == LinkStatus.LOST or (l.state == LinkStatus.CLOSED and not self._closing)]
 
     def states(self) -> dict[str, str]:
         return {n: l.state for n, l in self.links.items()}

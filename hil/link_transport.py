@@ -58,7 +58,7 @@ def transport_kind(url: str) -> TransportKind:
         return TransportKind.LOOPBACK
     if "://" not in url:
         return TransportKind.DEVICE
-    return TransportKind.SOCKET if url.startswith("socket://") else TransportKind.PYSERIAL_URL
+    return TransportKind.SOCKET if url.startswith(f"{TransportKind.SOCKET.value}://") else TransportKind.PYSERIAL_URL
 
 
 def has_descriptor(url: str) -> bool:
@@ -80,7 +80,7 @@ def check_url(url: str, require_exists: bool = True) -> str:
         if scheme not in PYSERIAL_SCHEMES:
             raise ValueError(f"unsupported URL scheme {scheme!r} in {url!r}; use a device "
                              f"path, a pty path or one of {[s + '://' for s in PYSERIAL_SCHEMES]}")
-        if scheme == "socket":
+        if scheme == TransportKind.SOCKET.value:
             hostport = rest.split("?", 1)[0].rstrip("/")
             host, _, port = hostport.rpartition(":")
             if not host or not port.isdigit() or not 0 < int(port) < 65536:
