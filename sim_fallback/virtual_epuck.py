@@ -1,10 +1,11 @@
 """The robot side of the e-puck wire protocols, for the fallback and for tests.
 
-:class:`VirtualEpuck` behaves as the firmware does (SerCom text + binary
-chains on the e-puck1, plus the e-puck2 combined cycle, byte by byte as in
-:mod:`sim_fallback.sercom_firmware`; or e-puck2 WiFi framing, streaming a
-sensor packet per socket-task loop after the first request) on top of any
-*wheel port*::
+:class:`VirtualEpuck` behaves as the firmware does, read from its sources
+(DESIGN.md decision 14; the conformance table ``tests/firmware_conformance.py``
+is the test): SerCom text + binary chains on the e-puck1 and the e-puck2
+(:mod:`sim_fallback.sercom_firmware`, from ``Asercom.c`` / ``Asercom2.c``), or
+the e-puck2 WiFi socket task (:mod:`sim_fallback.wifi_firmware`, from the
+ESP32's ``socket_e-puck2.c``), on top of any *wheel port*::
 
     class WheelPort(Protocol):
         def set_wheel_speeds(self, left_steps_per_s: float, right_steps_per_s: float) -> None: ...
@@ -18,11 +19,14 @@ It is reachable the same ways a lab robot is:
   would ``/dev/rfcomm0``;
 * ``serve_tcp(robot, port=0, host="127.0.0.1")`` -> :class:`TcpServer` on a
   loopback address (WiFi robots: each its own 127.0.0.x, port 1000);
-  ``server.url`` is ``socket://HOST:PORT`` (text/binary or WiFi framing,
-  whatever the robot speaks; one client at a time, a new one replaces the old);
+  ``server.url`` is ``socket://HOST:PORT``.  A WiFi robot serves one client
+  at a time (the next waits in the listen backlog), sends nothing before the
+  first valid command and sets no TCP_NODELAY, as the firmware; SerCom over
+  TCP (a test convenience) answers every write, a new client replaces the old;
 * ``robot.open_loopback()`` -> :class:`LoopbackPort`, an in-process "cable"
   whose ``write`` runs the firmware synchronously, so a lockstep trial in
-  simulated time is deterministic (``hil.epuck_link.open_loopback_link``).
+  simulated time is deterministic (``hil.epuck_link.open_loopback_link``;
+  WiFi over it: whole requests, one packet each with ``wifi_stream=False``).
 
 Servers share a :class:`ServerLoop` (one daemon ``select`` thread; pass
 ``loop=`` to host many robots on one thread) and stop with ``close()``.
@@ -39,9 +43,10 @@ accept-and-close until restored), ``reply_delay_s``, ``inject_garbage(data)``,
 
 Radio timing: ``radio=`` a :class:`~sim_fallback.radio.RadioModel` (default
 ``ideal``), applied by the pty and TCP servers in both directions (latency,
-stalls, fragments; WiFi stream period, tag and body as two sends).  The
+stalls, fragments; WiFi socket-task period, tag and body as two sends).  The
 power-up banner goes only to a PC connected at boot (``power_cycle()``), not
-to one that opens the port later.
+to one that opens the port later; after an e-puck1 ``R`` it comes when the
+robot has rebooted (``reboot_s``), as its own burst.
 """
 from __future__ import annotations
 

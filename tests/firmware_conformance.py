@@ -301,6 +301,8 @@ WIFI = [
          {"speeds": (66, 66)}, "socket_e-puck2.c:149-162"),
     Case("the robot socket has no TCP_NODELAY", "epuck2-wifi", (("no_nodelay",),),
          cite="socket_e-puck2.c (no setsockopt TCP_NODELAY)"),
+    Case("a peer that closes before any valid command wedges the task", "epuck2-wifi", (("wedge",),),
+         cite="socket_e-puck2.c:171-182 (recv 0 -> MSG_WAITALL 0 -> no send, no accept)"),
     Case("the WiFi LED byte", "epuck2-wifi", (("leds",),),
          {"ring_leds": [True, False] * 4, "body_led": True, "front_led": True},
          "socket_e-puck2.c:188 -> Asercom2.c case 0x9"),
@@ -602,7 +604,31 @@ def _w_leds(srv, robot, C):
     return []
 
 
-_WIFI_SCENARIOS = {"silent_until_request": _w_silent, "stream": _w_stream, "bad_tag_first": _w_bad_tag_first,
+def _w_wedge(srv, robot, C):
+    a = _tcp(srv)
+    a.close()                          # connects, says nothing, leaves
+    time.sleep(0.1)
+    b2 = _tcp(srv)
+    try:
+        b2.write(wreq(2, 30, 30))
+        got = _collect(b2, 0.4)
+    finally:
+        b2.close()
+    bad = [] if not got else [f"a client after a silent close was served ({len(got)} B)"]
+    robot.drop_link()                  # the robot's WiFi reconnects: the task starts again
+    robot.restore_link()
+    time.sleep(0.05)
+    c3 = _tcp(srv)
+    try:
+        c3.write(wreq(2, 40, 40))
+        if not _tags(_collect(c3, 0.4), C):
+            bad.append("not served after the WiFi came back")
+    finally:
+        c3.close()
+    return bad
+
+
+_WIFI_SCENARIOS = {"wedge": _w_wedge, "silent_until_request": _w_silent, "stream": _w_stream, "bad_tag_first": _w_bad_tag_first,
                    "bad_tag_later": _w_bad_tag_later, "split_first": _w_split_first,
                    "split_later": _w_split_later, "backlog": _w_backlog, "flush": _w_flush,
                    "no_nodelay": _w_no_nodelay, "leds": _w_leds}
