@@ -16,13 +16,13 @@ or where commands go.
 """
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .mocap_emulation import Sensing
+from . import grf_kernel as K
+from .mocap_emulation import Sensing, sense, sense_inputs, sense_outputs
 
 FOUR_PI = 4.0 * math.pi
 PUSH_RULES = ("occlusion", "towards-goal", "towards-goal-contact")
@@ -704,80 +704,129 @@ def _cb_constants(eps, eps0, r0, alpha, q1, q2):
             q1 * q2 / (FOUR_PI * eps0))
 
 
-@functools.lru_cache(maxsize=64)
-def _kernel_params(P: GRFParams):
-    from . import grf_kernel as K
+def kernel_params(P: GRFParams) -> np.ndarray:
+    """The kernels' parameter record (``grf_kernel.PARAMS_DTYPE``, one
+    element) of ``P``: its constants, the profile's potentials folded as
+    :func:`coulomb_buckingham` evaluates them, the options as named codes.
+    Built once per GRFParams (kept on the frozen instance)."""
+    rec = P.__dict__.get("_kernel_record")
+    if rec is not None:
+        return rec
+    rec = np.zeros(1, K.PARAMS_DTYPE)
+    r = rec[0]
     reach = P.safezone_m + 2.0 * P.vmax_mps * P.horizon_s
-    f = [P.sensing_radius_m, P.horizon_s, P.safezone_m, P.vmax_mps, P.mass, P.proposal_std_mps, P.rho,
-         P.grad_saturation, P.lost_energy, P.push_goal_margin_m, P.collinear_tol, reach * reach, DBL_EPSILON]
-    for consts in (CB_OBSTACLE, CB_NEIGHBOUR, CB_CIRCLE, CB_PUSH):
-        f.extend(_cb_constants(*consts))
-    i = [K.SAT_LINF if P.saturation == "linf" else K.SAT_EUCLIDEAN, PUSH_RULES.index(P.push_rule),
-         CIRCLING_TESTS.index(P.circling_test), OCCLUSION_TIES.index(P.occlusion_tie), P.keep_index]
-    return np.array(f), np.array(i, dtype=np.int64)
+    for name, value in (("lam", P.sensing_radius_m), ("dt", P.horizon_s), ("safe", P.safezone_m),
+                        ("vmax", P.vmax_mps), ("mass", P.mass), ("std", P.proposal_std_mps), ("rho", P.rho),
+                        ("grad_sat", P.grad_saturation), ("lost_e", P.lost_energy),
+                        ("margin", P.push_goal_margin_m), ("tol", P.collinear_tol), ("reach2", reach * reach),
+                        ("eps", DBL_EPSILON), ("obs_scale", REAL_OBSTACLE_SCALE),
+                        ("nb_scale", REAL_NEIGHBOUR_SCALE), ("circ_scale", REAL_CIRCLE_SCALE),
+                        ("mass_pair", REAL_OBJECT_MASS_PER_PAIR), ("nb_sat", REAL_NEIGHBOUR_SATURATION),
+                        ("f_push", REAL_PUSH_FACTOR), ("f_circ", REAL_CIRCLE_FACTOR),
+                        ("f_side", REAL_NO_SIDE_FACTOR),
+                        ("sat_mode", K.SATURATION_CODES[P.saturation]),
+                        ("push_rule", K.PUSH_RULE_CODES[P.push_rule]),
+                        ("circ_test", K.CIRCLING_CODES[P.circling_test]),
+                        ("tie", K.TIE_CODES[P.occlusion_tie]), ("keep", P.keep_index)):
+        r[name] = value
+    potentials = ((CB_OBSTACLE, CB_NEIGHBOUR, CB_CIRCLE, CB_PUSH) if P.profile == "paper-sim" else
+                  (CB_REAL_OBSTACLE, CB_REAL_NEIGHBOUR, CB_REAL_CIRCLE, CB_REAL_PUSH))
+    for name, consts in zip(("cb_obs", "cb_nb", "cb_circ", "cb_push"), potentials):
+        r[name] = _cb_constants(*consts)
+    rec.setflags(write=False)
+    P.__dict__["_kernel_record"] = rec      # frozen dataclass: not a field, not compared
+    return rec
 
 
-@functools.lru_cache(maxsize=16)
-def _kernel_params_real(P: GRFParams):
-    from . import grf_kernel as K
-    f = [P.sensing_radius_m, P.horizon_s, P.safezone_m, P.vmax_mps, P.mass, P.proposal_std_mps, P.rho,
-         P.grad_saturation, P.lost_energy, P.collinear_tol, DBL_EPSILON, REAL_OBSTACLE_SCALE,
-         REAL_NEIGHBOUR_SCALE, REAL_CIRCLE_SCALE, REAL_OBJECT_MASS_PER_PAIR, REAL_NEIGHBOUR_SATURATION,
-         REAL_PUSH_FACTOR, REAL_CIRCLE_FACTOR, REAL_NO_SIDE_FACTOR]
-    for consts in (CB_REAL_OBSTACLE, CB_REAL_NEIGHBOUR, CB_REAL_PUSH, CB_REAL_CIRCLE):
-        f.extend(_cb_constants(*consts))
-    i = [K.SAT_LINF if P.saturation == "linf" else K.SAT_EUCLIDEAN, OCCLUSION_TIES.index(P.occlusion_tie),
-         P.keep_index]
-    return np.array(f), np.array(i, dtype=np.int64)
+def _threshold(draws: Draws, params: GRFParams) -> np.ndarray:
+    """-T log u of the acceptance uniforms (as :func:`metropolis_scan`; the
+    log in numpy on both paths)."""
+    with np.errstate(divide="ignore"):
+        threshold = np.log(draws.uniform)
+    threshold *= -params.temperature
+    return threshold
+
+
+def _decision(out: np.ndarray, U: np.ndarray, push: np.ndarray) -> Decision:
+    return Decision(out[:, 0:2], out[:, 2] > 0.5, out[:, 4] > 0.5, out[:, 3], U, push)
+
+
+def _beam_dirs(sensing: Sensing) -> np.ndarray:
+    from .mocap_emulation import beam_directions
+    d = sensing.beam_directions
+    return d if d is not None else beam_directions(sensing.headings)
 
 
 def _choose_kernel_real(sensing: Sensing, current: np.ndarray, params: GRFParams, draws: Draws) -> Decision:
-    from . import grf_kernel as K
+    from .mocap_emulation import N_OBSTACLE_BEAMS_REAL, OBSTACLE_BEAM_STEP_REAL, beam_directions
     if sensing.object_segments is None or sensing.obstacle_segments is None:
         raise ValueError("profile 'paper-real' needs the outlines in the sensing (mocap_emulation.sense gives them)")
     n, s = len(current), params.n_proposals + 1
-    fparams, iparams = _kernel_params_real(params)
-    with np.errstate(divide="ignore"):
-        threshold = np.log(draws.uniform)
-        threshold *= -params.temperature
-    dirs_obj, dirs_obs = real_beams(sensing.headings)
+    dirs_obs = beam_directions(sensing.headings, N_OBSTACLE_BEAMS_REAL, OBSTACLE_BEAM_STEP_REAL)
     U, push = np.empty((n, s)), np.empty((n, s), bool)
-    out = np.empty((n, 4))
+    out = np.empty((n, 5))
     c = np.ascontiguousarray
-    K.jit().choose_kernel_real(c(sensing.positions), np.cos(sensing.headings), np.sin(sensing.headings),
-                               dirs_obj, dirs_obs, c(np.asarray(sensing.object_segments, float).reshape(-1, 2, 2)),
+    K.jit().choose_kernel_real(c(sensing.positions), _beam_dirs(sensing), dirs_obs,
+                               c(np.asarray(sensing.object_segments, float).reshape(-1, 2, 2)),
                                c(np.asarray(sensing.obstacle_segments, float).reshape(-1, 2, 2)),
-                               c(sensing.neighbours), c(sensing.neighbour_velocities, float), c(sensing.goal, float),
-                               c(current), c(draws.noise, float), c(threshold), fparams, iparams, U, push, out)
-    sees = np.count_nonzero(sensing.object_hit, axis=1) >= 2
-    return Decision(out[:, 0:2], out[:, 2] > 0.5, sees, out[:, 3], U, push)
+                               c(sensing.object_hit), c(sensing.neighbours), c(sensing.neighbour_velocities, float),
+                               c(sensing.goal, float), current, c(draws.noise, float), _threshold(draws, params),
+                               kernel_params(params), U, push, out)
+    return _decision(out, U, push)
 
 
 def _choose_kernel(sensing: Sensing, current: np.ndarray, params: GRFParams, draws: Draws) -> Decision:
-    from . import grf_kernel as K
     if params.profile == "paper-real":
         return _choose_kernel_real(sensing, current, params, draws)
     n, s = len(current), params.n_proposals + 1
-    sees = np.count_nonzero(sensing.object_hit, axis=1) >= 2
-    if params.push_rule != "occlusion" and sensing.object_centre is None and sees.any():
-        raise ValueError(f"push_rule {params.push_rule!r} needs the object's centre in the sensing")
-    fparams, iparams = _kernel_params(params)
-    with np.errstate(divide="ignore"):
-        threshold = np.log(draws.uniform)
-        threshold *= -params.temperature                           # as metropolis_scan
-    centre = sensing.object_centre if sensing.object_centre is not None else _NO_CENTRE
+    centre = sensing.object_centre
+    if centre is None:
+        if params.push_rule != "occlusion" and (np.count_nonzero(sensing.object_hit, axis=1) >= 2).any():
+            raise ValueError(f"push_rule {params.push_rule!r} needs the object's centre in the sensing")
+        centre = _NO_CENTRE
     U, push = np.empty((n, s)), np.empty((n, s), bool)
-    out = np.empty((n, 4))                                         # vx, vy, push share, last energy
+    out = np.empty((n, 5))                 # vx, vy, push share, last energy, sees the object
     c = np.ascontiguousarray
-    K.jit().choose_kernel(c(sensing.positions), np.cos(sensing.headings), np.sin(sensing.headings),
-                    c(sensing.object_points), c(sensing.object_hit), c(sensing.obstacle_points),
-                    c(sensing.obstacle_hit), c(sensing.neighbours), c(sensing.neighbour_velocities, float),
-                    c(sensing.goal, float), c(centre, float), c(current), c(draws.noise, float), c(threshold),
-                    fparams, iparams, U, push, out)
-    return Decision(out[:, 0:2], out[:, 2] > 0.5, sees, out[:, 3], U, push)
+    K.jit().choose_kernel(c(sensing.positions), _beam_dirs(sensing), c(sensing.object_points),
+                          c(sensing.object_hit), c(sensing.obstacle_points), c(sensing.obstacle_hit),
+                          c(sensing.neighbours), c(sensing.neighbour_velocities, float), c(sensing.goal, float),
+                          c(centre, float), current, c(draws.noise, float), _threshold(draws, params),
+                          kernel_params(params), U, push, out)
+    return _decision(out, U, push)
 
 
 _NO_CENTRE = np.zeros(2)
+
+
+def control_tick(positions, headings, neighbour_velocities, object_segments, obstacle_segments, goal,
+                 current: np.ndarray, params: GRFParams, rng: np.random.Generator | None = None,
+                 draws: Draws | None = None, object_centre=None,
+                 backend: str | None = None) -> tuple[Sensing, Decision]:
+    """One control tick: the emulated sensing (:func:`hil.mocap_emulation.sense`,
+    same arguments, ``sensing_radius`` from ``params``) and the controller
+    (:func:`choose_velocities`).  The same results as calling the two; with
+    the kernel and the simulation profile both run in one compiled call."""
+    current = np.ascontiguousarray(current, float).reshape(-1, 2)
+    if draws is None:
+        if rng is None:
+            raise ValueError("control_tick needs rng or draws")
+        draws = draw(rng, len(current), params)
+    if params.profile != "paper-sim" or not K.use_kernel(backend) or (
+            object_centre is None and params.push_rule != "occlusion"):
+        s = sense(positions, headings, neighbour_velocities, object_segments, obstacle_segments, goal,
+                  params.sensing_radius_m, object_centre, backend)
+        return s, choose_velocities(s, current, params, draws=draws, backend=backend)
+    pos, yaw, dirs, segs, n_obj, nb_vel, goal, centre = sense_inputs(
+        positions, headings, neighbour_velocities, object_segments, obstacle_segments, goal, object_centre)
+    n, n_s = len(pos), params.n_proposals + 1
+    pts, hits, nb = sense_outputs(n)
+    U, push = np.empty((n, n_s)), np.empty((n, n_s), bool)
+    out = np.empty((n, 5))
+    K.jit().tick_kernel(pos, dirs, segs, n_obj, pts, hits, nb, nb_vel, goal,
+                        _NO_CENTRE if centre is None else centre, current, np.ascontiguousarray(draws.noise, float),
+                        _threshold(draws, params), kernel_params(params), U, push, out)
+    return (Sensing(pos, yaw, pts[0], hits[0], pts[1], hits[1], nb, nb_vel, goal, centre, segs[:n_obj],
+                    segs[n_obj:], dirs), _decision(out, U, push))
 
 
 def choose_velocities(sensing: Sensing, current: np.ndarray, params: GRFParams,
@@ -790,14 +839,13 @@ def choose_velocities(sensing: Sensing, current: np.ndarray, params: GRFParams,
     ``backend``: "auto" (default: the compiled kernel of :mod:`hil.grf_kernel`
     where numba is available), "kernel" or "numpy" (the reference below).
     """
-    from . import grf_kernel
-    current = np.asarray(current, float).reshape(-1, 2)
+    current = np.ascontiguousarray(current, float).reshape(-1, 2)
     n = len(current)
     if draws is None:
         if rng is None:
             raise ValueError("choose_velocities needs rng or draws")
         draws = draw(rng, n, params)
-    if grf_kernel.use_kernel(backend):
+    if K.use_kernel(backend):
         return _choose_kernel(sensing, current, params, draws)
     samples = proposals(current, draws, params)
     U, pushing = energies(sensing, samples, params)

@@ -59,6 +59,9 @@ class Sensing:
     # sample's predicted position (real.cpp fof_Ut / fof_Us).
     object_segments: np.ndarray | None = None
     obstacle_segments: np.ndarray | None = None
+    # The beams' unit vectors (N, B, 2) (:func:`beam_directions` of the
+    # headings): beam 0 is the heading, which the controller reuses.
+    beam_directions: np.ndarray | None = None
 
     @property
     def n_robots(self) -> int:
@@ -148,6 +151,27 @@ def segments_cross(p: np.ndarray, q: np.ndarray, segments: np.ndarray) -> np.nda
     return cross.any(axis=-1)
 
 
+def sense_inputs(positions, headings, velocities, object_segments, obstacle_segments, goal, object_centre):
+    """:func:`sense`'s arguments as the kernels take them: (positions (N, 2)
+    C-contiguous, headings (N,), beam directions (N, B, 2), object then
+    obstacle segments (M, 2, 2), the number of object segments, neighbour
+    velocities (N, 2), goal (2,), centre (2,) or None)."""
+    positions = np.ascontiguousarray(positions, float).reshape(-1, 2)
+    headings = np.asarray(headings, float).reshape(-1)
+    obj_seg = np.asarray(object_segments, float).reshape(-1, 2, 2)
+    all_segments = np.concatenate([obj_seg, np.asarray(obstacle_segments, float).reshape(-1, 2, 2)])
+    velocities = np.ascontiguousarray(velocities, float).reshape(len(positions), 2)
+    centre = None if object_centre is None else np.asarray(object_centre, float).reshape(2)
+    return (positions, headings, beam_directions(headings), all_segments, len(obj_seg), velocities,
+            np.asarray(goal, float), centre)
+
+
+def sense_outputs(n: int):
+    """The sensing kernel's outputs: points (2, N, B, 2) and hits (2, N, B),
+    object then obstacles; neighbours (N, N)."""
+    return np.empty((2, n, N_BEAMS, 2)), np.empty((2, n, N_BEAMS), bool), np.empty((n, n), bool)
+
+
 def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
           object_segments: np.ndarray, obstacle_segments: np.ndarray,
           goal, sensing_radius: float, object_centre=None, backend: str | None = None) -> Sensing:
@@ -159,25 +183,15 @@ def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
     ``backend``: "auto" (default: the compiled kernel where numba is
     available), "kernel" or "numpy" (the reference); both give the same result.
     """
-    positions = np.asarray(positions, float).reshape(-1, 2)
-    headings = np.asarray(headings, float).reshape(-1)
+    positions, headings, dirs, all_segments, n_obj, velocities, goal, centre = sense_inputs(
+        positions, headings, velocities, object_segments, obstacle_segments, goal, object_centre)
     n = len(positions)
-    dirs = beam_directions(headings)
-    n_obj = len(object_segments)
-    all_segments = np.concatenate([np.asarray(object_segments, float).reshape(-1, 2, 2),
-                                   np.asarray(obstacle_segments, float).reshape(-1, 2, 2)])
-    velocities = np.asarray(velocities, float).reshape(n, 2)
-    goal = np.asarray(goal, float)
-    centre = None if object_centre is None else np.asarray(object_centre, float).reshape(2)
     if grf_kernel.use_kernel(backend):
-        pts = np.empty((2, n, N_BEAMS, 2))
-        hits = np.empty((2, n, N_BEAMS), bool)
-        obj_pts, obs_pts, obj_hit, obs_hit = pts[0], pts[1], hits[0], hits[1]
-        neighbours = np.empty((n, n), bool)
-        grf_kernel.jit().sense_kernel(np.ascontiguousarray(positions), dirs, all_segments, n_obj, float(sensing_radius),
-                                obj_pts, obj_hit, obs_pts, obs_hit, neighbours)
-        return Sensing(positions, headings, obj_pts, obj_hit, obs_pts, obs_hit, neighbours,
-                       velocities, goal, centre, all_segments[:n_obj], all_segments[n_obj:])
+        pts, hits, neighbours = sense_outputs(n)
+        grf_kernel.jit().sense_kernel(positions, dirs, all_segments, n_obj, float(sensing_radius),
+                                      pts[0], hits[0], pts[1], hits[1], neighbours)
+        return Sensing(positions, headings, pts[0], hits[0], pts[1], hits[1], neighbours,
+                       velocities, goal, centre, all_segments[:n_obj], all_segments[n_obj:], dirs)
     if len(all_segments):
         t = beam_params(positions, dirs, sensing_radius, all_segments)   # one batch for both kinds
     else:
@@ -197,7 +211,7 @@ def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
         neighbours[ii[vis], jj[vis]] = True
         neighbours[jj[vis], ii[vis]] = True
     return Sensing(positions, headings, obj_pts, obj_hit, obs_pts, obs_hit, neighbours,
-                   velocities, goal, centre, all_segments[:n_obj], all_segments[n_obj:])
+                   velocities, goal, centre, all_segments[:n_obj], all_segments[n_obj:], dirs)
 
 
 class VelocityEstimator:

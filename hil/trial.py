@@ -19,7 +19,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from .grf_controller import GRFParams, choose_velocities, initial_velocities
+from .grf_controller import GRFParams, choose_velocities, control_tick, initial_velocities
 from .mocap_emulation import VelocityEstimator, sense
 from .model import Frame, outline_segments, transform
 from .scenarios import Scenario
@@ -27,6 +27,7 @@ from .task import Task
 from .wheel_mapping import WheelCalibration, holonomic_to_steps
 
 TOUCH_DISTANCE_M = 0.06
+_NO_SEGMENTS = np.zeros((0, 2, 2))
 
 
 class TrialFailed(RuntimeError):
@@ -99,12 +100,12 @@ class TrialResult:
 
 def object_points_distance(positions: np.ndarray, segments: np.ndarray) -> np.ndarray:
     """Distance from each position to the nearest of the outline's segments (M, 2, 2)."""
-    a, b = segments[:, 0], segments[:, 1]
-    ab = b - a
-    ap = positions[:, None, :] - a[None]
-    t = np.clip(np.sum(ap * ab[None], axis=-1) / np.sum(ab * ab, axis=-1)[None], 0, 1)
-    d = np.hypot(*(a[None] + t[..., None] * ab[None] - positions[:, None, :]).transpose(2, 0, 1)).min(axis=1)
-    return d
+    ax, ay = segments[:, 0, 0], segments[:, 0, 1]
+    abx, aby = segments[:, 1, 0] - ax, segments[:, 1, 1] - ay
+    px, py = positions[:, 0:1], positions[:, 1:2]
+    t = ((px - ax) * abx + (py - ay) * aby) / (abx * abx + aby * aby)
+    t = np.minimum(np.maximum(t, 0.0), 1.0)
+    return np.hypot((ax + t * abx) - px, (ay + t * aby) - py).min(axis=1)
 
 
 class TrialRunner:
@@ -274,6 +275,8 @@ class TrialRunner:
         choose_velocities(sensing, np.zeros((n, 2)), P, np.random.default_rng(0))
         sense(pos, yaw, np.zeros((n, 2)), np.zeros((0, 2, 2)), np.concatenate([obstacles, obj_segs]),
               goal, P.sensing_radius_m)
+        control_tick(pos, yaw, np.zeros((n, 2)), obj_segs, obstacles, goal, np.zeros((n, 2)), P,
+                     np.random.default_rng(0), object_centre=np.zeros(2))   # the loop's one call
 
     def run(self) -> TrialResult:
         wall0 = time.perf_counter()
@@ -332,12 +335,13 @@ class TrialRunner:
                 dist = float(np.hypot(*(obj_xy - goal)))
                 obj_segs = outline_segments(outline)
                 if delivered:  # the object becomes an obstacle to the robots
-                    sensing = sense(pos, yaw, self._neighbour_vel(frame.t, pos), np.zeros((0, 2, 2)),
-                                    np.concatenate([obstacle_segments, obj_segs]), goal, P.sensing_radius_m)
+                    sensing, decision = control_tick(pos, yaw, self._neighbour_vel(frame.t, pos), _NO_SEGMENTS,
+                                                     np.concatenate([obstacle_segments, obj_segs]), goal,
+                                                     self.velocities, P, self.rng_control)
                 else:
-                    sensing = sense(pos, yaw, self._neighbour_vel(frame.t, pos), obj_segs,
-                                    obstacle_segments, goal, P.sensing_radius_m, object_centre=obj_xy)
-                decision = choose_velocities(sensing, self.velocities, P, self.rng_control)
+                    sensing, decision = control_tick(pos, yaw, self._neighbour_vel(frame.t, pos), obj_segs,
+                                                     obstacle_segments, goal, self.velocities, P, self.rng_control,
+                                                     object_centre=obj_xy)
                 # A robot missing from this frame is held still: its pose is a guess.
                 inactive = self.task.dead | stale | lost | ~seen
                 chosen_v = np.asarray(decision.velocities, float)
