@@ -757,7 +757,8 @@ def _beam_dirs(sensing: Sensing) -> np.ndarray:
     return d if d is not None else beam_directions(sensing.headings)
 
 
-def _choose_kernel_real(sensing: Sensing, current: np.ndarray, params: GRFParams, draws: Draws) -> Decision:
+def _choose_kernel_real(sensing: Sensing, current: np.ndarray, params: GRFParams, draws: Draws,
+                        backend: str | None) -> Decision | None:
     from .mocap_emulation import N_OBSTACLE_BEAMS_REAL, OBSTACLE_BEAM_STEP_REAL, beam_directions
     if sensing.object_segments is None or sensing.obstacle_segments is None:
         raise ValueError("profile 'paper-real' needs the outlines in the sensing (mocap_emulation.sense gives them)")
@@ -766,18 +767,22 @@ def _choose_kernel_real(sensing: Sensing, current: np.ndarray, params: GRFParams
     U, push = np.empty((n, s)), np.empty((n, s), bool)
     out = np.empty((n, 5))
     c = np.ascontiguousarray
-    K.jit().choose_kernel_real(c(sensing.positions), _beam_dirs(sensing), dirs_obs,
-                               c(np.asarray(sensing.object_segments, float).reshape(-1, 2, 2)),
-                               c(np.asarray(sensing.obstacle_segments, float).reshape(-1, 2, 2)),
-                               c(sensing.object_hit), c(sensing.neighbours), c(sensing.neighbour_velocities, float),
-                               c(sensing.goal, float), current, c(draws.noise, float), _threshold(draws, params),
-                               kernel_params(params), U, push, out)
+    if not K.run("choose_kernel_real", backend, c(sensing.positions), _beam_dirs(sensing), dirs_obs,
+                 c(np.asarray(sensing.object_segments, float).reshape(-1, 2, 2)),
+                 c(np.asarray(sensing.obstacle_segments, float).reshape(-1, 2, 2)),
+                 c(sensing.object_hit), c(sensing.neighbours), c(sensing.neighbour_velocities, float),
+                 c(sensing.goal, float), current, c(draws.noise, float), _threshold(draws, params),
+                 kernel_params(params), U, push, out):
+        return None
     return _decision(out, U, push)
 
 
-def _choose_kernel(sensing: Sensing, current: np.ndarray, params: GRFParams, draws: Draws) -> Decision:
+def _choose_kernel(sensing: Sensing, current: np.ndarray, params: GRFParams, draws: Draws,
+                   backend: str | None) -> Decision | None:
+    """The compiled tick; None when the kernel is still being compiled in
+    the background (``grf_kernel.run``): the caller takes the numpy path."""
     if params.profile == "paper-real":
-        return _choose_kernel_real(sensing, current, params, draws)
+        return _choose_kernel_real(sensing, current, params, draws, backend)
     n, s = len(current), params.n_proposals + 1
     centre = sensing.object_centre
     if centre is None:
@@ -787,11 +792,12 @@ def _choose_kernel(sensing: Sensing, current: np.ndarray, params: GRFParams, dra
     U, push = np.empty((n, s)), np.empty((n, s), bool)
     out = np.empty((n, 5))                 # vx, vy, push share, last energy, sees the object
     c = np.ascontiguousarray
-    K.jit().choose_kernel(c(sensing.positions), _beam_dirs(sensing), c(sensing.object_points),
-                          c(sensing.object_hit), c(sensing.obstacle_points), c(sensing.obstacle_hit),
-                          c(sensing.neighbours), c(sensing.neighbour_velocities, float), c(sensing.goal, float),
-                          c(centre, float), current, c(draws.noise, float), _threshold(draws, params),
-                          kernel_params(params), U, push, out)
+    if not K.run("choose_kernel", backend, c(sensing.positions), _beam_dirs(sensing), c(sensing.object_points),
+                 c(sensing.object_hit), c(sensing.obstacle_points), c(sensing.obstacle_hit),
+                 c(sensing.neighbours), c(sensing.neighbour_velocities, float), c(sensing.goal, float),
+                 c(centre, float), current, c(draws.noise, float), _threshold(draws, params),
+                 kernel_params(params), U, push, out):
+        return None
     return _decision(out, U, push)
 
 
@@ -822,9 +828,11 @@ def control_tick(positions, headings, neighbour_velocities, object_segments, obs
     pts, hits, nb = sense_outputs(n)
     U, push = np.empty((n, n_s)), np.empty((n, n_s), bool)
     out = np.empty((n, 5))
-    K.jit().tick_kernel(pos, dirs, segs, n_obj, pts, hits, nb, nb_vel, goal,
-                        _NO_CENTRE if centre is None else centre, current, np.ascontiguousarray(draws.noise, float),
-                        _threshold(draws, params), kernel_params(params), U, push, out)
+    if not K.run("tick_kernel", backend, pos, dirs, segs, n_obj, pts, hits, nb, nb_vel, goal,
+                 _NO_CENTRE if centre is None else centre, current, np.ascontiguousarray(draws.noise, float),
+                 _threshold(draws, params), kernel_params(params), U, push, out):
+        s = sense(pos, yaw, nb_vel, segs[:n_obj], segs[n_obj:], goal, params.sensing_radius_m, centre, "numpy")
+        return s, choose_velocities(s, current, params, draws=draws, backend="numpy")
     return (Sensing(pos, yaw, pts[0], hits[0], pts[1], hits[1], nb, nb_vel, goal, centre, segs[:n_obj],
                     segs[n_obj:], dirs), _decision(out, U, push))
 
@@ -846,7 +854,9 @@ def choose_velocities(sensing: Sensing, current: np.ndarray, params: GRFParams,
             raise ValueError("choose_velocities needs rng or draws")
         draws = draw(rng, n, params)
     if K.use_kernel(backend):
-        return _choose_kernel(sensing, current, params, draws)
+        dec = _choose_kernel(sensing, current, params, draws, backend)
+        if dec is not None:
+            return dec
     samples = proposals(current, draws, params)
     U, pushing = energies(sensing, samples, params)
     idx = metropolis_scan(U, draws.uniform, params.temperature)

@@ -87,14 +87,18 @@ PARAMS_DTYPE = np.dtype([
 _ENV_BACKEND: list[str] = []     # HIL_GRF_BACKEND, read once
 
 
-def use_kernel(backend: str | None) -> bool:
-    """Whether to run the compiled kernel for ``backend`` (None: the
-    HIL_GRF_BACKEND environment variable, read once; default "auto")."""
+def _resolve(backend: str | None) -> str:
     if backend is None:
         if not _ENV_BACKEND:
             _ENV_BACKEND.append(os.environ.get(BACKEND_ENV, "auto"))
         backend = _ENV_BACKEND[0]
-    b = backend
+    return backend
+
+
+def use_kernel(backend: str | None) -> bool:
+    """Whether to run the compiled kernel for ``backend`` (None: the
+    HIL_GRF_BACKEND environment variable, read once; default "auto")."""
+    b = _resolve(backend)
     if b == "auto":
         return available()
     if b not in BACKENDS:
@@ -102,3 +106,91 @@ def use_kernel(backend: str | None) -> bool:
     if b == "kernel" and not available():
         raise RuntimeError("backend 'kernel' needs numba, which is not importable here")
     return b == "kernel"
+
+
+# ------------------------------------------------------ first compile
+# A kernel that numba's cache does not hold takes 2-10 s to compile.  With
+# the "auto" backend that compile runs in a background process
+# (hil.grf_kernel_build, one at a time) while the caller takes the numpy
+# path, whose results are the same; once the build has ended the kernel is
+# loaded from the cache and used.  HIL_GRF_BUILD=inline compiles in the
+# calling process instead (as the "kernel" backend always does).
+BUILD_ENV = "HIL_GRF_BUILD"
+_LOADED: set[str] = set()            # kernels that run now (loaded, or compiled here on their next call)
+_QUEUE: list[tuple[str, bytes]] = []     # builds waiting for the running one: (name, pickled signature)
+_BUILD: dict = {}                    # "proc", "name": the running build
+
+
+def run(name: str, backend: str | None, *args) -> bool:
+    """Run kernel ``name`` on ``args`` (the caller has checked
+    :func:`use_kernel`).  False, and nothing run, when the backend is
+    "auto" and the kernel is being compiled in the background: the caller
+    takes the numpy path for this call."""
+    if name not in _LOADED and _resolve(backend) == "auto" and not _ready(name, args):
+        return False
+    getattr(jit(), name)(*args)
+    return True
+
+
+def _ready(name: str, args) -> bool:
+    """Whether kernel ``name`` can run now: loaded, or loadable from the
+    cache; else its build is started or queued (False while it runs)."""
+    _poll_builds()
+    if name == _BUILD.get("name") or any(n == name for n, _ in _QUEUE):
+        return False                         # being built: one process poll per call
+    try:
+        disp = getattr(jit(), name)
+        import numba
+        sig = tuple(numba.typeof(a) for a in args)
+        if (os.environ.get(BUILD_ENV) == "inline" or name in _BUILD.setdefault("done", set())
+                or disp.overloads.get(sig) is not None or _load(disp, sig)):
+            _LOADED.add(name)                # (a finished build that did not fill the cache: compile here)
+            return True
+        import pickle
+        _QUEUE.append((name, pickle.dumps(sig)))
+    except Exception:            # numba's cache API moved: compile here, as before
+        _LOADED.add(name)
+        return True
+    _poll_builds()
+    return False
+
+
+def _load(disp, sig) -> bool:
+    """Load ``disp``'s overload for ``sig`` from numba's cache (as
+    ``Dispatcher.compile`` does before it compiles); False when not cached."""
+    cres = disp._cache.load_overload(sig, disp.targetctx)
+    if cres is None:
+        return False
+    disp.targetctx.insert_user_function(cres.entry_point, cres.fndesc, [cres.library])
+    disp.add_overload(cres)
+    return True
+
+
+def _poll_builds() -> None:
+    """Note a finished build, start the next queued one."""
+    import subprocess
+    import sys
+    proc = _BUILD.get("proc")
+    if proc is not None:
+        if proc.poll() is None:
+            return
+        _BUILD.setdefault("done", set()).add(_BUILD.pop("name"))
+        _BUILD["proc"] = None
+    if _QUEUE:
+        name, blob = _QUEUE.pop(0)
+        try:
+            proc = subprocess.Popen([sys.executable, "-m", "hil.grf_kernel_build", name], stdin=subprocess.PIPE,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                    start_new_session=True)   # finishes (fills the cache) after a Ctrl-C here
+            proc.stdin.write(blob)
+            proc.stdin.close()
+        except OSError:
+            _BUILD.setdefault("done", set()).add(name)     # compile here on the next call
+            return
+        _BUILD["proc"], _BUILD["name"] = proc, name
+
+
+def building() -> list[str]:
+    """Kernels being compiled in the background or queued for it."""
+    _poll_builds()
+    return ([_BUILD["name"]] if _BUILD.get("proc") is not None else []) + [n for n, _ in _QUEUE]

@@ -188,10 +188,10 @@ def sense(positions: np.ndarray, headings: np.ndarray, velocities: np.ndarray,
     n = len(positions)
     if grf_kernel.use_kernel(backend):
         pts, hits, neighbours = sense_outputs(n)
-        grf_kernel.jit().sense_kernel(positions, dirs, all_segments, n_obj, float(sensing_radius),
-                                      pts[0], hits[0], pts[1], hits[1], neighbours)
-        return Sensing(positions, headings, pts[0], hits[0], pts[1], hits[1], neighbours,
-                       velocities, goal, centre, all_segments[:n_obj], all_segments[n_obj:], dirs)
+        if grf_kernel.run("sense_kernel", backend, positions, dirs, all_segments, n_obj, float(sensing_radius),
+                          pts[0], hits[0], pts[1], hits[1], neighbours):
+            return Sensing(positions, headings, pts[0], hits[0], pts[1], hits[1], neighbours,
+                           velocities, goal, centre, all_segments[:n_obj], all_segments[n_obj:], dirs)
     if len(all_segments):
         t = beam_params(positions, dirs, sensing_radius, all_segments)   # one batch for both kinds
     else:
