@@ -71,13 +71,20 @@ def polygon_centroid(vertices: np.ndarray) -> np.ndarray:
 def outline_segments(vertices: np.ndarray) -> np.ndarray:
     """Closed outline -> (N, 2, 2) segments."""
     v = np.asarray(vertices, float)
-    return np.stack([v, np.roll(v, -1, axis=0)], axis=1)
+    out = np.empty((len(v), 2, 2))
+    out[:, 0] = v
+    out[:-1, 1] = v[1:]            # each vertex to the next, the last back to the first
+    out[-1:, 1] = v[:1]
+    return out
 
 
 def transform(vertices: np.ndarray, x: float, y: float, yaw: float) -> np.ndarray:
     c, s = math.cos(yaw), math.sin(yaw)
     v = np.asarray(vertices, float)
-    return np.c_[c * v[:, 0] - s * v[:, 1] + x, s * v[:, 0] + c * v[:, 1] + y]
+    out = np.empty((len(v), 2))
+    out[:, 0] = c * v[:, 0] - s * v[:, 1] + x
+    out[:, 1] = s * v[:, 0] + c * v[:, 1] + y
+    return out
 
 
 # ----------------------------------------------------------- arena / object

@@ -217,11 +217,12 @@ class TrialRunner:
                held: dict[int, str]) -> None:
         """Emit the events of this tick's changes in links, poses and holds."""
         names = self.names
-        for mask, kind in ((lost & ~self._was_lost, "link_lost"), (~lost & self._was_lost, "link_restored"),
-                           (bad_pose & ~self._was_bad_pose, "pose_stale"),
-                           (~bad_pose & self._was_bad_pose, "pose_restored")):
-            if mask.any():
-                self._emit(t, kind, [names[i] for i in np.flatnonzero(mask)])
+        if (lost != self._was_lost).any() or (bad_pose != self._was_bad_pose).any():
+            for mask, kind in ((lost & ~self._was_lost, "link_lost"), (~lost & self._was_lost, "link_restored"),
+                               (bad_pose & ~self._was_bad_pose, "pose_stale"),
+                               (~bad_pose & self._was_bad_pose, "pose_restored")):
+                if mask.any():
+                    self._emit(t, kind, [names[i] for i in np.flatnonzero(mask)])
         if object_missing != self._object_was_missing:
             self._emit(t, "pose_stale" if object_missing else "pose_restored", ["object"])
         self._was_lost, self._was_bad_pose = lost.copy(), bad_pose.copy()
@@ -244,14 +245,15 @@ class TrialRunner:
 
     def _held_reasons(self, lost, stale, seen, object_missing: bool) -> dict[int, str]:
         out = {}
-        for i in range(self.n):
-            if self.task.dead[i]:
+        for i, (dead, ls, st, sn) in enumerate(zip(self.task.dead.tolist(), lost.tolist(), stale.tolist(),
+                                                   seen.tolist())):
+            if dead:
                 out[i] = "failed"
-            elif lost[i]:
+            elif ls:
                 out[i] = "link lost"
             elif object_missing:
                 out[i] = "object pose missing"
-            elif stale[i] or not seen[i]:
+            elif st or not sn:
                 out[i] = "pose stale"
         return out
 
@@ -478,12 +480,10 @@ class TrialRunner:
         pushing, circling (sees the object, not pushing) or searching."""
         return ["lost" if ls else "failed" if f else "held" if h else "pushing" if p else
                 "circling" if s else "searching"
-                for p, s, f, h, ls in zip(pushing, sees, failed, held, lost)]
+                for p, s, f, h, ls in zip(pushing.tolist(), sees.tolist(), failed.tolist(), held.tolist(),
+                                          lost.tolist())]
 
     @staticmethod
     def _states(sees, touching, inactive, lost):
-        out = []
-        for s, tch, ina, ls in zip(sees, touching, inactive, lost):
-            out.append("lost" if ls else "dead" if ina else "touching" if tch else
-                       "sees_object" if s else "searching")
-        return out
+        return ["lost" if ls else "dead" if ina else "touching" if tch else "sees_object" if s else "searching"
+                for s, tch, ina, ls in zip(sees.tolist(), touching.tolist(), inactive.tolist(), lost.tolist())]

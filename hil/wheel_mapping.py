@@ -61,13 +61,19 @@ def to_steps(left_mps, right_mps, spec: RobotSpec,
         lf = np.array([c.left_factor for c in calib])
         rf = np.array([c.right_factor for c in calib])
         left_mps, right_mps = left_mps / lf, right_mps / rf
-    steps = np.stack([left_mps, right_mps], axis=-1) / spec.metres_per_step
-    bad = ~np.isfinite(steps).all(axis=-1)
-    if bad.any():
+    steps = np.empty(np.broadcast_shapes(left_mps.shape, right_mps.shape) + (2,))
+    steps[..., 0] = left_mps
+    steps[..., 1] = right_mps
+    steps /= spec.metres_per_step
+    if not np.isfinite(steps).all():
+        bad = ~np.isfinite(steps).all(axis=-1)
         # casting NaN to int gives INT64_MIN (a full-speed command once clamped)
         raise ValueError(f"wheel speeds of robots {np.flatnonzero(bad).tolist()} are not finite")
     lim = spec.max_steps_per_s
-    return np.clip(np.rint(steps), -lim, lim).astype(int)
+    np.rint(steps, out=steps)
+    np.maximum(steps, -lim, out=steps)         # (finite: the same as np.clip)
+    np.minimum(steps, lim, out=steps)
+    return steps.astype(int)
 
 
 def holonomic_to_steps(v, headings, spec: RobotSpec, mode: str, vmax: float,

@@ -66,10 +66,28 @@ def mean_contact_radius(outline: np.ndarray, n: int = 60) -> float:
     return float(np.hypot(pts[inside, 0], pts[inside, 1]).mean())
 
 
-# The Body properties' own accessors: the inner physics loop skips pymunk's
-# generic ``__setattr__`` hook (same effect, a third of the per-call cost).
-_BODY_ANGLE = pymunk.Body.angle.fget
-_BODY_SET_VELOCITY = pymunk.Body.velocity.fset
+# The physics loop calls chipmunk's accessors on the bodies' C pointers
+# directly, as pymunk's own Body properties do (``lib.cpBodyGetAngle(
+# self._body)``), without the property and ``__setattr__`` layers: the same
+# calls, a fraction of the per-call cost.  Where pymunk's layout differs, the
+# properties' own accessors on the Body objects.
+try:
+    from pymunk._chipmunk import lib as _cp
+    _GET_ANGLE, _SET_VELOCITY = _cp.cpBodyGetAngle, _cp.cpBodySetVelocity
+    _SET_ANGULAR_VELOCITY, _GET_POSITION = _cp.cpBodySetAngularVelocity, _cp.cpBodyGetPosition
+    pymunk.Body(1.0, 1.0)._body                       # noqa: B018 (the pointer attribute exists)
+
+    def _ptr(body):
+        return body._body
+except (ImportError, AttributeError):                 # pragma: no cover - another pymunk layout
+    _GET_ANGLE, _SET_VELOCITY = pymunk.Body.angle.fget, pymunk.Body.velocity.fset
+    _SET_ANGULAR_VELOCITY = pymunk.Body.angular_velocity.fset
+
+    def _GET_POSITION(body):
+        return body.position
+
+    def _ptr(body):
+        return body
 
 
 class Plant:
@@ -191,6 +209,9 @@ class Plant:
             self.space.add(body, shape, ctrl, pivot, gear)
             self.robot_bodies.append(body)
             self.control_bodies.append(ctrl)
+        self._body_ptrs = [_ptr(b) for b in self.robot_bodies]
+        self._ctrl_ptrs = [_ptr(c) for c in self.control_bodies]
+        self._names = [f"r{i}" for i in range(len(self.robot_bodies))]
 
     # ------------------------------------------------------------- commands
     def set_wheel_speeds(self, i: int, left_steps_per_s: float, right_steps_per_s: float) -> None:
@@ -221,20 +242,21 @@ class Plant:
         mps = self._commands * self.spec.metres_per_step * self.wheel_factors   # (N, 2)
         lin = mps.mean(axis=1)
         ang = (mps[:, 1] - mps[:, 0]) / self.spec.axle_m
-        for ctrl, w in zip(self.control_bodies, ang.tolist()):
-            ctrl.angular_velocity = w
-        lin_l = lin.tolist()
-        moving = [i for i, v in enumerate(lin_l) if v != 0.0]
-        for ctrl in self.control_bodies:
-            ctrl.velocity = (0.0, 0.0)
-        bodies, ctrls, space = self.robot_bodies, self.control_bodies, self.space
-        get_angle, set_velocity = _BODY_ANGLE, _BODY_SET_VELOCITY
+        ctrls, bodies = self._ctrl_ptrs, self._body_ptrs
+        set_w, set_velocity, get_angle = _SET_ANGULAR_VELOCITY, _SET_VELOCITY, _GET_ANGLE
+        for ctrl, w in zip(ctrls, ang.tolist()):
+            set_w(ctrl, w)
+        moving = [(bodies[i], ctrls[i], v) for i, v in enumerate(lin.tolist()) if v != 0.0]
+        still = (0.0, 0.0)
+        for ctrl in ctrls:
+            set_velocity(ctrl, still)
+        cos, sin, space_step = math.cos, math.sin, self.space.step
         for _ in range(n_sub):
             # The control body drives along the robot's current heading.
-            for i in moving:
-                a = get_angle(bodies[i])
-                set_velocity(ctrls[i], (lin_l[i] * math.cos(a), lin_l[i] * math.sin(a)))
-            space.step(dt)
+            for body, ctrl, v in moving:
+                a = get_angle(body)
+                set_velocity(ctrl, (v * cos(a), v * sin(a)))
+            space_step(dt)
         self._steps += self._commands * dt * n_sub
         self.time_s += dt * n_sub
 
@@ -242,6 +264,14 @@ class Plant:
     def robot_states(self) -> np.ndarray:
         """(N, 3) x, y, yaw of every robot."""
         return np.array([(b.position.x, b.position.y, b.angle) for b in self.robot_bodies])
+
+    def _poses(self) -> list[tuple[float, float, float]]:
+        """(x, y, yaw) of every robot, as Python floats."""
+        out = []
+        for ptr in self._body_ptrs:
+            p = _GET_POSITION(ptr)
+            out.append((p.x, p.y, _GET_ANGLE(ptr)))
+        return out
 
     def robot_velocities(self) -> np.ndarray:
         return np.array([(b.velocity.x, b.velocity.y) for b in self.robot_bodies])
@@ -260,9 +290,8 @@ class Plant:
 
     def frame(self, names: list[str] | None = None) -> Frame:
         """The plant as a pose source: every robot and the object."""
-        names = names or [f"r{i}" for i in range(self.n)]
-        bodies = {nm: BodyPose(float(b.position.x), float(b.position.y), float(b.angle))
-                  for nm, b in zip(names, self.robot_bodies)}
+        names = names or self._names
+        bodies = {nm: BodyPose(x, y, a) for nm, (x, y, a) in zip(names, self._poses())}
         x, y, a = self.object_state()
         bodies["object"] = BodyPose(float(x), float(y), float(a))
         return Frame(self.time_s, bodies)

@@ -23,16 +23,16 @@ from test_server_util import free_port, lab_world, wait_for
 
 def nan_after(monkeypatch, ticks: int, robot: int = 1, value=np.nan):
     """Make the controller return ``value`` for ``robot`` from tick ``ticks`` on."""
-    real = trial_mod.choose_velocities
+    real = trial_mod.control_tick          # the loop's one call: sensing and controller
     calls = {"n": 0}
 
     def fake(*a, **kw):
-        d = real(*a, **kw)
+        s, d = real(*a, **kw)
         calls["n"] += 1
         if calls["n"] > ticks:
             d.velocities[robot] = value
-        return d
-    monkeypatch.setattr(trial_mod, "choose_velocities", fake)
+        return s, d
+    monkeypatch.setattr(trial_mod, "control_tick", fake)
     return calls
 
 
