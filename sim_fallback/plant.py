@@ -90,6 +90,49 @@ except (ImportError, AttributeError):                 # pragma: no cover - anoth
         return body
 
 
+def _stepper(space: pymunk.Space):
+    """``space.step``, or where pymunk's layout is the known one, chipmunk's
+    step called as ``Space.step`` calls it, without its per-call Python
+    bookkeeping while nothing is pending (the plant adds and removes nothing
+    while it runs; anything pending takes ``Space.step``)."""
+    try:
+        c_step, ptr = _cp.cpSpaceStep, space._space
+        (space._bodies_to_check, space._add_later, space._remove_later, space._post_step_callbacks,  # noqa: B018
+         space._removed_shapes, space.threaded, space._locked)
+    except (NameError, AttributeError):                 # pragma: no cover - another pymunk layout
+        return space.step
+
+    def step(dt: float) -> None:
+        if (space._bodies_to_check or space._add_later or space._remove_later or space._post_step_callbacks
+                or space.threaded):
+            space.step(dt)
+            return
+        try:
+            space._locked = True
+            c_step(ptr, dt)
+            space._removed_shapes.clear()
+        finally:
+            space._locked = False
+        if space._add_later or space._remove_later or space._post_step_callbacks:   # a callback queued work
+            _finish(space)
+    return step
+
+
+def _finish(space: pymunk.Space) -> None:
+    """The rest of ``Space.step`` after chipmunk's step: what callbacks queued."""
+    space.add(*space._add_later)
+    space._add_later.clear()
+    removed = set()
+    while space._remove_later:
+        to_remove, _ = space._remove_later.popitem()
+        if to_remove not in removed:
+            removed.add(to_remove)
+            space._remove(to_remove)
+    for key in space._post_step_callbacks:
+        space._post_step_callbacks[key](space)
+    space._post_step_callbacks.clear()
+
+
 class Plant:
     """A pymunk world of robots, one pushed object, walls and obstacles."""
 
@@ -209,6 +252,7 @@ class Plant:
             self.space.add(body, shape, ctrl, pivot, gear)
             self.robot_bodies.append(body)
             self.control_bodies.append(ctrl)
+        self._space_step = _stepper(self.space)
         self._body_ptrs = [_ptr(b) for b in self.robot_bodies]
         self._ctrl_ptrs = [_ptr(c) for c in self.control_bodies]
         self._names = [f"r{i}" for i in range(len(self.robot_bodies))]
@@ -250,7 +294,7 @@ class Plant:
         still = (0.0, 0.0)
         for ctrl in ctrls:
             set_velocity(ctrl, still)
-        cos, sin, space_step = math.cos, math.sin, self.space.step
+        cos, sin, space_step = math.cos, math.sin, self._space_step
         for _ in range(n_sub):
             # The control body drives along the robot's current heading.
             for body, ctrl, v in moving:

@@ -136,3 +136,26 @@ def test_contact_friction_is_the_pair_value_not_a_product(ro, rr, w):
     assert got0[frozenset((ROBOT_CAT,))] == pytest.approx(rr)
     assert _contact_frictions(p, p.robot_bodies[2])[frozenset((ROBOT_CAT, WALL_CAT))] == pytest.approx(w)
     assert _contact_frictions(p, p.object_body)[frozenset((OBJECT_CAT, WALL_CAT))] == pytest.approx(w)
+
+
+def test_fast_physics_step_moves_the_world_as_pymunks_step():
+    """The plant's stepper (chipmunk's step on the space's pointer) against
+    pymunk's Space.step: robots driving into the object, each other and a
+    wall (the object-wall friction callback runs) give the same states to
+    the last bit, and a body added meanwhile still takes pymunk's path."""
+    import pymunk
+    robots = ((-0.5, 0.0, 0.0), (0.5, 0.05, math.pi), (0.0, -0.6, math.pi / 2), (0.85, 0.85, 0.7))
+    fast, ref = make(robots=robots), make(robots=robots)
+    ref._space_step = ref.space.step
+    assert fast._space_step != fast.space.step             # the fast path is in use here
+    for k in range(300):
+        cmd = np.array([[800, 800], [700, 650], [900, 900], [-300, 600]]) * (1 if k < 200 else -1)
+        for p in (fast, ref):
+            p.set_all_wheel_speeds(cmd)
+            p.step(0.1)
+        if k == 150:                                       # pending work on the space: pymunk's path
+            for p in (fast, ref):
+                p.space.add(pymunk.Body(body_type=pymunk.Body.KINEMATIC))
+    assert np.array_equal(fast.robot_states(), ref.robot_states())
+    assert fast.object_state() == ref.object_state()
+    assert fast.object_state() != (0.0, 0.0, 0.0)           # the object was pushed
