@@ -37,7 +37,8 @@ import time
 import numpy as np
 
 from hil import grf_kernel
-from hil.grf_controller import GRFParams, control_tick, draw
+from hil.grf_controller import GRFParams, draw
+from hil.grf_tick import control_tick
 from hil.model import Arena, outline_segments, rectangle, transform
 
 CPP_MS = {5: 0.15, 20: 0.7, 100: 4.0, 1000: 85.0}   # the authors' C++ core, committed figures

@@ -44,7 +44,8 @@ PROBE = """
 import json, time
 import numpy as np
 from hil import grf_kernel
-from hil.grf_controller import GRFParams, control_tick
+from hil.grf_controller import GRFParams
+from hil.grf_tick import control_tick
 pos = np.array([[0.0, 0.0], [0.2, 0.1]]); yaw = np.array([0.0, 1.0])
 seg = np.array([[[0.3, -1.0], [0.3, 1.0]]])
 w, c = time.perf_counter(), time.process_time()

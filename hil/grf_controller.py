@@ -7,8 +7,9 @@ reads differently, to the authors' C++ (see the faithfulness fields of
 is drawn around the robot's current velocity, so the energies of all robots x
 61 samples are one numpy batch, and only the 60-step accept/reject scan is
 sequential (vectorised over robots).  This numpy code is the reference; the
-compiled kernel (:mod:`hil.grf_kernel`) computes the same and is what
-:func:`choose_velocities` runs by default where numba is available.
+compiled kernel (:mod:`hil.grf_kernel`, called through :mod:`hil.grf_tick`)
+computes the same and is what :func:`choose_velocities` runs by default where
+numba is available.
 
 :func:`choose_velocities` is a pure function of (sensing, current velocities,
 parameters, numpy Generator).  It knows nothing about where poses come from
@@ -22,7 +23,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from . import grf_kernel as K
-from .mocap_emulation import Sensing, sense, sense_inputs, sense_outputs
+from .mocap_emulation import Sensing
 
 FOUR_PI = 4.0 * math.pi
 PUSH_RULES = ("occlusion", "towards-goal", "towards-goal-contact")
@@ -704,139 +705,6 @@ def _cb_constants(eps, eps0, r0, alpha, q1, q2):
             q1 * q2 / (FOUR_PI * eps0))
 
 
-def kernel_params(P: GRFParams) -> np.ndarray:
-    """The kernels' parameter record (``grf_kernel.PARAMS_DTYPE``, one
-    element) of ``P``: its constants, the profile's potentials folded as
-    :func:`coulomb_buckingham` evaluates them, the options as named codes.
-    Built once per GRFParams (kept on the frozen instance)."""
-    rec = P.__dict__.get("_kernel_record")
-    if rec is not None:
-        return rec
-    rec = np.zeros(1, K.PARAMS_DTYPE)
-    r = rec[0]
-    reach = P.safezone_m + 2.0 * P.vmax_mps * P.horizon_s
-    for name, value in (("lam", P.sensing_radius_m), ("dt", P.horizon_s), ("safe", P.safezone_m),
-                        ("vmax", P.vmax_mps), ("mass", P.mass), ("std", P.proposal_std_mps), ("rho", P.rho),
-                        ("grad_sat", P.grad_saturation), ("lost_e", P.lost_energy),
-                        ("margin", P.push_goal_margin_m), ("tol", P.collinear_tol), ("reach2", reach * reach),
-                        ("eps", DBL_EPSILON), ("obs_scale", REAL_OBSTACLE_SCALE),
-                        ("nb_scale", REAL_NEIGHBOUR_SCALE), ("circ_scale", REAL_CIRCLE_SCALE),
-                        ("mass_pair", REAL_OBJECT_MASS_PER_PAIR), ("nb_sat", REAL_NEIGHBOUR_SATURATION),
-                        ("f_push", REAL_PUSH_FACTOR), ("f_circ", REAL_CIRCLE_FACTOR),
-                        ("f_side", REAL_NO_SIDE_FACTOR),
-                        ("sat_mode", K.SATURATION_CODES[P.saturation]),
-                        ("push_rule", K.PUSH_RULE_CODES[P.push_rule]),
-                        ("circ_test", K.CIRCLING_CODES[P.circling_test]),
-                        ("tie", K.TIE_CODES[P.occlusion_tie]), ("keep", P.keep_index)):
-        r[name] = value
-    potentials = ((CB_OBSTACLE, CB_NEIGHBOUR, CB_CIRCLE, CB_PUSH) if P.profile == "paper-sim" else
-                  (CB_REAL_OBSTACLE, CB_REAL_NEIGHBOUR, CB_REAL_CIRCLE, CB_REAL_PUSH))
-    for name, consts in zip(("cb_obs", "cb_nb", "cb_circ", "cb_push"), potentials):
-        r[name] = _cb_constants(*consts)
-    rec.setflags(write=False)
-    P.__dict__["_kernel_record"] = rec      # frozen dataclass: not a field, not compared
-    return rec
-
-
-def _threshold(draws: Draws, params: GRFParams) -> np.ndarray:
-    """-T log u of the acceptance uniforms (as :func:`metropolis_scan`; the
-    log in numpy on both paths)."""
-    with np.errstate(divide="ignore"):
-        threshold = np.log(draws.uniform)
-    threshold *= -params.temperature
-    return threshold
-
-
-def _decision(out: np.ndarray, U: np.ndarray, push: np.ndarray) -> Decision:
-    return Decision(out[:, 0:2], out[:, 2] > 0.5, out[:, 4] > 0.5, out[:, 3], U, push)
-
-
-def _beam_dirs(sensing: Sensing) -> np.ndarray:
-    from .mocap_emulation import beam_directions
-    d = sensing.beam_directions
-    return d if d is not None else beam_directions(sensing.headings)
-
-
-def _choose_kernel_real(sensing: Sensing, current: np.ndarray, params: GRFParams, draws: Draws,
-                        backend: str | None) -> Decision | None:
-    from .mocap_emulation import N_OBSTACLE_BEAMS_REAL, OBSTACLE_BEAM_STEP_REAL, beam_directions
-    if sensing.object_segments is None or sensing.obstacle_segments is None:
-        raise ValueError("profile 'paper-real' needs the outlines in the sensing (mocap_emulation.sense gives them)")
-    n, s = len(current), params.n_proposals + 1
-    dirs_obs = beam_directions(sensing.headings, N_OBSTACLE_BEAMS_REAL, OBSTACLE_BEAM_STEP_REAL)
-    U, push = np.empty((n, s)), np.empty((n, s), bool)
-    out = np.empty((n, 5))
-    c = np.ascontiguousarray
-    if not K.run("choose_kernel_real", backend, c(sensing.positions), _beam_dirs(sensing), dirs_obs,
-                 c(np.asarray(sensing.object_segments, float).reshape(-1, 2, 2)),
-                 c(np.asarray(sensing.obstacle_segments, float).reshape(-1, 2, 2)),
-                 c(sensing.object_hit), c(sensing.neighbours), c(sensing.neighbour_velocities, float),
-                 c(sensing.goal, float), current, c(draws.noise, float), _threshold(draws, params),
-                 kernel_params(params), U, push, out):
-        return None
-    return _decision(out, U, push)
-
-
-def _choose_kernel(sensing: Sensing, current: np.ndarray, params: GRFParams, draws: Draws,
-                   backend: str | None) -> Decision | None:
-    """The compiled tick; None when the kernel is still being compiled in
-    the background (``grf_kernel.run``): the caller takes the numpy path."""
-    if params.profile == "paper-real":
-        return _choose_kernel_real(sensing, current, params, draws, backend)
-    n, s = len(current), params.n_proposals + 1
-    centre = sensing.object_centre
-    if centre is None:
-        if params.push_rule != "occlusion" and (np.count_nonzero(sensing.object_hit, axis=1) >= 2).any():
-            raise ValueError(f"push_rule {params.push_rule!r} needs the object's centre in the sensing")
-        centre = _NO_CENTRE
-    U, push = np.empty((n, s)), np.empty((n, s), bool)
-    out = np.empty((n, 5))                 # vx, vy, push share, last energy, sees the object
-    c = np.ascontiguousarray
-    if not K.run("choose_kernel", backend, c(sensing.positions), _beam_dirs(sensing), c(sensing.object_points),
-                 c(sensing.object_hit), c(sensing.obstacle_points), c(sensing.obstacle_hit),
-                 c(sensing.neighbours), c(sensing.neighbour_velocities, float), c(sensing.goal, float),
-                 c(centre, float), current, c(draws.noise, float), _threshold(draws, params),
-                 kernel_params(params), U, push, out):
-        return None
-    return _decision(out, U, push)
-
-
-_NO_CENTRE = np.zeros(2)
-
-
-def control_tick(positions, headings, neighbour_velocities, object_segments, obstacle_segments, goal,
-                 current: np.ndarray, params: GRFParams, rng: np.random.Generator | None = None,
-                 draws: Draws | None = None, object_centre=None,
-                 backend: str | None = None) -> tuple[Sensing, Decision]:
-    """One control tick: the emulated sensing (:func:`hil.mocap_emulation.sense`,
-    same arguments, ``sensing_radius`` from ``params``) and the controller
-    (:func:`choose_velocities`).  The same results as calling the two; with
-    the kernel and the simulation profile both run in one compiled call."""
-    current = np.ascontiguousarray(current, float).reshape(-1, 2)
-    if draws is None:
-        if rng is None:
-            raise ValueError("control_tick needs rng or draws")
-        draws = draw(rng, len(current), params)
-    if params.profile != "paper-sim" or not K.use_kernel(backend) or (
-            object_centre is None and params.push_rule != "occlusion"):
-        s = sense(positions, headings, neighbour_velocities, object_segments, obstacle_segments, goal,
-                  params.sensing_radius_m, object_centre, backend)
-        return s, choose_velocities(s, current, params, draws=draws, backend=backend)
-    pos, yaw, dirs, segs, n_obj, nb_vel, goal, centre = sense_inputs(
-        positions, headings, neighbour_velocities, object_segments, obstacle_segments, goal, object_centre)
-    n, n_s = len(pos), params.n_proposals + 1
-    pts, hits, nb = sense_outputs(n)
-    U, push = np.empty((n, n_s)), np.empty((n, n_s), bool)
-    out = np.empty((n, 5))
-    if not K.run("tick_kernel", backend, pos, dirs, segs, n_obj, pts, hits, nb, nb_vel, goal,
-                 _NO_CENTRE if centre is None else centre, current, np.ascontiguousarray(draws.noise, float),
-                 _threshold(draws, params), kernel_params(params), U, push, out):
-        s = sense(pos, yaw, nb_vel, segs[:n_obj], segs[n_obj:], goal, params.sensing_radius_m, centre, "numpy")
-        return s, choose_velocities(s, current, params, draws=draws, backend="numpy")
-    return (Sensing(pos, yaw, pts[0], hits[0], pts[1], hits[1], nb, nb_vel, goal, centre, segs[:n_obj],
-                    segs[n_obj:], dirs), _decision(out, U, push))
-
-
 def choose_velocities(sensing: Sensing, current: np.ndarray, params: GRFParams,
                       rng: np.random.Generator | None = None,
                       draws: Draws | None = None, backend: str | None = None) -> Decision:
@@ -854,7 +722,8 @@ def choose_velocities(sensing: Sensing, current: np.ndarray, params: GRFParams,
             raise ValueError("choose_velocities needs rng or draws")
         draws = draw(rng, n, params)
     if K.use_kernel(backend):
-        dec = _choose_kernel(sensing, current, params, draws, backend)
+        from .grf_tick import choose_kernel
+        dec = choose_kernel(sensing, current, params, draws, backend)
         if dec is not None:
             return dec
     samples = proposals(current, draws, params)

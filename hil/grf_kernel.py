@@ -13,7 +13,7 @@ log differs from libm's in the last bit on AVX-512 machines).
 The kernels (in :mod:`hil.grf_kernel_jit`, imported at first use) know
 nothing about Sensing or GRFParams: the wrappers pass plain arrays and one
 typed parameter record (:data:`PARAMS_DTYPE`, built once per GRFParams by
-:func:`hil.grf_controller.kernel_params`), whose option fields hold the named
+:func:`hil.grf_tick.kernel_params`), whose option fields hold the named
 codes below.  Where numba is missing (``available()`` is False) the numpy
 path runs.
 """

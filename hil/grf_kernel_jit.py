@@ -28,7 +28,9 @@ def sense_kernel(pos, dirs, segs, n_obj, radius, obj_pts, obj_hit, obs_pts, obs_
 
 @_jit
 def _sense(pos, dirs, segs, n_obj, radius, obj_pts, obj_hit, obs_pts, obs_hit, nb):
-    """The body of :func:`sense_kernel` (also run by :func:`tick_kernel`)."""
+    """The body of :func:`sense_kernel` (also run by :func:`tick_kernel`).
+    Over 80 lines: one loop nest per robot, kept whole so that its order of
+    operations reads against mocap_emulation's."""
     n, n_beams = dirs.shape[0], dirs.shape[1]
     m_all = segs.shape[0]
     inf = np.inf
@@ -199,7 +201,9 @@ def _energies_sim(i, pos, dirs, obj_pts, obj_hit, obs_pts, obs_hit, nb, nb_vel, 
     """Energies u of robot i's samples (sx, sy) under the simulation rules
     (``grf_controller.energies``; obstacle, object and neighbour terms added
     in its order) and whether each pushes (push_out[i]).  ws: (11, S)
-    scratch rows, nbl (N,), opx / opy (B,) scratch."""
+    scratch rows, nbl (N,), opx / opy (B,) scratch.  Over 80 lines: the
+    three terms in one pass, in the reference's order of sums (split, the
+    order would have to be carried across calls)."""
     n = pos.shape[0]
     n_beams = obj_hit.shape[1]
     n_s = sx.shape[0]
@@ -440,7 +444,8 @@ def _energies_real(i, pos, obj_dirs, obs_dirs, obj_segs, obs_segs, nb, nb_vel, g
                    opx, opy, rr, inr, u, push_out):
     """Energies u of robot i's samples under real.cpp's rules (fof_Us +
     fof_Ut + fof_Ust, ``grf_controller.energies_real``): beams cast again
-    from every sample's p', sums in the C++ order; push_out[i] as there."""
+    from every sample's p', sums in the C++ order; push_out[i] as there.
+    Over 80 lines: real.cpp's three terms per sample in one pass, as there."""
     n = pos.shape[0]
     n_ob = obj_dirs.shape[1]
     n_os = obs_dirs.shape[1]

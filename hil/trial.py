@@ -19,7 +19,8 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from .grf_controller import GRFParams, choose_velocities, control_tick, initial_velocities
+from .grf_controller import GRFParams, choose_velocities, initial_velocities
+from .grf_tick import control_tick
 from .mocap_emulation import VelocityEstimator, sense
 from .model import Frame, outline_segments, transform
 from .scenarios import Scenario

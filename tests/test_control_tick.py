@@ -1,4 +1,4 @@
-"""hil.grf_controller.control_tick (sensing and controller in one compiled
+"""hil.grf_tick.control_tick (sensing and controller in one compiled
 call) gives what sense() then choose_velocities() give, on both paths, for
 every option set and scene kind; and the parameter record carries GRFParams
 by name."""
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from hil import grf_controller as grf
-from hil import grf_kernel
+from hil import grf_kernel, grf_tick
 from hil.grf_controller import GRFParams
 from hil.mocap_emulation import sense
 from hil.model import Arena, outline_segments, rectangle, transform
@@ -41,7 +41,7 @@ def test_control_tick_equals_sense_then_choose(opts):
         objs, obss = (NO_SEG, np.concatenate([obs, obj])) if delivered else (obj, obs)
         centre = None if delivered else c
         d = grf.draw(np.random.default_rng(seed), n, P)
-        s_t, dec_t = grf.control_tick(pos, yaw, vel, objs, obss, goal, vel, P, draws=d, object_centre=centre)
+        s_t, dec_t = grf_tick.control_tick(pos, yaw, vel, objs, obss, goal, vel, P, draws=d, object_centre=centre)
         for backend in ("kernel", "numpy"):
             s = sense(pos, yaw, vel, objs, obss, goal, P.sensing_radius_m, object_centre=centre, backend=backend)
             dec = grf.choose_velocities(s, vel, P, draws=d, backend=backend)
@@ -61,22 +61,22 @@ def test_control_tick_without_centre_refuses_goal_rules():
     pos, yaw, vel, obj, obs, goal, c = _scene(3, 5)
     pos[0] = c + (0.3, 0.0)                    # at least one robot sees the object
     with pytest.raises(ValueError, match="centre"):
-        grf.control_tick(pos, yaw, vel, obj, obs, goal, vel, P, np.random.default_rng(0))
+        grf_tick.control_tick(pos, yaw, vel, obj, obs, goal, vel, P, np.random.default_rng(0))
 
 
 def test_parameter_record_names_every_constant():
     from hil.grf_kernel import PARAMS_DTYPE, PUSH_TOWARDS_GOAL_CONTACT, SAT_EUCLIDEAN, TIE_EXACT, CIRCLE_CURRENT
     P = GRFParams(saturation="euclidean", push_rule="towards-goal-contact", occlusion_tie="exact",
                   circling_test="current", sensing_radius_m=0.4, push_goal_margin_m=0.03)
-    r = grf.kernel_params(P)[0]
+    r = grf_tick.kernel_params(P)[0]
     assert r.dtype == PARAMS_DTYPE
     assert (r["lam"], r["margin"], r["keep"]) == (0.4, 0.03, P.keep_index)
     assert (r["sat_mode"], r["push_rule"], r["tie"], r["circ_test"]) == (
         SAT_EUCLIDEAN, PUSH_TOWARDS_GOAL_CONTACT, TIE_EXACT, CIRCLE_CURRENT)
     assert tuple(r["cb_push"]) == grf._cb_constants(*grf.CB_PUSH)
-    real = grf.kernel_params(GRFParams().with_(profile="paper-real"))[0]
+    real = grf_tick.kernel_params(GRFParams().with_(profile="paper-real"))[0]
     assert tuple(real["cb_push"]) == grf._cb_constants(*grf.CB_REAL_PUSH)
-    assert grf.kernel_params(P) is grf.kernel_params(P)          # built once per params
+    assert grf_tick.kernel_params(P) is grf_tick.kernel_params(P)          # built once per params
     assert P == GRFParams(saturation="euclidean", push_rule="towards-goal-contact", occlusion_tie="exact",
                           circling_test="current", sensing_radius_m=0.4, push_goal_margin_m=0.03)
 

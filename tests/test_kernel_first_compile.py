@@ -16,7 +16,8 @@ PROBE = r"""
 import json, sys, time
 import numpy as np
 from hil import grf_kernel as K
-from hil.grf_controller import GRFParams, control_tick, draw
+from hil.grf_controller import GRFParams, draw
+from hil.grf_tick import control_tick
 pos = np.array([[0.0, 0.0], [0.2, 0.1], [0.1, -0.25]]); yaw = np.array([0.0, 1.0, 2.0])
 seg = np.array([[[0.3, -1.0], [0.3, 1.0]], [[0.3, 1.0], [0.5, 1.0]]])
 obs = np.array([[[-1.0, -1.0], [-1.0, 1.0]]])
