@@ -82,6 +82,7 @@ def main() -> int:
     ap.add_argument("--link", default="both", choices=["direct", "loopback", "both"])
     ap.add_argument("--profile", action="store_true", help="also print where a tick's time goes")
     args = ap.parse_args()
+    os.environ["HIL_GRF_BUILD"] = "inline"          # steady state: the warm-up compiles what is not cached
     links = ["direct", "loopback"] if args.link == "both" else [args.link]
     runs, sim_s = (3, 60.0) if args.quick else (7, 200.0)
     ok = True
