@@ -7,16 +7,21 @@ They compute what the numpy reference in :mod:`hil.mocap_emulation` and
 (same formulas in the same order, the same summation order per robot), so the
 chosen velocities agree to the last bits and the energies to rounding of a
 few sums.  Everything random is drawn in numpy by the caller, and cos/sin/log
-are evaluated there too, so results do not depend on the path.
+are evaluated there too, so results do not depend on the path (numpy's SIMD
+log differs from libm's in the last bit on AVX-512 machines).
 
 The kernels (in :mod:`hil.grf_kernel_jit`, imported at first use) know
-nothing about Sensing or GRFParams: the wrappers in the two modules pass
-plain arrays and numbers.  Where numba is missing (``available()`` is False)
-the numpy path runs.
+nothing about Sensing or GRFParams: the wrappers pass plain arrays and one
+typed parameter record (:data:`PARAMS_DTYPE`, built once per GRFParams by
+:func:`hil.grf_tick.kernel_params`), whose option fields hold the named
+codes below.  Where numba is missing (``available()`` is False) the numpy
+path runs.
 """
 from __future__ import annotations
 
 import os
+
+import numpy as np
 
 # "auto" (kernel where numba imports), "numpy" (the reference path) or "kernel".
 BACKEND_ENV = "HIL_GRF_BACKEND"
@@ -40,24 +45,60 @@ def available() -> bool:
     return jit() is not None
 
 
-# integer codes of the options
+# Integer codes of the options, by the names GRFParams uses.
 SAT_LINF, SAT_EUCLIDEAN = 0, 1
 PUSH_OCCLUSION, PUSH_TOWARDS_GOAL, PUSH_TOWARDS_GOAL_CONTACT = 0, 1, 2
 CIRCLE_PER_SAMPLE, CIRCLE_CURRENT = 0, 1
 TIE_CXX, TIE_EXACT = 0, 1
+SATURATION_CODES = {"linf": SAT_LINF, "euclidean": SAT_EUCLIDEAN}
+PUSH_RULE_CODES = {"occlusion": PUSH_OCCLUSION, "towards-goal": PUSH_TOWARDS_GOAL,
+                   "towards-goal-contact": PUSH_TOWARDS_GOAL_CONTACT}
+CIRCLING_CODES = {"per-sample": CIRCLE_PER_SAMPLE, "current": CIRCLE_CURRENT}
+TIE_CODES = {"cxx": TIE_CXX, "exact": TIE_EXACT}
+
+# The kernels' parameter record: one numpy structured scalar (passed as a
+# 1-element array, read as ``p = prm[0]; p.lam``).  Each Coulomb-Buckingham
+# potential is its four folded constants (c1, r0, c2, c3), see
+# ``grf_controller._cb_constants``; which potentials fill cb_* depends on the
+# profile (the simulation's or real.cpp's).
+PARAMS_DTYPE = np.dtype([
+    ("lam", "f8"),            # sensing radius lambda (m)
+    ("dt", "f8"),             # horizon of p' = p + v dt (s)
+    ("safe", "f8"),           # safe zone (m)
+    ("vmax", "f8"),
+    ("mass", "f8"),
+    ("std", "f8"),            # proposal standard deviation (m/s)
+    ("rho", "f8"),            # occlusion ratio threshold
+    ("grad_sat", "f8"),       # saturation of the surface gradient
+    ("lost_e", "f8"),         # energy of a sample that loses a neighbour / the object
+    ("margin", "f8"),         # push_goal_margin_m
+    ("tol", "f8"),            # collinear tolerance (m^2)
+    ("reach2", "f8"),         # (safezone + 2 vmax dt)^2: obstacle points any sample can reach
+    ("eps", "f8"),            # DBL_EPSILON of targetOcclusion
+    # paper-real (real.cpp) only
+    ("obs_scale", "f8"), ("nb_scale", "f8"), ("circ_scale", "f8"), ("mass_pair", "f8"), ("nb_sat", "f8"),
+    ("f_push", "f8"), ("f_circ", "f8"), ("f_side", "f8"),
+    ("cb_obs", "f8", (4,)), ("cb_nb", "f8", (4,)), ("cb_circ", "f8", (4,)), ("cb_push", "f8", (4,)),
+    # options (the codes above) and the burn-in
+    ("sat_mode", "i8"), ("push_rule", "i8"), ("circ_test", "i8"), ("tie", "i8"), ("keep", "i8"),
+], align=True)
 
 
 _ENV_BACKEND: list[str] = []     # HIL_GRF_BACKEND, read once
 
 
-def use_kernel(backend: str | None) -> bool:
-    """Whether to run the compiled kernel for ``backend`` (None: the
-    HIL_GRF_BACKEND environment variable, read once; default "auto")."""
+def _resolve(backend: str | None) -> str:
     if backend is None:
         if not _ENV_BACKEND:
             _ENV_BACKEND.append(os.environ.get(BACKEND_ENV, "auto"))
         backend = _ENV_BACKEND[0]
-    b = backend
+    return backend
+
+
+def use_kernel(backend: str | None) -> bool:
+    """Whether to run the compiled kernel for ``backend`` (None: the
+    HIL_GRF_BACKEND environment variable, read once; default "auto")."""
+    b = _resolve(backend)
     if b == "auto":
         return available()
     if b not in BACKENDS:
@@ -65,3 +106,91 @@ def use_kernel(backend: str | None) -> bool:
     if b == "kernel" and not available():
         raise RuntimeError("backend 'kernel' needs numba, which is not importable here")
     return b == "kernel"
+
+
+# ------------------------------------------------------ first compile
+# A kernel that numba's cache does not hold takes 2-10 s to compile.  With
+# the "auto" backend that compile runs in a background process
+# (hil.grf_kernel_build, one at a time) while the caller takes the numpy
+# path, whose results are the same; once the build has ended the kernel is
+# loaded from the cache and used.  HIL_GRF_BUILD=inline compiles in the
+# calling process instead (as the "kernel" backend always does).
+BUILD_ENV = "HIL_GRF_BUILD"
+_LOADED: set[str] = set()            # kernels that run now (loaded, or compiled here on their next call)
+_QUEUE: list[tuple[str, bytes]] = []     # builds waiting for the running one: (name, pickled signature)
+_BUILD: dict = {}                    # "proc", "name": the running build
+
+
+def run(name: str, backend: str | None, *args) -> bool:
+    """Run kernel ``name`` on ``args`` (the caller has checked
+    :func:`use_kernel`).  False, and nothing run, when the backend is
+    "auto" and the kernel is being compiled in the background: the caller
+    takes the numpy path for this call."""
+    if name not in _LOADED and _resolve(backend) == "auto" and not _ready(name, args):
+        return False
+    getattr(jit(), name)(*args)
+    return True
+
+
+def _ready(name: str, args) -> bool:
+    """Whether kernel ``name`` can run now: loaded, or loadable from the
+    cache; else its build is started or queued (False while it runs)."""
+    _poll_builds()
+    if name == _BUILD.get("name") or any(n == name for n, _ in _QUEUE):
+        return False                         # being built: one process poll per call
+    try:
+        disp = getattr(jit(), name)
+        import numba
+        sig = tuple(numba.typeof(a) for a in args)
+        if (os.environ.get(BUILD_ENV) == "inline" or name in _BUILD.setdefault("done", set())
+                or disp.overloads.get(sig) is not None or _load(disp, sig)):
+            _LOADED.add(name)                # (a finished build that did not fill the cache: compile here)
+            return True
+        import pickle
+        _QUEUE.append((name, pickle.dumps(sig)))
+    except Exception:            # numba's cache API moved: compile here, as before
+        _LOADED.add(name)
+        return True
+    _poll_builds()
+    return False
+
+
+def _load(disp, sig) -> bool:
+    """Load ``disp``'s overload for ``sig`` from numba's cache (as
+    ``Dispatcher.compile`` does before it compiles); False when not cached."""
+    cres = disp._cache.load_overload(sig, disp.targetctx)
+    if cres is None:
+        return False
+    disp.targetctx.insert_user_function(cres.entry_point, cres.fndesc, [cres.library])
+    disp.add_overload(cres)
+    return True
+
+
+def _poll_builds() -> None:
+    """Note a finished build, start the next queued one."""
+    import subprocess
+    import sys
+    proc = _BUILD.get("proc")
+    if proc is not None:
+        if proc.poll() is None:
+            return
+        _BUILD.setdefault("done", set()).add(_BUILD.pop("name"))
+        _BUILD["proc"] = None
+    if _QUEUE:
+        name, blob = _QUEUE.pop(0)
+        try:
+            proc = subprocess.Popen([sys.executable, "-m", "hil.grf_kernel_build", name], stdin=subprocess.PIPE,
+                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                                    start_new_session=True)   # finishes (fills the cache) after a Ctrl-C here
+            proc.stdin.write(blob)
+            proc.stdin.close()
+        except OSError:
+            _BUILD.setdefault("done", set()).add(name)     # compile here on the next call
+            return
+        _BUILD["proc"], _BUILD["name"] = proc, name
+
+
+def building() -> list[str]:
+    """Kernels being compiled in the background or queued for it."""
+    _poll_builds()
+    return ([_BUILD["name"]] if _BUILD.get("proc") is not None else []) + [n for n, _ in _QUEUE]
