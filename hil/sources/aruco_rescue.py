@@ -127,7 +127,6 @@ class RescuePass:
         reach = self.rescue_radius_m + math.hypot(m.offset_x_m, m.offset_y_m)
         return math.hypot(cx - last[1], cy - last[2]) <= reach
 
-
     def _half_scale_candidates(self, gray) -> list[np.ndarray]:
         """Convex quads (full-resolution pixels) outlined by an adaptive threshold
         of the image at half size with a 7 px window (about 14 px at full size,
@@ -153,9 +152,10 @@ class RescuePass:
                 quads.append((a.reshape(4, 2).astype(np.float64) + 0.5) * 2.0 - 0.5)
         return quads
 
-    def _rescue(self, gray, rejected, corners, ids):
-        """Re-read rejected candidate quads in crops around them; only configured
-        ids are kept (the position check follows in :meth:`process_detailed`).
+    def _rescue(self, gray, candidates, corners, ids):
+        """Re-read candidate quads (the first pass's rejected ones, then the half-size
+        outlines) in crops around them; only configured ids are kept (the position
+        check follows in :meth:`process_detailed`).
 
         Candidates whose inside is one flat grey (a chessboard square of a ChArUco
         board, a dark box, a robot's shadow: no marker has fewer than two white
@@ -169,7 +169,7 @@ class RescuePass:
         extra_c, extra_i = [], []
         read_at: list[tuple[float, float, float]] = []
         n_read = 0
-        for q in rejected:
+        for q in candidates:
             if n_read >= self.max_rescue:
                 break
             lo, hi = q.min(axis=0), q.max(axis=0)
