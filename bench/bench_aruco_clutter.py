@@ -76,7 +76,7 @@ def clutter_run(dictionary: str, frames: int, seed: int) -> dict:
 def dictionary_run(frames: int, seed: int) -> dict:
     ids = {f"e{i + 1}": 10 + i for i in range(5)}
     cfg = parse_lab_config({
-        "robots": [{"name": n, "marker_id": m, "port": f"/dev/null{m}"} for n, m in ids.items()],
+        "robots": [{"name": n, "marker_id": m, "port": f"/dev/ttyUSB{m}"} for n, m in ids.items()],
         "objects": [{"name": "object", "marker_id": 60}],
         "markers": {"dictionary": "DICT_6X6_250", "robot_side_m": 0.06}})
     rng = np.random.default_rng(seed)
