@@ -104,6 +104,7 @@ class RescuePass:
         pass's bit correction (strict), and OpenCV's default (plain)."""
         self.rescue_detector = cv2.aruco.ArucoDetector(self.dictionary, rp)
         self.half_scale_candidates = True
+        self.plain_fallback = True   # a crop the rescue reads nothing in: OpenCV's default reads it
         strict = cv2.aruco.DetectorParameters()
         for name in dir(rp):
             if not name.startswith("_"):
@@ -232,6 +233,8 @@ class RescuePass:
         read only with corrected bits (needs a prior in :meth:`process_detailed`)."""
         found = self._detect_in(self.rescue_detector, crop, centre, pad, have, configured)
         if not found:
+            if not self.plain_fallback:
+                return []
             return [(c, i, True) for c, i in self._detect_in(self.exact_detector, crop, centre, pad,
                                                               have, configured)]
         out = []

@@ -240,6 +240,12 @@ class ArucoTracker(RescuePass):
         permissive correction counts only for a configured body marker within
         ``rescue_radius_m`` (plus the marker's offset) of where that body was
         tracked at most ``rescue_max_age_s`` before, else "rescue_unconfirmed".
+        Attributes ``half_scale_candidates`` (outlines found at half size join
+        the candidates) and ``plain_fallback`` (a crop the rescue reads nothing
+        in is read by OpenCV's default detector too) are on by default: they
+        catch the markers plain OpenCV reads that the fast pass does not; off,
+        the rescue costs less on cluttered 1080p images (about 12 instead of
+        19 ms per frame of CPU at load 10, first pass 5 ms).
     max_fit_rms_frac : reject a body whose rigid-fit residual exceeds this
         fraction of its marker side (a mangled detection).
     report_missing : registered bodies not seen appear with valid=False (their
