@@ -33,8 +33,9 @@ class SourceRig:
     robot_radius_m = 0.035
     link_retries = 2            # a link that drops mid-routine: drive that robot again, at most twice
 
-    def __init__(self, cfg: LabConfig, names=None, dt_s: float = 0.1, connect_timeout_s: float = 5.0,
+    def __init__(self, cfg: LabConfig, names=None, dt_s: float | None = None, connect_timeout_s: float = 5.0,
                  first_frame_timeout_s: float = 3.0):
+        from hil.builder import hardware_period_s
         from hil.links import open_robot_links
         from hil.scenarios import ROBOT_SPECS
         from hil.sources.base import BodyMap
@@ -49,7 +50,9 @@ class SourceRig:
             robots = [cfg.robot(n) for n in names]
         except KeyError as e:
             raise CalibrationError(f"no configured robot {e.args[0]!r}") from None
-        self.cfg, self.robot_names, self.dt_s = cfg, names, float(dt_s)
+        # the rig ticks at the lab's rate, as its hardware trials do (hil.builder)
+        self.cfg, self.robot_names = cfg, names
+        self.dt_s = float(dt_s) if dt_s is not None else hardware_period_s(cfg)
         self.spec = ROBOT_SPECS[robots[0].spec]
         self.arena = Arena(cfg.arena.width_m, cfg.arena.height_m)
         self.marker_height_m = cfg.markers.robot_height_m if cfg.markers else 0.05
@@ -181,8 +184,9 @@ def _camera_rig(cfg: LabConfig, names, marker_ids=None):
     except (ConnectionError, OSError, ValueError) as e:
         source.close()
         raise CalibrationError(f"robot links: {e}") from None
+    from hil.builder import hardware_period_s
     return LiveRig(group, source, cand, Arena(cfg.arena.width_m, cfg.arena.height_m),
-                   ROBOT_SPECS[robots[0].spec], names, marker_height_m=height)
+                   ROBOT_SPECS[robots[0].spec], names, dt_s=hardware_period_s(cfg), marker_height_m=height)
 
 
 def open_config_rig(cfg: LabConfig, names=None, marker_ids=None):

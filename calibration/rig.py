@@ -126,26 +126,29 @@ class FallbackRig(_TrackedRig):
 
     def __init__(self, scn=None, n_robots: int | None = None, seed: int = 0,
                  hidden: HiddenMiscalibration | None = None, link: str = "loopback",
-                 protocol: str = "epuck1-binary", dt_s: float = 0.1, camera_settings=None,
+                 protocol: str = "epuck1-binary", dt_s: float | None = None, camera_settings=None,
                  first_id: int = 10):
+        from hil.builder import control_period_s, robot_io, simulated_lab
         from hil.camera_tracking import CameraSettings, object_marker_mounts
-        from hil.fallback import build_plant
-        from hil.link_io import open_fallback_links
+        from hil.limits import robot_names
         from hil.scenarios import get_scenario
         from sim_fallback.virtual_camera import BodyMarker, ImageEffects, VirtualCamera
 
         if scn is None:
             scn = get_scenario("real-robot", **({"n_robots": n_robots} if n_robots else {}))
         cs = camera_settings or CameraSettings()
-        self.scn, self.dt_s, self.spec = scn, float(dt_s), scn.robot_spec
+        # the rig ticks at the controller's rate (the trial's, hil.builder)
+        self.scn, self.spec = scn, scn.robot_spec
+        self.dt_s = float(dt_s) if dt_s is not None else control_period_s(scn)
         self.arena = scn.arena
-        self.robot_names = [f"r{i}" for i in range(scn.n_robots)]
+        self.robot_names = robot_names(scn.n_robots)
         self.hidden = hidden or HiddenMiscalibration.random(
             self.robot_names, seed, first_id=first_id, height_m=cs.marker_height_m)
         self.marker_height_m = cs.marker_height_m
         self.marker_side_m = cs.marker_side_m
-        self.plant = build_plant(scn, seed, wheel_factors=self.hidden.wheel_factors)
-        self.io = open_fallback_links(self.plant, link, protocol, lockstep=True, names=self.robot_names)
+        # the simulated lab and its virtual robots, as every fallback trial builds them
+        _, self.plant = simulated_lab(scn, seed, wheel_factors=self.hidden.wheel_factors)
+        self.io = robot_io(self.plant, link, protocol, lockstep=True, names=self.robot_names)
         mounts = object_marker_mounts(scn, cs.marker_height_m)
         self.object_outline = scn.obj.outline
         self.camera = VirtualCamera(

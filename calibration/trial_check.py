@@ -21,7 +21,6 @@ import sys
 
 import numpy as np
 
-from hil.clock import SimClock
 from hil.sources.aruco_tracker import ArucoTracker, MarkerRegistry
 
 __all__ = ["ProjectedTracker", "run_check_trial", "compare", "main"]
@@ -50,8 +49,9 @@ class ProjectedTracker(ArucoTracker):
 def run_check_trial(rig_factory, calib, use_calibration: bool, seed: int, tracking: str = "projected",
                     max_time_s: float | None = None):
     """One trial on a fresh rig (same seed -> same start and hidden truth)."""
+    from hil.builder import build_rig_trial
     from hil.camera_tracking import object_marker_mounts
-    from hil.trial import TrialOptions, TrialRunner
+    from hil.trial import TrialOptions
 
     rig = rig_factory()
     try:
@@ -83,10 +83,7 @@ def run_check_trial(rig_factory, calib, use_calibration: bool, seed: int, tracki
             return tracker.process(None, t=truth.t)
 
         opts = TrialOptions(seed=seed, max_time_s=max_time_s or scn.max_time_s)
-        clock = SimClock(rig.dt_s, advance=plant.step)
-        runner = TrialRunner(scn, frames, rig.io, clock, opts, robot_names=rig.robot_names,
-                             calibration=wheels)
-        return runner.run()
+        return build_rig_trial(rig, frames, opts, calibration=wheels).runner().run()
     finally:
         rig.close()
 

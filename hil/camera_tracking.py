@@ -54,7 +54,8 @@ class CameraPoseStream:
     def __init__(self, plant, scn: Scenario, settings: CameraSettings = CameraSettings(), seed: int = 0):
         from sim_fallback.virtual_camera import BodyMarker, ImageEffects, VirtualCamera
         self.plant = plant
-        self.names = [f"r{i}" for i in range(plant.n)]
+        from .limits import robot_names
+        self.names = robot_names(plant.n)
         ids = {nm: ROBOT_FIRST_ID + i for i, nm in enumerate(self.names)}
         mounts = object_marker_mounts(scn, settings.marker_height_m)
         self.camera = VirtualCamera(

@@ -5,10 +5,6 @@ import signal
 import sys
 
 from .cli_args import MAX_ROBOTS, MAX_SEED, MAX_TIME_S, Parser, in_file, number, out_dir, run_command
-from .experiments.cli import add_experiment_parser
-from calibration.cli import add_calibrate_parser
-from .grf_server import add_serve_parser
-from .sim2real_cli import add_sim2real_parser
 
 
 SEED = number(0, MAX_SEED, integer=True)
@@ -119,9 +115,19 @@ def cmd_replay(args) -> int:
     return 0
 
 
-def build_parser() -> Parser:
+def build_parser(only: str | None = None) -> Parser:
+    """The ``hil`` parser; ``only="serve"``: the serve command alone (a server
+    process imports no physics, no calibration and no experiment code)."""
+    from .grf_server import add_serve_parser
     p = Parser(prog="hil", description="GRF cooperative transport: e-puck HIL stack and fallback")
     sub = p.add_subparsers(dest="command", required=True)
+    if only == "serve":
+        add_serve_parser(sub)
+        return p
+    from calibration.cli import add_calibrate_parser
+
+    from .experiments.cli import add_experiment_parser
+    from .sim2real_cli import add_sim2real_parser
     d = sub.add_parser("demo", help="run a fallback trial (pymunk plant) of a named scenario")
     d.add_argument("--scenario", default="real-robot", help="scenario name (see --list)")
     d.add_argument("--seed", type=SEED, default=0, help=f"0 .. {MAX_SEED}")
@@ -186,7 +192,9 @@ def _install_signals(args) -> None:
 def main(argv=None) -> int:
     """Run a command; a bad argument or input file is one line on stderr and
     exit status 2 (:func:`hil.cli_args.run_command`)."""
-    return run_command(build_parser(), argv, before_run=_install_signals)
+    words = sys.argv[1:] if argv is None else list(argv)
+    only = "serve" if words[:1] == ["serve"] else None
+    return run_command(build_parser(only), argv, before_run=_install_signals)
 
 
 if __name__ == "__main__":

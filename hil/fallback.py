@@ -15,10 +15,9 @@ import numpy as np
 
 from sim_fallback.plant import Plant, PlantSettings
 
-from .clock import SimClock, WallClock
 from .epuck_codec import check_wheel_steps
 from .scenarios import Scenario, place_robots
-from .trial import TrialOptions, TrialResult, TrialRunner
+from .trial import TrialOptions, TrialResult
 
 
 class DirectPlantIO:
@@ -50,21 +49,18 @@ def with_constants(scn: Scenario, settings: PlantSettings, c: dict) -> tuple[Sce
     (the torque limit follows: the same traction at the wheel contact),
     ``object_friction`` (ground mu), ``robot_object_friction``."""
     from dataclasses import replace
+
+    from sim_fallback.plant import with_lab_constants
     if c.get("object_friction") is not None:
         scn = replace(scn, obj=replace(scn.obj, friction=float(c["object_friction"])))
-    kw = {}
-    if c.get("traction_force_n") is not None:
-        f = float(c["traction_force_n"])
-        kw.update(traction_force_n=f, traction_torque_nm=f * scn.robot_spec.axle_m / 2)
-    if c.get("robot_object_friction") is not None:
-        kw["robot_object_friction"] = float(c["robot_object_friction"])
-    return scn, replace(settings, **kw)
+    # the same constants, applied the same way, as the lab twin's hidden plant
+    return scn, with_lab_constants(settings, scn.robot_spec.axle_m, c)
 
 
 def control_period_s(scn: Scenario) -> float:
-    """The fallback's control period: the controller profile's rate
-    (10 Hz paper-sim, 15 Hz paper-real: real.cpp main(), ros::Rate rate(15))."""
-    return 1.0 / scn.params.control_rate_hz
+    """The fallback's control period (:func:`hil.builder.control_period_s`)."""
+    from .builder import control_period_s as period
+    return period(scn)
 
 
 def plant_settings_for(scn: Scenario, settings: PlantSettings) -> PlantSettings:
@@ -90,28 +86,16 @@ def run_fallback_trial(scn: Scenario, options: TrialOptions = TrialOptions(),
                        settings: PlantSettings = PlantSettings(), link: str = "direct",
                        protocol: str = "epuck1-binary", realtime: bool = False,
                        tracking: str = "sim", runner_hook=None) -> TrialResult:
-    """Run one fallback trial to the end and return its result.
+    """Run one fallback trial to the end and return its result (built by
+    :func:`hil.builder.build_fallback`).
 
     tracking: ``sim`` (poses straight from the plant) or ``camera`` (the plant
     rendered by the virtual camera and tracked by the ArUco tracker).
     """
-    if tracking not in ("sim", "camera"):
-        raise ValueError(f"tracking must be 'sim' or 'camera', got {tracking!r}")
-    plant = build_plant(scn, options.seed, settings)
-    frames = plant.frame
-    if tracking == "camera":
-        from .camera_tracking import CameraPoseStream
-        frames = CameraPoseStream(plant, scn, seed=options.seed)
-    if link == "direct":
-        io = DirectPlantIO(plant)
-    else:
-        from .link_io import open_fallback_links
-        io = open_fallback_links(plant, link, protocol, lockstep=not realtime)
-    clock = (WallClock if realtime else SimClock)(control_period_s(scn), advance=plant.step)
-    try:
-        runner = TrialRunner(scn, frames, io, clock, options)
+    from .builder import build_fallback
+    with build_fallback(scn, options, settings=settings, link=link, protocol=protocol, realtime=realtime,
+                        tracking=tracking) as parts:
+        runner = parts.runner()
         if runner_hook:
-            runner_hook(runner, plant, io)
+            runner_hook(runner, parts.plant, parts.io)
         return runner.run()
-    finally:
-        io.close()

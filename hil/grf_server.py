@@ -111,6 +111,36 @@ def read_token(token_file: str | None = None) -> str | None:
 
 
 # --------------------------------------------------------------------- app
+def _install_error_handlers(app: FastAPI) -> None:
+    """Every error is JSON ``{"detail": ...}``: never a bare text/plain 500; a 405
+    names every method of the path (Allow); a manager error carries its status."""
+    from .server_openapi import allowed_methods
+    from .trial_errors import ManagerError
+
+    @app.exception_handler(Exception)
+    async def _internal_error(request, exc: Exception):
+        return JSONResponse({"detail": f"internal error: {type(exc).__name__}"}, status_code=500)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request, exc: StarletteHTTPException):
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:                           # Allow: every method of the path
+            headers["Allow"] = ", ".join(allowed_methods(app, request.scope))
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=headers)
+
+    @app.exception_handler(ManagerError)
+    async def _manager_error(request, exc: ManagerError):
+        return JSONResponse({"detail": exc.message}, status_code=exc.status)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request, exc: RequestValidationError):
+        errs = []
+        for e in exc.errors():
+            loc = ".".join(str(x) for x in e.get("loc", ()))
+            errs.append(f"{loc}: {e.get('msg')}")
+        return JSONResponse({"detail": "; ".join(errs) or "invalid request"}, status_code=422)
+
+
 def create_app(settings: ServerSettings) -> FastAPI:
     """The server: its parts (:class:`hil.routes.context.ServerContext`), the
     guard middleware, the error handlers and one router per resource (:mod:`hil.routes`)."""
@@ -118,9 +148,10 @@ def create_app(settings: ServerSettings) -> FastAPI:
     from .routes import ROUTERS
     from .routes.context import ServerContext
     from .server_guard import AccessLog, GuardMiddleware, HostPolicy
-    from .server_openapi import allowed_methods, install_openapi
+    from .server_openapi import install_openapi
     from .store import Store
-    from .trial_manager import Hub, ManagerError, TrialManager
+    from .live_hub import Hub
+    from .trial_manager import TrialManager
     access_log = AccessLog(settings.data_dir / "access.log" if settings.access_log else None)
     store = Store(settings.data_dir / "trials.sqlite")
     hub = Hub()
@@ -159,29 +190,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
     app.state.ctx = ctx
     app.state.manager, app.state.store, app.state.hub, app.state.jobs = manager, store, hub, jobs
 
-    @app.exception_handler(Exception)
-    async def _internal_error(request, exc: Exception):       # never a bare text/plain 500
-        return JSONResponse({"detail": f"internal error: {type(exc).__name__}"}, status_code=500)
-
-    @app.exception_handler(StarletteHTTPException)
-    async def _http_error(request, exc: StarletteHTTPException):
-        headers = dict(exc.headers or {})
-        if exc.status_code == 405:                           # Allow: every method of the path
-            headers["Allow"] = ", ".join(allowed_methods(app, request.scope))
-        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=headers)
-
-    @app.exception_handler(ManagerError)
-    async def _manager_error(request, exc: ManagerError):
-        return JSONResponse({"detail": exc.message}, status_code=exc.status)
-
-    @app.exception_handler(RequestValidationError)
-    async def _validation_error(request, exc: RequestValidationError):
-        errs = []
-        for e in exc.errors():
-            loc = ".".join(str(x) for x in e.get("loc", ()))
-            errs.append(f"{loc}: {e.get('msg')}")
-        return JSONResponse({"detail": "; ".join(errs) or "invalid request"}, status_code=422)
-
+    _install_error_handlers(app)
     app.add_middleware(GuardMiddleware, policy=HostPolicy(settings.port, settings.allowed_hosts),
                        require_token=settings.require_token, token=settings.token, access_log=access_log,
                        max_body=MAX_BODY_BYTES, max_upload=MAX_UPLOAD_BYTES,

@@ -22,20 +22,17 @@ outside the arena, the frame.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Mapping
 
 import numpy as np
 
-from .clock import SimClock
-from .fallback import DirectPlantIO, build_plant, control_period_s
 from .model import Arena, Frame
 from .scenarios import Scenario
 from .sources.base import BodyMap, BodyMapError
 from .sources.motive_csv import FloorTransform, MotiveCsvSource, MotiveMetadata, read_motive_metadata
-from .trial import TrialOptions, TrialResult, TrialRunner
+from .trial import TrialOptions, TrialResult
 
 OBJECT = "object"
 MAX_MAP_ENTRIES = 65          # 64 robots and the object
@@ -272,44 +269,9 @@ def replay(path: str | Path, scn: Scenario, map_path: str | Path | Mapping | Non
            options: TrialOptions = TrialOptions(), closed_loop: bool = False,
            link: str = "loopback", protocol: str = "epuck1-binary", lab=None) -> TrialResult:
     """Replay ``path``; ``lab``: a :class:`~hil.lab_config.LabConfig` whose
-    arena, object, goal, floor transform and body map are used."""
-    default_map = lab.body_map() if lab is not None and map_path is None else None
-    order = [r.name for r in lab.robots] if lab is not None else None
-    transform = floor_transform_of(lab) if lab is not None else None
-    if lab is not None:
-        arena = Arena(float(lab.arena.width_m), float(lab.arena.height_m))
-    else:
-        arena = scn.arena
-    plan = plan_replay(path, map_path, arena, transform, default_map, order)
-    robots = plan.robots
-    if lab is not None:
-        scn = lab_scenario(scn, lab, robots)
-    scn = replace(scn, n_robots=len(robots))
-    f0 = plan.first
-    poses = np.array([(f0.bodies[r].x, f0.bodies[r].y, f0.bodies[r].yaw) for r in robots])
-    ob = f0.bodies[OBJECT]
-    if not all(map(math.isfinite, (ob.x, ob.y, ob.yaw))):
-        raise ReplayError(f"{path}: the object's first pose is not finite")
-    scn = replace(scn, object_pose=(ob.x, ob.y, ob.yaw))
-    plant = build_plant(scn, options.seed, robot_poses=poses)
-    if link == "direct":
-        io = DirectPlantIO(plant)
-    else:
-        from .link_io import open_fallback_links
-        io = open_fallback_links(plant, link, protocol, lockstep=True)
-    try:
-        if closed_loop:
-            runner = TrialRunner(scn, lambda: plant.frame(robots), io,
-                                 SimClock(control_period_s(scn), plant.step), options, robots)
-        else:
-            clock = SimClock(control_period_s(scn))      # the controller profile's rate
-            frames = RecordedFrames(plan.source(), plan.body_map, clock)
-            opts = replace(options, stop_on_delivery=False, max_time_s=float("inf"))
-            runner = TrialRunner(scn, frames, io, clock, opts, robots)
-            try:
-                return runner.run()
-            finally:
-                frames.close()
-        return runner.run()
-    finally:
-        io.close()
+    arena, object, goal, floor transform and body map are used (built by
+    :func:`hil.builder.plan_recording` and :func:`hil.builder.build_replay`)."""
+    from .builder import build_replay, plan_recording
+    plan, scn = plan_recording(path, scn, lab, map_path)
+    with build_replay(plan, scn, options, closed_loop=closed_loop, link=link, protocol=protocol) as parts:
+        return parts.runner().run()

@@ -45,15 +45,16 @@ import numpy as np
 
 from sim_fallback.plant import Plant, PlantSettings
 
-from .clock import SimClock
-from .fallback import DirectPlantIO, build_plant, control_period_s, with_constants
+from .builder import build_fallback, control_period_s, sim_clock
+from .fallback import with_constants
+from .limits import TICK_PERIOD_S
 from .model import Frame, outline_segments, transform
 from .scenarios import Scenario, get_scenario
 from .sources.base import BodyMap
 from .sources.motive_csv import MotiveCsvSource
 from .trial import TOUCH_DISTANCE_M, TrialOptions, TrialRunner, object_points_distance
 
-TICK_S = 0.1
+TICK_S = TICK_PERIOD_S        # a recording without a controller profile: the default rate
 # The constants the fit can change, with their bounds (SI units; frictions are coefficients).
 FIT_PARAMS = {
     "traction_force_n": (0.1, 10.0),
@@ -216,7 +217,7 @@ def commanded_steps(rec: Recording, scn: Scenario, calibration=None) -> np.ndarr
     """(T, N, 2) wheel commands the controller gives on each recorded tick (open-loop
     replay of the recording with the trial's seed)."""
     scn = scenario_for(rec, scn)
-    clock = SimClock(rec.period_s)
+    clock = sim_clock(rec.period_s)         # the recording's own rate
     k = {"i": 0}
 
     def frames() -> Frame | None:
@@ -630,18 +631,20 @@ def closed_loop_runs(rec: Recording, scn: Scenario | None = None,
     horizon = max_time_s if max_time_s is not None else max(float(rec.t[-1]) * 1.5, 60.0)
     runs = []
     for j, seed in enumerate(seeds):
-        plant = build_plant(s, seed, settings, robot_poses=rec.robots[0], wheel_factors=wheel_factors)
+        parts = build_fallback(s, TrialOptions(seed=seed, max_time_s=horizon), settings=settings,
+                               robot_poses=rec.robots[0], wheel_factors=wheel_factors)
         objs, ts = [], []
+        plant_frames = parts.frames
 
-        def frames(plant=plant, objs=objs, ts=ts):
-            f = plant.frame()
+        def frames(objs=objs, ts=ts, plant_frames=plant_frames):
+            f = plant_frames()
             ob = f.bodies["object"]
             objs.append((ob.x, ob.y, ob.yaw))
             ts.append(f.t)
             return f
-
-        res = TrialRunner(s, frames, DirectPlantIO(plant), SimClock(control_period_s(s), plant.step),
-                          TrialOptions(seed=seed, max_time_s=horizon)).run()
+        parts.frames = frames
+        with parts:
+            res = parts.runner().run()
         obj = np.asarray(objs)
         goal = np.asarray(s.goals[-1])
         speed = np.r_[0.0, np.hypot(*np.diff(obj[:, :2], axis=0).T) / control_period_s(s)]

@@ -54,7 +54,8 @@ def _lab(path, scn):
     except Invalid as e:
         raise Sim2RealError(f"--config {path}: {e}") from None
     names = [r.name for r in cfg.robots]
-    body_map = BodyMap.from_dict({**{n: f"r{i}" for i, n in enumerate(names)}, "object": "object"})
+    from .limits import robot_name
+    body_map = BodyMap.from_dict({**{n: robot_name(i) for i, n in enumerate(names)}, "object": "object"})
     return cfg, lab_scn, body_map, wheel_calibrations(cfg, names)
 
 

@@ -19,6 +19,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from .limits import TICK_PERIOD_S, robot_names as default_robot_names
 from .grf_controller import GRFParams, choose_velocities, initial_velocities
 from .mocap_emulation import VelocityEstimator, sense
 from .model import Frame, outline_segments, transform
@@ -115,7 +116,7 @@ class TrialRunner:
                  calibration: list[WheelCalibration] | None = None):
         self.scn, self.frames, self.io, self.clock, self.opt = scenario, frame_source, io, clock, options
         self.n = scenario.n_robots
-        self.names = robot_names or [f"r{i}" for i in range(self.n)]
+        self.names = robot_names or default_robot_names(self.n)
         self.params: GRFParams = scenario.params
         self.calibration = calibration
         seeds = np.random.SeedSequence(options.seed).spawn(3)
@@ -149,8 +150,8 @@ class TrialRunner:
             Path(options.poses_csv).parent.mkdir(parents=True, exist_ok=True)
             self.poses_writer = MotiveCsvWriter(options.poses_csv, self.names + ["object"],
                                                 take_name=scenario.name,
-                                                frame_rate_hz=1.0 / getattr(clock, "period_s", 0.1),
-                                                decimals=options.poses_csv_decimals)
+                                                frame_rate_hz=1.0 / getattr(clock, "period_s", TICK_PERIOD_S),
+                                                decimals=options.poses_csv_decimals, stack=True)
         self.status: dict = {}
         self.on_tick: Callable[[dict], None] | None = None
         # Events (link_lost, link_restored, pose_stale, pose_restored, held,
@@ -278,118 +279,19 @@ class TrialRunner:
     def run(self) -> TrialResult:
         wall0 = time.perf_counter()
         max_time = self.opt.max_time_s if self.opt.max_time_s is not None else self.scn.max_time_s
-        scn, P = self.scn, self.params
-        obstacle_segments = scn.arena.obstacle_segments()
-        ticks: list[TickMetrics] = []
-        chosen: list[np.ndarray] = []
-        first_contact = None
+        obstacle_segments = self.scn.arena.obstacle_segments()
+        self._ticks: list[TickMetrics] = []
+        self._chosen: list[np.ndarray] = []
+        self._first_contact = None
+        self._dist = float("nan")
         ended_by = "timeout"
         t = 0.0
-        dist = float("nan")
         try:
             while True:
                 t = self.clock.now()
-                self._apply_requests(t)
-                frame = self.frames()
-                if frame is None:            # a recorded source has ended
-                    ended_by = "source_ended"
-                    break
-                if self.poses_writer is not None:
-                    self.poses_writer.write_frame(frame)
-                pos, yaw, seen = self._robot_poses(frame)
-                self.last_seen[seen] = frame.t
-                # stale: not seen for too long, or a source whose clock went backwards
-                age = frame.t - self.last_seen
-                stale = (age > self.opt.stale_after_s) | (age < 0)
-                ob = frame.bodies.get("object")
-                lost = np.asarray(self.io.lost(), bool)
-                object_missing = ob is None or not ob.valid
-                self._track(t, lost, stale | ~seen, object_missing,
-                            self._held_reasons(lost, stale, seen, object_missing))
-                if object_missing:
-                    # No object pose: keep the robots still rather than act blind,
-                    # and record the tick (every tick is recorded).
-                    self.io.command(np.zeros((self.n, 2), int))
-                    self.velocities = np.zeros((self.n, 2))
-                    chosen.append(self.velocities)
-                    ticks.append(TickMetrics(t, float("nan"), float("nan"), 0, 0, self.task.index))
-                    self.status = self._take_tick_events(
-                        {"t": t, "distance_to_goal_m": None, "object": None, "robots": pos.tolist(),
-                         "states": ["lost" if ls else "held" for ls in lost],
-                         "goal": self.task.goal.tolist(), "delivered": self.task.delivered})
-                    if self.on_tick:
-                        self.on_tick(self.status)
-                    if t >= max_time or self._stop.is_set():
-                        ended_by = self._stop_reason if self._stop.is_set() else "timeout"
-                        break
-                    self.clock.tick()
-                    continue
-                obj_xy = np.array([ob.x, ob.y])
-                outline = transform(scn.obj.outline, ob.x, ob.y, ob.yaw)
-                self.task.update(t, obj_xy)
-                delivered = self.task.delivered
-                goal = self.task.goal
-                dist = float(np.hypot(*(obj_xy - goal)))
-                obj_segs = outline_segments(outline)
-                if delivered:  # the object becomes an obstacle to the robots
-                    sensing = sense(pos, yaw, self._neighbour_vel(frame.t, pos), np.zeros((0, 2, 2)),
-                                    np.concatenate([obstacle_segments, obj_segs]), goal, P.sensing_radius_m)
-                else:
-                    sensing = sense(pos, yaw, self._neighbour_vel(frame.t, pos), obj_segs,
-                                    obstacle_segments, goal, P.sensing_radius_m, object_centre=obj_xy)
-                decision = choose_velocities(sensing, self.velocities, P, self.rng_control)
-                # A robot missing from this frame is held still: its pose is a guess.
-                inactive = self.task.dead | stale | lost | ~seen
-                chosen_v = np.asarray(decision.velocities, float)
-                bad = ~np.isfinite(chosen_v).all(axis=1) & ~inactive
-                if bad.any():
-                    # never map or send it: end the trial failed; the finally
-                    # below stops every robot first
-                    who = ", ".join(f"{self.names[i]} {tuple(chosen_v[i].tolist())}"
-                                    for i in np.flatnonzero(bad))
-                    raise TrialFailed(f"the controller returned a non-finite velocity at t={t:.2f} s "
-                                      f"for {who}: every robot stopped")
-                v = np.where(inactive[:, None], 0.0, chosen_v)
-                self.velocities = v
-                chosen.append(v)
-                steps = holonomic_to_steps(v, yaw, scn.robot_spec, P.mapping or scn.mapping, P.vmax_mps,
-                                           self.calibration)   # the profile's node mapping first
-                steps[inactive] = 0
-                self.io.command(steps)
-
-                d_obj = object_points_distance(pos, obj_segs)   # the segments sensing used
-                touching = d_obj < TOUCH_DISTANCE_M
-                if first_contact is None and touching.any():
-                    first_contact = t
-                for i in self.task.fail_robots(decision.pushing & touching, self.rng_failures):
-                    self._event(t, f"robot {i} failed while pushing")
-                speed = self._object_speed(frame, ob)
-                m = TickMetrics(t, dist, speed, int(touching.sum()), int((decision.pushing & ~inactive).sum()),
-                                self.task.index)
-                ticks.append(m)
-                states = self._states(decision.sees_object, touching, inactive, lost)
-                self.status = self._take_tick_events(
-                    {"t": t, "distance_to_goal_m": dist, "object": [ob.x, ob.y, ob.yaw],
-                     "robots": pos.tolist(), "states": states, "goal": goal.tolist(),
-                     "delivered": delivered,
-                     "roles": self._roles(decision.pushing, decision.sees_object,
-                                          self.task.dead, stale | ~seen, lost)})
-                if self.on_tick:
-                    self.on_tick(self.status)
-                if self.recorder:
-                    self.recorder.tick(t, pos, states, outline,
-                                       sensing.object_points[sensing.object_hit],
-                                       sensing.obstacle_points[sensing.obstacle_hit], v, dist, speed)
-                if self.opt.progress:
-                    self.opt.progress(t, dist)
-                if delivered and self.opt.stop_on_delivery:
-                    ended_by = "delivered"
-                    break
-                if self._stop.is_set():
-                    ended_by = self._stop_reason
-                    break
-                if t >= max_time:
-                    ended_by = "timeout"
+                end = self._tick(t, max_time, obstacle_segments)
+                if end is not None:
+                    ended_by = end
                     break
                 self.clock.tick()
         except KeyboardInterrupt:
@@ -403,20 +305,135 @@ class TrialRunner:
                 self.io.stop_all()          # first, whatever else fails
             finally:
                 self._close_outputs()
-            self.result = TrialResult(
-                scenario=scn.name, seed=self.opt.seed, robots=self.n,
-                delivered=self.task.delivered,
-                transport_time_s=self.task.delivered_at,
-                time_to_first_contact_s=first_contact,
-                sim_time_s=round(t, 6), wall_time_s=time.perf_counter() - wall0,
-                ended_by=ended_by, final_distance_m=dist,
-                waypoints_reached_s=list(self.task.waypoints_reached),
-                failed_robots=[int(i) for i in np.flatnonzero(self.task.dead)],
-                goal_changed_at_s=self.task.goal_changed_at,
-                controller_profile=self.params.profile, control_rate_hz=self._control_rate_hz(),
-                ticks=ticks,
-                chosen_velocities=chosen, events=list(self.events))
+            self.result = self._result(t, wall0, ended_by)
         return self.result
+
+    def _result(self, t: float, wall0: float, ended_by: str) -> TrialResult:
+        return TrialResult(
+            scenario=self.scn.name, seed=self.opt.seed, robots=self.n,
+            delivered=self.task.delivered,
+            transport_time_s=self.task.delivered_at,
+            time_to_first_contact_s=self._first_contact,
+            sim_time_s=round(t, 6), wall_time_s=time.perf_counter() - wall0,
+            ended_by=ended_by, final_distance_m=self._dist,
+            waypoints_reached_s=list(self.task.waypoints_reached),
+            failed_robots=[int(i) for i in np.flatnonzero(self.task.dead)],
+            goal_changed_at_s=self.task.goal_changed_at,
+            controller_profile=self.params.profile, control_rate_hz=self._control_rate_hz(),
+            ticks=self._ticks,
+            chosen_velocities=self._chosen, events=list(self.events))
+
+    def _tick(self, t: float, max_time: float, obstacle_segments) -> str | None:
+        """One tick at time ``t``: the frame, the held robots, the controller and
+        the commands; returns why the trial ends now (None: it goes on)."""
+        self._apply_requests(t)
+        frame = self.frames()
+        if frame is None:            # a recorded source has ended
+            return "source_ended"
+        if self.poses_writer is not None:
+            self.poses_writer.write_frame(frame)
+        pos, yaw, seen = self._robot_poses(frame)
+        self.last_seen[seen] = frame.t
+        # stale: not seen for too long, or a source whose clock went backwards
+        age = frame.t - self.last_seen
+        stale = (age > self.opt.stale_after_s) | (age < 0)
+        ob = frame.bodies.get("object")
+        lost = np.asarray(self.io.lost(), bool)
+        object_missing = ob is None or not ob.valid
+        self._track(t, lost, stale | ~seen, object_missing,
+                    self._held_reasons(lost, stale, seen, object_missing))
+        if object_missing:
+            self._hold_all(t, pos, lost)
+            if t >= max_time or self._stop.is_set():
+                return self._stop_reason if self._stop.is_set() else "timeout"
+            return None
+        delivered = self._control(t, frame, ob, pos, yaw, seen, stale, lost, obstacle_segments)
+        if delivered and self.opt.stop_on_delivery:
+            return "delivered"
+        if self._stop.is_set():
+            return self._stop_reason
+        if t >= max_time:
+            return "timeout"
+        return None
+
+    def _hold_all(self, t: float, pos, lost) -> None:
+        """No object pose: keep the robots still rather than act blind, and
+        record the tick (every tick is recorded)."""
+        self.io.command(np.zeros((self.n, 2), int))
+        self.velocities = np.zeros((self.n, 2))
+        self._chosen.append(self.velocities)
+        self._ticks.append(TickMetrics(t, float("nan"), float("nan"), 0, 0, self.task.index))
+        self.status = self._take_tick_events(
+            {"t": t, "distance_to_goal_m": None, "object": None, "robots": pos.tolist(),
+             "states": ["lost" if ls else "held" for ls in lost],
+             "goal": self.task.goal.tolist(), "delivered": self.task.delivered})
+        if self.on_tick:
+            self.on_tick(self.status)
+
+    def _control(self, t, frame, ob, pos, yaw, seen, stale, lost, obstacle_segments) -> bool:
+        """Sense, choose and send this tick's commands; record the tick.  Returns delivered."""
+        scn, P = self.scn, self.params
+        obj_xy = np.array([ob.x, ob.y])
+        outline = transform(scn.obj.outline, ob.x, ob.y, ob.yaw)
+        self.task.update(t, obj_xy)
+        delivered = self.task.delivered
+        goal = self.task.goal
+        dist = self._dist = float(np.hypot(*(obj_xy - goal)))
+        obj_segs = outline_segments(outline)
+        if delivered:  # the object becomes an obstacle to the robots
+            sensing = sense(pos, yaw, self._neighbour_vel(frame.t, pos), np.zeros((0, 2, 2)),
+                            np.concatenate([obstacle_segments, obj_segs]), goal, P.sensing_radius_m)
+        else:
+            sensing = sense(pos, yaw, self._neighbour_vel(frame.t, pos), obj_segs,
+                            obstacle_segments, goal, P.sensing_radius_m, object_centre=obj_xy)
+        decision = choose_velocities(sensing, self.velocities, P, self.rng_control)
+        # A robot missing from this frame is held still: its pose is a guess.
+        inactive = self.task.dead | stale | lost | ~seen
+        v = self._checked_velocities(t, decision.velocities, inactive)
+        self.velocities = v
+        self._chosen.append(v)
+        steps = holonomic_to_steps(v, yaw, scn.robot_spec, P.mapping or scn.mapping, P.vmax_mps,
+                                   self.calibration)   # the profile's node mapping first
+        steps[inactive] = 0
+        self.io.command(steps)
+
+        d_obj = object_points_distance(pos, obj_segs)   # the segments sensing used
+        touching = d_obj < TOUCH_DISTANCE_M
+        if self._first_contact is None and touching.any():
+            self._first_contact = t
+        for i in self.task.fail_robots(decision.pushing & touching, self.rng_failures):
+            self._event(t, f"robot {i} failed while pushing")
+        speed = self._object_speed(frame, ob)
+        self._ticks.append(TickMetrics(t, dist, speed, int(touching.sum()),
+                                       int((decision.pushing & ~inactive).sum()), self.task.index))
+        states = self._states(decision.sees_object, touching, inactive, lost)
+        self.status = self._take_tick_events(
+            {"t": t, "distance_to_goal_m": dist, "object": [ob.x, ob.y, ob.yaw],
+             "robots": pos.tolist(), "states": states, "goal": goal.tolist(),
+             "delivered": delivered,
+             "roles": self._roles(decision.pushing, decision.sees_object,
+                                  self.task.dead, stale | ~seen, lost)})
+        if self.on_tick:
+            self.on_tick(self.status)
+        if self.recorder:
+            self.recorder.tick(t, pos, states, outline,
+                               sensing.object_points[sensing.object_hit],
+                               sensing.obstacle_points[sensing.obstacle_hit], v, dist, speed)
+        if self.opt.progress:
+            self.opt.progress(t, dist)
+        return delivered
+
+    def _checked_velocities(self, t: float, chosen, inactive) -> np.ndarray:
+        """The chosen velocities, inactive robots' zeroed; TrialFailed on a
+        non-finite velocity of an active robot (never mapped or sent: the
+        loop's way out stops every robot first)."""
+        chosen_v = np.asarray(chosen, float)
+        bad = ~np.isfinite(chosen_v).all(axis=1) & ~inactive
+        if bad.any():
+            who = ", ".join(f"{self.names[i]} {tuple(chosen_v[i].tolist())}" for i in np.flatnonzero(bad))
+            raise TrialFailed(f"the controller returned a non-finite velocity at t={t:.2f} s "
+                              f"for {who}: every robot stopped")
+        return np.where(inactive[:, None], 0.0, chosen_v)
 
     # -------------------------------------------------------------- helpers
     def _control_rate_hz(self) -> float | None:

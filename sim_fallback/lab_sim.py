@@ -98,7 +98,8 @@ import numpy as np
 
 from hil.sources.udp_json import read_pose_key, sign_pose_datagram
 from hil.model import EPUCK1, EPUCK2, Arena, BodyPose, ObjectSpec, as_outline
-from sim_fallback.plant import Plant, PlantSettings
+from hil.limits import twin_robot_name, twin_tracking_name
+from sim_fallback.plant import LAB_CONSTANTS, Plant, PlantSettings, with_lab_constants
 from sim_fallback.radio import PROFILES, radio_for
 from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, run_as_hardware, serve_pty, serve_tcp
 
@@ -157,7 +158,7 @@ def hidden_miscalibration(robots: list[dict], spec: dict | None) -> dict[str, di
     return out
 
 
-PLANT_KEYS = ("traction_force_n", "robot_object_friction", "robot_robot_friction", "wall_friction")
+PLANT_KEYS = LAB_CONSTANTS
 
 
 def plant_settings(spec: dict | None) -> PlantSettings:
@@ -167,14 +168,10 @@ def plant_settings(spec: dict | None) -> PlantSettings:
         return PlantSettings()
     if not isinstance(spec, dict) or set(spec) - set(PLANT_KEYS):
         raise ValueError(f"plant: a mapping of {', '.join(PLANT_KEYS)}; got {spec!r}")
-    kw = {}
     for k, v in spec.items():
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 <= float(v) <= 10):
             raise ValueError(f"plant.{k}: a number in [0, 10], got {v!r}")
-        kw[k] = float(v)
-    if "traction_force_n" in kw:
-        kw["traction_torque_nm"] = kw["traction_force_n"] * EPUCK1.axle_m / 2
-    return PlantSettings(**kw)
+    return with_lab_constants(PlantSettings(), EPUCK1.axle_m, spec)
 
 
 class LabSim:
@@ -558,7 +555,7 @@ def default_world(n_robots: int = 5, pose_port: int = 5005, protocol: str = "epu
     robots = []
     for i in range(n_robots):
         y = -0.6 + 1.2 * (i + 0.5) / n_robots
-        robots.append({"name": f"e{i + 1}", "tracking": f"epuck{i + 1}", "pose": [-0.8, y, 0.0],
+        robots.append({"name": twin_robot_name(i), "tracking": twin_tracking_name(i), "pose": [-0.8, y, 0.0],
                        "protocol": protocol})
     return {"arena": {"width_m": 2.0, "height_m": 2.0},
             "object": {"shape": "rectangle", "size": [0.14, 0.48], "mass_kg": 0.55, "friction": 0.5,

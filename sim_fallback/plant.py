@@ -18,6 +18,8 @@ commands (directly or via :mod:`sim_fallback.virtual_epuck`) and frames out.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import math
 from dataclasses import dataclass
 
@@ -25,6 +27,7 @@ import numpy as np
 import pymunk
 
 from hil.model import Arena, BodyPose, Frame, ObjectSpec, RobotSpec, EPUCK1
+from hil.limits import robot_names
 
 G = 9.81
 
@@ -49,6 +52,22 @@ class PlantSettings:
     wall_radius_m: float = 0.005
     solver_iterations: int = 10
     gravity_mps2: float = G
+
+
+# The constants a lab (its file's ``plant`` section, a sim-to-real fit, the
+# twin's hidden world) may set on the plant; the builder and the twin both
+# apply them with :func:`with_lab_constants`.
+LAB_CONSTANTS = ("traction_force_n", "robot_object_friction", "robot_robot_friction", "wall_friction")
+
+
+def with_lab_constants(settings: PlantSettings, axle_m: float, constants: dict) -> PlantSettings:
+    """``settings`` with a lab's constants (None values ignored): the traction
+    torque follows the traction force (the same traction at the wheel contact,
+    half the axle ``axle_m`` from the centre)."""
+    kw = {k: float(v) for k, v in constants.items() if k in LAB_CONSTANTS and v is not None}
+    if "traction_force_n" in kw:
+        kw["traction_torque_nm"] = kw["traction_force_n"] * axle_m / 2
+    return dataclasses.replace(settings, **kw) if kw else settings
 
 
 ROBOT_CAT, OBJECT_CAT, WALL_CAT = 1, 2, 3
@@ -260,7 +279,7 @@ class Plant:
 
     def frame(self, names: list[str] | None = None) -> Frame:
         """The plant as a pose source: every robot and the object."""
-        names = names or [f"r{i}" for i in range(self.n)]
+        names = names or robot_names(self.n)
         bodies = {nm: BodyPose(float(b.position.x), float(b.position.y), float(b.angle))
                   for nm, b in zip(names, self.robot_bodies)}
         x, y, a = self.object_state()

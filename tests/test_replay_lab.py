@@ -232,7 +232,7 @@ def test_rest_replay_takes_the_same_body_map(client, tmp_path):
                                      "body_map": {"Robot1": "r0", "Robot2": "r1", "Box": "object"}})
     assert r.status_code == 201, r.text
     st = _wait_final(client, r.json()["id"])
-    assert st["state"] == "finished" and st["summary"]["ended_by"] == "end of recording", st
+    assert st["state"] == "finished" and st["summary"]["ended_by"] == "source_ended", st
     assert st["ticks"] >= 29
 
 

@@ -118,7 +118,7 @@ def test_upload_limits_and_replay_of_an_upload(client, tmp_path):
     while client.get(f"/trials/{tid}").json()["state"] in ("starting", "running") and time.monotonic() < deadline:
         time.sleep(0.1)
     st = client.get(f"/trials/{tid}").json()
-    assert st["state"] == "finished" and st["summary"]["ended_by"] == "end of recording", st
+    assert st["state"] == "finished" and st["summary"]["ended_by"] == "source_ended", st
     assert st["ticks"] >= 19
 
 

@@ -43,7 +43,8 @@ def test_fallback_trial_watched_live_and_delivered_then_replayed(server):
     s = st["summary"]
     assert s["delivered"] and s["ended_by"] == "delivered"
     n = s["ticks_recorded"]
-    assert n == round(s["sim_time_s"] / 0.1) + 1
+    assert s["control_rate_hz"] == 10.0
+    assert n == round(s["sim_time_s"] * s["control_rate_hz"]) + 1
     assert len(c.get(f"/trials/{tid}/metrics", params={"limit": 100000}).json()) == n
     assert csv_rows(c.get(f"/trials/{tid}/poses.csv").text) == n
     rrd = c.get(f"/trials/{tid}/recording.rrd")
@@ -54,7 +55,7 @@ def test_fallback_trial_watched_live_and_delivered_then_replayed(server):
     assert r.status_code == 201, r.text
     rep = wait_ended(c, r.json()["id"], 60)
     assert rep["state"] == "finished", rep
-    assert rep["summary"]["ended_by"] in ("end of recording", "delivered")
+    assert rep["summary"]["ended_by"] == "source_ended"
     assert rep["summary"]["ticks_recorded"] >= n - 2
 
 
@@ -81,10 +82,11 @@ def test_goal_change_and_robot_failure_during_a_trial(server):
     assert c.post(f"/trials/{tid}/goal", json={"goal": [0.0, 0.0]}).status_code == 409
 
 
-def test_estop_stops_fallback_robots_within_one_tick(server):
+@pytest.mark.parametrize("scenario, rate_hz", [("real-robot", 10.0), ("real-robot-paper-real", 15.0)])
+def test_estop_stops_fallback_robots_within_one_tick(server, scenario, rate_hz):
     c = server.client()
-    tid = c.post("/trials", json={"mode": "fallback", "robots": 5, "realtime_factor": 1, "max_time_s": 300,
-                                  "start": True}).json()["id"]
+    tid = c.post("/trials", json={"mode": "fallback", "scenario": scenario, "robots": 5, "realtime_factor": 1,
+                                  "max_time_s": 300, "start": True}).json()["id"]
     wait_for(lambda: trial_state(c, tid)["ticks"] > 15, 30, what="ticks")
     r = c.post("/estop")
     assert r.status_code == 200 and tid in r.json()["trials"]
@@ -93,6 +95,9 @@ def test_estop_stops_fallback_robots_within_one_tick(server):
     p = st["summary"]["process"]
     # simulated time the plant moved between the e-stop reaching the trial and the end
     assert p["estop_latency_ticks"] <= 1.0, p
+    # counted in the trial's own control periods (not a literal 0.1 s)
+    assert st["summary"]["control_rate_hz"] == rate_hz
+    assert p["estop_latency_ticks"] == pytest.approx((p["final_plant_t"] - p["estop_plant_t"]) * rate_hz, abs=2e-3)
     assert p["final_commands_zero"]
     print(f"fallback e-stop: plant advanced {p['estop_latency_ticks']} ticks after the e-stop")
 

@@ -125,15 +125,16 @@ def test_paced_tick_sees_a_stop_within_one_slice_whatever_the_factor():
 
 def test_paced_child_trial_wakes_on_stop(monkeypatch):
     """child_main wires the runner's stop into the clock."""
+    from hil import clock as clocks
     from hil import trial_manager as tm
     made = []
-    real = tm.PacedSimClock
+    real = clocks.PacedSimClock
 
     class Spy(real):
         def __init__(self, *a, **kw):
             super().__init__(*a, **kw)
             made.append(self)
-    monkeypatch.setattr(tm, "PacedSimClock", Spy)
+    monkeypatch.setattr(clocks, "PacedSimClock", Spy)
 
     class Q:
         def __init__(self):

@@ -77,13 +77,13 @@ async def upload_image(request: Request, name: str = Query(..., max_length=69),
 
 @router.get("/calibrations", summary="calibration runs")
 def list_jobs(limit: int = Query(100, ge=1, le=1000), ctx: ServerContext = Depends(context)):
-    from ..trial_manager import _jsonable
+    from ..jsonable import jsonable as _jsonable
     return _jsonable(ctx.store.jobs(limit))
 
 
 @router.get("/calibrations/{job_id:int}", summary="one calibration run (progress, result)")
 def get_job(job_id: int = path_id(), ctx: ServerContext = Depends(context)):
-    from ..trial_manager import _jsonable
+    from ..jsonable import jsonable as _jsonable
     j = ctx.store.job(job_id)
     if j is None:
         raise HTTPException(404, f"no calibration run {job_id}")

@@ -21,7 +21,7 @@ async def index():
 
 @router.get("/api", summary="server information")
 async def info(ctx: ServerContext = Depends(context)):
-    from ..trial_manager import _jsonable
+    from ..jsonable import jsonable as _jsonable
     s = ctx.settings
     return {"name": "grf-server", "version": "0.1.0", "token_required": s.require_token,
             "loopback_only": is_loopback(s.host), "modes": ["hardware", "fallback", "replay"],

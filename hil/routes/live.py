@@ -13,7 +13,7 @@ router = APIRouter()
 
 
 def _health_text(manager) -> str:          # in a worker thread: figures and their JSON
-    from ..trial_manager import _jsonable
+    from ..jsonable import jsonable as _jsonable
     try:
         return json.dumps(_jsonable(manager.health()), separators=(",", ":"))
     except Exception as e:           # a health figure failed: say so, keep going
@@ -27,7 +27,7 @@ async def ws(websocket: WebSocket, trial: Optional[int] = None, health: bool = F
     # during a hardware trial right after one of its ticks (live_health.HealthCadence)
     from ..live_health import HealthCadence
     from ..server_guard import ws_subprotocol
-    from ..trial_manager import _jsonable
+    from ..jsonable import jsonable as _jsonable
     ctx = websocket.app.state.ctx
     manager, hub = ctx.manager, ctx.hub
     await websocket.accept(subprotocol=ws_subprotocol(websocket.scope.get("subprotocols")))

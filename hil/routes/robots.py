@@ -15,7 +15,7 @@ router = APIRouter()
 def robot_status(ctx: ServerContext, r) -> dict:
     """A configured robot: its link as the running hardware trial, the health
     panel's standby link or the last ping sees it."""
-    from ..trial_manager import _jsonable
+    from ..jsonable import jsonable as _jsonable
     manager = ctx.manager
     hw = manager.running_hardware()
     d = {"name": r.name, "protocol": r.protocol, "port": r.port,
@@ -58,7 +58,7 @@ def robot(r=Depends(configured_robot), ctx: ServerContext = Depends(context)):
 @router.post("/robots/{name}/ping", dependencies=[Depends(auth)],
              summary="open the robot's link, exchange stop and a battery poll (or report the trial's link)")
 async def ping(r=Depends(configured_robot), ctx: ServerContext = Depends(context)):
-    from ..trial_manager import _jsonable
+    from ..jsonable import jsonable as _jsonable
     st = robot_status(ctx, r)
     if st["in_trial"] is not None or st.get("standby"):
         return st

@@ -30,7 +30,7 @@ async def create_trial(req: TrialRequest, ctx: ServerContext = Depends(context))
 
 @router.get("/trials", summary="trials, newest first")
 def list_trials(limit: int = Query(50, ge=1, le=1000), ctx: ServerContext = Depends(context)):
-    from ..trial_manager import displayed_state
+    from ..trial_errors import displayed_state
     out = []
     for t in ctx.store.trials(limit):
         h = ctx.manager.handles.get(t["id"])
@@ -42,7 +42,7 @@ def list_trials(limit: int = Query(50, ge=1, le=1000), ctx: ServerContext = Depe
 
 @router.get("/trials/{trial_id}", summary="a trial's status (live while it runs)")
 def trial_status(trial_id: int = path_id(), manager=Depends(get_manager)):
-    from ..trial_manager import _jsonable
+    from ..jsonable import jsonable as _jsonable
     return _jsonable(manager.status(trial_id))
 
 
@@ -80,7 +80,7 @@ def metrics(trial_id: int = path_id(), after: int = Query(-1, ge=-1, le=2**31 - 
 
 @router.get("/trials/{trial_id}/events", summary="a trial's events")
 def events(trial_id: int = path_id(), rec: dict = Depends(trial_record), ctx: ServerContext = Depends(context)):
-    from ..trial_manager import _jsonable
+    from ..jsonable import jsonable as _jsonable
     return _jsonable(ctx.store.events(trial_id))
 
 
