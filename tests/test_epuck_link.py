@@ -12,6 +12,7 @@ import pytest
 
 from hil import epuck_codec as C
 from hil.epuck_link import LinkGroup, check_url, open_link, open_loopback_link
+from hil.link_evidence import STILL_SPAN_S
 from sim_fallback.sercom_firmware import quantise_epuck1
 from sim_fallback.virtual_epuck import IdealWheels, ServerLoop, VirtualEpuck, serve_pty, serve_tcp
 
@@ -34,7 +35,9 @@ class Rig:
                 srv = serve_pty(rb, loop=self.loop)
                 links.append(open_link(srv.path, protocol, f"r{i}", **link_opts))
             elif transport == "tcp":
-                srv = serve_tcp(rb, loop=self.loop)
+                # 50 ms loss threshold: the firmware's Nagle (no TCP_NODELAY) against the
+                # PC's delayed ACKs spaces packets up to ~40 ms, so these rigs keep NODELAY
+                srv = serve_tcp(rb, loop=self.loop, nodelay=True)
                 links.append(open_link(srv.url, protocol, f"r{i}", **link_opts))
             else:
                 srv = None
@@ -142,7 +145,10 @@ def test_commands_reach_the_robot(rigs, protocol, transport):
     assert is_stop(first)                                     # handshake is a stop
     h = rig.group["r0"].health()
     assert h["state"] == "connected" and h["acked"] >= 6 and h["timeouts"] == 0
-    assert h["latency_ms_median"] is not None and h["latency_ms_p99"] < 50
+    # WiFi: "latency" is until the stream shows the command applied; a stopped
+    # wheel is only shown still after STILL_SPAN_S of packets (issue 23, L2)
+    slack_ms = STILL_SPAN_S * 1000 + 100 if protocol == "epuck2-wifi" else 0
+    assert h["latency_ms_median"] is not None and h["latency_ms_p99"] < 50 + slack_ms
     assert h["battery_raw"] is None or h["battery_raw"] == 3400
 
 
@@ -230,7 +236,8 @@ def test_drop_lost_within_a_tick_then_reconnect_with_stop_first(rigs, protocol, 
         deadline = time.monotonic() + 0.5
         while arrival(rb, t, sp) is None and time.monotonic() < deadline:
             time.sleep(0.001)
-        assert arrival(rb, t, sp) - t < 0.02
+        # the WiFi firmware reads a command once per socket-task cycle (15 ms, socket_e-puck2.c)
+        assert arrival(rb, t, sp) - t < 0.02 + (0.015 if protocol == "epuck2-wifi" else 0.0)
     assert g["r1"].state == g["r2"].state == "connected"
     assert g["r0"].command_speeds(500, 500) == 0          # refused while lost
     assert r0.speeds == (200, 200)                        # still driving: nobody can reach it
