@@ -37,9 +37,11 @@ from .calibration_jobs import (DRIVES_ROBOTS, IMAGE_NAME_PATTERN, IMAGES_DIR, KI
 from .device_lock import DeviceLockError, DeviceLocks, lab_devices
 from .lab_config import LabConfig, LabConfigError, is_loopback, parse_lab_config, save_lab_config
 from .live_health import HealthCadence
-from .server_guard import AccessLog, GuardMiddleware, HostPolicy, presented_token, token_ok, ws_subprotocol
+from .server_guard import (AccessLog, GuardMiddleware, HostPolicy, presented_token, read_token_file, token_ok,
+                           ws_subprotocol)
 from .server_openapi import allowed_methods, install_openapi
-from .store import Store, StoreError, describe_storage_error
+from .store import Store, StoreError, describe_storage_error, private_data_folder
+from .uploads import publish_upload, receive_upload, scrub_paths
 from .trial_manager import XY, Hub, ManagerError, TrialManager, TrialRequest, _jsonable, displayed_state
 
 MAX_BODY_BYTES = 1 << 20           # JSON bodies
@@ -159,32 +161,14 @@ def read_token(token_file: str | None = None) -> str | None:
     tok = os.environ.get("HIL_TOKEN")
     path = token_file or os.environ.get("HIL_TOKEN_FILE")
     if not tok and path:
-        tok = Path(path).read_text(encoding="utf-8").strip()
+        tok = read_token_file(path)          # refused when group or others may read it
     return tok or None
 
 
 # --------------------------------------------------------------------- app
 async def _receive(request: Request, d, name: str, max_bytes: int, what: str):
-    """Stream a request body into a unique temp file in ``d`` (413 past ``max_bytes``,
-    422 when empty; the temp file is removed on any error).  Returns (temp path, size)."""
-    import uuid
-    d.mkdir(parents=True, exist_ok=True)
-    tmp = d / f".{name}.{uuid.uuid4().hex}.part"
-    size = 0
-    try:
-        with open(tmp, "wb") as f:
-            async for chunk in request.stream():
-                size += len(chunk)
-                if size > max_bytes:
-                    raise HTTPException(413, f"{what} over {max_bytes} bytes")
-                f.write(chunk)
-        if size == 0:
-            raise HTTPException(422, "empty upload")
-    except BaseException:
-        if tmp.exists():
-            tmp.unlink()
-        raise
-    return tmp, size
+    """The request body in a temp file in ``d`` (hil.uploads: 413, 422, 507; no server path in errors)."""
+    return await receive_upload(request, d, name, max_bytes, what)
 
 
 def create_app(settings: ServerSettings) -> FastAPI:
@@ -422,11 +406,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
             raise HTTPException(422, "name: letters, digits, _ and - then .png/.jpg/.jpeg/.bmp/.tif/.tiff")
         d = settings.data_dir / IMAGES_DIR
         tmp, size = await _receive(request, d, name, MAX_IMAGE_BYTES, "image")
-        try:
-            os.replace(tmp, d / name)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
+        publish_upload(tmp, d / name, "image")
         return {"name": name, "bytes": size}
 
     @app.get("/calibrations", summary="calibration runs")
@@ -554,8 +534,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
                 with MotiveCsvSource(str(tmp)) as s:
                     bodies = list(s.metadata.rigid_bodies)
             except Exception as e:
-                raise HTTPException(422, f"not a readable Motive CSV: {type(e).__name__}: {e}")
-            os.replace(tmp, d / name)
+                raise HTTPException(422, scrub_paths(f"not a readable Motive CSV: {type(e).__name__}: {e}", name, tmp))
+            publish_upload(tmp, d / name, "upload")
         finally:
             if tmp.exists():
                 tmp.unlink()
@@ -578,7 +558,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
             with MotiveCsvSource(str(p)) as src:
                 bodies = list(src.metadata.rigid_bodies)
         except Exception as e:
-            raise HTTPException(422, f"not a readable Motive CSV: {type(e).__name__}: {e}")
+            raise HTTPException(422, scrub_paths(f"not a readable Motive CSV: {type(e).__name__}: {e}", name, p))
         # the replay's body map (TrialManager.create): "object" is the object, every other body a robot
         return {"name": name, "bytes": p.stat().st_size, "rigid_bodies": bodies,
                 "body_map": {b: ("object" if b == "object" else "robot") for b in bodies}}
@@ -718,6 +698,7 @@ def cmd_serve(args) -> int:
     # (saved configuration, SQLite, start-up recovery of "running" trials).
     try:
         lock = DataLock(args.data).acquire()
+        private_data_folder(args.data)      # files 0600, folders 0700 from here on
     except FolderLocked as e:
         print(f"hil serve: {e}", file=sys.stderr)
         return 2

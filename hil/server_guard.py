@@ -138,6 +138,32 @@ def presented_token(headers: dict[str, str]) -> str | None:
     return None
 
 
+def read_token_file(path: str | Path) -> str:
+    """The token a file holds; ValueError (one line) when the file is readable
+    or writable by group or others (``chmod 600 FILE``) or not a regular file."""
+    import os
+    import stat
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC | getattr(os, "O_NOFOLLOW", 0))
+    except OSError as e:
+        raise ValueError(f"token file {path}: cannot read it: {e.strerror or e}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ValueError(f"token file {path}: not a regular file")
+        if st.st_mode & 0o077:
+            raise ValueError(f"token file {path} is readable by group or others (mode "
+                             f"{stat.S_IMODE(st.st_mode):04o}): chmod 600 {path}")
+        with os.fdopen(os.dup(fd), "rb") as f:
+            data = f.read(1 << 16)
+    finally:
+        os.close(fd)
+    try:
+        return data.decode("utf-8").strip()
+    except UnicodeDecodeError:
+        raise ValueError(f"token file {path}: not UTF-8 text") from None
+
+
 def token_ok(got: str | None, token: str | None) -> bool:
     return bool(got) and bool(token) and hmac.compare_digest(got.encode(), token.encode())
 

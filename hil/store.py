@@ -99,6 +99,32 @@ def describe_storage_error(e: BaseException) -> str:
     return f"{cause} ({msg})"
 
 
+def public_storage_error(e: OSError) -> str:
+    """:func:`describe_storage_error` without any file name (for answers to
+    clients: no server path in an error)."""
+    return describe_storage_error(OSError(e.errno, e.strerror)) if e.errno else "storage error"
+
+
+PRIVATE_ENTRIES = ("trials.sqlite", "trials.sqlite-wal", "trials.sqlite-shm", "access.log", "lab_config.json",
+                   ".lock", "trials", "uploads", "calibrations")
+
+
+def private_data_folder(folder: str | Path) -> None:
+    """Trial data for this user only: from now on this process creates files
+    0600 and folders 0700 (umask 077), and the data folder and what it
+    already holds at its top are made so (another user cannot reach a trial
+    file through a 0700 folder whatever the file's own mode)."""
+    os.umask(0o077)
+    folder = Path(folder)
+    for p in (folder, *(folder / n for n in PRIVATE_ENTRIES)):
+        try:
+            st = os.lstat(p)
+            if st.st_uid == os.geteuid() and not os.path.islink(p):
+                os.chmod(p, 0o700 if p.is_dir() else 0o600)
+        except OSError:
+            pass
+
+
 def check_writable(folder: Path, probe_bytes: int = 64 << 10) -> None:
     """Raise :class:`StoreError` unless ``folder`` takes a small file (a full
     or read-only data folder is refused at start, not mid-trial)."""
