@@ -20,6 +20,7 @@ from typing import Callable, Protocol
 import numpy as np
 
 from .grf_controller import GRFParams, choose_velocities, initial_velocities
+from .grf_tick import control_tick
 from .mocap_emulation import VelocityEstimator, sense
 from .model import Frame, outline_segments, transform
 from .scenarios import Scenario
@@ -27,6 +28,7 @@ from .task import Task
 from .wheel_mapping import WheelCalibration, holonomic_to_steps
 
 TOUCH_DISTANCE_M = 0.06
+_NO_SEGMENTS = np.zeros((0, 2, 2))
 
 
 class TrialFailed(RuntimeError):
@@ -99,12 +101,12 @@ class TrialResult:
 
 def object_points_distance(positions: np.ndarray, segments: np.ndarray) -> np.ndarray:
     """Distance from each position to the nearest of the outline's segments (M, 2, 2)."""
-    a, b = segments[:, 0], segments[:, 1]
-    ab = b - a
-    ap = positions[:, None, :] - a[None]
-    t = np.clip(np.sum(ap * ab[None], axis=-1) / np.sum(ab * ab, axis=-1)[None], 0, 1)
-    d = np.hypot(*(a[None] + t[..., None] * ab[None] - positions[:, None, :]).transpose(2, 0, 1)).min(axis=1)
-    return d
+    ax, ay = segments[:, 0, 0], segments[:, 0, 1]
+    abx, aby = segments[:, 1, 0] - ax, segments[:, 1, 1] - ay
+    px, py = positions[:, 0:1], positions[:, 1:2]
+    t = ((px - ax) * abx + (py - ay) * aby) / (abx * abx + aby * aby)
+    t = np.minimum(np.maximum(t, 0.0), 1.0)
+    return np.hypot((ax + t * abx) - px, (ay + t * aby) - py).min(axis=1)
 
 
 class TrialRunner:
@@ -216,11 +218,12 @@ class TrialRunner:
                held: dict[int, str]) -> None:
         """Emit the events of this tick's changes in links, poses and holds."""
         names = self.names
-        for mask, kind in ((lost & ~self._was_lost, "link_lost"), (~lost & self._was_lost, "link_restored"),
-                           (bad_pose & ~self._was_bad_pose, "pose_stale"),
-                           (~bad_pose & self._was_bad_pose, "pose_restored")):
-            if mask.any():
-                self._emit(t, kind, [names[i] for i in np.flatnonzero(mask)])
+        if (lost != self._was_lost).any() or (bad_pose != self._was_bad_pose).any():
+            for mask, kind in ((lost & ~self._was_lost, "link_lost"), (~lost & self._was_lost, "link_restored"),
+                               (bad_pose & ~self._was_bad_pose, "pose_stale"),
+                               (~bad_pose & self._was_bad_pose, "pose_restored")):
+                if mask.any():
+                    self._emit(t, kind, [names[i] for i in np.flatnonzero(mask)])
         if object_missing != self._object_was_missing:
             self._emit(t, "pose_stale" if object_missing else "pose_restored", ["object"])
         self._was_lost, self._was_bad_pose = lost.copy(), bad_pose.copy()
@@ -243,14 +246,15 @@ class TrialRunner:
 
     def _held_reasons(self, lost, stale, seen, object_missing: bool) -> dict[int, str]:
         out = {}
-        for i in range(self.n):
-            if self.task.dead[i]:
+        for i, (dead, ls, st, sn) in enumerate(zip(self.task.dead.tolist(), lost.tolist(), stale.tolist(),
+                                                   seen.tolist())):
+            if dead:
                 out[i] = "failed"
-            elif lost[i]:
+            elif ls:
                 out[i] = "link lost"
             elif object_missing:
                 out[i] = "object pose missing"
-            elif stale[i] or not seen[i]:
+            elif st or not sn:
                 out[i] = "pose stale"
         return out
 
@@ -274,6 +278,8 @@ class TrialRunner:
         choose_velocities(sensing, np.zeros((n, 2)), P, np.random.default_rng(0))
         sense(pos, yaw, np.zeros((n, 2)), np.zeros((0, 2, 2)), np.concatenate([obstacles, obj_segs]),
               goal, P.sensing_radius_m)
+        control_tick(pos, yaw, np.zeros((n, 2)), obj_segs, obstacles, goal, np.zeros((n, 2)), P,
+                     np.random.default_rng(0), object_centre=np.zeros(2))   # the loop's one call
 
     def run(self) -> TrialResult:
         wall0 = time.perf_counter()
@@ -332,12 +338,13 @@ class TrialRunner:
                 dist = float(np.hypot(*(obj_xy - goal)))
                 obj_segs = outline_segments(outline)
                 if delivered:  # the object becomes an obstacle to the robots
-                    sensing = sense(pos, yaw, self._neighbour_vel(frame.t, pos), np.zeros((0, 2, 2)),
-                                    np.concatenate([obstacle_segments, obj_segs]), goal, P.sensing_radius_m)
+                    sensing, decision = control_tick(pos, yaw, self._neighbour_vel(frame.t, pos), _NO_SEGMENTS,
+                                                     np.concatenate([obstacle_segments, obj_segs]), goal,
+                                                     self.velocities, P, self.rng_control)
                 else:
-                    sensing = sense(pos, yaw, self._neighbour_vel(frame.t, pos), obj_segs,
-                                    obstacle_segments, goal, P.sensing_radius_m, object_centre=obj_xy)
-                decision = choose_velocities(sensing, self.velocities, P, self.rng_control)
+                    sensing, decision = control_tick(pos, yaw, self._neighbour_vel(frame.t, pos), obj_segs,
+                                                     obstacle_segments, goal, self.velocities, P, self.rng_control,
+                                                     object_centre=obj_xy)
                 # A robot missing from this frame is held still: its pose is a guess.
                 inactive = self.task.dead | stale | lost | ~seen
                 chosen_v = np.asarray(decision.velocities, float)
@@ -474,12 +481,10 @@ class TrialRunner:
         pushing, circling (sees the object, not pushing) or searching."""
         return ["lost" if ls else "failed" if f else "held" if h else "pushing" if p else
                 "circling" if s else "searching"
-                for p, s, f, h, ls in zip(pushing, sees, failed, held, lost)]
+                for p, s, f, h, ls in zip(pushing.tolist(), sees.tolist(), failed.tolist(), held.tolist(),
+                                          lost.tolist())]
 
     @staticmethod
     def _states(sees, touching, inactive, lost):
-        out = []
-        for s, tch, ina, ls in zip(sees, touching, inactive, lost):
-            out.append("lost" if ls else "dead" if ina else "touching" if tch else
-                       "sees_object" if s else "searching")
-        return out
+        return ["lost" if ls else "dead" if ina else "touching" if tch else "sees_object" if s else "searching"
+                for s, tch, ina, ls in zip(sees.tolist(), touching.tolist(), inactive.tolist(), lost.tolist())]
