@@ -165,7 +165,8 @@ def test_hil_calibrate_robots_with_bunched_robots_is_one_line_and_writes_nothing
     p = subprocess.run([sys.executable, "-m", "hil.cli", "calibrate", "robots", "--config", str(lab), "--quiet"],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)
     print("calibrate robots:", p.stderr.strip())
-    lines = p.stderr.strip().splitlines()
+    # one error line (a warning about the unsigned pose stream may come before it)
+    lines = [ln for ln in p.stderr.strip().splitlines() if "is unsigned" not in ln]
     assert p.returncode == 2 and len(lines) == 1 and "too close" in lines[0], p.stderr + p.stdout
     assert no_wheel_turned(sim, t0)
     assert lab.read_bytes() == before
