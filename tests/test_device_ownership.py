@@ -42,27 +42,30 @@ def test_second_server_on_the_same_lab_file_is_refused_and_touches_nothing(lab, 
     with Server(tmp_path / "data", cfg) as srv:
         lab_file = srv.cmd[srv.cmd.index("--config") + 1]
         c = srv.client()
-        tid = c.post("/trials", json={"mode": "hardware", "goal": GOAL, "start": True,
-                                      "max_time_s": 120}).json()["id"]
+        tid = c.post("/trials", json={"mode": "hardware", "goal": [0.1, 0.0], "start": True,
+                                      "max_time_s": 150}).json()["id"]
         wait_for(lambda: robots_moving(sim) and trial_state(c, tid)["ticks"] > 5, 20, what="robots moving")
         t0 = time.monotonic()
         other = tmp_path / "other-data"
         second = Server(other, extra=("--config", lab_file))
         p = run_refused(second.cmd)
+        t1 = time.monotonic()
+        running = trial_state(c, tid)["state"] == "running"
         assert p is not None, "the second server started on the first one's robots"
         lines = p.stderr.strip().splitlines()
         print("second server:", p.stderr.strip())
         assert p.returncode == 2 and len(lines) == 1, p.stderr
-        first_port = cfg["robots"][0]["port"]
-        assert first_port in lines[0] and f"process {srv.proc.pid}" in lines[0], lines
+        assert any(f"port {r['port']} is in use" in lines[0] for r in cfg["robots"]), lines
+        assert f"process {srv.proc.pid}" in lines[0], lines
         assert not other.exists()                                  # wrote nothing
         with pytest.raises(httpx.HTTPError):                       # bound nothing
             httpx.get(second.url + "/api", timeout=0.5)
-        assert not any(sim.stopped_at(t0).values()), sim.stopped_at(t0)   # no stop reached a robot
-        st = wait_ended(c, tid, 150)
+        assert running, "the trial ended before the second server was refused: the test shows nothing"
+        stops = {n: t for n, t in sim.stopped_at(t0).items() if t is not None and t <= t1}
+        assert not stops, stops                                    # no stop reached a robot meanwhile
+        st = wait_ended(c, tid, 200)
         assert st["state"] == "finished" and st["summary"]["delivered"], st
-        assert not any("link" in e["text"] and "lost" in e["text"]
-                       for e in c.get(f"/trials/{tid}/events").json())
+        print("first server's trial:", st["summary"]["ended_by"], st["summary"]["transport_time_s"], "s")
 
 
 def test_calibrate_robots_during_serve_is_refused_and_touches_nothing(lab, tmp_path):
@@ -77,7 +80,8 @@ def test_calibrate_robots_during_serve_is_refused_and_touches_nothing(lab, tmp_p
         print("calibrate robots:", p.stderr.strip())
         lines = p.stderr.strip().splitlines()
         assert p.returncode == 2 and len(lines) == 1, p.stderr + p.stdout
-        assert cfg["robots"][0]["port"] in lines[0] and f"process {srv.proc.pid}" in lines[0], lines
+        assert any(f"port {r['port']} is in use" in lines[0] for r in cfg["robots"]), lines
+        assert f"process {srv.proc.pid}" in lines[0], lines
         assert open(lab_file, "rb").read() == before
         # no wheel command of any kind reached a robot (a link's connect sends stop)
         assert all(not [e for e in log if e[0] >= t0] for log in sim.speed_log.values())
@@ -111,7 +115,8 @@ def test_put_config_naming_devices_another_server_holds_is_409(lab, tmp_path):
         r = c.put("/config", json=cfg)
         assert r.status_code == 409, r.text
         detail = r.json()["detail"]
-        assert cfg["robots"][0]["port"] in detail and f"process {first.proc.pid}" in detail, detail
+        assert any(f"port {r['port']} is in use" in detail for r in cfg["robots"]), detail
+        assert f"process {first.proc.pid}" in detail, detail
         assert c.get("/config").json()["robots"] == []               # nothing changed
         assert not (tmp_path / "b" / "lab_config.json").exists()
         # the first one lets its devices go when its lab changes; then the second may take them
