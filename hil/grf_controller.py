@@ -7,8 +7,9 @@ reads differently, to the authors' C++ (see the faithfulness fields of
 is drawn around the robot's current velocity, so the energies of all robots x
 61 samples are one numpy batch, and only the 60-step accept/reject scan is
 sequential (vectorised over robots).  This numpy code is the reference; the
-compiled kernel (:mod:`hil.grf_kernel`) computes the same and is what
-:func:`choose_velocities` runs by default where numba is available.
+compiled kernel (:mod:`hil.grf_kernel`, called through :mod:`hil.grf_tick`)
+computes the same and is what :func:`choose_velocities` runs by default where
+numba is available.
 
 :func:`choose_velocities` is a pure function of (sensing, current velocities,
 parameters, numpy Generator).  It knows nothing about where poses come from
@@ -16,12 +17,12 @@ or where commands go.
 """
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, replace
 
 import numpy as np
 
+from . import grf_kernel as K
 from .mocap_emulation import Sensing
 
 FOUR_PI = 4.0 * math.pi
@@ -704,82 +705,6 @@ def _cb_constants(eps, eps0, r0, alpha, q1, q2):
             q1 * q2 / (FOUR_PI * eps0))
 
 
-@functools.lru_cache(maxsize=64)
-def _kernel_params(P: GRFParams):
-    from . import grf_kernel as K
-    reach = P.safezone_m + 2.0 * P.vmax_mps * P.horizon_s
-    f = [P.sensing_radius_m, P.horizon_s, P.safezone_m, P.vmax_mps, P.mass, P.proposal_std_mps, P.rho,
-         P.grad_saturation, P.lost_energy, P.push_goal_margin_m, P.collinear_tol, reach * reach, DBL_EPSILON]
-    for consts in (CB_OBSTACLE, CB_NEIGHBOUR, CB_CIRCLE, CB_PUSH):
-        f.extend(_cb_constants(*consts))
-    i = [K.SAT_LINF if P.saturation == "linf" else K.SAT_EUCLIDEAN, PUSH_RULES.index(P.push_rule),
-         CIRCLING_TESTS.index(P.circling_test), OCCLUSION_TIES.index(P.occlusion_tie), P.keep_index]
-    return np.array(f), np.array(i, dtype=np.int64)
-
-
-@functools.lru_cache(maxsize=16)
-def _kernel_params_real(P: GRFParams):
-    from . import grf_kernel as K
-    f = [P.sensing_radius_m, P.horizon_s, P.safezone_m, P.vmax_mps, P.mass, P.proposal_std_mps, P.rho,
-         P.grad_saturation, P.lost_energy, P.collinear_tol, DBL_EPSILON, REAL_OBSTACLE_SCALE,
-         REAL_NEIGHBOUR_SCALE, REAL_CIRCLE_SCALE, REAL_OBJECT_MASS_PER_PAIR, REAL_NEIGHBOUR_SATURATION,
-         REAL_PUSH_FACTOR, REAL_CIRCLE_FACTOR, REAL_NO_SIDE_FACTOR]
-    for consts in (CB_REAL_OBSTACLE, CB_REAL_NEIGHBOUR, CB_REAL_PUSH, CB_REAL_CIRCLE):
-        f.extend(_cb_constants(*consts))
-    i = [K.SAT_LINF if P.saturation == "linf" else K.SAT_EUCLIDEAN, OCCLUSION_TIES.index(P.occlusion_tie),
-         P.keep_index]
-    return np.array(f), np.array(i, dtype=np.int64)
-
-
-def _choose_kernel_real(sensing: Sensing, current: np.ndarray, params: GRFParams, draws: Draws) -> Decision:
-    from . import grf_kernel as K
-    if sensing.object_segments is None or sensing.obstacle_segments is None:
-        raise ValueError("profile 'paper-real' needs the outlines in the sensing (mocap_emulation.sense gives them)")
-    n, s = len(current), params.n_proposals + 1
-    fparams, iparams = _kernel_params_real(params)
-    with np.errstate(divide="ignore"):
-        threshold = np.log(draws.uniform)
-        threshold *= -params.temperature
-    dirs_obj, dirs_obs = real_beams(sensing.headings)
-    U, push = np.empty((n, s)), np.empty((n, s), bool)
-    out = np.empty((n, 4))
-    c = np.ascontiguousarray
-    K.jit().choose_kernel_real(c(sensing.positions), np.cos(sensing.headings), np.sin(sensing.headings),
-                               dirs_obj, dirs_obs, c(np.asarray(sensing.object_segments, float).reshape(-1, 2, 2)),
-                               c(np.asarray(sensing.obstacle_segments, float).reshape(-1, 2, 2)),
-                               c(sensing.neighbours), c(sensing.neighbour_velocities, float), c(sensing.goal, float),
-                               c(current), c(draws.noise, float), c(threshold), fparams, iparams, U, push, out)
-    sees = np.count_nonzero(sensing.object_hit, axis=1) >= 2
-    return Decision(out[:, 0:2], out[:, 2] > 0.5, sees, out[:, 3], U, push)
-
-
-def _choose_kernel(sensing: Sensing, current: np.ndarray, params: GRFParams, draws: Draws) -> Decision:
-    from . import grf_kernel as K
-    if params.profile == "paper-real":
-        return _choose_kernel_real(sensing, current, params, draws)
-    n, s = len(current), params.n_proposals + 1
-    sees = np.count_nonzero(sensing.object_hit, axis=1) >= 2
-    if params.push_rule != "occlusion" and sensing.object_centre is None and sees.any():
-        raise ValueError(f"push_rule {params.push_rule!r} needs the object's centre in the sensing")
-    fparams, iparams = _kernel_params(params)
-    with np.errstate(divide="ignore"):
-        threshold = np.log(draws.uniform)
-        threshold *= -params.temperature                           # as metropolis_scan
-    centre = sensing.object_centre if sensing.object_centre is not None else _NO_CENTRE
-    U, push = np.empty((n, s)), np.empty((n, s), bool)
-    out = np.empty((n, 4))                                         # vx, vy, push share, last energy
-    c = np.ascontiguousarray
-    K.jit().choose_kernel(c(sensing.positions), np.cos(sensing.headings), np.sin(sensing.headings),
-                    c(sensing.object_points), c(sensing.object_hit), c(sensing.obstacle_points),
-                    c(sensing.obstacle_hit), c(sensing.neighbours), c(sensing.neighbour_velocities, float),
-                    c(sensing.goal, float), c(centre, float), c(current), c(draws.noise, float), c(threshold),
-                    fparams, iparams, U, push, out)
-    return Decision(out[:, 0:2], out[:, 2] > 0.5, sees, out[:, 3], U, push)
-
-
-_NO_CENTRE = np.zeros(2)
-
-
 def choose_velocities(sensing: Sensing, current: np.ndarray, params: GRFParams,
                       rng: np.random.Generator | None = None,
                       draws: Draws | None = None, backend: str | None = None) -> Decision:
@@ -790,15 +715,17 @@ def choose_velocities(sensing: Sensing, current: np.ndarray, params: GRFParams,
     ``backend``: "auto" (default: the compiled kernel of :mod:`hil.grf_kernel`
     where numba is available), "kernel" or "numpy" (the reference below).
     """
-    from . import grf_kernel
-    current = np.asarray(current, float).reshape(-1, 2)
+    current = np.ascontiguousarray(current, float).reshape(-1, 2)
     n = len(current)
     if draws is None:
         if rng is None:
             raise ValueError("choose_velocities needs rng or draws")
         draws = draw(rng, n, params)
-    if grf_kernel.use_kernel(backend):
-        return _choose_kernel(sensing, current, params, draws)
+    if K.use_kernel(backend):
+        from .grf_tick import choose_kernel
+        dec = choose_kernel(sensing, current, params, draws, backend)
+        if dec is not None:
+            return dec
     samples = proposals(current, draws, params)
     U, pushing = energies(sensing, samples, params)
     idx = metropolis_scan(U, draws.uniform, params.temperature)
