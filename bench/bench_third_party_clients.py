@@ -222,7 +222,6 @@ class _StubFinder:
     names = ("torch", "torchvision")
 
     def find_spec(self, name, path=None, target=None):
-        import importlib.machinery
         import importlib.util
         if name.split(".")[0] not in self.names:
             return None
