@@ -6,9 +6,9 @@ each behaviour comes from):
 * e-puck1: ``e-puck-library`` ``program/DemoGCtronic-complete/Asercom.c``
   @4b2b492 (cited ``Asercom.c:LINE``), with ``library/motor_led/
   advance_one_timer/e_led.c`` and ``e_motors.c``;
-* e-puck2: ``e-puck2_main-processor`` ``src/epuck1x/Asercom2.c`` (the newest
-  stored version, with opcodes 0xEF-0xF8 and binary ``-Y``; cited by its
-  ``case`` label) and its ``epuck1x`` wrapper ``e_motors.c`` @26ac90e.
+* e-puck2: ``e-puck2_main-processor`` ``src/epuck1x/Asercom2.c`` (the version
+  with opcodes 0xEF-0xF8 and binary ``-Y``; upstream line numbers, see
+  tests/firmware_conformance.py) and its ``epuck1x`` wrapper ``e_motors.c`` @26ac90e.
 
 What a PC client can notice, and this module reproduces:
 
@@ -39,7 +39,7 @@ from hil import epuck_codec as C
 # ------------------------------------------------------------------ constants
 BANNER = C.BANNER                                   # Asercom.c:117-119
 VERSION = {False: b"v,Version 1.2.2 August 2008 GCtronic\r\n",   # Asercom.c:1013
-           True: b"v,Version 2.0 January 2018 GCtronic\r\n"}     # Asercom2.c case 'V'
+           True: b"v,Version 2.0 January 2018 GCtronic\r\n"}     # Asercom2.c:1546
 HW_VERSION = {False: 0x1FFF, True: 0xFFFF}          # EEPROM word; e-puck2's ReadEE wrapper reads nothing
 RGB_565_MODE, GREY_SCALE_MODE = 1, 0
 BUFFER_SIZE = 48 * 36 * 2                           # memory.h: DEFAULT_WIDTH * DEFAULT_HEIGHT * 2
@@ -51,7 +51,7 @@ CALIBRATE_S = {False: 0.35, True: 0.85}   # K: busy loops (+ 400 + 100 ms sleeps
 I2C_DEVICES = {False: {0x3C: {0: 0}, 0xD4: {0: 0}}, True: {0x52: {0: 0}, 0xD0: {0: 0}}}
 BATTERY_EMPTY_RAW, BATTERY_FULL_RAW = 2600, 3400
 
-HELP_EPUCK = (   # Asercom.c:709-751 (Bluetooth, e-puck 1.3); Asercom2.c case 'H' (use_bt)
+HELP_EPUCK = (   # Asercom.c:709-751 (Bluetooth, e-puck 1.3); Asercom2.c:1194 (use_bt)
     ('"A"', "Accelerometer"), ('"B,#"', "Body led 0=off 1=on 2=inverse"), ('"b"', "Battery value"),
     ('"C"', "Selector position"), ('"D,#,#"', "Set motor speed left,right"),
     ('"E"', "Get motor speed left,right"), ('"F,#"', "Front led 0=off 1=on 2=inverse"),
@@ -108,13 +108,13 @@ def sscanf_ints(line: bytes, n: int, current: list[int], bits: int = 16) -> list
     return out
 
 
-# binary opcodes: letter -> argument bytes (Asercom.c:260-569; Asercom2.c switch ((int8_t)-c))
+# binary opcodes: letter -> argument bytes (Asercom.c:260-569; Asercom2.c:296-1030)
 _E1_OPS = {"a": 0, "A": 0, "b": 0, "D": 4, "E": 0, "g": 0, "I": 0, "L": 2, "M": 0, "N": 0,
            "O": 0, "P": 4, "Q": 0, "t": 0, "u": 0, "U": 0, "W": 3, "w": 35}
 _E2_OPS = dict(_E1_OPS, Y=2)
 _E2_EXTRA = {0xF8: ("F8", 0), 0xF7: ("F7", C.Actuators.SIZE), 0xF6: ("F6", 12), 0xF5: ("F5", 0),
              0xF4: ("F4", 0), 0xF3: ("F3", 0), 0xF2: ("F2", 0), 0xF1: ("F1", 1), 0xF0: ("F0", 1),
-             0xEF: ("EF", 1), 0xEE: ("EE", 0)}
+             0xEF: ("EF", 1)}     # Asercom2.c:296-727 (a fork's case 0x12 / 0xEE is not upstream)
 # fixed-size binary answers of sensors the twin does not model (zeros)
 _ZERO_ANSWERS = {False: {"a": 6, "A": 12, "g": 6, "t": 1, "u": 6, "M": 10},
                  True: {"a": 6, "A": 12, "g": 6, "t": 1, "u": 6, "M": 8, "F5": 1, "F4": 8,
@@ -286,7 +286,7 @@ class SercomFirmware:
         mode, w, h = self.cam[:3]
         a += bytes([mode & 0xFF, w & 0xFF, h & 0xFF]) + bytes(self.cam_size)
 
-    def _b_mic_buffer(self, r, a, args):               # Asercom.c:523-531 / Asercom2.c: commented out
+    def _b_mic_buffer(self, r, a, args):               # Asercom.c:523-531 / Asercom2.c:964: commented out
         r._log(_Other("U"))
         if self.epuck2:
             return b""
@@ -298,7 +298,7 @@ class SercomFirmware:
         self.i2c = [args[0], args[1], args[2]]
         self._i2c_write(*args)
 
-    def _b_i2c_read(self, r, a, args):                 # Asercom2.c case 'Y' (binary)
+    def _b_i2c_read(self, r, a, args):                 # Asercom2.c:1017 (binary 'Y')
         r._log(_Other("Y", args))
         self.i2c[:2] = [args[0], args[1]]
         a.append(self._i2c_read(args[0], args[1]) & 0xFF)
@@ -306,7 +306,7 @@ class SercomFirmware:
     def _b_rgb_panel(self, r, a, args):                # Asercom.c:543-567: 35 bytes to I2C 176
         r._log(_Other("w", args))
 
-    def _b_actuators(self, r, a, args):                # Asercom2.c case 0x9 (0xF7)
+    def _b_actuators(self, r, a, args):                # Asercom2.c:470 (0xF7: speedl/speedr :503, bit 2 :506)
         acts = C.Actuators.decode(args)
         r._log(C.SetActuators(acts))
         self.speed = [args[1] | args[2] << 8, args[3] | args[4] << 8]   # unsigned on the STM32
@@ -317,20 +317,13 @@ class SercomFirmware:
         r.actuator_leds(acts.leds)
         r.rgb = tuple(acts.rgb)
 
-    def _b_rgb(self, r, a, args):                      # Asercom2.c case 0xA (0xF6)
+    def _b_rgb(self, r, a, args):                      # Asercom2.c:574 (0xF6)
         r._log(C.SetRgb(tuple(args)))
         r.rgb = tuple(args)
 
-    def _b_sensors(self, r, a, args):                  # Asercom2.c case 0x8 (0xF8): 103 bytes
+    def _b_sensors(self, r, a, args):                  # Asercom2.c:296 (0xF8): 103 bytes
         r._log(C.GetSensors())
         a += r.sensor_packet().encode()
-
-    def _b_compact(self, r, a, args):                  # Asercom2.c case 0x12 (0xEE): 53 bytes
-        r._log(_Other("EE"))
-        left, right = r.step_counters()
-        a += (bytes(10) + struct.pack("<8H", *[int(v) & 0xFFFF for v in r.proximity]) + bytes(10)
-              + struct.pack("<hhH", left, right, int(r.battery_raw) & 0xFFFF)
-              + bytes([0, 0, r.selector & 0xFF]) + bytes(8))
 
     # ------------------------------------------------------------------ I2C
     def _i2c_read(self, mod: int, reg: int) -> int:
@@ -401,7 +394,7 @@ class SercomFirmware:
         r.e_set_led(8, 0)
         return b"s\r\n"
 
-    def _t_reset(self, r, line):                       # Asercom.c:943-950; Asercom2.c: commented out
+    def _t_reset(self, r, line):                       # Asercom.c:943-950; Asercom2.c:1465-1472: commented out
         r._log(C.Reset())
         if self.epuck2:
             return b""
@@ -442,7 +435,7 @@ class SercomFirmware:
         cam = self._scan(line, 6, self.cam[:4] + [-1, -1])
         mode, w, h = cam[:3]
         size = w * h if mode == GREY_SCALE_MODE else w * h * 2
-        limit = BUFFER_SIZE - 3 if self.epuck2 else BUFFER_SIZE     # Asercom2.c: IMAGE_MAX_SIZE
+        limit = BUFFER_SIZE - 3 if self.epuck2 else BUFFER_SIZE     # Asercom2.c:9, 1331: IMAGE_MAX_SIZE
         if size > limit:
             cam[:3], size = [RGB_565_MODE, 40, 40], 40 * 40 * 2
         self.cam, self.cam_size = cam, size
@@ -534,4 +527,4 @@ _BINARY = {"D": SercomFirmware._b_speed, "P": SercomFirmware._b_steps, "L": Serc
            "U": SercomFirmware._b_mic_buffer, "W": SercomFirmware._b_i2c_write,
            "Y": SercomFirmware._b_i2c_read, "w": SercomFirmware._b_rgb_panel,
            "F7": SercomFirmware._b_actuators, "F6": SercomFirmware._b_rgb,
-           "F8": SercomFirmware._b_sensors, "EE": SercomFirmware._b_compact}
+           "F8": SercomFirmware._b_sensors}

@@ -8,8 +8,11 @@ firmware line it follows.  Sources (GCtronic, public):
 
 * ``Asercom.c``: e-puck-library ``program/DemoGCtronic-complete/Asercom.c`` @4b2b492;
   ``e_led.c`` / ``e_motors.c``: its ``library/motor_led/advance_one_timer/``;
-* ``Asercom2.c``: e-puck2_main-processor ``src/epuck1x/Asercom2.c`` (the newest
-  stored version: opcodes 0xEF-0xF8, binary ``-Y``), cited by ``case`` label;
+* ``Asercom2.c``: e-puck2_main-processor ``src/epuck1x/Asercom2.c``, the version
+  with opcodes 0xEF-0xF8 and binary ``-Y``.  Line numbers: of the stored fork copy
+  (Uhrbaan/fripuck2 @3d9ad50) less its own ``case 0x12`` and two statics, which
+  gives upstream's numbering (static speedl :78, text D sscanf :1135, S :1474,
+  as issue 23 cites them; +-1 line elsewhere);
   ``e_motors.c(e2)``: its ``src/epuck1x/motor_led/advance_one_timer/e_motors.c`` @26ac90e;
 * ``socket_e-puck2.c``: the ESP32 firmware's WiFi socket task (REV 1.0, 22 March 2018).
 
@@ -213,65 +216,65 @@ BIN_E1 = [
 
 TEXT_E2 = [
     Case("V e-puck2 version", E2, (S(b"V\r", Re(rb"v,Version 2\.0 January 2018 GCtronic\r\nHW version: [0-9A-F]+\r\n")),),
-         cite="Asercom2.c case 'V'"),
+         cite="Asercom2.c:1542 (text case 'V')"),
     Case("R is commented out", E2, (S(b"D,200,-200\r", b"d\r\n"), S(b"R\r", SILENT)), {"speeds": (200, -200)},
-         "Asercom2.c case 'R'"),
+         "Asercom2.c:1465 (text case 'R')"),
     Case("D without values keeps the speeds (e-puck2)", E2, (S(b"D,500,-400\r", b"d\r\n"), S(b"D\r", b"d\r\n")),
-         {"speeds": (500, -400)}, "Asercom2.c case 'D' (static speedl)"),
+         {"speeds": (500, -400)}, "Asercom2.c:1134 (text case 'D') (static speedl)"),
     Case("D values are 32-bit ints (e-puck2)", E2, (S(b"D,70000,-5\r", b"d\r\n"), S(b"E\r", b"e,70000,-5\r\n")),
-         cite="Asercom2.c case 'E'; int is 32 bits on the STM32"),
+         cite="Asercom2.c:1146 (text case 'E'); int is 32 bits on the STM32"),
     Case("E after S (e-puck2)", E2, (S(b"D,300,-300\r", b"d\r\n"), S(b"S\r", b"s\r\n"), S(b"E\r", b"e,300,-300\r\n")),
-         {"speeds": (0, 0)}, "Asercom2.c case 'S', 'E'"),
+         {"speeds": (0, 0)}, "Asercom2.c:1473, 1146 (text cases 'S' 'E')"),
     Case("B,1 then F (e-puck2)", E2, (S(b"B,1\r", b"b\r\n"), S(b"F\r", b"f\r\n")), {"front_led": True},
-         "Asercom2.c case 'B', 'F'"),
-    Case("b battery (e-puck2)", E2, (S(b"b\r", Re(rb"b,\d+ \(\d+%\)\r\n")),), cite="Asercom2.c case 'b'"),
-    Case("M 5 values (e-puck2)", E2, (S(b"M\r", Re(rb"m,\d+,\d+,\d+,\d+,\d+\r\n")),), cite="Asercom2.c case 'M'"),
+         "Asercom2.c:1112, 1156 (text cases 'B' 'F')"),
+    Case("b battery (e-puck2)", E2, (S(b"b\r", Re(rb"b,\d+ \(\d+%\)\r\n")),), cite="Asercom2.c:1102 (text case 'b')"),
+    Case("M 5 values (e-puck2)", E2, (S(b"M\r", Re(rb"m,\d+,\d+,\d+,\d+,\d+\r\n")),), cite="Asercom2.c:1388 (text case 'M')"),
     Case("P does not set the counters (e-puck2)", E2, (S(b"P,5,-5\r", b"p\r\n"), S(b"Q\r", b"q,0,0\r\n")),
          {"counters": (0, 0)}, "e_motors.c(e2) e_set_steps_left: empty"),
     Case("L,8,2 all off (e-puck2)", E2, (S(b"L,2,1\r", b"l\r\n"), S(b"L,8,2\r", b"l\r\n")), {"ring_leds": OFF},
-         "Asercom2.c case 'L'"),
-    Case("H help (e-puck2)", E2, (S(b"H\r", HELP),), cite="Asercom2.c case 'H'"),
+         "Asercom2.c:1377 (text case 'L')"),
+    Case("H help (e-puck2)", E2, (S(b"H\r", HELP),), cite="Asercom2.c:1194 (text case 'H')"),
     Case("K (e-puck2)", E2, (S(b"K\r", b"k, Starting calibration - Remove any object in sensors range\r\n"),
-                              S(b"", b"k, Calibration finished\r\n", 1.1)), cite="Asercom2.c case 'K'"),
-    Case("Y two lines (e-puck2)", E2, (S(b"Y,82,0\r", Re(rb"y,82,0\r\ny,-?\d+\r\n")),), cite="Asercom2.c case 'Y'"),
-    Case("Z (e-puck2)", E2, (S(b"Z\r", Re(rb"(\d+: \d+\r\n)+")),), cite="Asercom2.c case 'Z'"),
+                              S(b"", b"k, Calibration finished\r\n", 1.1)), cite="Asercom2.c:1353 (text case 'K')"),
+    Case("Y two lines (e-puck2)", E2, (S(b"Y,82,0\r", Re(rb"y,82,0\r\ny,-?\d+\r\n")),), cite="Asercom2.c:1572 (text case 'Y')"),
+    Case("Z (e-puck2)", E2, (S(b"Z\r", Re(rb"(\d+: \d+\r\n)+")),), cite="Asercom2.c:1592 (text case 'Z')"),
     Case("G, g, t, U, A, C, I, J, T, W (e-puck2)", E2,
          (S(b"G\r", Re(rb"g IR check : .*\r\n")), S(b"g\r", Re(rb"g(,-?\d+){3}\r\n")), S(b"t\r", b"t\r\n"),
           S(b"U\r", Re(rb"u(,\d+){3}\r\n")), S(b"A\r", Re(rb"a(,-?\d+){3}\r\n")), S(b"C\r", Re(rb"c,\d+\r\n")),
           S(b"I\r", b"i,1,40,40,8,3200\r\n"), S(b"J,1,40,40,8\r", b"j\r\n"), S(b"T,2\r", b"t\r\n"),
-          S(b"W,82,1,1\r", b"w\r\n")), cite="Asercom2.c cases 'G' 'g' 't' 'U' 'A' 'C' 'I' 'J' 'T' 'W'"),
+          S(b"W,82,1,1\r", b"w\r\n")), cite="Asercom2.c:1168, 1179, 1517, 1532, 1088, 1123, 1312, 1322, 1485, 1559 (text cases 'G' 'g' 't' 'U' 'A' 'C' 'I' 'J' 'T' 'W')"),
 ]
 
 BIN_E2 = [
-    Case("-M 8 bytes (e-puck2)", E2, (S(b("M"), Size(8)),), cite="Asercom2.c case 'M' (3 ground + 1 cliff)"),
-    Case("-U commented out (e-puck2)", E2, (S(b("U"), SILENT),), cite="Asercom2.c case 'U'"),
-    Case("-Y reads I2C: 2 args, 1 byte", E2, (S(b("Y", 0x52, 0, "E"), Size(5)),), cite="Asercom2.c case 'Y' (binary)"),
-    Case("0xF5 button 1 byte", E2, (S(b(0xF5), Size(1)),), cite="Asercom2.c case 0xB"),
-    Case("0xF4 four microphones 8 bytes", E2, (S(b(0xF4), Size(8)),), cite="Asercom2.c case 0xC"),
-    Case("0xF3 ToF 2 bytes", E2, (S(b(0xF3), Size(2)),), cite="Asercom2.c case 0xD"),
-    Case("0xF2 SD state 1 byte", E2, (S(b(0xF2), Size(1)),), cite="Asercom2.c case 0xE"),
+    Case("-M 8 bytes (e-puck2)", E2, (S(b("M"), Size(8)),), cite="Asercom2.c:874 (binary case 'M') (3 ground + 1 cliff)"),
+    Case("-U commented out (e-puck2)", E2, (S(b("U"), SILENT),), cite="Asercom2.c:964 (binary case 'U')"),
+    Case("-Y reads I2C: 2 args, 1 byte", E2, (S(b("Y", 0x52, 0, "E"), Size(5)),), cite="Asercom2.c:1017 (binary case 'Y') (binary)"),
+    Case("0xF5 button 1 byte", E2, (S(b(0xF5), Size(1)),), cite="Asercom2.c:590 (binary case 0xB)"),
+    Case("0xF4 four microphones 8 bytes", E2, (S(b(0xF4), Size(8)),), cite="Asercom2.c:594 (binary case 0xC)"),
+    Case("0xF3 ToF 2 bytes", E2, (S(b(0xF3), Size(2)),), cite="Asercom2.c:612 (binary case 0xD)"),
+    Case("0xF2 SD state 1 byte", E2, (S(b(0xF2), Size(1)),), cite="Asercom2.c:623 (binary case 0xE)"),
     Case("0xF1 magnetometer: argument 0 does not close the chain", E2, (S(b(0xF1, 0, "E"), Size(5)),),
-         cite="Asercom2.c case 0xF"),
-    Case("0xF0 proximity state: 1 arg, 1 byte", E2, (S(b(0xF0, 0, "E"), Size(5)),), cite="Asercom2.c case 0x10"),
-    Case("0xEF ToF enable: 1 arg, 1 byte", E2, (S(b(0xEF, 0), Size(1)),), cite="Asercom2.c case 0x11"),
-    Case("0xF8 all sensors 103 bytes", E2, (S(b(0xF8), Size(103)),), cite="Asercom2.c case 0x8"),
+         cite="Asercom2.c:633 (binary case 0xF)"),
+    Case("0xF0 proximity state: 1 arg, 1 byte", E2, (S(b(0xF0, 0, "E"), Size(5)),), cite="Asercom2.c:664 (binary case 0x10)"),
+    Case("0xEF ToF enable: 1 arg, 1 byte", E2, (S(b(0xEF, 0), Size(1)),), cite="Asercom2.c:696 (binary case 0x11)"),
+    Case("0xF8 all sensors 103 bytes", E2, (S(b(0xF8), Size(103)),), cite="Asercom2.c:296 (binary case 0x8)"),
     Case("0xF7 + 0xF8 cycle", E2, (S(b(f7(300, -300), 0xF8), Size(103)),), {"speeds": (300, -300)},
-         "Asercom2.c case 0x9, 0x8"),
+         "Asercom2.c:470, 296 (binary cases 0x9 0x8)"),
     Case("0xF7 bit2: counters stay, speeds stay, E echoes the values", E2,
          (S(b(f7(300, -300)), SILENT), S(b(f7(7, -9, settings=4), "E"), i16(7, -9))),
-         {"speeds": (300, -300), "counters_not": (7, -9)}, "Asercom2.c case 0x9; e_motors.c(e2) e_set_steps_left"),
+         {"speeds": (300, -300), "counters_not": (7, -9)}, "Asercom2.c:470 (binary case 0x9); e_motors.c(e2) e_set_steps_left"),
     Case("0xF7 LEDs", E2, (S(b(f7(leds=0x3F)), SILENT),),
-         {"ring_leds": [True, False] * 4, "body_led": True, "front_led": True}, "Asercom2.c case 0x9"),
+         {"ring_leds": [True, False] * 4, "body_led": True, "front_led": True}, "Asercom2.c:470 (binary case 0x9)"),
     Case("0xF6 RGB 12 bytes", E2, (S(b(0xF6, bytes(range(12)), "E"), Size(4)),), {"rgb": tuple(range(12))},
-         "Asercom2.c case 0xA"),
-    Case("-t 1 byte (e-puck2)", E2, (S(b("t"), Size(1, b"\x00")),), cite="Asercom2.c case 't'"),
-    Case("-w 35 args, no answer (e-puck2)", E2, (S(b("w", bytes([0xBB]) * 35), SILENT),), cite="Asercom2.c case 'w'"),
+         "Asercom2.c:574 (binary case 0xA)"),
+    Case("-t 1 byte (e-puck2)", E2, (S(b("t"), Size(1, b"\x00")),), cite="Asercom2.c:943 (binary case 't')"),
+    Case("-w 35 args, no answer (e-puck2)", E2, (S(b("w", bytes([0xBB]) * 35), SILENT),), cite="Asercom2.c:992 (binary case 'w')"),
     Case("-D negative, text E prints the unsigned value (e-puck2)", E2,
          (S(b("D", i16(-300, 300)), SILENT), S(b"E\r", b"e,65236,300\r\n")), {"speeds": (-300, 300)},
-         "Asercom2.c case 'D' ((unsigned int) c2 << 8, 32-bit int); e_motors.c(e2) (int16_t)"),
+         "Asercom2.c:791 (binary case 'D') ((unsigned int) c2 << 8, 32-bit int); e_motors.c(e2) (int16_t)"),
     Case("-a -A -g -b -E -Q -N -O -I -u (e-puck2)", E2,
          (S(b("a", "A", "g", "b", "E", "Q", "N", "O", "u"), Size(6 + 12 + 6 + 2 + 4 + 4 + 16 + 16 + 6)),
-          S(b("I"), Size(3203))), cite="Asercom2.c cases 'a' 'A' 'g' 'b' 'E' 'Q' 'N' 'O' 'u' 'I'"),
+          S(b("I"), Size(3203))), cite="Asercom2.c:727, 748, 822, 784, 815, 934, 895, 902, 951, 841 (binary cases 'a' 'A' 'g' 'b' 'E' 'Q' 'N' 'O' 'u' 'I')"),
 ]
 
 # WiFi rows: the steps are scenario names run by run_wifi() (see there)
@@ -305,7 +308,7 @@ WIFI = [
          cite="socket_e-puck2.c:171-182 (recv 0 -> MSG_WAITALL 0 -> no send, no accept)"),
     Case("the WiFi LED byte", "epuck2-wifi", (("leds",),),
          {"ring_leds": [True, False] * 4, "body_led": True, "front_led": True},
-         "socket_e-puck2.c:188 -> Asercom2.c case 0x9"),
+         "socket_e-puck2.c:188 -> Asercom2.c:470 (0xF7)"),
 ]
 
 TABLE = TEXT_E1 + BIN_E1 + TEXT_E2 + BIN_E2 + WIFI
