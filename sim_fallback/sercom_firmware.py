@@ -40,7 +40,7 @@ from hil import epuck_codec as C
 BANNER = C.BANNER                                   # Asercom.c:117-119
 VERSION = {False: b"v,Version 1.2.2 August 2008 GCtronic\r\n",   # Asercom.c:1013
            True: b"v,Version 2.0 January 2018 GCtronic\r\n"}     # Asercom2.c:1546
-HW_VERSION = {False: 0x1FFF, True: 0xFFFF}          # EEPROM word; e-puck2's ReadEE wrapper reads nothing
+HW_VERSION = {False: 0x1FFF, True: 0xFFF7}          # EEPROM word; e-puck2: epuck1x DataEEPROM.c:6 ReadEE
 RGB_565_MODE, GREY_SCALE_MODE = 1, 0
 BUFFER_SIZE = 48 * 36 * 2                           # memory.h: DEFAULT_WIDTH * DEFAULT_HEIGHT * 2
 TEXT_LINE_MAX = BUFFER_SIZE

@@ -215,8 +215,8 @@ BIN_E1 = [
 ]
 
 TEXT_E2 = [
-    Case("V e-puck2 version", E2, (S(b"V\r", Re(rb"v,Version 2\.0 January 2018 GCtronic\r\nHW version: [0-9A-F]+\r\n")),),
-         cite="Asercom2.c:1542 (text case 'V')"),
+    Case("V e-puck2 version", E2, (S(b"V\r", b"v,Version 2.0 January 2018 GCtronic\r\nHW version: FFF7\r\n"),),
+         cite="Asercom2.c:1542-1553 (text case 'V'); epuck1x DataEEPROM.c:6 (HWversion 0xFFF7)"),
     Case("R is commented out", E2, (S(b"D,200,-200\r", b"d\r\n"), S(b"R\r", SILENT)), {"speeds": (200, -200)},
          "Asercom2.c:1465 (text case 'R')"),
     Case("D without values keeps the speeds (e-puck2)", E2, (S(b"D,500,-400\r", b"d\r\n"), S(b"D\r", b"d\r\n")),
