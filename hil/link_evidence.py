@@ -20,6 +20,11 @@ command counts as applied only on evidence that neither can fake:
   more shows 3 steps within the span.
 
 Otherwise the link re-sends the command (``EpuckLink``, ``confirm_timeout_s``).
+
+Not judged: the speed's magnitude.  Receive times within a burst say nothing
+about when the robot read its counters, so a change that keeps each wheel's
+direction (300 -> 200 steps/s) is shown by any forward motion; reversals,
+stops and starts are what the evidence tells apart.
 """
 from __future__ import annotations
 
