@@ -188,7 +188,8 @@ class RobotModel(_Strict):
     marker_id: Optional[StrictInt] = Field(None, ge=0, le=100000)
     protocol: Literal["epuck1-text", "epuck1-binary", "epuck2", "epuck2-wifi"] = "epuck1-binary"
     port: str = Field(..., min_length=1, max_length=256,
-                      description="device path (/dev/rfcomm0), pty path or socket://host:port")
+                      description="device path (/dev/rfcomm0), pty path, socket://host:port or rfc2217://host:port "
+                                  "(checked: hil.device_policy; hosts beyond loopback in allow.hosts)")
     spec: Literal["epuck1", "epuck2"] = "epuck1"
     calibration: Optional[CalibrationModel] = None
     marker_mount: Optional[MarkerMountModel] = None
@@ -391,7 +392,10 @@ class LabConfig(_Strict):
             raise LabConfigError(f"{what}: not set")
         if self._folders is None:
             return value
-        return str(device_policy.check_file(value, self._folders, what))
+        try:
+            return str(device_policy.check_file(value, self._folders, what))
+        except device_policy.PolicyError as e:
+            raise LabConfigError(str(e)) from None
 
     @model_validator(mode="after")
     def _unique(self):
