@@ -127,3 +127,32 @@ def test_l3_latency_counts_from_the_write_each_reply_answers(no_leaks):
     finally:
         link.close()
         robot.close()
+
+
+def test_l1_l2_against_the_twins_firmware_wifi_robot(no_leaks):
+    """The same against the lab twin's WiFi robot (sim_fallback, the ESP32
+    socket task, no TCP_NODELAY): a reversal or a stop its motors never took
+    is never confirmed, and lands once the motors obey again."""
+    from sim_fallback.virtual_epuck import IdealWheels, ServerLoop, VirtualEpuck, serve_tcp
+    loop = ServerLoop()
+    rb = VirtualEpuck(IdealWheels(), protocol="epuck2-wifi", name="t0")
+    srv = serve_tcp(rb, loop=loop)
+    link = _wifi(srv)
+    real = rb._set_speeds
+    false_confirms = 0
+    try:
+        for target in [(-300, -300), (0, 0)] * 3:
+            rb._set_speeds = real
+            assert link.wait_acked(link.command_speeds(300, 300), 1.5)
+            rb._set_speeds = lambda l, r: real(300, 300)      # the motors ignore what comes
+            false_confirms += link.wait_acked(link.command_speeds(*target), 0.6)
+            rb._set_speeds = real
+            assert _until(lambda: rb.speeds == target, 1.5)   # re-sent until it landed
+        print(f"twin: {false_confirms} of 6 unapplied reversals/stops confirmed; "
+              f"resent {link.health()['resent']}")
+        assert false_confirms == 0
+    finally:
+        rb._set_speeds = real
+        link.close()
+        srv.close()
+        loop.close()
