@@ -24,14 +24,14 @@ import time
 from hil import epuck_codec as C
 from hil.link_dialects import Exchange, Verdict
 from hil.link_hub import IDLE, READ
-from hil.link_state import Job, JobKind
+from hil.link_state import ConversationHost, Job, JobKind
 from hil.link_transport import LinkError, LinkTimeout
 
 MAX_OUTSTANDING = 3
 
 
 class RequestReply:
-    def __init__(self, link) -> None:
+    def __init__(self, link: ConversationHost) -> None:
         self.link = link                    # the host: port, open/lose/release, options
         self.st = link.st
         self.dialect = link.dialect
@@ -99,7 +99,7 @@ class RequestReply:
         try:
             # inline (lockstep) links: exactly one exchange per command, as before
             yield from self.exchange(ex, None if poll else job.t_enqueued,
-                                     job=None if self.link.inline else job)
+                                     job=None if self.link.options.inline else job)
         except LinkError as e:
             self.link.lose(e)
             return
@@ -164,16 +164,16 @@ class RequestReply:
             while True:
                 if job is not None and len(outstanding) < MAX_OUTSTANDING:
                     ex = self._pipeline(outstanding) or ex
-                deadline = outstanding[0] + self.link.timeout_s
+                deadline = outstanding[0] + self.link.options.timeout_s
                 # read first: a preempted worker must not time out on a reply
                 # that is already waiting
                 data = yield (READ, max(0.0, deadline - time.monotonic()))
                 if not data:
                     if time.monotonic() >= deadline:
                         raise LinkTimeout(f"{self.link.name}: no acknowledgement within "
-                                          f"{self.link.timeout_s * 1000:.0f} ms")
+                                          f"{self.link.options.timeout_s * 1000:.0f} ms")
                     continue
-                verdict, rep = self._replies(data, ex, outstanding, retries < self.link.max_retries)
+                verdict, rep = self._replies(data, ex, outstanding, retries < self.link.options.max_retries)
                 if verdict is Verdict.ACK:
                     return rep
                 if verdict is Verdict.RETRY:

@@ -10,7 +10,7 @@ import os
 import threading
 import time
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 from hil.link_dialects import LINK_DEFAULTS, MAX_STEPS_PER_S, _StrEnum, check_protocol
 from hil.link_transport import has_descriptor
@@ -256,6 +256,22 @@ class LinkState:
                     battery_age_s=None if self.battery_t is None else now - self.battery_t,
                     last_speeds=self.speeds, last_error=self.last_error,
                     timeout_s=self.options.timeout_s)
+
+
+class ConversationHost(Protocol):
+    """What a conversation (``hil.link_exchange.RequestReply``,
+    ``hil.link_wifi.WifiStream``) uses of its link (``hil.epuck_link.EpuckLink``)."""
+    name: str
+    options: LinkOptions
+    st: LinkState
+    dialect: object
+    tr: object                  # the open Transport, or None
+
+    def open(self): ...         # generator: opens the port (True) or marks the link lost (False)
+
+    def lose(self, err: Exception) -> None: ...   # lost: last stop written, port closed
+
+    def release(self) -> None: ...                # worker exit: port closed, link closed
 
 
 class WakePipe:

@@ -58,7 +58,8 @@ def transport_kind(url: str) -> TransportKind:
         return TransportKind.LOOPBACK
     if "://" not in url:
         return TransportKind.DEVICE
-    return TransportKind.SOCKET if url.startswith(f"{TransportKind.SOCKET.value}://") else TransportKind.PYSERIAL_URL
+    socket_url = url.startswith(f"{TransportKind.SOCKET.value}://")
+    return TransportKind.SOCKET if socket_url else TransportKind.PYSERIAL_URL
 
 
 def has_descriptor(url: str) -> bool:

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from hil import epuck_codec as C
 from hil.link_evidence import AppliedEvidence
 from hil.link_hub import READ
-from hil.link_state import ConfirmMode, JobKind
+from hil.link_state import ConversationHost, ConfirmMode, JobKind
 from hil.link_transport import LinkError, LinkTimeout
 
 
@@ -43,7 +43,7 @@ STREAM_COUNTERS = ("packets", "confirmed", "resent", "superseded", "skipped_byte
 
 
 class WifiStream:
-    def __init__(self, link) -> None:
+    def __init__(self, link: ConversationHost) -> None:
         self.link = link                # the host: port, open/lose/release, options
         self.st = link.st
         self.decoder = C.WifiReplyDecoder()
@@ -102,7 +102,8 @@ class WifiStream:
                 seq = st.next_seq()
                 try:
                     self._write(JobKind.STOP, seq, 0, 0, None)
-                    if not (yield from self._until_confirmed(seq, time.monotonic() + self.link.timeout_s)):
+                    deadline = time.monotonic() + self.link.options.timeout_s
+                    if not (yield from self._until_confirmed(seq, deadline)):
                         st.last_error = "final stop not shown applied by the sensor stream"
                 except LinkError as e:
                     st.last_error = f"final stop failed: {e}"
@@ -117,14 +118,15 @@ class WifiStream:
         time; the outstanding command sent again when no packet has shown it
         applied in time."""
         if now >= self._loss_deadline():
-            raise LinkTimeout(f"{self.link.name}: no sensor packet for {self.link.timeout_s * 1000:.0f} ms")
+            raise LinkTimeout(f"{self.link.name}: no sensor packet for "
+                              f"{self.link.options.timeout_s * 1000:.0f} ms")
         o = self.outstanding
         if o is not None and now >= o.t_write + self.link.options.confirm_timeout_s:
             self.st.count["resent"] += 1
             self._write(o.kind, o.seq, o.left, o.right, None, resend=True)
 
     def _loss_deadline(self) -> float:
-        return max(self.latest_t or 0.0, self.t0) + self.link.timeout_s
+        return max(self.latest_t or 0.0, self.t0) + self.link.options.timeout_s
 
     def _write(self, kind: JobKind, seq: int, left: int, right: int, t_enq, resend: bool = False) -> None:
         st = self.st
