@@ -41,8 +41,44 @@ def jit():
     return _JIT[0]
 
 
+AOT_ENV = "HIL_GRF_AOT"          # "0": never load or build the ahead-of-time module
+_AOT: list = []                  # the loaded ahead-of-time module (hil.grf_kernel_aot), or None
+
+
+def aot():
+    """The ahead-of-time compiled kernels (:mod:`hil.grf_kernel_aot`) where
+    built for this source and machine, else None (looked up once)."""
+    if not _AOT:
+        mod = None
+        if os.environ.get(AOT_ENV) != "0" and _numba_installed():
+            try:
+                from . import grf_kernel_aot
+                mod = grf_kernel_aot.load()
+            except Exception:        # a broken build must not stop the controller: the jit kernels
+                mod = None
+        _AOT.append(mod)
+    return _AOT[0]
+
+
+def _numba_installed() -> bool:
+    """numba can be imported (without importing it); the ahead-of-time
+    module is numba's build and is used only where numba is."""
+    import importlib.util
+    try:
+        return importlib.util.find_spec("numba") is not None
+    except (ImportError, ValueError):        # sys.modules["numba"] = None
+        return False
+
+
 def available() -> bool:
-    return jit() is not None
+    return aot() is not None or jit() is not None
+
+
+def loaded() -> set[str]:
+    """Kernels loaded in this process so far (all four once the ahead-of-
+    time module is; else those loaded from numba's cache or compiled)."""
+    from .grf_kernel_aot import NAMES
+    return set(NAMES) if _AOT and _AOT[0] is not None else set(_LOADED)
 
 
 # Integer codes of the options, by the names GRFParams uses.
@@ -126,6 +162,16 @@ def run(name: str, backend: str | None, *args) -> bool:
     :func:`use_kernel`).  False, and nothing run, when the backend is
     "auto" and the kernel is being compiled in the background: the caller
     takes the numpy path for this call."""
+    m = aot()
+    if m is not None:
+        try:
+            getattr(m, name)(*args)
+            return True
+        except TypeError:            # argument types it was not built for: the jit kernel
+            pass
+    elif not _BUILD.get("aot") and os.environ.get(AOT_ENV) != "0":
+        _BUILD["aot"] = True         # once per process: build it for the next ones
+        _spawn(["--aot"], b"")
     if name not in _LOADED and _resolve(backend) == "auto" and not _ready(name, args):
         return False
     getattr(jit(), name)(*args)
@@ -168,8 +214,6 @@ def _load(disp, sig) -> bool:
 
 def _poll_builds() -> None:
     """Note a finished build, start the next queued one."""
-    import subprocess
-    import sys
     proc = _BUILD.get("proc")
     if proc is not None:
         if proc.poll() is None:
@@ -178,16 +222,26 @@ def _poll_builds() -> None:
         _BUILD["proc"] = None
     if _QUEUE:
         name, blob = _QUEUE.pop(0)
-        try:
-            proc = subprocess.Popen([sys.executable, "-m", "hil.grf_kernel_build", name], stdin=subprocess.PIPE,
-                                    stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                    start_new_session=True)   # finishes (fills the cache) after a Ctrl-C here
-            proc.stdin.write(blob)
-            proc.stdin.close()
-        except OSError:
+        proc = _spawn([name], blob)
+        if proc is None:
             _BUILD.setdefault("done", set()).add(name)     # compile here on the next call
             return
         _BUILD["proc"], _BUILD["name"] = proc, name
+
+
+def _spawn(argv: list[str], stdin: bytes):
+    """``python -m hil.grf_kernel_build ARGV`` in the background (its own
+    session: it finishes, filling the cache, after a Ctrl-C here), or None."""
+    import subprocess
+    import sys
+    try:
+        proc = subprocess.Popen([sys.executable, "-m", "hil.grf_kernel_build", *argv], stdin=subprocess.PIPE,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        proc.stdin.write(stdin)
+        proc.stdin.close()
+    except OSError:
+        return None
+    return proc
 
 
 def building() -> list[str]:

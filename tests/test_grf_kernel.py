@@ -159,11 +159,11 @@ def test_sensing_kernel_equals_numpy(seed):
 
 def test_public_entry_points_pick_the_kernel_by_default(monkeypatch):
     calls = []
-    real = grf_kernel.jit().choose_kernel
-    monkeypatch.setattr(grf_kernel.jit(), "choose_kernel", lambda *a: calls.append(1) or real(*a))
+    real = grf_kernel.run            # the one door to the kernels, ahead of time or jit
+    monkeypatch.setattr(grf_kernel, "run", lambda name, *a: calls.append(name) or real(name, *a))
     s, vel = scene(3, 5)
     grf.choose_velocities(s, vel, GRFParams(), np.random.default_rng(0))
-    assert calls
+    assert calls == ["choose_kernel"]
     with pytest.raises(ValueError, match="backend"):
         grf.choose_velocities(s, vel, GRFParams(), np.random.default_rng(0), backend="fortran")
 
@@ -201,7 +201,8 @@ def test_numba_is_imported_only_when_a_kernel_runs():
     """Processes that never run the controller (server, CLI tools) do not pay
     numba's import."""
     code = ("import sys\nimport hil.trial, hil.grf_server\nprint('numba' in sys.modules)\n"
-            "from hil import grf_kernel\ngrf_kernel.available()\nprint('numba' in sys.modules)\n")
+            "from hil import grf_kernel\ngrf_kernel.available()\n"
+            "print('numba' in sys.modules or grf_kernel.aot() is not None)\n")   # (the AOT module needs no numba)
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     assert out.returncode == 0, out.stderr

@@ -46,6 +46,7 @@ print(json.dumps(out))
 @pytest.mark.skipif(not grf_kernel.available(), reason="numba is not importable: no kernel to build")
 def test_uncached_kernel_is_built_in_the_background(tmp_path):
     env = {k: v for k, v in __import__("os").environ.items() if k not in ("HIL_GRF_BACKEND", "HIL_GRF_BUILD")}
+    env["HIL_GRF_AOT"] = "0"                    # the jit kernels' path (the ahead-of-time module: below)
     env["NUMBA_CACHE_DIR"] = str(tmp_path / "numba-cache")          # nothing compiled yet
     p = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, env=env, cwd=ROOT,
                        timeout=600)
@@ -55,3 +56,38 @@ def test_uncached_kernel_is_built_in_the_background(tmp_path):
     assert r["loaded_at_end"] and r["hits"] >= 1 and r["misses"] == 0, r   # loaded from the cache, not compiled here
     assert r["same"], r
     assert list((tmp_path / "numba-cache").rglob("*tick_kernel*.nbi"))
+
+
+AOT_PROBE = r"""
+import json, sys, time
+import numpy as np
+from hil import grf_kernel as K
+from hil.grf_controller import GRFParams
+from hil.grf_tick import control_tick
+pos = np.array([[0.0, 0.0], [0.2, 0.1]]); yaw = np.array([0.0, 1.0]); seg = np.array([[[0.3, -1.0], [0.3, 1.0]]])
+def tick(backend=None):
+    return control_tick(pos, yaw, np.zeros((2, 2)), seg, np.zeros((0, 2, 2)), (1.0, 0.0), np.full((2, 2), 0.03),
+                        GRFParams(), np.random.default_rng(0), object_centre=np.zeros(2), backend=backend)[1]
+a = tick()
+print(json.dumps({"aot": K.aot() is not None, "numba_imported": "numba" in sys.modules,
+                  "same": bool(np.array_equal(a.velocities, tick("numpy").velocities))}))
+"""
+
+
+@pytest.mark.skipif(not grf_kernel.available(), reason="numba is not importable: no kernel to build")
+def test_ahead_of_time_module_runs_without_numba(tmp_path):
+    """Built (python -m hil.grf_kernel_build --aot) into NUMBA_CACHE_DIR, the
+    module is what a later process runs: the numpy path's results, and
+    numba is not even imported."""
+    import os
+    env = {k: v for k, v in os.environ.items() if k not in ("HIL_GRF_BACKEND", "HIL_GRF_BUILD", "HIL_GRF_AOT")}
+    env["NUMBA_CACHE_DIR"] = str(tmp_path / "cache")
+    b = subprocess.run([sys.executable, "-m", "hil.grf_kernel_build", "--aot"], env=env, cwd=ROOT,
+                       capture_output=True, text=True, timeout=900)
+    if b.returncode != 0 and "pycc" in b.stderr:
+        pytest.skip(f"numba.pycc cannot build here: {b.stderr.strip()[-200:]}")
+    assert b.returncode == 0, b.stderr[-2000:]
+    p = subprocess.run([sys.executable, "-c", AOT_PROBE], env=env, cwd=ROOT, capture_output=True, text=True,
+                       timeout=300)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert json.loads(p.stdout.strip().splitlines()[-1]) == {"aot": True, "numba_imported": False, "same": True}

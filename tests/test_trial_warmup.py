@@ -35,11 +35,11 @@ from hil import grf_kernel
 from hil.fallback import run_fallback_trial
 from hil.scenarios import get_scenario
 from hil.trial import TrialOptions
-jit = grf_kernel.jit()
 seen = {}
 def count():
-    return {"sense": len(jit.sense_kernel.signatures),
-            "choose": len(jit.choose_kernel.signatures) + len(jit.choose_kernel_real.signatures)}
+    got = grf_kernel.loaded()       # ahead of time, or numba's cache
+    return {"sense": int("sense_kernel" in got),
+            "choose": int(bool(got & {"choose_kernel", "choose_kernel_real", "tick_kernel"}))}
 def hook(runner, plant, io):
     if sys.argv[1] == "warm":
         runner.warm_up()
