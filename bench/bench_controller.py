@@ -92,12 +92,20 @@ def cpp_ms(binary: str, scenes, reps: int) -> float:
     return float(np.median(per_scene))
 
 
+def build_kernels() -> None:
+    """The kernels as a trial runs them: the ahead-of-time module built
+    first (a no-op when it is), not in the background while timing."""
+    import subprocess
+    subprocess.run([sys.executable, "-m", "hil.grf_kernel_build", "--aot"], check=False, timeout=1800)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--cpp", metavar="PATH", default=None,
                     help="a binary of the authors' C++ core to run on the same scenes (see the docstring)")
     args = ap.parse_args()
+    build_kernels()
     if not grf_kernel.available():
         print("bench_controller: numba is not importable, no kernel to time", file=sys.stderr)
         return 1
@@ -105,6 +113,7 @@ def main() -> int:
         print(f"bench_controller: --cpp {args.cpp}: not an executable file", file=sys.stderr)
         return 2
     params = GRFParams()
+    print(f"kernels: {'ahead-of-time module' if grf_kernel.aot() is not None else 'jit (numba cache)'}")
     print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
     print(f"ratio = our kernel's median time / the C++ core's ({'measured now: ' + args.cpp if args.cpp else 'committed figures'}); "
           f"lower is faster; goal <= {GOAL_RATIO:.2f}")

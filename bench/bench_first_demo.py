@@ -7,15 +7,18 @@ kernel loading later).
 and with the load average printed:
 
 * the first demo's trial (the wall time ``hil demo`` prints for it, and the
-  process' wall time) with the default strategy: kernels not in the cache
-  are compiled in a background process (``hil.grf_kernel_build``) while the
-  trial runs the numpy path, whose results are the same;
+  process' wall time) with the default strategy: the kernels are compiled
+  ahead of time in a background process (``hil.grf_kernel_build --aot``,
+  ``hil.grf_kernel_aot``) while the trial runs the numpy path, whose results
+  are the same, and used from the moment the build has ended;
 * the same with ``HIL_GRF_BUILD=inline`` (compile in the trial's process at
   the first tick: the earlier behaviour), for comparison;
 * whether both demos delivered at the same simulated time;
-* kernel loading in a later process (the cache filled by the first demo's
-  background build): from importing numba to the loop's kernel having run
-  once, wall and CPU, median over runs.
+* kernel loading in a later process (the module the first demo's background
+  build left): from the first kernel call (loading the module, or importing
+  numba and loading its cache) to the loop's kernel having run once, wall
+  and CPU, median over runs; and the same with HIL_GRF_AOT=0 (numba's cache
+  only, the earlier way).
 
 Exits 1 when a goal is missed.
 
@@ -43,13 +46,11 @@ GOAL_LOAD_S = 0.3
 PROBE = """
 import json, time
 import numpy as np
-from hil import grf_kernel
 from hil.grf_controller import GRFParams
 from hil.grf_tick import control_tick
 pos = np.array([[0.0, 0.0], [0.2, 0.1]]); yaw = np.array([0.0, 1.0])
 seg = np.array([[[0.3, -1.0], [0.3, 1.0]]])
 w, c = time.perf_counter(), time.process_time()
-grf_kernel.jit()                                   # imports numba
 control_tick(pos, yaw, np.zeros((2, 2)), seg, np.zeros((0, 2, 2)), (1.0, 0.0), np.zeros((2, 2)), GRFParams(),
              np.random.default_rng(0), object_centre=np.zeros(2), backend="kernel")
 print(json.dumps({"wall": time.perf_counter() - w, "cpu": time.process_time() - c}))
@@ -78,7 +79,9 @@ def wait_for_cache(cache: str, timeout_s: float = 300.0) -> float:
     """Seconds until the background build has written the loop's kernel."""
     t = time.perf_counter()
     while time.perf_counter() - t < timeout_s:
-        if glob.glob(os.path.join(cache, "**", "*tick_kernel*.nbi"), recursive=True) and not _builds_running():
+        built = (glob.glob(os.path.join(cache, "**", "hil_grf_kernels*.so"), recursive=True)
+                 or glob.glob(os.path.join(cache, "**", "*tick_kernel*.nbi"), recursive=True))
+        if built and not _builds_running():
             return time.perf_counter() - t
         time.sleep(0.25)
     raise RuntimeError("the background build did not fill the cache")
@@ -89,8 +92,8 @@ def _builds_running() -> bool:
     return bool(p.stdout.strip())
 
 
-def load_time(cache: str) -> dict:
-    env = dict(os.environ, NUMBA_CACHE_DIR=cache, HIL_GRF_BUILD="inline")
+def load_time(cache: str, aot: bool = True) -> dict:
+    env = dict(os.environ, NUMBA_CACHE_DIR=cache, HIL_GRF_BUILD="inline", HIL_GRF_AOT="1" if aot else "0")
     p = subprocess.run([sys.executable, "-c", PROBE], capture_output=True, text=True, env=env, cwd=ROOT,
                        timeout=600)
     if p.returncode != 0:
@@ -123,14 +126,20 @@ def main() -> int:
         ok &= same
         print(f"delivered at {bg['delivered_at']} / {inl['delivered_at']} / {warm['delivered_at']} sim-s: "
               f"{'the same' if same else 'DIFFERENT'}")
-        loads = [load_time(bg_cache) for _ in range(runs)]
-        w = float(np.median([x["wall"] for x in loads]))
-        c = float(np.median([x["cpu"] for x in loads]))
-        hit = w <= GOAL_LOAD_S
-        ok &= hit
-        print(f"kernel loading in a later process (import numba + the loop's kernel from the cache), median of "
-              f"{runs}: {w:.3f} s wall (min {min(x['wall'] for x in loads):.3f}), {c:.3f} s CPU; "
-              f"goal <= {GOAL_LOAD_S} s: {'met' if hit else 'MISSED'}")
+        jit_cache = os.path.join(tmp, "cache-jit")
+        load_time(jit_cache, aot=False)                # fills numba's cache (compiles once)
+        for aot, cache, what in ((True, bg_cache, "ahead-of-time module (default)"),
+                                 (False, jit_cache, "numba's cache, HIL_GRF_AOT=0")):
+            loads = [load_time(cache, aot) for _ in range(runs)]
+            w = float(np.median([x["wall"] for x in loads]))
+            c = float(np.median([x["cpu"] for x in loads]))
+            line = (f"kernel loading in a later process, {what}: median of {runs} {w:.3f} s wall "
+                    f"(min {min(x['wall'] for x in loads):.3f}), {c:.3f} s CPU")
+            if aot:
+                hit = w <= GOAL_LOAD_S
+                ok &= hit
+                line += f"; goal <= {GOAL_LOAD_S} s: {'met' if hit else 'MISSED'}"
+            print(line)
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     return 0 if ok else 1
 

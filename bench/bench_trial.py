@@ -76,16 +76,26 @@ def tick_shares(scenario: str, link: str, sim_s: float) -> str:
             ", ".join(f"{k} {v / n * 1e6:.0f} us ({v / wall * 100:.0f} %)" for k, v in parts))
 
 
+def build_kernels() -> None:
+    """The kernels as a trial runs them: the ahead-of-time module built
+    first (a no-op when it is), not in the background while timing."""
+    import subprocess
+    subprocess.run([sys.executable, "-m", "hil.grf_kernel_build", "--aot"], check=False, timeout=1800)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--link", default="both", choices=["direct", "loopback", "both"])
     ap.add_argument("--profile", action="store_true", help="also print where a tick's time goes")
     args = ap.parse_args()
+    build_kernels()
     os.environ["HIL_GRF_BUILD"] = "inline"          # steady state: the warm-up compiles what is not cached
     links = ["direct", "loopback"] if args.link == "both" else [args.link]
     runs, sim_s = (3, 60.0) if args.quick else (7, 200.0)
     ok = True
+    from hil import grf_kernel
+    print(f"kernels: {'ahead-of-time module' if grf_kernel.aot() is not None else 'jit (numba cache)'}")
     print(f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
     speed("real-robot", links[0], 99, 5.0)          # warm up (imports, compiled kernels)
     for scenario, goal in GOALS_X.items():

@@ -146,11 +146,13 @@ def use_kernel(backend: str | None) -> bool:
 
 # ------------------------------------------------------ first compile
 # A kernel that numba's cache does not hold takes 2-10 s to compile.  With
-# the "auto" backend that compile runs in a background process
-# (hil.grf_kernel_build, one at a time) while the caller takes the numpy
-# path, whose results are the same; once the build has ended the kernel is
-# loaded from the cache and used.  HIL_GRF_BUILD=inline compiles in the
-# calling process instead (as the "kernel" backend always does).
+# the "auto" backend that compile runs in a background process while the
+# caller takes the numpy path, whose results are the same: the build of the
+# ahead-of-time module (hil.grf_kernel_aot, all four kernels), used as soon
+# as it has ended; where that build is disabled or failed, each kernel's own
+# build into numba's cache (hil.grf_kernel_build, one at a time), loaded
+# from the cache once ended.  HIL_GRF_BUILD=inline compiles in the calling
+# process instead (as the "kernel" backend always does).
 BUILD_ENV = "HIL_GRF_BUILD"
 _LOADED: set[str] = set()            # kernels that run now (loaded, or compiled here on their next call)
 _QUEUE: list[tuple[str, bytes]] = []     # builds waiting for the running one: (name, pickled signature)
@@ -159,31 +161,49 @@ _BUILD: dict = {}                    # "proc", "name": the running build
 
 def run(name: str, backend: str | None, *args) -> bool:
     """Run kernel ``name`` on ``args`` (the caller has checked
-    :func:`use_kernel`).  False, and nothing run, when the backend is
-    "auto" and the kernel is being compiled in the background: the caller
-    takes the numpy path for this call."""
+    :func:`use_kernel`): the ahead-of-time module's where it is built, else
+    the jit kernel.  False, and nothing run, when the backend is "auto" and
+    the kernel is still being compiled in the background: the caller takes
+    the numpy path for this call."""
     m = aot()
+    if m is None:
+        m = _aot_build_ended()
     if m is not None:
         try:
             getattr(m, name)(*args)
             return True
         except TypeError:            # argument types it was not built for: the jit kernel
             pass
-    elif not _BUILD.get("aot") and os.environ.get(AOT_ENV) != "0":
-        _BUILD["aot"] = True         # once per process: build it for the next ones
-        _spawn(["--aot"], b"")
+    elif "aot_proc" not in _BUILD and os.environ.get(AOT_ENV) != "0":
+        _BUILD["aot_proc"] = _spawn(["--aot"], b"")      # once per process; for this one and the next
     if name not in _LOADED and _resolve(backend) == "auto" and not _ready(name, args):
         return False
     getattr(jit(), name)(*args)
     return True
 
 
+def _aot_build_ended():
+    """The ahead-of-time module once this process' background build of it
+    has ended (None before, or when the build failed)."""
+    proc = _BUILD.get("aot_proc")
+    if proc is None or proc.poll() is None:
+        return None
+    _BUILD["aot_proc"] = None
+    _AOT.clear()
+    return aot()
+
+
 def _ready(name: str, args) -> bool:
-    """Whether kernel ``name`` can run now: loaded, or loadable from the
-    cache; else its build is started or queued (False while it runs)."""
+    """Whether kernel ``name`` can run now: loaded, or loadable from numba's
+    cache; else False while the ahead-of-time build runs, or its own build
+    is started or queued (the ahead-of-time module disabled or failed)."""
     _poll_builds()
     if name == _BUILD.get("name") or any(n == name for n, _ in _QUEUE):
         return False                         # being built: one process poll per call
+    checked = _BUILD.setdefault("checked", set())
+    if name in checked and _BUILD.get("aot_proc") is not None:
+        return False                         # not in numba's cache: wait for the module
+    checked.add(name)
     try:
         disp = getattr(jit(), name)
         import numba
@@ -192,6 +212,8 @@ def _ready(name: str, args) -> bool:
                 or disp.overloads.get(sig) is not None or _load(disp, sig)):
             _LOADED.add(name)                # (a finished build that did not fill the cache: compile here)
             return True
+        if _BUILD.get("aot_proc") is not None:
+            return False
         import pickle
         _QUEUE.append((name, pickle.dumps(sig)))
     except Exception:            # numba's cache API moved: compile here, as before
@@ -245,6 +267,9 @@ def _spawn(argv: list[str], stdin: bytes):
 
 
 def building() -> list[str]:
-    """Kernels being compiled in the background or queued for it."""
+    """What is being compiled in the background or queued for it: "aot"
+    (the ahead-of-time module), kernel names (their own builds)."""
     _poll_builds()
-    return ([_BUILD["name"]] if _BUILD.get("proc") is not None else []) + [n for n, _ in _QUEUE]
+    proc = _BUILD.get("aot_proc")
+    return ((["aot"] if proc is not None and proc.poll() is None else []) +
+            ([_BUILD["name"]] if _BUILD.get("proc") is not None else []) + [n for n, _ in _QUEUE])

@@ -91,3 +91,42 @@ def test_ahead_of_time_module_runs_without_numba(tmp_path):
                        timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
     assert json.loads(p.stdout.strip().splitlines()[-1]) == {"aot": True, "numba_imported": False, "same": True}
+
+
+AUTO_PROBE = r"""
+import json, sys, time
+import numpy as np
+from hil import grf_kernel as K
+from hil.grf_controller import GRFParams
+from hil.grf_tick import control_tick
+pos = np.array([[0.0, 0.0], [0.2, 0.1]]); yaw = np.array([0.0, 1.0]); seg = np.array([[[0.3, -1.0], [0.3, 1.0]]])
+def tick(backend=None):
+    return control_tick(pos, yaw, np.zeros((2, 2)), seg, np.zeros((0, 2, 2)), (1.0, 0.0), np.full((2, 2), 0.03),
+                        GRFParams(), np.random.default_rng(0), object_centre=np.zeros(2), backend=backend)[1]
+first = tick()
+out = {"building": K.building(), "aot_at_first": K.aot() is not None, "loaded_at_first": sorted(K.loaded())}
+t = time.perf_counter()
+while K.building() and time.perf_counter() - t < 900:
+    time.sleep(0.2)
+last = tick()
+out.update(aot_at_end=K.aot() is not None, numba_compiled_here=sum(
+    sum(d.stats.cache_misses.values()) for d in (K.jit().tick_kernel,)) if "numba" in sys.modules else 0,
+    same=bool(np.array_equal(first.velocities, last.velocities)))
+print(json.dumps(out))
+"""
+
+
+@pytest.mark.skipif(not grf_kernel.available(), reason="numba is not importable: no kernel to build")
+def test_first_run_builds_the_ahead_of_time_module_in_the_background(tmp_path):
+    """Nothing compiled yet: the first tick takes the numpy path while the
+    module is built in the background; once built, the same process uses it
+    (same velocities), having compiled nothing itself."""
+    import os
+    env = {k: v for k, v in os.environ.items() if k not in ("HIL_GRF_BACKEND", "HIL_GRF_BUILD", "HIL_GRF_AOT")}
+    env["NUMBA_CACHE_DIR"] = str(tmp_path / "cache")
+    p = subprocess.run([sys.executable, "-c", AUTO_PROBE], env=env, cwd=ROOT, capture_output=True, text=True,
+                       timeout=1200)
+    assert p.returncode == 0, p.stderr[-2000:]
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    assert r == {"building": ["aot"], "aot_at_first": False, "loaded_at_first": [], "aot_at_end": True,
+                 "numba_compiled_here": 0, "same": True}, r
