@@ -55,18 +55,87 @@ def _path(d: str) -> str:
     return os.path.join(d, MODULE + importlib.machinery.EXTENSION_SUFFIXES[0])
 
 
+class Kernels:
+    """The loaded module's kernels, each behind a check of its arguments:
+    a pycc function reinterprets whatever it is given (a float32 array, a
+    wrong rank: wrong results or a crash), so a call whose arguments are not
+    exactly the built types is refused (TypeError) and takes the jit kernel."""
+
+    def __init__(self, mod, sigs: dict):
+        for name in NAMES:
+            setattr(self, name, _checked(getattr(mod, name), sigs[name]))
+
+
+def _checked(fn, spec):
+    import numpy as np
+    want = []
+    for kind, dtype, ndim in spec:
+        want.append((kind, np.dtype(dtype) if kind == "a" else None, ndim))
+    n = len(want)
+    ndarray = np.ndarray
+
+    def call(*args):
+        if len(args) != n:
+            raise TypeError("argument count")
+        for a, (kind, dt, nd) in zip(args, want):
+            if kind == "a":
+                if (type(a) is not ndarray or a.ndim != nd or not (a.dtype is dt or a.dtype == dt)
+                        or not a.flags.c_contiguous):
+                    raise TypeError("argument types")
+            elif type(a) is not (int if kind == "i" else float):
+                raise TypeError("argument types")
+        fn(*args)
+    return call
+
+
+def _spec(types) -> list:
+    """JSON-able (kind, dtype, ndim) of numba argument types: C-contiguous
+    arrays, int64, float64 (what the wrappers pass)."""
+    import numba
+    out = []
+    for t in types:
+        if isinstance(t, numba.types.Array) and t.layout == "C":
+            dt = numba.np.numpy_support.as_dtype(t.dtype)
+            if isinstance(t.dtype, numba.types.Record):
+                from .grf_kernel import PARAMS_DTYPE
+                if dt != PARAMS_DTYPE:
+                    raise TypeError(f"no ahead-of-time argument check for {t}")
+                out.append(("a", "PARAMS", t.ndim))           # the parameter record
+            else:
+                out.append(("a", dt.str, t.ndim))
+        elif t == numba.types.int64:
+            out.append(("i", None, 0))
+        elif t == numba.types.float64:
+            out.append(("f", None, 0))
+        else:
+            raise TypeError(f"no ahead-of-time argument check for {t}")
+    return out
+
+
 def load():
-    """The built module, or None."""
-    path = _path(folder())
+    """The built module's kernels (:class:`Kernels`), or None."""
+    import json
+    d = folder()
+    path = _path(d)
     if not os.path.exists(path):
         return None
     try:
+        with open(os.path.join(d, "signatures.json")) as f:
+            sigs = {k: [(a, _descr(b), c) for a, b, c in v] for k, v in json.load(f).items()}
         spec = importlib.util.spec_from_file_location(MODULE, path)
         mod = importlib.util.module_from_spec(spec)
         spec.loader.exec_module(mod)
-    except (ImportError, OSError):
+        return Kernels(mod, sigs)
+    except (ImportError, OSError, ValueError, KeyError, AttributeError, TypeError):
         return None
-    return mod if all(hasattr(mod, n) for n in NAMES) else None
+
+
+def _descr(d):
+    """A dtype from its JSON form (its string, or "PARAMS": the parameter record)."""
+    if d == "PARAMS":
+        from .grf_kernel import PARAMS_DTYPE
+        return PARAMS_DTYPE
+    return d
 
 
 def signatures() -> dict:
@@ -121,5 +190,9 @@ def build() -> str:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             cc.compile()
-        os.replace(_path(tmp), _path(d))
+        import json
+        with open(os.path.join(tmp, "signatures.json"), "w") as f:
+            json.dump({k: _spec(v) for k, v in sigs.items()}, f)
+        os.replace(os.path.join(tmp, "signatures.json"), os.path.join(d, "signatures.json"))
+        os.replace(_path(tmp), _path(d))            # last: the module's presence means both are there
     return _path(d)

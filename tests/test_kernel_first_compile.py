@@ -69,7 +69,20 @@ def tick(backend=None):
     return control_tick(pos, yaw, np.zeros((2, 2)), seg, np.zeros((0, 2, 2)), (1.0, 0.0), np.full((2, 2), 0.03),
                         GRFParams(), np.random.default_rng(0), object_centre=np.zeros(2), backend=backend)[1]
 a = tick()
-print(json.dumps({"aot": K.aot() is not None, "numba_imported": "numba" in sys.modules,
+refused = []
+m = K.aot()
+ok = (np.zeros((2, 2)), np.zeros((2, 63, 2)), np.zeros((1, 2, 2)), 1, 0.5, np.zeros((2, 63, 2)),
+      np.zeros((2, 63), bool), np.zeros((2, 63, 2)), np.zeros((2, 63), bool), np.zeros((2, 2), bool))
+for k, bad in ((0, np.zeros((2, 2), np.float32)), (0, np.zeros((2, 4))[:, ::2]), (3, 1.0), (6, np.zeros((2, 63))),
+               (9, np.zeros(4, bool))):
+    args = list(ok)
+    args[k] = bad
+    try:
+        m.sense_kernel(*args)
+    except TypeError:
+        refused.append(k)
+m.sense_kernel(*ok)                      # the built types run
+print(json.dumps({"aot": m is not None, "numba_imported": "numba" in sys.modules, "refused": refused,
                   "same": bool(np.array_equal(a.velocities, tick("numpy").velocities))}))
 """
 
@@ -78,7 +91,8 @@ print(json.dumps({"aot": K.aot() is not None, "numba_imported": "numba" in sys.m
 def test_ahead_of_time_module_runs_without_numba(tmp_path):
     """Built (python -m hil.grf_kernel_build --aot) into NUMBA_CACHE_DIR, the
     module is what a later process runs: the numpy path's results, and
-    numba is not even imported."""
+    numba is not even imported; arguments of other types than it was built
+    for are refused (a pycc function would reinterpret them), not run."""
     import os
     env = {k: v for k, v in os.environ.items() if k not in ("HIL_GRF_BACKEND", "HIL_GRF_BUILD", "HIL_GRF_AOT")}
     env["NUMBA_CACHE_DIR"] = str(tmp_path / "cache")
@@ -90,7 +104,8 @@ def test_ahead_of_time_module_runs_without_numba(tmp_path):
     p = subprocess.run([sys.executable, "-c", AOT_PROBE], env=env, cwd=ROOT, capture_output=True, text=True,
                        timeout=300)
     assert p.returncode == 0, p.stderr[-2000:]
-    assert json.loads(p.stdout.strip().splitlines()[-1]) == {"aot": True, "numba_imported": False, "same": True}
+    assert json.loads(p.stdout.strip().splitlines()[-1]) == {"aot": True, "numba_imported": False, "same": True,
+                                                             "refused": [0, 0, 3, 6, 9]}  # never reinterpreted
 
 
 AUTO_PROBE = r"""
