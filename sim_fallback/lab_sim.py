@@ -177,6 +177,53 @@ def plant_settings(spec: dict | None) -> PlantSettings:
     return PlantSettings(**kw)
 
 
+class ScriptedOperator:
+    """A person who puts the object back at its start pose (for campaign tests
+    with ``reset by: operator``): once every robot has stood still (commanded
+    0, 0) with the object more than ``tolerance_m`` from its start for
+    ``delay_s`` of plant time, and no robot stands where it goes, the object
+    is lifted there (only the object: the robots stay where they are; this is
+    not the twin's ``POST /reset``).  ``step(dt)`` runs with the plant's steps
+    (the twin's physics loop, or a simulated clock's advance)."""
+
+    def __init__(self, plant: Plant, start: tuple[float, float, float], delay_s: float = 3.0,
+                 tolerance_m: float = 0.02):
+        self.plant, self.start, self.delay_s, self.tolerance_m = plant, tuple(start), float(delay_s), tolerance_m
+        self._idle_s = 0.0
+        self.placements = 0
+
+    def _start_is_clear(self) -> bool:
+        """No robot's disc overlaps the object's outline at its start pose."""
+        from hil.model import transform
+        v = transform(self.plant.obj.outline, *self.start)
+        a, b = v, np.roll(v, -1, axis=0)
+        r = self.plant.spec.radius_m + 0.005
+        for x, y, _ in self.plant.robot_states():
+            p = np.array([x, y])
+            ab, ap = b - a, p - a
+            t = np.clip(np.sum(ap * ab, axis=1) / np.sum(ab * ab, axis=1), 0.0, 1.0)
+            if np.hypot(*(a + t[:, None] * ab - p).T).min() < r:
+                return False
+            cross = ab[:, 0] * ap[:, 1] - ab[:, 1] * ap[:, 0]       # inside a ccw outline: all >= 0
+            if (cross >= 0).all():
+                return False
+        return True
+
+    def step(self, dt: float) -> None:
+        p = self.plant
+        ox, oy, _ = p.object_state()
+        still = all(p.commanded(i) == (0.0, 0.0) for i in range(p.n))
+        away = math.hypot(ox - self.start[0], oy - self.start[1]) > self.tolerance_m
+        self._idle_s = self._idle_s + dt if (still and away) else 0.0
+        if self._idle_s >= self.delay_s and self._start_is_clear():
+            ob = p.object_body
+            ob.position, ob.angle = (self.start[0], self.start[1]), self.start[2]
+            ob.velocity, ob.angular_velocity = (0.0, 0.0), 0.0
+            p.space.reindex_shapes_for_body(ob)
+            self._idle_s = 0.0
+            self.placements += 1
+
+
 class LabSim:
     def __init__(self, world: dict, settings: PlantSettings = PlantSettings(),
                  pose_key_file: str | None = None, pose_source: str = "udp-json"):
@@ -214,6 +261,9 @@ class LabSim:
         self.object_start = tuple(float(v) for v in o.get("pose", (0, 0, 0)))
         self.plant = Plant(self.arena, self.obj, self.object_start, poses, spec, settings, wheel_factors=wf)
         self.resets = 0
+        op = world.get("operator")           # a scripted operator (campaign tests): {delay_s: 3}
+        self.operator = (ScriptedOperator(self.plant, self.object_start, float(op.get("delay_s", 3.0)))
+                         if op else None)
         self._loop_t0, self._steps, self.physics_behind_max_s = 0.0, 0, 0.0
         self.reset_port = int(world.get("reset_port", 0))
         self._http = None
@@ -405,6 +455,8 @@ class LabSim:
         while not self._stop.is_set():
             with self._lock:
                 self.plant.step(self.dt)
+                if self.operator is not None:
+                    self.operator.step(self.dt)
                 k = self._steps = k + 1
             self.physics_behind_max_s = max(self.physics_behind_max_s, time.monotonic() - t0 - k * self.dt)
             now = time.monotonic()
@@ -584,6 +636,9 @@ def main(argv=None) -> int:
                    help="port of the reset endpoint on 127.0.0.1 (default: any free port)")
     p.add_argument("--pose-key-file", help="sign the pose datagrams with the key in this file "
                                            "(the lab configuration then names it)")
+    p.add_argument("--operator-delay", type=float, default=None, metavar="S",
+                   help="a scripted operator puts the object back at its start pose once the robots "
+                        "have stood still for S s with it elsewhere (campaigns with reset by operator)")
     p.add_argument("--radio", choices=PROFILES, help="every robot's radio (default: the world's, "
                                                       "else realistic)")
     p.add_argument("--realtime", action="store_true",
@@ -602,6 +657,8 @@ def main(argv=None) -> int:
         world["miscalibration"] = {**(world.get("miscalibration") or {}), "seed": args.miscalibrate}
     if args.reset_port is not None:
         world["reset_port"] = args.reset_port
+    if args.operator_delay is not None:
+        world["operator"] = {"delay_s": args.operator_delay}
     if args.radio:
         world["radio"] = args.radio
         for r in world.get("robots", []):

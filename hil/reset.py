@@ -1,0 +1,186 @@
+"""Reset before a campaign run: the object back at the run's start pose, then
+the robots at the run's seeded start poses; measured.
+
+(a) the object: by the swarm (``by="swarm"``, the default: the GRF controller
+    with the start pose as its goal, a trial of its own on the same frames,
+    robot I/O and clock; reached when the object is within the task's delivery
+    radius, 0.1 m) or by an operator (``by="operator"``: the robots stand
+    still and the reset waits until the poses show the object within 5 cm of
+    its start pose);
+(b) the robots: :func:`hil.goto_pose.drive_to_poses` to within 3 cm and 10 deg.
+
+Pushing does not set the object's yaw: it is measured, with no tolerance.
+A reset that does not reach its tolerance in its bounded time raises
+:class:`ResetFailed` with the reason (the campaign pauses on it).  Every way
+out leaves the robots stopped (the trial runner and the go-to-pose loop end
+in ``io.stop_all()``; the operator wait commands zeros).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from .goto_pose import GotoParams, drive_to_poses
+from .model import Frame, wrap_angle
+from .task import DELIVERY_RADIUS_M
+
+RESET_BY = ("swarm", "operator")
+OPERATOR_TOLERANCE_M = 0.05
+SWARM_TOLERANCE_M = DELIVERY_RADIUS_M
+
+
+class ResetFailed(RuntimeError):
+    """The reset did not reach its tolerance (or could not go on): the reason,
+    and what was measured so far (``record``)."""
+
+    def __init__(self, reason: str, record: dict | None = None):
+        super().__init__(reason)
+        self.reason, self.record = reason, record or {}
+
+
+@dataclass(frozen=True)
+class ResetSettings:
+    by: str = "swarm"
+    object_timeout_s: float = 600.0       # the swarm's return, or the operator's wait
+    robots_timeout_s: float = 180.0
+    hold_limit_s: float = 10.0            # stale poses / lost links this long: give up
+    goto: GotoParams = GotoParams()
+
+    def __post_init__(self):
+        if self.by not in RESET_BY:
+            raise ValueError(f"reset by must be one of {RESET_BY}, got {self.by!r}")
+        for k in ("object_timeout_s", "robots_timeout_s", "hold_limit_s"):
+            v = getattr(self, k)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{k} must be a positive number of seconds, got {v!r}")
+
+
+def object_error(frame: Frame | None, start: tuple[float, float, float]) -> tuple[float, float]:
+    """(distance m, |yaw difference| deg) of the tracked object from ``start``; NaN when unseen."""
+    ob = frame.bodies.get("object") if frame is not None else None
+    if ob is None or not ob.valid:
+        return math.nan, math.nan
+    d = math.hypot(ob.x - start[0], ob.y - start[1])
+    return d, abs(math.degrees(float(wrap_angle(ob.yaw - start[2]))))
+
+
+def _rounded(x: float, nd: int) -> float | None:
+    return round(float(x), nd) if math.isfinite(x) else None
+
+
+class Reset:
+    """One reset on a trial's parts: ``frames`` (the pose source),
+    ``io`` (robot I/O), ``new_clock()`` (a fresh clock per phase: the runner's
+    time starts at 0), the trial's scenario ``scn`` (arena, object, robot spec,
+    controller) and the robots' ``names``."""
+
+    def __init__(self, frames: Callable[[], Frame | None], io, new_clock: Callable[[], object], scn,
+                 names: list[str], settings: ResetSettings = ResetSettings(), calibration=None,
+                 stale_after_s: float = 0.5, on_status: Callable[[dict], None] | None = None,
+                 stopping: Callable[[], bool] = lambda: False):
+        self.frames, self.io, self.new_clock, self.scn, self.names = frames, io, new_clock, scn, list(names)
+        self.settings, self.calibration, self.stale_after_s = settings, calibration, stale_after_s
+        self.on_status = on_status or (lambda st: None)
+        self.stopping = stopping
+        self.runner = None       # the swarm's return trial while it runs (stop / e-stop reach it)
+
+    # ------------------------------------------------------------ object
+    def _swarm_return(self, start, seed: int) -> tuple[float, str]:
+        from .trial import TrialOptions, TrialRunner
+        back = dataclasses.replace(self.scn, goals=((float(start[0]), float(start[1])),), goal_change=None,
+                                   failures=None, max_time_s=self.settings.object_timeout_s)
+        opts = TrialOptions(seed=seed, max_time_s=self.settings.object_timeout_s,
+                            stale_after_s=self.stale_after_s)
+        self.runner = TrialRunner(back, self.frames, self.io, None, opts, robot_names=self.names,
+                                  calibration=self.calibration)
+        self.runner.on_tick = lambda st: self.on_status(
+            {"phase": "reset", "step": "object by the swarm", "distance_m": st.get("distance_to_goal_m")})
+        if self.stopping():
+            self.runner.stop("stopped")
+        self.runner.warm_up()
+        clock = self.runner.clock = self.new_clock()
+        try:
+            res = self.runner.run()
+        finally:
+            self.runner = None
+        return float(clock.now()), res.ended_by
+
+    def _operator_wait(self, start) -> tuple[float, str]:
+        clock = self.new_clock()
+        n = len(self.names)
+        self.on_status({"phase": "waiting", "step": "object by the operator",
+                        "waiting_for": f"the operator: put the object at x={start[0]:.3f} m, "
+                                       f"y={start[1]:.3f} m, yaw={math.degrees(start[2]):.0f} deg "
+                                       f"(within {OPERATOR_TOLERANCE_M * 100:.0f} cm)"})
+        try:
+            while True:
+                if self.stopping():
+                    return float(clock.now()), "stopped"
+                d, _ = object_error(self.frames(), start)
+                if math.isfinite(d) and d <= OPERATOR_TOLERANCE_M:
+                    return float(clock.now()), "placed"
+                if clock.now() >= self.settings.object_timeout_s:
+                    return float(clock.now()), "timeout"
+                self.io.command(np.zeros((n, 2), int))     # robots stay still while hands are in
+                clock.tick()
+        finally:
+            self.io.stop_all()
+
+    # --------------------------------------------------------------- run
+    def run(self, object_start, robot_starts: np.ndarray, seed: int = 0) -> dict:
+        """Reset for a run; the ``reset`` record of the run (ResetFailed when
+        a tolerance is not reached in time)."""
+        s = self.settings
+        start = tuple(float(v) for v in object_start)
+        tol = SWARM_TOLERANCE_M if s.by == "swarm" else OPERATOR_TOLERANCE_M
+        rec = {"by": s.by, "object_tolerance_m": tol, "object_returned_by_swarm": None}
+        d0, _ = object_error(self.frames(), start)
+        rec["object_error_before_m"] = _rounded(d0, 4)
+        t_obj, how = 0.0, "already there"
+        if not (math.isfinite(d0) and d0 <= min(tol, OPERATOR_TOLERANCE_M)):
+            if s.by == "swarm":
+                t_obj, how = self._swarm_return(start, seed)
+            else:
+                t_obj, how = self._operator_wait(start)
+        if self.stopping() or how in ("stopped", "estop"):
+            raise ResetFailed("stopped during the reset", rec)
+        d, yaw_deg = object_error(self.frames(), start)
+        rec.update(object_error_m=_rounded(d, 4), object_yaw_error_deg=_rounded(yaw_deg, 2),
+                   object_duration_s=round(t_obj, 3))
+        if s.by == "swarm" and how != "already there":
+            rec["object_returned_by_swarm"] = bool(math.isfinite(d) and d <= tol)
+        if not (math.isfinite(d) and d <= tol):
+            where = f"{d:.3f} m" if math.isfinite(d) else "not seen"
+            raise ResetFailed(f"reset: the object is {where} from its start pose after {t_obj:.0f} s "
+                              f"({'the swarm' if s.by == 'swarm' else 'waiting for the operator'}; "
+                              f"tolerance {tol:.2f} m)", rec)
+        # (b) the robots to their seeded start poses
+        self.on_status({"phase": "reset", "step": "robots to their start poses"})
+        clock = self.new_clock()
+        out = drive_to_poses(self.frames, self.io, clock, self.names, robot_starts, self.scn.arena,
+                             self.scn.obj.outline, "object", self.scn.robot_spec, s.goto, self.calibration,
+                             timeout_s=s.robots_timeout_s, stale_after_s=self.stale_after_s,
+                             hold_limit_s=s.hold_limit_s, stopping=self.stopping)
+        d, yaw_deg = object_error(self.frames(), start)    # the robots may have nudged it
+        rec.update(robots_max_error_m=_rounded(out.max_position_error_m, 4),
+                   robots_max_heading_error_deg=_rounded(out.max_heading_error_deg, 2),
+                   robots_duration_s=out.duration_s, object_error_m=_rounded(d, 4),
+                   object_yaw_error_deg=_rounded(yaw_deg, 2),
+                   duration_s=round(t_obj + out.duration_s, 3))
+        if not out.reached:
+            worst = int(np.argmax(out.position_error_m)) if out.position_error_m else 0
+            raise ResetFailed(f"reset: the robots did not reach their start poses ({out.reason} after "
+                              f"{out.duration_s:.0f} s; {self.names[worst]} is "
+                              f"{out.position_error_m[worst]:.3f} m / {out.heading_error_deg[worst]:.0f} deg "
+                              f"off; tolerance {s.goto.position_tol_m * 100:.0f} cm, "
+                              f"{math.degrees(s.goto.heading_tol_rad):.0f} deg)", rec)
+        return rec
+
+    def stop(self, reason: str = "stopped") -> None:
+        r = self.runner
+        if r is not None:
+            r.stop(reason)

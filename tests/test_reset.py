@@ -1,0 +1,129 @@
+"""The reset before a campaign run (hil/reset.py) on the fallback plant with a
+simulated clock: the object back by the swarm or by a (scripted) operator, the
+robots to their seeded start poses, measured; a reset that cannot reach its
+tolerance fails with the reason."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from hil.clock import SimClock
+from hil.fallback import DirectPlantIO, build_plant, control_period_s
+from hil.reset import OPERATOR_TOLERANCE_M, SWARM_TOLERANCE_M, Reset, ResetFailed, ResetSettings
+from hil.scenarios import get_scenario, place_robots
+from sim_fallback.lab_sim import ScriptedOperator
+
+SCN = get_scenario("real-robot")
+NAMES = [f"r{i}" for i in range(SCN.n_robots)]
+KEYS = {"robots_max_error_m", "robots_max_heading_error_deg", "object_error_m", "object_yaw_error_deg",
+        "duration_s", "by"}
+
+
+class _Lab:
+    """The plant as a lab: its frames, direct I/O (through the choke point), a
+    fresh simulated clock per phase, optionally a scripted operator."""
+
+    def __init__(self, seed=0, operator_delay_s=None):
+        self.plant = build_plant(SCN, seed)
+        self.io = DirectPlantIO(self.plant)
+        self.op = (ScriptedOperator(self.plant, SCN.object_pose, operator_delay_s)
+                   if operator_delay_s is not None else None)
+        self.commands = []
+        cmd = self.io.command
+
+        def command(steps):
+            self.commands.append(np.asarray(steps).copy())
+            cmd(steps)
+        self.io.command = command
+
+    def advance(self, dt):
+        self.plant.step(dt)
+        if self.op is not None:
+            self.op.step(dt)
+
+    def clock(self):
+        return SimClock(control_period_s(SCN), advance=self.advance)
+
+    def frames(self):
+        return self.plant.frame(NAMES)
+
+    def move_object(self, x, y, yaw):
+        ob = self.plant.object_body
+        ob.position, ob.angle = (x, y), yaw
+        self.plant.space.reindex_shapes_for_body(ob)
+
+    def reset(self, **kw):
+        return Reset(self.frames, self.io, self.clock, SCN, NAMES, ResetSettings(**kw))
+
+
+def _targets(seed=5):
+    return place_robots(SCN, np.random.default_rng(seed))
+
+
+def _robot_errors(plant, tg):
+    s = plant.robot_states()
+    d = np.hypot(*(s[:, :2] - tg[:, :2]).T)
+    h = np.degrees(np.abs(np.angle(np.exp(1j * (s[:, 2] - tg[:, 2])))))
+    return d, h
+
+
+def test_swarm_brings_the_object_back_then_robots_drive_to_their_start_poses():
+    lab = _Lab(seed=0)
+    lab.move_object(-0.05, 0.05, 0.3)           # where a run left it
+    tg = _targets()
+    rec = lab.reset(by="swarm", object_timeout_s=400).run(SCN.object_pose, tg, seed=7)
+    assert KEYS <= set(rec) and rec["by"] == "swarm"
+    assert rec["object_returned_by_swarm"] is True
+    ox, oy, oyaw = lab.plant.object_state()
+    true_err = math.hypot(ox - SCN.object_pose[0], oy - SCN.object_pose[1])
+    assert true_err <= SWARM_TOLERANCE_M + 0.01 and rec["object_error_m"] == pytest.approx(true_err, abs=1e-3)
+    d, h = _robot_errors(lab.plant, tg)
+    assert d.max() <= 0.03 and h.max() <= 10.0
+    assert rec["robots_max_error_m"] == pytest.approx(d.max(), abs=2e-3)
+    assert rec["duration_s"] == pytest.approx(rec["object_duration_s"] + rec["robots_duration_s"], abs=1e-6)
+    assert rec["object_duration_s"] > 5.0      # it pushed: not already there
+    assert lab.commands and all(lab.plant.commanded(i) == (0, 0) for i in range(lab.plant.n))
+
+
+def test_operator_places_the_object_and_the_reset_waits_for_the_poses_to_show_it():
+    lab = _Lab(seed=1, operator_delay_s=4.0)
+    lab.move_object(0.5, 0.3, 1.0)
+    tg = _targets(6)
+    rec = lab.reset(by="operator", object_timeout_s=60).run(SCN.object_pose, tg)
+    assert rec["by"] == "operator" and lab.op.placements == 1
+    assert rec["object_error_m"] <= OPERATOR_TOLERANCE_M
+    assert rec["object_duration_s"] >= 4.0               # it waited for the operator
+    assert rec["object_returned_by_swarm"] is None
+    d, h = _robot_errors(lab.plant, tg)
+    assert d.max() <= 0.03 and h.max() <= 10.0
+
+
+def test_no_operator_fails_with_the_reason_and_the_robots_never_moved():
+    lab = _Lab(seed=2)
+    lab.move_object(0.5, 0.3, 1.0)
+    before = lab.plant.robot_states().copy()
+    with pytest.raises(ResetFailed) as e:
+        lab.reset(by="operator", object_timeout_s=5).run(SCN.object_pose, _targets())
+    assert "operator" in e.value.reason and "0.9" in e.value.reason    # 0.96 m from its start
+    assert e.value.record["by"] == "operator"
+    assert all((c == 0).all() for c in lab.commands)
+    assert np.allclose(lab.plant.robot_states()[:, :2], before[:, :2], atol=1e-3)
+
+
+def test_a_start_pose_that_cannot_be_reached_fails_in_bounded_time():
+    lab = _Lab(seed=3)
+    tg = _targets()
+    tg[0, :2] = SCN.object_pose[:2]             # under the object
+    with pytest.raises(ResetFailed) as e:
+        lab.reset(by="swarm", robots_timeout_s=60).run(SCN.object_pose, tg)
+    assert "did not reach their start poses" in e.value.reason and "r0" in e.value.reason
+    assert e.value.record["robots_duration_s"] == pytest.approx(60.0, abs=0.2)
+
+
+def test_reset_settings_are_bounded():
+    with pytest.raises(ValueError):
+        ResetSettings(by="teleport")
+    with pytest.raises(ValueError):
+        ResetSettings(object_timeout_s=float("nan"))
