@@ -184,6 +184,9 @@ class RobotModel(_Strict):
     calibration: Optional[CalibrationModel] = None
     marker_mount: Optional[MarkerMountModel] = None
     link: Optional[LinkTimingModel] = None
+    battery_min_v: Optional[StrictFloat] = Field(
+        None, ge=2.5, le=5.0, description="campaigns pause when this robot's battery reads below this (V); "
+                                           "default: the firmware's low level (hil.live_health)")
 
     def link_options(self) -> dict:
         """Options for hil.epuck_link.open_link (per-protocol defaults fill the rest)."""

@@ -97,8 +97,7 @@ class Reset:
                             stale_after_s=self.stale_after_s)
         self.runner = TrialRunner(back, self.frames, self.io, None, opts, robot_names=self.names,
                                   calibration=self.calibration)
-        self.runner.on_tick = lambda st: self.on_status(
-            {"phase": "reset", "step": "object by the swarm", "distance_m": st.get("distance_to_goal_m")})
+        self.runner.on_tick = lambda st: self.on_status(dict(st, phase="reset", step="object by the swarm"))
         if self.stopping():
             self.runner.stop("stopped")
         self.runner.warm_up()
@@ -159,12 +158,13 @@ class Reset:
                               f"({'the swarm' if s.by == 'swarm' else 'waiting for the operator'}; "
                               f"tolerance {tol:.2f} m)", rec)
         # (b) the robots to their seeded start poses
-        self.on_status({"phase": "reset", "step": "robots to their start poses"})
         clock = self.new_clock()
         out = drive_to_poses(self.frames, self.io, clock, self.names, robot_starts, self.scn.arena,
                              self.scn.obj.outline, "object", self.scn.robot_spec, s.goto, self.calibration,
                              timeout_s=s.robots_timeout_s, stale_after_s=self.stale_after_s,
-                             hold_limit_s=s.hold_limit_s, stopping=self.stopping)
+                             hold_limit_s=s.hold_limit_s, stopping=self.stopping,
+                             on_tick=lambda st: self.on_status(dict(st, phase="reset",
+                                                                    step="robots to their start poses")))
         d, yaw_deg = object_error(self.frames(), start)    # the robots may have nudged it
         rec.update(robots_max_error_m=_rounded(out.max_position_error_m, 4),
                    robots_max_heading_error_deg=_rounded(out.max_heading_error_deg, 2),
@@ -184,3 +184,8 @@ class Reset:
         r = self.runner
         if r is not None:
             r.stop(reason)
+
+    def estop(self) -> None:
+        r = self.runner
+        if r is not None:
+            r.estop()
