@@ -230,7 +230,10 @@ class Campaign:
                     self._check_request()
                     if self.rig is None:
                         self._set(phase="waiting", waiting_for="the robots and the pose source (opening)")
-                        self.rig = self.open_rig()
+                        try:
+                            self.rig = self.open_rig()
+                        except (RuntimeError, OSError) as e:
+                            raise CampaignPaused("open", f"cannot open the lab: {e}") from None
                     self._one_run(todo[0], jobs[todo[0]], len(jobs))
                 except CampaignPaused as p:
                     if not self._paused(p):

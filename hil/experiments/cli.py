@@ -6,6 +6,7 @@ import signal
 import sys
 from pathlib import Path
 
+from ..campaign_cli import add_hardware_options
 from ..cli_args import out_dir
 from .spec import ExperimentError, experiments, merge_settings, parse_settings, variant_label
 
@@ -58,6 +59,7 @@ def add_experiment_parser(sub) -> argparse.ArgumentParser:
     common = _sweep_options()
     for name, exp in experiments().items():
         p = esub.add_parser(name, parents=[common], help=exp.description)
+        add_hardware_options(p)
         p.set_defaults(func=cmd_experiment_run, experiment=name)
     r = esub.add_parser("report", help="regenerate report.md and the plots of a results folder")
     r.add_argument("dir", help="results folder (with runs.jsonl)")
@@ -131,6 +133,11 @@ def cmd_experiment_run(args) -> int:
         print(f"{prog}: {e}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else DEFAULT_OUT / args.experiment
+    if args.hardware:
+        from ..campaign_cli import cmd_campaign
+        return cmd_campaign(args, settings, out)
+    if args.config:
+        raise ExperimentError("--config is for --hardware campaigns")
     outcome = _sweep(args, jobs, out, args.experiment)
     rc = _finish(prog, outcome, out)
     if rc is not None:
