@@ -151,6 +151,13 @@ class Campaign:
     def resume(self) -> None:
         self._resume.set()
 
+    def halt(self, why: str = "server shutdown") -> None:
+        """End this process's run of the campaign, robots stopped, leaving it
+        ``running`` in the store: the next start (a restarted server) resumes it."""
+        self._request = ("halt", why)
+        self._resume.set()
+        self._stop_active(why)
+
     def _stop_active(self, why: str) -> None:
         act = self._active
         if act is not None:
@@ -276,6 +283,10 @@ class Campaign:
     def _paused(self, p: CampaignPaused) -> bool:
         """Record the pause, wait for it to clear; True: go on, False: return."""
         self._halt_robots()
+        if p.kind == "halt":
+            self._set(state="running", reason=None, phase="waiting", waiting_for=f"a restart ({p.reason})")
+            self._event("halted", f"halted: {p.reason}; resumes when the server starts again")
+            return False
         if p.kind == "stop":
             self._set(state="stopped", reason=p.reason, phase=None, waiting_for=None)
             self._event("stopped", p.reason)
@@ -290,7 +301,7 @@ class Campaign:
         self._resume.clear()
         clear_since = None
         while not self._resume.wait(0.2):
-            if self._request is not None and self._request[0] == "stop":
+            if self._request is not None and self._request[0] in ("stop", "halt"):
                 break
             if auto and self.rig is not None:
                 f = self.faults()
@@ -301,10 +312,8 @@ class Campaign:
                     break
             if not auto and self._resume_asked_by_return():
                 return False
-        if self._request is not None and self._request[0] == "stop":
-            self._set(state="stopped", reason="stopped by request", phase=None, waiting_for=None)
-            self._event("stopped", "stopped by request")
-            return False
+        if self._request is not None and self._request[0] in ("stop", "halt"):
+            return self._paused(CampaignPaused(*self._request))
         self._request = None
         self._set(state="running", reason=None, waiting_for=None)
         self._event("resumed", "resumed")
