@@ -328,6 +328,9 @@ class Campaign:
     def _one_run(self, k: int, job, total: int) -> None:
         rig = self.rig
         robots0, obj0 = start_poses(job.condition, job.seed)
+        if len(robots0) != len(rig.names):
+            raise CampaignPaused("lab", f"{job.condition} runs {len(robots0)} robots; the lab has "
+                                        f"{len(rig.names)} ({', '.join(rig.names)})")
         trial_set = self.spec.settings.get("trial") or {}
         scn = rig.scenario(job.condition, self.spec.settings, trial_set.get("max_time_s"))
         self._set(phase="reset", current_run=k, waiting_for=None)
