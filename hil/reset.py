@@ -72,6 +72,41 @@ def _rounded(x: float, nd: int) -> float | None:
     return round(float(x), nd) if math.isfinite(x) else None
 
 
+def clear_of_object(targets: np.ndarray, outline: np.ndarray, radius_m: float,
+                    margin_m: float = 0.03) -> tuple[np.ndarray, float]:
+    """Start poses moved (heading kept) just clear of the object where it is
+    now: the swarm returns it to within 0.1 m, so a seeded start pose placed
+    0.05 m from its outline at the exact start pose can lie under it.  Each
+    blocked pose moves straight out from the object's nearest edge; (poses,
+    the largest move in m)."""
+    from .goto_pose import closest_on_segments
+    from .model import outline_segments
+    tg = np.array(targets, float).reshape(-1, 3)
+    segs = outline_segments(outline)
+    need = radius_m + margin_m
+    cp = closest_on_segments(tg[:, :2], segs)
+    d = np.hypot(*(tg[:, None, :2] - cp).transpose(2, 0, 1))
+    k = np.argmin(d, axis=1)
+    near = cp[np.arange(len(tg)), k]
+    a, b = segs[:, 0], segs[:, 1]
+    inside = np.all((b[None, :, 0] - a[None, :, 0]) * (tg[:, None, 1] - a[None, :, 1])
+                    - (b[None, :, 1] - a[None, :, 1]) * (tg[:, None, 0] - a[None, :, 0]) >= 0, axis=1)
+    shift = 0.0
+    for i in range(len(tg)):
+        di = float(d[i, k[i]])
+        if di >= need and not inside[i]:
+            continue
+        out = tg[i, :2] - near[i]
+        if inside[i] or np.hypot(*out) < 1e-9:       # from inside: out through the nearest edge
+            e = b[k[i]] - a[k[i]]
+            out = np.array([e[1], -e[0]])           # the outward normal of a ccw edge
+        out = out / np.hypot(*out)
+        new = near[i] + out * need
+        shift = max(shift, float(np.hypot(*(new - tg[i, :2]))))
+        tg[i, :2] = new
+    return tg, shift
+
+
 class Reset:
     """One reset on a trial's parts: ``frames`` (the pose source),
     ``io`` (robot I/O), ``new_clock()`` (a fresh clock per phase: the runner's
@@ -157,7 +192,14 @@ class Reset:
             raise ResetFailed(f"reset: the object is {where} from its start pose after {t_obj:.0f} s "
                               f"({'the swarm' if s.by == 'swarm' else 'waiting for the operator'}; "
                               f"tolerance {tol:.2f} m)", rec)
-        # (b) the robots to their seeded start poses
+        # (b) the robots to their seeded start poses (clear of the object where it is)
+        ob = (self.frames().bodies.get("object") if self.frames() is not None else None)
+        shift = 0.0
+        if ob is not None and ob.valid:
+            from .model import transform
+            robot_starts, shift = clear_of_object(robot_starts, transform(self.scn.obj.outline, ob.x, ob.y, ob.yaw),
+                                                  self.scn.robot_spec.radius_m)
+        rec["start_pose_shift_m"] = round(shift, 4)
         clock = self.new_clock()
         out = drive_to_poses(self.frames, self.io, clock, self.names, robot_starts, self.scn.arena,
                              self.scn.obj.outline, "object", self.scn.robot_spec, s.goto, self.calibration,

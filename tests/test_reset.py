@@ -115,7 +115,7 @@ def test_no_operator_fails_with_the_reason_and_the_robots_never_moved():
 def test_a_start_pose_that_cannot_be_reached_fails_in_bounded_time():
     lab = _Lab(seed=3)
     tg = _targets()
-    tg[0, :2] = SCN.object_pose[:2]             # under the object
+    tg[0, :2] = (0.995, 0.0)                    # in the wall: never within 3 cm
     with pytest.raises(ResetFailed) as e:
         lab.reset(by="swarm", robots_timeout_s=60).run(SCN.object_pose, tg)
     assert "did not reach their start poses" in e.value.reason and "r0" in e.value.reason
@@ -127,3 +127,17 @@ def test_reset_settings_are_bounded():
         ResetSettings(by="teleport")
     with pytest.raises(ValueError):
         ResetSettings(object_timeout_s=float("nan"))
+
+
+def test_start_poses_under_a_displaced_object_move_just_clear_of_it():
+    from hil.model import transform
+    from hil.reset import clear_of_object
+    from hil.goto_pose import closest_on_segments
+    from hil.model import outline_segments
+    outline = transform(SCN.obj.outline, -0.35, 0.0, 0.0)      # 0.1 m off its start
+    tg = np.array([[-0.35, 0.0, 1.0], [-0.25, 0.1, 0.5], [0.8, 0.8, 0.2]])
+    new, shift = clear_of_object(tg, outline, R := SCN.robot_spec.radius_m)
+    d = np.hypot(*(new[:, None, :2] - closest_on_segments(new[:, :2], outline_segments(outline))).transpose(2, 0, 1))
+    assert (d.min(axis=1) >= R + 0.03 - 1e-9).all()
+    assert np.allclose(new[:, 2], tg[:, 2]) and np.allclose(new[2], tg[2])     # headings kept; clear ones untouched
+    assert 0 < shift < 0.2
