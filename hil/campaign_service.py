@@ -50,7 +50,7 @@ class CampaignService:
         mgr = ctx.manager
         before = mgr.robots_busy
         mgr.robots_busy = lambda: self.busy() or before()
-        mgr.estop_hooks.append(self._estop_hook)
+        mgr.estop_hooks = (*mgr.estop_hooks, self._estop_hook)
 
     # ---------------------------------------------------------------- state
     def busy(self) -> str | None:

@@ -1,0 +1,96 @@
+"""``/campaigns`` on a real server (``hil serve``) with the lab twin: a
+campaign runs unattended; the server SIGKILLed midway, a restarted server
+resumes it and it ends with every run once; pause / resume / stop; the robots
+are busy for hardware trials while it runs; bad requests are refused."""
+from __future__ import annotations
+
+import socket
+import time
+
+import pytest
+
+from sim_fallback.lab_sim import LabSim, default_world
+from test_server_util import Server, free_port, wait_for
+
+RUNS = 3
+
+
+def _lab(port):
+    return LabSim({**default_world(5, port), "operator": {"delay_s": 1.0}})
+
+
+def _body(runs=RUNS):
+    return {"experiment": "real-robot", "runs": runs, "reset_by": "operator", "set": ["max_time_s=3"],
+            "reset_speed_mps": 0.12}
+
+
+def _status(c, cid):
+    return c.get(f"/campaigns/{cid}").json()
+
+
+def test_a_campaign_survives_a_killed_server_and_ends_with_every_run_once(tmp_path):
+    port = free_port(socket.SOCK_DGRAM)
+    with _lab(port) as sim:
+        cfg = sim.lab_config(pose_port=port)
+        srv = Server(tmp_path / "data", cfg).start()
+        try:
+            c = srv.client()
+            r = c.post("/campaigns", json=_body())
+            assert r.status_code == 201, r.text
+            cid = r.json()["id"]
+            wait_for(lambda: _status(c, cid)["runs_done"] >= 1, 240, every_s=0.5, what="a first run")
+            st = _status(c, cid)
+            assert st["runs_total"] == RUNS and st["state"] == "running"
+            # the robots are the campaign's: no hardware trial meanwhile
+            t = c.post("/trials", json={"mode": "hardware", "start": True})
+            assert t.status_code == 409 and "campaign" in t.json()["detail"]
+            srv.kill()
+            srv = Server(tmp_path / "data", cfg).start()       # the same data folder
+            c = srv.client()
+            wait_for(lambda: _status(c, cid)["state"] == "finished", 600, every_s=0.5, what="the campaign's end")
+            st = _status(c, cid)
+            assert st["runs_done"] == RUNS
+            texts = [e["text"] for e in st["events"]]
+            assert any("server restarted: resuming" in t for t in texts), texts
+        finally:
+            srv.stop()
+    import json
+    import sqlite3
+    with sqlite3.connect(tmp_path / "data" / "trials.sqlite") as con:
+        assert sorted(r[0] for r in con.execute("SELECT run FROM campaign_runs WHERE campaign_id = ?",
+                                                (cid,))) == list(range(RUNS))
+    out = tmp_path / "data" / "campaigns" / str(cid)
+    rows = [json.loads(ln) for ln in (out / "runs.jsonl").read_text().splitlines() if ln.strip()]
+    hw = [r for r in rows if r.get("mode") == "hardware"]
+    assert sorted(r["campaign_run"] for r in hw) == list(range(RUNS))
+    assert (out / "report.md").is_file()
+
+
+def test_pause_resume_stop_and_bad_requests(tmp_path):
+    port = free_port(socket.SOCK_DGRAM)
+    with _lab(port) as sim, Server(tmp_path / "data", sim.lab_config(pose_port=port)) as srv:
+        c = srv.client()
+        for bad in ({"experiment": "nope", "runs": 1}, {"experiment": "real-robot", "runs": 0},
+                    {"experiment": "real-robot", "runs": 1, "reset_by": "teleport"},
+                    {"experiment": "real-robot", "runs": 1, "set": ["max_time_s=-1"]},
+                    {"experiment": "real-robot", "runs": 1, "reset_speed_mps": 5.0},
+                    {"experiment": "real-robot", "runs": 1, "extra": 1}):
+            r = c.post("/campaigns", json=bad)
+            assert r.status_code == 422, (bad, r.text)
+        assert c.get("/campaigns").json() == []
+        cid = c.post("/campaigns", json=_body(5)).json()["id"]
+        wait_for(lambda: _status(c, cid)["phase"] in ("reset", "trial"), 60, every_s=0.2, what="running")
+        assert c.post("/campaigns", json=_body(1)).status_code == 409      # one at a time
+        assert c.post(f"/campaigns/{cid}/pause").status_code == 200
+        wait_for(lambda: _status(c, cid)["state"] == "paused", 30, every_s=0.2, what="paused")
+        time.sleep(0.5)
+        assert all(v == (0.0, 0.0) for v in sim.commanded().values())
+        assert c.post(f"/campaigns/{cid}/resume").status_code == 200
+        wait_for(lambda: _status(c, cid)["state"] == "running", 30, every_s=0.2, what="resumed")
+        assert c.post("/estop").status_code == 200
+        wait_for(lambda: _status(c, cid)["state"] == "paused", 30, every_s=0.2, what="e-stop pause")
+        assert _status(c, cid)["reason"] == "e-stop"
+        assert c.post(f"/campaigns/{cid}/stop").status_code == 200
+        wait_for(lambda: _status(c, cid)["state"] == "stopped", 30, every_s=0.2, what="stopped")
+        assert c.get("/campaigns/999").status_code == 404
+        assert c.post("/trials", json={"mode": "hardware", "max_time_s": 1.0, "start": True}).status_code == 201
