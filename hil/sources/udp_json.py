@@ -127,8 +127,8 @@ class UdpJsonSource(PoseSource):
         if key is None:
             msg = (f"udp-json: the pose stream on {host}:{port} is unsigned (no pose_source.key_file): any "
                    "process that can send to it from an allowed address can move the poses")
-            logging.getLogger(__name__).warning(msg)
-            self.alert(msg)
+            self.alert(msg)      # a trial's events and the log below (never stderr: CLI output stays one line)
+            logging.getLogger(__name__).info(msg)
 
     # checks ----------------------------------------------------------------
     def _report(self, what: tuple, text) -> None:
