@@ -62,7 +62,7 @@ def _virtual_camera(arena=(2.0, 2.0), floor_markers=None, seed=0):
 
 def _hold_devices(cfg=None, what: str = "", camera: str | None = None):
     """Take the lock of every device this command opens (the lab's robots and
-    pose input, or one camera) for the rest of the process; a device another
+    pose input, or one camera) until the command ends; a device another
     process holds is a CalibrationError naming it and the holder's PID."""
     from hil.device_lock import Device, DeviceLockError, DeviceLocks, camera_device, lab_devices
     devices = lab_devices(cfg) if cfg is not None else []
@@ -75,10 +75,26 @@ def _hold_devices(cfg=None, what: str = "", camera: str | None = None):
         raise CalibrationError(f"{what}{e}") from None
 
 
-_HELD: list = []          # device locks of this process (they die with it)
+_HELD: list = []          # device locks this command took (released when it ends)
+
+
+def _releasing_devices(fn):
+    """A command that lets go of the devices it took when it ends, however it ends
+    (an in-process caller can run it again)."""
+    import functools
+
+    @functools.wraps(fn)
+    def run(args):
+        try:
+            return fn(args)
+        finally:
+            while _HELD:
+                _HELD.pop().release()
+    return run
 
 
 # ------------------------------------------------------------------- camera
+@_releasing_devices
 def cmd_camera(args) -> int:
     from .camera import calibrate_images, calibrate_views, save_result
     spec = _board(args)
@@ -143,6 +159,7 @@ def _live_frames(cfg, live: str, n: int, config_path) -> list:
         raise CalibrationError(f"{what}: {str(e).split(': ', 1)[-1]}") from None
 
 
+@_releasing_devices
 def cmd_arena(args) -> int:
     from .arena import calibrate_floor_images, save_floor
     from .lab_config import check_arena, floor_markers, load_config, update_config
@@ -201,6 +218,7 @@ def cmd_arena(args) -> int:
 
 
 # ------------------------------------------------------------------- robots
+@_releasing_devices
 def cmd_robots(args) -> int:
     import sys
     try:

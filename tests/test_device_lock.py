@@ -170,3 +170,19 @@ def test_the_tty_itself_is_locked(tmp_path, a_pty):
             DeviceLocks(tmp_path).acquire([dev])
     finally:
         os.close(fd)
+
+
+def test_calibrate_camera_live_on_a_camera_another_process_holds_is_one_line(tmp_path):
+    """``hil calibrate camera --live URL`` takes the camera's lock before it opens the stream."""
+    url = "http://127.0.0.1:9/stream.mjpg"            # nothing listens: the refusal must come first
+    p = holder(lock_dir(), camera_device(url))
+    try:
+        r = subprocess.run([sys.executable, "-m", "hil.cli", "calibrate", "camera", "--live", url,
+                            "--out", str(tmp_path / "camera.yaml"), "--no-plot"], cwd=ROOT, capture_output=True,
+                           text=True, timeout=60, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    finally:
+        release(p)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1, r.stderr
+    assert f"camera {url} is in use by process {p.pid}" in lines[0], lines
+    assert not (tmp_path / "camera.yaml").exists()
