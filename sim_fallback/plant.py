@@ -18,6 +18,8 @@ commands (directly or via :mod:`sim_fallback.virtual_epuck`) and frames out.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import math
 from dataclasses import dataclass
 
@@ -25,6 +27,7 @@ import numpy as np
 import pymunk
 
 from hil.model import Arena, BodyPose, Frame, ObjectSpec, RobotSpec, EPUCK1
+from hil.limits import robot_names
 
 G = 9.81
 
@@ -49,6 +52,22 @@ class PlantSettings:
     wall_radius_m: float = 0.005
     solver_iterations: int = 10
     gravity_mps2: float = G
+
+
+# The constants a lab (its file's ``plant`` section, a sim-to-real fit, the
+# twin's hidden world) may set on the plant; the builder and the twin both
+# apply them with :func:`with_lab_constants`.
+LAB_CONSTANTS = ("traction_force_n", "robot_object_friction", "robot_robot_friction", "wall_friction")
+
+
+def with_lab_constants(settings: PlantSettings, axle_m: float, constants: dict) -> PlantSettings:
+    """``settings`` with a lab's constants (None values ignored): the traction
+    torque follows the traction force (the same traction at the wheel contact,
+    half the axle ``axle_m`` from the centre)."""
+    kw = {k: float(v) for k, v in constants.items() if k in LAB_CONSTANTS and v is not None}
+    if "traction_force_n" in kw:
+        kw["traction_torque_nm"] = kw["traction_force_n"] * axle_m / 2
+    return dataclasses.replace(settings, **kw) if kw else settings
 
 
 ROBOT_CAT, OBJECT_CAT, WALL_CAT = 1, 2, 3
@@ -255,7 +274,7 @@ class Plant:
         self._space_step = _stepper(self.space)
         self._body_ptrs = [_ptr(b) for b in self.robot_bodies]
         self._ctrl_ptrs = [_ptr(c) for c in self.control_bodies]
-        self._names = [f"r{i}" for i in range(len(self.robot_bodies))]
+        self._names = robot_names(len(self.robot_bodies))
 
     # ------------------------------------------------------------- commands
     def set_wheel_speeds(self, i: int, left_steps_per_s: float, right_steps_per_s: float) -> None:
