@@ -23,8 +23,9 @@ What a PC client can notice, and this module reproduces:
 * **Binary chains act as their bytes arrive** and the answer buffer goes out at
   the closing 0x00 (Asercom.c:257-592); e-puck1 ``-U`` sends its 600-byte
   microphone buffer at once, before the chain's answer (Asercom.c:523-531).
-* **LED latches are one bit**: ``e_set_led(n > 7, v)`` writes ``v`` into all
-  eight (``L,8,2`` turns them off), ``v > 1`` toggles one LED (e_led.c).
+* **LED latches are one bit** on the e-puck1: ``e_set_led(n > 7, v)`` writes
+  ``v`` into all eight (``L,8,2`` turns them off), ``v > 1`` toggles one LED
+  (e_led.c); the e-puck2 wrapper sets each LED in turn, so there 2 toggles all.
 * **e-puck2**: ``R`` is commented out (no reply, nothing reset); ``P`` and 0xF7
   settings bit 2 call ``e_set_steps_*``, which the epuck1x wrapper leaves
   empty (e_motors.c): the counters do not change, but ``E`` echoes the values.

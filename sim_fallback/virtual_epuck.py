@@ -262,12 +262,17 @@ class VirtualEpuck:
         self._motors(left, right)
 
     def e_set_led(self, number: int, value: int) -> None:
-        """e_led.c e_set_led(unsigned led_number, unsigned value): 0-7 one LED
-        (value > 1 toggles); any other number writes ``value`` into all eight
-        one-bit latches (so 2 turns them off)."""
+        """e_set_led(unsigned led_number, unsigned value): 0-7 one LED (value
+        > 1 toggles).  Any other number: the e-puck1 (e_led.c) writes ``value``
+        into all eight one-bit latches (so 2 turns them off); the e-puck2's
+        epuck1x wrapper (e_led.c) calls e_set_led(i, value) for each, so 2
+        toggles them (odd ones are the RGB LEDs' red)."""
         n, v = int(number) & 0xFFFF, int(value) & 0xFFFF
         if n <= 7:
             self.ring_leds[n] = (not self.ring_leds[n]) if v > 1 else bool(v)
+        elif self.firmware == "epuck2":
+            for i in range(8):
+                self.e_set_led(i, v)
         else:
             self.ring_leds = [bool(v & 1)] * 8
 

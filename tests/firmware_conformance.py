@@ -13,7 +13,8 @@ firmware line it follows.  Sources (GCtronic, public):
   (Uhrbaan/fripuck2 @3d9ad50) less its own ``case 0x12`` and two statics, which
   gives upstream's numbering (static speedl :78, text D sscanf :1135, S :1474,
   as issue 23 cites them; +-1 line elsewhere);
-  ``e_motors.c(e2)``: its ``src/epuck1x/motor_led/advance_one_timer/e_motors.c`` @26ac90e;
+  ``e_motors.c(e2)`` / ``epuck1x e_led.c``: its ``src/epuck1x/motor_led/advance_one_timer/``
+  wrappers (@26ac90e / @072fb69);
 * ``socket_e-puck2.c``: the ESP32 firmware's WiFi socket task (REV 1.0, 22 March 2018).
 
 Run it against any tree: ``PYTHONPATH=TREE python tests/firmware_conformance.py``
@@ -231,8 +232,9 @@ TEXT_E2 = [
     Case("M 5 values (e-puck2)", E2, (S(b"M\r", Re(rb"m,\d+,\d+,\d+,\d+,\d+\r\n")),), cite="Asercom2.c:1388 (text case 'M')"),
     Case("P does not set the counters (e-puck2)", E2, (S(b"P,5,-5\r", b"p\r\n"), S(b"Q\r", b"q,0,0\r\n")),
          {"counters": (0, 0)}, "e_motors.c(e2) e_set_steps_left: empty"),
-    Case("L,8,2 all off (e-puck2)", E2, (S(b"L,2,1\r", b"l\r\n"), S(b"L,8,2\r", b"l\r\n")), {"ring_leds": OFF},
-         "Asercom2.c:1377 (text case 'L')"),
+    Case("L,8,2 toggles every LED (e-puck2)", E2, (S(b"L,2,1\r", b"l\r\n"), S(b"L,8,2\r", b"l\r\n")),
+         {"ring_leds": [True, True, False, True, True, True, True, True]},
+         "Asercom2.c:1377 (text case 'L'); epuck1x e_led.c e_set_led default: e_set_led(i, value) for each"),
     Case("H help (e-puck2)", E2, (S(b"H\r", HELP),), cite="Asercom2.c:1194 (text case 'H')"),
     Case("K (e-puck2)", E2, (S(b"K\r", b"k, Starting calibration - Remove any object in sensors range\r\n"),
                               S(b"", b"k, Calibration finished\r\n", 1.1)), cite="Asercom2.c:1353 (text case 'K')"),

@@ -85,6 +85,10 @@ def test_led_above_7_writes_every_one_bit_latch():
     assert r.receive(b"L,9,1\r") == b"l\r\n" and all(r.ring_leds)
     assert r.receive(b"L,8,2\r") == b"l\r\n" and not any(r.ring_leds)      # not a toggle
     assert r.receive(b"L,9,1\r") == b"l\r\n" and all(r.ring_leds)
+    e2, _ = robot("epuck2")                   # the epuck1x wrapper sets each LED in turn: 2 toggles
+    e2.receive(b"L,2,1\r")
+    assert e2.receive(b"L,8,2\r") == b"l\r\n"
+    assert e2.ring_leds == [True, True, False, True, True, True, True, True]
     assert r.receive(b"L,3,0\r") == b"l\r\n" and r.ring_leds[3] is False
     r.receive(b"S\r")
     assert not any(r.ring_leds)
