@@ -1,6 +1,6 @@
 """The virtual robots against the conformance table (tests/firmware_conformance.py):
 every row, SerCom rows over a real pty and real TCP, WiFi rows over real TCP.
-On the tree before issue 23, 57 of the table's 120 behaviours failed (63 passed)."""
+On the tree before issue 23, 56 of the table's 120 behaviours failed (64 passed)."""
 from __future__ import annotations
 
 import pytest
