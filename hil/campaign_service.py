@@ -79,6 +79,15 @@ class CampaignService:
             bad = sorted(set(req.robot_names) - {r.name for r in cfg.robots})
             if bad or len(set(req.robot_names)) != len(req.robot_names):
                 raise Invalid(f"robot_names: {bad or req.robot_names} are not distinct configured robots")
+        from .experiments.spec import get_experiment
+        from .scenarios import get_scenario
+        try:
+            n = len(req.robot_names or cfg.robots)
+            wrong = [c for c in get_experiment(req.experiment).conditions if get_scenario(c).n_robots != n]
+        except ExperimentError as e:
+            raise Invalid(f"campaign: {e}") from None
+        if wrong:
+            raise Invalid(f"campaign: {wrong[0]} runs {get_scenario(wrong[0]).n_robots} robots; the lab has {n}")
         try:
             settings = parse_settings(req.set or [])
             with self._lock:

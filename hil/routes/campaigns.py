@@ -1,6 +1,7 @@
 """Campaigns: an experiment's seeded runs on the lab's robots, unattended, with
-a reset before every run (:mod:`hil.campaign_service`).  Pause, resume and
-stop need no token (as a trial's stop); creating one does."""
+a reset before every run (:mod:`hil.campaign_service`).  Every write needs the
+server's token when it requires one; the e-stop (``POST /estop``, no token)
+pauses a running campaign."""
 from __future__ import annotations
 
 import asyncio
@@ -29,6 +30,9 @@ async def lifespan(app):
 
 
 router = APIRouter(lifespan=lifespan, tags=["campaigns"])
+# the answer when the robots or the campaign are not free for the request
+CONFLICT = {409: {"description": "the robots are busy, or the campaign is not in a state that allows this",
+                  "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}}}
 
 
 def campaigns(conn: HTTPConnection) -> CampaignService:
@@ -38,7 +42,7 @@ def campaigns(conn: HTTPConnection) -> CampaignService:
     return svc
 
 
-@router.post("/campaigns", response_model=Created, status_code=201, dependencies=[Depends(auth)],
+@router.post("/campaigns", response_model=Created, status_code=201, dependencies=[Depends(auth)], responses=CONFLICT,
              summary="start a campaign: an experiment's seeded runs on the lab's robots, a reset before each")
 async def create_campaign(req: CampaignRequest, svc: CampaignService = Depends(campaigns)):
     return Created(id=await asyncio.to_thread(svc.create, req))
@@ -55,20 +59,22 @@ def campaign_status(campaign_id: int = path_id(), svc: CampaignService = Depends
     return svc.status(campaign_id)
 
 
-@router.post("/campaigns/{campaign_id}/pause", response_model=Ok, summary="pause (robots stopped; no token needed)")
+@router.post("/campaigns/{campaign_id}/pause", response_model=Ok, dependencies=[Depends(auth)], responses=CONFLICT,
+             summary="pause (robots stopped)")
 async def pause_campaign(campaign_id: int = path_id(), svc: CampaignService = Depends(campaigns)):
     await asyncio.to_thread(svc.pause, campaign_id)
     return Ok()
 
 
-@router.post("/campaigns/{campaign_id}/resume", response_model=Ok, dependencies=[Depends(auth)],
+@router.post("/campaigns/{campaign_id}/resume", response_model=Ok, dependencies=[Depends(auth)], responses=CONFLICT,
              summary="resume from the next unfinished run")
 async def resume_campaign(campaign_id: int = path_id(), svc: CampaignService = Depends(campaigns)):
     await asyncio.to_thread(svc.resume, campaign_id)
     return Ok()
 
 
-@router.post("/campaigns/{campaign_id}/stop", response_model=Ok, summary="stop for good (no token needed)")
+@router.post("/campaigns/{campaign_id}/stop", response_model=Ok, dependencies=[Depends(auth)], responses=CONFLICT,
+             summary="stop for good (robots stopped)")
 async def stop_campaign(campaign_id: int = path_id(), svc: CampaignService = Depends(campaigns)):
     await asyncio.to_thread(svc.stop, campaign_id)
     return Ok()
