@@ -82,7 +82,8 @@ from hil.sources.motive_floor import _UNIT_SCALE, FloorTransform, yaw_from_euler
 from hil.sources.motive_header import (
     ColumnGroup, MotiveCsvError, MotiveMetadata, read_header, read_motive_metadata,
 )
-from hil.sources.motive_writer import MotiveCsvWriter, write_motive_csv
+from hil.sources.motive_writer import (STACK_RECORDING_KEY, STACK_RECORDING_VALUE, MotiveCsvWriter,  # noqa: F401
+                                      is_stack_recording, write_motive_csv)
 
 __all__ = [
     "MotiveCsvError", "FloorTransform", "MotiveFrame", "ColumnGroup", "MotiveMetadata",
