@@ -32,7 +32,7 @@ from .cli_args import in_file, number
 from .device_lock import DeviceLockError, DeviceLocks, lab_devices
 from .lab_config import LabConfig, LabConfigError, is_loopback, lab_folders, parse_lab_config, save_lab_config
 from .routes.uploads import MAX_BODY_BYTES, MAX_IMAGE_BYTES, MAX_UPLOAD_BYTES  # noqa: F401 (the server's limits)
-from .store import StoreError, describe_storage_error
+from .store import StoreError, describe_storage_error, private_data_folder
 
 STATIC = Path(__file__).with_name("static")
 
@@ -106,11 +106,42 @@ def read_token(token_file: str | None = None) -> str | None:
     tok = os.environ.get("HIL_TOKEN")
     path = token_file or os.environ.get("HIL_TOKEN_FILE")
     if not tok and path:
-        tok = Path(path).read_text(encoding="utf-8").strip()
+        from .server_guard import read_token_file
+        tok = read_token_file(path)          # refused when group or others may read it
     return tok or None
 
 
 # --------------------------------------------------------------------- app
+def _install_error_handlers(app: FastAPI) -> None:
+    """Every error is JSON ``{"detail": ...}``: never a bare text/plain 500; a 405
+    names every method of the path (Allow); a manager error carries its status."""
+    from .server_openapi import allowed_methods
+    from .trial_errors import ManagerError
+
+    @app.exception_handler(Exception)
+    async def _internal_error(request, exc: Exception):
+        return JSONResponse({"detail": f"internal error: {type(exc).__name__}"}, status_code=500)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request, exc: StarletteHTTPException):
+        headers = dict(exc.headers or {})
+        if exc.status_code == 405:                           # Allow: every method of the path
+            headers["Allow"] = ", ".join(allowed_methods(app, request.scope))
+        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=headers)
+
+    @app.exception_handler(ManagerError)
+    async def _manager_error(request, exc: ManagerError):
+        return JSONResponse({"detail": exc.message}, status_code=exc.status)
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request, exc: RequestValidationError):
+        errs = []
+        for e in exc.errors():
+            loc = ".".join(str(x) for x in e.get("loc", ()))
+            errs.append(f"{loc}: {e.get('msg')}")
+        return JSONResponse({"detail": "; ".join(errs) or "invalid request"}, status_code=422)
+
+
 def create_app(settings: ServerSettings) -> FastAPI:
     """The server: its parts (:class:`hil.routes.context.ServerContext`), the
     guard middleware, the error handlers and one router per resource (:mod:`hil.routes`)."""
@@ -118,9 +149,10 @@ def create_app(settings: ServerSettings) -> FastAPI:
     from .routes import ROUTERS
     from .routes.context import ServerContext
     from .server_guard import AccessLog, GuardMiddleware, HostPolicy
-    from .server_openapi import allowed_methods, install_openapi
+    from .server_openapi import install_openapi
     from .store import Store
-    from .trial_manager import Hub, ManagerError, TrialManager
+    from .live_hub import Hub
+    from .trial_manager import TrialManager
     access_log = AccessLog(settings.data_dir / "access.log" if settings.access_log else None)
     store = Store(settings.data_dir / "trials.sqlite")
     hub = Hub()
@@ -159,29 +191,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
     app.state.ctx = ctx
     app.state.manager, app.state.store, app.state.hub, app.state.jobs = manager, store, hub, jobs
 
-    @app.exception_handler(Exception)
-    async def _internal_error(request, exc: Exception):       # never a bare text/plain 500
-        return JSONResponse({"detail": f"internal error: {type(exc).__name__}"}, status_code=500)
-
-    @app.exception_handler(StarletteHTTPException)
-    async def _http_error(request, exc: StarletteHTTPException):
-        headers = dict(exc.headers or {})
-        if exc.status_code == 405:                           # Allow: every method of the path
-            headers["Allow"] = ", ".join(allowed_methods(app, request.scope))
-        return JSONResponse({"detail": exc.detail}, status_code=exc.status_code, headers=headers)
-
-    @app.exception_handler(ManagerError)
-    async def _manager_error(request, exc: ManagerError):
-        return JSONResponse({"detail": exc.message}, status_code=exc.status)
-
-    @app.exception_handler(RequestValidationError)
-    async def _validation_error(request, exc: RequestValidationError):
-        errs = []
-        for e in exc.errors():
-            loc = ".".join(str(x) for x in e.get("loc", ()))
-            errs.append(f"{loc}: {e.get('msg')}")
-        return JSONResponse({"detail": "; ".join(errs) or "invalid request"}, status_code=422)
-
+    _install_error_handlers(app)
     app.add_middleware(GuardMiddleware, policy=HostPolicy(settings.port, settings.allowed_hosts),
                        require_token=settings.require_token, token=settings.token, access_log=access_log,
                        max_body=MAX_BODY_BYTES, max_upload=MAX_UPLOAD_BYTES,
@@ -268,6 +278,7 @@ def cmd_serve(args) -> int:
     # (saved configuration, SQLite, start-up recovery of "running" trials).
     try:
         lock = DataLock(args.data).acquire()
+        private_data_folder(args.data)      # files 0600, folders 0700 from here on
     except FolderLocked as e:
         print(f"hil serve: {e}", file=sys.stderr)
         return 2
