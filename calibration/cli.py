@@ -60,7 +60,41 @@ def _virtual_camera(arena=(2.0, 2.0), floor_markers=None, seed=0):
                          supersample=4, seed=seed)
 
 
+def _hold_devices(cfg=None, what: str = "", camera: str | None = None):
+    """Take the lock of every device this command opens (the lab's robots and
+    pose input, or one camera) until the command ends; a device another
+    process holds is a CalibrationError naming it and the holder's PID."""
+    from hil.device_lock import Device, DeviceLockError, DeviceLocks, camera_device, lab_devices
+    devices = lab_devices(cfg) if cfg is not None else []
+    key = camera_device(camera) if camera is not None else None
+    if key is not None:
+        devices.append(Device(key, f"camera {camera}"))
+    try:
+        _HELD.append(DeviceLocks().acquire(devices))
+    except DeviceLockError as e:
+        raise CalibrationError(f"{what}{e}") from None
+
+
+_HELD: list = []          # device locks this command took (released when it ends)
+
+
+def _releasing_devices(fn):
+    """A command that lets go of the devices it took when it ends, however it ends
+    (an in-process caller can run it again)."""
+    import functools
+
+    @functools.wraps(fn)
+    def run(args):
+        try:
+            return fn(args)
+        finally:
+            while _HELD:
+                _HELD.pop().release()
+    return run
+
+
 # ------------------------------------------------------------------- camera
+@_releasing_devices
 def cmd_camera(args) -> int:
     from .camera import calibrate_images, calibrate_views, save_result
     spec = _board(args)
@@ -81,6 +115,7 @@ def cmd_camera(args) -> int:
         result = calibrate_views(views, cam.image_size, min_views=args.min_views, rejected_images=rejected)
     elif args.live is not None:
         from .capture import capture_views
+        _hold_devices(camera=str(args.live))
         src = int(args.live) if str(args.live).isdigit() else args.live
         views, _, cov = capture_views(src, spec, n_views=args.views, out_dir=args.save_views,
                                       preview_path=Path(args.out).with_name("capture_preview.png"))
@@ -117,12 +152,14 @@ def _live_frames(cfg, live: str, n: int, config_path) -> list:
         what = f"{config_path}: pose_source.device {dev!r}"
     else:
         dev, what = live, f"--live {live!r}"
+    _hold_devices(camera=dev)
     try:
         return _grab(int(dev) if dev.isdigit() else dev, n)
     except ValueError as e:
         raise CalibrationError(f"{what}: {str(e).split(': ', 1)[-1]}") from None
 
 
+@_releasing_devices
 def cmd_arena(args) -> int:
     from .arena import calibrate_floor_images, save_floor
     from .lab_config import check_arena, floor_markers, load_config, update_config
@@ -153,7 +190,7 @@ def cmd_arena(args) -> int:
     else:
         if not args.images and args.live is None:
             raise CalibrationError("give --images FILES, --live (the configured camera) or --virtual")
-        cam_file = args.camera or (cfg.camera.intrinsics if cfg.camera else None)
+        cam_file = args.camera or (cfg.checked_file("camera.intrinsics") if cfg.camera and cfg.camera.intrinsics else None)
         if not cam_file:
             raise CalibrationError("no camera intrinsics: give --camera FILE or run `hil calibrate camera` first")
         intr = _intrinsics(cam_file, "--camera" if args.camera else f"{args.config}: camera.intrinsics")
@@ -181,6 +218,7 @@ def cmd_arena(args) -> int:
 
 
 # ------------------------------------------------------------------- robots
+@_releasing_devices
 def cmd_robots(args) -> int:
     import sys
     try:
@@ -199,6 +237,7 @@ def _cmd_robots(args) -> int:
     if not args.fallback and not args.config:
         raise CalibrationError("give --config LAB.yaml (the lab's robots, camera and arena) "
                                "or --fallback (the pymunk fallback, no hardware)")
+    checks = None                         # the lab file's calibration_checks, else the defaults
     if args.fallback:
         from .rig import FallbackRig
         from .rig import HiddenMiscalibration
@@ -219,11 +258,13 @@ def _cmd_robots(args) -> int:
                                    "or --fallback")
         from .lab_rig import open_config_rig
         cfg = load_config(args.config)
+        checks = cfg.calibration_checks
+        _hold_devices(cfg, f"{args.config}: ")      # before any link or pose input opens
         rig = open_config_rig(cfg, marker_ids=args.marker_ids or None)
         print(f"{args.config}: calibrating {', '.join(rig.robot_names)} through their links and the "
               f"{cfg.pose_source.kind} pose source, one at a time")
     try:
-        result = calibrate_robots(rig, RoutinePlan(), progress=not args.quiet)
+        result = calibrate_robots(rig, RoutinePlan(), progress=not args.quiet, checks=checks)
     finally:
         rig.close()
     print(result.report())
@@ -242,9 +283,16 @@ def _cmd_robots(args) -> int:
                   f"right {100 * (r.fit.wheels.right_factor / f[1] - 1):+.2f} %")
     if not args.config:
         print("no --config: results not written")
+        if result.failure():
+            raise CalibrationError(result.failure())
         return 0
-    store_robot_results(args.config, result.config_section())
-    print(f"updated the robots' calibration and marker_mount in {args.config}")
+    section = result.config_section()          # only the robots that passed their checks
+    if section:
+        store_robot_results(args.config, section)
+        print(f"updated the calibration and marker_mount of {', '.join(section)} in {args.config} "
+              f"(the previous file is {args.config}.bak)")
+    if result.failure():
+        raise CalibrationError(result.failure())
     return 0
 
 
