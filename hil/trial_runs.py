@@ -7,6 +7,7 @@ import queue
 import time
 from typing import TYPE_CHECKING
 
+from .gc_pause import freeze_once
 from .store import StoreError
 from .tick_writer import TickWriter
 from .trial_child import child_main
@@ -83,6 +84,7 @@ def run_hardware(m: "TrialManager", h: TrialHandle) -> None:
         h.set_state("running")
         h.event("running")
         runner.warm_up()               # compiled kernels loaded before the clock starts
+        freeze_once()                  # the start-up heap out of full collections (hil/gc_pause.py)
         # the wall clock starts at the loop's first reading (the set-up above takes a while)
         result = runner.run()
         summary = result.summary()
