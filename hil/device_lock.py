@@ -318,12 +318,7 @@ def _lock_one(device: Device, folder: Path) -> _Held:
                 os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
             except OSError:
                 pass                          # the PID is also in /proc/locks
-        try:
-            tty_fd = _lock_tty(device)
-        except BaseException:
-            _Held(device, path, fd, own, None).close()
-            raise
-        return _Held(device, path, fd, own, tty_fd)
+        return _Held(device, path, fd, own, None)
     raise DeviceLockError(f"{device.label}: its lock file {path} keeps changing")
 
 
@@ -374,11 +369,13 @@ class DeviceLocks:
         ones taken by this call are let go again and the error raised."""
         taken = []
         try:
-            for d in sorted(set(devices)):
+            for d in sorted(set(devices)):          # every lock file first: a refusal opens no device
                 if d.key in self._held:
                     continue
                 self._held[d.key] = _lock_one(d, self.folder)
                 taken.append(d.key)
+            for k in taken:                          # then the ttys themselves
+                self._held[k].tty_fd = _lock_tty(self._held[k].device)
         except BaseException:
             for k in taken:
                 self._held.pop(k).close()

@@ -6,6 +6,8 @@ naming the device (or folder) and the holder's PID, exits 2 and touches
 nothing, while the first server's hardware trial goes on and delivers."""
 from __future__ import annotations
 
+import json
+import os
 import subprocess
 import sys
 import time
@@ -37,6 +39,27 @@ def run_refused(cmd, timeout_s: float = 30.0) -> subprocess.CompletedProcess | N
     return subprocess.CompletedProcess(cmd, p.returncode, out, err)
 
 
+def audited(log, *args) -> list[str]:
+    """``hil ARGS`` under the audit hook of tests/audited_hil.py."""
+    return [sys.executable, str(ROOT / "tests" / "audited_hil.py"), str(log), *args]
+
+
+def touched_devices(log, cfg) -> list:
+    """What the audited process did to the lab: opened a robot port or a lock
+    folder's lock file for writing (fine: that is how it asks), bound the pose port..."""
+    import json
+    ports = {os.path.realpath(r["port"]) for r in cfg["robots"]}
+    pose = str(cfg["pose_source"]["port"])
+    out = []
+    for line in (log.read_text().splitlines() if log.exists() else []):
+        ev = json.loads(line)
+        if ev[0] == "open" and os.path.realpath(ev[1]) in ports:
+            out.append(ev)
+        elif ev[0] in ("socket.bind", "socket.connect") and f", {pose})" in ev[1]:
+            out.append(ev)
+    return out
+
+
 def test_second_server_on_the_same_lab_file_is_refused_and_touches_nothing(lab, tmp_path):
     sim, cfg = lab
     with Server(tmp_path / "data", cfg) as srv:
@@ -45,11 +68,10 @@ def test_second_server_on_the_same_lab_file_is_refused_and_touches_nothing(lab, 
         tid = c.post("/trials", json={"mode": "hardware", "goal": [0.1, 0.0], "start": True,
                                       "max_time_s": 150}).json()["id"]
         wait_for(lambda: robots_moving(sim) and trial_state(c, tid)["ticks"] > 5, 20, what="robots moving")
-        t0 = time.monotonic()
         other = tmp_path / "other-data"
         second = Server(other, extra=("--config", lab_file))
-        p = run_refused(second.cmd)
-        t1 = time.monotonic()
+        log = tmp_path / "second.audit"
+        p = run_refused(audited(log, *second.cmd[3:]))
         running = trial_state(c, tid)["state"] == "running"
         assert p is not None, "the second server started on the first one's robots"
         lines = p.stderr.strip().splitlines()
@@ -61,8 +83,12 @@ def test_second_server_on_the_same_lab_file_is_refused_and_touches_nothing(lab, 
         with pytest.raises(httpx.HTTPError):                       # bound nothing
             httpx.get(second.url + "/api", timeout=0.5)
         assert running, "the trial ended before the second server was refused: the test shows nothing"
-        stops = {n: t for n, t in sim.stopped_at(t0).items() if t is not None and t <= t1}
-        assert not stops, stops                                    # no stop reached a robot meanwhile
+        # the second process opened no robot port and bound no pose port (its audit log),
+        # and wrote nothing but its request for the locks
+        assert log.exists() and not touched_devices(log, cfg), touched_devices(log, cfg)
+        writes = [e for e in map(json.loads, log.read_text().splitlines()) if e[0] == "open" and e[2]]
+        assert all(os.path.basename(e[1]).startswith("hil-") or e[1].startswith(str(other))
+                   or "__pycache__" in e[1] for e in writes), writes
         st = wait_ended(c, tid, 200)
         assert st["state"] == "finished" and st["summary"]["delivered"], st
         print("first server's trial:", st["summary"]["ended_by"], st["summary"]["transport_time_s"], "s")
@@ -73,9 +99,8 @@ def test_calibrate_robots_during_serve_is_refused_and_touches_nothing(lab, tmp_p
     with Server(tmp_path / "data", cfg) as srv:
         lab_file = srv.cmd[srv.cmd.index("--config") + 1]
         before = open(lab_file, "rb").read()
-        t0 = time.monotonic()
-        p = run_refused([sys.executable, "-m", "hil.cli", "calibrate", "robots", "--config", lab_file, "--quiet"],
-                        timeout_s=60)
+        log = tmp_path / "calibrate.audit"
+        p = run_refused(audited(log, "calibrate", "robots", "--config", lab_file, "--quiet"), timeout_s=60)
         assert p is not None, "hil calibrate robots drove the served robots for a minute"
         print("calibrate robots:", p.stderr.strip())
         lines = p.stderr.strip().splitlines()
@@ -83,8 +108,7 @@ def test_calibrate_robots_during_serve_is_refused_and_touches_nothing(lab, tmp_p
         assert any(f"port {r['port']} is in use" in lines[0] for r in cfg["robots"]), lines
         assert f"process {srv.proc.pid}" in lines[0], lines
         assert open(lab_file, "rb").read() == before
-        # no wheel command of any kind reached a robot (a link's connect sends stop)
-        assert all(not [e for e in log if e[0] >= t0] for log in sim.speed_log.values())
+        assert log.exists() and not touched_devices(log, cfg), touched_devices(log, cfg)
         # the server still drives them
         c = srv.client()
         tid = c.post("/trials", json={"mode": "hardware", "goal": GOAL, "start": True}).json()["id"]
