@@ -192,6 +192,139 @@ def _moved(a, b, deg, m):
             or math.hypot(b[0] - a[0], b[1] - a[1]) > m)
 
 
+@dataclass
+class _Track:
+    """What one robot's drive recorded, tick by tick."""
+    ts: list
+    track: list
+    objects: list
+    cmds: list = field(default_factory=list)
+    sent: list = field(default_factory=list)
+
+    def log(self, mid) -> DriveLog:
+        obs = np.array([p.get(mid, (np.nan, np.nan, np.nan)) for p in self.track], float)
+        t_cmd = np.array(self.sent, float) if self.sent and None not in self.sent else None
+        return DriveLog(np.array(self.ts, float), np.array(self.cmds, float), obs, t_cmd)
+
+
+class _Routine:
+    """One run of the routine over the robots of a rig (see module doc)."""
+
+    def __init__(self, rig, plan: RoutinePlan, names, progress: bool, on_tick):
+        self.rig, self.plan, self.on_tick = rig, plan, on_tick
+        dt = rig.dt_s
+        self.n_spin = max(1, int(round(plan.spin_s / dt)))
+        self.n_pause = max(1, int(round(plan.pause_s / dt)))
+        self.n_str = max(1, int(round(plan.straight_s / dt)))
+        self.total = (self.n_spin + 3 * self.n_pause + 2 * self.n_str) * len(names)
+        self.done = 0
+        self.bar = None
+        if progress:
+            from hil.progress import progress_bar
+            self.bar = progress_bar(total=self.total, desc="calibrate robots", unit="tick")
+        self.t_now, self.poses = rig.observe()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+    def refuse_crowded(self) -> None:
+        tight = crowded(self.rig, self.poses, self.plan)
+        if tight:
+            gap = 1000 * (2 * getattr(self.rig, "robot_radius_m", 0.035) + 0.02)
+            raise CalibrationError(
+                f"robots too close to drive the calibration: {', '.join(tight)} of free room, each needs "
+                f"{1000 * self.plan.min_free_m:.0f} mm beyond {gap:.0f} mm between robot centres (and from the "
+                "object and the walls): spread them out (or reset the lab twin); nothing driven, nothing written")
+
+    def _run(self, rec: _Track, name: str, cmd, n: int) -> None:
+        for _ in range(n):
+            self.t_now, self.poses = self.rig.step({name: cmd})
+            # when the command left (wall-time rigs), on the observations' time base
+            rec.sent.append(getattr(self.rig, "last_command_t", None))
+            rec.ts.append(self.t_now)
+            rec.cmds.append(cmd)
+            rec.track.append(dict(self.poses))
+            rec.objects.append(_object_pose(self.rig))
+            if self.bar is not None:
+                self.bar.update(1)
+            self.done += 1
+            if self.on_tick is not None:
+                self.on_tick(self.done, self.total, name)
+
+    def _turned(self, name: str, track, unassigned):
+        """The one unassigned marker that turned while ``name`` spun."""
+        before = track[0]
+        turned = []
+        for mid in sorted(unassigned):
+            yaws = [p[mid][2] for p in track if mid in p]
+            if before.get(mid) is None or len(yaws) < 3:
+                continue
+            if math.degrees(float(np.sum(np.abs(wrap_angle(np.diff(yaws)))))) >= self.plan.min_turn_deg:
+                turned.append(mid)
+        if not turned:
+            seen = sorted(m for m in unassigned if m in before)
+            raise CalibrationError(
+                f"robot {name!r} did not move when driven: no unassigned robot marker turned "
+                f"(markers in view: {seen}); check that it is switched on, its link, and that "
+                "its marker is visible")
+        if len(turned) > 1:
+            raise CalibrationError(f"driving robot {name!r} turned several markers {turned}; "
+                                   "is another robot moving or being pushed?")
+        mid = turned[0]
+        expected = (getattr(self.rig, "expected", None) or {}).get(name)
+        if expected is not None and mid != expected:
+            raise CalibrationError(f"driving robot {name!r} turned body {mid!r}, but the configuration "
+                                   f"tracks it as {expected!r}: are two links or rigid bodies swapped?")
+        return mid
+
+    def _straight(self, name: str, mid, track) -> tuple[int, int]:
+        """Which way to drive straight (the freer side) and for how many ticks."""
+        # from where the marker was last seen (the last pause frame may miss it)
+        last = next((p[mid] for p in reversed(track) if mid in p), None)
+        if last is None:
+            raise CalibrationError(f"robot {name!r}: its marker {mid!r} was lost from view")
+        x, y, yaw = last
+        plan = self.plan
+        dist = plan.straight_steps_per_s * self.rig.spec.metres_per_step * plan.straight_s
+        free = {sg: self.rig.clearance_m((x, y), (x + sg * dist * math.cos(yaw), y + sg * dist * math.sin(yaw)),
+                                         exclude_id=mid) for sg in (1, -1)}
+        sign = max(free, key=free.get)
+        if free[sign] >= 0:
+            return sign, self.n_str
+        room = dist + free[sign]                 # shorten the run to the room there is
+        if room < plan.min_straight_m:
+            raise CalibrationError(
+                f"robot {name!r}: no room to drive straight ({max(0.0, room) * 1000:.0f} mm "
+                f"free, needs {plan.min_straight_m * 1000:.0f}); something moved next to it")
+        return sign, max(3, int(self.n_str * room / dist))
+
+    def drive(self, name: str, unassigned: set, checks) -> tuple[RobotResult, list[str]]:
+        """Spin, identify, straight out and back, fit; the result and the checks it fails."""
+        if self.bar is not None:
+            self.bar.set_postfix_str(name)
+        rec = _Track([self.t_now], [dict(self.poses)], [_object_pose(self.rig)])
+        s, st = self.plan.spin_steps_per_s, self.plan.straight_steps_per_s
+        self._run(rec, name, (-s, s), self.n_spin)
+        self._run(rec, name, (0, 0), self.n_pause)
+        mid = self._turned(name, rec.track, unassigned)
+        unassigned.discard(mid)
+        sign, n_go = self._straight(name, mid, rec.track)
+        for cmd, n in (((sign * st, sign * st), n_go), ((0, 0), self.n_pause),
+                       ((-sign * st, -sign * st), n_go), ((0, 0), self.n_pause)):
+            self._run(rec, name, cmd, n)
+        log = rec.log(mid)
+        try:
+            fit = fit_robot(log, self.rig.spec, height_m=self.rig.marker_height_m)
+        except ValueError as e:
+            raise CalibrationError(f"robot {name!r}: {e}") from None
+        bad = quality_problems(fit, self.rig.spec, checks)
+        hit = touched(rec.track, rec.objects, mid, self.plan)
+        if hit:
+            bad.append("touched another body while driven (" + "; ".join(hit) + ")")
+        return RobotResult(name, mid, fit, log, sign), bad
+
+
 def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progress: bool = False,
                      on_tick=None, checks=None) -> RobotsCalibration:
     """Run the routine on every robot of ``rig`` (or ``names``).
@@ -201,141 +334,36 @@ def calibrate_robots(rig, plan: RoutinePlan = RoutinePlan(), names=None, progres
     every robot stopped.  ``checks``: the lab file's ``calibration_checks``
     (see :func:`quality_problems`)."""
     names = list(names or rig.robot_names)
-    dt = rig.dt_s
-    n_spin = max(1, int(round(plan.spin_s / dt)))
-    n_pause = max(1, int(round(plan.pause_s / dt)))
-    n_str = max(1, int(round(plan.straight_s / dt)))
-    ticks_per_robot = n_spin + 3 * n_pause + 2 * n_str
-    bar = None
-    if progress:
-        from hil.progress import progress_bar
-        bar = progress_bar(total=ticks_per_robot * len(names), desc="calibrate robots", unit="tick")
+    routine = _Routine(rig, plan, names, progress, on_tick)
+    t_start = routine.t_now
     unassigned = set(rig.candidate_ids)
     results: list[RobotResult] = []
     warnings: list[str] = []
     rejected: dict[str, list[str]] = {}
-    t_start, poses = rig.observe()
-    t_now = t_start
-    tight = crowded(rig, poses, plan)
-    if tight:
-        if bar is not None:
-            bar.close()
-        rig.stop()
-        raise CalibrationError(
-            f"robots too close to drive the calibration: {', '.join(tight)} of free room, each needs "
-            f"{1000 * plan.min_free_m:.0f} mm beyond {1000 * (2 * getattr(rig, 'robot_radius_m', 0.035) + 0.02):.0f} "
-            "mm between "
-            "robot centres (and from the object and the walls): spread them out (or reset the lab twin); "
-            "nothing driven, nothing written")
-    done = [0]
-    total = ticks_per_robot * len(names)
     try:
+        routine.refuse_crowded()
         for name in names:
             retries = int(getattr(rig, "link_retries", 0))
             for attempt in range(retries + 1):
                 before_ids = set(unassigned)
                 try:
-                    if bar is not None:
-                        bar.set_postfix_str(name)
-                    ts, cmds, track, sent = [t_now], [], [dict(poses)], []
-                    objects = [_object_pose(rig)]
-
-                    def run(cmd, n):
-                        nonlocal t_now, poses
-                        for _ in range(n):
-                            t_now, poses = rig.step({name: cmd})
-                            # when the command left (wall-time rigs), on the observations' time base
-                            sent.append(getattr(rig, "last_command_t", None))
-                            ts.append(t_now)
-                            cmds.append(cmd)
-                            track.append(dict(poses))
-                            objects.append(_object_pose(rig))
-                            if bar is not None:
-                                bar.update(1)
-                            done[0] += 1
-                            if on_tick is not None:
-                                on_tick(done[0], total, name)
-
-                    s = plan.spin_steps_per_s
-                    run((-s, s), n_spin)
-                    run((0, 0), n_pause)
-                    # which marker turned?
-                    before, after = track[0], track[-1]
-                    turned = []
-                    for mid in sorted(unassigned):
-                        a = before.get(mid)
-                        yaws = [p[mid][2] for p in track if mid in p]
-                        if a is None or len(yaws) < 3:
-                            continue
-                        turned_rad = float(np.sum(np.abs(wrap_angle(np.diff(yaws)))))
-                        if math.degrees(turned_rad) >= plan.min_turn_deg:
-                            turned.append(mid)
-                    if not turned:
-                        seen = sorted(m for m in unassigned if m in before)
-                        raise CalibrationError(
-                            f"robot {name!r} did not move when driven: no unassigned robot marker turned "
-                            f"(markers in view: {seen}); check that it is switched on, its link, and that "
-                            "its marker is visible")
-                    if len(turned) > 1:
-                        raise CalibrationError(f"driving robot {name!r} turned several markers {turned}; "
-                                               "is another robot moving or being pushed?")
-                    mid = turned[0]
-                    expected = (getattr(rig, "expected", None) or {}).get(name)
-                    if expected is not None and mid != expected:
-                        raise CalibrationError(f"driving robot {name!r} turned body {mid!r}, but the configuration "
-                                               f"tracks it as {expected!r}: are two links or rigid bodies swapped?")
-                    unassigned.discard(mid)
-                    # straight out and back, towards the freer side, from where
-                    # the marker was last seen (the last pause frame may miss it)
-                    last = next((p[mid] for p in reversed(track) if mid in p), None)
-                    if last is None:
-                        raise CalibrationError(f"robot {name!r}: its marker {mid!r} was lost from view")
-                    x, y, yaw = last
-                    dist = plan.straight_steps_per_s * rig.spec.metres_per_step * plan.straight_s
-                    free = {sg: rig.clearance_m((x, y), (x + sg * dist * math.cos(yaw), y + sg * dist * math.sin(yaw)),
-                                                exclude_id=mid) for sg in (1, -1)}
-                    sign = max(free, key=free.get)
-                    st = plan.straight_steps_per_s
-                    n_go = n_str
-                    if free[sign] < 0:
-                        # shorten the run to the room there is
-                        room = dist + free[sign]
-                        if room < plan.min_straight_m:
-                            raise CalibrationError(
-                                f"robot {name!r}: no room to drive straight ({max(0.0, room) * 1000:.0f} mm "
-                                f"free, needs {plan.min_straight_m * 1000:.0f}); something moved next to it")
-                        n_go = max(3, int(n_str * room / dist))
-                    run((sign * st, sign * st), n_go)
-                    run((0, 0), n_pause)
-                    run((-sign * st, -sign * st), n_go)
-                    run((0, 0), n_pause)
-                    obs = np.array([p.get(mid, (np.nan, np.nan, np.nan)) for p in track], float)
-                    t_cmd = np.array(sent, float) if sent and None not in sent else None
-                    log = DriveLog(np.array(ts, float), np.array(cmds, float), obs, t_cmd)
-                    try:
-                        fit = fit_robot(log, rig.spec, height_m=rig.marker_height_m)
-                    except ValueError as e:
-                        raise CalibrationError(f"robot {name!r}: {e}") from None
-                    results.append(RobotResult(name, mid, fit, log, sign))
-                    bad = quality_problems(fit, rig.spec, checks)
-                    hit = touched(track, objects, mid, plan)
-                    if hit:
-                        bad.append("touched another body while driven (" + "; ".join(hit) + ")")
+                    result, bad = routine.drive(name, unassigned, checks)
+                    results.append(result)
                     if bad:
                         rejected[name] = bad
                     break
                 except LinkInterrupted as e:
-                    unassigned = before_ids
+                    unassigned.clear()
+                    unassigned.update(before_ids)
                     if attempt == retries:
                         raise CalibrationError(f"robot {name!r}: {e} (tried {retries + 1} times)") from None
                     warnings.append(f"{name}: {e}; driven again")
-                    t_now, poses = rig.recover()
+                    routine.t_now, routine.poses = rig.recover()
     finally:
         rig.stop()
-        if bar is not None:
-            bar.close()
+        routine.close()
     for r in results:
         if r.fit.rms_position_mm > 3.0 and r.name not in rejected:
             warnings.append(f"{r.name}: the drive model fits its track poorly "
                             f"({r.fit.rms_position_mm:.1f} mm RMS): wheel slip or a collision?")
-    return RobotsCalibration(results, t_now - t_start, warnings, rejected)
+    return RobotsCalibration(results, routine.t_now - t_start, warnings, rejected)
