@@ -199,7 +199,8 @@ def plan_recording(path, scn, lab=None, map_source=None, identity: str = "roles"
 
     from .model import Arena
     from .replay import ReplayError, floor_transform_of, lab_scenario, plan_replay
-    from .sources.motive_csv import is_stack_recording, read_motive_metadata
+    from .sources.motive_csv import read_motive_metadata
+    from .sources.motive_writer import is_stack_recording
     p = Path(path)
     own = p.is_file() and is_stack_recording(read_motive_metadata(p))
     default_map = order = transform = None

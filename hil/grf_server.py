@@ -69,7 +69,16 @@ class ServerSettings:
             return save_lab_config(cfg, self.config_path)
         self.data_dir.mkdir(parents=True, exist_ok=True)
         p = self.data_dir / "lab_config.json"
-        p.write_text(cfg.model_dump_json(indent=2))
+        tmp = p.with_name(f".{p.name}.{os.getpid()}.part")     # atomic: a crash keeps the old copy whole
+        try:
+            with open(tmp, "w", encoding="utf-8") as f:
+                f.write(cfg.model_dump_json(indent=2))
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, p)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
         return p
 
 

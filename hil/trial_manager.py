@@ -30,6 +30,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable
 
@@ -41,7 +42,7 @@ from .live_hub import Hub
 from .store import Store, StoreError, describe_storage_error
 from .trial_errors import FINAL_STATES, Conflict, Invalid, ManagerError, NotFound, Unavailable, displayed_state
 from .trial_handle import TrialHandle, _percentiles_ms
-from .trial_requests import build_scenario, live_rerun_target
+from .trial_requests import build_scenario, live_rerun_target, request_goals
 from .trial_runs import run_child, run_hardware
 from .twin import wait_reset_seen
 
@@ -170,6 +171,11 @@ class TrialManager:
                 plan, scn = plan_recording(replay_csv, scn, lab, req.body_map, identity="all")
             except (ReplayError, MotiveCsvError) as e:
                 raise Invalid(f"replay: {e}".replace(str(replay_csv.parent) + "/", "")) from None
+            goals = request_goals(req)      # the request's goal before the lab's
+            if lab is not None and goals:
+                if not all(scn.arena.contains(*g) for g in goals):
+                    raise Invalid(f"goal: {goals} lies outside the lab's arena")
+                scn = replace(scn, goals=goals)
             names = plan.robots
         record = req.model_dump(mode="json")
         if req.start:

@@ -13,6 +13,15 @@ from .lab_config import LabConfig
 from .trial_errors import Invalid, ManagerError
 
 
+def request_goals(req: TrialRequest) -> tuple | None:
+    """The request's own goals (its waypoints, else its goal); None when it gives none."""
+    if req.waypoints:
+        return tuple((float(x), float(y)) for x, y in req.waypoints)
+    if req.goal is not None:
+        return ((float(req.goal[0]), float(req.goal[1])),)
+    return None
+
+
 def build_scenario(req: TrialRequest, cfg: LabConfig | None):
     """The :class:`~hil.scenarios.Scenario` of a request (Invalid on bad input)."""
     from .grf_controller import GRFParams
@@ -47,10 +56,8 @@ def build_scenario(req: TrialRequest, cfg: LabConfig | None):
             kw["obj"] = ObjectSpec.make(ob.shape, _size(ob.shape, ob.size), ob.mass_kg, ob.friction,
                                         ob.vertices)
             kw["object_pose"] = tuple(ob.pose)
-        if req.waypoints:
-            kw["goals"] = tuple((float(x), float(y)) for x, y in req.waypoints)
-        elif req.goal is not None:
-            kw["goals"] = ((float(req.goal[0]), float(req.goal[1])),)
+        if request_goals(req):
+            kw["goals"] = request_goals(req)
         ctrl = req.controller.overrides()
         if cfg is not None and cfg.controller.profile is not None:
             ctrl.setdefault("profile", cfg.controller.profile)     # the lab's default profile

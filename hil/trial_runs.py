@@ -83,6 +83,8 @@ def run_hardware(m: "TrialManager", h: TrialHandle) -> None:
         h.set_state("running")
         h.event("running")
         runner.warm_up()               # compiled kernels loaded before the clock starts
+        from .gc_pause import freeze_once
+        freeze_once()                  # the start-up heap out of full collections (hil/gc_pause.py)
         # the wall clock starts at the loop's first reading (the set-up above takes a while)
         result = runner.run()
         summary = result.summary()

@@ -17,6 +17,19 @@ def _csv_cell(s: str) -> str:
     return s
 
 
+# A recording the stack writes (a trial's poses.csv) says so in row 1: its
+# poses are in the arena frame already (no floor transform) and its bodies
+# are named as the trial's robots and "object" (no body map).
+STACK_RECORDING_KEY = "HIL Poses"
+STACK_RECORDING_VALUE = "arena frame, trial robot names"
+
+
+def is_stack_recording(md) -> bool:
+    """True for a recording (its :class:`MotiveMetadata`) written by the stack
+    (:data:`STACK_RECORDING_KEY` in row 1)."""
+    return md.raw.get(STACK_RECORDING_KEY) == STACK_RECORDING_VALUE
+
+
 class MotiveCsvWriter:
     """Incrementally write a Motive-style 1.23 CSV export (rigid bodies, quaternions, metres).
 
@@ -35,7 +48,7 @@ class MotiveCsvWriter:
                  capture_start_time: str = "1970-01-01 12.00.00.000 AM",
                  transform: FloorTransform | None = None, decimals: int = 6,
                  line_ending: str = "\r\n", ids: Sequence[str] | None = None,
-                 height_m: float = 0.0, fsync: bool = False):
+                 height_m: float = 0.0, fsync: bool = False, stack: bool = False):
         if not bodies:
             raise ValueError("need at least one rigid body name")
         if len(set(bodies)) != len(bodies):
@@ -52,6 +65,7 @@ class MotiveCsvWriter:
         self.transform = transform or FloorTransform()
         self.decimals, self.eol, self.height_m = int(decimals), line_ending, float(height_m)
         self.fsync = fsync
+        self.stack = bool(stack)          # mark it as the stack's own (is_stack_recording)
         self.frames_written = 0
         self._fmt = f"{{:.{self.decimals}f}}"
         self._f = open(self.path, "wb")
@@ -66,6 +80,8 @@ class MotiveCsvWriter:
                  _csv_cell(self.capture_start_time), "Total Frames in Take", cnt,
                  "Total Exported Frames", cnt, "Rotation Type", "Quaternion", "Length Units",
                  "Meters", "Coordinate Space", "Global"]
+        if self.stack:
+            cells += [STACK_RECORDING_KEY, _csv_cell(STACK_RECORDING_VALUE)]
         return ",".join(cells)
 
     def _write_header(self):
