@@ -32,7 +32,7 @@ from .cli_args import in_file, number
 from .device_lock import DeviceLockError, DeviceLocks, lab_devices
 from .lab_config import LabConfig, LabConfigError, is_loopback, lab_folders, parse_lab_config, save_lab_config
 from .routes.uploads import MAX_BODY_BYTES, MAX_IMAGE_BYTES, MAX_UPLOAD_BYTES  # noqa: F401 (the server's limits)
-from .store import StoreError, describe_storage_error
+from .store import StoreError, describe_storage_error, private_data_folder
 
 STATIC = Path(__file__).with_name("static")
 
@@ -115,7 +115,8 @@ def read_token(token_file: str | None = None) -> str | None:
     tok = os.environ.get("HIL_TOKEN")
     path = token_file or os.environ.get("HIL_TOKEN_FILE")
     if not tok and path:
-        tok = Path(path).read_text(encoding="utf-8").strip()
+        from .server_guard import read_token_file
+        tok = read_token_file(path)          # refused when group or others may read it
     return tok or None
 
 
@@ -286,6 +287,7 @@ def cmd_serve(args) -> int:
     # (saved configuration, SQLite, start-up recovery of "running" trials).
     try:
         lock = DataLock(args.data).acquire()
+        private_data_folder(args.data)      # files 0600, folders 0700 from here on
     except FolderLocked as e:
         print(f"hil serve: {e}", file=sys.stderr)
         return 2

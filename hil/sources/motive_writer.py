@@ -25,8 +25,7 @@ STACK_RECORDING_VALUE = "arena frame, trial robot names"
 
 
 def is_stack_recording(md) -> bool:
-    """True for a recording (its :class:`MotiveMetadata`) written by the stack
-    (:data:`STACK_RECORDING_KEY` in row 1)."""
+    """True for a recording written by the stack (:data:`STACK_RECORDING_KEY` in row 1)."""
     return md.raw.get(STACK_RECORDING_KEY) == STACK_RECORDING_VALUE
 
 
