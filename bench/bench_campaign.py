@@ -1,8 +1,10 @@
 """Bench: the real-robot experiment as an unattended hardware campaign on the
 lab twin (5 e-pucks, the realistic radio, a reset before every run by the
-swarm), for each pose source (udp-json, natnet), through the real command:
+swarm; the twin's scripted operator puts the object back only when the swarm
+gives up and the robots have stood still 20 s), for each pose source
+(udp-json, natnet), through the real command:
 
-    python -m sim_fallback.lab_sim --robots 5 --pose-source S --radio realistic --realtime --write-lab lab.yaml
+    python -m sim_fallback.lab_sim --robots 5 --pose-source S --radio realistic --realtime --operator-delay 20 --write-lab lab.yaml
     hil experiment real-robot --hardware --config lab.yaml --runs N --out DIR
 
 It prints per pose source: delivered (hardware and the same seeds' fallback
@@ -47,7 +49,7 @@ def free_udp_port() -> int:
 def start_twin(folder: Path, pose_source: str) -> tuple[subprocess.Popen, Path]:
     lab = folder / "lab.yaml"
     args = [sys.executable, "-m", "sim_fallback.lab_sim", "--robots", "5", "--pose-source", pose_source,
-            "--radio", "realistic", "--realtime", "--write-lab", str(lab)]
+            "--radio", "realistic", "--realtime", "--operator-delay", "20", "--write-lab", str(lab)]
     if pose_source == "udp-json":
         args += ["--pose-port", str(free_udp_port())]
     proc = subprocess.Popen(args, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -94,6 +96,7 @@ def figures(out: Path) -> dict:
         "reset_s": _q([x["duration_s"] for x in rs]),
         "start_pose_shift_cm": _q([(x.get("start_pose_shift_m") or 0) * 100 for x in rs]),
         "swarm_returns": len(swarm),
+        "operator_after_swarm": sum(1 for x in rs if x.get("operator_after_swarm_s") is not None),
         "swarm_returns_in_tolerance": sum(bool(x["object_returned_by_swarm"]) for x in swarm),
         "per_run": [{"run": r["campaign_run"] + 1, "seed": r["seed"], "delivered": r["delivered"],
                      "transport_s": r["transport_time_s"],

@@ -4,7 +4,8 @@ the robots at the run's seeded start poses; measured.
 (a) the object: by the swarm (``by="swarm"``, the default: the GRF controller
     with the start pose as its goal, a trial of its own on the same frames,
     robot I/O and clock; reached when the object is within the task's delivery
-    radius, 0.1 m) or by an operator (``by="operator"``: the robots stand
+    radius, 0.1 m; when the swarm gives up, the operator is asked, as below,
+    and ``object_returned_by_swarm`` is False) or by an operator (``by="operator"``: the robots stand
     still and the reset waits until the poses show the object within 5 cm of
     its start pose);
 (b) the robots: :func:`hil.goto_pose.drive_to_poses` to within 3 cm and 10 deg.
@@ -48,6 +49,7 @@ class ResetSettings:
     object_timeout_s: float = 600.0       # the swarm's return, or the operator's wait
     robots_timeout_s: float = 180.0
     hold_limit_s: float = 10.0            # stale poses / lost links this long: give up
+    operator_fallback: bool = True        # the swarm did not bring it back: wait for the operator (bounded)
     goto: GotoParams = GotoParams()
 
     def __post_init__(self):
@@ -187,6 +189,14 @@ class Reset:
                    object_duration_s=round(t_obj, 3))
         if s.by == "swarm" and how != "already there":
             rec["object_returned_by_swarm"] = bool(math.isfinite(d) and d <= tol)
+            if not rec["object_returned_by_swarm"] and s.operator_fallback and not self.stopping():
+                # the swarm gave up: a person is asked (page / CLI), the campaign waits
+                t_op, how = self._operator_wait(start)
+                rec["operator_after_swarm_s"] = round(t_op, 3)
+                t_obj += t_op
+                d, yaw_deg = object_error(self.frames(), start)
+                rec.update(object_error_m=_rounded(d, 4), object_yaw_error_deg=_rounded(yaw_deg, 2),
+                           object_duration_s=round(t_obj, 3))
         if not (math.isfinite(d) and d <= tol):
             where = f"{d:.3f} m" if math.isfinite(d) else "not seen"
             raise ResetFailed(f"reset: the object is {where} from its start pose after {t_obj:.0f} s "

@@ -141,3 +141,22 @@ def test_start_poses_under_a_displaced_object_move_just_clear_of_it():
     assert (d.min(axis=1) >= R + 0.03 - 1e-9).all()
     assert np.allclose(new[:, 2], tg[:, 2]) and np.allclose(new[2], tg[2])     # headings kept; clear ones untouched
     assert 0 < shift < 0.2
+
+
+def test_when_the_swarm_gives_up_the_operator_is_asked_and_the_record_says_so():
+    lab = _Lab(seed=4, operator_delay_s=2.0)
+    lab.move_object(0.5, 0.3, 1.0)
+    tg = _targets(8)
+    rec = lab.reset(by="swarm", object_timeout_s=3.0).run(SCN.object_pose, tg)    # 3 s: the swarm cannot
+    assert rec["by"] == "swarm" and rec["object_returned_by_swarm"] is False
+    assert rec["operator_after_swarm_s"] >= 2.0 and lab.op.placements == 1
+    assert rec["object_error_m"] <= OPERATOR_TOLERANCE_M
+
+
+def test_without_the_fallback_a_swarm_that_gives_up_fails_the_reset():
+    lab = _Lab(seed=4, operator_delay_s=2.0)
+    lab.move_object(0.5, 0.3, 1.0)
+    with pytest.raises(ResetFailed) as e:
+        lab.reset(by="swarm", object_timeout_s=3.0, operator_fallback=False).run(SCN.object_pose, _targets(8))
+    assert "the swarm" in e.value.reason and e.value.record["object_returned_by_swarm"] is False
+    assert lab.op.placements == 0
