@@ -37,32 +37,25 @@ def _scenario_with(scn, settings: dict, max_time_s: float | None):
 
 
 class LabRig:
-    """The lab file's robots (or ``names`` of them) and pose source, opened as
-    a hardware trial opens them; the lab twin's teleport reset is never used."""
+    """The lab file's robots (or ``names`` of them) and pose source, opened by
+    the one trial builder as a hardware trial opens them
+    (:func:`hil.builder.build_hardware`), except that the lab twin's teleport
+    reset (``twin.reset_url``) is never asked for: a campaign resets itself."""
 
-    def __init__(self, cfg, names: list[str] | None = None, first_pose_timeout_s: float = 5.0):
-        from .lab_config import wheel_calibrations
-        from .link_io import LinkIO
-        from .links import open_robot_links
-        from .sources.factory import open_lab_frames
+    def __init__(self, cfg, names: list[str] | None = None, event=lambda text: None):
+        from .builder import build_hardware
+        from .scenarios import get_scenario
+        from .trial import TrialOptions
         self.cfg = cfg
         self.names = list(names or [r.name for r in cfg.robots])
         self.battery_min_v = {r.name: (r.battery_min_v if r.battery_min_v is not None else DEFAULT_BATTERY_MIN_V)
                               for r in cfg.robots if r.name in self.names}
-        self.latest = open_lab_frames(cfg)
-        try:
-            group = open_robot_links([cfg.robot(n) for n in self.names])
-            self.io = LinkIO(group, self.names, lockstep=False)
-        except BaseException:
-            self.latest.close()
-            raise
-        if not self.latest.wait_first(first_pose_timeout_s):
-            self.close()
-            raise RuntimeError(f"no poses from the {cfg.pose_source.kind} source in {first_pose_timeout_s:.0f} s")
-        self.frames = self.latest
-        self.calibration = wheel_calibrations(cfg, self.names)
-        self.stale_after_s = cfg.pose_source.stale_after_s
-        self.period_s = 1.0 / cfg.tick_rate_hz
+        self.parts = build_hardware(cfg.model_copy(update={"twin": None}), get_scenario("real-robot"),
+                                    self.names, TrialOptions(), event=event)
+        self.latest, self.io, self.frames = self.parts.latest, self.parts.io, self.parts.frames
+        self.calibration = self.parts.calibration
+        self.stale_after_s = self.parts.options.stale_after_s
+        self.period_s = self.parts.period_s
 
     def new_clock(self):
         from .clock import WallClock
@@ -84,10 +77,7 @@ class LabRig:
         self.io.estop()
 
     def close(self) -> None:
-        try:
-            self.io.close()          # stop to every robot, then close
-        finally:
-            self.latest.close()
+        self.parts.close()           # stop to every robot, then close the links and the pose source
 
 
 class PlantRig:

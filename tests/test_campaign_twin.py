@@ -71,6 +71,7 @@ def test_low_battery_and_lost_link_pause_the_campaign_and_a_fresh_battery_resume
         assert "resumed" in texts
         assert any(t.startswith("paused: lost link: e2") for t in texts), texts
         assert store.get(cid)["state"] == "stopped"
+        assert sim.resets == 0                  # never the twin's teleport reset
     finally:
         if th is not None and th.is_alive():
             c.stop()
