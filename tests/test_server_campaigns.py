@@ -52,7 +52,7 @@ def test_a_campaign_survives_a_killed_server_and_ends_with_every_run_once(tmp_pa
             assert st["runs_done"] == RUNS
             texts = [e["text"] for e in st["events"]]
             assert any("server restarted: resuming" in t for t in texts), texts
-            assert sim.resets == 0 and sim.operator.placements >= 0     # never the twin's teleport reset
+            assert sim.resets == 0                     # never the twin's teleport reset
         finally:
             srv.stop()
     import json
