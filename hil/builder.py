@@ -251,13 +251,17 @@ def build_replay(plan, scn, options: TrialOptions = TrialOptions(), *, closed_lo
 # ----------------------------------------------------------------- hardware
 def build_hardware(cfg, scn, names: list[str], options: TrialOptions, *,
                    event: Callable[[str], None] = lambda text: None,
-                   opened: Callable[[TrialParts], None] = lambda parts: None) -> TrialParts:
+                   opened: Callable[[TrialParts], None] = lambda parts: None,
+                   links=None) -> TrialParts:
     """A hardware trial: the lab twin reset (when the lab has one), the lab's
     pose source (marker mounts applied), one link per robot, the lab's wheel
     calibration, wall time at the lab's tick rate.  ``opened(parts)`` is called
     as soon as the links are open (an e-stop may latch on them from then on;
     it may raise to abandon the start); returns once the poses show the lab as
-    reset.  On any error everything opened is closed."""
+    reset.  On any error everything opened is closed.  ``links``: the
+    server's held links (:class:`hil.held_links.HeldLinks`): the trial leases
+    them (closing the lease stops the robots, the links stay open) instead of
+    opening its own."""
     from .lab_config import wheel_calibrations
     from .link_io import LinkIO
     from .links import open_robot_links
@@ -272,7 +276,7 @@ def build_hardware(cfg, scn, names: list[str], options: TrialOptions, *,
         latest = open_lab_frames(cfg)      # opened after the reset; marker mounts applied
         closers.append(latest.close)
         latest.source.on_alert = event     # refused senders, a second sender: the trial's events
-        group = open_robot_links(robots)
+        group = links.lease(list(names)) if links is not None else open_robot_links(robots)
         closers.insert(0, group.close)
         io = LinkIO(group, names, lockstep=False)
         closers[0] = io.close              # stop to every robot, then close

@@ -169,6 +169,9 @@ def create_app(settings: ServerSettings) -> FastAPI:
     @asynccontextmanager
     async def lifespan(app: FastAPI):
         hub.loop = asyncio.get_running_loop()
+        from .held_links import hold
+        hold(manager.links)          # the robots' links: opened once, here, and held (hil/held_links.py)
+        await asyncio.to_thread(manager.links.open)
         ctx.recovery = app.state.recovery = await asyncio.to_thread(manager.recover)
         if settings.url:
             print(ready_message(settings), flush=True)
@@ -177,6 +180,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         finally:
             await asyncio.to_thread(jobs.shutdown)
             await asyncio.to_thread(manager.shutdown)
+            hold(None)
             # uvicorn re-raises SIGTERM / SIGINT once the lifespan is over: the
             # process then dies without atexit hooks, so any link still open
             # (a job or ping that outlived its timeout) is stopped and closed here

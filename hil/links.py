@@ -15,8 +15,14 @@ def open_robot_links(robots: list[RobotModel], connect_timeout_s: float = 5.0, *
     """Open a link per configured robot and wait until all are connected.
 
     Returns a :class:`~hil.epuck_link.LinkGroup`; raises ConnectionError (after
-    closing every link, which sends stop) when one does not connect."""
+    closing every link, which sends stop) when one does not connect.  In a
+    process that holds the robots' links (the server: :mod:`hil.held_links`)
+    it is a lease of those links (its close stops the robots, keeps the links)."""
     from .epuck_link import LinkGroup, open_link
+    from .held_links import held
+    h = held()
+    if h is not None and not opts and h.holds(robots):
+        return h.lease([r.name for r in robots], connect_timeout_s)
     links = []
     try:
         for r in robots:
@@ -38,8 +44,13 @@ def open_robot_links(robots: list[RobotModel], connect_timeout_s: float = 5.0, *
 def stop_robots(robots: list[RobotModel], timeout_s: float = 2.0) -> dict[str, bool]:
     """Open each robot's link, send stop, close: {name: stop acknowledged}.
 
-    Robots are handled in parallel; a robot that cannot be reached is False."""
+    Robots are handled in parallel; a robot that cannot be reached is False.
+    Held links (:mod:`hil.held_links`) are used as they are: no port is opened again."""
     from .epuck_link import open_link
+    from .held_links import held
+    h = held()
+    if h is not None and h.holds(robots):
+        return {k: v for k, v in h.stop_all(timeout_s).items() if k in {r.name for r in robots}}
     out: dict[str, bool] = {}
 
     def one(r: RobotModel):
@@ -66,8 +77,13 @@ def stop_robots(robots: list[RobotModel], timeout_s: float = 2.0) -> dict[str, b
 
 
 def ping_robot(r: RobotModel, timeout_s: float = 2.0) -> dict:
-    """Open the robot's link, exchange a stop and a battery poll, close; the link's health."""
+    """Open the robot's link, exchange a stop and a battery poll, close; the link's health
+    (the held link when the process holds it: nothing is opened)."""
     from .epuck_link import open_link
+    from .held_links import held
+    hl = held()
+    if hl is not None and hl.holds([r]):
+        return hl.ping(r.name, timeout_s)
     t0 = time.monotonic()
     link = open_link(r.port, r.protocol, r.name, require_exists=False,
                      **{**r.link_options(), "keepalive_s": 0.05})

@@ -155,8 +155,9 @@ class StandbyMonitor:
     """The configured robots' links and pose source, open while a page watches
     and no hardware trial runs (see module doc)."""
 
-    def __init__(self, get_config):
+    def __init__(self, get_config, links=None):
         self.get_config = get_config
+        self.links = links                    # the server's held links (hil.held_links): used, never opened here
         self._lock = threading.RLock()
         self._cfg = None
         self.group = None
@@ -184,13 +185,18 @@ class StandbyMonitor:
         from .epuck_link import LinkGroup, open_link
         self._cfg, self.error = cfg, None
         links, errs = [], []
-        for r in cfg.robots:
-            try:
-                links.append(open_link(r.port, r.protocol, r.name, require_exists=False,
-                                       keepalive_s=STANDBY_KEEPALIVE_S))
-            except Exception as e:
-                errs.append(f"{r.name}: {e}")
-        self.group = LinkGroup(links)
+        if self.links is not None:
+            self.group = self.links.open() or LinkGroup([])
+            if self.links.error:
+                errs.append(self.links.error)
+        else:
+            for r in cfg.robots:
+                try:
+                    links.append(open_link(r.port, r.protocol, r.name, require_exists=False,
+                                           keepalive_s=STANDBY_KEEPALIVE_S))
+                except Exception as e:
+                    errs.append(f"{r.name}: {e}")
+            self.group = LinkGroup(links)
         if cfg.pose_source.kind != "none":
             try:
                 from .sources.factory import open_lab_frames
@@ -218,8 +224,8 @@ class StandbyMonitor:
         self._cfg = None
         if self._reaper is not None:
             self._reaper.cancel()
-        if group is not None:
-            group.close(timeout_s=2.0)         # stop to every robot, then close
+        if group is not None and self.links is None:
+            group.close(timeout_s=2.0)         # stop to every robot, then close (held links stay open)
         if latest is not None:
             latest.close()
 

@@ -67,8 +67,15 @@ class TrialManager:
         self.handles: dict[int, TrialHandle] = {}
         self._lock = threading.Lock()
         self._ctx = mp.get_context("spawn")
+        from .held_links import HeldLinks
         from .live_health import StandbyMonitor
-        self.standby = StandbyMonitor(get_config)   # links + pose source for the health panel while idle
+        # the configured robots' links, opened once and held (hil/held_links.py): e-stop, ping, health,
+        # calibration jobs and hardware trials all use them
+        self.links = HeldLinks(get_config)
+        self.standby = StandbyMonitor(get_config, self.links)   # + the pose source for the health panel
+        # bumped by every e-stop, under the lock: a start whose request came before an e-stop
+        # (it read an older generation) never drives (issue 21 item 6)
+        self.estop_gen = 0
         # Robots driven outside trials (the server's calibration jobs):
         # ``robots_busy()`` says why a hardware trial may not start now (None:
         # it may); each e-stop hook latches a stop on the links it drives
@@ -104,9 +111,8 @@ class TrialManager:
         if left is None:
             out["error"] = err
         if left or jobs_left or left is None:
-            from .links import stop_robots
             robots = self.get_config().robots
-            out["stopped"] = stop_robots(robots) if robots else {}
+            out["stopped"] = self.links.stop_all() if robots else {}    # the held links
             for t in left or ():
                 try:
                     self.store.event(t["id"], f"stop sent to configured robots: {out['stopped']}")
@@ -122,7 +128,7 @@ class TrialManager:
 
     def shutdown(self, timeout_s: float = 5.0) -> None:
         self.standby.close()
-        hs = [h for h in self.handles.values() if h.state in ("created", "starting", "running")]
+        hs = [h for h in list(self.handles.values()) if h.state in ("created", "starting", "running")]
         for h in hs:
             h.stop("server shutdown")
         deadline = time.monotonic() + timeout_s
@@ -137,9 +143,13 @@ class TrialManager:
                         break
                     end()
                     h.proc.join(2.0)
+        self.links.close()                          # stop to every robot, then close the ports
 
     # ---------------------------------------------------------------- API
-    def create(self, req: TrialRequest) -> int:
+    def create(self, req: TrialRequest, estop_gen: int | None = None) -> int:
+        """A new trial (started with ``req.start``).  ``estop_gen``: the e-stop
+        generation when the request arrived (:meth:`start`)."""
+        gen = self.estop_gen if estop_gen is None else estop_gen
         cfg = self.get_config()
         scn = build_scenario(req, cfg)
         names = None
@@ -192,7 +202,7 @@ class TrialManager:
             self.handles[tid] = h
         if req.start:
             try:
-                self.start(tid)
+                self.start(tid, gen)
             except Conflict:
                 # another request took the slot since the check: leave no row
                 with self._lock:
@@ -259,15 +269,26 @@ class TrialManager:
                 return h
         return None
 
-    def start(self, trial_id: int) -> None:
+    def start(self, trial_id: int, estop_gen: int | None = None) -> None:
+        """Start a created trial.  ``estop_gen``: the e-stop generation when the
+        start request arrived; an e-stop since then (checked under the lock
+        every e-stop bumps it under) ends the trial ``estopped`` before it drives."""
         h = self.handle(trial_id)
         with self._lock:
             if h.state != "created":
                 raise Conflict(f"trial {trial_id} is {h.state}, not created")
-            self._check_slot(h.mode)
-            h.state = "starting"
+            estopped = estop_gen is not None and estop_gen != self.estop_gen
+            if not estopped:
+                self._check_slot(h.mode)
+            h.state = "estopped" if estopped else "starting"
+        if estopped:
+            h.estop_requested.set()
+            h.set_state("estopped", ended_at=time.time(), ended_by="estop")
+            h.event("E-STOP before start: the trial never drove")
+            self._release(h)
+            return
         if h.mode == "hardware":
-            self.standby.release()    # the trial opens the ports itself; resumed in _finish
+            self.standby.release()    # the trial opens the pose source itself; resumed in _finish
         h.set_state("starting", started_at=time.time())
         target = run_hardware if h.mode == "hardware" else run_child
         h.thread = threading.Thread(target=target, args=(self, h), name=f"trial-{trial_id}", daemon=True)
@@ -306,11 +327,13 @@ class TrialManager:
     def estop_all(self) -> dict:
         """E-stop every active trial at once (hardware: latched stop on every link)."""
         t0 = time.monotonic()
+        with self._lock:                      # a start after this sees the new generation
+            self.estop_gen += 1
+            active = [h for h in self.handles.values() if h.state in ("starting", "running")]
         hit = []
-        for h in list(self.handles.values()):
-            if h.state in ("starting", "running"):
-                h.estop()
-                hit.append(h.id)
+        for h in active:
+            h.estop()
+            hit.append(h.id)
         jobs, held = [], set()
         for hook in list(self.estop_hooks):   # calibration jobs: cancelled, stop latched on their links
             try:
@@ -322,23 +345,11 @@ class TrialManager:
         for h in list(self.handles.values()):
             if h.id in hit:
                 h.event("E-STOP")      # never raises: the e-stop answers whatever the disk
-        idle_stop = bool(held)
-        if self.running_hardware() is None:
-            self.standby.estop()      # latched stop on the health panel's open links, at once
-            # a job's robots are stopped by its own latched links: a second
-            # connection to their ports would race those links' replies
-            robots = [r for r in self.get_config().robots if r.name not in held]
-            if robots:
-                from .links import stop_robots
-
-                def stop_idle():
-                    self.standby.release()     # free the ports, then stop every robot afresh
-                    try:
-                        stop_robots(robots)
-                    finally:
-                        self.standby.resume()
-                threading.Thread(target=stop_idle, daemon=True).start()
-                idle_stop = True
+        # one latched stop on every held link (trial, job or idle alike): each link's worker sends
+        # it, latest wins, so concurrent e-stops are one stop sweep; no thread, no port opened
+        if self.links.group is None and self.get_config().robots:
+            self.links.open()                 # not open yet (opened once, then held)
+        idle_stop = bool(held) or bool(self.links.estop())
         return {"trials": hit, "calibrations": jobs, "configured_robots_stop_sent": idle_stop,
                 "handled_in_ms": (time.monotonic() - t0) * 1e3}
 
@@ -397,6 +408,8 @@ class TrialManager:
         except Exception:
             pass
         # set_state and event never raise: the slot is freed whatever the disk
+        if state == "estopped" and not ended_by:
+            ended_by = "estop"
         h.set_state(state, ended_at=time.time(), ended_by=ended_by or ("error" if error else state),
                     summary=_jsonable(summary) if summary else None, error=error)
         h.event(f"ended: {state} ({ended_by or error})")
@@ -408,9 +421,39 @@ class TrialManager:
                 (h.dir / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
             except OSError as e:
                 h._store_failed(StoreError(f"summary.json: {describe_storage_error(e)}"))
+        self._release(h)
+
+    def _release(self, h: TrialHandle) -> None:
+        """An ended trial's handle goes (its runner, recorder threads, pose reader
+        with it): the store has its record.  Kept only when the store refused
+        its final row (the handle then holds what the row lacks)."""
+        if h.store_error is not None:
+            return
+        with self._lock:
+            if self.handles.get(h.id) is h:
+                del self.handles[h.id]
+        rec = getattr(h.runner, "recorder", None)
+        if rec is not None:      # the rerun stream's threads end when the stream goes (it was closed by the run)
+            h.runner.recorder = None
+            rec.rec = None
+        h.runner = h.io = h.latest = h.clock = h.csv = None
+        h.proc = h.ctrl = None
+        h.extra.pop("pose_source_stats", None)
+        if rec is not None:
+            _release_rerun_streams()
 
     def _announce_live(self, h: TrialHandle, url: str | None) -> None:
         if url:
             h.extra["live_rerun_url"] = url
             h.event(f"live rerun stream: rerun --connect {url}")
             self.hub.publish({"type": "live", "trial": h.id, "live_rerun_url": url})
+
+
+def _release_rerun_streams() -> None:
+    """End the threads of rerun streams nobody holds any more (rerun keeps a
+    dropped stream's batcher and writer threads until asked: two per trial)."""
+    try:
+        import rerun_bindings
+        rerun_bindings.flush_and_cleanup_orphaned_recordings()
+    except Exception:
+        pass

@@ -44,6 +44,10 @@ def end_child(proc, out_q, timeout_s: float = 5.0) -> None:
     proc.join(0.1)
 
 
+class EstoppedStarting(RuntimeError):
+    """An e-stop came while the trial's links were opening: it ends ``estopped``, nothing driven."""
+
+
 def run_hardware(m: "TrialManager", h: TrialHandle) -> None:
     """A hardware trial, in its thread: built by :func:`hil.builder.build_hardware`; its ticks
     recorded by a writer thread; ends in :meth:`TrialManager._finish`."""
@@ -58,14 +62,15 @@ def run_hardware(m: "TrialManager", h: TrialHandle) -> None:
         h.extra["pose_source_stats"] = getattr(p.latest.source, "stats", None)  # rate, latency (NatNet)
         if h.estop_requested.is_set():
             p.io.estop()
-            raise RuntimeError("e-stopped while starting")
+            raise EstoppedStarting("e-stopped while starting")
         if "stop_requested" in h.extra:
             raise RuntimeError(f"stopped while starting ({h.extra['stop_requested']})")
     try:
         opts = TrialOptions(seed=h.req.seed, max_time_s=h.scn.max_time_s,
                             record_path=(h.dir / "trial.rrd") if h.req.record_rrd else None,
                             live_rerun=live_rerun_target(h.req))
-        parts = build_hardware(h.cfg, h.scn, h.robot_names, opts, event=h.event, opened=opened)
+        parts = build_hardware(h.cfg, h.scn, h.robot_names, opts, event=h.event, opened=opened,
+                               links=getattr(m, "links", None))      # the server's held links
         h.open_csv(h.robot_names, parts.period_s)
         runner = parts.runner()
         h.clock = parts.clock
@@ -86,6 +91,8 @@ def run_hardware(m: "TrialManager", h: TrialHandle) -> None:
         # the wall clock starts at the loop's first reading (the set-up above takes a while)
         result = runner.run()
         summary = result.summary()
+    except EstoppedStarting:
+        h.event("E-STOP while starting: the trial never drove")    # ends estopped (the flag), not failed
     except Exception as e:
         error = error_text(e)
         res = getattr(h.runner, "result", None)

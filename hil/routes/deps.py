@@ -1,5 +1,7 @@
 """FastAPI dependencies of the server's routes: the server's parts, the
-token check and "are the robots free?"."""
+token check and "are the robots free?".  Those that only read memory are
+``async``: FastAPI runs them on the event loop, not in its thread pool (an
+e-stop storm then needs no thread at all)."""
 from __future__ import annotations
 
 from fastapi import Depends, HTTPException, Path as PathParam
@@ -9,23 +11,23 @@ from ..limits import MAX_ID
 from .context import ServerContext
 
 
-def context(conn: HTTPConnection) -> ServerContext:
+async def context(conn: HTTPConnection) -> ServerContext:
     return conn.app.state.ctx
 
 
-def get_manager(ctx: ServerContext = Depends(context)):
+async def get_manager(ctx: ServerContext = Depends(context)):
     return ctx.manager
 
 
-def get_store(ctx: ServerContext = Depends(context)):
+async def get_store(ctx: ServerContext = Depends(context)):
     return ctx.store
 
 
-def get_jobs(ctx: ServerContext = Depends(context)):
+async def get_jobs(ctx: ServerContext = Depends(context)):
     return ctx.jobs
 
 
-def auth(conn: HTTPConnection) -> None:
+async def auth(conn: HTTPConnection) -> None:
     """401 unless the request carries the server's token (when it requires one).
     Named ``auth``: the OpenAPI document marks the operations that depend on it."""
     from ..server_guard import presented_token, token_ok

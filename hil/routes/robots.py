@@ -26,8 +26,8 @@ def robot_status(ctx: ServerContext, r) -> dict:
             d["link"] = _jsonable(hw.io.health().get(r.name))
         except Exception:
             pass
-    elif manager.standby.link_health(r.name) is not None:
-        d["link"] = _jsonable(manager.standby.link_health(r.name))   # the health panel's open link
+    elif manager.links.link_health(r.name) is not None:
+        d["link"] = _jsonable(manager.links.link_health(r.name))   # the server's held link (standby)
         d["standby"] = True
     elif r.name in ctx.robot_pings:
         d["link"] = ctx.robot_pings[r.name]

@@ -22,10 +22,11 @@ async def scenarios():
 @router.post("/trials", response_model=Created, status_code=201, dependencies=[Depends(auth)],
              summary="create a trial (and start it with start: true)")
 async def create_trial(req: TrialRequest, ctx: ServerContext = Depends(context)):
+    gen = ctx.manager.estop_gen        # read on arrival (the event loop, as /estop): an e-stop after it stops it
     busy = ctx.jobs_busy() if req.mode == "hardware" else None
     if busy:
         raise HTTPException(409, busy)
-    return Created(id=await asyncio.to_thread(ctx.manager.create, req))
+    return Created(id=await asyncio.to_thread(ctx.manager.create, req, gen))
 
 
 @router.get("/trials", summary="trials, newest first")
@@ -48,7 +49,7 @@ def trial_status(trial_id: int = path_id(), manager=Depends(get_manager)):
 
 @router.post("/trials/{trial_id}/start", response_model=Ok, dependencies=[Depends(auth)])
 async def start_trial(trial_id: int = path_id(), manager=Depends(get_manager)):
-    manager.start(trial_id)
+    manager.start(trial_id, manager.estop_gen)
     return Ok()
 
 
