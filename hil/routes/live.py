@@ -1,5 +1,6 @@
 """The live WebSocket: trial ticks and states, and (``health=1``) the status
-page's health messages."""
+page's health messages; every message is built and encoded once for all
+clients (:mod:`hil.live_hub`), a slow client drops its oldest messages."""
 from __future__ import annotations
 
 import asyncio
@@ -23,55 +24,41 @@ def _health_text(manager) -> str:          # in a worker thread: figures and the
 @router.websocket("/ws")
 async def ws(websocket: WebSocket, trial: Optional[int] = None, health: bool = False):
     # Host, Origin and token were checked by GuardMiddleware.
-    # health=1 (the status page): also a "health" message about every 0.25 s,
-    # during a hardware trial right after one of its ticks (live_health.HealthCadence)
-    from ..live_health import HealthCadence
-    from ..server_guard import ws_subprotocol
+    # health=1 (the status page): also the "health" message, built once per beat for every page
+    # (about every 0.25 s; during a hardware trial right after one of its ticks: hil.live_hub.Hub.health_loop)
     from ..jsonable import jsonable as _jsonable
+    from ..live_hub import HEALTH
+    from ..server_guard import ws_subprotocol
     ctx = websocket.app.state.ctx
     manager, hub = ctx.manager, ctx.hub
     await websocket.accept(subprotocol=ws_subprotocol(websocket.scope.get("subprotocols")))
-    q: asyncio.Queue = asyncio.Queue(maxsize=256)
-    hub.subscribers.add(q)
-    loop = asyncio.get_running_loop()
-    recv = get = beat = None
+    if health and hub.health_source is None:
+        hub.health_source = lambda: (_health_text(manager), manager.running_hardware() is not None)
+    q = hub.subscribe(health)
+    recv = get = None
     try:
-        active = [{"id": h.id, "mode": h.mode, "state": h.state} for h in manager.handles.values()
+        active = [{"id": h.id, "mode": h.mode, "state": h.state} for h in list(manager.handles.values())
                   if h.state in ("created", "starting", "running")]
         await websocket.send_json({"type": "hello", "active": active,
                                    "arena": _jsonable(ctx.config.arena.model_dump())})
         recv = asyncio.ensure_future(websocket.receive())
         get = asyncio.ensure_future(q.get())
-        # beat: the health message being computed ("compute") or the timer before the next ("timer")
-        beat = asyncio.ensure_future(asyncio.to_thread(_health_text, manager)) if health else None
-        beat_kind, cadence = "compute", HealthCadence(loop.time())
         while True:
-            done, _ = await asyncio.wait({t for t in (recv, get, beat) if t is not None},
-                                         return_when=asyncio.FIRST_COMPLETED)
-            if beat is not None and beat in done:
-                if beat_kind == "compute":
-                    await websocket.send_text(beat.result())
-                    wait_s = cadence.sent(loop.time(), manager.running_hardware() is not None)
-                    beat, beat_kind = asyncio.ensure_future(asyncio.sleep(wait_s)), "timer"
-                else:
-                    beat, beat_kind = asyncio.ensure_future(asyncio.to_thread(_health_text, manager)), "compute"
+            done, _ = await asyncio.wait({recv, get}, return_when=asyncio.FIRST_COMPLETED)
             if recv in done:
                 m = recv.result()
                 if m.get("type") == "websocket.disconnect":
                     break
                 recv = asyncio.ensure_future(websocket.receive())
             if get in done:
-                msg = get.result()
+                of, text = get.result()
                 get = asyncio.ensure_future(q.get())
-                if trial is None or msg.get("trial") == trial:
-                    await websocket.send_json(msg)
-                if beat_kind == "timer" and cadence.after(msg, loop.time()):
-                    beat.cancel()
-                    beat, beat_kind = asyncio.ensure_future(asyncio.to_thread(_health_text, manager)), "compute"
+                if trial is None or of is HEALTH or of == trial:
+                    await websocket.send_text(text)     # encoded once for every client (hil.live_hub)
     except (WebSocketDisconnect, RuntimeError):
         pass
     finally:
-        hub.subscribers.discard(q)
-        for t in (recv, get, beat):
+        hub.unsubscribe(q)
+        for t in (recv, get):
             if t is not None:
                 t.cancel()

@@ -56,13 +56,13 @@ def robot(r=Depends(configured_robot), ctx: ServerContext = Depends(context)):
 
 
 @router.post("/robots/{name}/ping", dependencies=[Depends(auth)],
-             summary="open the robot's link, exchange stop and a battery poll (or report the trial's link)")
+             summary="exchange stop and a battery poll on the robot's held link (or report the trial's link)")
 async def ping(r=Depends(configured_robot), ctx: ServerContext = Depends(context)):
     from ..jsonable import jsonable as _jsonable
     st = robot_status(ctx, r)
-    if st["in_trial"] is not None or st.get("standby"):
+    if st["in_trial"] is not None:
         return st
-    if r.name in ctx.jobs.driven_robots():     # a second connection would race the job's link
+    if r.name in ctx.jobs.driven_robots():     # a ping's stop would cut into the job's driving
         raise HTTPException(409, "a robot calibration is driving this robot: its link is busy")
     from ..links import ping_robot
     try:
