@@ -14,7 +14,8 @@ times out.  ``GuardedH11`` adds, per connection:
 * a **connection cap** kept below the open-file limit: a new connection
   beyond ``max_connections`` closes the oldest connection that is waiting for
   a request (half-open, or kept alive between requests), so a flood of idle
-  sockets never locks out a new /estop.  When every connection is busy a few
+  sockets never locks out a new /estop; then the oldest connection still
+  reading a request body (a body trickled just under the body timeout).  When every connection is busy a few
   reserve connections are still admitted, for stop and e-stop only (503 for
   anything else); beyond those a new connection gets 503 at once.
 
@@ -87,8 +88,10 @@ class ConnectionGuard:
         self.header_timeout_s = float(header_timeout_s)
         self.body_timeout_s = float(body_timeout_s)
         self.waiting: dict["GuardedH11", None] = {}      # oldest first
+        self.reading: dict["GuardedH11", None] = {}      # reading a request body, oldest first
         self.closing: set["GuardedH11"] = set()          # closed by us, connection_lost still to come
         self.evicted = 0
+        self.evicted_bodies = 0
         self.refused = 0
         self.timed_out = 0
 
@@ -100,6 +103,7 @@ class ConnectionGuard:
 
     def close(self, proto: "GuardedH11") -> None:
         self.waiting.pop(proto, None)
+        self.reading.pop(proto, None)
         if not proto.transport.is_closing():
             self.closing.add(proto)
             proto.transport.close()
@@ -115,6 +119,17 @@ class ConnectionGuard:
             if not _closing(victim):
                 self.close(victim)
                 self.evicted += 1
+                over -= 1
+        # then the oldest connections still reading a body: a body trickled
+        # just under the body timeout must not hold its place forever
+        while over > 0 and self.reading:
+            victim = next(iter(self.reading))
+            self.reading.pop(victim, None)
+            if victim is proto:
+                continue
+            if not _closing(victim):
+                self.close(victim)
+                self.evicted_bodies += 1
                 over -= 1
         if over <= 0:
             return "ok"
@@ -173,6 +188,7 @@ class GuardedH11(H11Protocol):
     def connection_lost(self, exc) -> None:
         self._disarm()
         self.guard.waiting.pop(self, None)
+        self.guard.reading.pop(self, None)
         self.guard.closing.discard(self)
         super().connection_lost(exc)
 
@@ -207,9 +223,12 @@ class GuardedH11(H11Protocol):
                 self._arm(self.guard.header_timeout_s)   # bytes of the next request head: a deadline
         elif st is h11.SEND_BODY:
             self.guard.waiting.pop(self, None)
+            if self not in self.guard.reading:
+                self.guard.reading[self] = None            # evictable (oldest first) at the cap
             self._arm(self.guard.body_timeout_s)          # idle time between body reads
         else:
             self.guard.waiting.pop(self, None)
+            self.guard.reading.pop(self, None)
             self._disarm()
 
     def _arm(self, delay: float) -> None:
