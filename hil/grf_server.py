@@ -62,6 +62,8 @@ class ServerSettings:
             config = parse_lab_config(json.loads(saved.read_text()), lab_folders(self.config_path, self.data_dir))
         self.config = config or LabConfig()
         self.device_locks: DeviceLocks | None = None     # hil serve: this process owns the lab's devices
+        from .routes.uploads import UploadQuota
+        self.uploads_quota = UploadQuota()               # per uploads folder (--uploads-max-files/-bytes)
 
     def save_config(self, cfg: LabConfig) -> Path:
         """Persist ``cfg``: the --config file in place (atomic), else the data folder's copy."""
@@ -225,6 +227,10 @@ def add_serve_parser(sub) -> None:
                    help="seconds a client has to send a request's head (default 5)")
     s.add_argument("--body-timeout", type=number(0.1, 600), default=10.0,
                    help="seconds without data while a request body is read (default 10)")
+    s.add_argument("--uploads-max-files", type=number(1, 10**7, integer=True), default=None,
+                   help="files at most in each uploads folder (recordings, calibration images; default 1000)")
+    s.add_argument("--uploads-max-bytes", type=number(1, 2**50, integer=True), default=None,
+                   help="bytes at most in each uploads folder (default 4 GiB)")
     s.set_defaults(func=cmd_serve)
 
 
@@ -296,6 +302,10 @@ def cmd_serve(args) -> int:
             settings = ServerSettings(cfg, args.data, args.host, token, True if args.require_token else None,
                                       config_path=args.config, port=args.port, allowed_hosts=args.allowed_host)
             settings.url = f"http://{args.host}:{args.port}"
+            from .routes.uploads import UploadQuota
+            q = settings.uploads_quota
+            settings.uploads_quota = UploadQuota(args.uploads_max_files or q.max_files,
+                                                 args.uploads_max_bytes or q.max_bytes)
         except (LabConfigError, OSError, ValueError) as e:
             print(f"hil serve: {e}", file=sys.stderr)
             return 2

@@ -168,6 +168,10 @@ def token_ok(got: str | None, token: str | None) -> bool:
     return bool(got) and bool(token) and hmac.compare_digest(got.encode(), token.encode())
 
 
+# on every HTTP answer (the status page above all): no other site may frame it (clickjacking)
+NO_FRAMING = [(b"x-frame-options", b"DENY"), (b"content-security-policy", b"frame-ancestors 'none'")]
+
+
 class AccessLog:
     """Appends one line per state-changing request; never raises."""
 
@@ -177,7 +181,8 @@ class AccessLog:
         self._failed = False
 
     def write(self, peer, method: str, path: str, status: int, token: str, trial: int | None) -> None:
-        when = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime()) + f".{int(time.time() * 1000) % 1000:03d}Z"
+        now = time.time()                  # one clock read: seconds and milliseconds of the same instant
+        when = time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(now)) + f".{int(now * 1000) % 1000:03d}Z"
         who = f"{peer[0]}:{peer[1]}" if peer else "-"
         line = (f"{when} {who} {method} {_printable(path)} {status} token={token} "
                 f"trial={trial if trial is not None else '-'}")
@@ -243,6 +248,7 @@ class GuardMiddleware:
             if msg["type"] == "http.response.start":
                 status_box["status"] = msg["status"]
                 status_box["started"] = True
+                msg = dict(msg, headers=list(msg.get("headers") or ()) + NO_FRAMING)   # never framed
             elif (msg["type"] == "http.response.body" and status_box["trial"] is None
                   and status_box["status"] == 201 and path.rstrip("/") == "/trials"):
                 try:

@@ -18,6 +18,8 @@ from ..store import public_storage_error
 MAX_BODY_BYTES = 1 << 20           # JSON bodies
 MAX_UPLOAD_BYTES = 64 << 20        # pose recordings
 MAX_IMAGE_BYTES = 32 << 20         # calibration images
+UPLOADS_MAX_FILES = 1000           # per uploads folder (hil serve --uploads-max-files)
+UPLOADS_MAX_BYTES = 4 << 30        # per uploads folder (hil serve --uploads-max-bytes)
 _RECORDING = re.compile(UPLOAD_NAME_PATTERN)
 _IMAGE = re.compile(IMAGE_NAME_PATTERN)
 
@@ -33,6 +35,40 @@ def check_image_name(name: str) -> None:
         raise HTTPException(422, "name: letters, digits, _ and - then .png/.jpg/.jpeg/.bmp/.tif/.tiff")
 
 
+class UploadQuota:
+    """At most ``max_files`` files and ``max_bytes`` bytes in an uploads folder (507 past either)."""
+
+    def __init__(self, max_files: int = UPLOADS_MAX_FILES, max_bytes: int = UPLOADS_MAX_BYTES):
+        self.max_files, self.max_bytes = int(max_files), int(max_bytes)
+
+    def usage(self, d: Path, replacing: str) -> tuple[int, int]:
+        """(files, bytes) in ``d``, without ``replacing`` (an upload of that name replaces it)."""
+        n = total = 0
+        try:
+            with os.scandir(d) as it:
+                for e in it:
+                    if e.name == replacing or not e.is_file(follow_symlinks=False):
+                        continue
+                    try:
+                        total += e.stat(follow_symlinks=False).st_size
+                    except OSError:
+                        continue
+                    n += 1
+        except FileNotFoundError:
+            pass
+        return n, total
+
+    def refusal(self, what: str, files: int, used: int, size: int = 0) -> HTTPException:
+        return HTTPException(507, f"{what}: uploads quota reached: {files} files, {used + size} bytes "
+                                  f"(at most {self.max_files} files and {self.max_bytes} bytes): "
+                                  "delete uploads or raise --uploads-max-files / --uploads-max-bytes")
+
+
+def quota_of(request: Request) -> UploadQuota:
+    settings = getattr(getattr(request.app.state, "ctx", None), "settings", None)
+    return getattr(settings, "uploads_quota", None) or UploadQuota()
+
+
 def _storage(what: str, e: OSError) -> HTTPException:
     """507 naming the cause (disk full, read-only, size limit), never a file name."""
     return HTTPException(507, f"{what}: storage error: {public_storage_error(e)}")
@@ -40,8 +76,13 @@ def _storage(what: str, e: OSError) -> HTTPException:
 
 async def receive(request: Request, d: Path, name: str, max_bytes: int, what: str) -> tuple[Path, int]:
     """Stream a request body into a unique temp file in ``d`` (413 past ``max_bytes``,
-    422 when empty, 507 on a storage failure; the temp file is removed on any error).
+    422 when empty, 507 on a storage failure or past the uploads quota
+    (:class:`UploadQuota`); the temp file is removed on any error).
     Returns (temp path, size)."""
+    quota = quota_of(request)
+    files, used = quota.usage(d, name)       # temp files of uploads in flight count too
+    if files >= quota.max_files or used >= quota.max_bytes:
+        raise quota.refusal(what, files, used)
     tmp = d / f".{name}.{uuid.uuid4().hex}.part"
     size = 0
     try:
@@ -52,6 +93,8 @@ async def receive(request: Request, d: Path, name: str, max_bytes: int, what: st
                     size += len(chunk)
                     if size > max_bytes:
                         raise HTTPException(413, f"{what} over {max_bytes} bytes")
+                    if used + size > quota.max_bytes:
+                        raise quota.refusal(what, files, used, size)
                     f.write(chunk)
         except OSError as e:
             raise _storage(what, e) from None
