@@ -149,6 +149,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
     from .routes import ROUTERS
     from .routes.context import ServerContext
     from .server_guard import AccessLog, GuardMiddleware, HostPolicy
+    from .server_docs import install_docs
     from .server_openapi import install_openapi
     from .store import Store
     from .live_hub import Hub
@@ -185,7 +186,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
             store.close()
             access_log.close()
 
-    app = FastAPI(title="GRF server", version="0.1.0", lifespan=lifespan,
+    app = FastAPI(title="GRF server", version="0.1.0", lifespan=lifespan, docs_url=None, redoc_url=None,
                   description="Run GRF cooperative-transport trials on e-pucks (hardware), "
                               "in the pymunk fallback, or as replays of recorded poses.")
     app.state.ctx = ctx
@@ -197,6 +198,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
                        max_body=MAX_BODY_BYTES, max_upload=MAX_UPLOAD_BYTES,
                        upload_paths=("/recordings", "/calibrations/images"))
     install_openapi(app, settings.require_token)
+    install_docs(app)                                  # /docs, /redoc: bundled scripts, no CDN
     app.mount("/static", StaticFiles(directory=str(STATIC)), name="static")
     for router in ROUTERS:
         app.include_router(router)
