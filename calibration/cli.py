@@ -110,7 +110,12 @@ def cmd_camera(args) -> int:
                                   max_tilt_deg=35)
         views, rejected = [], []
         for k, (rv, tv) in enumerate(progress_bar(poses, desc="render + detect", unit="view")):
-            v = detect_board(r.render(rv, tv), spec, name=f"virtual{k:02d}")
+            img = r.render(rv, tv)
+            if args.save_views:  # board images to upload or reuse (POST /calibrations/images)
+                Path(args.save_views).mkdir(parents=True, exist_ok=True)
+                import cv2
+                cv2.imwrite(str(Path(args.save_views) / f"virtual{k:02d}.png"), img)
+            v = detect_board(img, spec, name=f"virtual{k:02d}")
             (views.append(v) if v else rejected.append(f"virtual{k:02d}"))
         result = calibrate_views(views, cam.image_size, min_views=args.min_views, rejected_images=rejected)
     elif args.live is not None:
@@ -349,7 +354,7 @@ def add_calibrate_parser(sub) -> None:
     src.add_argument("--virtual", type=number(1, 200, integer=True), nargs="?", const=18, metavar="N",
                      help="N views rendered by the virtual camera (known ground truth)")
     p.add_argument("--views", type=number(1, 500, integer=True), default=20, help="live: views to capture")
-    p.add_argument("--save-views", metavar="DIR", help="live: save the kept frames here")
+    p.add_argument("--save-views", metavar="DIR", help="live / virtual: save the kept (live) or rendered (virtual) frames here")
     p.add_argument("--min-views", type=number(3, 500, integer=True), default=6)
     p.add_argument("--out", default=str(DEFAULT_DIR / "camera.yaml"), help=".yaml or .json (OpenCV FileStorage)")
     p.add_argument("--config", help="lab configuration YAML to record the file in")
