@@ -115,3 +115,25 @@ def _motion(a, b) -> float:
     if len(common) == 0:
         return float("inf")
     return float(np.mean(np.linalg.norm(a.image_pts[ia] - b.image_pts[ib], axis=1)))
+
+
+def grab_frames(device, n: int) -> list:
+    """Up to ``n`` grey frames from an OpenCV capture device (index or URL);
+    ValueError when it cannot be opened or delivers none (the server's
+    calibration jobs and ``hil calibrate --live`` share it)."""
+    cap = cv2.VideoCapture(device)
+    try:
+        if not cap.isOpened():
+            raise ValueError("pose_source.device: cannot open the configured camera")
+        out = []
+        for _ in range(n * 10):
+            ok, img = cap.read()
+            if ok and img is not None:
+                out.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img)
+                if len(out) >= n:
+                    break
+        if not out:
+            raise ValueError("the configured camera delivered no frames")
+        return out
+    finally:
+        cap.release()

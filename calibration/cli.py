@@ -143,7 +143,7 @@ def cmd_camera(args) -> int:
 def _live_frames(cfg, live: str, n: int, config_path) -> list:
     """``n`` grey frames from ``--live SOURCE``, or (``--live`` alone) from the
     lab file's ``pose_source.device`` (the camera the server tracks with)."""
-    from hil.calibration_jobs import _grab
+    from .capture import grab_frames
     if live == "":
         dev = cfg.pose_source.device
         if not dev:
@@ -154,7 +154,7 @@ def _live_frames(cfg, live: str, n: int, config_path) -> list:
         dev, what = live, f"--live {live!r}"
     _hold_devices(camera=dev)
     try:
-        return _grab(int(dev) if dev.isdigit() else dev, n)
+        return grab_frames(int(dev) if dev.isdigit() else dev, n)
     except ValueError as e:
         raise CalibrationError(f"{what}: {str(e).split(': ', 1)[-1]}") from None
 

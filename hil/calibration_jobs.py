@@ -261,28 +261,9 @@ def _with_camera(cfg: LabConfig, **files) -> LabConfig:
     return updated(cfg, camera=cam)
 
 
-def _grab(device, n: int) -> list:
-    import cv2
-    cap = cv2.VideoCapture(device)
-    try:
-        if not cap.isOpened():
-            raise ValueError("pose_source.device: cannot open the configured camera")
-        out = []
-        for _ in range(n * 10):
-            ok, img = cap.read()
-            if ok and img is not None:
-                out.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img)
-                if len(out) >= n:
-                    break
-        if not out:
-            raise ValueError("the configured camera delivered no frames")
-        return out
-    finally:
-        cap.release()
-
-
 def _arena(p: ArenaParams, ctx: JobContext) -> dict:
     from calibration.arena import calibrate_floor_images, save_floor
+    from calibration.capture import grab_frames
     from calibration.lab_config import check_arena, floor_markers
     from .sources.camera_model import CameraIntrinsics
     cfg = ctx.config()
@@ -293,7 +274,7 @@ def _arena(p: ArenaParams, ctx: JobContext) -> dict:
         raise ValueError("camera.intrinsics: run the camera calibration first")
     intr = CameraIntrinsics.load(cfg.checked_file("camera.intrinsics"))
     ctx.progress(0.1, "reading the floor markers")
-    images = _read_images(ctx, p.images) if p.images else _grab(_device(cfg), p.frames)
+    images = _read_images(ctx, p.images) if p.images else grab_frames(_device(cfg), p.frames)
     dictionary = cfg.markers.dictionary if cfg.markers else "DICT_4X4_100"
     result = calibrate_floor_images(images, floor_markers(cfg), intr, dictionary, threshold_mm=p.threshold_mm)
     files = save_floor(result, ctx.out_dir / "floor.yaml", plot=False)

@@ -213,7 +213,7 @@ class RobotModel(_Strict):
         # the wheel mapping clamps to the spec's limit, the link refuses above
         # the protocol's: a spec faster than its protocol would fail a trial at
         # its first saturated turn (README "Safety")
-        from .epuck_link import MAX_STEPS_PER_S
+        from .link_dialects import MAX_STEPS_PER_S
         from .model import EPUCK1, EPUCK2
         spec_max = {"epuck1": EPUCK1, "epuck2": EPUCK2}[self.spec].max_steps_per_s
         if spec_max > MAX_STEPS_PER_S[self.protocol]:

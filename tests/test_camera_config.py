@@ -85,9 +85,9 @@ def test_marker_id_outside_the_dictionary_is_refused():
 
 
 def test_server_camera_source_honours_the_dictionary(tmp_path):
-    """hil.hardware.open_camera_source (the server's camera source) on a video of a
+    """hil.sources.factory.open_camera_source (the server's camera source) on a video of a
     DICT_6X6_250 lab: it used to build a DICT_4X4_100 tracker and track nothing."""
-    from hil.hardware import open_camera_source
+    from hil.sources.factory import open_camera_source
     cam, truth = _scene("DICT_6X6_250")
     video = tmp_path / "lab.avi"
     w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 10, cam.image_size)

@@ -133,17 +133,12 @@ def test_every_field_is_bounded(path, value):
 
 
 def test_hardware_plumbing_lives_with_sources_and_links():
-    from hil import hardware, links
+    from hil import links
     from hil.sources import factory, latest, udp_json
     assert factory.open_pose_source.__module__ == "hil.sources.factory"
     assert udp_json.UdpJsonSource.__module__ == "hil.sources.udp_json"
     assert latest.LatestFrame.__module__ == "hil.sources.latest"
     assert links.open_robot_links.__module__ == "hil.links"
-    # old imports keep working, and hardware.py defines nothing of its own
-    assert hardware.open_pose_source is factory.open_pose_source and hardware.stop_robots is links.stop_robots
-    import inspect
-    src = inspect.getsource(hardware)
-    assert "def " not in src and "class " not in src
 
 
 def test_natnet_source_is_built_with_its_real_parameters(monkeypatch):

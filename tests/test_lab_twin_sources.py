@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import yaml
 
-from hil.hardware import open_pose_source
+from hil.sources.factory import open_pose_source
 from hil.lab_config import load_lab_config, parse_lab_config
 from sim_fallback.camera_stream import MjpegStream
 from sim_fallback.lab_sim import LabSim, default_world

@@ -178,7 +178,7 @@ def test_server_refuses_non_loopback_addresses():
 
 
 def test_natnet_source_opens_from_the_lab_configuration():
-    from hil.hardware import open_pose_source
+    from hil.sources.factory import open_pose_source
     with NatNetServer(_provider(2), {1: "epuck1", 2: "object"}) as srv:
         cfg = parse_lab_config({
             "robots": [{"name": "e1", "rigid_body": "epuck1", "port": "/dev/ttyhil-null"}],

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from hil.hardware import open_pose_source
+from hil.sources.factory import open_pose_source
 from hil.lab_config import parse_lab_config
 from hil.model import BodyPose
 from hil.sources.base import BodyMap

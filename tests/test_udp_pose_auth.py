@@ -10,8 +10,8 @@ import threading
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from hil.hardware import (UdpJsonSource, open_pose_source, read_pose_key, sign_pose_datagram,
-                          verify_pose_datagram)
+from hil.sources.factory import open_pose_source
+from hil.sources.udp_json import UdpJsonSource, read_pose_key, sign_pose_datagram, verify_pose_datagram
 from hil.lab_config import parse_lab_config
 from test_server_util import free_port
 

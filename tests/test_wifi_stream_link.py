@@ -190,7 +190,7 @@ def test_link_timing_per_robot_in_the_lab_configuration():
 
 
 def test_open_robot_links_passes_each_robots_timing(no_leaks):
-    from hil.hardware import open_robot_links
+    from hil.links import open_robot_links
     loop = ServerLoop()
     robots = [VirtualEpuck(IdealWheels(), protocol="epuck1"), VirtualEpuck(IdealWheels(), protocol="epuck2-wifi")]
     servers = [serve_pty(robots[0], loop), serve_tcp(robots[1], loop=loop)]
