@@ -215,28 +215,6 @@ def saturate(v: np.ndarray, bound: float, mode: str = "linf") -> np.ndarray:
 
 
 # ------------------------------------------------------------------ energies
-def object_geometry(sensing: Sensing):
-    """Per robot: counts and beam indices of the first, second and last object points."""
-    hit = sensing.object_hit
-    n_beams = hit.shape[1]
-    count = hit.sum(axis=1)
-    idx = np.arange(n_beams)
-    first = np.where(hit, idx, n_beams).min(axis=1)
-    last = np.where(hit, idx, -1).max(axis=1)
-    after_first = hit & (idx[None, :] > first[:, None])
-    second = np.where(after_first, idx, n_beams).min(axis=1)
-    return count, first, second, last
-
-
-def compact(points: np.ndarray, hit: np.ndarray):
-    """Hit points moved to the front of each row, beam order kept.
-
-    Returns (points (N, K, 2), valid (N, K)) with K the largest hit count.
-    """
-    k = int(hit.sum(axis=1).max()) if hit.size else 0
-    order = np.argsort(~hit, axis=1, kind="stable")[:, :k]
-    rows = np.arange(len(hit))[:, None]
-    return points[rows, order], hit[rows, order]
 
 
 def orientation_val(px, py, qx, qy, rx, ry):

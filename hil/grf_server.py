@@ -86,22 +86,6 @@ def ready_message(settings: ServerSettings) -> str:
             + (f"; lab twin: {cfg.twin.reset_url}" if cfg.twin else ""))
 
 
-def same_origin(origin: str | None, host: str | None) -> bool:
-    """True when a request carries no Origin (curl, scripts, the CLI) or its
-    Origin names this server (the status page).  ``null`` origins (sandboxed
-    frames, files) and other sites are refused."""
-    if origin is None:
-        return True
-    if not host:
-        return False
-    from urllib.parse import urlsplit
-    try:
-        parts = urlsplit(origin)
-    except ValueError:
-        return False
-    return parts.scheme in ("http", "https") and parts.netloc.lower() == host.lower()
-
-
 def read_token(token_file: str | None = None) -> str | None:
     tok = os.environ.get("HIL_TOKEN")
     path = token_file or os.environ.get("HIL_TOKEN_FILE")

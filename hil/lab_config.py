@@ -95,14 +95,6 @@ class ObjectModel(_Strict):
             return str(self.marker_id)
         return "object"
 
-    def as_scenario_dict(self) -> dict:
-        d = {"shape": self.shape, "size": self.size if self.shape == "rectangle" else
-             (self.size[0] if self.size else None),
-             "mass_kg": self.mass_kg, "friction": self.friction, "pose": list(self.pose)}
-        if self.vertices:
-            d["vertices"] = [list(v) for v in self.vertices]
-        return d
-
 
 class CalibrationModel(_Strict):
     """Wheel constants (``hil calibrate robots``): actual m/s per nominal m/s of

@@ -54,11 +54,6 @@ def regular_polygon(n: int, circumradius: float, phase: float = 0.0) -> np.ndarr
     return as_outline(np.c_[circumradius * np.cos(a), circumradius * np.sin(a)])
 
 
-def polygon_area(vertices: np.ndarray) -> float:
-    v = np.asarray(vertices, float)
-    return 0.5 * float(np.sum(v[:, 0] * np.roll(v[:, 1], -1) - np.roll(v[:, 0], -1) * v[:, 1]))
-
-
 def polygon_centroid(vertices: np.ndarray) -> np.ndarray:
     v = np.asarray(vertices, float)
     x, y = v[:, 0], v[:, 1]
@@ -159,12 +154,6 @@ class RobotSpec:
     @property
     def metres_per_step(self) -> float:
         return math.pi * self.wheel_diameter_m / self.steps_per_rev
-
-    def mps_to_steps(self, speed_mps):
-        return np.asarray(speed_mps) / self.metres_per_step
-
-    def steps_to_mps(self, steps_per_s):
-        return np.asarray(steps_per_s) * self.metres_per_step
 
     @property
     def top_speed_mps(self) -> float:

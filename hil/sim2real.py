@@ -4,9 +4,7 @@ Given a recorded trial (its ``poses.csv``, and its ``summary.json`` for the
 scenario and seed):
 
 * :func:`closed_loop_runs` starts the fallback plant from the recording's first
-  frame with the same controller, seed and goal (and further seeds), and
-  :func:`divergence` compares object path, object speed, distance to goal,
-  time to first contact and transport time over time;
+  frame with the same controller, seed and goal (and further seeds);
 * :func:`fit_plant` fits the plant constants that decide pushing (traction
   force, object ground friction, robot-object friction) by one-step prediction
   ("teacher forcing"): for every recorded tick with a robot touching the
@@ -653,29 +651,3 @@ def closed_loop_runs(rec: Recording, scn: Scenario | None = None,
         if progress:
             progress(j + 1)
     return runs
-
-
-def divergence(real: SimRun, sims: Sequence[SimRun]) -> dict:
-    """Per-time divergence of each simulated run from the recording, and scalar gaps."""
-    t = real.t
-    rows = []
-    for s in sims:
-        m = min(len(t), len(s.t))
-        rows.append({
-            "seed": s.seed,
-            "object_path_error_m": np.hypot(*(s.obj[:m, :2] - real.obj[:m, :2]).T),
-            "distance_gap_m": s.distance_m[:m] - real.distance_m[:m],
-        })
-    def gap(a, b):
-        return None if a is None or b is None else float(a - b)
-    return {
-        "per_run": rows,
-        "transport_time_s": {"recorded": real.transport_time_s,
-                             "sim": [s.transport_time_s for s in sims]},
-        "time_to_first_contact_s": {"recorded": real.first_contact_s,
-                                    "sim": [s.first_contact_s for s in sims]},
-        "transport_gap_s": [gap(s.transport_time_s, real.transport_time_s) for s in sims],
-        "first_contact_gap_s": [gap(s.first_contact_s, real.first_contact_s) for s in sims],
-        "mean_object_speed_mps": {"recorded": float(real.speed_mps.mean()),
-                                  "sim": [float(s.speed_mps.mean()) for s in sims]},
-    }

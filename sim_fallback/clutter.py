@@ -43,14 +43,6 @@ def _smooth_noise(rng, h, w, scale):
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
 
 
-def _paste(img, patch, x, y):
-    h, w = patch.shape[:2]
-    H, W = img.shape[:2]
-    x0, y0, x1, y1 = max(0, x), max(0, y), min(W, x + w), min(H, y + h)
-    if x1 > x0 and y1 > y0:
-        img[y0:y1, x0:x1] = patch[y0 - y:y1 - y, x0 - x:x1 - x]
-
-
 def _warp_paste(img, patch, rng, size_px):
     """Paste ``patch`` rotated and slightly perspective-warped, about ``size_px`` wide."""
     h, w = patch.shape[:2]

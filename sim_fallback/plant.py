@@ -346,11 +346,6 @@ class Plant:
     def object_speed(self) -> float:
         return float(abs(self.object_body.velocity))
 
-    def object_outline_world(self) -> np.ndarray:
-        from hil.model import transform
-        x, y, a = self.object_state()
-        return transform(self.obj.outline, x, y, a)
-
     def frame(self, names: list[str] | None = None) -> Frame:
         """The plant as a pose source: every robot and the object."""
         names = names or self._names

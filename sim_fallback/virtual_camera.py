@@ -248,15 +248,6 @@ class VirtualCamera:
                 out[bm.marker_id] = self._body_marker_corners(opose, bm.mount, bm.side_m, 1.0)
         return out
 
-    def marker_layout(self) -> dict:
-        """Plain description of the markers (for building a tracker registry)."""
-        return {
-            "robots": {n: {"id": i, "side_m": self.robot_marker_side_m,
-                           "mount": self.mount_of(n)} for n, i in self.robot_ids.items()},
-            "object": {"name": self.object_name,
-                       "markers": [(m.marker_id, m.mount, m.side_m) for m in self.object_markers]},
-            "fixed": list(self.corner_markers),
-        }
 
     # --------------------------------------------------------- geometry
     @staticmethod

@@ -180,16 +180,6 @@ def test_cross_origin_requests_cannot_drive_robots(client):
         assert ws.receive_json()["type"] == "hello"
 
 
-@pytest.mark.parametrize("origin,host,ok", [
-    (None, "127.0.0.1:8000", True), ("http://127.0.0.1:8000", "127.0.0.1:8000", True),
-    ("http://LOCALHOST:8000", "localhost:8000", True), ("http://127.0.0.1:8001", "127.0.0.1:8000", False),
-    ("null", "127.0.0.1:8000", False), ("file://", "127.0.0.1:8000", False),
-    ("http://127.0.0.1:8000", None, False), ("http://[::1", "127.0.0.1:8000", False)])
-def test_same_origin(origin, host, ok):
-    from hil.grf_server import same_origin
-    assert same_origin(origin, host) is ok
-
-
 def test_status_never_shows_a_final_state_without_its_summary(tmp_path, monkeypatch):
     """The trial's end (state + summary) lands between the status call's read
     of the row and its read of the live handle: the answer must be the old

@@ -16,7 +16,7 @@ def test_schemathesis_no_server_errors(tmp_path):
     exe = shutil.which("schemathesis") or shutil.which("st")
     if exe is None:
         pytest.skip("schemathesis CLI not installed")
-    with Server(tmp_path / "data", env={"HIL_TEST": "1"}) as srv:
+    with Server(tmp_path / "data") as srv:
         cmd = [exe, "run", f"{srv.url}/openapi.json", "--checks", "not_a_server_error",
                "--max-examples", "12", "--request-timeout", "10", "--seed", "1"]
         p = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=240)

@@ -35,7 +35,7 @@ def ws_handshake(port: int, host: str, origin: str | None = None, extra: dict | 
 def test_dns_rebinding_page_cannot_start_trials_replace_config_or_open_ws(tmp_path):
     """A page on rebind.attacker.example resolving to 127.0.0.1: Host and Origin
     match each other but name no host the server answers to."""
-    with Server(tmp_path / "data", env={"HIL_TEST": "1"}) as srv:
+    with Server(tmp_path / "data") as srv:
         evil = {"Host": f"{EVIL}:{srv.port}", "Origin": f"http://{EVIL}:{srv.port}"}
         c = srv.client()
         r = c.post("/trials", json={"mode": "fallback", "robots": 2, "start": True}, headers=evil)
@@ -105,7 +105,7 @@ def test_websocket_needs_the_token_when_required(tmp_path):
 
 def test_access_log_names_who_what_when_and_never_the_token(tmp_path):
     data = tmp_path / "data"
-    with Server(data, env={"HIL_TOKEN": TOKEN, "HIL_TEST": "1"}, extra=["--require-token"]) as srv:
+    with Server(data, env={"HIL_TOKEN": TOKEN}, extra=["--require-token"]) as srv:
         c = srv.client()
         auth = {"Authorization": f"Bearer {TOKEN}"}
         tid = c.post("/trials", json={"mode": "fallback", "robots": 2}, headers=auth).json()["id"]

@@ -43,7 +43,7 @@ def test_schemathesis_all_checks_find_nothing(tmp_path):
     exe = shutil.which("schemathesis") or shutil.which("st")
     if exe is None:
         pytest.skip("schemathesis CLI not installed (pip install -e '.[test]')")
-    with Server(tmp_path / "data", env={"HIL_TEST": "1", "HIL_TOKEN": TOKEN}, extra=["--require-token"]) as srv:
+    with Server(tmp_path / "data", env={"HIL_TOKEN": TOKEN}, extra=["--require-token"]) as srv:
         cmd = [exe, "--config-file", str(ROOT / "tests" / "schemathesis.toml"), "run", f"{srv.url}/openapi.json",
                "--checks", "all", "--max-examples", "5", "--seed", "1", "--generation-deterministic",
                "--request-timeout", "10",

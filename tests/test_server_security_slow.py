@@ -16,7 +16,7 @@ HEADER_TIMEOUT_S = 2.0
 
 
 def _server(tmp_path, nofile=1024) -> Server:
-    srv = Server(tmp_path / "data", env={"HIL_TEST": "1"})
+    srv = Server(tmp_path / "data")
     srv.cmd = serve_cmd(srv.port, srv.data, nofile, "--header-timeout", str(HEADER_TIMEOUT_S))
     return srv
 

@@ -362,10 +362,6 @@ class PoseTracker:
         tr = self._tracks.get(name)
         return tr.pose if tr else None
 
-    def last_valid_t(self, name: str) -> float | None:
-        tr = self._tracks.get(name)
-        return tr.t_valid if tr else None
-
     def velocity(self, name: str) -> BodyVelocity | None:
         """Smoothed velocity, or None while unknown (fewer than two valid samples close enough)."""
         tr = self._tracks.get(name)
