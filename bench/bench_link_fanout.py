@@ -35,7 +35,7 @@ import time
 
 from hil import epuck_codec as C
 from hil.epuck_link import LinkGroup, open_link
-from sim_fallback.radio import PROFILES, radio_for
+from sim_fallback.radio import RADIO_PROFILES, radio_for
 from sim_fallback.virtual_epuck import IdealWheels, ServerLoop, VirtualEpuck, serve_pty, serve_tcp
 
 FANOUT_P99_GOAL_MS = 5.0
@@ -176,7 +176,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="one 4 s run per radio")
     ap.add_argument("--protocol", default="mixed", choices=sorted(FIRMWARE) + ["mixed"],
                     help="mixed (default): robots cycle through the four protocols")
-    ap.add_argument("--radio", default="both", choices=PROFILES + ("both",),
+    ap.add_argument("--radio", default="both", choices=RADIO_PROFILES + ("both",),
                     help="the virtual robots' radio model (sim_fallback/radio.py); both: realistic and ideal")
     ap.add_argument("--goal-on", choices=("handed", "written"), default="handed",
                     help="which fan-out figure the 5 ms goal applies to (default: handed, the issue's)")

@@ -24,7 +24,7 @@ definition of the bytes (see ``/work/shared/reference/epuck_protocol.md``):
 
 All incremental decoders/parsers have ``feed(data: bytes) -> list`` and accept
 arbitrarily split or merged reads.  Noise is reported as :class:`Banner`,
-:class:`NotFound` and :class:`Stray` items so a caller can count it; use
+:class:`CommandNotFound` and :class:`Stray` items so a caller can count it; use
 :func:`is_noise` to filter.
 """
 from __future__ import annotations
@@ -272,7 +272,7 @@ class Version:           # v,...
 
 
 @dataclass(frozen=True)
-class NotFound:          # z,Command not found
+class CommandNotFound:          # z,Command not found
     pass
 
 
@@ -345,13 +345,13 @@ class Empty:             # WiFi tag 0x03
     pass
 
 
-Reply = Union[Ack, Speeds, Steps, Proximity, Ambient, Battery, Version, NotFound,
+Reply = Union[Ack, Speeds, Steps, Proximity, Ambient, Battery, Version, CommandNotFound,
               Banner, Stray, SensorPacket, Image, Empty]
 
 
 def is_noise(reply) -> bool:
     """True for items that answer no command: banner, stray data, ``z`` lines."""
-    return isinstance(reply, (Banner, Stray, NotFound))
+    return isinstance(reply, (Banner, Stray, CommandNotFound))
 
 
 # ================================================================ text mode
@@ -479,7 +479,7 @@ def encode_text_reply(reply: Reply) -> bytes:
         s = f"b,{reply.raw}" + ("" if reply.percent is None else f" ({reply.percent}%)")
     elif isinstance(reply, Version):
         s = "v," + reply.text
-    elif isinstance(reply, NotFound):
+    elif isinstance(reply, CommandNotFound):
         return NOT_FOUND_LINE
     elif isinstance(reply, Banner):
         return BANNER
@@ -531,14 +531,14 @@ def _parse_reply_line(line: bytes) -> Reply | None:
         except UnicodeDecodeError:
             return None
     if letter == "z" and body == b"Command not found":
-        return NotFound()
+        return CommandNotFound()
     return None
 
 
 class TextReplyDecoder:
     """PC side: decode SerCom text replies from an arbitrarily chunked stream.
 
-    Yields typed replies plus noise items (:class:`Banner`, :class:`NotFound`,
+    Yields typed replies plus noise items (:class:`Banner`, :class:`CommandNotFound`,
     :class:`Stray`).  A line is split at CR or LF; empty lines are skipped.  A
     line that does not parse is searched for its longest valid suffix
     starting at a reply letter, so garbage glued in front of a reply does not

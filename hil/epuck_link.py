@@ -113,7 +113,7 @@ from hil import epuck_codec as C
 from hil.link_dialects import (LINK_DEFAULTS, MAX_STEPS_PER_S, PROTOCOLS, EpuckProtocol,  # noqa: F401 (API)
                                check_protocol, dialect_for)
 from hil.link_exchange import RequestReply
-from hil.link_hub import CALL, IDLE, Hub, Task, deferred_wakes, run_here
+from hil.link_hub import CALL, IDLE, LinkHub, LinkTask, deferred_wakes, run_here
 from hil.link_state import (STATES, ConfirmMode, IoMode, JobKind, LinkOptions, LinkState,  # noqa: F401
                             LinkStatus, WakePipe, percentile_ms)
 from hil.link_transport import (LOOPBACK_URL, PYSERIAL_SCHEMES, LinkError, LinkTimeout,  # noqa: F401
@@ -176,7 +176,7 @@ class EpuckLink:
         # e-puck2 WiFi (threaded worker): the sensor stream is read continuously
         self.streaming = kind is EpuckProtocol.EPUCK2_WIFI and not self.inline
         self.conversation = WifiStream(self) if self.streaming else RequestReply(self)
-        self._task: Task | None = None
+        self._task: LinkTask | None = None
         self._thread = None
         self._done = threading.Event()
         self._inline_lock = threading.RLock()   # one exchange at a time (e-stop from another thread)
@@ -190,7 +190,7 @@ class EpuckLink:
             self._sync(self.conversation.connect())
         elif self.io is IoMode.HUB:
             # the conversation runs on the shared I/O thread (hil.link_hub)
-            self._task = Hub.start(Task(self._run_g(), self._current_transport, self._task_ended))
+            self._task = LinkHub.start(LinkTask(self._run_g(), self._current_transport, self._task_ended))
         else:
             self._thread = threading.Thread(target=self._run, name=f"epuck-link-{name}", daemon=True)
             self._thread.start()

@@ -44,7 +44,7 @@ class _Strict(BaseModel):
 
 
 COORD = 100.0          # |x|, |y| of any position in metres (an arena is at most 100 m wide)
-XY = tuple[Annotated[StrictFloat, Field(ge=-COORD, le=COORD)], Annotated[StrictFloat, Field(ge=-COORD, le=COORD)]]
+LabXY = tuple[Annotated[StrictFloat, Field(ge=-COORD, le=COORD)], Annotated[StrictFloat, Field(ge=-COORD, le=COORD)]]
 ANGLE = Annotated[StrictFloat, Field(ge=-100.0, le=100.0)]     # radians, any winding but bounded
 POSE = tuple[Annotated[StrictFloat, Field(ge=-COORD, le=COORD)], Annotated[StrictFloat, Field(ge=-COORD, le=COORD)], ANGLE]
 FILE_NAME = Field(None, min_length=1, max_length=512)
@@ -63,10 +63,10 @@ class FloorMarkerModel(_Strict):
 class ArenaModel(_Strict):
     width_m: StrictFloat = Field(2.0, gt=0, le=100)
     height_m: StrictFloat = Field(2.0, gt=0, le=100)
-    obstacles: list[Annotated[list[XY], Field(min_length=3, max_length=256)]] = Field(
+    obstacles: list[Annotated[list[LabXY], Field(min_length=3, max_length=256)]] = Field(
         default_factory=list, max_length=64)
-    goal: Optional[XY] = None
-    waypoints: Optional[list[XY]] = Field(None, min_length=1, max_length=64)
+    goal: Optional[LabXY] = None
+    waypoints: Optional[list[LabXY]] = Field(None, min_length=1, max_length=64)
     floor_markers: list[FloorMarkerModel] = Field(default_factory=list, max_length=64)
 
 
@@ -76,7 +76,7 @@ class ObjectModel(_Strict):
     marker_id: Optional[StrictInt] = Field(None, ge=0, le=100000)
     shape: Literal["rectangle", "octagon", "triangle", "polygon"] = "rectangle"
     size: Optional[list[StrictFloat]] = Field(default_factory=lambda: [0.14, 0.48], min_length=1, max_length=2)
-    vertices: Optional[list[XY]] = Field(None, min_length=3, max_length=256)
+    vertices: Optional[list[LabXY]] = Field(None, min_length=3, max_length=256)
     mass_kg: StrictFloat = Field(0.55, gt=0, le=1000)
     friction: StrictFloat = Field(0.5, ge=0, le=5)
     pose: POSE = (0.0, 0.0, 0.0)

@@ -113,7 +113,7 @@ class TextDialect:
         def accept(rep):
             if isinstance(rep, C.Ack) and rep.letter == letter:
                 return Verdict.ACK
-            return Verdict.RETRY if isinstance(rep, C.NotFound) else None
+            return Verdict.RETRY if isinstance(rep, C.CommandNotFound) else None
         return accept
 
     def drive(self, left: int, right: int) -> Exchange:
@@ -125,7 +125,7 @@ class TextDialect:
     def poll(self, speeds) -> Exchange:
         return Exchange(C.encode_text_command(C.GetBattery()), None,
                         lambda rep: Verdict.ACK if isinstance(rep, C.Battery) else
-                        (Verdict.RETRY if isinstance(rep, C.NotFound) else None))
+                        (Verdict.RETRY if isinstance(rep, C.CommandNotFound) else None))
 
 
 _GET_SPEED = C.GetSpeed()                   # immutable: one instance serves every chain

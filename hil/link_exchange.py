@@ -117,7 +117,7 @@ class RequestReply:
             st.battery_raw, st.battery_t = rep.battery_raw, time.monotonic()
         elif isinstance(rep, C.Banner):
             st.count["banners"] += 1
-        elif isinstance(rep, C.NotFound):
+        elif isinstance(rep, C.CommandNotFound):
             st.count["not_found"] += 1
         elif isinstance(rep, C.Stray):
             st.count["stray"] += 1

@@ -91,7 +91,7 @@ class deferred_wakes:
                 hub._signal()
 
 
-class Task:
+class LinkTask:
     """One conversation on the hub.  ``transport()`` returns the port the
     conversation currently owns (or None); it needs ``fileno()`` (int or None),
     ``read(0.0)`` and, for buffered writes, ``out_deadline()`` / ``flush()``."""
@@ -100,7 +100,7 @@ class Task:
 
     def __init__(self, gen, transport: Callable[[], object], on_exit: Callable[[BaseException | None], None]):
         self.gen, self.transport, self.on_exit = gen, transport, on_exit
-        self.hub: Hub | None = None
+        self.hub: LinkHub | None = None
         self.kind = None
         self.deadline = math.inf
         self.reg = None                 # (transport, fd) registered with the selector
@@ -123,12 +123,12 @@ class Task:
                 hub._signal()
 
 
-class Hub:
+class LinkHub:
     _lock = threading.Lock()            # guards _current and every hub's task count
-    _current: Hub | None = None
+    _current: LinkHub | None = None
 
     @classmethod
-    def start(cls, task: Task) -> Task:
+    def start(cls, task: LinkTask) -> LinkTask:
         """Run ``task`` on the shared hub (started if there is none)."""
         with cls._lock:
             hub = cls._current
@@ -150,7 +150,7 @@ class Hub:
         self._closed = False
         self._count = 0
         self.errors: collections.deque = collections.deque(maxlen=100)   # the latest, for diagnosis
-        self._tasks: list[Task] = []
+        self._tasks: list[LinkTask] = []
         self._new: collections.deque = collections.deque()
         self._woken: collections.deque = collections.deque()
         self._results: collections.deque = collections.deque()
@@ -160,7 +160,7 @@ class Hub:
     def _signal(self) -> None:
         if self._signalled:
             return
-        with Hub._lock:                   # never write to the pipe of a hub that ended
+        with LinkHub._lock:                   # never write to the pipe of a hub that ended
             if self._closed:
                 return
             self._signalled = True
@@ -195,7 +195,7 @@ class Hub:
     def _once(self) -> None:
         events = self._sel.select(self._timeout(time.monotonic()))
         self._signalled = False        # before taking the queues: a later wake signals again
-        ready: dict[Task, int] = {}
+        ready: dict[LinkTask, int] = {}
         for key, mask in events:
             if key.data is None:
                 try:
@@ -240,7 +240,7 @@ class Hub:
     def _want_write(tr) -> int:
         return selectors.EVENT_WRITE if _out_deadline(tr) is not None else 0
 
-    def _step(self, t: Task, advance) -> None:
+    def _step(self, t: LinkTask, advance) -> None:
         for _ in range(10):
             try:
                 req = advance()
@@ -257,7 +257,7 @@ class Hub:
                 advance = functools.partial(t.gen.throw, e)
         self._finish(t, RuntimeError("link task kept failing to wait"))
 
-    def _arm(self, t: Task, req) -> None:
+    def _arm(self, t: LinkTask, req) -> None:
         kind, arg = req
         now = time.monotonic()
         t.kind = kind
@@ -275,7 +275,7 @@ class Hub:
         if kind is READ and _fileno(tr) is None:
             t.deadline = min(t.deadline, now + POLL_S)   # no descriptor: poll
 
-    def _rearm(self, t: Task):
+    def _rearm(self, t: LinkTask):
         tr = t.transport()
         fd = _fileno(tr)
         mask = 0
@@ -284,7 +284,7 @@ class Hub:
         self._register(t, tr, fd, mask)
         return tr
 
-    def _register(self, t: Task, tr, fd, mask: int) -> None:
+    def _register(self, t: LinkTask, tr, fd, mask: int) -> None:
         sel = self._sel
         same = t.reg is not None and t.reg[0] is tr and t.reg[1] == fd
         if t.reg is not None and (not same or not mask):
@@ -302,7 +302,7 @@ class Hub:
             sel.modify(fd, mask, t)
         t.mask = mask
 
-    def _call(self, t: Task, fn) -> None:
+    def _call(self, t: LinkTask, fn) -> None:
         try:
             res = (t, True, fn())
         except BaseException as e:
@@ -310,7 +310,7 @@ class Hub:
         self._results.append(res)
         self._signal()
 
-    def _finish(self, t: Task, err: BaseException | None) -> None:
+    def _finish(self, t: LinkTask, err: BaseException | None) -> None:
         t.done = True
         try:
             self._register(t, None, None, 0)
@@ -321,15 +321,15 @@ class Hub:
                 t.on_exit(err)
             except Exception as e:
                 self.errors.append(e)
-            with Hub._lock:
+            with LinkHub._lock:
                 self._count -= 1
 
     def _exit_if_idle(self) -> bool:
-        with Hub._lock:
+        with LinkHub._lock:
             if self._count or self._new or self._results:
                 return False
-            if Hub._current is self:
-                Hub._current = None
+            if LinkHub._current is self:
+                LinkHub._current = None
             self._closed = True
         self._sel.close()
         os.close(self._wake_r)

@@ -67,7 +67,7 @@ def cmd_sim2real(args) -> int:
     from .sim2real import (Sim2RealError, closed_loop_runs, constants_of, fit_plant,
                            load_recording, recorded_run, scenario_for,
                            with_constants)
-    from .sim2real_report import write_report
+    from .sim2real_report import write_sim2real_report
     from .lab_config import LabConfigError
     from .sources.base import BodyMap, BodyMapError
 
@@ -152,7 +152,7 @@ def cmd_sim2real(args) -> int:
         refit = closed_loop_runs(rec, s2, st2, seeds, wheel_factors=wf)
     real = recorded_run(rec, scn)
     outline = transform(scn0.obj.outline, *rec.obj[0])
-    write_report(out, rec.path, real, sims, scn0.goals[-1], outline, constants_of(scn0, settings),
+    write_sim2real_report(out, rec.path, real, sims, scn0.goals[-1], outline, constants_of(scn0, settings),
                  fit, refit, wf)
     if args.config and fit is not None:
         from .lab_config import load_lab_config, save_lab_config, updated

@@ -103,7 +103,7 @@ def _table(real: SimRun, runs: Sequence[SimRun], label: str) -> list[str]:
     return out
 
 
-def write_report(out: Path, rec_path: Path, real: SimRun, sims: Sequence[SimRun], goal, outline_xy,
+def write_sim2real_report(out: Path, rec_path: Path, real: SimRun, sims: Sequence[SimRun], goal, outline_xy,
                  constants: dict, fit: FitResult | None = None, refit: Sequence[SimRun] = (),
                  wheel_factors=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)

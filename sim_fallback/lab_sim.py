@@ -100,7 +100,7 @@ from hil.sources.udp_json import read_pose_key, sign_pose_datagram
 from hil.model import EPUCK1, EPUCK2, Arena, BodyPose, ObjectSpec, as_outline
 from hil.limits import twin_robot_name, twin_tracking_name
 from sim_fallback.plant import LAB_CONSTANTS, Plant, PlantSettings, with_lab_constants
-from sim_fallback.radio import PROFILES, radio_for
+from sim_fallback.radio import RADIO_PROFILES, radio_for
 from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, run_as_hardware, serve_pty, serve_tcp
 
 FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2",
@@ -250,8 +250,8 @@ class LabSim:
         for r in self.robots_cfg:
             if r.get("protocol", "epuck1-binary") not in FIRMWARE:
                 raise ValueError(f"robot {r.get('name')!r}: protocol must be one of {sorted(FIRMWARE)}")
-            if str(r.get("radio", self.radio)) not in PROFILES:
-                raise ValueError(f"robot {r.get('name')!r}: radio must be one of {list(PROFILES)}")
+            if str(r.get("radio", self.radio)) not in RADIO_PROFILES:
+                raise ValueError(f"robot {r.get('name')!r}: radio must be one of {list(RADIO_PROFILES)}")
         self.hidden = hidden_miscalibration(self.robots_cfg, world.get("miscalibration"))
         wf = np.array([self.hidden[r["name"]]["wheel_factors"] for r in self.robots_cfg], float)
         self.start_poses = poses.copy()
@@ -636,7 +636,7 @@ def main(argv=None) -> int:
     p.add_argument("--operator-delay", type=float, default=None, metavar="S",
                    help="a scripted operator puts the object back at its start pose once the robots "
                         "have stood still for S s with it elsewhere (campaigns with reset by operator)")
-    p.add_argument("--radio", choices=PROFILES, help="every robot's radio (default: the world's, "
+    p.add_argument("--radio", choices=RADIO_PROFILES, help="every robot's radio (default: the world's, "
                                                       "else realistic)")
     p.add_argument("--realtime", action="store_true",
                    help="run as hardware does: every thread of the twin in the real-time round-robin "

@@ -6,7 +6,7 @@ directions.  Each endpoint draws from its own seeded generator
 (:meth:`RadioModel.channel`), so a run is reproducible from the seed (the
 wall clock still decides when the loop thread runs).
 
-Profiles (:data:`PROFILES`):
+Profiles (:data:`RADIO_PROFILES`):
 
 * ``ideal``: an instant wire -- no latency, no stalls, every write whole.
   The default for fallback trials.
@@ -153,7 +153,7 @@ REALISTIC_BT = RadioModel(name="realistic", latency_median_s=0.016, latency_sigm
 REALISTIC_WIFI = RadioModel(name="realistic", latency_median_s=0.003, latency_sigma=0.5,
                             stall_probability=1 / 500, stall_s=(0.05, 0.25), fragment_bytes=None,
                             wifi_period_s=0.02, wifi_period_jitter=0.3, wifi_tag_gap_s=0.001)
-PROFILES = ("ideal", "realistic")
+RADIO_PROFILES = ("ideal", "realistic")
 
 
 def radio_for(profile: str, protocol: str, seed: int = 0) -> RadioModel:
@@ -162,4 +162,4 @@ def radio_for(profile: str, protocol: str, seed: int = 0) -> RadioModel:
         return IDEAL.with_seed(seed)
     if profile == "realistic":
         return (REALISTIC_WIFI if protocol == "epuck2-wifi" else REALISTIC_BT).with_seed(seed)
-    raise ValueError(f"radio must be one of {PROFILES}, got {profile!r}")
+    raise ValueError(f"radio must be one of {RADIO_PROFILES}, got {profile!r}")

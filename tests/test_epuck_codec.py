@@ -162,7 +162,7 @@ def test_text_replies_with_noise_split_and_merged(items, cut):
 def test_text_banner_and_not_found_are_reported():
     d = C.TextReplyDecoder()
     out = d.feed(C.BANNER + C.NOT_FOUND_LINE + b"\x93\x17d\r\n")
-    assert out == [C.Banner(), C.NotFound(), C.Stray(b"\x93\x17"), C.Ack("d")]
+    assert out == [C.Banner(), C.CommandNotFound(), C.Stray(b"\x93\x17"), C.Ack("d")]
 
 
 def test_overlong_line_is_dropped_as_stray():

@@ -111,3 +111,25 @@ def test_no_private_name_is_imported_from_another_package():
                 if top in PACKAGES and top != mod.split(".")[0]:
                     found += [f"{mod}: {node.module}.{a.name}" for a in node.names if a.name.startswith("_")]
     assert found == []
+
+
+def _top_level_definitions(name: str) -> list[str]:
+    found = []
+    for mod in _modules():
+        path = ROOT / (mod.replace(".", "/") + ".py")
+        if not path.exists():
+            path = ROOT / mod.replace(".", "/") / "__init__.py"
+        for n in ast.parse(path.read_text()).body:
+            if isinstance(n, (ast.ClassDef, ast.FunctionDef)) and n.name == name:
+                found.append(mod)
+            elif isinstance(n, ast.Assign) and any(isinstance(t, ast.Name) and t.id == name for t in n.targets):
+                found.append(mod)
+    return found
+
+
+@pytest.mark.parametrize("name", ["Hub", "Task", "PROFILES", "NotFound", "XY", "write_report"])
+def test_each_name_means_one_thing(name):
+    # issue 22: each of these once meant two things (e.g. Hub: the live status
+    # fan-out and the link I/O thread, now LinkHub)
+    where = _top_level_definitions(name)
+    assert len(where) == 1, where
