@@ -370,7 +370,8 @@ class TrialManager:
                "started_at": rec["started_at"], "ended_at": rec["ended_at"], "ended_by": rec["ended_by"],
                "error": rec["error"], "request": rec["request"], "summary": rec["summary"],
                "ticks": self.store.tick_count(trial_id) if h is None else h.ticks,
-               "robot_names": h.robot_names if h else None, "live": None,
+               "robot_names": h.robot_names if h else (rec["summary"] or {}).get("robot_names"),
+               "live": None,
                "files": {k: (self.trial_dir(trial_id) / f).is_file()
                          for k, f in (("poses_csv", "poses.csv"), ("recording_rrd", "trial.rrd"))}}
         if h is not None:
@@ -405,6 +406,8 @@ class TrialManager:
         if summary is not None:
             summary = dict(summary)
             summary["ticks_recorded"] = h.ticks
+            if h.robot_names:
+                summary["robot_names"] = list(h.robot_names)   # the handle is released when the trial ends
             if h.clock is not None and hasattr(h.clock, "jitter_s"):
                 summary["tick_jitter"] = _percentiles_ms(list(h.clock.jitter_s))
             if "estop_wall" in h.extra:
