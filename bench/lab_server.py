@@ -60,8 +60,10 @@ def proc_cpu_s(pid: int, children: bool = False) -> float:
 class LabServer:
     """The lab twin and ``hil serve`` (its --config the twin's lab file) in a temp folder."""
 
-    def __init__(self, robots: int = 5, prefix: str = "bench-server-", pose_source: str = "udp-json"):
+    def __init__(self, robots: int = 5, prefix: str = "bench-server-", pose_source: str = "udp-json",
+                 serve_args: tuple = ()):
         self.robots = robots
+        self.serve_args = tuple(serve_args)       # more ``hil serve`` options
         self.pose_source = pose_source
         self.tmp = Path(tempfile.mkdtemp(prefix=prefix))
         self.procs: list[subprocess.Popen] = []
@@ -81,7 +83,7 @@ class LabServer:
             self.ports = json.loads(sim.stdout.readline())["ports"]
             self.procs.append(subprocess.Popen([sys.executable, "-m", "hil.cli", "serve", "--port",
                                                 str(self.http_port), "--data", str(self.tmp / "data"),
-                                                "--config", str(lab_yaml)], cwd=ROOT))
+                                                "--config", str(lab_yaml), *self.serve_args], cwd=ROOT))
             self.c = httpx.Client(base_url=self.url, timeout=10.0)
             for _ in range(300):
                 try:
