@@ -37,6 +37,7 @@ from .server_guard import is_stop_request
 
 FD_RESERVE = 128          # descriptors kept for SQLite, links, pose sockets, child pipes, logs
 RESERVE_CONNECTIONS = 16  # beyond the cap: stop / e-stop only
+HEAD_GRACE_S = 0.5        # a connection waiting for its head this long is evicted before body readers
 ACCEPT_BURST = 64         # sockets accepted per readiness event (asyncio takes `backlog` at once)
 LISTEN_BACKLOG = 4096     # the kernel's queue of connections waiting for accept (no descriptor yet)
 
@@ -109,34 +110,40 @@ class ConnectionGuard:
             proto.transport.close()
 
     def admit(self, proto: "GuardedH11") -> str:
-        """``ok``, ``reserve`` (stop / e-stop only) or ``refused``."""
+        """``ok``, ``reserve`` (stop / e-stop only) or ``refused``.  Evicted first:
+        connections waiting for a request head longer than ``HEAD_GRACE_S``
+        (half-open, idle kept-alive), then the oldest connections reading a body
+        (a body trickled just under the body timeout must not hold its place
+        forever), and only then younger waiting ones: a new e-stop whose head
+        is still on its way is not cut by the connections that came after it."""
         over = self.live(proto.connections) - self.max_connections
-        while over > 0 and self.waiting:
-            victim = next(iter(self.waiting))
-            self.waiting.pop(victim, None)
-            if victim is proto:
-                continue
-            if not _closing(victim):
-                self.close(victim)
-                self.evicted += 1
-                over -= 1
-        # then the oldest connections still reading a body: a body trickled
-        # just under the body timeout must not hold its place forever
-        while over > 0 and self.reading:
-            victim = next(iter(self.reading))
-            self.reading.pop(victim, None)
-            if victim is proto:
-                continue
-            if not _closing(victim):
-                self.close(victim)
-                self.evicted_bodies += 1
-                over -= 1
+        if over <= 0:
+            return "ok"
+        now = proto.loop.time()
+        over = self._evict(self.waiting, over, proto, lambda t: now - t >= HEAD_GRACE_S, "evicted")
+        over = self._evict(self.reading, over, proto, lambda t: True, "evicted_bodies")
+        over = self._evict(self.waiting, over, proto, lambda t: True, "evicted")
         if over <= 0:
             return "ok"
         if over <= RESERVE_CONNECTIONS:
             return "reserve"
         self.refused += 1
         return "refused"
+
+
+    def _evict(self, conns: dict, over: int, proto, old_enough, counter: str) -> int:
+        while over > 0 and conns:
+            victim, since = next(iter(conns.items()))
+            if victim is not proto and not old_enough(since):
+                break                              # the oldest is young: so are the rest
+            conns.pop(victim, None)
+            if victim is proto:
+                continue
+            if not _closing(victim):
+                self.close(victim)
+                setattr(self, counter, getattr(self, counter) + 1)
+                over -= 1
+        return over
 
 
 def _closing(c) -> bool:
@@ -182,7 +189,7 @@ class GuardedH11(H11Protocol):
             self.app = app
             self._arm(min(self.guard.header_timeout_s, 2.0))
             return
-        self.guard.waiting[self] = None
+        self.guard.waiting[self] = self.loop.time()
         self._arm(self.guard.header_timeout_s)
 
     def connection_lost(self, exc) -> None:
@@ -218,13 +225,13 @@ class GuardedH11(H11Protocol):
         idle = self.cycle is None or self.cycle.response_complete
         if st is h11.IDLE and idle:
             if self not in self.guard.waiting:
-                self.guard.waiting[self] = None
+                self.guard.waiting[self] = self.loop.time()
             if self._read_timer is None and self.timeout_keep_alive_task is None:
                 self._arm(self.guard.header_timeout_s)   # bytes of the next request head: a deadline
         elif st is h11.SEND_BODY:
             self.guard.waiting.pop(self, None)
             if self not in self.guard.reading:
-                self.guard.reading[self] = None            # evictable (oldest first) at the cap
+                self.guard.reading[self] = self.loop.time()   # evictable (oldest first) at the cap
             self._arm(self.guard.body_timeout_s)          # idle time between body reads
         else:
             self.guard.waiting.pop(self, None)
