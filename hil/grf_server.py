@@ -71,7 +71,16 @@ class ServerSettings:
             return save_lab_config(cfg, self.config_path)
         self.data_dir.mkdir(parents=True, exist_ok=True)
         p = self.data_dir / "lab_config.json"
-        p.write_text(cfg.model_dump_json(indent=2))
+        tmp = p.with_name(f".{p.name}.{os.getpid()}.part")     # atomic: a crash keeps the old copy whole
+        try:
+            with open(tmp, "w", encoding="utf-8") as f:
+                f.write(cfg.model_dump_json(indent=2))
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, p)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
         return p
 
 
@@ -151,6 +160,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
     from .routes import ROUTERS
     from .routes.context import ServerContext
     from .server_guard import AccessLog, GuardMiddleware, HostPolicy
+    from .server_docs import install_docs
     from .server_openapi import install_openapi
     from .store import Store
     from .live_hub import Hub
@@ -191,7 +201,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
             store.close()
             access_log.close()
 
-    app = FastAPI(title="GRF server", version="0.1.0", lifespan=lifespan,
+    app = FastAPI(title="GRF server", version="0.1.0", lifespan=lifespan, docs_url=None, redoc_url=None,
                   description="Run GRF cooperative-transport trials on e-pucks (hardware), "
                               "in the pymunk fallback, or as replays of recorded poses.")
     app.state.ctx = ctx
@@ -203,6 +213,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
                        max_body=MAX_BODY_BYTES, max_upload=MAX_UPLOAD_BYTES,
                        upload_paths=("/recordings", "/calibrations/images"))
     install_openapi(app, settings.require_token)
+    install_docs(app)                                  # /docs, /redoc: bundled scripts, no CDN
     app.mount("/static", StaticFiles(directory=str(STATIC)), name="static")
     for router in ROUTERS:
         app.include_router(router)
