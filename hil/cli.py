@@ -115,12 +115,22 @@ def cmd_replay(args) -> int:
     return 0
 
 
+def package_version() -> str:
+    """The installed distribution's version (package metadata)."""
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("grf-hil")
+    except PackageNotFoundError:
+        return "unknown (not installed)"
+
+
 def build_parser(only: str | None = None) -> Parser:
     """The ``hil`` parser; ``only="serve"``: the serve command alone (a server
     process imports no physics, no calibration and no experiment code)."""
     from .grf_server import add_serve_parser
     p = Parser(prog="hil", description="GRF cooperative transport: e-puck HIL stack and fallback")
-    sub = p.add_subparsers(dest="command", required=True)
+    p.add_argument("--version", action="version", version=f"hil (grf-hil) {package_version()}")
+    sub = p.add_subparsers(dest="command", required=True, title="commands", metavar="COMMAND")
     if only == "serve":
         add_serve_parser(sub)
         return p
@@ -193,6 +203,9 @@ def main(argv=None) -> int:
     """Run a command; a bad argument or input file is one line on stderr and
     exit status 2 (:func:`hil.cli_args.run_command`)."""
     words = sys.argv[1:] if argv is None else list(argv)
+    if not words:        # no command: the usage and the commands, exit 2 (argparse's usage-error status)
+        print(build_parser().format_help(), end="", file=sys.stderr)
+        return 2
     only = "serve" if words[:1] == ["serve"] else None
     return run_command(build_parser(only), argv, before_run=_install_signals)
 

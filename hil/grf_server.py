@@ -73,17 +73,57 @@ class ServerSettings:
         return p
 
 
-def ready_message(settings: ServerSettings) -> str:
-    """What ``hil serve`` prints once it is ready: URL, data folder, lab file, robots found."""
+def robot_missing(port: str, timeout_s: float = 0.5) -> str | None:
+    """Why the robot on ``port`` is not there (None: found): a device path must
+    be a serial (tty) device, a socket:// or rfc2217:// robot must accept a TCP
+    connection (closed at once, nothing sent); the loopback robot is always there."""
+    import socket
+    from .device_policy import LOOPBACK_PORT, PolicyError, check_port_at_open, _URL
+    if port == LOOPBACK_PORT:
+        return None
+    m = _URL.match(port) if "://" in port else None
+    if m is None:
+        try:
+            check_port_at_open(port)
+            return None
+        except PolicyError as e:
+            return str(e).replace(f"port {port!r}: ", "")
+    try:
+        with socket.create_connection((m["host"].strip("[]"), int(m["port"])), timeout=timeout_s):
+            return None
+    except OSError as e:
+        return f"no answer ({e.strerror or e})"
+
+
+def find_robots(cfg: LabConfig) -> list[tuple[str, str, str | None]]:
+    """(name, port, why missing or None) for every configured robot, probed in parallel."""
+    from concurrent.futures import ThreadPoolExecutor
+    if not cfg.robots:
+        return []
+    with ThreadPoolExecutor(max_workers=min(16, len(cfg.robots))) as ex:
+        why = list(ex.map(lambda r: robot_missing(r.port), cfg.robots))
+    return [(r.name, r.port, w) for r, w in zip(cfg.robots, why)]
+
+
+def ready_message(settings: ServerSettings, robots: list[tuple[str, str, str | None]] | None = None) -> str:
+    """What ``hil serve`` prints once it is ready: URL, data folder, lab file, the
+    robots found and those missing (``robots``: :func:`find_robots`'s answer)."""
     cfg = settings.config
-    robots = ", ".join(f"{r.name} ({r.port})" for r in cfg.robots) or "none configured"
+    robots = find_robots(cfg) if robots is None else robots
+    found = [f"{n} ({p})" for n, p, w in robots if w is None]
+    missing = [f"{n} ({p}: {w})" for n, p, w in robots if w is not None]
     where = str(settings.config_path) if settings.config_path else "none (PUT /config to set one)"
-    return (f"hil serve: ready at {settings.url or 'http://' + settings.host}\n"
-            f"  data folder: {settings.data_dir.resolve()}\n"
-            f"  lab configuration: {where}\n"
-            f"  robots found: {len(cfg.robots)}: {robots}\n"
-            f"  pose source: {cfg.pose_source.kind}"
-            + (f"; lab twin: {cfg.twin.reset_url}" if cfg.twin else ""))
+    lines = [f"hil serve: ready at {settings.url or 'http://' + settings.host}",
+             f"  data folder: {settings.data_dir.resolve()}",
+             f"  lab configuration: {where}"]
+    if not robots:
+        lines.append("  robots: none configured")
+    else:
+        lines.append(f"  robots found: {len(found)} of {len(robots)}" + (": " + ", ".join(found) if found else ""))
+        if missing:
+            lines.append(f"  robots missing: {len(missing)}: " + ", ".join(missing))
+    lines.append(f"  pose source: {cfg.pose_source.kind}" + (f"; lab twin: {cfg.twin.reset_url}" if cfg.twin else ""))
+    return "\n".join(lines)
 
 
 def same_origin(origin: str | None, host: str | None) -> bool:
@@ -172,7 +212,8 @@ def create_app(settings: ServerSettings) -> FastAPI:
         hub.loop = asyncio.get_running_loop()
         ctx.recovery = app.state.recovery = await asyncio.to_thread(manager.recover)
         if settings.url:
-            print(ready_message(settings), flush=True)
+            robots = await asyncio.to_thread(find_robots, settings.config)
+            print(ready_message(settings, robots), flush=True)
         try:
             yield
         finally:
