@@ -416,8 +416,8 @@ class TrialRunner:
         states = self._states(decision.sees_object, touching, inactive, lost)
         self.status = self._take_tick_events(
             {"t": t, "distance_to_goal_m": dist, "object": [ob.x, ob.y, ob.yaw],
-             "robots": pos.tolist(), "states": states, "goal": goal.tolist(),
-             "delivered": delivered,
+             "robots": pos.tolist(), "yaws": np.round(yaw, 4).tolist(), "states": states,
+             "goal": goal.tolist(), "delivered": delivered,
              "roles": self._roles(decision.pushing, decision.sees_object,
                                   self.task.dead, stale | ~seen, lost)})
         if self.on_tick:

@@ -30,7 +30,7 @@ const LEGEND = [
   { key: "arena", label: "arena walls", draw: (g, x, y, s) => { g.strokeStyle = "#999"; g.lineWidth = 2; g.strokeRect(x - s, y - s, 2 * s, 2 * s); } },
 ];
 
-function robotSymbol(g, x, y, r, role) {
+function robotSymbol(g, x, y, r, role, yaw) {
   const st = ROLES[role] || ROLES.searching;
   g.beginPath(); g.arc(x, y, r, 0, 2 * Math.PI);
   if (st.hollow) { g.fillStyle = "#fff"; g.fill(); g.lineWidth = Math.max(2, r / 3); g.strokeStyle = st.hollow; g.stroke(); }
@@ -40,6 +40,37 @@ function robotSymbol(g, x, y, r, role) {
     const d = r * 0.6; g.strokeStyle = st.cross; g.lineWidth = 2; g.beginPath();
     g.moveTo(x - d, y - d); g.lineTo(x + d, y + d); g.moveTo(x + d, y - d); g.lineTo(x - d, y + d); g.stroke();
   }
+  if (Number.isFinite(yaw)) headingMark(g, x, y, r, yaw);
+}
+// The robot's heading: a dark line from the centre past the rim (canvas y points down).
+function headingMark(g, x, y, r, yaw) {
+  const c = Math.cos(yaw), s = -Math.sin(yaw);
+  g.strokeStyle = "#111"; g.lineWidth = Math.max(1.5, r / 4); g.beginPath();
+  g.moveTo(x, y); g.lineTo(x + c * r * 1.6, y + s * r * 1.6); g.stroke();
+}
+// Name labels placed clear of each other: each tries 8 spots around its robot
+// and takes the first that overlaps no label placed before it.
+function placeLabels(g, items, r) {
+  const boxes = [], out = [];
+  const spots = [[1, -1], [1, 1], [-1, -1], [-1, 1], [1, 0], [-1, 0], [0, -1.6], [0, 1.6]];
+  g.font = "10px sans-serif";
+  for (const it of items) {
+    const w = g.measureText(it.text).width, h = 10;
+    let best = null;
+    for (let ring = 1; ring <= 3 && !best; ring++) {
+      for (const [dx, dy] of spots) {
+        const bx = it.x + dx * (r + 3) * ring - (dx < 0 ? w : dx === 0 ? w / 2 : 0);
+        const by = it.y + dy * (r + 3) * ring - (dy < 0 ? 0 : -h) - (dy === 0 ? -h / 2 : 0);
+        const box = [bx, by - h, bx + w, by];
+        if (!boxes.some((b) => box[0] < b[2] && b[0] < box[2] && box[1] < b[3] && b[1] < box[3])) { best = box; break; }
+      }
+    }
+    if (!best) best = [it.x + r + 3, it.y - r - 3 - h, it.x + r + 3 + w, it.y - r - 3];
+    boxes.push(best); out.push({ text: it.text, box: best });
+    g.fillStyle = "rgba(255,255,255,0.75)"; g.fillRect(best[0] - 1, best[1] - 1, w + 2, h + 3);
+    g.fillStyle = "#222"; g.fillText(it.text, best[0], best[3]);
+  }
+  return out;
 }
 function goalSymbol(g, x, y, r) {
   g.fillStyle = "rgba(255,60,60,0.30)"; g.beginPath(); g.arc(x, y, r, 0, 2 * Math.PI); g.fill();
@@ -100,31 +131,64 @@ function draw() {
   for (const o of scene.obstacles || []) { poly(o); g.fill(); }
   const wps = scene.waypoints || [];
   if (wps.length > 1) wps.forEach(([x, y], i) => waypointSymbol(g, X(x), Y(y), 6, i + 1));
-  const goal = (m && m.goal) || (wps.length ? wps[0] : null);
+  const goal = (m && m.goal) || formGoal() || (wps.length ? wps[0] : null) || (view.ended && view.ended.goal);
+  view.drawnGoal = goal || null;
   if (goal) goalSymbol(g, X(goal[0]), Y(goal[1]), 0.1 * s);
   // no trial: where the pose source sees the robots and the object (standby health)
-  const hs = !m && view.health && view.health.source === "standby" ? view.health : null;
-  let outline = m ? m.outline : idle && idle.outline;
+  const hs = !m && view.health && view.health.source === "standby"
+    && (view.health.robots || []).some((r) => r.pose) ? view.health : null;
+  let outline = m ? m.outline : (view.ended && view.ended.outline) || (idle && idle.outline);
   if (hs && hs.object_pose && view.idleBase) outline = transform(view.idleBase, hs.object_pose);
   if (outline) {
     g.fillStyle = "rgba(255,120,0,0.6)"; g.strokeStyle = "#c85a00"; g.lineWidth = 1.5;
     poly(outline); g.fill(); g.stroke();
   }
+  const rr = Math.max(4, 0.035 * s), labels = [];
+  view.drawnRoles = [];
   if (hs) {
     for (const r of hs.robots || []) {
       if (!r.pose) continue;
-      robotSymbol(g, X(r.pose[0]), Y(r.pose[1]), Math.max(4, 0.035 * s), r.link === "ok" ? "idle" : "lost");
-      g.fillStyle = "#222"; g.font = "10px sans-serif"; g.fillText(r.name, X(r.pose[0]) + 8, Y(r.pose[1]) - 8);
+      const role = r.link === "ok" || r.link === "none" ? "idle" : "lost";
+      robotSymbol(g, X(r.pose[0]), Y(r.pose[1]), rr, role, r.pose[2]);
+      view.drawnRoles.push(role);
+      labels.push({ text: r.name, x: X(r.pose[0]), y: Y(r.pose[1]) });
     }
+  } else if (!m && view.ended) {
+    // the trial is over: its robots where it left them, no longer searching or pushing
+    const e = view.ended, names = (e.scene && e.scene.robot_names) || [];
+    (e.robots || []).forEach(([x, y], i) => {
+      robotSymbol(g, X(x), Y(y), rr, "idle", (e.yaws || [])[i]);
+      view.drawnRoles.push("idle");
+      labels.push({ text: names[i] || `r${i}`, x: X(x), y: Y(y) });
+    });
   }
-  if (!m) return;
-  const roles = m.roles || (m.states || []).map((st) => FROM_STATE[st] || "searching");
-  const names = (m.scene && m.scene.robot_names) || [];
-  (m.robots || []).forEach(([x, y], i) => {
-    robotSymbol(g, X(x), Y(y), Math.max(4, 0.035 * s), roles[i]);
-    if (names[i]) { g.fillStyle = "#222"; g.font = "10px sans-serif"; g.fillText(names[i], X(x) + 8, Y(y) - 8); }
-  });
+  if (m) {
+    const roles = m.roles || (m.states || []).map((st) => FROM_STATE[st] || "searching");
+    const names = (m.scene && m.scene.robot_names) || [];
+    (m.robots || []).forEach(([x, y], i) => {
+      robotSymbol(g, X(x), Y(y), rr, roles[i], (m.yaws || [])[i]);
+      view.drawnRoles.push(roles[i]);
+      labels.push({ text: names[i] || `r${i}`, x: X(x), y: Y(y) });
+    });
+  }
+  view.labels = placeLabels(g, labels, rr);
 }
+function formGoal() {
+  const gx = $("goal-x"), gy = $("goal-y");
+  return gx && gy && gx.value !== "" && gy.value !== "" ? [+gx.value, +gy.value] : null;
+}
+const FINAL = ["finished", "stopped", "estopped", "failed", "aborted"];
+// The trial on the page has ended: its robots are drawn idle where it left
+// them, the status says how it ended, and "Stop trial" goes away.
+function trialEnded(id, state) {
+  if (id !== view.trial) return;
+  if (view.last && view.last.trial === id) { view.ended = Object.assign({}, view.last, { state }); view.last = null; }
+  else if (!view.ended || view.ended.trial !== id) view.ended = { trial: id, state };
+  else view.ended.state = state;
+  view.running = false;
+  showStatus(); showStop(); draw();
+}
+function showStop() { $("stop").hidden = !(view.running && view.trial != null); }
 
 // ------------------------------------------------------------------ plots
 function plot(canvasId, ts, ys, colour, unit) {
@@ -216,8 +280,10 @@ function showLiveRerun() {
 // ----------------------------------------------------------------- status
 function showStatus() {
   const m = view.last;
+  const e = view.ended;
   $("status").textContent = m
     ? `trial ${m.trial} (${m.mode}) t=${m.t.toFixed(1)} s, ${m.distance_to_goal_m == null ? "?" : m.distance_to_goal_m.toFixed(2)} m to goal${m.delivered ? ", delivered" : ""}`
+    : e && e.state ? `no trial running (trial ${e.trial} ${e.state}${e.t != null ? ` at t=${e.t.toFixed(1)} s` : ""})`
     : "no trial running";
 }
 
@@ -248,10 +314,11 @@ function connect() {
     const m = JSON.parse(ev.data);
     if (m.type === "hello") {
       if (m.arena) view.arena = [m.arena.width_m, m.arena.height_m];
-      if (m.active.length) view.trial = m.active[m.active.length - 1].id;
+      if (m.active.length) { view.trial = m.active[m.active.length - 1].id; view.running = true; showStop(); }
     } else if (m.type === "tick") {
       if (m.arena) view.arena = m.arena;
-      view.last = m; view.trial = m.trial; view.ticks += 1;
+      if (view.ended && view.ended.trial === m.trial) return;   // a late tick of an ended trial
+      view.last = m; view.trial = m.trial; view.ticks += 1; view.running = true; view.ended = null; showStop();
       addToSeries(m); showStatus(); draw(); drawPlots(); showLiveRerun();
     } else if (m.type === "health") {
       showHealth(m);
@@ -260,8 +327,9 @@ function connect() {
     } else if (m.type === "state") {
       refreshTrials();
       if (m.trial === view.trial) $("status").dataset.state = m.state;
-      if (["finished", "stopped", "estopped", "failed", "aborted"].includes(m.state)) {
-        delete view.liveRerun[m.trial]; showLiveRerun();
+      if (["starting", "running"].includes(m.state) && m.trial === view.trial) { view.running = true; showStop(); }
+      if (FINAL.includes(m.state)) {
+        delete view.liveRerun[m.trial]; showLiveRerun(); trialEnded(m.trial, m.state);
       }
     }
   };
@@ -295,7 +363,10 @@ async function refreshTrials() {
       const li = document.createElement("li");
       li.textContent = `#${t.id} ${t.mode} ${t.state}${t.ended_by ? " (" + t.ended_by + ")" : ""}`;
       li.dataset.state = t.state; li.dataset.id = t.id;
-      const final = ["finished", "stopped", "estopped", "failed", "aborted"].includes(t.state);
+      const when = document.createElement("span"); when.className = "when";
+      when.textContent = trialTimes(t); li.appendChild(when);
+      const final = FINAL.includes(t.state);
+      if (final && t.id === view.trial && (view.running || view.last)) trialEnded(t.id, t.state);
       if (final) {
         const b = document.createElement("button"); b.textContent = "replay"; b.type = "button";
         b.onclick = () => chooseReplayOf(t.id);
@@ -313,6 +384,18 @@ async function refreshTrials() {
     }
     if (keep) sel.value = keep;
   } catch (e) { /* server restarting */ }
+}
+
+// "created 24 Dec 12:51:03, ended 12:51:40 (37 s)": local time, the date once
+function trialTimes(t) {
+  const d = (s) => (s == null ? null : new Date(s * 1000));
+  const c = d(t.created_at), e = d(t.ended_at);
+  if (!c) return "";
+  const day = (x) => x.toLocaleDateString(undefined, { day: "numeric", month: "short", year: "numeric" });
+  const time = (x) => x.toLocaleTimeString(undefined, { hour12: false });
+  let out = ` created ${day(c)} ${time(c)}`;
+  if (e) out += `, ended ${day(e) === day(c) ? "" : day(e) + " "}${time(e)} (${Math.round((t.ended_at - (t.started_at || t.created_at)))} s)`;
+  return out;
 }
 
 async function refreshRecordings(pick) {
@@ -457,6 +540,17 @@ function trialRequest() {
   return req;
 }
 
+// What the e-stop stopped, in words: "E-STOP sent: trial 3 e-stopped; calibration 2
+// cancelled; stop sent to the configured robots" (or that nothing was running).
+function estopText(r) {
+  const parts = [];
+  const list = (xs) => xs.map((x) => `#${x}`).join(", ");
+  if ((r.trials || []).length) parts.push(`${r.trials.length === 1 ? "trial" : "trials"} ${list(r.trials)} e-stopped`);
+  if ((r.calibrations || []).length) parts.push(`${r.calibrations.length === 1 ? "calibration" : "calibrations"} ${list(r.calibrations)} cancelled`);
+  if (r.configured_robots_stop_sent) parts.push("stop sent to the configured robots");
+  return parts.length ? `E-STOP sent: ${parts.join("; ")}` : "E-STOP sent: no trial or calibration was running and no robot is configured";
+}
+
 // ------------------------------------------------------------------ views
 function switchView(name) {
   view.mode = name;
@@ -495,13 +589,14 @@ async function init() {
     view.trial = r.id; refreshTrials(); switchView("live");
   };
   $("stop").onclick = () => view.trial && api("POST", `/trials/${view.trial}/stop`);
+  $("goal-x").oninput = $("goal-y").oninput = () => { if (!view.last) draw(); };
   $("copy-rerun").onclick = () => navigator.clipboard && navigator.clipboard.writeText($("live-rerun-cmd").textContent);
   $("estop").onclick = async () => {
     const r = await fetch("/estop", { method: "POST" }).then((r) => r.json());
-    $("message").textContent = `E-STOP sent (trials ${r.trials.join(", ") || "none"})`;
+    $("message").textContent = estopText(r);
     refreshTrials();
   };
-  showModeFields(); showReplayKind();
+  showModeFields(); showReplayKind(); showStop();
   draw(); drawPlots(); connect(); refreshTrials(); loadIdleScene(); loadRobots();
   try {
     const sc = await getJSON("/scenarios");
