@@ -47,7 +47,7 @@ SCRIPT = r"""
         if (a[0] < b[2] && b[0] < a[2] && a[1] < b[3] && b[1] < a[3]) n++;
       }
       return n;
-    });
+    }).catch((e) => String(e));
     // a trial from the form
     await page.click('.tab[data-view="new"]');
     await page.fill('#robots', '5');
@@ -60,9 +60,9 @@ SCRIPT = r"""
     out.roles_running = await page.evaluate(() => window.grfView.drawnRoles);
     await page.screenshot({ path: shots + '/status-during-trial.png' });
     await page.click('#estop');
-    await page.waitForFunction(() => /e-stopped/.test(document.getElementById('message').textContent), null, { timeout: 10000 });
+    await page.waitForFunction(() => /e-stopped/.test(document.getElementById('message').textContent), null, { timeout: 10000 }).catch(() => {});
     out.estop_running = await page.textContent('#message');
-    await page.waitForFunction(() => !window.grfView.last && window.grfView.ended, null, { timeout: 15000 });
+    await page.waitForFunction(() => !window.grfView.last && window.grfView.ended, null, { timeout: 15000 }).catch(() => {});
     await page.waitForTimeout(500);
     out.roles_after = await page.evaluate(() => window.grfView.drawnRoles);
     out.stop_visible_after = await page.isVisible('#stop');
@@ -70,7 +70,7 @@ SCRIPT = r"""
     out.goal_after = await page.evaluate(() => window.grfView.drawnGoal);
     await page.screenshot({ path: shots + '/status-after-trial.png' });
     await page.click('.tab[data-view="trials"]');
-    await page.waitForFunction(() => [...document.querySelectorAll('#trials li')].some((li) => li.dataset.state === 'estopped' && /ended/.test(li.textContent)), null, { timeout: 15000 });
+    await page.waitForFunction(() => [...document.querySelectorAll('#trials li')].some((li) => li.dataset.state === 'estopped' && /ended/.test(li.textContent)), null, { timeout: 15000 }).catch(() => {});
     out.listed = await page.textContent('#trials li');
   } finally {
     await browser.close();
@@ -104,3 +104,37 @@ def test_status_page_idle_running_and_after_a_trial(tmp_path):
     assert out["goal_after"] is not None, out
     assert "created" in out["listed"] and "ended" in out["listed"], out
     assert st["state"] == "estopped"
+
+
+IDLE_SCRIPT = r"""
+(async () => {
+  const [url, exe, profile] = process.argv.slice(2);
+  const browser = await launch(exe, profile);
+  const out = {};
+  try {
+    const page = await browser.newPage();
+    page.on('pageerror', (e) => { out.pageerror = String(e); });
+    await page.goto(url);
+    await page.waitForFunction(() => window.grfView.drawnGoal != null, null, { timeout: 15000 }).catch(() => {});
+    out.idle_goal = await page.evaluate(() => window.grfView.drawnGoal || null);
+    out.stop_visible_idle = await page.isVisible('#stop');
+  } finally {
+    await browser.close();
+  }
+  console.log(JSON.stringify(out));
+})().catch((e) => { console.error(e); process.exit(1); });
+"""
+
+
+def test_fresh_server_draws_the_scenario_goal_while_idle(tmp_path):
+    """No lab file, no trial yet: the goal a trial of the chosen scenario will push to."""
+    need_browser()
+    with Server(tmp_path / "data") as srv:
+        c = srv.client()
+        sc = c.get("/scenarios/real-robot").json()
+        assert c.get("/scenarios/no-such-scenario").status_code == 404
+        out = run_node(tmp_path, IDLE_SCRIPT, [srv.url + "/"])
+    print("browser:", out)
+    assert "pageerror" not in out, out
+    assert sc["goals"] and out["idle_goal"] == sc["goals"][0], (out, sc)
+    assert out["stop_visible_idle"] is False, out

@@ -19,6 +19,21 @@ async def scenarios():
     return list_scenarios()
 
 
+@router.get("/scenarios/{name}", summary="a named scenario's goal(s), robots and time limit "
+                                         "(what the status page draws before a trial)")
+async def scenario(name: str):
+    from ..scenarios import ScenarioError, get_scenario, list_scenarios
+    if name not in list_scenarios():
+        raise HTTPException(404, f"no scenario {name!r}")
+    try:
+        scn = get_scenario(name)
+    except ScenarioError as e:
+        raise HTTPException(404, str(e))
+    return {"name": scn.name, "description": scn.description, "goals": [list(g) for g in scn.goals],
+            "n_robots": scn.n_robots, "max_time_s": scn.max_time_s,
+            "arena": [scn.arena.width_m, scn.arena.height_m]}
+
+
 @router.post("/trials", response_model=Created, status_code=201, dependencies=[Depends(auth)],
              summary="create a trial (and start it with start: true)")
 async def create_trial(req: TrialRequest, ctx: ServerContext = Depends(context)):

@@ -131,7 +131,9 @@ function draw() {
   for (const o of scene.obstacles || []) { poly(o); g.fill(); }
   const wps = scene.waypoints || [];
   if (wps.length > 1) wps.forEach(([x, y], i) => waypointSymbol(g, X(x), Y(y), 6, i + 1));
-  const goal = (m && m.goal) || formGoal() || (wps.length ? wps[0] : null) || (view.ended && view.ended.goal);
+  // idle: the goal typed in the form, else the configured one, else the chosen scenario's
+  const sg = view.scenarioGoals && view.scenarioGoals[0];
+  const goal = (m && m.goal) || formGoal() || (wps.length ? wps[0] : null) || sg || (view.ended && view.ended.goal);
   view.drawnGoal = goal || null;
   if (goal) goalSymbol(g, X(goal[0]), Y(goal[1]), 0.1 * s);
   // no trial: where the pose source sees the robots and the object (standby health)
@@ -352,6 +354,14 @@ async function loadIdleScene() {
     };
     draw();
   } catch (e) { /* server restarting */ }
+}
+
+async function loadScenarioGoal() {
+  try {
+    const sc = await getJSON(`/scenarios/${encodeURIComponent($("scenario").value)}`);
+    view.scenarioGoals = sc.goals;
+  } catch (e) { view.scenarioGoals = null; }
+  if (!view.last) draw();
 }
 
 // ------------------------------------------------------------------ trials
@@ -602,6 +612,8 @@ async function init() {
     const sc = await getJSON("/scenarios");
     for (const n of sc) { const o = document.createElement("option"); o.textContent = n; $("scenario").appendChild(o); }
     $("scenario").value = "real-robot";
+    $("scenario").onchange = loadScenarioGoal;
+    await loadScenarioGoal();
   } catch (e) { /* server restarting */ }
   setInterval(refreshTrials, 3000);
 }
