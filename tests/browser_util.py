@@ -29,6 +29,14 @@ async function launch(exe, profile) {
 """
 
 
+def screenshot_dir(tmp_path: Path) -> Path:
+    """Where a browser test saves its screenshots: $HIL_SCREENSHOTS (e.g.
+    docs/screenshots, to refresh the committed ones), else the test's tmp folder."""
+    d = Path(os.environ.get("HIL_SCREENSHOTS") or tmp_path)
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
 def need_browser() -> None:
     if not Path(CHROMIUM).exists():
         pytest.skip("chromium is not installed (run .ci/install_browser.sh)")

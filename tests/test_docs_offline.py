@@ -3,8 +3,8 @@ on an isolated mocap network), and every field of the trial request is
 described in /openapi.json."""
 from __future__ import annotations
 
-from browser_util import need_browser, run_node
-from test_server_util import ROOT, Server
+from browser_util import need_browser, run_node, screenshot_dir
+from test_server_util import Server
 
 SCRIPT = r"""
 (async () => {
@@ -43,8 +43,7 @@ SCRIPT = r"""
 
 def test_docs_and_redoc_render_with_networking_off(tmp_path):
     need_browser()
-    shot = ROOT / "docs" / "screenshots" / "docs-offline.png"
-    shot.parent.mkdir(parents=True, exist_ok=True)
+    shot = screenshot_dir(tmp_path) / "docs-offline.png"
     with Server(tmp_path / "data") as srv:
         out = run_node(tmp_path, SCRIPT, [srv.url, str(shot)])
     print("browser:", {k: v for k, v in out.items() if k != "served"})

@@ -5,8 +5,8 @@ trial is over, heading marks, labels clear of each other when robots bunch,
 the trials list with dates.  Screenshots during and after the trial."""
 from __future__ import annotations
 
-from browser_util import need_browser, run_node
-from test_server_util import ROOT, Server, wait_ended
+from browser_util import need_browser, run_node, screenshot_dir
+from test_server_util import Server, wait_ended
 
 GOAL = [0.55, -0.35]
 
@@ -82,8 +82,7 @@ SCRIPT = r"""
 
 def test_status_page_idle_running_and_after_a_trial(tmp_path):
     need_browser()
-    shots = ROOT / "docs" / "screenshots"
-    shots.mkdir(parents=True, exist_ok=True)
+    shots = screenshot_dir(tmp_path)
     cfg = {"arena": {"width_m": 2.0, "height_m": 2.0, "goal": GOAL}}
     with Server(tmp_path / "data", config=cfg) as srv:
         out = run_node(tmp_path, SCRIPT, [srv.url + "/", str(shots)])
