@@ -21,6 +21,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from hil.limits import MARKER_DICTIONARY
 from hil.sources.aruco_tracker import normalise_ids
 from hil.sources.camera_model import CameraIntrinsics, FloorHomography, FloorMarker
 
@@ -86,7 +87,7 @@ def _refine(gray, c, cells):
 
 
 def detect_floor_markers(images, markers: Sequence[FloorMarker], intrinsics: CameraIntrinsics | None,
-                         dictionary: str = "DICT_4X4_100") -> dict[int, np.ndarray]:
+                         dictionary: str = MARKER_DICTIONARY) -> dict[int, np.ndarray]:
     """Surveyed marker id -> its undistorted corners (4, 2), averaged over
     the images (arrays or file paths) in which it is seen exactly once."""
     if isinstance(images, np.ndarray):
@@ -165,7 +166,7 @@ def fit_floor(seen: dict[int, np.ndarray], markers: Sequence[FloorMarker], K=Non
 
 
 def calibrate_floor_images(images, markers: Sequence[FloorMarker], intrinsics: CameraIntrinsics | None,
-                           dictionary: str = "DICT_4X4_100", min_markers: int = 4,
+                           dictionary: str = MARKER_DICTIONARY, min_markers: int = 4,
                            threshold_mm: float = 5.0) -> FloorCalibration:
     seen = detect_floor_markers(images, markers, intrinsics, dictionary)
     return fit_floor(seen, markers, None if intrinsics is None else intrinsics.K,

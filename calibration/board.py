@@ -15,6 +15,8 @@ from dataclasses import dataclass, asdict
 import cv2
 import numpy as np
 
+from hil.limits import BOARD_DICTIONARY
+
 __all__ = ["BoardSpec", "BoardView", "detect_board", "DICTIONARIES"]
 
 DICTIONARIES = {name: getattr(cv2.aruco, name) for name in dir(cv2.aruco)
@@ -24,15 +26,15 @@ DICTIONARIES = {name: getattr(cv2.aruco, name) for name in dir(cv2.aruco)
 @dataclass(frozen=True)
 class BoardSpec:
     """A ChArUco board.  Default: 9 x 6 squares of 30 mm with 22 mm
-    DICT_5X5_100 markers (270 x 180 mm, fits an A4 sheet); a dictionary
-    different from the arena's DICT_4X4_100 so board and arena markers never
-    get confused."""
+    :data:`hil.limits.BOARD_DICTIONARY` markers (270 x 180 mm, fits an A4 sheet);
+    another family than the arena's (:data:`hil.limits.MARKER_DICTIONARY`) so
+    board and arena markers never get confused."""
 
     squares_x: int = 9
     squares_y: int = 6
     square_m: float = 0.030
     marker_m: float = 0.022
-    dictionary: str = "DICT_5X5_100"
+    dictionary: str = BOARD_DICTIONARY
     legacy_pattern: bool = False   # boards printed with OpenCV < 4.6
 
     def __post_init__(self):

@@ -9,6 +9,7 @@ import glob
 import math
 from pathlib import Path
 
+from hil.limits import BOARD_DICTIONARY
 from hil.cli_args import MAX_ROBOTS, MAX_SEED, id_list, number
 
 from .errors import CalibrationError
@@ -28,7 +29,7 @@ def _board(args):
         raise CalibrationError(f"--squares must look like 9x6, got {args.squares!r}") from None
     try:
         return BoardSpec(nx, ny, args.square_mm / 1000, args.marker_mm / 1000,
-                         args.dictionary or "DICT_5X5_100", args.legacy)
+                         args.dictionary or BOARD_DICTIONARY, args.legacy)
     except ValueError as e:
         raise CalibrationError(str(e)) from None
 
@@ -162,7 +163,7 @@ def _live_frames(cfg, live: str, n: int, config_path) -> list:
 @_releasing_devices
 def cmd_arena(args) -> int:
     from .arena import calibrate_floor_images, save_floor
-    from .lab_config import check_arena, floor_markers, load_config, update_config
+    from .lab_config import check_arena, load_config, update_config
     cfg = load_config(args.config, missing_ok=True)
     if args.init:
         if cfg is not None:
@@ -180,8 +181,8 @@ def cmd_arena(args) -> int:
     print(f"arena definition in {args.config}: consistent")
     if args.check_only:
         return 0
-    markers = floor_markers(cfg)
-    dictionary = cfg.markers.dictionary if cfg.markers else "DICT_4X4_100"
+    markers = cfg.floor_markers()
+    dictionary = cfg.marker_settings.dictionary
     a = {"width_m": cfg.arena.width_m, "height_m": cfg.arena.height_m}
     if args.virtual:
         cam = _virtual_camera((float(a["width_m"]), float(a["height_m"])), markers, args.seed)
@@ -298,21 +299,22 @@ def _cmd_robots(args) -> int:
 
 # ------------------------------------------------------------------ markers
 def cmd_markers(args) -> int:
-    from .lab_config import floor_markers, load_config
+    from hil.lab_config import MarkersModel
+    from .lab_config import load_config
     from .sheets import arena_marker_sheets, board_sheet, robot_marker_sheets
     cfg = load_config(args.config) if args.config else None
-    mk = cfg.markers if cfg is not None else None
-    dictionary = args.dictionary or (mk.dictionary if mk else "DICT_4X4_100")
+    mk = cfg.marker_settings if cfg is not None else MarkersModel()
+    dictionary = args.dictionary or mk.dictionary
     out = args.out or str(DEFAULT_DIR / f"{args.kind}_markers")
     if args.kind == "robot":
         from .lab_config import robot_marker_ids
         ids = args.ids or (sorted(robot_marker_ids(cfg).values()) if cfg else [])
         if not ids:
             raise CalibrationError("give --ids (e.g. 10-19) or a --config with robot marker ids")
-        side = args.side_mm or 1000 * (mk.robot_side_m if mk else 0.045)
+        side = args.side_mm or 1000 * mk.robot_side_m
         paths = robot_marker_sheets(ids, out, side, dictionary, page=args.page, dpi=args.dpi)
     elif args.kind == "arena":
-        fms = floor_markers(cfg)
+        fms = cfg.floor_markers() if cfg is not None else []
         if args.ids:
             from hil.sources.camera_model import FloorMarker
             fms = [FloorMarker(i, 0.0, 0.0, math.pi / 2, (args.side_mm or 80) / 1000) for i in args.ids]
@@ -331,7 +333,7 @@ def _board_args(p):
     g.add_argument("--squares", default="9x6", help="squares across x down (default 9x6)")
     g.add_argument("--square-mm", type=number(1, 1000, lo_open=False), default=30.0)
     g.add_argument("--marker-mm", type=number(1, 1000), default=22.0)
-    g.add_argument("--dictionary", default="DICT_5X5_100")
+    g.add_argument("--dictionary", default=BOARD_DICTIONARY)
     g.add_argument("--legacy", action="store_true", help="board printed with OpenCV < 4.6")
 
 

@@ -42,16 +42,17 @@ from typing import Mapping
 
 import numpy as np
 
+from hil.limits import MARKER_DICTIONARY
 from hil.lab_config import (LabConfig, LabConfigError, lab_config_dict, load_lab_config, parse_lab_config,
                             save_lab_config, updated, with_robot_results)
 from hil.model import ObjectSpec, transform
-from hil.sources.camera_model import FloorMarker, MarkerMount
+from hil.sources.camera_model import MarkerMount
 from hil.wheel_mapping import WheelCalibration
 
 from .errors import CalibrationError
 
-__all__ = ["example_config", "load_config", "write_config", "update_config", "floor_markers", "check_arena",
-           "robot_mounts", "wheel_calibrations", "robot_marker_ids", "mount_to_dict",
+__all__ = ["example_config", "load_config", "write_config", "update_config", "check_arena",
+           "robot_marker_ids", "mount_to_dict",
            "store_robot_results", "wheels_to_dict", "as_config", "read_camera_file"]
 
 
@@ -64,7 +65,7 @@ def example_config(width_m: float = 2.0, height_m: float = 2.0) -> dict:
     fm = [{"id": i, "x": x, "y": y, "yaw": round(math.pi / 2, 6), "side_m": 0.08}
           for i, (x, y) in enumerate([(-dx, -dy), (dx, -dy), (dx, dy), (-dx, dy)])]
     return {"name": "lab",
-            "markers": {"dictionary": "DICT_4X4_100", "robot_side_m": 0.045, "robot_height_m": 0.05,
+            "markers": {"dictionary": MARKER_DICTIONARY, "robot_side_m": 0.045, "robot_height_m": 0.05,
                         "robot_ids": "10-14"},
             "arena": {"width_m": width_m, "height_m": height_m, "obstacles": [], "goal": [0.65, 0.0],
                       "floor_markers": fm},
@@ -156,18 +157,6 @@ def read_camera_file(path, what: str, kind: str = "intrinsics"):
 
 
 # ------------------------------------------------------------------ arena
-def floor_markers(cfg) -> list[FloorMarker]:
-    out = []
-    for f in (_plain(cfg).get("arena") or {}).get("floor_markers") or []:
-        try:
-            out.append(FloorMarker(int(f["id"]), float(f["x"]), float(f["y"]),
-                                   float(f.get("yaw", math.pi / 2)), float(f.get("side_m", 0.08)),
-                                   float(f.get("height_m", 0.0))))
-        except KeyError as e:
-            raise CalibrationError(f"floor marker {f}: missing {e.args[0]!r}") from None
-    return out
-
-
 def _inside_poly(pt, poly) -> bool:
     x, y = pt
     inside = False
@@ -257,7 +246,7 @@ def check_arena(cfg: Mapping, min_floor_markers: int = 4) -> list[str]:
             if oname != "the object" and _inside_poly(g, poly):
                 problems.append(f"{name} {g} lies inside {oname}")
     try:
-        fms = floor_markers(cfg)
+        fms = as_config(cfg).floor_markers()
     except CalibrationError as e:
         problems.append(str(e))
         fms = []
@@ -289,21 +278,3 @@ def wheels_to_dict(w: WheelCalibration) -> dict:
 
 def robot_marker_ids(cfg) -> dict[str, int]:
     return {r.name: int(r.marker_id) for r in as_config(cfg).robots if r.marker_id is not None}
-
-
-def robot_mounts(cfg) -> dict[str, MarkerMount]:
-    """Robot name -> calibrated MarkerMount (for ``ArucoTracker(calibration=...)``)."""
-    return {r.name: MarkerMount(r.marker_mount.offset_x_m, r.marker_mount.offset_y_m,
-                                r.marker_mount.heading_offset_rad, r.marker_mount.height_m)
-            for r in as_config(cfg).robots if r.marker_mount is not None}
-
-
-def wheel_calibrations(cfg, names) -> list[WheelCalibration]:
-    """Per robot (in ``names`` order) the WheelCalibration for the
-    TrialRunner; uncalibrated robots (or names not configured) get the neutral one."""
-    by = {r.name: r for r in as_config(cfg).robots}
-    out = []
-    for n in names:
-        c = by[n].calibration if n in by else None
-        out.append(WheelCalibration(c.left_factor, c.right_factor, c.axle_m) if c else WheelCalibration())
-    return out

@@ -55,10 +55,10 @@ class SourceRig:
         self.dt_s = float(dt_s) if dt_s is not None else hardware_period_s(cfg)
         self.spec = ROBOT_SPECS[robots[0].spec]
         self.arena = Arena(cfg.arena.width_m, cfg.arena.height_m)
-        self.marker_height_m = cfg.markers.robot_height_m if cfg.markers else 0.05
+        self.marker_height_m = cfg.marker_settings.robot_height_m
         self.expected = {r.name: r.tracking_name() for r in robots}
         self.candidate_ids = sorted(self.expected.values())
-        obj = cfg.objects[0]
+        obj = cfg.object
         from hil.model import ObjectSpec
         size = obj.size if obj.shape == "rectangle" else (obj.size[0] if obj.size else None)
         self.object_outline = ObjectSpec.make(obj.shape, size, obj.mass_kg, obj.friction, obj.vertices).outline
@@ -159,7 +159,7 @@ def _camera_rig(cfg: LabConfig, names, marker_ids=None):
     from hil.links import open_robot_links
     from hil.scenarios import ROBOT_SPECS
     from hil.sources.aruco_tracker import ArucoTracker, VideoFrameSource
-    from .lab_config import floor_markers, read_camera_file
+    from .lab_config import read_camera_file
     from .rig import LiveRig
     if cfg.camera is None or not cfg.camera.intrinsics or not cfg.camera.floor:
         raise CalibrationError("camera.intrinsics / camera.floor: calibrate the camera and the arena first")
@@ -171,12 +171,12 @@ def _camera_rig(cfg: LabConfig, names, marker_ids=None):
         [r.marker_id for r in robots if r.marker_id is not None]
     if not cand:
         raise CalibrationError("markers.robot_ids: give the robot marker ids in use (e.g. 10-14)")
-    side, height = (mk.robot_side_m, mk.robot_height_m) if mk else (0.045, 0.05)
-    reg = LiveRig.candidate_registry(cand, floor_markers(cfg), side, height)
+    side, height = cfg.marker_settings.robot_side_m, cfg.marker_settings.robot_height_m
+    reg = LiveRig.candidate_registry(cand, cfg.floor_markers(), side, height)
     tracker = ArucoTracker(reg, read_camera_file(cfg.checked_file("camera.intrinsics"), "camera.intrinsics", "intrinsics"),
                            read_camera_file(cfg.checked_file("camera.floor"), "camera.floor", "floor"),
                            (cfg.arena.width_m, cfg.arena.height_m),
-                           dictionary=mk.dictionary if mk else "DICT_4X4_100")
+                           dictionary=cfg.marker_settings.dictionary)
     dev = cfg.pose_source.device
     source = VideoFrameSource(int(dev) if dev.isdigit() else dev, tracker).open()
     try:

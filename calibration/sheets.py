@@ -24,6 +24,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from hil.limits import MARKER_DICTIONARY
 from .board import DICTIONARIES, BoardSpec
 from .errors import CalibrationError
 
@@ -53,7 +54,7 @@ def _marker_bitmap(dictionary: str, marker_id: int) -> np.ndarray:
     return d.generateImageMarker(int(marker_id), cells * 10, borderBits=1)
 
 
-def marker_items(ids: Sequence[int], side_mm: float, dictionary: str = "DICT_4X4_100",
+def marker_items(ids: Sequence[int], side_mm: float, dictionary: str = MARKER_DICTIONARY,
                  kind: str = "robot", names: dict | None = None) -> list[SheetItem]:
     d = cv2.aruco.getPredefinedDictionary(DICTIONARIES[dictionary])
     cell_mm = side_mm / (d.markerSize + 2)
@@ -176,12 +177,12 @@ def _set_png_dpi(path: Path, dpi: int) -> None:
     path.write_bytes(data[:pos] + chunk + data[pos:])
 
 
-def robot_marker_sheets(ids, out_stem, side_mm=45.0, dictionary="DICT_4X4_100", names=None, **kw):
+def robot_marker_sheets(ids, out_stem, side_mm=45.0, dictionary=MARKER_DICTIONARY, names=None, **kw):
     return write_sheets(marker_items(ids, side_mm, dictionary, "robot", names), out_stem,
                         title="robot markers", **kw)
 
 
-def arena_marker_sheets(floor_markers, out_stem, dictionary="DICT_4X4_100", **kw):
+def arena_marker_sheets(floor_markers, out_stem, dictionary=MARKER_DICTIONARY, **kw):
     items = []
     for fm in floor_markers:
         it = marker_items([fm.marker_id], fm.side_m * 1000, dictionary, "arena")[0]

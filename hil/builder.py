@@ -258,7 +258,6 @@ def build_hardware(cfg, scn, names: list[str], options: TrialOptions, *,
     as soon as the links are open (an e-stop may latch on them from then on;
     it may raise to abandon the start); returns once the poses show the lab as
     reset.  On any error everything opened is closed."""
-    from .lab_config import wheel_calibrations
     from .link_io import LinkIO
     from .links import open_robot_links
     from .sources.factory import open_lab_frames
@@ -279,7 +278,7 @@ def build_hardware(cfg, scn, names: list[str], options: TrialOptions, *,
         opts = replace(options, stale_after_s=cfg.pose_source.stale_after_s)
         parts = TrialParts("hardware", scn, ServedFrames(latest), io,
                            clocks.WallClock(hardware_period_s(cfg)), opts, list(names),
-                           calibration=wheel_calibrations(cfg, names),   # None when no robot is calibrated
+                           calibration=cfg.wheel_calibrations(names),   # neutral for an uncalibrated robot
                            closers=closers, latest=latest)
         opened(parts)
         if not latest.wait_first(2.0):

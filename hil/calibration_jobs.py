@@ -40,6 +40,7 @@ from typing import Annotated
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, ValidationError
 
 from .lab_config import NAME_PATTERN, LabConfig, format_validation_error
+from .limits import BOARD_DICTIONARY
 from .store import Store
 
 IMAGE_NAME_PATTERN = r"^[A-Za-z0-9_-]{1,64}\.(png|jpg|jpeg|bmp|tif|tiff)$"
@@ -120,7 +121,7 @@ class BoardParams(_Params):
     squares: str = Field("9x6", pattern=r"^[1-9][0-9]?x[1-9][0-9]?$", description="squares across x down")
     square_mm: StrictFloat = Field(30.0, gt=1, le=500)
     marker_mm: StrictFloat = Field(22.0, gt=1, le=500)
-    dictionary: str = Field("DICT_5X5_100", pattern=r"^DICT_[A-Z0-9_]{1,26}$")
+    dictionary: str = Field(BOARD_DICTIONARY, pattern=r"^DICT_[A-Z0-9_]{1,26}$")
     legacy: StrictBool = Field(False, description="board printed with OpenCV < 4.6")
 
 
@@ -283,7 +284,7 @@ def _grab(device, n: int) -> list:
 
 def _arena(p: ArenaParams, ctx: JobContext) -> dict:
     from calibration.arena import calibrate_floor_images, save_floor
-    from calibration.lab_config import check_arena, floor_markers
+    from calibration.lab_config import check_arena
     from .sources.camera_model import CameraIntrinsics
     cfg = ctx.config()
     problems = check_arena(cfg)
@@ -294,8 +295,8 @@ def _arena(p: ArenaParams, ctx: JobContext) -> dict:
     intr = CameraIntrinsics.load(cfg.checked_file("camera.intrinsics"))
     ctx.progress(0.1, "reading the floor markers")
     images = _read_images(ctx, p.images) if p.images else _grab(_device(cfg), p.frames)
-    dictionary = cfg.markers.dictionary if cfg.markers else "DICT_4X4_100"
-    result = calibrate_floor_images(images, floor_markers(cfg), intr, dictionary, threshold_mm=p.threshold_mm)
+    dictionary = cfg.marker_settings.dictionary
+    result = calibrate_floor_images(images, cfg.floor_markers(), intr, dictionary, threshold_mm=p.threshold_mm)
     files = save_floor(result, ctx.out_dir / "floor.yaml", plot=False)
     path = str(files[0].resolve())
     ctx.update_config(lambda c: _with_camera(c, floor=path))

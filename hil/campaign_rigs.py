@@ -41,7 +41,6 @@ class LabRig:
     a hardware trial opens them; the lab twin's teleport reset is never used."""
 
     def __init__(self, cfg, names: list[str] | None = None, first_pose_timeout_s: float = 5.0):
-        from .lab_config import wheel_calibrations
         from .link_io import LinkIO
         from .links import open_robot_links
         from .sources.factory import open_lab_frames
@@ -60,7 +59,7 @@ class LabRig:
             self.close()
             raise RuntimeError(f"no poses from the {cfg.pose_source.kind} source in {first_pose_timeout_s:.0f} s")
         self.frames = self.latest
-        self.calibration = wheel_calibrations(cfg, self.names)
+        self.calibration = cfg.wheel_calibrations(self.names)
         self.stale_after_s = cfg.pose_source.stale_after_s
         self.period_s = 1.0 / cfg.tick_rate_hz
 

@@ -27,6 +27,8 @@ from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, StrictBool, Str
                       ValidationInfo, field_validator, model_validator)
 
 from . import device_policy
+from .atomic_file import write_text_atomic
+from .limits import MARKER_DICTIONARY
 
 PROTOCOLS = ("epuck1-text", "epuck1-binary", "epuck2", "epuck2-wifi")
 NAME_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,31}$"
@@ -58,6 +60,11 @@ class FloorMarkerModel(_Strict):
     yaw: StrictFloat = Field(1.5707963267948966, ge=-100, le=100)
     side_m: StrictFloat = Field(0.08, gt=0, le=1)
     height_m: StrictFloat = Field(0.0, ge=0, le=3)
+
+    def marker(self):
+        """This marker as the tracker's :class:`~hil.sources.camera_model.FloorMarker`."""
+        from .sources.camera_model import FloorMarker
+        return FloorMarker(self.id, self.x, self.y, self.yaw, self.side_m, self.height_m)
 
 
 class ArenaModel(_Strict):
@@ -113,6 +120,11 @@ class CalibrationModel(_Strict):
     fit_rms_position_mm: Optional[StrictFloat] = Field(None, ge=0, le=1000)
     fit_rms_heading_deg: Optional[StrictFloat] = Field(None, ge=0, le=360)
 
+    def wheels(self):
+        """These constants as the wheel mapping's :class:`~hil.wheel_mapping.WheelCalibration`."""
+        from .wheel_mapping import WheelCalibration
+        return WheelCalibration(self.left_factor, self.right_factor, self.axle_m)
+
 
 class CalibrationChecksModel(_Strict):
     """What a robot calibration result must meet to be written (``hil calibrate
@@ -131,6 +143,11 @@ class MarkerMountModel(_Strict):
     heading_offset_rad: StrictFloat = Field(0.0, ge=-3.2, le=3.2)
     height_m: StrictFloat = Field(0.05, ge=0, le=1)
 
+    def mount(self):
+        """This mount as the tracker's :class:`~hil.sources.camera_model.MarkerMount`."""
+        from .sources.camera_model import MarkerMount
+        return MarkerMount(self.offset_x_m, self.offset_y_m, self.heading_offset_rad, self.height_m)
+
 
 class CameraFilesModel(_Strict):
     """Files written by ``hil calibrate camera`` (intrinsics) and ``hil calibrate
@@ -146,7 +163,7 @@ ARUCO_DICTIONARIES = tuple(f"DICT_{g}_{n}" for g in ("4X4", "5X5", "6X6", "7X7")
 
 
 class MarkersModel(_Strict):
-    dictionary: str = Field("DICT_4X4_100", max_length=32,
+    dictionary: str = Field(MARKER_DICTIONARY, max_length=32,
                             description="a predefined OpenCV ArUco/AprilTag dictionary by name")
     robot_side_m: StrictFloat = Field(0.045, gt=0, le=0.5)
     robot_height_m: StrictFloat = Field(0.05, ge=0, le=1)
@@ -336,7 +353,8 @@ class AllowModel(_Strict):
 class LabConfig(_Strict):
     name: str = Field("lab", max_length=64)
     arena: ArenaModel = Field(default_factory=ArenaModel)
-    objects: list[ObjectModel] = Field(default_factory=lambda: [ObjectModel()], min_length=1, max_length=8)
+    # one object: every trial pushes one (a second entry would be ignored; refused instead)
+    objects: list[ObjectModel] = Field(default_factory=lambda: [ObjectModel()])
     robots: list[RobotModel] = Field(default_factory=list, max_length=64)
     pose_source: PoseSourceModel = Field(default_factory=PoseSourceModel)
     tick_rate_hz: StrictFloat = Field(10.0, ge=1, le=50)
@@ -350,6 +368,14 @@ class LabConfig(_Strict):
     calibration_checks: CalibrationChecksModel = Field(default_factory=CalibrationChecksModel)
     # the folders files named here must lie in (the lab file's, the data folder); None: not known
     _folders: Optional[tuple[Path, ...]] = PrivateAttr(None)
+
+    @field_validator("objects", mode="before")
+    @classmethod
+    def _one_object(cls, v):
+        if isinstance(v, (list, tuple)) and len(v) != 1:
+            raise ValueError(f"a lab has exactly one object (every trial pushes one); got {len(v)}: "
+                             "keep the one the trials push")
+        return v
 
     @model_validator(mode="after")
     def _devices_allowed(self, info: ValidationInfo):
@@ -409,7 +435,7 @@ class LabConfig(_Strict):
                     raise ValueError(f"{what}[{i}].name {r.name!r} is used twice")
                 seen.add(r.name)
         tracked: dict[str, str] = {}
-        for r in list(self.robots) + [self.objects[0]]:
+        for r in list(self.robots) + [self.object]:
             tn = r.tracking_name()
             if tn in tracked:
                 raise ValueError(f"tracking name {tn!r} is given to both {tracked[tn]!r} and {r.name!r}")
@@ -434,19 +460,45 @@ class LabConfig(_Strict):
     def body_map(self) -> dict[str, str]:
         """tracking name -> role (robot name, or ``object``)."""
         m = {r.tracking_name(): r.name for r in self.robots}
-        m[self.objects[0].tracking_name()] = "object"
+        m[self.object.tracking_name()] = "object"
         return m
 
+    # ---- the lab model's conversions: every consumer reads these, none re-derives them
+    @property
+    def object(self) -> ObjectModel:
+        """The lab's object (a lab has exactly one)."""
+        return self.objects[0]
 
-def wheel_calibrations(cfg: LabConfig, names):
-    """Per robot (in ``names`` order) its :class:`~hil.wheel_mapping.WheelCalibration`
-    for the trial runner; None when none of them is calibrated."""
-    from .wheel_mapping import WheelCalibration
-    robots = [cfg.robot(n) for n in names]
-    if not any(r.calibration for r in robots):
-        return None
-    return [WheelCalibration(r.calibration.left_factor, r.calibration.right_factor, r.calibration.axle_m)
-            if r.calibration else WheelCalibration() for r in robots]
+    @property
+    def marker_settings(self) -> MarkersModel:
+        """The ``markers`` section, its defaults when the file has none (dictionary
+        :data:`hil.limits.MARKER_DICTIONARY`, robot / object marker sizes)."""
+        return self.markers if self.markers is not None else MarkersModel()
+
+    def wheel_calibrations(self, names) -> list:
+        """Per robot, in ``names`` order, its :class:`~hil.wheel_mapping.WheelCalibration`
+        for the trial runner: the neutral one for a robot with no ``calibration``
+        (the same wheel speeds as no calibration at all).  A name the lab does not
+        have is a LabConfigError naming it (never silently uncalibrated)."""
+        from .wheel_mapping import WheelCalibration
+        out = []
+        for n in names:
+            try:
+                c = self.robot(n).calibration
+            except KeyError:
+                raise LabConfigError(f"robots: no robot {n!r} in the lab (configured: "
+                                     f"{', '.join(r.name for r in self.robots) or 'none'})") from None
+            out.append(c.wheels() if c is not None else WheelCalibration())
+        return out
+
+    def marker_mounts(self) -> dict:
+        """Robot name -> calibrated :class:`~hil.sources.camera_model.MarkerMount`
+        (robots with a ``marker_mount`` only)."""
+        return {r.name: r.marker_mount.mount() for r in self.robots if r.marker_mount is not None}
+
+    def floor_markers(self) -> list:
+        """The surveyed floor markers as :class:`~hil.sources.camera_model.FloorMarker`."""
+        return [fm.marker() for fm in self.arena.floor_markers]
 
 
 def format_validation_error(e: ValidationError, prefix: str = "") -> str:
@@ -532,54 +584,11 @@ def lab_config_dict(cfg: LabConfig) -> dict:
 
 
 def save_lab_config(cfg: LabConfig, path: str | Path) -> Path:
-    """Write ``cfg`` to ``path`` atomically: a temporary file in the same
-    folder, flushed and fsynced, renamed over the old file (a crash leaves the
-    old file or the new one, never half of one).  The old file is kept as
-    ``PATH.bak`` first (the file as it was before this write)."""
-    import os
-    import tempfile
-    p = Path(path)
-    LabConfig.model_validate(cfg.model_dump(), context={"folders": cfg._folders})   # never write what would not load
-    text = yaml.safe_dump(lab_config_dict(cfg), sort_keys=False)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        if p.exists():
-            os.chmod(tmp, p.stat().st_mode & 0o777)
-            _keep_backup(p)
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    try:
-        dfd = os.open(p.parent, os.O_RDONLY)
-        try:
-            os.fsync(dfd)
-        finally:
-            os.close(dfd)
-    except OSError:
-        pass
-    return p
-
-
-def _keep_backup(p: Path) -> None:
-    """``p`` copied to ``p.bak`` (atomically: a temporary copy renamed)."""
-    import os
-    import shutil
-    import tempfile
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".bak.tmp", dir=p.parent)
-    os.close(fd)
-    try:
-        shutil.copy2(p, tmp)
-        os.replace(tmp, p.with_name(p.name + ".bak"))
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    """Write ``cfg`` to ``path`` atomically (:func:`hil.atomic_file.write_text_atomic`:
+    a crash leaves the old file or the new one, never half of one), keeping the
+    old file as ``PATH.bak`` first; never writes what would not load."""
+    LabConfig.model_validate(cfg.model_dump(), context={"folders": cfg._folders})
+    return write_text_atomic(path, yaml.safe_dump(lab_config_dict(cfg), sort_keys=False))
 
 
 def updated(cfg: LabConfig, **sections) -> LabConfig:
@@ -615,65 +624,6 @@ def without_calibration(cfg: LabConfig) -> LabConfig:
                                 for r in cfg.robots])
 
 
-def convert_old_layout(data: dict) -> dict:
-    """An old calibration-layout dict (robots as a mapping, ``wheels`` /
-    ``mount``, the object under ``arena.object``) in this module's layout."""
-    data = dict(data)
-    arena = dict(data.get("arena") or {})
-    obj = arena.pop("object", None)
-    data["arena"] = arena
-    if obj and not data.get("objects"):
-        o = {k: v for k, v in dict(obj).items() if k in ObjectModel.model_fields}
-        data["objects"] = [{"name": "object", **o}]
-    robots = data.get("robots")
-    if isinstance(robots, dict):
-        out = []
-        for name, r in robots.items():
-            r = dict(r or {})
-            port = r.pop("port", None) or r.pop("link", None)
-            if not port:
-                raise LabConfigError(f"robots.{name}: no port (or link) to convert; add `port: /dev/...` "
-                                     "to that entry first")
-            e = {"name": str(name), "port": str(port)}
-            for k in ("marker_id", "rigid_body", "protocol", "spec"):
-                if r.get(k) is not None:
-                    e[k] = r[k]
-            wheels = dict(r.get("wheels") or r.get("calibration") or {})
-            for k in ("fit_rms_position_mm", "fit_rms_heading_deg"):
-                if k in r:
-                    wheels[k] = r[k]
-            if wheels:
-                e["calibration"] = {k: v for k, v in wheels.items() if v is not None}
-            mount = r.get("mount") or r.get("marker_mount")
-            if mount:
-                e["marker_mount"] = dict(mount)
-            out.append(e)
-        data["robots"] = out
-    if isinstance(data.get("camera"), dict):
-        data["camera"] = {k: v for k, v in data["camera"].items() if v is not None}
-    return data
-
-
-def convert_file(path: str | Path) -> Path:
-    """Convert an old-layout file in place; the original is kept as ``FILE.bak``."""
-    import shutil
-    p = Path(path)
-    data = _read_yaml(p)
-    if not isinstance(data, dict):
-        raise LabConfigError(f"{p}: lab configuration must be a mapping")
-    if old_layout_problem(data) is None:
-        cfg = parse_lab_config(data)
-    else:
-        try:
-            cfg = parse_lab_config(convert_old_layout(data))
-        except LabConfigError as e:
-            raise LabConfigError(f"{p}: after conversion: {e}") from None
-    bak = p.with_name(p.name + ".bak")
-    shutil.copy2(p, bak)
-    save_lab_config(cfg, p)
-    return bak
-
-
 def is_loopback(host: str) -> bool:
     if host in ("localhost", "ip6-localhost"):
         return True
@@ -696,6 +646,7 @@ def main(argv=None) -> int:
             cfg = load_lab_config(a.file)
             print(f"{a.file}: valid ({len(cfg.robots)} robots, pose source {cfg.pose_source.kind})")
         else:
+            from .lab_convert import convert_file
             bak = convert_file(a.file)
             print(f"converted {a.file} (the original is {bak})")
     except LabConfigError as e:

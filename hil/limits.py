@@ -52,3 +52,8 @@ def twin_tracking_name(i: int) -> str:
 UPLOAD_NAME_PATTERN = r"^[A-Za-z0-9_-]{1,64}\.csv$"      # an uploaded pose recording's name
 UPLOAD_NAME_RULE = "letters, digits, _ and - then .csv"
 MAX_UPLOAD_NAME = 68
+
+# ---------------------------------------------------------------- markers
+MARKER_DICTIONARY = "DICT_4X4_100"   # robots', object's and floor markers (a lab's markers.dictionary default)
+BOARD_DICTIONARY = "DICT_5X5_100"    # the ChArUco camera-calibration board's: another family than the
+                                     # arena's, so board and arena markers are never mistaken for each other

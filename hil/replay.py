@@ -213,7 +213,7 @@ def lab_scenario(scn: Scenario, cfg, robots: list[str]) -> Scenario:
     try:
         kw = lab_world(cfg, robots)
     except (ValueError, TypeError) as e:
-        raise ReplayError(f"objects[0]: {e}") from None
+        raise ReplayError(f"objects.0: {e}") from None
     scn = replace(scn, **kw)
     for g in scn.goals:
         if not scn.arena.contains(*g):

@@ -140,7 +140,7 @@ def lab_world(cfg, robots) -> dict:
     waypoints, else its goal, if it has any) and the robot spec of the first
     configured robot among ``robots``.  ValueError on an object that cannot be made."""
     a = cfg.arena
-    o = cfg.objects[0]
+    o = cfg.object
     size = o.size
     if o.shape != "rectangle" and size is not None:
         size = size[0]

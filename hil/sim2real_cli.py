@@ -40,7 +40,7 @@ def _latency(text: str) -> float | None:
 def _lab(path, scn):
     """The lab's scenario (arena, object, robots, mapping as a hardware trial builds it),
     its robots as r0.. in configuration order, and their wheel calibration."""
-    from .lab_config import load_lab_config, wheel_calibrations
+    from .lab_config import load_lab_config
     from .sim2real import Sim2RealError
     from .sources.base import BodyMap
     from .trial_manager import Invalid, TrialRequest, build_scenario
@@ -56,7 +56,7 @@ def _lab(path, scn):
     names = [r.name for r in cfg.robots]
     from .limits import robot_name
     body_map = BodyMap.from_dict({**{n: robot_name(i) for i, n in enumerate(names)}, "object": "object"})
-    return cfg, lab_scn, body_map, wheel_calibrations(cfg, names)
+    return cfg, lab_scn, body_map, cfg.wheel_calibrations(names)
 
 
 def cmd_sim2real(args) -> int:

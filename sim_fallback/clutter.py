@@ -14,6 +14,8 @@ import string
 import cv2
 import numpy as np
 
+from hil.limits import MARKER_DICTIONARY
+
 __all__ = ["clutter_image", "foreign_dictionaries"]
 
 _FAMILIES = ("DICT_4X4_1000", "DICT_5X5_1000", "DICT_6X6_1000", "DICT_7X7_1000",
@@ -132,7 +134,7 @@ def _foreign_marker(rng, names):
     return cv2.copyMakeBorder(img, 12, 12, 12, 12, cv2.BORDER_CONSTANT, value=255)
 
 
-def clutter_image(rng: np.random.Generator, size=(1920, 1080), configured: str = "DICT_4X4_100",
+def clutter_image(rng: np.random.Generator, size=(1920, 1080), configured: str = MARKER_DICTIONARY,
                   n_items: int = 40) -> np.ndarray:
     """A grey uint8 image (H, W) of clutter without any marker of ``configured``."""
     w, h = int(size[0]), int(size[1])

@@ -98,7 +98,7 @@ import numpy as np
 
 from hil.sources.udp_json import read_pose_key, sign_pose_datagram
 from hil.model import EPUCK1, EPUCK2, Arena, BodyPose, ObjectSpec, as_outline
-from hil.limits import twin_robot_name, twin_tracking_name
+from hil.limits import MARKER_DICTIONARY, twin_robot_name, twin_tracking_name
 from sim_fallback.plant import LAB_CONSTANTS, Plant, PlantSettings, with_lab_constants
 from sim_fallback.radio import PROFILES, radio_for
 from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, run_as_hardware, serve_pty, serve_tcp
@@ -350,7 +350,7 @@ class LabSim:
         c = dict(self.world.get("camera") or {})
         ids = self.camera_marker_ids()
         height = float(c.get("robot_height_m", 0.05))
-        self.camera_settings = {"dictionary": str(c.get("dictionary", "DICT_4X4_100")),
+        self.camera_settings = {"dictionary": str(c.get("dictionary", MARKER_DICTIONARY)),
                                 "robot_side_m": float(c.get("robot_side_m", 0.045)),
                                 "robot_height_m": height,
                                 "object_side_m": float(c.get("object_side_m", 0.05))}

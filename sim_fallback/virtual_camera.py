@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from hil.model import BodyPose, Frame
+from hil.limits import MARKER_DICTIONARY
 from hil.sources.camera_model import (UNDISTORT_CRITERIA, CameraIntrinsics,
                                       FloorHomography, FloorMarker, MarkerMount)
 
@@ -152,7 +153,7 @@ class VirtualCamera:
     def __init__(self, arena_size=(2.0, 2.0), image_size=(1920, 1080), K=None, dist=None,
                  hfov_deg: float = 70.0, height_m: float | None = None,
                  view_margin_m: float = 0.16, tilt_deg=(0.0, 0.0), roll_deg: float = 0.0,
-                 dictionary: int = cv2.aruco.DICT_4X4_100,
+                 dictionary: int = getattr(cv2.aruco, MARKER_DICTIONARY),
                  robot_ids: dict[str, int] | None = None,
                  robot_mounts: dict[str, MarkerMount] | None = None,
                  robot_marker_side_m: float = 0.045, robot_radius_m: float = 0.035,

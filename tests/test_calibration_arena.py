@@ -8,7 +8,7 @@ import pytest
 
 from calibration.arena import calibrate_floor_images, fit_floor, save_floor
 from calibration.errors import CalibrationError
-from calibration.lab_config import check_arena, example_config, floor_markers, load_config, write_config
+from calibration.lab_config import check_arena, example_config, load_config, write_config
 from hil.camera_tracking import CameraSettings
 from hil.sources.camera_model import FloorHomography, FloorMarker
 from sim_fallback.virtual_camera import ImageEffects, VirtualCamera, default_corner_markers
@@ -111,4 +111,4 @@ def test_cli_arena_check_and_calibrate(tmp_path, capsys):
     write_config(lab, cfg)
     assert main(["calibrate", "arena", "--config", str(lab), "--virtual", "--out", str(tmp_path / "f.yaml")]) == 0
     assert load_config(lab).camera.floor == str((tmp_path / "f.yaml").resolve())
-    assert len(floor_markers(load_config(lab))) == 4
+    assert len(load_config(lab).floor_markers()) == 4

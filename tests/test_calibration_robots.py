@@ -6,8 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from calibration.lab_config import (load_config, robot_marker_ids, robot_mounts, store_robot_results,
-                                    wheel_calibrations, write_config)
+from calibration.lab_config import load_config, robot_marker_ids, store_robot_results, write_config
 from calibration.rig import FallbackRig, HiddenMiscalibration
 from calibration.robots import calibrate_robots
 from calibration.trial_check import format_comparison, run_check_trial
@@ -72,7 +71,7 @@ def test_results_go_to_the_config_and_the_tracker_uses_them(tmp_path, calibrated
     store_robot_results(lab, res.config_section())
     cfg = load_config(lab)
     assert robot_marker_ids(cfg) == rig.hidden.marker_ids
-    wc = wheel_calibrations(cfg, rig.robot_names)
+    wc = cfg.wheel_calibrations(rig.robot_names)
     assert [w.left_factor for w in wc] == [res.by_name()[n].fit.wheels.left_factor for n in rig.robot_names]
     # the tracker with the calibrated mounts sees the wheel-axis poses; without, the marker's
     rig2 = FallbackRig(seed=SEED)
@@ -81,7 +80,7 @@ def test_results_go_to_the_config_and_the_tracker_uses_them(tmp_path, calibrated
         for nm, mid in robot_marker_ids(cfg).items():
             reg.add_robot(nm, mid, side_m=rig2.marker_side_m, height_m=rig2.marker_height_m)
         errs = {}
-        for label, cal in (("on", robot_mounts(cfg)), ("off", None)):
+        for label, cal in (("on", cfg.marker_mounts()), ("off", None)):
             tr = ArucoTracker(reg, intrinsics=rig2.camera.intrinsics, homography=rig2.tracker.homography,
                               arena=rig2.arena, calibration=cal)
             truth = rig2.plant.frame(rig2.robot_names)
@@ -141,8 +140,8 @@ def test_results_merge_into_the_configured_robots_in_place(tmp_path):
     assert cfg.robot("r1").protocol == "epuck2" and cfg.robot("r1").rigid_body == "epuck1"
     assert cfg.pose_source.port == 5006
     assert robot_marker_ids(cfg) == {"r0": 12}
-    assert robot_mounts(cfg)["r0"].heading_offset_rad == 0.1
-    assert wheel_calibrations(cfg, ["r1", "r0"])[1].left_factor == 0.95
+    assert cfg.marker_mounts()["r0"].heading_offset_rad == 0.1
+    assert cfg.wheel_calibrations(["r1", "r0"])[1].left_factor == 0.95
     before = lab.read_bytes()
     with pytest.raises(CalibrationError, match="no robot 'r7'"):
         store_robot_results(lab, {"r7": section["r1"]})

@@ -12,7 +12,7 @@ import pytest
 import yaml
 from fastapi.testclient import TestClient
 
-from hil.lab_config import (LabConfig, LabConfigError, convert_file, lab_config_dict, load_lab_config,
+from hil.lab_config import (LabConfig, LabConfigError, lab_config_dict, load_lab_config,
                             parse_lab_config, save_lab_config, with_robot_results, without_calibration)
 
 LAB = {"arena": {"width_m": 2.0, "height_m": 2.0},
@@ -163,14 +163,12 @@ def test_natnet_source_is_built_with_its_real_parameters(monkeypatch):
 
 
 def test_hardware_trial_reads_mounts_and_wheels_from_the_config():
-    from hil.lab_config import wheel_calibrations
     from hil.model import BodyPose, Frame
     from hil.sources.factory import lab_mounts
     cal = with_robot_results(parse_lab_config(LAB), {"e1": {
         "marker_mount": {"offset_x_m": 0.01, "offset_y_m": 0.0, "heading_offset_rad": 0.1},
         "calibration": {"left_factor": 0.9, "right_factor": 1.1, "axle_m": 0.05}}})
-    assert wheel_calibrations(parse_lab_config(LAB), ["e1", "e2"]) is None
-    w = wheel_calibrations(cal, ["e2", "e1"])
+    w = cal.wheel_calibrations(["e2", "e1"])
     assert (w[1].left_factor, w[1].axle_m, w[0].left_factor) == (0.9, 0.05, 1.0)
     from hil.sources.latest import MountCorrection
     c = MountCorrection(lab_mounts(cal))

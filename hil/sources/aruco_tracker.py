@@ -44,6 +44,7 @@ import cv2
 import numpy as np
 
 from hil.model import Arena, BodyPose, Frame
+from hil.limits import MARKER_DICTIONARY
 from hil.sources.aruco_rescue import (RescuePass, _has_cells_of_two_shades,  # noqa: F401
                                       fast_detector_parameters, normalise_ids,
                                       rescue_detector_parameters)
@@ -223,7 +224,7 @@ class ArucoTracker(RescuePass):
         calibration; overrides the registry's nominal offsets (the marker
         height stays the registry's unless the dict gives ``height_m``).
     dictionary : predefined ArUco dictionary: a name ("DICT_6X6_250"), an
-        OpenCV id, or a ``cv2.aruco.Dictionary`` (default DICT_4X4_100).
+        OpenCV id, or a ``cv2.aruco.Dictionary`` (default :data:`hil.limits.MARKER_DICTIONARY`).
     detector_params : ``cv2.aruco.DetectorParameters``; default
         :func:`fast_detector_parameters`.
     detect_scale : < 1 detects on a downscaled image and refines the corners
@@ -256,7 +257,7 @@ class ArucoTracker(RescuePass):
     def __init__(self, registry: MarkerRegistry, intrinsics: CameraIntrinsics | None = None,
                  homography: FloorHomography | None = None, arena=None,
                  calibration: Mapping[str, object] | None = None,
-                 dictionary: int = cv2.aruco.DICT_4X4_100, detector_params=None,
+                 dictionary: int = getattr(cv2.aruco, MARKER_DICTIONARY), detector_params=None,
                  refine_params=None, detect_scale: float = 1.0, arena_margin_m: float = 0.02,
                  roi="auto", rescue_rejected: bool = True, max_rescue: int = 40,
                  rescue_params=None, rescue_radius_m: float = 0.1, rescue_max_age_s: float = 1.0,
@@ -669,7 +670,7 @@ def tracker_from_lab_config(cfg, intrinsics: CameraIntrinsics | None = None,
     """The tracker a lab configuration (:class:`hil.lab_config.LabConfig`) describes.
 
     * dictionary: ``markers.dictionary`` (any predefined OpenCV dictionary by
-      name; default DICT_4X4_100);
+      name; default :data:`hil.limits.MARKER_DICTIONARY`);
     * marker sizes: ``markers.robot_side_m`` / ``robot_height_m`` for the
       robots, ``markers.object_side_m`` for the object's marker, each floor
       marker's ``side_m`` (``arena.floor_markers``);
@@ -679,11 +680,8 @@ def tracker_from_lab_config(cfg, intrinsics: CameraIntrinsics | None = None,
     * intrinsics / floor homography: given, or loaded from
       ``camera.intrinsics`` / ``camera.floor``.
     """
-    mk = cfg.markers
-    dictionary = mk.dictionary if mk is not None else "DICT_4X4_100"
-    side = mk.robot_side_m if mk is not None else 0.045
-    height = mk.robot_height_m if mk is not None else 0.05
-    obj_side = getattr(mk, "object_side_m", None) or 0.05
+    mk = cfg.marker_settings
+    dictionary, side, height, obj_side = mk.dictionary, mk.robot_side_m, mk.robot_height_m, mk.object_side_m
     reg = MarkerRegistry()
     mounts = {}
     for r in cfg.robots:
@@ -693,14 +691,14 @@ def tracker_from_lab_config(cfg, intrinsics: CameraIntrinsics | None = None,
         m = r.marker_mount
         reg.add_robot(name, r.marker_id, side_m=side, height_m=m.height_m if m is not None else height)
         if m is not None:
-            mounts[name] = MarkerMount(m.offset_x_m, m.offset_y_m, m.heading_offset_rad, m.height_m)
-    obj = cfg.objects[0]
+            mounts[name] = m.mount()
+    obj = cfg.object
     if obj.marker_id is None:
         raise ValueError("objects.0.marker_id: a camera-tracked object needs a marker id")
     reg.add_object(str(obj.marker_id), [(obj.marker_id, MarkerMount(0.0, 0.0, 0.0, height))],
                    side_m=obj_side)
-    for fm in cfg.arena.floor_markers:
-        reg.add_floor_marker(FloorMarker(fm.id, fm.x, fm.y, fm.yaw, fm.side_m, fm.height_m))
+    for fm in cfg.floor_markers():
+        reg.add_floor_marker(fm)
     cam = cfg.camera
     if intrinsics is None and cam is not None and cam.intrinsics:
         intrinsics = CameraIntrinsics.load(cfg.checked_file("camera.intrinsics"))

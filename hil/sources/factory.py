@@ -74,12 +74,7 @@ def open_camera_source(cfg: LabConfig) -> PoseSource:
 def lab_mounts(cfg: LabConfig) -> dict:
     """Robot name -> calibrated MarkerMount for the sources whose poses are the
     marker's (udp-json, natnet); the camera source applies them itself."""
-    from .camera_model import MarkerMount
-    if cfg.pose_source.kind == "camera":
-        return {}
-    return {r.name: MarkerMount(r.marker_mount.offset_x_m, r.marker_mount.offset_y_m,
-                                r.marker_mount.heading_offset_rad, r.marker_mount.height_m)
-            for r in cfg.robots if r.marker_mount is not None}
+    return {} if cfg.pose_source.kind == "camera" else cfg.marker_mounts()
 
 
 def open_lab_frames(cfg: LabConfig) -> LatestFrame:

@@ -1,0 +1,121 @@
+"""One lab model in use (issue 22 item 5): the conversions are LabConfig's and
+every consumer reads them; nothing else quotes the dictionary or takes objects[0]."""
+from __future__ import annotations
+
+import ast
+import math
+from pathlib import Path
+
+import pytest
+
+from hil.lab_config import LabConfig, LabConfigError, parse_lab_config, with_robot_results
+from hil.limits import BOARD_DICTIONARY, MARKER_DICTIONARY
+from hil.wheel_mapping import WheelCalibration, holonomic_to_steps
+
+ROOT = Path(__file__).resolve().parents[1]
+LAB = {"arena": {"width_m": 2.0, "height_m": 2.0,
+                 "floor_markers": [{"id": 3, "x": 1.0, "y": -1.0, "yaw": 0.5, "side_m": 0.07, "height_m": 0.01}]},
+       "objects": [{"name": "object", "marker_id": 60, "pose": [-0.45, 0.0, 0.0]}],
+       "robots": [{"name": f"e{i}", "marker_id": 10 + i, "port": f"/dev/pts/{90 + i}"} for i in (1, 2, 3)]}
+
+
+def _calibrated() -> LabConfig:
+    return with_robot_results(parse_lab_config(LAB), {"e2": {
+        "calibration": {"left_factor": 0.9, "right_factor": 1.1, "axle_m": 0.05},
+        "marker_mount": {"offset_x_m": 0.01, "offset_y_m": -0.002, "heading_offset_rad": 0.1, "height_m": 0.04}}})
+
+
+def test_wheel_calibrations_one_behaviour_neutral_for_uncalibrated_refused_for_unknown():
+    """Before: hil.lab_config.wheel_calibrations gave None for a lab with no calibrated
+    robot and KeyError for an unknown name; calibration.lab_config's gave neutral values
+    for both (a misspelled robot silently uncalibrated)."""
+    plain = parse_lab_config(LAB)
+    assert plain.wheel_calibrations(["e1", "e2"]) == [WheelCalibration(), WheelCalibration()]
+    w = _calibrated().wheel_calibrations(["e2", "e1"])
+    assert w == [WheelCalibration(0.9, 1.1, 0.05), WheelCalibration()]
+    with pytest.raises(LabConfigError, match="no robot 'e9'.*e1, e2, e3"):
+        plain.wheel_calibrations(["e1", "e9"])
+    import calibration.lab_config as cal_lab
+    import hil.lab_config as hil_lab
+    assert not hasattr(cal_lab, "wheel_calibrations") and not hasattr(hil_lab, "wheel_calibrations")
+
+
+def test_neutral_calibrations_drive_exactly_as_no_calibration():
+    """The neutral list (now given for an uncalibrated lab) is the old None, bit for bit."""
+    from hil.model import EPUCK1
+    import numpy as np
+    rng = np.random.default_rng(7)
+    v, yaw = rng.uniform(-0.1, 0.1, (3, 2)), rng.uniform(-math.pi, math.pi, 3)
+    for mode in ("sim", "epuck"):
+        a = holonomic_to_steps(v, yaw, EPUCK1, mode, 0.1, None)
+        b = holonomic_to_steps(v, yaw, EPUCK1, mode, 0.1, parse_lab_config(LAB).wheel_calibrations(["e1", "e2", "e3"]))
+        assert (a == b).all()
+
+
+def test_marker_mounts_and_floor_markers_are_the_models_conversions():
+    from hil.sources.camera_model import FloorMarker, MarkerMount
+    from hil.sources.factory import lab_mounts
+    cfg = _calibrated()
+    assert cfg.marker_mounts() == {"e2": MarkerMount(0.01, -0.002, 0.1, 0.04)}
+    assert cfg.floor_markers() == [FloorMarker(3, 1.0, -1.0, 0.5, 0.07, 0.01)]
+    udp = cfg.model_copy(update={"pose_source": cfg.pose_source.model_copy(update={"kind": "udp-json"})})
+    assert lab_mounts(udp) == cfg.marker_mounts()
+
+
+def test_the_tracker_takes_dictionary_sizes_mounts_floor_and_object_from_the_model():
+    pytest.importorskip("cv2")
+    from hil.sources.aruco_tracker import tracker_from_lab_config
+    cfg = _calibrated()
+    assert cfg.markers is None and cfg.marker_settings.dictionary == MARKER_DICTIONARY
+    t = tracker_from_lab_config(cfg)
+    reg = t.registry
+    assert set(reg.floor_markers) == {3} and reg.floor_markers[3] == cfg.floor_markers()[0]
+    assert t.calibration["12"] == cfg.robot("e2").marker_mount.mount()
+    cfg2 = cfg.model_copy(update={"markers": cfg.marker_settings.model_copy(update={"dictionary": "DICT_6X6_250"})})
+    import cv2
+    d = tracker_from_lab_config(cfg2).dictionary
+    assert d.bytesList.shape == cv2.aruco.getPredefinedDictionary(cv2.aruco.DICT_6X6_250).bytesList.shape
+
+
+def test_a_second_object_is_refused_with_a_clear_message():
+    """Before: up to 8 objects were accepted and every consumer silently used the first."""
+    two = {**LAB, "objects": [LAB["objects"][0], {"name": "box2", "marker_id": 61, "pose": [0.3, 0.0, 0.0]}]}
+    with pytest.raises(LabConfigError, match="objects.*exactly one object.*got 2"):
+        parse_lab_config(two)
+    with pytest.raises(LabConfigError, match="objects.*exactly one object.*got 0"):
+        parse_lab_config({**LAB, "objects": []})
+    cfg = parse_lab_config(LAB)
+    assert cfg.object is cfg.objects[0] and cfg.object.marker_id == 60
+
+
+def _sources():
+    for d in ("hil", "calibration", "sim_fallback"):
+        yield from sorted((ROOT / d).rglob("*.py"))
+
+
+def test_the_dictionary_names_are_quoted_only_in_the_module_of_constants():
+    """Before: "DICT_4X4_100" / "DICT_5X5_100" were literals in 7 modules."""
+    quoted = []
+    for p in _sources():
+        if p.relative_to(ROOT).as_posix() == "hil/limits.py":
+            continue
+        for node in ast.walk(ast.parse(p.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Constant) and node.value in (MARKER_DICTIONARY, BOARD_DICTIONARY):
+                quoted.append(f"{p.relative_to(ROOT)}:{node.lineno}")
+            if isinstance(node, ast.Attribute) and node.attr in (MARKER_DICTIONARY, BOARD_DICTIONARY):
+                quoted.append(f"{p.relative_to(ROOT)}:{node.lineno}")
+    assert quoted == []
+    assert MARKER_DICTIONARY != BOARD_DICTIONARY
+
+
+def test_no_consumer_indexes_the_objects_list():
+    """Before: objects[0] in five modules; now the model's one accessor."""
+    found = []
+    for p in _sources():
+        if p.relative_to(ROOT).as_posix() == "hil/lab_config.py":
+            continue
+        for node in ast.walk(ast.parse(p.read_text(encoding="utf-8"))):
+            if isinstance(node, ast.Subscript) and isinstance(node.value, ast.Attribute) \
+                    and node.value.attr == "objects":
+                found.append(f"{p.relative_to(ROOT)}:{node.lineno}")
+    assert found == []
