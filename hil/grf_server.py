@@ -28,6 +28,7 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from .atomic_file import write_text_atomic
 from .cli_args import in_file, number
 from .device_lock import DeviceLockError, DeviceLocks, lab_devices
 from .lab_config import LabConfig, LabConfigError, is_loopback, lab_folders, parse_lab_config, save_lab_config
@@ -64,13 +65,11 @@ class ServerSettings:
         self.device_locks: DeviceLocks | None = None     # hil serve: this process owns the lab's devices
 
     def save_config(self, cfg: LabConfig) -> Path:
-        """Persist ``cfg``: the --config file in place (atomic), else the data folder's copy."""
+        """Persist ``cfg``: the --config file in place, else the data folder's copy
+        (``lab_config.json``); both written atomically, the previous file kept as ``.bak``."""
         if self.config_path is not None:
             return save_lab_config(cfg, self.config_path)
-        self.data_dir.mkdir(parents=True, exist_ok=True)
-        p = self.data_dir / "lab_config.json"
-        p.write_text(cfg.model_dump_json(indent=2))
-        return p
+        return write_text_atomic(self.data_dir / "lab_config.json", cfg.model_dump_json(indent=2))
 
 
 def ready_message(settings: ServerSettings) -> str:

@@ -106,6 +106,7 @@ def public_storage_error(e: OSError) -> str:
 
 
 PRIVATE_ENTRIES = ("trials.sqlite", "trials.sqlite-wal", "trials.sqlite-shm", "access.log", "lab_config.json",
+                   "lab_config.json.bak",
                    ".lock", "trials", "uploads", "calibrations")
 
 

@@ -119,3 +119,32 @@ def test_no_consumer_indexes_the_objects_list():
                     and node.value.attr == "objects":
                 found.append(f"{p.relative_to(ROOT)}:{node.lineno}")
     assert found == []
+
+
+def test_the_servers_lab_copy_is_written_atomically_and_keeps_a_backup(tmp_path, monkeypatch):
+    """Before: ServerSettings.save_config wrote DATA/lab_config.json with write_text (no
+    fsync, no rename, no backup: a crash mid-write left half a file, and the server
+    would not start from it)."""
+    import json
+    import os
+    from hil.grf_server import ServerSettings
+    s = ServerSettings(data_dir=tmp_path)
+    first, second = parse_lab_config(LAB), parse_lab_config({**LAB, "name": "lab2"})
+    p = s.save_config(first)
+    assert p == tmp_path / "lab_config.json" and json.loads(p.read_text())["name"] == "lab"
+    synced, real_fsync = [], os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(fd), real_fsync(fd))[1])
+    s.save_config(second)
+    assert synced, "the new copy was not fsynced before it replaced the old"
+    assert json.loads(p.read_text())["name"] == "lab2"
+    assert json.loads((tmp_path / "lab_config.json.bak").read_text())["name"] == "lab"
+    # a write that fails before its rename leaves the previous copy whole, and no temporary file
+    def refuse(*a):
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(os, "replace", refuse)
+    with pytest.raises(OSError):
+        s.save_config(parse_lab_config({**LAB, "name": "lab3"}))
+    assert json.loads(p.read_text())["name"] == "lab2"
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["lab_config.json", "lab_config.json.bak"]
+    monkeypatch.undo()
+    assert ServerSettings(data_dir=tmp_path).config.name == "lab2"     # the server starts from it
