@@ -25,7 +25,9 @@ its answer gives the object's pose (``"object": [x, y, yaw]``), and no pose
 read before it leaves the twin afterwards (a datagram, a NatNet frame, a
 camera frame).  ``GET /state`` shows the true poses and the hidden values.
 
-World description (dict or YAML file)::
+World description (dict or YAML file; validated as typed settings,
+:class:`sim_fallback.world_settings.WorldSettings`: unknown keys and values out
+of bounds are refused, naming the field)::
 
     arena: {width_m: 2.0, height_m: 2.0}
     object: {shape: rectangle, size: [0.14, 0.48], mass_kg: 0.55, friction: 0.5,
@@ -101,6 +103,7 @@ from hil.model import EPUCK1, EPUCK2, Arena, BodyPose, ObjectSpec, as_outline
 from hil.limits import MARKER_DICTIONARY, twin_robot_name, twin_tracking_name
 from sim_fallback.plant import LAB_CONSTANTS, Plant, PlantSettings, with_lab_constants
 from sim_fallback.radio import PROFILES, radio_for
+from sim_fallback.world_settings import WorldSettings, parse_world
 from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, run_as_hardware, serve_pty, serve_tcp
 
 FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2",
@@ -222,11 +225,14 @@ class ScriptedOperator:
 
 
 class LabSim:
-    def __init__(self, world: dict, settings: PlantSettings = PlantSettings(),
+    def __init__(self, world: "dict | WorldSettings", settings: PlantSettings = PlantSettings(),
                  pose_key_file: str | None = None, pose_source: str = "udp-json"):
         if pose_source not in POSE_SOURCES:
             raise ValueError(f"pose_source must be one of {POSE_SOURCES}, got {pose_source!r}")
         self.pose_source = pose_source
+        # typed, validated settings (WorldError naming the field); the dict keeps only the keys given
+        self.world_settings = parse_world(world)
+        world = self.world_settings.as_world()
         self.natnet = None   # the NatNet server (pose_source natnet)
         self.camera = None   # the virtual camera and its stream (pose_source camera)
         self.camera_stream = None

@@ -148,3 +148,53 @@ def test_the_servers_lab_copy_is_written_atomically_and_keeps_a_backup(tmp_path,
     assert sorted(f.name for f in tmp_path.iterdir()) == ["lab_config.json", "lab_config.json.bak"]
     monkeypatch.undo()
     assert ServerSettings(data_dir=tmp_path).config.name == "lab2"     # the server starts from it
+
+
+def _world():
+    from sim_fallback.lab_sim import default_world
+    return default_world(2, pose_port=5999)
+
+
+@pytest.mark.parametrize("key, value, field", [
+    ("pose_rate_hz", 0, "pose_rate_hz"),                        # before: ZeroDivisionError in the twin
+    ("wifi_port", 70000, "wifi_port"),                          # before: an OSError at start
+    ("pose_rat_hz", 10, "pose_rat_hz"),                         # before: a typo, silently ignored
+    ("radio", "perfect", "radio"),                              # before: only checked per robot at start
+    ("camera", {"fps": -1.0}, "camera.fps"),
+    ("plant", {"traction_force_n": True}, "plant"),
+])
+def test_a_world_with_a_bad_value_is_refused_naming_the_field(key, value, field):
+    from sim_fallback.lab_sim import LabSim
+    from sim_fallback.world_settings import WorldError
+    w = {**_world(), key: value}
+    with pytest.raises(WorldError, match=rf"^world: {field}"):
+        LabSim(w)
+
+
+def test_a_bad_robot_or_object_value_in_the_world_is_refused():
+    from sim_fallback.lab_sim import LabSim
+    from sim_fallback.world_settings import WorldError
+    w = _world()
+    w["object"]["mass_kg"] = "1"                                 # before: float("1"), accepted
+    with pytest.raises(WorldError, match=r"object\.mass_kg"):
+        LabSim(w)
+    w = _world()
+    w["robots"][1]["name"] = w["robots"][0]["name"]
+    with pytest.raises(WorldError, match="used twice"):
+        LabSim(w)
+    w = _world()
+    w["robots"][0]["pose"] = [float("nan"), 0.0, 0.0]
+    with pytest.raises(WorldError, match=r"robots\.0\.pose"):
+        LabSim(w)
+
+
+def test_the_twin_reads_the_validated_world_and_keeps_its_defaults():
+    from sim_fallback.lab_sim import LabSim
+    from sim_fallback.world_settings import WorldSettings
+    w = _world()
+    sim = LabSim(w)
+    assert isinstance(sim.world_settings, WorldSettings)
+    assert sim.world_settings.robots[0].name == "e1" and sim.world_settings.pose_rate_hz == 50.0
+    assert sim.pose_period_s == pytest.approx(1 / 50) and sim.poses_to == ("127.0.0.1", 5999)
+    assert "miscalibration" not in sim.world and sim.radio == "realistic" and sim.wifi_port == 1000
+    assert LabSim(sim.world_settings).world == sim.world          # typed settings are accepted as they are

@@ -1,0 +1,145 @@
+"""The lab twin's world description (:mod:`sim_fallback.lab_sim`) as typed
+settings, validated as the lab model is (:mod:`hil.lab_config`: pydantic,
+strict numbers, unknown keys refused, every number bounded, errors that name
+the field).  Before, the world was a plain dict read with ``.get`` and a
+default at each use: a typo'd key was ignored and ``pose_rate_hz: 0`` or
+``wifi_port: 70000`` reached the twin.
+
+A field left out is left out of :meth:`WorldSettings.as_world` too, so the
+twin keeps its documented defaults (the module docstring of ``lab_sim``).
+"""
+from __future__ import annotations
+
+from typing import Annotated, Literal, Optional
+
+from pydantic import Field, StrictBool, StrictFloat, StrictInt, ValidationError, field_validator
+
+from hil.lab_config import (COORD, NAME_PATTERN, POSE, PROTOCOLS, XY, ARUCO_DICTIONARIES, _Strict,
+                            format_validation_error)
+
+from .plant import LAB_CONSTANTS
+
+RADIOS = ("ideal", "realistic")          # sim_fallback.radio.PROFILES
+PORT = Annotated[StrictInt, Field(ge=0, le=65535)]        # 0: any free port
+FACTOR = Annotated[StrictFloat, Field(ge=0.5, le=1.5)]
+
+
+class WorldError(ValueError):
+    """A world description the twin cannot use; the message names the field."""
+
+
+class TwinArena(_Strict):
+    width_m: StrictFloat = Field(2.0, gt=0, le=2 * COORD)
+    height_m: StrictFloat = Field(2.0, gt=0, le=2 * COORD)
+    obstacles: list[Annotated[list[XY], Field(min_length=3, max_length=256)]] = Field(
+        default_factory=list, max_length=64)
+
+
+class TwinObject(_Strict):
+    shape: Literal["rectangle", "octagon", "triangle", "polygon"] = "rectangle"
+    size: Optional[list[Annotated[StrictFloat, Field(gt=0, le=100)]]] = Field(None, min_length=1, max_length=2)
+    vertices: Optional[list[XY]] = Field(None, min_length=3, max_length=256)
+    mass_kg: Optional[StrictFloat] = Field(None, gt=0, le=1000)
+    friction: Optional[StrictFloat] = Field(None, ge=0, le=5)
+    pose: Optional[POSE] = None
+    tracking: Optional[str] = Field(None, min_length=1, max_length=64, description="its rigid-body name")
+    marker_id: Optional[StrictInt] = Field(None, ge=0, le=100000)
+
+
+class Hidden(_Strict):
+    """A robot's own hidden miscalibration (bounds checked again with the random ones)."""
+    marker_offset_m: Optional[tuple[StrictFloat, StrictFloat]] = None
+    heading_offset_rad: Optional[StrictFloat] = Field(None, ge=-3.2, le=3.2)
+    wheel_factors: Optional[tuple[FACTOR, FACTOR]] = None
+
+
+class TwinRobot(_Strict):
+    name: str = Field(..., pattern=NAME_PATTERN)
+    tracking: Optional[str] = Field(None, min_length=1, max_length=64, description="its rigid-body name")
+    pose: POSE
+    protocol: Optional[Literal[PROTOCOLS]] = None            # type: ignore[valid-type]
+    radio: Optional[Literal[RADIOS]] = None                  # type: ignore[valid-type]
+    marker_id: Optional[StrictInt] = Field(None, ge=0, le=100000)
+    motor_quantisation: Optional[StrictBool] = None
+    hidden: Optional[Hidden] = None
+
+
+class Miscalibration(_Strict):
+    seed: StrictInt = Field(0, ge=0, le=2**31 - 1)
+    max_offset_m: Optional[StrictFloat] = Field(None, ge=0, le=0.05)
+    max_heading_deg: Optional[StrictFloat] = Field(None, ge=0, le=45)
+    wheel_factors: Optional[tuple[FACTOR, FACTOR]] = None
+
+
+class Operator(_Strict):
+    delay_s: Optional[StrictFloat] = Field(None, ge=0, le=3600)
+
+
+class TwinCamera(_Strict):
+    dictionary: Optional[str] = Field(None, max_length=32)
+    fps: Optional[StrictFloat] = Field(None, gt=0, le=120)
+    image_size: Optional[tuple[Annotated[StrictInt, Field(ge=64, le=8192)],
+                               Annotated[StrictInt, Field(ge=64, le=8192)]]] = None
+    robot_side_m: Optional[StrictFloat] = Field(None, gt=0, le=0.5)
+    robot_height_m: Optional[StrictFloat] = Field(None, ge=0, le=1)
+    object_side_m: Optional[StrictFloat] = Field(None, gt=0, le=0.5)
+    latency_s: Optional[StrictFloat] = Field(None, ge=0, le=10)
+    distortion: Optional[list[Annotated[StrictFloat, Field(ge=-10, le=10)]]] = Field(None, min_length=4,
+                                                                                      max_length=8)
+    blur_sigma_px: Optional[StrictFloat] = Field(None, ge=0, le=20)
+    noise_sigma: Optional[StrictFloat] = Field(None, ge=0, le=100)
+    supersample: Optional[StrictInt] = Field(None, ge=1, le=4)
+    seed: Optional[StrictInt] = Field(None, ge=0, le=2**31 - 1)
+    port: Optional[PORT] = None
+
+    @field_validator("dictionary")
+    @classmethod
+    def _known(cls, v):
+        if v is not None and v not in ARUCO_DICTIONARIES:
+            raise ValueError(f"unknown ArUco dictionary {v!r}; one of {', '.join(ARUCO_DICTIONARIES)}")
+        return v
+
+
+class WorldSettings(_Strict):
+    """The world of one lab twin (the keys of ``lab_sim``'s module docstring)."""
+    arena: Optional[TwinArena] = None
+    object: TwinObject
+    robots: list[TwinRobot] = Field(..., min_length=1, max_length=64)
+    poses_to: Optional[tuple[Annotated[str, Field(min_length=1, max_length=253)], PORT]] = None
+    pose_rate_hz: Optional[StrictFloat] = Field(None, gt=0, le=1000)
+    miscalibration: Optional[Miscalibration] = None
+    reset_port: Optional[PORT] = None
+    radio: Optional[Literal[RADIOS]] = None                  # type: ignore[valid-type]
+    radio_seed: Optional[StrictInt] = Field(None, ge=0, le=2**31 - 1)
+    wifi_port: Optional[PORT] = None
+    motor_quantisation: Optional[StrictBool] = None
+    natnet_port: Optional[PORT] = None
+    natnet_rate_hz: Optional[StrictFloat] = Field(None, gt=0, le=1000)
+    camera: Optional[TwinCamera] = None
+    operator: Optional[Operator] = None
+    plant: Optional[dict[Literal[LAB_CONSTANTS], Annotated[StrictFloat, Field(ge=0, le=10)]]] = None  # type: ignore[valid-type]
+
+    @field_validator("robots")
+    @classmethod
+    def _unique(cls, v):
+        names = [r.name for r in v]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"robot name {dup[0]!r} is used twice")
+        return v
+
+    def as_world(self) -> dict:
+        """The validated world as the twin's dict: only the keys that were given."""
+        return self.model_dump(mode="json", exclude_none=True)
+
+
+def parse_world(world) -> WorldSettings:
+    """``world`` (a dict, or WorldSettings) validated; WorldError naming the field."""
+    if isinstance(world, WorldSettings):
+        return world
+    if not isinstance(world, dict):
+        raise WorldError(f"world: a mapping, got {type(world).__name__}")
+    try:
+        return WorldSettings.model_validate(world)
+    except ValidationError as e:
+        raise WorldError("world: " + format_validation_error(e)) from None
