@@ -166,17 +166,17 @@ def _camera_rig(cfg: LabConfig, names, marker_ids=None):
     if not cfg.pose_source.device:
         raise CalibrationError("pose_source.device: the camera to watch the robots (index, URL or file)")
     robots = [cfg.robot(n) for n in names]
-    mk = cfg.markers
-    cand = list(marker_ids or []) or _ids(mk.robot_ids if mk else "") or \
+    mk = cfg.marker_settings
+    cand = list(marker_ids or []) or _ids(mk.robot_ids or "") or \
         [r.marker_id for r in robots if r.marker_id is not None]
     if not cand:
         raise CalibrationError("markers.robot_ids: give the robot marker ids in use (e.g. 10-14)")
-    side, height = cfg.marker_settings.robot_side_m, cfg.marker_settings.robot_height_m
+    side, height = mk.robot_side_m, mk.robot_height_m
     reg = LiveRig.candidate_registry(cand, cfg.floor_markers(), side, height)
     tracker = ArucoTracker(reg, read_camera_file(cfg.checked_file("camera.intrinsics"), "camera.intrinsics", "intrinsics"),
                            read_camera_file(cfg.checked_file("camera.floor"), "camera.floor", "floor"),
                            (cfg.arena.width_m, cfg.arena.height_m),
-                           dictionary=cfg.marker_settings.dictionary)
+                           dictionary=mk.dictionary)
     dev = cfg.pose_source.device
     source = VideoFrameSource(int(dev) if dev.isdigit() else dev, tracker).open()
     try:
