@@ -28,6 +28,7 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from .atomic_file import write_text_atomic
 from .cli_args import in_file, number
 from .device_lock import DeviceLockError, DeviceLocks, lab_devices
 from .lab_config import LabConfig, LabConfigError, is_loopback, lab_folders, parse_lab_config, save_lab_config
@@ -66,22 +67,11 @@ class ServerSettings:
         self.uploads_quota = UploadQuota()               # per uploads folder (--uploads-max-files/-bytes)
 
     def save_config(self, cfg: LabConfig) -> Path:
-        """Persist ``cfg``: the --config file in place (atomic), else the data folder's copy."""
+        """Persist ``cfg``: the --config file in place, else the data folder's copy
+        (``lab_config.json``); both written atomically, the previous file kept as ``.bak``."""
         if self.config_path is not None:
             return save_lab_config(cfg, self.config_path)
-        self.data_dir.mkdir(parents=True, exist_ok=True)
-        p = self.data_dir / "lab_config.json"
-        tmp = p.with_name(f".{p.name}.{os.getpid()}.part")     # atomic: a crash keeps the old copy whole
-        try:
-            with open(tmp, "w", encoding="utf-8") as f:
-                f.write(cfg.model_dump_json(indent=2))
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, p)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
-        return p
+        return write_text_atomic(self.data_dir / "lab_config.json", cfg.model_dump_json(indent=2))
 
 
 def robot_missing(port: str, timeout_s: float = 0.5) -> str | None:
