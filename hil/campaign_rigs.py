@@ -23,8 +23,11 @@ DEFAULT_BATTERY_MIN_V = round(BATTERY_LOW_RAW * BATTERY_V_PER_RAW, 3)
 def _battery_from_health(health: dict) -> dict[str, float | None]:
     out = {}
     for name, h in health.items():
-        raw = (h or {}).get("battery_raw")
-        out[name] = raw * BATTERY_V_PER_RAW if isinstance(raw, (int, float)) else None
+        h = h or {}
+        raw = h.get("battery_raw")
+        # no reading: none yet, a link that is not connected, or 0 (no real battery reads 0 V)
+        ok = isinstance(raw, (int, float)) and raw > 0 and h.get("state") in (None, "connected")
+        out[name] = raw * BATTERY_V_PER_RAW if ok else None
     return out
 
 
