@@ -50,6 +50,8 @@ def wrap_int16(value: int) -> int:
 
 
 def _check_int16(name: str, value: int) -> int:
+    if type(value) is int and INT16_MIN <= value <= INT16_MAX:
+        return value
     if isinstance(value, bool) or not isinstance(value, int):
         try:
             iv = int(value)
@@ -81,6 +83,21 @@ def check_wheel_steps(left, right, limit: int) -> tuple[int, int]:
 
 
 def _wheel_value(name: str, v, limit: int) -> int:
+    # fast paths for the common exact types (same checks, same result)
+    t = type(v)
+    if t is int:
+        if -limit <= v <= limit:
+            return v
+    elif t is float or isinstance(v, float):     # numpy.float64 is a float
+        f = float(v)
+        if -limit - 0.5 < f < limit + 0.5:       # false for nan and +-inf
+            iv = int(round(f))
+            if -limit <= iv <= limit:
+                return iv
+    return _wheel_value_checked(name, v, limit)
+
+
+def _wheel_value_checked(name: str, v, limit: int) -> int:
     if isinstance(v, bool) or type(v).__name__ == "bool_" or not isinstance(v, numbers.Real):
         raise TypeError(f"{name} wheel speed must be a number of steps/s, got {v!r}")
     if isinstance(v, numbers.Integral):
@@ -821,6 +838,9 @@ class BinaryReplyDecoder:
         return sum(BINARY_REPLY_SIZES[t] for t in self._expect) - len(self._buf)
 
     def feed(self, data: bytes) -> list[Reply]:
+        exp = self._expect
+        if len(exp) == 1 and not self._buf and len(data) == BINARY_REPLY_SIZES[exp[0]]:
+            return [_decode_binary_reply(exp.pop(), bytes(data))]   # one whole reply
         out: list[Reply] = []
         data = memoryview(bytes(data))
         while data:

@@ -131,8 +131,14 @@ class TextDialect:
 _GET_SPEED = C.GetSpeed()                   # immutable: one instance serves every chain
 
 
+_DRIVE_CACHE = 4096                         # (left, right) exchanges kept per link
+
+
 class BinaryDialect:
     drain_before_write = False
+
+    def __init__(self) -> None:
+        self._drives: dict[tuple[int, int], Exchange] = {}
 
     def new_decoder(self):
         return C.BinaryReplyDecoder()
@@ -153,6 +159,18 @@ class BinaryDialect:
         return Exchange(C.encode_binary_chain(chain), chain, accept)
 
     def drive(self, left: int, right: int) -> Exchange:
+        # the same (left, right) makes the same bytes: keep the exchange (its
+        # request, chain and acceptance never change); the values reaching
+        # here have passed the choke point (EpuckLink.command_speeds)
+        key = (left, right)
+        ex = self._drives.get(key)
+        if ex is None:
+            if len(self._drives) >= _DRIVE_CACHE:
+                self._drives.clear()
+            ex = self._drives[key] = self._drive_ex(left, right)
+        return ex
+
+    def _drive_ex(self, left: int, right: int) -> Exchange:
         def accept(rep):                    # the speed echo must be exactly the command
             ok = type(rep) is C.Speeds and rep.left == left and rep.right == right
             return Verdict.ACK if ok else Verdict.RETRY

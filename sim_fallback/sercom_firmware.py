@@ -120,6 +120,8 @@ _E2_EXTRA = {0xF8: ("F8", 0), 0xF7: ("F7", C.Actuators.SIZE), 0xF6: ("F6", 12), 
 _ZERO_ANSWERS = {False: {"a": 6, "A": 12, "g": 6, "t": 1, "u": 6, "M": 10},
                  True: {"a": 6, "A": 12, "g": 6, "t": 1, "u": 6, "M": 8, "F5": 1, "F4": 8,
                         "F3": 2, "F2": 1, "F1": 1, "F0": 1, "EF": 1}}
+_U16x2 = struct.Struct("<HH")
+_I16x2 = struct.Struct("<hh")
 _MIC_BUFFER = 600                                 # Asercom.c:526: e_send_uart1_char(ptr, 600)
 
 
@@ -164,12 +166,36 @@ class SercomFirmware:
         rest of ``data`` waits in :attr:`held`."""
         out = bytearray()
         data = bytes(data)
-        for k, b in enumerate(data):
+        k, n = 0, len(data)
+        while k < n:
             if self.pause is not None or self.robot.rebooting:
                 if self.pause is not None:
                     self.held += data[k:]
                 break
-            out += self._byte(b)
+            m = self._mode
+            if m == "chain":                 # as _byte does in a chain, one call less
+                b = data[k]
+                k += 1
+                if b == 0:
+                    out += self._answer
+                    self._answer = bytearray()
+                    self._mode = "top"
+                else:
+                    out += self._opcode(b)
+                continue
+            if m == "args":
+                # a binary command's argument bytes at once: byte by byte they
+                # only collect (no answer, no state change) until the last one
+                size = self._op[1]
+                take = min(size - len(self._args), n - k)
+                self._args += data[k:k + take]
+                k += take
+                if len(self._args) == size:
+                    self._mode = "chain"
+                    out += self._binary(self._op[0], bytes(self._args))
+                continue
+            out += self._byte(data[k])
+            k += 1
         return bytes(out)
 
     def _byte(self, b: int) -> bytes:
@@ -239,8 +265,10 @@ class SercomFirmware:
         return b""
 
     def _b_speed(self, r, a, args):                    # Asercom.c:339-358
-        self.speed = [self._arg16(args, 0), self._arg16(args, 1)]
-        r._log(C.SetSpeed(*(wrap(v, 16) for v in self.speed)))
+        # _arg16 of both: int16 on the dsPIC, 0..65535 on the STM32
+        s16 = _I16x2.unpack(args)
+        self.speed = list(_U16x2.unpack(args) if self.epuck2 else s16)
+        r._log(C.SetSpeed(*s16))
         r._motors(*self.speed)
 
     def _b_steps(self, r, a, args):                    # Asercom.c:473-492
@@ -264,7 +292,7 @@ class SercomFirmware:
 
     def _b_get_speed(self, r, a, args):                # Asercom.c:359-364
         r._log(C.GetSpeed())
-        a += b"".join(struct.pack("<H", v & 0xFFFF) for v in self.speed)
+        a += _U16x2.pack(self.speed[0] & 0xFFFF, self.speed[1] & 0xFFFF)
 
     def _b_get_steps(self, r, a, args):
         r._log(C.GetSteps())

@@ -249,8 +249,9 @@ class VirtualEpuck:
     def _motors(self, left: int, right: int) -> None:
         """e_set_speed_left/right: the e-puck1 clamps the int16 value to +-1000
         (e_motors.c); the e-puck2 wrapper casts to int16_t (epuck1x e_motors.c)."""
+        m = self.max_steps_per_s
         left, right = C.wrap_int16(int(left)), C.wrap_int16(int(right))
-        self.speeds = (self._clamp(left), self._clamp(right))
+        self.speeds = (max(-m, min(m, left)), max(-m, min(m, right)))   # _clamp, inlined
         if self.motor_quantisation:
             self.wheel_speeds = (quantise_epuck1(self.speeds[0]), quantise_epuck1(self.speeds[1]))
         else:
