@@ -19,6 +19,21 @@ async def scenarios():
     return list_scenarios()
 
 
+@router.get("/scenarios/{name}", summary="a named scenario's goal(s), robots and time limit "
+                                         "(what the status page draws before a trial)")
+async def scenario(name: str):
+    from ..scenarios import ScenarioError, get_scenario, list_scenarios
+    if name not in list_scenarios():
+        raise HTTPException(404, f"no scenario {name!r}")
+    try:
+        scn = get_scenario(name)
+    except ScenarioError as e:
+        raise HTTPException(404, str(e))
+    return {"name": scn.name, "description": scn.description, "goals": [list(g) for g in scn.goals],
+            "n_robots": scn.n_robots, "max_time_s": scn.max_time_s,
+            "arena": [scn.arena.width_m, scn.arena.height_m]}
+
+
 @router.post("/trials", response_model=Created, status_code=201, dependencies=[Depends(auth)],
              summary="create a trial (and start it with start: true)")
 async def create_trial(req: TrialRequest, ctx: ServerContext = Depends(context)):
@@ -37,7 +52,8 @@ def list_trials(limit: int = Query(50, ge=1, le=1000), ctx: ServerContext = Depe
         h = ctx.manager.handles.get(t["id"])
         out.append({"id": t["id"], "mode": t["mode"],
                     "state": displayed_state(t["state"], h.state if h else None),
-                    "created_at": t["created_at"], "ended_by": t["ended_by"]})
+                    "created_at": t["created_at"], "started_at": t["started_at"],
+                    "ended_at": t["ended_at"], "ended_by": t["ended_by"]})
     return out
 
 
