@@ -45,6 +45,9 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
+StrictModel = _Strict      # the base of every settings model validated as the lab file is (the twin's world)
+
+
 COORD = 100.0          # |x|, |y| of any position in metres (an arena is at most 100 m wide)
 LabXY = tuple[Annotated[StrictFloat, Field(ge=-COORD, le=COORD)], Annotated[StrictFloat, Field(ge=-COORD, le=COORD)]]
 ANGLE = Annotated[StrictFloat, Field(ge=-100.0, le=100.0)]     # radians, any winding but bounded

@@ -14,10 +14,11 @@ from typing import Annotated, Literal, Optional
 
 from pydantic import Field, StrictBool, StrictFloat, StrictInt, ValidationError, field_validator
 
-from hil.lab_config import (COORD, NAME_PATTERN, POSE, PROTOCOLS, LabXY, ARUCO_DICTIONARIES, _Strict,
+from hil.lab_config import (ARUCO_DICTIONARIES, COORD, NAME_PATTERN, POSE, PROTOCOLS, LabXY, StrictModel,
                             format_validation_error)
 
 from .plant import LAB_CONSTANTS
+from .radio import RADIO_PROFILES
 
 RADIOS = ("ideal", "realistic")          # sim_fallback.radio.RADIO_PROFILES
 PORT = Annotated[StrictInt, Field(ge=0, le=65535)]        # 0: any free port
@@ -28,14 +29,14 @@ class WorldError(ValueError):
     """A world description the twin cannot use; the message names the field."""
 
 
-class TwinArena(_Strict):
+class TwinArena(StrictModel):
     width_m: StrictFloat = Field(2.0, gt=0, le=2 * COORD)
     height_m: StrictFloat = Field(2.0, gt=0, le=2 * COORD)
     obstacles: list[Annotated[list[LabXY], Field(min_length=3, max_length=256)]] = Field(
         default_factory=list, max_length=64)
 
 
-class TwinObject(_Strict):
+class TwinObject(StrictModel):
     shape: Literal["rectangle", "octagon", "triangle", "polygon"] = "rectangle"
     size: Optional[list[Annotated[StrictFloat, Field(gt=0, le=100)]]] = Field(None, min_length=1, max_length=2)
     vertices: Optional[list[LabXY]] = Field(None, min_length=3, max_length=256)
@@ -46,14 +47,14 @@ class TwinObject(_Strict):
     marker_id: Optional[StrictInt] = Field(None, ge=0, le=100000)
 
 
-class Hidden(_Strict):
+class Hidden(StrictModel):
     """A robot's own hidden miscalibration (bounds checked again with the random ones)."""
     marker_offset_m: Optional[tuple[StrictFloat, StrictFloat]] = None
     heading_offset_rad: Optional[StrictFloat] = Field(None, ge=-3.2, le=3.2)
     wheel_factors: Optional[tuple[FACTOR, FACTOR]] = None
 
 
-class TwinRobot(_Strict):
+class TwinRobot(StrictModel):
     name: str = Field(..., pattern=NAME_PATTERN)
     tracking: Optional[str] = Field(None, min_length=1, max_length=64, description="its rigid-body name")
     pose: POSE
@@ -64,18 +65,18 @@ class TwinRobot(_Strict):
     hidden: Optional[Hidden] = None
 
 
-class Miscalibration(_Strict):
+class Miscalibration(StrictModel):
     seed: StrictInt = Field(0, ge=0, le=2**31 - 1)
     max_offset_m: Optional[StrictFloat] = Field(None, ge=0, le=0.05)
     max_heading_deg: Optional[StrictFloat] = Field(None, ge=0, le=45)
     wheel_factors: Optional[tuple[FACTOR, FACTOR]] = None
 
 
-class Operator(_Strict):
+class Operator(StrictModel):
     delay_s: Optional[StrictFloat] = Field(None, ge=0, le=3600)
 
 
-class TwinCamera(_Strict):
+class TwinCamera(StrictModel):
     dictionary: Optional[str] = Field(None, max_length=32)
     fps: Optional[StrictFloat] = Field(None, gt=0, le=120)
     image_size: Optional[tuple[Annotated[StrictInt, Field(ge=64, le=8192)],
@@ -100,7 +101,7 @@ class TwinCamera(_Strict):
         return v
 
 
-class WorldSettings(_Strict):
+class WorldSettings(StrictModel):
     """The world of one lab twin (the keys of ``lab_sim``'s module docstring)."""
     arena: Optional[TwinArena] = None
     object: TwinObject
