@@ -40,6 +40,7 @@ from typing import Annotated
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, ValidationError
 
 from .lab_config import NAME_PATTERN, LabConfig, format_validation_error
+from .limits import BOARD_DICTIONARY
 from .store import Store
 
 IMAGE_NAME_PATTERN = r"^[A-Za-z0-9_-]{1,64}\.(png|jpg|jpeg|bmp|tif|tiff)$"
@@ -120,7 +121,7 @@ class BoardParams(_Params):
     squares: str = Field("9x6", pattern=r"^[1-9][0-9]?x[1-9][0-9]?$", description="squares across x down")
     square_mm: StrictFloat = Field(30.0, gt=1, le=500)
     marker_mm: StrictFloat = Field(22.0, gt=1, le=500)
-    dictionary: str = Field("DICT_5X5_100", pattern=r"^DICT_[A-Z0-9_]{1,26}$")
+    dictionary: str = Field(BOARD_DICTIONARY, pattern=r"^DICT_[A-Z0-9_]{1,26}$")
     legacy: StrictBool = Field(False, description="board printed with OpenCV < 4.6")
 
 
@@ -261,29 +262,10 @@ def _with_camera(cfg: LabConfig, **files) -> LabConfig:
     return updated(cfg, camera=cam)
 
 
-def _grab(device, n: int) -> list:
-    import cv2
-    cap = cv2.VideoCapture(device)
-    try:
-        if not cap.isOpened():
-            raise ValueError("pose_source.device: cannot open the configured camera")
-        out = []
-        for _ in range(n * 10):
-            ok, img = cap.read()
-            if ok and img is not None:
-                out.append(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 else img)
-                if len(out) >= n:
-                    break
-        if not out:
-            raise ValueError("the configured camera delivered no frames")
-        return out
-    finally:
-        cap.release()
-
-
 def _arena(p: ArenaParams, ctx: JobContext) -> dict:
     from calibration.arena import calibrate_floor_images, save_floor
-    from calibration.lab_config import check_arena, floor_markers
+    from calibration.capture import grab_frames
+    from calibration.lab_config import check_arena
     from .sources.camera_model import CameraIntrinsics
     cfg = ctx.config()
     problems = check_arena(cfg)
@@ -293,9 +275,9 @@ def _arena(p: ArenaParams, ctx: JobContext) -> dict:
         raise ValueError("camera.intrinsics: run the camera calibration first")
     intr = CameraIntrinsics.load(cfg.checked_file("camera.intrinsics"))
     ctx.progress(0.1, "reading the floor markers")
-    images = _read_images(ctx, p.images) if p.images else _grab(_device(cfg), p.frames)
-    dictionary = cfg.markers.dictionary if cfg.markers else "DICT_4X4_100"
-    result = calibrate_floor_images(images, floor_markers(cfg), intr, dictionary, threshold_mm=p.threshold_mm)
+    images = _read_images(ctx, p.images) if p.images else grab_frames(_device(cfg), p.frames)
+    dictionary = cfg.marker_settings.dictionary
+    result = calibrate_floor_images(images, cfg.floor_markers(), intr, dictionary, threshold_mm=p.threshold_mm)
     files = save_floor(result, ctx.out_dir / "floor.yaml", plot=False)
     path = str(files[0].resolve())
     ctx.update_config(lambda c: _with_camera(c, floor=path))

@@ -24,7 +24,7 @@ definition of the bytes (see ``/work/shared/reference/epuck_protocol.md``):
 
 All incremental decoders/parsers have ``feed(data: bytes) -> list`` and accept
 arbitrarily split or merged reads.  Noise is reported as :class:`Banner`,
-:class:`NotFound` and :class:`Stray` items so a caller can count it; use
+:class:`CommandNotFound` and :class:`Stray` items so a caller can count it; use
 :func:`is_noise` to filter.
 """
 from __future__ import annotations
@@ -50,6 +50,8 @@ def wrap_int16(value: int) -> int:
 
 
 def _check_int16(name: str, value: int) -> int:
+    if type(value) is int and INT16_MIN <= value <= INT16_MAX:
+        return value
     if isinstance(value, bool) or not isinstance(value, int):
         try:
             iv = int(value)
@@ -81,6 +83,21 @@ def check_wheel_steps(left, right, limit: int) -> tuple[int, int]:
 
 
 def _wheel_value(name: str, v, limit: int) -> int:
+    # fast paths for the common exact types (same checks, same result)
+    t = type(v)
+    if t is int:
+        if -limit <= v <= limit:
+            return v
+    elif t is float or isinstance(v, float):     # numpy.float64 is a float
+        f = float(v)
+        if -limit - 0.5 < f < limit + 0.5:       # false for nan and +-inf
+            iv = int(round(f))
+            if -limit <= iv <= limit:
+                return iv
+    return _wheel_value_checked(name, v, limit)
+
+
+def _wheel_value_checked(name: str, v, limit: int) -> int:
     if isinstance(v, bool) or type(v).__name__ == "bool_" or not isinstance(v, numbers.Real):
         raise TypeError(f"{name} wheel speed must be a number of steps/s, got {v!r}")
     if isinstance(v, numbers.Integral):
@@ -272,7 +289,7 @@ class Version:           # v,...
 
 
 @dataclass(frozen=True)
-class NotFound:          # z,Command not found
+class CommandNotFound:          # z,Command not found
     pass
 
 
@@ -345,13 +362,13 @@ class Empty:             # WiFi tag 0x03
     pass
 
 
-Reply = Union[Ack, Speeds, Steps, Proximity, Ambient, Battery, Version, NotFound,
+Reply = Union[Ack, Speeds, Steps, Proximity, Ambient, Battery, Version, CommandNotFound,
               Banner, Stray, SensorPacket, Image, Empty]
 
 
 def is_noise(reply) -> bool:
     """True for items that answer no command: banner, stray data, ``z`` lines."""
-    return isinstance(reply, (Banner, Stray, NotFound))
+    return isinstance(reply, (Banner, Stray, CommandNotFound))
 
 
 # ================================================================ text mode
@@ -479,7 +496,7 @@ def encode_text_reply(reply: Reply) -> bytes:
         s = f"b,{reply.raw}" + ("" if reply.percent is None else f" ({reply.percent}%)")
     elif isinstance(reply, Version):
         s = "v," + reply.text
-    elif isinstance(reply, NotFound):
+    elif isinstance(reply, CommandNotFound):
         return NOT_FOUND_LINE
     elif isinstance(reply, Banner):
         return BANNER
@@ -531,14 +548,14 @@ def _parse_reply_line(line: bytes) -> Reply | None:
         except UnicodeDecodeError:
             return None
     if letter == "z" and body == b"Command not found":
-        return NotFound()
+        return CommandNotFound()
     return None
 
 
 class TextReplyDecoder:
     """PC side: decode SerCom text replies from an arbitrarily chunked stream.
 
-    Yields typed replies plus noise items (:class:`Banner`, :class:`NotFound`,
+    Yields typed replies plus noise items (:class:`Banner`, :class:`CommandNotFound`,
     :class:`Stray`).  A line is split at CR or LF; empty lines are skipped.  A
     line that does not parse is searched for its longest valid suffix
     starting at a reply letter, so garbage glued in front of a reply does not
@@ -821,6 +838,9 @@ class BinaryReplyDecoder:
         return sum(BINARY_REPLY_SIZES[t] for t in self._expect) - len(self._buf)
 
     def feed(self, data: bytes) -> list[Reply]:
+        exp = self._expect
+        if len(exp) == 1 and not self._buf and len(data) == BINARY_REPLY_SIZES[exp[0]]:
+            return [_decode_binary_reply(exp.pop(), bytes(data))]   # one whole reply
         out: list[Reply] = []
         data = memoryview(bytes(data))
         while data:

@@ -14,6 +14,8 @@ import string
 import cv2
 import numpy as np
 
+from hil.limits import MARKER_DICTIONARY
+
 __all__ = ["clutter_image", "foreign_dictionaries"]
 
 _FAMILIES = ("DICT_4X4_1000", "DICT_5X5_1000", "DICT_6X6_1000", "DICT_7X7_1000",
@@ -41,14 +43,6 @@ def foreign_dictionaries(configured: str) -> list[str]:
 def _smooth_noise(rng, h, w, scale):
     small = rng.random((max(2, h // scale), max(2, w // scale))).astype(np.float32)
     return cv2.resize(small, (w, h), interpolation=cv2.INTER_CUBIC)
-
-
-def _paste(img, patch, x, y):
-    h, w = patch.shape[:2]
-    H, W = img.shape[:2]
-    x0, y0, x1, y1 = max(0, x), max(0, y), min(W, x + w), min(H, y + h)
-    if x1 > x0 and y1 > y0:
-        img[y0:y1, x0:x1] = patch[y0 - y:y1 - y, x0 - x:x1 - x]
 
 
 def _warp_paste(img, patch, rng, size_px):
@@ -132,7 +126,7 @@ def _foreign_marker(rng, names):
     return cv2.copyMakeBorder(img, 12, 12, 12, 12, cv2.BORDER_CONSTANT, value=255)
 
 
-def clutter_image(rng: np.random.Generator, size=(1920, 1080), configured: str = "DICT_4X4_100",
+def clutter_image(rng: np.random.Generator, size=(1920, 1080), configured: str = MARKER_DICTIONARY,
                   n_items: int = 40) -> np.ndarray:
     """A grey uint8 image (H, W) of clutter without any marker of ``configured``."""
     w, h = int(size[0]), int(size[1])

@@ -25,7 +25,9 @@ its answer gives the object's pose (``"object": [x, y, yaw]``), and no pose
 read before it leaves the twin afterwards (a datagram, a NatNet frame, a
 camera frame).  ``GET /state`` shows the true poses and the hidden values.
 
-World description (dict or YAML file)::
+World description (dict or YAML file; validated as typed settings,
+:class:`sim_fallback.world_settings.WorldSettings`: unknown keys and values out
+of bounds are refused, naming the field)::
 
     arena: {width_m: 2.0, height_m: 2.0}
     object: {shape: rectangle, size: [0.14, 0.48], mass_kg: 0.55, friction: 0.5,
@@ -98,9 +100,10 @@ import numpy as np
 
 from hil.sources.udp_json import read_pose_key, sign_pose_datagram
 from hil.model import EPUCK1, EPUCK2, Arena, BodyPose, ObjectSpec, as_outline
-from hil.limits import twin_robot_name, twin_tracking_name
+from hil.limits import MARKER_DICTIONARY, twin_robot_name, twin_tracking_name
 from sim_fallback.plant import LAB_CONSTANTS, Plant, PlantSettings, with_lab_constants
-from sim_fallback.radio import PROFILES, radio_for
+from sim_fallback.radio import RADIO_PROFILES, radio_for
+from sim_fallback.world_settings import WorldSettings, parse_world
 from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, run_as_hardware, serve_pty, serve_tcp
 
 FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2",
@@ -222,11 +225,14 @@ class ScriptedOperator:
 
 
 class LabSim:
-    def __init__(self, world: dict, settings: PlantSettings = PlantSettings(),
+    def __init__(self, world: "dict | WorldSettings", settings: PlantSettings = PlantSettings(),
                  pose_key_file: str | None = None, pose_source: str = "udp-json"):
         if pose_source not in POSE_SOURCES:
             raise ValueError(f"pose_source must be one of {POSE_SOURCES}, got {pose_source!r}")
         self.pose_source = pose_source
+        # typed, validated settings (WorldError naming the field); the dict keeps only the keys given
+        self.world_settings = parse_world(world)
+        world = self.world_settings.as_world()
         self.natnet = None   # the NatNet server (pose_source natnet)
         self.camera = None   # the virtual camera and its stream (pose_source camera)
         self.camera_stream = None
@@ -250,8 +256,8 @@ class LabSim:
         for r in self.robots_cfg:
             if r.get("protocol", "epuck1-binary") not in FIRMWARE:
                 raise ValueError(f"robot {r.get('name')!r}: protocol must be one of {sorted(FIRMWARE)}")
-            if str(r.get("radio", self.radio)) not in PROFILES:
-                raise ValueError(f"robot {r.get('name')!r}: radio must be one of {list(PROFILES)}")
+            if str(r.get("radio", self.radio)) not in RADIO_PROFILES:
+                raise ValueError(f"robot {r.get('name')!r}: radio must be one of {list(RADIO_PROFILES)}")
         self.hidden = hidden_miscalibration(self.robots_cfg, world.get("miscalibration"))
         wf = np.array([self.hidden[r["name"]]["wheel_factors"] for r in self.robots_cfg], float)
         self.start_poses = poses.copy()
@@ -350,7 +356,7 @@ class LabSim:
         c = dict(self.world.get("camera") or {})
         ids = self.camera_marker_ids()
         height = float(c.get("robot_height_m", 0.05))
-        self.camera_settings = {"dictionary": str(c.get("dictionary", "DICT_4X4_100")),
+        self.camera_settings = {"dictionary": str(c.get("dictionary", MARKER_DICTIONARY)),
                                 "robot_side_m": float(c.get("robot_side_m", 0.045)),
                                 "robot_height_m": height,
                                 "object_side_m": float(c.get("object_side_m", 0.05))}
@@ -636,7 +642,7 @@ def main(argv=None) -> int:
     p.add_argument("--operator-delay", type=float, default=None, metavar="S",
                    help="a scripted operator puts the object back at its start pose once the robots "
                         "have stood still for S s with it elsewhere (campaigns with reset by operator)")
-    p.add_argument("--radio", choices=PROFILES, help="every robot's radio (default: the world's, "
+    p.add_argument("--radio", choices=RADIO_PROFILES, help="every robot's radio (default: the world's, "
                                                       "else realistic)")
     p.add_argument("--realtime", action="store_true",
                    help="run as hardware does: every thread of the twin in the real-time round-robin "

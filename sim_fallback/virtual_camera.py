@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from hil.model import BodyPose, Frame
+from hil.limits import MARKER_DICTIONARY
 from hil.sources.camera_model import (UNDISTORT_CRITERIA, CameraIntrinsics,
                                       FloorHomography, FloorMarker, MarkerMount)
 
@@ -152,7 +153,7 @@ class VirtualCamera:
     def __init__(self, arena_size=(2.0, 2.0), image_size=(1920, 1080), K=None, dist=None,
                  hfov_deg: float = 70.0, height_m: float | None = None,
                  view_margin_m: float = 0.16, tilt_deg=(0.0, 0.0), roll_deg: float = 0.0,
-                 dictionary: int = cv2.aruco.DICT_4X4_100,
+                 dictionary: int = getattr(cv2.aruco, MARKER_DICTIONARY),
                  robot_ids: dict[str, int] | None = None,
                  robot_mounts: dict[str, MarkerMount] | None = None,
                  robot_marker_side_m: float = 0.045, robot_radius_m: float = 0.035,
@@ -248,15 +249,6 @@ class VirtualCamera:
                 out[bm.marker_id] = self._body_marker_corners(opose, bm.mount, bm.side_m, 1.0)
         return out
 
-    def marker_layout(self) -> dict:
-        """Plain description of the markers (for building a tracker registry)."""
-        return {
-            "robots": {n: {"id": i, "side_m": self.robot_marker_side_m,
-                           "mount": self.mount_of(n)} for n, i in self.robot_ids.items()},
-            "object": {"name": self.object_name,
-                       "markers": [(m.marker_id, m.mount, m.side_m) for m in self.object_markers]},
-            "fixed": list(self.corner_markers),
-        }
 
     # --------------------------------------------------------- geometry
     @staticmethod
