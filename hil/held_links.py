@@ -19,7 +19,6 @@ rigs that run inside the server use them too.
 from __future__ import annotations
 
 import threading
-import time
 
 from .epuck_link import LinkGroup
 
@@ -159,15 +158,5 @@ class HeldLinks:
         g = self.open()
         if g is None or name not in g.links:
             raise ConnectionError(f"no held link for {name}")
-        link = g[name]
-        t0 = time.monotonic()
-        ok = link.wait_connected(timeout_s)
-        if ok:
-            link.stop(wait_ack=True, timeout_s=0.5)
-            deadline = time.monotonic() + 0.5
-            while time.monotonic() < deadline and link.health().get("battery_raw") is None:
-                time.sleep(0.02)
-        h = link.health()
-        h["reachable"] = bool(ok)
-        h["ping_s"] = time.monotonic() - t0
-        return h
+        from .links import ping_link
+        return ping_link(g[name], timeout_s)

@@ -88,15 +88,22 @@ def ping_robot(r: RobotModel, timeout_s: float = 2.0) -> dict:
     link = open_link(r.port, r.protocol, r.name, require_exists=False,
                      **{**r.link_options(), "keepalive_s": 0.05})
     try:
-        ok = link.wait_connected(timeout_s)
-        if ok:
-            link.stop(wait_ack=True, timeout_s=0.5)
-            deadline = time.monotonic() + 0.5
-            while time.monotonic() < deadline and link.health().get("battery_raw") is None:
-                time.sleep(0.02)
-        h = link.health()
-        h["reachable"] = bool(ok)
-        h["ping_s"] = time.monotonic() - t0
-        return h
+        return ping_link(link, timeout_s, t0)
     finally:
         link.close(timeout_s=1.0)
+
+
+def ping_link(link, timeout_s: float, t0: float | None = None) -> dict:
+    """On an open link: wait for it, exchange a stop and a battery poll; its health
+    with ``reachable`` and ``ping_s`` (from ``t0``, default now)."""
+    t0 = time.monotonic() if t0 is None else t0
+    ok = link.wait_connected(timeout_s)
+    if ok:
+        link.stop(wait_ack=True, timeout_s=0.5)
+        deadline = time.monotonic() + 0.5
+        while time.monotonic() < deadline and link.health().get("battery_raw") is None:
+            time.sleep(0.02)
+    h = link.health()
+    h["reachable"] = bool(ok)
+    h["ping_s"] = time.monotonic() - t0
+    return h
