@@ -438,7 +438,7 @@ def main(argv=None) -> int:
             covered += res["t_end"]
             lost = [e for e in res["events"] if e.startswith("link_lost")]
             restored = [e for e in res["events"] if e.startswith("link_restored")]
-            print(f"trial {res['id']}: {res['state']} ({res['ended_by']}) delivered={res['delivered']} "
+            print(f"trial {res['id']}: {res['state']} ({res['ended_by'] or res['error']}) delivered={res['delivered']} "
                   f"t={res['t_end']:.1f} s ticks={res['ticks']} contiguous={res['ticks_contiguous']} "
                   f"max gap {res['max_gap_s'] * 1000:.0f} ms link_lost={lost} link_restored={restored} "
                   f"jitter={res['jitter']}", flush=True)

@@ -14,6 +14,7 @@ e-stop never need it (they only make robots safer).  Sent as
 from __future__ import annotations
 
 import asyncio
+import time
 import json
 import os
 import re
@@ -96,14 +97,35 @@ def robot_missing(port: str, timeout_s: float = 0.5) -> str | None:
         return f"no answer ({e.strerror or e})"
 
 
-def find_robots(cfg: LabConfig) -> list[tuple[str, str, str | None]]:
-    """(name, port, why missing or None) for every configured robot, probed in parallel."""
+def _held_link_connected(links, name: str, wait_s: float) -> bool:
+    """True once the server's held link to ``name`` is connected (within ``wait_s``)."""
+    deadline = time.monotonic() + wait_s
+    while True:
+        h = links.link_health(name) if links is not None else None
+        if h is not None and h.get("state") == "connected":
+            return True
+        if h is None or time.monotonic() >= deadline:
+            return False
+        time.sleep(0.05)
+
+
+def find_robots(cfg: LabConfig, links=None, wait_s: float = 2.0) -> list[tuple[str, str, str | None]]:
+    """(name, port, why missing or None) for every configured robot, probed in parallel.
+    A robot whose held link (``links``: the server's :class:`hil.held_links.HeldLinks`)
+    connects within ``wait_s`` is found without a probe: a TCP probe closed before any
+    command wedges an e-puck2's WiFi socket task (socket_e-puck2.c:182) while the held
+    link waits in its backlog."""
     from concurrent.futures import ThreadPoolExecutor
     if not cfg.robots:
         return []
+
+    def why(r):
+        if _held_link_connected(links, r.name, wait_s):
+            return None
+        return robot_missing(r.port)
     with ThreadPoolExecutor(max_workers=min(16, len(cfg.robots))) as ex:
-        why = list(ex.map(lambda r: robot_missing(r.port), cfg.robots))
-    return [(r.name, r.port, w) for r, w in zip(cfg.robots, why)]
+        found = list(ex.map(why, cfg.robots))
+    return [(r.name, r.port, w) for r, w in zip(cfg.robots, found)]
 
 
 def ready_message(settings: ServerSettings, robots: list[tuple[str, str, str | None]] | None = None) -> str:
@@ -200,7 +222,7 @@ def create_app(settings: ServerSettings) -> FastAPI:
         await asyncio.to_thread(manager.links.open)
         ctx.recovery = app.state.recovery = await asyncio.to_thread(manager.recover)
         if settings.url:
-            robots = await asyncio.to_thread(find_robots, settings.config)
+            robots = await asyncio.to_thread(find_robots, settings.config, manager.links)
             print(ready_message(settings, robots), flush=True)
         try:
             yield
