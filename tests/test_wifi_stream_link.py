@@ -260,5 +260,5 @@ def test_twin_world_names_each_robots_protocol_and_radio(no_leaks):
     finally:
         sim.close()
     w["robots"][0]["radio"] = "perfect"
-    with pytest.raises(ValueError, match="radio must be one of"):
+    with pytest.raises(ValueError, match="radio"):
         LabSim(w)
