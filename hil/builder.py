@@ -72,6 +72,16 @@ class ServedFrames:
         return f
 
 
+def make_runner(scenario, frames, io, clock, options, robot_names, calibration=None) -> TrialRunner:
+    """The one place a :class:`TrialRunner` is built (trials, a campaign's runs, its swarm
+    return, sim2real's open-loop replay): always with its clock."""
+    r = TrialRunner(scenario, frames, io, clock, options, list(robot_names) if robot_names is not None else None,
+                    calibration)
+    if hasattr(clock, "interrupted"):
+        clock.interrupted = r.stopping        # a paced tick wakes on a stop
+    return r
+
+
 @dataclass
 class TrialParts:
     """What a trial runs on; :meth:`runner` builds its runner, :meth:`close` ends the rest."""
@@ -99,11 +109,8 @@ class TrialParts:
         return isinstance(self.io, DirectPlantIO)
 
     def runner(self) -> TrialRunner:
-        r = TrialRunner(self.scenario, self.frames, self.io, self.clock, self.options, self.robot_names,
-                        self.calibration)
-        if hasattr(self.clock, "interrupted"):
-            self.clock.interrupted = r.stopping        # a paced tick wakes on a stop
-        return r
+        return make_runner(self.scenario, self.frames, self.io, self.clock, self.options, self.robot_names,
+                           self.calibration)
 
     def sim_time_s(self) -> float:
         """The simulated lab's time (the plant's when the clock steps it, else the clock's)."""

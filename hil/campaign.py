@@ -367,12 +367,12 @@ class Campaign:
             self._set(phase="reset", step=st["step"], waiting_for=None)
 
     def _trial(self, scn, job, trial_set: dict):
-        from .trial import TrialOptions, TrialRunner
+        from .builder import make_runner
+        from .trial import TrialOptions
         rig = self.rig
         extra = {k: v for k, v in trial_set.items() if k in ("neighbour_velocities", "stop_on_delivery")}
         opts = TrialOptions(seed=job.seed, max_time_s=scn.max_time_s, stale_after_s=rig.stale_after_s, **extra)
-        runner = TrialRunner(scn, rig.frames, rig.io, None, opts, robot_names=rig.names,
-                             calibration=rig.calibration)
+        runner = make_runner(scn, rig.frames, rig.io, rig.new_clock(), opts, rig.names, rig.calibration)
         shown = {"t": -math.inf}
 
         def tick(st):
@@ -386,8 +386,7 @@ class Campaign:
         try:
             if self._stopping():
                 runner.stop("stopped")
-            runner.warm_up()
-            runner.clock = rig.new_clock()
+            runner.warm_up()                 # a wall clock starts at its first reading, after this
             return runner.run()
         finally:
             self._active = None

@@ -127,18 +127,18 @@ class Reset:
 
     # ------------------------------------------------------------ object
     def _swarm_return(self, start, seed: int) -> tuple[float, str]:
-        from .trial import TrialOptions, TrialRunner
+        from .builder import make_runner
+        from .trial import TrialOptions
         back = dataclasses.replace(self.scn, goals=((float(start[0]), float(start[1])),), goal_change=None,
                                    failures=None, max_time_s=self.settings.object_timeout_s)
         opts = TrialOptions(seed=seed, max_time_s=self.settings.object_timeout_s,
                             stale_after_s=self.stale_after_s)
-        self.runner = TrialRunner(back, self.frames, self.io, None, opts, robot_names=self.names,
-                                  calibration=self.calibration)
+        clock = self.new_clock()               # a wall clock starts at its first reading, after the warm-up
+        self.runner = make_runner(back, self.frames, self.io, clock, opts, self.names, self.calibration)
         self.runner.on_tick = lambda st: self.on_status(dict(st, phase="reset", step="object by the swarm"))
         if self.stopping():
             self.runner.stop("stopped")
         self.runner.warm_up()
-        clock = self.runner.clock = self.new_clock()
         try:
             res = self.runner.run()
         finally:

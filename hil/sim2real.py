@@ -43,14 +43,14 @@ import numpy as np
 
 from sim_fallback.plant import Plant, PlantSettings
 
-from .builder import build_fallback, control_period_s, sim_clock
+from .builder import build_fallback, control_period_s, make_runner, sim_clock
 from .fallback import with_constants
 from .limits import TICK_PERIOD_S
 from .model import Frame, outline_segments, transform
 from .scenarios import Scenario, get_scenario
 from .sources.base import BodyMap
 from .sources.motive_csv import MotiveCsvSource
-from .trial import TOUCH_DISTANCE_M, TrialOptions, TrialRunner, object_points_distance
+from .trial import TOUCH_DISTANCE_M, TrialOptions, object_points_distance
 
 TICK_S = TICK_PERIOD_S        # a recording without a controller profile: the default rate
 # The constants the fit can change, with their bounds (SI units; frictions are coefficients).
@@ -233,7 +233,7 @@ def commanded_steps(rec: Recording, scn: Scenario, calibration=None) -> np.ndarr
     if calibration is not None and len(calibration) != rec.n:
         # the lab's calibration (every configured robot, r0.. in order): the trial's robots'
         calibration = [calibration[int(r[1:])] for r in rec.names]
-    TrialRunner(scn, frames, io, clock, opts, list(rec.names), calibration).run()
+    make_runner(scn, frames, io, clock, opts, rec.names, calibration).run()
     cmds = np.zeros((len(rec.t), rec.n, 2))
     m = min(len(io.commands), len(rec.t))
     if m:
