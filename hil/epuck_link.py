@@ -217,6 +217,12 @@ class EpuckLink:
         # the only door a drive command has into the link: the worker encodes
         # exactly the two ints this check returned, nothing else
         left, right = self.check_speeds(left_steps_per_s, right_steps_per_s)
+        return self._hand_over_checked(left, right)
+
+    def _hand_over_checked(self, left: int, right: int) -> int:
+        """:meth:`command_speeds` after its check (``left``, ``right``: what
+        :meth:`check_speeds` returned); :meth:`LinkGroup.send_all` checks every
+        robot first and hands over through here, so each value is checked once."""
         if self.inline:
             self._inline_reconnect()
         st = self.st
@@ -563,7 +569,7 @@ class LinkGroup:
             except (TypeError, ValueError) as e:
                 raise type(e)(f"robot {n}: {e}") from None
         with deferred_wakes():          # hub links: one wake-up for the whole tick
-            seqs = {n: self.links[n].command_speeds(l, r) for n, (l, r) in checked.items()}
+            seqs = {n: self.links[n]._hand_over_checked(l, r) for n, (l, r) in checked.items()}
         if not wait:
             return None
         deadline = time.monotonic() + (self._default_wait() if timeout_s is None else timeout_s)

@@ -346,14 +346,15 @@ class TrialRunner:
         ob = frame.bodies.get("object")
         lost = np.asarray(self.io.lost(), bool)
         object_missing = ob is None or not ob.valid
-        self._track(t, lost, stale | ~seen, object_missing,
+        held = stale | ~seen
+        self._track(t, lost, held, object_missing,
                     self._held_reasons(lost, stale, seen, object_missing))
         if object_missing:
             self._hold_all(t, pos, lost)
             if t >= max_time or self._stop.is_set():
                 return self._stop_reason if self._stop.is_set() else "timeout"
             return None
-        delivered = self._control(t, frame, ob, pos, yaw, seen, stale, lost, obstacle_segments)
+        delivered = self._control(t, frame, ob, pos, yaw, seen, stale, held, lost, obstacle_segments)
         if delivered and self.opt.stop_on_delivery:
             return "delivered"
         if self._stop.is_set():
@@ -376,7 +377,7 @@ class TrialRunner:
         if self.on_tick:
             self.on_tick(self.status)
 
-    def _control(self, t, frame, ob, pos, yaw, seen, stale, lost, obstacle_segments) -> bool:
+    def _control(self, t, frame, ob, pos, yaw, seen, stale, held, lost, obstacle_segments) -> bool:
         """Sense, choose and send this tick's commands; record the tick.  Returns delivered."""
         scn, P = self.scn, self.params
         obj_xy = np.array([ob.x, ob.y])
@@ -395,7 +396,7 @@ class TrialRunner:
                                              obstacle_segments, goal, self.velocities, P, self.rng_control,
                                              object_centre=obj_xy)
         # A robot missing from this frame is held still: its pose is a guess.
-        inactive = self.task.dead | stale | lost | ~seen
+        inactive = self.task.dead | held | lost
         v = self._checked_velocities(t, decision.velocities, inactive)
         self.velocities = v
         self._chosen.append(v)
@@ -419,7 +420,7 @@ class TrialRunner:
              "robots": pos.tolist(), "yaws": np.round(yaw, 4).tolist(), "states": states,
              "goal": goal.tolist(), "delivered": delivered,
              "roles": self._roles(decision.pushing, decision.sees_object,
-                                  self.task.dead, stale | ~seen, lost)})
+                                  self.task.dead, held, lost)})
         if self.on_tick:
             self.on_tick(self.status)
         if self.recorder:

@@ -176,7 +176,7 @@ class SercomFirmware:
             if m == "chain":                 # as _byte does in a chain, one call less
                 b = data[k]
                 k += 1
-                if b == 0:
+                if b == 0:                   # } while (c); then send the answer
                     out += self._answer
                     self._answer = bytearray()
                     self._mode = "top"
@@ -199,19 +199,8 @@ class SercomFirmware:
         return bytes(out)
 
     def _byte(self, b: int) -> bytes:
+        # a binary chain's bytes ("args", "chain") are taken by feed itself
         m = self._mode
-        if m == "args":
-            self._args.append(b)
-            if len(self._args) == self._op[1]:
-                self._mode = "chain"
-                return self._binary(self._op[0], bytes(self._args))
-            return b""
-        if m == "chain":
-            if b == 0:                                 # } while (c); then send the answer
-                out, self._answer = bytes(self._answer), bytearray()
-                self._mode = "top"
-                return out
-            return self._opcode(b)
         if m == "text":
             if b in (0x0D, 0x0A):                      # the line ends at CR or LF
                 line, self._line = bytes(self._line), bytearray()
@@ -296,7 +285,7 @@ class SercomFirmware:
 
     def _b_get_steps(self, r, a, args):
         r._log(C.GetSteps())
-        a += struct.pack("<hh", *r.step_counters())
+        a += _I16x2.pack(*r.step_counters())
 
     def _b_prox(self, r, a, args):
         r._log(C.GetProximity())
