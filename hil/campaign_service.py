@@ -69,7 +69,14 @@ class CampaignService:
         return hit, names
 
     # ------------------------------------------------------------------ API
-    def create(self, req: CampaignRequest) -> int:
+    def _after_estop(self, estop_gen: int | None) -> None:
+        """Refuse a request that arrived before an e-stop (``estop_gen``: the manager's
+        e-stop generation read on the request's arrival; None: no check)."""
+        from .trial_manager import Conflict
+        if estop_gen is not None and estop_gen != self.ctx.manager.estop_gen:
+            raise Conflict("an e-stop came after this request: the campaign was not started")
+
+    def create(self, req: CampaignRequest, estop_gen: int | None = None) -> int:
         from .experiments.spec import ExperimentError, parse_settings
         from .trial_manager import Invalid
         cfg = self.ctx.config_now()
@@ -101,7 +108,7 @@ class CampaignService:
                 cid = self.store.create(spec.to_dict())
         except (ExperimentError, ValueError) as e:
             raise Invalid(f"campaign: {e}") from None
-        self.start(cid)
+        self.start(cid, estop_gen=estop_gen)
         return cid
 
     def _check_free(self) -> None:
@@ -110,7 +117,7 @@ class CampaignService:
         if busy:
             raise Conflict(busy)
 
-    def start(self, cid: int, note: str | None = None) -> None:
+    def start(self, cid: int, note: str | None = None, estop_gen: int | None = None) -> None:
         from .trial_manager import Conflict
         rec = self._get(cid)
         if rec["state"] in ("finished", "stopped"):
@@ -118,7 +125,8 @@ class CampaignService:
         if note:
             self.store.event(cid, "restart", note)
 
-        def begin(on_end):
+        def begin(on_end):               # under the manager's lock, as estop_all's generation
+            self._after_estop(estop_gen)
             with self._lock:
                 if self.busy():
                     raise Conflict(self.busy())
@@ -185,12 +193,13 @@ class CampaignService:
     def pause(self, cid: int) -> None:
         self._active(cid).pause("paused by request")
 
-    def resume(self, cid: int) -> None:
+    def resume(self, cid: int, estop_gen: int | None = None) -> None:
         c = self.running.get(cid)
         if c is not None:
+            self._after_estop(estop_gen)
             c.resume()
         else:
-            self.start(cid, note="resumed by request")
+            self.start(cid, note="resumed by request", estop_gen=estop_gen)
 
     def stop(self, cid: int) -> None:
         c = self.running.get(cid)

@@ -355,7 +355,8 @@ class TrialManager:
         # it, latest wins, so concurrent e-stops are one stop sweep; no thread, no port opened
         if self.links.group is None and self.get_config().robots:
             self.links.open()                 # not open yet (opened once, then held)
-        idle_stop = bool(held) or bool(self.links.estop())
+        sent = bool(self.links.estop())       # every held link, whatever the hooks held
+        idle_stop = bool(held) or sent
         return {"trials": hit, "calibrations": jobs, "configured_robots_stop_sent": idle_stop,
                 "handled_in_ms": (time.monotonic() - t0) * 1e3}
 

@@ -45,7 +45,8 @@ def campaigns(conn: HTTPConnection) -> CampaignService:
 @router.post("/campaigns", response_model=Created, status_code=201, dependencies=[Depends(auth)], responses=CONFLICT,
              summary="start a campaign: an experiment's seeded runs on the lab's robots, a reset before each")
 async def create_campaign(req: CampaignRequest, svc: CampaignService = Depends(campaigns)):
-    return Created(id=await asyncio.to_thread(svc.create, req))
+    gen = svc.ctx.manager.estop_gen    # read on arrival (the event loop, as /estop): an e-stop after it wins
+    return Created(id=await asyncio.to_thread(svc.create, req, gen))
 
 
 @router.get("/campaigns", summary="campaigns, oldest first")
@@ -69,7 +70,8 @@ async def pause_campaign(campaign_id: int = path_id(), svc: CampaignService = De
 @router.post("/campaigns/{campaign_id}/resume", response_model=Ok, dependencies=[Depends(auth)], responses=CONFLICT,
              summary="resume from the next unfinished run")
 async def resume_campaign(campaign_id: int = path_id(), svc: CampaignService = Depends(campaigns)):
-    await asyncio.to_thread(svc.resume, campaign_id)
+    gen = svc.ctx.manager.estop_gen    # read on arrival, as for a trial's start
+    await asyncio.to_thread(svc.resume, campaign_id, gen)
     return Ok()
 
 
