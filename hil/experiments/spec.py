@@ -7,13 +7,12 @@ import hashlib
 import json
 import math
 import typing
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from ..grf_controller import PROFILES, GRFParams
 from ..scenarios import list_scenarios
 from ..trial import TrialOptions
-
-from sim_fallback.plant import PlantSettings
 
 
 class ExperimentError(ValueError):
@@ -72,8 +71,29 @@ def derive_seed(experiment: str, condition: str, run: int) -> int:
 
 
 # --------------------------------------------------------------- variants
-# Sections a ``--set`` key may belong to, with the dataclass that types it.
-SECTIONS: dict[str, type] = {"controller": GRFParams, "plant": PlantSettings, "trial": TrialOptions}
+def _plant_settings() -> type:
+    """The plant's settings type, imported when first needed: importing this
+    module (``hil --help``, the server) loads no physics (pymunk)."""
+    from sim_fallback.plant import PlantSettings
+    return PlantSettings
+
+
+class _Sections(Mapping):
+    """Sections a ``--set`` key may belong to, with the dataclass that types it
+    (the plant's resolved on first use)."""
+    _TYPES = {"controller": lambda: GRFParams, "plant": _plant_settings, "trial": lambda: TrialOptions}
+
+    def __getitem__(self, section: str) -> type:
+        return self._TYPES[section]()
+
+    def __iter__(self):
+        return iter(self._TYPES)
+
+    def __len__(self) -> int:
+        return len(self._TYPES)
+
+
+SECTIONS: Mapping[str, type] = _Sections()
 # Trial options that the sweep itself owns.
 _TRIAL_RESERVED = {"seed", "record_path", "progress"}
 _CHOICES = {("trial", "neighbour_velocities"): ("commanded", "estimated"),
@@ -253,7 +273,7 @@ def effective_config(condition: str, settings: dict[str, dict[str, object]]) -> 
     from ..scenarios import get_scenario
     scn = get_scenario(condition)
     params = scn.params.with_(**settings.get("controller", {}))
-    plant = PlantSettings(**settings.get("plant", {}))
+    plant = _plant_settings()(**settings.get("plant", {}))
     trial = {k: v for k, v in dataclasses.asdict(TrialOptions(**settings.get("trial", {}))).items()
              if k not in _TRIAL_RESERVED}
     if trial["max_time_s"] is None:
