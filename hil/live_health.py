@@ -7,12 +7,13 @@ frame (and whatever the source itself reports, e.g. NatNet latency).
 
 Built only from what the parts already expose: a running hardware trial's
 links (``LinkIO.health()``) and pose reader (:class:`hil.sources.latest.LatestFrame`),
-or, when no hardware trial runs, a :class:`StandbyMonitor` that keeps the
-configured robots' links and the pose source open while a status page
-watches, so a lab sees that every robot answers and is tracked before it
-presses start.  The monitor only ever sends stop and battery polls; it lets go
-of every port before a hardware trial opens them (and on e-stop), and closes
-itself a few seconds after the last page stopped watching.
+or, when no hardware trial runs, a :class:`StandbyMonitor` that watches the
+server's held links (:mod:`hil.held_links`: it never opens a robot's port
+itself) and keeps the pose source open while a status page watches, so a lab
+sees that every robot answers and is tracked before it presses start.  The
+monitor only ever sends stop and battery polls; it lets go of the pose source
+before a hardware trial opens it (and on e-stop), and closes itself a few
+seconds after the last page stopped watching.
 """
 from __future__ import annotations
 
@@ -25,7 +26,6 @@ BATTERY_V_PER_RAW = 1.0 / 819.2     # e-puck2 firmware's battery scale (referenc
 BATTERY_LOW_RAW = 2900              # "low" in the firmware; off at 2600
 LINK_STATES = {"connected": "ok", "lost": "lost", "connecting": "reconnecting",
                "reconnecting": "reconnecting", "closed": "closed"}
-STANDBY_KEEPALIVE_S = 0.25          # a dropped link is noticed within ~0.4 s while idle
 STANDBY_IDLE_CLOSE_S = 5.0          # no page watching for this long: let the ports go
 
 
@@ -155,7 +155,9 @@ class StandbyMonitor:
     """The configured robots' links and pose source, open while a page watches
     and no hardware trial runs (see module doc)."""
 
-    def __init__(self, get_config, links=None):
+    def __init__(self, get_config, links):
+        if links is None or not hasattr(links, "open"):
+            raise TypeError("StandbyMonitor takes the server's held links (hil.held_links.HeldLinks)")
         self.get_config = get_config
         self.links = links                    # the server's held links (hil.held_links): used, never opened here
         self._lock = threading.RLock()
@@ -182,21 +184,12 @@ class StandbyMonitor:
             self._open(cfg)
 
     def _open(self, cfg) -> None:
-        from .epuck_link import LinkGroup, open_link
+        from .epuck_link import LinkGroup
         self._cfg, self.error = cfg, None
-        links, errs = [], []
-        if self.links is not None:
-            self.group = self.links.open() or LinkGroup([])
-            if self.links.error:
-                errs.append(self.links.error)
-        else:
-            for r in cfg.robots:
-                try:
-                    links.append(open_link(r.port, r.protocol, r.name, require_exists=False,
-                                           keepalive_s=STANDBY_KEEPALIVE_S))
-                except Exception as e:
-                    errs.append(f"{r.name}: {e}")
-            self.group = LinkGroup(links)
+        errs = []
+        self.group = self.links.open() or LinkGroup([])      # the held links: never opened here
+        if self.links.error:
+            errs.append(self.links.error)
         if cfg.pose_source.kind != "none":
             try:
                 from .sources.factory import open_lab_frames
@@ -219,13 +212,11 @@ class StandbyMonitor:
         self._reaper.start()
 
     def _close(self) -> None:
-        group, latest = self.group, self.latest
-        self.group = self.latest = self.watch = None
+        latest = self.latest
+        self.group = self.latest = self.watch = None     # the held links stay open (the server's)
         self._cfg = None
         if self._reaper is not None:
             self._reaper.cancel()
-        if group is not None and self.links is None:
-            group.close(timeout_s=2.0)         # stop to every robot, then close (held links stay open)
         if latest is not None:
             latest.close()
 

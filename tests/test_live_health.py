@@ -6,6 +6,9 @@ from __future__ import annotations
 import socket
 import time
 
+import pytest
+
+from hil.held_links import HeldLinks
 from hil.lab_config import parse_lab_config
 from hil.live_health import HealthCadence, StandbyMonitor, link_entry
 from sim_fallback.lab_sim import LabSim
@@ -25,13 +28,23 @@ def test_link_entry_fields():
     assert link_entry(None) == {"link": "none"}
 
 
-def test_standby_monitor_opens_reports_and_releases():
+def test_standby_monitor_takes_held_links_only():
+    # it never opens a robot's port itself: built without the server's held links it is refused
+    with pytest.raises(TypeError, match="held links"):
+        StandbyMonitor(lambda: None, None)
+    with pytest.raises(TypeError):
+        StandbyMonitor(lambda: None)        # noqa  (no default: the held links are required)
+
+
+def test_standby_monitor_watches_held_links_reports_and_releases():
     pose_port = free_port(socket.SOCK_DGRAM)
     with LabSim(lab_world(3, pose_port)) as sim:
         cfg = parse_lab_config(sim.lab_config(pose_port))
-        mon = StandbyMonitor(lambda: cfg)
+        links = HeldLinks(lambda: cfg)
+        mon = StandbyMonitor(lambda: cfg, links)
         try:
             mon.touch()
+            assert mon.group is links.group and set(mon.group.links) == {"e1", "e2", "e3"}   # the held links
             h = wait_for(lambda: (lambda h: h if h and all(r["link"] == "ok" and r["battery_v"] for r in h["robots"])
                                   and (h["pose_source"]["rate_hz"] or 0) > 20 else None)(
                 (mon.touch(), time.sleep(0.1), mon.health())[2]), 10, what="standby health")
@@ -57,9 +70,14 @@ def test_standby_monitor_opens_reports_and_releases():
             mon.resume()
             mon.touch()
             assert mon.health() is not None
+            held = links.group
         finally:
             mon.close()
         assert mon.health() is None
+        try:    # closing the monitor leaves the server's held links open (the server closes them)
+            assert links.group is held and all(l.state != "closed" for l in held.links.values())
+        finally:
+            links.close()
 
 
 def test_health_cadence_follows_the_hardware_trials_ticks():
