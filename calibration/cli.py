@@ -9,7 +9,7 @@ import glob
 import math
 from pathlib import Path
 
-from hil.limits import BOARD_DICTIONARY
+from hil.limits import BOARD_DICTIONARY, robot_names
 from hil.cli_args import MAX_ROBOTS, MAX_SEED, id_list, number
 
 from .errors import CalibrationError
@@ -250,11 +250,12 @@ def _cmd_robots(args) -> int:
         hidden = None
         if args.stuck:
             n = args.robots if args.robots is not None else 5
-            hidden = HiddenMiscalibration.random([f"r{i}" for i in range(n)], args.seed, height_m=0.05)
+            names = robot_names(n)
+            hidden = HiddenMiscalibration.random(names, args.seed, height_m=0.05)
             for nm in args.stuck.split(","):
                 if nm not in hidden.marker_ids:
-                    raise CalibrationError(f"--stuck {nm}: no such robot (r0..r{n - 1})")
-                hidden.wheel_factors[int(nm[1:])] = 0.0
+                    raise CalibrationError(f"--stuck {nm}: no such robot ({names[0]}..{names[-1]})")
+                hidden.wheel_factors[names.index(nm)] = 0.0
         rig = FallbackRig(n_robots=args.robots, seed=args.seed, hidden=hidden)
         print(f"fallback rig: {len(rig.robot_names)} robots with hidden miscalibration (seed {args.seed}); "
               f"candidate marker ids {rig.candidate_ids}, mapping unknown to the routine")

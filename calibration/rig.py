@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from hil.limits import TICK_PERIOD_S
 from hil.model import Arena, RobotSpec
 from hil.sources.aruco_tracker import ArucoTracker, MarkerRegistry
 from hil.sources.camera_model import MarkerMount
@@ -204,7 +205,7 @@ class LiveRig(_TrackedRig):
     :func:`candidate_registry`)."""
 
     def __init__(self, group, source, candidate_ids, arena: Arena, spec: RobotSpec,
-                 robot_names, dt_s: float = 0.1, marker_height_m: float = 0.05,
+                 robot_names, dt_s: float = TICK_PERIOD_S, marker_height_m: float = 0.05,
                  object_outline=None):
         self.group, self.source = group, source
         self.tracker = source.tracker

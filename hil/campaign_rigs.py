@@ -15,6 +15,7 @@ import dataclasses
 
 import numpy as np
 
+from .limits import robot_names
 from .live_health import BATTERY_LOW_RAW, BATTERY_V_PER_RAW
 
 DEFAULT_BATTERY_MIN_V = round(BATTERY_LOW_RAW * BATTERY_V_PER_RAW, 3)
@@ -97,7 +98,7 @@ class PlantRig:
         from .scenarios import get_scenario
         self.base = get_scenario(condition)
         self.plant = plant if plant is not None else build_plant(self.base, seed)
-        self.names = [f"r{i}" for i in range(self.plant.n)]
+        self.names = robot_names(self.plant.n)
         self.battery_min_v = {n: DEFAULT_BATTERY_MIN_V for n in self.names}
         if link == "direct":
             self.io = DirectPlantIO(self.plant)

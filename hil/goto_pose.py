@@ -29,6 +29,7 @@ from typing import Callable
 
 import numpy as np
 
+from .limits import TICK_PERIOD_S
 from .model import Arena, Frame, RobotSpec, outline_segments, transform, wrap_angle
 from .wheel_mapping import WheelCalibration, to_steps
 
@@ -310,7 +311,7 @@ def drive_to_poses(frames: Callable[[], Frame | None], io, clock, names: list[st
     ``hold_limit_s`` it gives up.  Always ends with ``io.stop_all()``."""
     tg = np.asarray(targets, float).reshape(-1, 3)
     n = len(names)
-    period = float(getattr(clock, "period_s", 0.1))
+    period = float(getattr(clock, "period_s", TICK_PERIOD_S))
     grid = NavGrid.for_arena(arena, params.cell_m)
     t0 = clock.now()
     last_seen = np.full(n, -np.inf)

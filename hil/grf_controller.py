@@ -23,6 +23,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from . import grf_kernel as K
+from .limits import TICK_RATE_HZ
 from .mocap_emulation import Sensing
 
 FOUR_PI = 4.0 * math.pi
@@ -120,7 +121,7 @@ class GRFParams:
     profile: str = "paper-sim"
     # Control ticks per second in the fallback (the plant's clock); hardware
     # trials run at the lab's tick_rate_hz.  The real node runs at 15 Hz.
-    control_rate_hz: float = 10.0
+    control_rate_hz: float = TICK_RATE_HZ
 
     def __post_init__(self):
         if self.saturation not in ("linf", "euclidean"):

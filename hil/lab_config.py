@@ -28,7 +28,7 @@ from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, StrictBool, Str
 
 from . import device_policy
 from .atomic_file import write_text_atomic
-from .limits import MARKER_DICTIONARY
+from .limits import COORD_M, MARKER_DICTIONARY, SIZE_M, TICK_RATE_HZ
 
 PROTOCOLS = ("epuck1-text", "epuck1-binary", "epuck2", "epuck2-wifi")
 NAME_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,31}$"
@@ -48,18 +48,17 @@ class _Strict(BaseModel):
 StrictModel = _Strict      # the base of every settings model validated as the lab file is (the twin's world)
 
 
-COORD = 100.0          # |x|, |y| of any position in metres (an arena is at most 100 m wide)
-LabXY = tuple[Annotated[StrictFloat, Field(ge=-COORD, le=COORD)], Annotated[StrictFloat, Field(ge=-COORD, le=COORD)]]
+LabXY = tuple[Annotated[StrictFloat, Field(ge=-COORD_M, le=COORD_M)], Annotated[StrictFloat, Field(ge=-COORD_M, le=COORD_M)]]
 ANGLE = Annotated[StrictFloat, Field(ge=-100.0, le=100.0)]     # radians, any winding but bounded
-POSE = tuple[Annotated[StrictFloat, Field(ge=-COORD, le=COORD)], Annotated[StrictFloat, Field(ge=-COORD, le=COORD)], ANGLE]
+POSE = tuple[Annotated[StrictFloat, Field(ge=-COORD_M, le=COORD_M)], Annotated[StrictFloat, Field(ge=-COORD_M, le=COORD_M)], ANGLE]
 FILE_NAME = Field(None, min_length=1, max_length=512)
 
 
 class FloorMarkerModel(_Strict):
     """A fixed marker at a surveyed arena position (written by ``hil calibrate arena``)."""
     id: StrictInt = Field(..., ge=0, le=100000)
-    x: StrictFloat = Field(..., ge=-COORD, le=COORD)
-    y: StrictFloat = Field(..., ge=-COORD, le=COORD)
+    x: StrictFloat = Field(..., ge=-COORD_M, le=COORD_M)
+    y: StrictFloat = Field(..., ge=-COORD_M, le=COORD_M)
     yaw: StrictFloat = Field(1.5707963267948966, ge=-100, le=100)
     side_m: StrictFloat = Field(0.08, gt=0, le=1)
     height_m: StrictFloat = Field(0.0, ge=0, le=3)
@@ -71,8 +70,8 @@ class FloorMarkerModel(_Strict):
 
 
 class ArenaModel(_Strict):
-    width_m: StrictFloat = Field(2.0, gt=0, le=100)
-    height_m: StrictFloat = Field(2.0, gt=0, le=100)
+    width_m: StrictFloat = Field(2.0, gt=0, le=COORD_M)
+    height_m: StrictFloat = Field(2.0, gt=0, le=COORD_M)
     obstacles: list[Annotated[list[LabXY], Field(min_length=3, max_length=256)]] = Field(
         default_factory=list, max_length=64)
     goal: Optional[LabXY] = None
@@ -94,8 +93,8 @@ class ObjectModel(_Strict):
     @field_validator("size")
     @classmethod
     def _size_positive(cls, v):
-        if v is not None and any(not (0 < s <= 100) for s in v):
-            raise ValueError("sizes must be in (0, 100] m")
+        if v is not None and any(not (0 < s <= SIZE_M) for s in v):
+            raise ValueError(f"sizes must be in (0, {SIZE_M:g}] m")
         return v
 
     def tracking_name(self) -> str:
@@ -242,8 +241,8 @@ class FloorTransformModel(_Strict):
     """Motion capture -> arena floor (see :class:`hil.sources.motive_csv.FloorTransform`):
     Y-up (Motive's default) or Z-up, then scale, rotation and offset."""
     up_axis: Literal["Y", "Z"] = "Y"
-    offset_x_m: StrictFloat = Field(0.0, ge=-100, le=100, allow_inf_nan=False)
-    offset_y_m: StrictFloat = Field(0.0, ge=-100, le=100, allow_inf_nan=False)
+    offset_x_m: StrictFloat = Field(0.0, ge=-COORD_M, le=COORD_M, allow_inf_nan=False)
+    offset_y_m: StrictFloat = Field(0.0, ge=-COORD_M, le=COORD_M, allow_inf_nan=False)
     rotation_rad: StrictFloat = Field(0.0, ge=-7, le=7, allow_inf_nan=False)
     scale: StrictFloat = Field(1.0, gt=0, le=1000, allow_inf_nan=False)
 
@@ -352,7 +351,7 @@ class LabConfig(_Strict):
     objects: list[ObjectModel] = Field(default_factory=lambda: [ObjectModel()])
     robots: list[RobotModel] = Field(default_factory=list, max_length=64)
     pose_source: PoseSourceModel = Field(default_factory=PoseSourceModel)
-    tick_rate_hz: StrictFloat = Field(10.0, ge=1, le=50)
+    tick_rate_hz: StrictFloat = Field(TICK_RATE_HZ, ge=1, le=50)
     mapping: Literal["sim", "epuck"] = "sim"
     controller: ControllerDefaultsModel = Field(default_factory=ControllerDefaultsModel)
     camera: Optional[CameraFilesModel] = None     # written by ``hil calibrate camera|arena``

@@ -20,6 +20,7 @@ import enum
 from .epuck_link import LinkGroup, open_link, open_loopback_link
 from .link_dialects import EpuckProtocol
 from .link_state import ConfirmMode
+from .limits import robot_names
 from .link_transport import LOOPBACK_URL
 
 
@@ -87,7 +88,7 @@ def open_fallback_links(plant, link: str, protocol: str, lockstep: bool = True,
     link, protocol = FallbackLink(link), EpuckProtocol(protocol)
     if protocol is EpuckProtocol.EPUCK2_WIFI and link is FallbackLink.PTY:
         raise ValueError("epuck2-wifi is a TCP protocol: use --link tcp or loopback")
-    names = names or [f"r{i}" for i in range(plant.n)]
+    names = names or robot_names(plant.n)
     # Lockstep trials do not need wall-clock keep-alive polls (they would add
     # entries to the robots' command history at wall-clock times).
     # (nor the deadman: simulated time may pause between ticks).

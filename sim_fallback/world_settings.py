@@ -14,8 +14,9 @@ from typing import Annotated, Literal, Optional
 
 from pydantic import Field, StrictBool, StrictFloat, StrictInt, ValidationError, field_validator
 
-from hil.lab_config import (ARUCO_DICTIONARIES, COORD, NAME_PATTERN, POSE, PROTOCOLS, LabXY, StrictModel,
+from hil.lab_config import (ARUCO_DICTIONARIES, NAME_PATTERN, POSE, PROTOCOLS, LabXY, StrictModel,
                             format_validation_error)
+from hil.limits import COORD_M, SIZE_M
 
 from .plant import LAB_CONSTANTS
 from .radio import RADIO_PROFILES
@@ -30,15 +31,15 @@ class WorldError(ValueError):
 
 
 class TwinArena(StrictModel):
-    width_m: StrictFloat = Field(2.0, gt=0, le=2 * COORD)
-    height_m: StrictFloat = Field(2.0, gt=0, le=2 * COORD)
+    width_m: StrictFloat = Field(2.0, gt=0, le=COORD_M)     # the lab file's bound (a twin writes one)
+    height_m: StrictFloat = Field(2.0, gt=0, le=COORD_M)
     obstacles: list[Annotated[list[LabXY], Field(min_length=3, max_length=256)]] = Field(
         default_factory=list, max_length=64)
 
 
 class TwinObject(StrictModel):
     shape: Literal["rectangle", "octagon", "triangle", "polygon"] = "rectangle"
-    size: Optional[list[Annotated[StrictFloat, Field(gt=0, le=100)]]] = Field(None, min_length=1, max_length=2)
+    size: Optional[list[Annotated[StrictFloat, Field(gt=0, le=SIZE_M)]]] = Field(None, min_length=1, max_length=2)
     vertices: Optional[list[LabXY]] = Field(None, min_length=3, max_length=256)
     mass_kg: Optional[StrictFloat] = Field(None, gt=0, le=1000)
     friction: Optional[StrictFloat] = Field(None, ge=0, le=5)
