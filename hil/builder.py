@@ -8,7 +8,9 @@ thread and its fallback / replay children) all build their trials here, one
 small builder per mode:
 
 * :func:`build_fallback`: the simulated lab (:func:`simulated_lab`: the
-  pymunk plant of a scenario, with a lab's plant constants) behind the robot
+  pymunk plant of a scenario, with a lab's plant constants, or of the lab
+  twin's typed world settings, the one description the twin builds its
+  plant from too: :func:`world_lab`) behind the robot
   I/O of :func:`robot_io` (``direct`` or the e-puck byte path), poses from the
   plant or the virtual camera;
 * :func:`build_replay`: a checked recording (:func:`plan_recording`) in open
@@ -142,6 +144,23 @@ class TrialParts:
 
 
 # -------------------------------------------------------- the simulated lab
+def world_lab(scn, world, settings=None):
+    """``scn`` in the lab twin's world (``world``: a
+    :class:`sim_fallback.world_settings.WorldSettings` or its dict): the world's
+    arena, object and its start pose, robots (count, spec, start poses, names)
+    and plant constants, read through the same accessors the twin
+    (:class:`sim_fallback.lab_sim.LabSim`) builds its plant with.  The
+    scenario keeps its goals and controller.  Returns (scenario, plant settings,
+    robot poses, hidden wheel factors, robot names)."""
+    from sim_fallback.plant import PlantSettings
+    from sim_fallback.world_settings import parse_world
+    ws = parse_world(world)
+    scn = replace(scn, arena=ws.arena_spec(), obj=ws.object_spec(), object_pose=ws.object_pose(),
+                  n_robots=len(ws.robots), robot_spec=ws.robot_spec())
+    return scn, ws.plant_settings(settings or PlantSettings()), ws.robot_poses(), ws.wheel_factors(), \
+        ws.robot_names()
+
+
 def simulated_lab(scn, seed: int, settings=None, constants: dict | None = None,
                   robot_poses: np.ndarray | None = None, wheel_factors: np.ndarray | None = None):
     """The pymunk plant of ``scn`` (robots placed from ``seed`` unless
@@ -172,14 +191,21 @@ def robot_io(plant, link: str = "direct", protocol: str = "epuck1-binary", locks
 def build_fallback(scn, options: TrialOptions = TrialOptions(), *, settings=None, constants: dict | None = None,
                    link: str = "direct", protocol: str = "epuck1-binary", realtime: bool = False,
                    realtime_factor: float | None = None, tracking: str = "sim",
-                   robot_poses: np.ndarray | None = None, wheel_factors: np.ndarray | None = None) -> TrialParts:
+                   robot_poses: np.ndarray | None = None, wheel_factors: np.ndarray | None = None,
+                   world=None) -> TrialParts:
     """A fallback trial: the simulated lab of ``scn`` on simulated time (paced
-    by ``realtime_factor``) or wall time (``realtime``)."""
+    by ``realtime_factor``) or wall time (``realtime``).  ``world`` (the lab
+    twin's world settings, :func:`world_lab`): the simulated lab is the twin's
+    (its arena, object, robots by name, start poses, plant constants and hidden
+    wheel factors) instead of the scenario's seeded one."""
     if tracking not in ("sim", "camera"):
         raise ValueError(f"tracking must be 'sim' or 'camera', got {tracking!r}")
+    names = None
+    if world is not None:
+        scn, settings, robot_poses, wheel_factors, names = world_lab(scn, world, settings)
     scn, plant = simulated_lab(scn, options.seed, settings, constants, robot_poses, wheel_factors)
-    names = default_robot_names(scn.n_robots)
-    io = robot_io(plant, link, protocol, lockstep=not realtime)
+    names = names or default_robot_names(scn.n_robots)
+    io = robot_io(plant, link, protocol, lockstep=not realtime, names=names)
     period = control_period_s(scn)
     if realtime:
         clock = clocks.WallClock(period, advance=plant.step)

@@ -99,7 +99,7 @@ import time
 import numpy as np
 
 from hil.sources.udp_json import read_pose_key, sign_pose_datagram
-from hil.model import EPUCK1, EPUCK2, Arena, BodyPose, ObjectSpec, as_outline
+from hil.model import EPUCK1, BodyPose
 from hil.limits import MARKER_DICTIONARY, twin_robot_name, twin_tracking_name
 from sim_fallback.plant import LAB_CONSTANTS, Plant, PlantSettings, with_lab_constants
 from sim_fallback.radio import RADIO_PROFILES, radio_for
@@ -124,41 +124,6 @@ class _LoggedWheels:
 
     def wheel_steps(self):
         return self.port.wheel_steps()
-
-
-MAX_HIDDEN_OFFSET_M = 0.05
-MAX_HIDDEN_HEADING_RAD = 0.8
-
-
-def hidden_miscalibration(robots: list[dict], spec: dict | None) -> dict[str, dict]:
-    """Per robot name: ``marker_offset_m`` (x, y in the robot frame),
-    ``heading_offset_rad``, ``wheel_factors`` (left, right).  Random from
-    ``spec['seed']`` (none when ``spec`` is None), a robot's ``hidden`` entry
-    overriding; bounded (a twin must stay a plausible lab)."""
-    spec = dict(spec or {})
-    rng = np.random.default_rng(np.random.SeedSequence([int(spec.get("seed", 0)), 13]))
-    max_off = float(spec.get("max_offset_m", 0.010))
-    max_head = math.radians(float(spec.get("max_heading_deg", 15.0)))
-    lo, hi = (float(v) for v in spec.get("wheel_factors", (0.9, 1.1)))
-    out = {}
-    for r in robots:
-        if spec:
-            rad, ang = rng.uniform(0.3, 1.0) * max_off, rng.uniform(-math.pi, math.pi)
-            h = {"marker_offset_m": [rad * math.cos(ang), rad * math.sin(ang)],
-                 "heading_offset_rad": float(rng.uniform(0.3, 1.0) * max_head * rng.choice([-1, 1])),
-                 "wheel_factors": [float(v) for v in rng.uniform(lo, hi, 2)]}
-        else:
-            h = {"marker_offset_m": [0.0, 0.0], "heading_offset_rad": 0.0, "wheel_factors": [1.0, 1.0]}
-        h.update(r.get("hidden") or {})
-        ox, oy = (float(v) for v in h["marker_offset_m"])
-        ph = float(h["heading_offset_rad"])
-        fl, fr = (float(v) for v in h["wheel_factors"])
-        if not all(map(math.isfinite, (ox, oy, ph, fl, fr))) or math.hypot(ox, oy) > MAX_HIDDEN_OFFSET_M \
-                or abs(ph) > MAX_HIDDEN_HEADING_RAD or not (0.5 <= fl <= 1.5 and 0.5 <= fr <= 1.5):
-            raise ValueError(f"robots.{r['name']}.hidden: offset <= {MAX_HIDDEN_OFFSET_M} m, |heading| <= "
-                             f"{MAX_HIDDEN_HEADING_RAD} rad, wheel factors in [0.5, 1.5]; got {h}")
-        out[r["name"]] = {"marker_offset_m": [ox, oy], "heading_offset_rad": ph, "wheel_factors": [fl, fr]}
-    return out
 
 
 PLANT_KEYS = LAB_CONSTANTS
@@ -239,17 +204,13 @@ class LabSim:
         self.world = world
         self.pose_key_file = pose_key_file
         self._pose_key = read_pose_key(pose_key_file) if pose_key_file is not None else None
-        a = world.get("arena", {})
-        self.arena = Arena(float(a.get("width_m", 2.0)), float(a.get("height_m", 2.0)),
-                           tuple(as_outline(o) for o in a.get("obstacles") or ()))
+        ws = self.world_settings          # the one description of the simulated lab (the builders' too)
+        self.arena = ws.arena_spec()
         o = world["object"]
-        self.obj = ObjectSpec.make(o.get("shape", "rectangle"), o.get("size", [0.14, 0.48]),
-                                   float(o.get("mass_kg", 0.55)), float(o.get("friction", 0.5)),
-                                   vertices=o.get("vertices"))
+        self.obj = ws.object_spec()
         self.object_tracking = str(o.get("tracking", "object"))
         self.robots_cfg = list(world["robots"])
-        poses = np.array([r["pose"] for r in self.robots_cfg], float)
-        spec = EPUCK2 if any(str(r.get("protocol", "")).startswith("epuck2") for r in self.robots_cfg) else EPUCK1
+        poses = ws.robot_poses()
         self.radio = str(world.get("radio", "realistic"))
         self.radio_seed = int(world.get("radio_seed", 0))
         self.wifi_port = int(world.get("wifi_port", 1000))
@@ -258,11 +219,13 @@ class LabSim:
                 raise ValueError(f"robot {r.get('name')!r}: protocol must be one of {sorted(FIRMWARE)}")
             if str(r.get("radio", self.radio)) not in RADIO_PROFILES:
                 raise ValueError(f"robot {r.get('name')!r}: radio must be one of {list(RADIO_PROFILES)}")
-        self.hidden = hidden_miscalibration(self.robots_cfg, world.get("miscalibration"))
-        wf = np.array([self.hidden[r["name"]]["wheel_factors"] for r in self.robots_cfg], float)
+        self.hidden = ws.hidden()
+        wf = ws.wheel_factors()
         self.start_poses = poses.copy()
-        self.object_start = tuple(float(v) for v in o.get("pose", (0, 0, 0)))
-        self.plant = Plant(self.arena, self.obj, self.object_start, poses, spec, settings, wheel_factors=wf)
+        self.object_start = ws.object_pose()
+        settings = ws.plant_settings(settings)        # the world's hidden plant constants (``plant:``)
+        self.plant = Plant(self.arena, self.obj, self.object_start, poses, ws.robot_spec(), settings,
+                           wheel_factors=wf)
         self.resets = 0
         op = world.get("operator")           # a scripted operator (campaign tests): {delay_s: 3}
         self.operator = (ScriptedOperator(self.plant, self.object_start, float(op.get("delay_s", 3.0)))
@@ -670,7 +633,7 @@ def main(argv=None) -> int:
         print("lab_sim: --realtime: the system refused the real-time class; running at normal priority",
               file=sys.stderr)
     try:
-        sim = LabSim(world, plant_settings(world.get("plant")), pose_key_file=args.pose_key_file,
+        sim = LabSim(world, pose_key_file=args.pose_key_file,
                      pose_source=args.pose_source).start()
     except (ValueError, KeyError, OSError) as e:
         print(f"lab_sim: {e}", file=sys.stderr)

@@ -7,23 +7,67 @@ default at each use: a typo'd key was ignored and ``pose_rate_hz: 0`` or
 
 A field left out is left out of :meth:`WorldSettings.as_world` too, so the
 twin keeps its documented defaults (the module docstring of ``lab_sim``).
+
+The one description of the simulated lab: the twin (:class:`sim_fallback.lab_sim.LabSim`)
+and the fallback builders (:func:`hil.builder.simulated_lab` with ``world=``)
+both build their plant from the same :class:`WorldSettings` accessors (arena,
+object, robots and their start poses, robot spec, plant constants, hidden
+wheel factors), so a world setting given once reaches both.
 """
 from __future__ import annotations
 
+import math
 from typing import Annotated, Literal, Optional
 
+import numpy as np
 from pydantic import Field, StrictBool, StrictFloat, StrictInt, ValidationError, field_validator
 
 from hil.lab_config import (ARUCO_DICTIONARIES, NAME_PATTERN, POSE, PROTOCOLS, LabXY, StrictModel,
                             format_validation_error)
 from hil.limits import COORD_M, SIZE_M
+from hil.model import EPUCK1, EPUCK2, Arena, ObjectSpec, RobotSpec, as_outline
 
-from .plant import LAB_CONSTANTS
+from .plant import LAB_CONSTANTS, PlantSettings, with_lab_constants
 from .radio import RADIO_PROFILES
 
 RADIOS = ("ideal", "realistic")          # sim_fallback.radio.RADIO_PROFILES
 PORT = Annotated[StrictInt, Field(ge=0, le=65535)]        # 0: any free port
 FACTOR = Annotated[StrictFloat, Field(ge=0.5, le=1.5)]
+
+
+MAX_HIDDEN_OFFSET_M = 0.05
+MAX_HIDDEN_HEADING_RAD = 0.8
+
+
+def hidden_miscalibration(robots: list[dict], spec: dict | None) -> dict[str, dict]:
+    """Per robot name: ``marker_offset_m`` (x, y in the robot frame),
+    ``heading_offset_rad``, ``wheel_factors`` (left, right).  Random from
+    ``spec['seed']`` (none when ``spec`` is None), a robot's ``hidden`` entry
+    overriding; bounded (a twin must stay a plausible lab)."""
+    spec = dict(spec or {})
+    rng = np.random.default_rng(np.random.SeedSequence([int(spec.get("seed", 0)), 13]))
+    max_off = float(spec.get("max_offset_m", 0.010))
+    max_head = math.radians(float(spec.get("max_heading_deg", 15.0)))
+    lo, hi = (float(v) for v in spec.get("wheel_factors", (0.9, 1.1)))
+    out = {}
+    for r in robots:
+        if spec:
+            rad, ang = rng.uniform(0.3, 1.0) * max_off, rng.uniform(-math.pi, math.pi)
+            h = {"marker_offset_m": [rad * math.cos(ang), rad * math.sin(ang)],
+                 "heading_offset_rad": float(rng.uniform(0.3, 1.0) * max_head * rng.choice([-1, 1])),
+                 "wheel_factors": [float(v) for v in rng.uniform(lo, hi, 2)]}
+        else:
+            h = {"marker_offset_m": [0.0, 0.0], "heading_offset_rad": 0.0, "wheel_factors": [1.0, 1.0]}
+        h.update(r.get("hidden") or {})
+        ox, oy = (float(v) for v in h["marker_offset_m"])
+        ph = float(h["heading_offset_rad"])
+        fl, fr = (float(v) for v in h["wheel_factors"])
+        if not all(map(math.isfinite, (ox, oy, ph, fl, fr))) or math.hypot(ox, oy) > MAX_HIDDEN_OFFSET_M \
+                or abs(ph) > MAX_HIDDEN_HEADING_RAD or not (0.5 <= fl <= 1.5 and 0.5 <= fr <= 1.5):
+            raise ValueError(f"robots.{r['name']}.hidden: offset <= {MAX_HIDDEN_OFFSET_M} m, |heading| <= "
+                             f"{MAX_HIDDEN_HEADING_RAD} rad, wheel factors in [0.5, 1.5]; got {h}")
+        out[r["name"]] = {"marker_offset_m": [ox, oy], "heading_offset_rad": ph, "wheel_factors": [fl, fr]}
+    return out
 
 
 class WorldError(ValueError):
@@ -133,6 +177,45 @@ class WorldSettings(StrictModel):
     def as_world(self) -> dict:
         """The validated world as the twin's dict: only the keys that were given."""
         return self.model_dump(mode="json", exclude_none=True)
+
+    # ------------------------------------ the simulated lab (twin and builders)
+    def arena_spec(self) -> Arena:
+        a = self.arena or TwinArena()
+        return Arena(float(a.width_m), float(a.height_m), tuple(as_outline(o) for o in a.obstacles))
+
+    def object_spec(self) -> ObjectSpec:
+        o = self.object
+        return ObjectSpec.make(o.shape, o.size if o.size is not None else [0.14, 0.48],
+                               o.mass_kg if o.mass_kg is not None else 0.55,
+                               o.friction if o.friction is not None else 0.5, vertices=o.vertices)
+
+    def object_pose(self) -> tuple[float, float, float]:
+        return tuple(float(v) for v in (self.object.pose or (0.0, 0.0, 0.0)))
+
+    def robot_names(self) -> list[str]:
+        return [r.name for r in self.robots]
+
+    def robot_poses(self) -> np.ndarray:
+        """(N, 3) start poses (wheel axis), in the world's order."""
+        return np.array([r.pose for r in self.robots], float)
+
+    def robot_spec(self) -> RobotSpec:
+        """EPUCK2 when any robot speaks an e-puck2 protocol, else EPUCK1."""
+        return EPUCK2 if any(str(r.protocol or "").startswith("epuck2") for r in self.robots) else EPUCK1
+
+    def hidden(self) -> dict[str, dict]:
+        """Per robot: its hidden miscalibration (:func:`hidden_miscalibration`)."""
+        w = self.as_world()
+        return hidden_miscalibration(w["robots"], w.get("miscalibration"))
+
+    def wheel_factors(self) -> np.ndarray:
+        """(N, 2) the robots' hidden wheel factors, in the world's order."""
+        h = self.hidden()
+        return np.array([h[r.name]["wheel_factors"] for r in self.robots], float)
+
+    def plant_settings(self, base: PlantSettings = PlantSettings()) -> PlantSettings:
+        """``base`` with the world's hidden plant constants (``plant:``)."""
+        return with_lab_constants(base, self.robot_spec().axle_m, self.plant or {})
 
 
 def parse_world(world) -> WorldSettings:
