@@ -10,14 +10,13 @@ import math
 from pathlib import Path
 
 from hil.limits import BOARD_DICTIONARY, robot_names
-from hil.cli_args import MAX_ROBOTS, MAX_SEED, id_list, number
+from hil.cli_args import MAX_ROBOTS, MAX_SEED, SEED, id_list, number
 
 from .errors import CalibrationError
 
 __all__ = ["add_calibrate_parser"]
 
 DEFAULT_DIR = Path("out/calibration")
-SEED = number(0, MAX_SEED, integer=True)
 
 
 # ------------------------------------------------------------------ helpers

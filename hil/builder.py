@@ -33,6 +33,7 @@ import numpy as np
 
 from . import clock as clocks
 from .limits import OBJECT, robot_names as default_robot_names
+from .scenarios import control_period_s  # noqa: F401 (the control rate: one definition, scenarios)
 from .trial import TrialOptions, TrialRunner
 
 # ------------------------------------------------------------- end reasons
@@ -41,12 +42,6 @@ FINISHED = ("delivered", "timeout", SOURCE_ENDED)   # ends that make a trial "fi
 
 
 # ------------------------------------------------------------------- rates
-def control_period_s(scn) -> float:
-    """A simulated or replayed trial's control period: the controller
-    profile's rate (10 Hz paper-sim, 15 Hz paper-real: real.cpp main(), ros::Rate rate(15))."""
-    return 1.0 / scn.params.control_rate_hz
-
-
 def hardware_period_s(cfg) -> float:
     """A hardware trial's control period: the lab's ``tick_rate_hz``."""
     return 1.0 / float(cfg.tick_rate_hz)
@@ -107,7 +102,7 @@ class TrialParts:
     @property
     def direct_io(self) -> bool:
         """Commands straight into the plant (no link: stopping it is safe from any thread)."""
-        from .fallback import DirectPlantIO
+        from .fallback_plant import DirectPlantIO
         return isinstance(self.io, DirectPlantIO)
 
     def runner(self) -> TrialRunner:
@@ -169,7 +164,7 @@ def simulated_lab(scn, seed: int, settings=None, constants: dict | None = None,
     constants may change the scenario's object."""
     from sim_fallback.plant import PlantSettings
 
-    from .fallback import build_plant, with_constants
+    from .fallback_plant import build_plant, with_constants
     settings = settings or PlantSettings()
     if constants:
         scn, settings = with_constants(scn, settings, constants)
@@ -182,7 +177,7 @@ def robot_io(plant, link: str = "direct", protocol: str = "epuck1-binary", locks
     """The robot I/O into ``plant``: ``direct`` (wheel commands into the plant,
     no bytes) or virtual e-pucks over the byte path (``loopback``, ``pty``, ``tcp``)."""
     if link == "direct":
-        from .fallback import DirectPlantIO
+        from .fallback_plant import DirectPlantIO
         return DirectPlantIO(plant)
     from .link_io import open_fallback_links
     return open_fallback_links(plant, link, protocol, lockstep=lockstep, names=names)
@@ -280,6 +275,17 @@ def build_replay(plan, scn, options: TrialOptions = TrialOptions(), *, closed_lo
     opts = replace(options, stop_on_delivery=False, max_time_s=float("inf"))
     return TrialParts("replay", scn, ServedFrames(frames), io, clock, opts, list(robots), plant=plant,
                       closers=[io.close, frames.close])
+
+
+def replay(path, scn, map_path=None,
+           options: TrialOptions = TrialOptions(), closed_loop: bool = False,
+           link: str = "loopback", protocol: str = "epuck1-binary", lab=None):
+    """Replay ``path``; ``lab``: a :class:`~hil.lab_config.LabConfig` whose
+    arena, object, goal, floor transform and body map are used (built by
+    :func:`hil.builder.plan_recording` and :func:`hil.builder.build_replay`)."""
+    plan, scn = plan_recording(path, scn, lab, map_path)
+    with build_replay(plan, scn, options, closed_loop=closed_loop, link=link, protocol=protocol) as parts:
+        return parts.runner().run()
 
 
 # ----------------------------------------------------------------- hardware

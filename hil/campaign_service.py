@@ -22,7 +22,7 @@ from .campaign import Campaign, CampaignSpec
 from .campaign_store import CampaignStore
 
 SetItem = Annotated[str, Field(min_length=3, max_length=120, pattern=r"^[A-Za-z0-9_.]+=[A-Za-z0-9_.+-]+$")]
-Name = Annotated[str, Field(min_length=1, max_length=64)]
+from .api_models import Name  # noqa: E402 (one request-name type)
 
 
 class CampaignRequest(BaseModel):

@@ -4,10 +4,9 @@ from __future__ import annotations
 import signal
 import sys
 
-from .cli_args import MAX_ROBOTS, MAX_SEED, MAX_TIME_S, Parser, in_file, number, out_dir, run_command
+from .cli_args import MAX_ROBOTS, MAX_SEED, MAX_TIME_S, SEED, Parser, in_file, number, out_dir, run_command
 
 
-SEED = number(0, MAX_SEED, integer=True)
 ROBOTS = number(1, MAX_ROBOTS, integer=True)
 SECONDS = number(0, MAX_TIME_S, lo_open=True)
 
@@ -88,7 +87,7 @@ def cmd_demo(args) -> int:
 
 
 def cmd_replay(args) -> int:
-    from .replay import replay
+    from .builder import replay
     from .scenarios import get_scenario
     from .trial import TrialOptions
 

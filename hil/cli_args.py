@@ -87,6 +87,9 @@ def number(lo: float | None = None, hi: float | None = None, *, integer: bool = 
     return convert
 
 
+SEED = number(0, MAX_SEED, integer=True)      # a seed argument (hil and hil calibrate)
+
+
 def _nearest_existing(p: Path) -> Path:
     p = p.absolute()
     while not p.exists():

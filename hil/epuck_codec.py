@@ -186,7 +186,7 @@ class GetVersion:        # V (text only)
 
 
 @dataclass(frozen=True)
-class Reset:             # R (text only)
+class ResetRobot:             # R (text only)
     pass
 
 
@@ -245,7 +245,7 @@ class UnknownCommand:
 
 Command = Union[SetSpeed, GetSpeed, GetSteps, SetSteps, Stop, SetLed, SetBodyLed,
                 SetFrontLed, GetProximity, GetAmbient, GetBattery, GetVersion,
-                Reset, SetActuators, GetSensors, SetRgb]
+                ResetRobot, SetActuators, GetSensors, SetRgb]
 
 # ==================================================================== replies
 @dataclass(frozen=True)
@@ -393,7 +393,7 @@ def encode_text_command(cmd: Command) -> bytes:
 
 
 _TEXT_NOARG = {GetSpeed: "E", GetSteps: "Q", Stop: "S", GetProximity: "N",
-               GetAmbient: "O", GetBattery: "b", GetVersion: "V", Reset: "R"}
+               GetAmbient: "O", GetBattery: "b", GetVersion: "V", ResetRobot: "R"}
 _TEXT_NOARG_BY_LETTER = {v: k for k, v in _TEXT_NOARG.items()}
 
 

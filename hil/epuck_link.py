@@ -114,7 +114,7 @@ from hil.link_dialects import (LINK_DEFAULTS, MAX_STEPS_PER_S, PROTOCOLS, EpuckP
                                check_protocol, dialect_for)
 from hil.link_exchange import RequestReply
 from hil.link_hub import CALL, IDLE, LinkHub, LinkTask, deferred_wakes, run_here
-from hil.link_state import (STATES, ConfirmMode, IoMode, JobKind, LinkOptions, LinkState,  # noqa: F401
+from hil.link_state import (LINK_STATUSES, ConfirmMode, IoMode, JobKind, LinkOptions, LinkState,  # noqa: F401
                             LinkStatus, WakePipe, percentile_ms)
 from hil.link_transport import (LOOPBACK_URL, PYSERIAL_SCHEMES, LinkError, LinkTimeout,  # noqa: F401
                                 MockTransport, SerialTransport, Transport, TransportKind, check_url,
@@ -124,7 +124,7 @@ from hil.link_wifi import WifiStream
 __all__ = ["EpuckLink", "LinkGroup", "open_link", "open_loopback_link", "check_url", "check_protocol",
            "LinkError", "LinkTimeout", "Transport", "SerialTransport", "MockTransport", "TransportKind",
            "EpuckProtocol", "IoMode", "ConfirmMode", "LinkStatus", "LinkOptions", "LOOPBACK_URL",
-           "PROTOCOLS", "STATES", "MAX_STEPS_PER_S", "LINK_DEFAULTS", "PYSERIAL_SCHEMES"]
+           "PROTOCOLS", "LINK_STATUSES", "MAX_STEPS_PER_S", "LINK_DEFAULTS", "PYSERIAL_SCHEMES"]
 _percentile_ms = percentile_ms          # the old private name (kept for callers)
 _OPEN_LINKS: "weakref.WeakSet[EpuckLink]" = weakref.WeakSet()
 _WIFI_FRAMING = "wifi"                  # a virtual robot's framing attribute for WiFi

@@ -701,8 +701,8 @@ def choose_velocities(sensing: Sensing, current: np.ndarray, params: GRFParams,
             raise ValueError("choose_velocities needs rng or draws")
         draws = draw(rng, n, params)
     if K.use_kernel(backend):
-        from .grf_tick import choose_kernel
-        dec = choose_kernel(sensing, current, params, draws, backend)
+        from .grf_tick import run_choose_kernel
+        dec = run_choose_kernel(sensing, current, params, draws, backend)
         if dec is not None:
             return dec
     samples = proposals(current, draws, params)

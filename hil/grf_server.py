@@ -33,10 +33,10 @@ from .atomic_file import write_text_atomic
 from .cli_args import in_file, number
 from .device_lock import DeviceLockError, DeviceLocks, lab_devices
 from .lab_config import LabConfig, LabConfigError, is_loopback, lab_folders, parse_lab_config, save_lab_config
+from .routes.info import STATIC
 from .routes.uploads import MAX_BODY_BYTES, MAX_IMAGE_BYTES, MAX_UPLOAD_BYTES  # noqa: F401 (the server's limits)
 from .store import StoreError, describe_storage_error, private_data_folder
 
-STATIC = Path(__file__).with_name("static")
 
 
 # ---------------------------------------------------------------- settings

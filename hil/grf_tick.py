@@ -89,7 +89,7 @@ def _choose_kernel_real(sensing: Sensing, current: np.ndarray, params: GRFParams
     return _decision(out, U, push)
 
 
-def choose_kernel(sensing: Sensing, current: np.ndarray, params: GRFParams, draws: Draws,
+def run_choose_kernel(sensing: Sensing, current: np.ndarray, params: GRFParams, draws: Draws,
                    backend: str | None) -> Decision | None:
     """The compiled tick; None when the kernel is still being compiled in
     the background (``grf_kernel.run``): the caller takes the numpy path."""

@@ -30,7 +30,6 @@ from . import device_policy
 from .atomic_file import write_text_atomic
 from .limits import COORD_M, MARKER_DICTIONARY, SIZE_M, TICK_RATE_HZ
 
-PROTOCOLS = ("epuck1-text", "epuck1-binary", "epuck2", "epuck2-wifi")
 NAME_PATTERN = r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,31}$"
 
 

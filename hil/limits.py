@@ -24,6 +24,10 @@ MAX_REALTIME_FACTOR = 1000.0
 TICK_RATE_HZ = 10.0              # the default control rate (paper-sim; a lab's tick_rate_hz, a profile's rate)
 TICK_PERIOD_S = 1.0 / TICK_RATE_HZ
 
+# --------------------------------------------------------------- battery
+BATTERY_V_PER_RAW = 1.0 / 819.2     # e-puck2 firmware's battery scale (reference/epuck_protocol.md)
+BATTERY_LOW_RAW = 2900              # "low" in the firmware; off at 2600
+
 # ------------------------------------------------------------------ names
 OBJECT = "object"                # the pushed object's body name in every frame
 

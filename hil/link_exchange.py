@@ -24,7 +24,7 @@ import time
 from hil import epuck_codec as C
 from hil.link_dialects import Exchange, Verdict
 from hil.link_hub import IDLE, READ
-from hil.link_state import ConversationHost, Job, JobKind
+from hil.link_state import ConversationHost, LinkJob, JobKind
 from hil.link_transport import LinkError, LinkTimeout
 
 MAX_OUTSTANDING = 3
@@ -37,7 +37,7 @@ class RequestReply:
         self.dialect = link.dialect
         self.decoder = self.dialect.new_decoder()
         self._dirty = True                  # drain before the first write on a fresh port
-        self._ex_job: Job | None = None
+        self._ex_job: LinkJob | None = None
 
     # ------------------------------------------------------------ worker
     def connect(self):
@@ -88,7 +88,7 @@ class RequestReply:
         finally:
             self.link.release()
 
-    def run_job(self, job: Job):
+    def run_job(self, job: LinkJob):
         if job.kind is JobKind.DRIVE:
             ex = self.dialect.drive(job.left, job.right)
         elif job.kind is JobKind.STOP:
@@ -147,7 +147,7 @@ class RequestReply:
         self._ex_job = nxt
         return ex
 
-    def exchange(self, ex: Exchange, t_enqueued: float | None = None, job: Job | None = None):
+    def exchange(self, ex: Exchange, t_enqueued: float | None = None, job: LinkJob | None = None):
         """Write one request and read until it is acknowledged (or raise).
 
         With ``job`` (a worker's drive/stop/poll), newer commands handed over

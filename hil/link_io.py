@@ -32,8 +32,6 @@ class FallbackLink(str, enum.Enum):
 
 
 # protocol -> the virtual robot's firmware flavour
-FIRMWARE = {EpuckProtocol.TEXT: "epuck1", EpuckProtocol.BINARY: "epuck1",
-            EpuckProtocol.EPUCK2_BT: "epuck2", EpuckProtocol.EPUCK2_WIFI: "epuck2-wifi"}
 LINKS = tuple(k.value for k in FallbackLink)
 
 
@@ -80,6 +78,7 @@ def open_fallback_links(plant, link: str, protocol: str, lockstep: bool = True,
                         names: list[str] | None = None, timeout_s: float | None = None) -> LinkIO:
     """Virtual e-pucks on the plant's robots, reached through real links."""
     from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, serve_pty, serve_tcp
+    from sim_fallback.world_settings import FIRMWARE
 
     if link not in LINKS:
         raise ValueError(f"link must be one of {LINKS}, got {link!r}")

@@ -23,7 +23,7 @@ class LinkStatus(_StrEnum):
     CLOSED = "closed"
 
 
-STATES = tuple(s.value for s in LinkStatus)
+LINK_STATUSES = tuple(s.value for s in LinkStatus)
 
 
 class IoMode(_StrEnum):
@@ -43,7 +43,7 @@ class JobKind(_StrEnum):
     POLL = "poll"            # keep-alive
 
 
-class Job(NamedTuple):
+class LinkJob(NamedTuple):
     kind: JobKind
     seq: int
     left: int
@@ -136,7 +136,7 @@ class LinkState:
         self.options = options
         self.cv = threading.Condition()
         self.status = LinkStatus.CONNECTING
-        self.pending: Job | None = None
+        self.pending: LinkJob | None = None
         self.seq = self.acked_seq = self.failed_seq = 0
         self.closing = self.estopped = self.ever_connected = False
         self.speeds = (0, 0)                  # last acknowledged
@@ -157,7 +157,7 @@ class LinkState:
         now = time.monotonic()
         if kind is JobKind.DRIVE:
             self.last_cmd_t = now
-        self.pending = Job(kind, self.seq, left, right, now)
+        self.pending = LinkJob(kind, self.seq, left, right, now)
         self.cv.notify_all()
         self.wake()
         return self.seq
@@ -208,7 +208,7 @@ class LinkState:
             self.failed_seq = self.seq
             self.set_status(LinkStatus.LOST)
 
-    def take_pipelined(self) -> Job | None:
+    def take_pipelined(self) -> LinkJob | None:
         """A pending drive/stop to write now, while earlier replies are awaited."""
         with self.cv:
             job = self.pending
@@ -231,7 +231,7 @@ class LinkState:
                 self.last_error = f"no command for {o.command_ttl_s:.2f} s: stopped the robot"
                 self.seq += 1
                 self.last_cmd_t = now
-                return Job(JobKind.STOP, self.seq, 0, 0, now), 0.0
+                return LinkJob(JobKind.STOP, self.seq, 0, 0, now), 0.0
             waits.append(stale_in)
         if o.keepalive_s is not None:
             if streaming:               # WiFi: re-send the current speeds when idle
@@ -241,7 +241,7 @@ class LinkState:
                 battery_due = -math.inf if self.battery_t is None else self.battery_t + o.battery_poll_s
                 left = min(self.last_io + o.keepalive_s, battery_due) - now
             if left <= 0:
-                return Job(JobKind.POLL, 0, *self.speeds, now), 0.0
+                return LinkJob(JobKind.POLL, 0, *self.speeds, now), 0.0
             waits.append(left)
         return None, (min(waits) if waits else None)
 

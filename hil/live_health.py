@@ -22,8 +22,8 @@ import math
 import threading
 import time
 
-BATTERY_V_PER_RAW = 1.0 / 819.2     # e-puck2 firmware's battery scale (reference/epuck_protocol.md)
-BATTERY_LOW_RAW = 2900              # "low" in the firmware; off at 2600
+from .limits import BATTERY_LOW_RAW, BATTERY_V_PER_RAW  # noqa: F401 (campaign_rigs takes them from here)
+
 LINK_STATES = {"connected": "ok", "lost": "lost", "connecting": "reconnecting",
                "reconnecting": "reconnecting", "closed": "closed"}
 STANDBY_IDLE_CLOSE_S = 5.0          # no page watching for this long: let the ports go

@@ -28,13 +28,13 @@ from typing import Mapping
 
 import numpy as np
 
+from .limits import OBJECT
 from .model import Arena, Frame
 from .scenarios import Scenario
 from .sources.base import BodyMap, BodyMapError
 from .sources.motive_csv import FloorTransform, MotiveCsvSource, MotiveMetadata, read_motive_metadata
 from .trial import TrialOptions, TrialResult
 
-OBJECT = "object"
 MAX_MAP_ENTRIES = 65          # 64 robots and the object
 
 
@@ -263,15 +263,3 @@ class RecordedFrames:
 
     def close(self) -> None:
         self._src.close()
-
-
-def replay(path: str | Path, scn: Scenario, map_path: str | Path | Mapping | None = None,
-           options: TrialOptions = TrialOptions(), closed_loop: bool = False,
-           link: str = "loopback", protocol: str = "epuck1-binary", lab=None) -> TrialResult:
-    """Replay ``path``; ``lab``: a :class:`~hil.lab_config.LabConfig` whose
-    arena, object, goal, floor transform and body map are used (built by
-    :func:`hil.builder.plan_recording` and :func:`hil.builder.build_replay`)."""
-    from .builder import build_replay, plan_recording
-    plan, scn = plan_recording(path, scn, lab, map_path)
-    with build_replay(plan, scn, options, closed_loop=closed_loop, link=link, protocol=protocol) as parts:
-        return parts.runner().run()

@@ -158,6 +158,12 @@ def lab_world(cfg, robots) -> dict:
     return kw
 
 
+def control_period_s(scn: Scenario) -> float:
+    """A simulated or replayed trial's control period: the controller
+    profile's rate (10 Hz paper-sim, 15 Hz paper-real: real.cpp main(), ros::Rate rate(15))."""
+    return 1.0 / scn.params.control_rate_hz
+
+
 def place_robots(scn: Scenario, rng: np.random.Generator, n: int | None = None,
                  clearance_m: float = 0.05, max_tries: int = 20000) -> np.ndarray:
     """(n, 3) random robot poses clear of walls, obstacles, object and each other."""

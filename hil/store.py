@@ -16,7 +16,7 @@ import threading
 import time
 from pathlib import Path
 
-SCHEMA = """
+TRIALS_SCHEMA = """
 CREATE TABLE IF NOT EXISTS trials (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
     mode TEXT NOT NULL,
@@ -158,7 +158,7 @@ class Store:
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=NORMAL")
             self._db.execute("PRAGMA busy_timeout=2000")
-            self._db.executescript(SCHEMA)
+            self._db.executescript(TRIALS_SCHEMA)
         except (sqlite3.Error, OSError, StoreError) as e:
             if self._db is not None:
                 self._db.close()

@@ -291,8 +291,8 @@ class Plant:
         """Cumulative steps turned by robot i's wheels since the start."""
         return float(self._steps[i, 0]), float(self._steps[i, 1])
 
-    def wheel_port(self, i: int) -> "WheelPort":
-        return WheelPort(self, i)
+    def wheel_port(self, i: int) -> "PlantWheelPort":
+        return PlantWheelPort(self, i)
 
     def commanded(self, i: int) -> tuple[float, float]:
         return float(self._commands[i, 0]), float(self._commands[i, 1])
@@ -355,7 +355,7 @@ class Plant:
         return Frame(self.time_s, bodies)
 
 
-class WheelPort:
+class PlantWheelPort:
     """One robot's motors, as :mod:`sim_fallback.virtual_epuck` drives them."""
 
     def __init__(self, plant: Plant, i: int):

@@ -36,15 +36,14 @@ import math
 import struct
 
 from hil import epuck_codec as C
+from hil.epuck_codec import BANNER                  # Asercom.c:117-119
 
 # ------------------------------------------------------------------ constants
-BANNER = C.BANNER                                   # Asercom.c:117-119
 VERSION = {False: b"v,Version 1.2.2 August 2008 GCtronic\r\n",   # Asercom.c:1013
            True: b"v,Version 2.0 January 2018 GCtronic\r\n"}     # Asercom2.c:1546
 HW_VERSION = {False: 0x1FFF, True: 0xFFF7}          # EEPROM word; e-puck2: epuck1x DataEEPROM.c:6 ReadEE
 RGB_565_MODE, GREY_SCALE_MODE = 1, 0
 BUFFER_SIZE = 48 * 36 * 2                           # memory.h: DEFAULT_WIDTH * DEFAULT_HEIGHT * 2
-TEXT_LINE_MAX = BUFFER_SIZE
 REBOOT_S = 0.3       # e-puck1 R: reset, bootloader wait, e_acc_calibr(), banner (UNVERIFIED duration)
 CALIBRATE_S = {False: 0.35, True: 0.85}   # K: busy loops (+ 400 + 100 ms sleeps on the e-puck2)
 # the I2C devices a scan finds (register 0 read as a signed char >= 0): e-puck1.3 LSM330
@@ -207,7 +206,7 @@ class SercomFirmware:
                 self._mode = "top"
                 return self._text(line)
             self._line.append(b)
-            if len(self._line) > TEXT_LINE_MAX:
+            if len(self._line) > BUFFER_SIZE:
                 self._line.clear()
             return b""
         if m == "skip_crlf":                           # Asercom.c:594-600: any next byte
@@ -413,7 +412,7 @@ class SercomFirmware:
         return b"s\r\n"
 
     def _t_reset(self, r, line):                       # Asercom.c:943-950; Asercom2.c:1465-1472: commented out
-        r._log(C.Reset())
+        r._log(C.ResetRobot())
         if self.epuck2:
             return b""
         r.begin_reboot()

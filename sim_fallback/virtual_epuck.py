@@ -73,7 +73,7 @@ FIRMWARE_OF = {"epuck1": ("epuck1", "sercom"), "epuck1-text": ("epuck1", "sercom
                "epuck1-binary": ("epuck1", "sercom"), "epuck2": ("epuck2", "sercom"),
                "epuck2-wifi": ("epuck2", "wifi")}
 BATTERY_FULL_RAW = 3400     # ~4.15 V at raw / 819.2 (UNVERIFIED scale)
-BATTERY_LOW_RAW = 2700      # ~3.3 V
+LOW_BATTERY_READING_RAW = 2700      # ~3.3 V: below hil.limits.BATTERY_LOW_RAW
 
 
 def run_as_hardware(whole_process: bool = False) -> bool:
@@ -458,7 +458,7 @@ class VirtualEpuck:
         """The banner mid-stream (as after a brown-out reset; state is kept)."""
         self.inject_garbage(C.BANNER, before_next_reply)
 
-    def set_low_battery(self, raw: int = BATTERY_LOW_RAW) -> None:
+    def set_low_battery(self, raw: int = LOW_BATTERY_READING_RAW) -> None:
         self.battery_raw = int(raw)
 
     # ------------------------------------------------------------ loopback

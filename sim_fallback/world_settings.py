@@ -22,7 +22,8 @@ from typing import Annotated, Literal, Optional
 import numpy as np
 from pydantic import Field, StrictBool, StrictFloat, StrictInt, ValidationError, field_validator
 
-from hil.lab_config import (ARUCO_DICTIONARIES, NAME_PATTERN, POSE, PROTOCOLS, LabXY, StrictModel,
+from hil.link_dialects import PROTOCOLS
+from hil.lab_config import (ARUCO_DICTIONARIES, NAME_PATTERN, POSE, LabXY, StrictModel,
                             format_validation_error)
 from hil.limits import COORD_M, SIZE_M
 from hil.model import EPUCK1, EPUCK2, Arena, ObjectSpec, RobotSpec, as_outline
@@ -30,6 +31,9 @@ from hil.model import EPUCK1, EPUCK2, Arena, ObjectSpec, RobotSpec, as_outline
 from .plant import LAB_CONSTANTS, PlantSettings, with_lab_constants
 from .radio import RADIO_PROFILES
 
+# the virtual firmware (sim_fallback.virtual_epuck) that serves each link protocol
+FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2",
+            "epuck2-wifi": "epuck2-wifi"}
 RADIOS = ("ideal", "realistic")          # sim_fallback.radio.RADIO_PROFILES
 PORT = Annotated[StrictInt, Field(ge=0, le=65535)]        # 0: any free port
 FACTOR = Annotated[StrictFloat, Field(ge=0.5, le=1.5)]

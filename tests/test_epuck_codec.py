@@ -47,7 +47,7 @@ text_commands = st.one_of(
     st.builds(C.SetBodyLed, st.integers(0, 2)),
     st.builds(C.SetFrontLed, st.integers(0, 2)),
     st.sampled_from([C.GetSpeed(), C.GetSteps(), C.Stop(), C.GetProximity(), C.GetAmbient(),
-                     C.GetBattery(), C.GetVersion(), C.Reset()]),
+                     C.GetBattery(), C.GetVersion(), C.ResetRobot()]),
 )
 
 actuators = st.builds(C.Actuators, left=i16, right=i16, settings=u8, leds=u8,
@@ -244,7 +244,7 @@ class StillWheels:
         return self.steps
 
 
-@given(st.lists(text_commands.filter(lambda c: not isinstance(c, C.Reset)), max_size=10),
+@given(st.lists(text_commands.filter(lambda c: not isinstance(c, C.ResetRobot)), max_size=10),
        st.lists(noise, max_size=4), cuts, st.integers(-40000, 40000))
 def test_pc_decodes_whatever_the_robot_answers_in_text(cmds, noises, cut, steps):
     wheels = StillWheels()

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from hil.fallback import run_fallback_trial
-from hil.replay import ReplayError, replay
+from hil.builder import replay
+from hil.replay import ReplayError
 from hil.scenarios import get_scenario
 from hil.sources.motive_csv import MotiveCsvSource, read_motive_metadata
 from hil.trial import TrialOptions

@@ -26,6 +26,8 @@ from typing import Iterable, Iterator, Mapping, Protocol, runtime_checkable
 
 from hil.model import BodyPose, Frame
 
+REPORT_EVERY_S = 10.0    # a refused / second sender is reported again (with its count) this often
+
 __all__ = [
     "Clock", "PoseSource", "ListSource", "BodyMap", "BodyMapError",
     "BodyVelocity", "PoseTracker", "OBJECT_ROLE",

@@ -69,7 +69,7 @@ from collections import deque
 from typing import Callable, Iterator
 
 from hil.model import BodyPose, Frame
-from hil.sources.base import PoseSource
+from hil.sources.base import REPORT_EVERY_S, PoseSource
 from hil.sources.motive_csv import FloorTransform, yaw_from_quaternion
 
 __all__ = ["NatNetSource", "NatNetUnavailable", "NatNetConnectError", "frame_from_natnet"]
@@ -77,7 +77,6 @@ __all__ = ["NatNetSource", "NatNetUnavailable", "NatNetConnectError", "frame_fro
 
 RECEIVE_BUFFER_BYTES = 4 << 20  # asked for; the kernel caps it (Linux: net.core.rmem_max)
 HOLD_FRAMES = 512               # frames held back until the model definitions arrive (4 s at 120 Hz)
-REPORT_EVERY_S = 10.0           # a refused sender is reported again (with its count) this often
 IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)   # Linux
 NAT_CONNECT, NAT_SERVERINFO, NAT_FRAMEOFDATA, NAT_KEEPALIVE = 0, 1, 7, 10
 

@@ -39,11 +39,10 @@ from typing import Iterable, Iterator
 from hil.device_policy import check_bind_host, check_host
 from hil.model import BodyPose, Frame
 
-from .base import PoseSource
+from .base import REPORT_EVERY_S, PoseSource
 
 MAX_DATAGRAM = 65507
 SENDER_HOLD_S = 1.0      # the current sender keeps the stream while it sent within this
-REPORT_EVERY_S = 10.0    # a refused / second sender is reported again (with its count) this often
 
 
 def parse_pose_datagram(data: bytes) -> Frame | None:

@@ -1,0 +1,162 @@
+"""The code's structure, computed from the code (ast over hil/, sim_fallback/,
+calibration/; issue 22):
+
+* every public top-level name is defined in one module only (a fact two
+  modules share is defined once and imported; two different things have two
+  names).  Before: 17 names were defined twice with different meanings or
+  values (``Job``, ``Reset``, ``STATES``, ``PROTOCOLS``, ``BATTERY_LOW_RAW``
+  2900 in the server, 2700 in the twin, ...);
+* the module import graph, function-level (lazy) imports included, has no
+  cycle.  Before: hil.builder <-> hil.fallback / hil.replay,
+  hil.lab_config <-> hil.lab_convert, hil.held_links <-> hil.links, the
+  trial manager's three modules, the controller / kernel modules."""
+from __future__ import annotations
+
+import ast
+import collections
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("hil", "sim_fallback", "calibration")
+
+# names a module defines by convention, each its own: allowed in many modules
+ALLOWED_TWICE = {
+    "main": "a module's command-line entry point (python -m MODULE)",
+    "__all__": "a module's public names",
+    "router": "each hil/routes module's FastAPI APIRouter (the resource it serves)",
+}
+
+
+def _modules() -> dict[str, tuple[Path, bool]]:
+    out = {}
+    for pkg in PACKAGES:
+        for p in sorted((ROOT / pkg).rglob("*.py")):
+            parts = list(p.relative_to(ROOT).with_suffix("").parts)
+            is_pkg = parts[-1] == "__init__"
+            if is_pkg:
+                parts.pop()
+            out[".".join(parts)] = (p, is_pkg)
+    return out
+
+
+def top_level_definitions(tree: ast.Module) -> list[str]:
+    """Names a module defines at top level (classes, functions, assignments;
+    not names it imports)."""
+    names = []
+    for n in tree.body:
+        if isinstance(n, (ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
+            names.append(n.name)
+        elif isinstance(n, ast.Assign):
+            names += [t.id for t in n.targets if isinstance(t, ast.Name)]
+        elif isinstance(n, ast.AnnAssign) and isinstance(n.target, ast.Name):
+            names.append(n.target.id)
+    return names
+
+
+def defined_twice(modules: dict[str, ast.Module]) -> dict[str, list[str]]:
+    where = collections.defaultdict(set)
+    for mod, tree in modules.items():
+        for name in top_level_definitions(tree):
+            # a leading underscore: private to its module (tests/test_layers.py
+            # forbids importing another package's private name)
+            if not name.startswith("_") and name not in ALLOWED_TWICE:
+                where[name].add(mod)
+    return {n: sorted(m) for n, m in sorted(where.items()) if len(m) > 1}
+
+
+def import_graph(modules: dict[str, tuple[Path, bool]]) -> dict[str, set[str]]:
+    """Module -> the modules of ours it imports (anywhere in it: function-level imports count)."""
+    def resolve(name: str) -> str | None:
+        while name and name not in modules:
+            name = name.rpartition(".")[0]
+        return name or None
+
+    graph = {m: set() for m in modules}
+    for mod, (path, is_pkg) in modules.items():
+        base = mod if is_pkg else mod.rpartition(".")[0]
+        for n in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            if isinstance(n, ast.Import):
+                targets = [a.name for a in n.names]
+            elif isinstance(n, ast.ImportFrom):
+                b = base
+                for _ in range(max(0, n.level - 1)):
+                    b = b.rpartition(".")[0]
+                src = ".".join(x for x in (b, n.module) if x) if n.level else n.module
+                targets = [src] + [f"{src}.{a.name}" for a in n.names]
+            else:
+                continue
+            for t in targets:
+                if t and t.split(".")[0] in PACKAGES:
+                    r = resolve(t)
+                    if r is not None and r != mod:
+                        graph[mod].add(r)
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components of more than one module (Tarjan, iterative)."""
+    index, low, stack, on, out, counter = {}, {}, [], set(), [], [0]
+    for root in graph:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = counter[0]
+        counter[0] += 1
+        stack.append(root)
+        on.add(root)
+        while work:
+            v, it = work[-1]
+            for w in it:
+                if w not in index:
+                    index[w] = low[w] = counter[0]
+                    counter[0] += 1
+                    stack.append(w)
+                    on.add(w)
+                    work.append((w, iter(sorted(graph[w]))))
+                    break
+                if w in on:
+                    low[v] = min(low[v], index[w])
+            else:
+                work.pop()
+                if work:
+                    low[work[-1][0]] = min(low[work[-1][0]], low[v])
+                if low[v] == index[v]:
+                    comp = []
+                    while True:
+                        w = stack.pop()
+                        on.discard(w)
+                        comp.append(w)
+                        if w == v:
+                            break
+                    if len(comp) > 1:
+                        out.append(sorted(comp))
+    return sorted(out)
+
+
+def test_every_public_top_level_name_means_one_thing():
+    trees = {m: ast.parse(p.read_text(encoding="utf-8")) for m, (p, _) in _modules().items()}
+    assert defined_twice(trees) == {}
+
+
+def test_the_name_check_finds_a_name_defined_twice():
+    trees = {"a": ast.parse("Job = 1\n_x = 1\nmain = 2\nclass Reset: pass\n"),
+             "b": ast.parse("def Job(): pass\n_x = 2\nmain = 3\nfrom a import Reset\n")}
+    assert defined_twice(trees) == {"Job": ["a", "b"]}
+
+
+@pytest.mark.xfail(strict=True, reason="the remaining cycles go in the next commit")
+def test_the_module_import_graph_has_no_cycle():
+    assert cycles(import_graph(_modules())) == []
+
+
+def test_the_cycle_check_finds_a_cycle_through_a_function_level_import():
+    g = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "e": set()}
+    assert cycles(g) == [["a", "b", "c"]]
+    assert cycles({"a": {"b"}, "b": set()}) == []
+    # lazy imports are edges: a function-level import in hil.fallback of hil.builder counts
+    mods = _modules()
+    graph = import_graph(mods)
+    assert "hil.builder" in graph["hil.fallback"] and "hil.fallback_plant" in graph["hil.builder"]
+    assert "hil.builder" not in graph["hil.fallback_plant"]
