@@ -51,13 +51,8 @@ def _intrinsics(path, what: str = "--camera"):
 
 
 def _virtual_camera(arena=(2.0, 2.0), floor_markers=None, seed=0):
-    from hil.camera_tracking import CameraSettings
-    from sim_fallback.virtual_camera import ImageEffects, VirtualCamera
-    cs = CameraSettings()
-    return VirtualCamera(arena_size=arena, image_size=cs.image_size, dist=cs.distortion,
-                         corner_markers=floor_markers,
-                         effects=ImageEffects(blur_sigma_px=cs.blur_sigma_px, noise_sigma=cs.noise_sigma),
-                         supersample=4, seed=seed)
+    from hil.camera_tracking import virtual_camera
+    return virtual_camera(arena, seed=seed, supersample=4, corner_markers=floor_markers)
 
 
 def _hold_devices(cfg=None, what: str = "", camera: str | None = None):

@@ -1,8 +1,10 @@
 """The one exception type of the calibration package: a clear message for bad
 input (nothing is written when it is raised)."""
 
+from hil.input_error import InputError
 
-class CalibrationError(RuntimeError):
+
+class CalibrationError(RuntimeError, InputError):
     """Calibration cannot proceed from this input; the message says why."""
 
 

@@ -130,10 +130,9 @@ class FallbackRig(_TrackedRig):
                  protocol: str = "epuck1-binary", dt_s: float | None = None, camera_settings=None,
                  first_id: int = 10):
         from hil.builder import control_period_s, robot_io, simulated_lab
-        from hil.camera_tracking import CameraSettings, object_marker_mounts
+        from hil.camera_tracking import CameraSettings, object_marker_mounts, virtual_camera
         from hil.limits import robot_names
         from hil.scenarios import get_scenario
-        from sim_fallback.virtual_camera import BodyMarker, ImageEffects, VirtualCamera
 
         if scn is None:
             scn = get_scenario("real-robot", **({"n_robots": n_robots} if n_robots else {}))
@@ -152,14 +151,9 @@ class FallbackRig(_TrackedRig):
         self.io = robot_io(self.plant, link, protocol, lockstep=True, names=self.robot_names)
         mounts = object_marker_mounts(scn, cs.marker_height_m)
         self.object_outline = scn.obj.outline
-        self.camera = VirtualCamera(
-            arena_size=(scn.arena.width_m, scn.arena.height_m), image_size=cs.image_size,
-            dist=cs.distortion, robot_ids=self.hidden.marker_ids, robot_mounts=self.hidden.mounts,
-            robot_marker_side_m=cs.marker_side_m, robot_height_m=cs.marker_height_m,
-            object_outline=scn.obj.outline,
-            object_markers=[BodyMarker(i, m, cs.object_marker_side_m) for i, m in mounts],
-            effects=ImageEffects(blur_sigma_px=cs.blur_sigma_px, noise_sigma=cs.noise_sigma),
-            supersample=cs.supersample, seed=seed)
+        self.camera = virtual_camera((scn.arena.width_m, scn.arena.height_m), cs, seed=seed,
+                                     robot_ids=self.hidden.marker_ids, robot_mounts=self.hidden.mounts,
+                                     object_outline=scn.obj.outline, object_markers=mounts)
         # what the routine knows: the candidate robot marker ids, not who has which
         self.candidate_ids = sorted(self.hidden.marker_ids.values())
         reg = MarkerRegistry()

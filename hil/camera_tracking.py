@@ -48,23 +48,42 @@ def object_marker_mounts(scn: Scenario, height_m: float) -> list[tuple[int, Mark
     return mounts
 
 
+def virtual_camera(arena_size, settings: CameraSettings = CameraSettings(), *, seed: int = 0,
+                   supersample: int | None = None, corner_markers=None, robot_ids=None, robot_mounts=None,
+                   object_outline=None, object_markers=()):
+    """The simulated overhead camera (:class:`sim_fallback.virtual_camera.VirtualCamera`)
+    with ``settings``' image, lens and degradations: the fallback's camera
+    tracking and the calibration routines' virtual camera and rig (which reach
+    the twin through here).  ``object_markers``: (marker id, MarkerMount) pairs."""
+    from sim_fallback.virtual_camera import BodyMarker, ImageEffects, VirtualCamera
+    kw = {}
+    if corner_markers is not None:
+        kw["corner_markers"] = corner_markers
+    if robot_ids is not None:
+        kw.update(robot_ids=robot_ids, robot_marker_side_m=settings.marker_side_m,
+                  robot_height_m=settings.marker_height_m)
+    if robot_mounts is not None:
+        kw["robot_mounts"] = robot_mounts
+    if object_outline is not None:
+        kw["object_outline"] = object_outline
+    if object_markers:
+        kw["object_markers"] = [BodyMarker(i, m, settings.object_marker_side_m) for i, m in object_markers]
+    return VirtualCamera(arena_size=tuple(arena_size), image_size=settings.image_size, dist=settings.distortion,
+                         effects=ImageEffects(blur_sigma_px=settings.blur_sigma_px, noise_sigma=settings.noise_sigma),
+                         supersample=settings.supersample if supersample is None else supersample, seed=seed, **kw)
+
+
 class CameraPoseStream:
     """Callable frame source: render the plant, track the image, return a Frame."""
 
     def __init__(self, plant, scn: Scenario, settings: CameraSettings = CameraSettings(), seed: int = 0):
-        from sim_fallback.virtual_camera import BodyMarker, ImageEffects, VirtualCamera
         self.plant = plant
         from .limits import robot_names
         self.names = robot_names(plant.n)
         ids = {nm: ROBOT_FIRST_ID + i for i, nm in enumerate(self.names)}
         mounts = object_marker_mounts(scn, settings.marker_height_m)
-        self.camera = VirtualCamera(
-            arena_size=(scn.arena.width_m, scn.arena.height_m), image_size=settings.image_size,
-            dist=settings.distortion, robot_ids=ids, robot_marker_side_m=settings.marker_side_m,
-            robot_height_m=settings.marker_height_m, object_outline=scn.obj.outline,
-            object_markers=[BodyMarker(i, m, settings.object_marker_side_m) for i, m in mounts],
-            effects=ImageEffects(blur_sigma_px=settings.blur_sigma_px, noise_sigma=settings.noise_sigma),
-            supersample=settings.supersample, seed=seed)
+        self.camera = virtual_camera((scn.arena.width_m, scn.arena.height_m), settings, seed=seed, robot_ids=ids,
+                                     object_outline=scn.obj.outline, object_markers=mounts)
         reg = MarkerRegistry()
         for nm, mid in ids.items():
             reg.add_robot(nm, mid, side_m=settings.marker_side_m, height_m=settings.marker_height_m)

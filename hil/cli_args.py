@@ -172,14 +172,14 @@ def id_list(text: str) -> list[int]:
 # ------------------------------------------------------------ running a command
 def input_errors() -> tuple[type[BaseException], ...]:
     """The exception types that mean bad input (one line, exit 2)."""
-    from calibration.errors import CalibrationError
     from .experiments.spec import ExperimentError
     from .lab_config import LabConfigError
     from .replay import ReplayError
     from .scenarios import ScenarioError
     from .sources.base import BodyMapError
     from .sources.motive_csv import MotiveCsvError
-    return (UsageError, CalibrationError, ExperimentError, LabConfigError, ReplayError,
+    from .input_error import InputError          # calibration.errors.CalibrationError among them
+    return (UsageError, InputError, ExperimentError, LabConfigError, ReplayError,
             ScenarioError, BodyMapError, MotiveCsvError)
 
 

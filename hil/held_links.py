@@ -19,10 +19,11 @@ rigs that run inside the server use them too.
 from __future__ import annotations
 
 import threading
+import time
 
 from .epuck_link import LinkGroup
 
-__all__ = ["HeldLinks", "Lease", "held", "hold"]
+__all__ = ["HeldLinks", "Lease", "held", "hold", "ping_link"]
 
 _HELD: "HeldLinks | None" = None
 
@@ -158,5 +159,20 @@ class HeldLinks:
         g = self.open()
         if g is None or name not in g.links:
             raise ConnectionError(f"no held link for {name}")
-        from .links import ping_link
         return ping_link(g[name], timeout_s)
+
+
+def ping_link(link, timeout_s: float, t0: float | None = None) -> dict:
+    """On an open link: wait for it, exchange a stop and a battery poll; its health
+    with ``reachable`` and ``ping_s`` (from ``t0``, default now)."""
+    t0 = time.monotonic() if t0 is None else t0
+    ok = link.wait_connected(timeout_s)
+    if ok:
+        link.stop(wait_ack=True, timeout_s=0.5)
+        deadline = time.monotonic() + 0.5
+        while time.monotonic() < deadline and link.health().get("battery_raw") is None:
+            time.sleep(0.02)
+    h = link.health()
+    h["reachable"] = bool(ok)
+    h["ping_s"] = time.monotonic() - t0
+    return h

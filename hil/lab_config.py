@@ -517,7 +517,7 @@ def old_layout_problem(data) -> str | None:
     return None
 
 
-CONVERT_HINT = "convert it with `python -m hil.lab_config convert FILE` (keeps a .bak copy)"
+CONVERT_HINT = "convert it with `python -m hil.lab_convert convert FILE` (keeps a .bak copy)"
 
 
 def lab_folders(config_path: str | Path | None, data_dir: str | Path | None) -> tuple[Path, ...]:
@@ -624,29 +624,3 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
-
-
-def main(argv=None) -> int:
-    """``python -m hil.lab_config check|convert FILE``."""
-    import argparse
-    import sys
-    ap = argparse.ArgumentParser(prog="python -m hil.lab_config", description="check or convert a lab configuration")
-    ap.add_argument("action", choices=["check", "convert"])
-    ap.add_argument("file")
-    a = ap.parse_args(argv)
-    try:
-        if a.action == "check":
-            cfg = load_lab_config(a.file)
-            print(f"{a.file}: valid ({len(cfg.robots)} robots, pose source {cfg.pose_source.kind})")
-        else:
-            from .lab_convert import convert_file
-            bak = convert_file(a.file)
-            print(f"converted {a.file} (the original is {bak})")
-    except LabConfigError as e:
-        print(f"lab configuration: {e}", file=sys.stderr)
-        return 2
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

@@ -1,13 +1,13 @@
 """Converting a lab file in the old calibration layout (robots as a mapping,
 ``wheels`` / ``mount``, the object under ``arena.object``) to the layout of
-:mod:`hil.lab_config` (``python -m hil.lab_config convert FILE``)."""
+:mod:`hil.lab_config` (``python -m hil.lab_convert convert FILE``)."""
 from __future__ import annotations
 
 import shutil
 from pathlib import Path
 
-from .lab_config import (LabConfigError, ObjectModel, _read_yaml, old_layout_problem, parse_lab_config,
-                         save_lab_config)
+from .lab_config import (LabConfigError, ObjectModel, _read_yaml, load_lab_config, old_layout_problem,
+                         parse_lab_config, save_lab_config)
 
 
 def convert_old_layout(data: dict) -> dict:
@@ -66,3 +66,28 @@ def convert_file(path: str | Path) -> Path:
     shutil.copy2(p, bak)
     save_lab_config(cfg, p)
     return bak
+
+
+def main(argv=None) -> int:
+    """``python -m hil.lab_convert check|convert FILE``."""
+    import argparse
+    import sys
+    ap = argparse.ArgumentParser(prog="python -m hil.lab_convert", description="check or convert a lab configuration")
+    ap.add_argument("action", choices=["check", "convert"])
+    ap.add_argument("file")
+    a = ap.parse_args(argv)
+    try:
+        if a.action == "check":
+            cfg = load_lab_config(a.file)
+            print(f"{a.file}: valid ({len(cfg.robots)} robots, pose source {cfg.pose_source.kind})")
+        else:
+            bak = convert_file(a.file)
+            print(f"converted {a.file} (the original is {bak})")
+    except LabConfigError as e:
+        print(f"lab configuration: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -80,7 +80,7 @@ def ping_robot(r: RobotModel, timeout_s: float = 2.0) -> dict:
     """Open the robot's link, exchange a stop and a battery poll, close; the link's health
     (the held link when the process holds it: nothing is opened)."""
     from .epuck_link import open_link
-    from .held_links import held
+    from .held_links import held, ping_link
     hl = held()
     if hl is not None and hl.holds([r]):
         return hl.ping(r.name, timeout_s)
@@ -93,17 +93,3 @@ def ping_robot(r: RobotModel, timeout_s: float = 2.0) -> dict:
         link.close(timeout_s=1.0)
 
 
-def ping_link(link, timeout_s: float, t0: float | None = None) -> dict:
-    """On an open link: wait for it, exchange a stop and a battery poll; its health
-    with ``reachable`` and ``ping_s`` (from ``t0``, default now)."""
-    t0 = time.monotonic() if t0 is None else t0
-    ok = link.wait_connected(timeout_s)
-    if ok:
-        link.stop(wait_ack=True, timeout_s=0.5)
-        deadline = time.monotonic() + 0.5
-        while time.monotonic() < deadline and link.health().get("battery_raw") is None:
-            time.sleep(0.02)
-    h = link.health()
-    h["reachable"] = bool(ok)
-    h["ping_s"] = time.monotonic() - t0
-    return h

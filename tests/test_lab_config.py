@@ -64,7 +64,7 @@ def test_old_calibration_layout_gets_one_line_with_the_conversion(tmp_path):
         load_lab_config(p)
     msg = str(e.value)
     assert "\n" not in msg and "old calibration layout" in msg and f"convert {p}" in msg
-    from hil.lab_config import main
+    from hil.lab_convert import main
     assert main(["convert", str(p)]) == 0
     assert yaml.safe_load((tmp_path / "old.yaml.bak").read_text()) == old
     cfg = load_lab_config(p)

@@ -66,6 +66,19 @@ def defined_twice(modules: dict[str, ast.Module]) -> dict[str, list[str]]:
     return {n: sorted(m) for n, m in sorted(where.items()) if len(m) > 1}
 
 
+def _imports(tree: ast.AST):
+    """Every import statement, function-level ones included; not those under
+    ``if TYPE_CHECKING:`` (never executed: an annotation's name, not a dependency)."""
+    for n in ast.iter_child_nodes(tree):
+        if isinstance(n, (ast.Import, ast.ImportFrom)):
+            yield n
+        elif isinstance(n, ast.If) and getattr(n.test, "id", getattr(n.test, "attr", None)) == "TYPE_CHECKING":
+            for m in n.orelse:
+                yield from _imports(ast.Module(body=[m], type_ignores=[]))
+        else:
+            yield from _imports(n)
+
+
 def import_graph(modules: dict[str, tuple[Path, bool]]) -> dict[str, set[str]]:
     """Module -> the modules of ours it imports (anywhere in it: function-level imports count)."""
     def resolve(name: str) -> str | None:
@@ -76,7 +89,7 @@ def import_graph(modules: dict[str, tuple[Path, bool]]) -> dict[str, set[str]]:
     graph = {m: set() for m in modules}
     for mod, (path, is_pkg) in modules.items():
         base = mod if is_pkg else mod.rpartition(".")[0]
-        for n in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        for n in _imports(ast.parse(path.read_text(encoding="utf-8"))):
             if isinstance(n, ast.Import):
                 targets = [a.name for a in n.names]
             elif isinstance(n, ast.ImportFrom):
@@ -85,8 +98,6 @@ def import_graph(modules: dict[str, tuple[Path, bool]]) -> dict[str, set[str]]:
                     b = b.rpartition(".")[0]
                 src = ".".join(x for x in (b, n.module) if x) if n.level else n.module
                 targets = [src] + [f"{src}.{a.name}" for a in n.names]
-            else:
-                continue
             for t in targets:
                 if t and t.split(".")[0] in PACKAGES:
                     r = resolve(t)
@@ -160,3 +171,6 @@ def test_the_cycle_check_finds_a_cycle_through_a_function_level_import():
     graph = import_graph(mods)
     assert "hil.builder" in graph["hil.fallback"] and "hil.fallback_plant" in graph["hil.builder"]
     assert "hil.builder" not in graph["hil.fallback_plant"]
+    tc = ast.parse("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import a\nelse:\n    import b\n"
+                   "def f():\n    import c\n")
+    assert [n.names[0].name for n in _imports(tc) if isinstance(n, ast.Import)] == ["b", "c"]
