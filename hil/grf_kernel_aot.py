@@ -19,7 +19,8 @@ import tempfile
 
 MODULE = "hil_grf_kernels"
 NAMES = ("tick_kernel", "sense_kernel", "choose_kernel", "choose_kernel_real")
-_SOURCES = ("grf_kernel_jit.py", "grf_kernel.py", "grf_kernel_aot.py", "grf_tick.py", "mocap_emulation.py")
+_SOURCES = ("grf_kernel_jit.py", "grf_kernel.py", "grf_kernel_codes.py", "grf_kernel_aot.py", "grf_kernel_build.py",
+            "grf_tick.py", "mocap_emulation.py")
 
 
 def _numba_version() -> str:
@@ -97,7 +98,7 @@ def _spec(types) -> list:
         if isinstance(t, numba.types.Array) and t.layout == "C":
             dt = numba.np.numpy_support.as_dtype(t.dtype)
             if isinstance(t.dtype, numba.types.Record):
-                from .grf_kernel import PARAMS_DTYPE
+                from .grf_kernel_codes import PARAMS_DTYPE
                 if dt != PARAMS_DTYPE:
                     raise TypeError(f"no ahead-of-time argument check for {t}")
                 out.append(("a", "PARAMS", t.ndim))           # the parameter record
@@ -133,66 +134,6 @@ def load():
 def _descr(d):
     """A dtype from its JSON form (its string, or "PARAMS": the parameter record)."""
     if d == "PARAMS":
-        from .grf_kernel import PARAMS_DTYPE
+        from .grf_kernel_codes import PARAMS_DTYPE
         return PARAMS_DTYPE
     return d
-
-
-def signatures() -> dict:
-    """{kernel name: numba argument types}, as the wrappers call the kernels
-    (captured by running them on a small scene with the calls intercepted)."""
-    import numba
-    import numpy as np
-    from . import grf_kernel as K
-    from .grf_controller import GRFParams, choose_velocities
-    from .grf_tick import control_tick
-    from .mocap_emulation import sense
-    out = {}
-    real_run = K.run
-
-    def capture(name, backend, *args):
-        out.setdefault(name, tuple(numba.typeof(a) for a in args))
-        return True
-    K.run = capture
-    try:
-        pos, yaw = np.array([[0.0, 0.0], [0.2, 0.1]]), np.array([0.0, 1.0])
-        seg, obs = np.array([[[0.3, -1.0], [0.3, 1.0]]]), np.array([[[-1.0, -1.0], [-1.0, 1.0]]])
-        v = np.zeros((2, 2))
-        for P in (GRFParams(), GRFParams().with_(profile="paper-real")):
-            control_tick(pos, yaw, v, seg, obs, (1.0, 0.0), v, P, np.random.default_rng(0),
-                         object_centre=np.zeros(2), backend="kernel")
-            s = sense(pos, yaw, v, seg, obs, (1.0, 0.0), P.sensing_radius_m, object_centre=np.zeros(2),
-                      backend="kernel")
-            choose_velocities(s, v, P, np.random.default_rng(0), backend="kernel")
-    finally:
-        K.run = real_run
-    return out
-
-
-def build() -> str:
-    """Compile the module into :func:`folder` (atomically); its path."""
-    import warnings
-    import numba
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        from numba.pycc import CC
-    from . import grf_kernel_jit as J
-    sigs = signatures()
-    d = folder()
-    os.makedirs(d, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=d) as tmp:
-        cc = CC(MODULE)
-        cc.output_dir = tmp
-        cc.target_cpu = "host"               # the folder is per machine
-        cc.verbose = False
-        for name in NAMES:
-            cc.export(name, numba.void(*sigs[name]))(getattr(J, name).py_func)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            cc.compile()
-        import json
-        with open(os.path.join(tmp, "signatures.json"), "w") as f:
-            json.dump({k: _spec(v) for k, v in sigs.items()}, f)
-        os.replace(os.path.join(tmp, "signatures.json"), os.path.join(d, "signatures.json"))
-        os.replace(_path(tmp), _path(d))            # last: the module's presence means both are there
-    return _path(d)

@@ -14,7 +14,7 @@ record of ``grf_kernel.PARAMS_DTYPE``."""
 import numba
 import numpy as np
 
-from .grf_kernel import (CIRCLE_PER_SAMPLE, PUSH_OCCLUSION, PUSH_TOWARDS_GOAL, PUSH_TOWARDS_GOAL_CONTACT,
+from .grf_kernel_codes import (CIRCLE_PER_SAMPLE, PUSH_OCCLUSION, PUSH_TOWARDS_GOAL, PUSH_TOWARDS_GOAL_CONTACT,
                          SAT_LINF, TIE_CXX)
 
 _jit = numba.njit(cache=True, error_model="numpy", nogil=True)

@@ -16,7 +16,6 @@ import ast
 import collections
 from pathlib import Path
 
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("hil", "sim_fallback", "calibration")
@@ -157,9 +156,18 @@ def test_the_name_check_finds_a_name_defined_twice():
     assert defined_twice(trees) == {"Job": ["a", "b"]}
 
 
-@pytest.mark.xfail(strict=True, reason="the remaining cycles go in the next commit")
+# The one cycle left, with why; removing it makes this test fail until the entry goes.
+KNOWN_CYCLES = {
+    ("hil.grf_controller", "hil.grf_tick"):
+        "choose_velocities (grf_controller) dispatches to the compiled kernel's wrapper in grf_tick, "
+        "which is built from the controller's constants and types (GRFParams, Decision, CB_*, REAL_*); "
+        "breaking it moves those into a leaf module, a restructuring of hil/grf_controller.py that "
+        "another engineer was editing in this session (issue 22)",
+}
+
+
 def test_the_module_import_graph_has_no_cycle():
-    assert cycles(import_graph(_modules())) == []
+    assert [tuple(c) for c in cycles(import_graph(_modules()))] == list(KNOWN_CYCLES)
 
 
 def test_the_cycle_check_finds_a_cycle_through_a_function_level_import():
