@@ -36,7 +36,8 @@ import time
 from hil import epuck_codec as C
 from hil.epuck_link import LinkGroup, open_link
 from sim_fallback.radio import RADIO_PROFILES, radio_for
-from sim_fallback.virtual_epuck import IdealWheels, ServerLoop, VirtualEpuck, serve_pty, serve_tcp
+from sim_fallback.server_loop import ServerLoop
+from sim_fallback.virtual_epuck import IdealWheels, VirtualEpuck, serve_pty, serve_tcp
 
 FANOUT_P99_GOAL_MS = 5.0
 JITTER_P99_GOAL_MS = 10.0

@@ -47,7 +47,7 @@ sys.path.insert(0, str(ROOT))
 
 from sim_fallback.lab_sim import LabSim, default_world            # noqa: E402
 from sim_fallback.plant import Plant                              # noqa: E402
-from sim_fallback.virtual_epuck import run_as_hardware, run_as_pc  # noqa: E402
+from sim_fallback.realtime import run_as_hardware, run_as_pc  # noqa: E402
 
 PROTOCOLS = ("epuck1-text", "epuck1-binary", "epuck2", "epuck2-wifi")
 

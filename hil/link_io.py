@@ -78,7 +78,8 @@ class LinkIO:
 def open_fallback_links(plant, link: str, protocol: str, lockstep: bool = True,
                         names: list[str] | None = None, timeout_s: float | None = None) -> LinkIO:
     """Virtual e-pucks on the plant's robots, reached through real links."""
-    from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, serve_pty, serve_tcp
+    from sim_fallback.server_loop import ServerLoop
+    from sim_fallback.virtual_epuck import VirtualEpuck, serve_pty, serve_tcp
 
     if link not in LINKS:
         raise ValueError(f"link must be one of {LINKS}, got {link!r}")

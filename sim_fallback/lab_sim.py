@@ -104,7 +104,9 @@ from hil.limits import MARKER_DICTIONARY, twin_robot_name, twin_tracking_name
 from sim_fallback.plant import LAB_CONSTANTS, Plant, PlantSettings, with_lab_constants
 from sim_fallback.radio import RADIO_PROFILES, radio_for
 from sim_fallback.world_settings import WorldSettings, parse_world
-from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, run_as_hardware, serve_pty, serve_tcp
+from sim_fallback.realtime import run_as_hardware
+from sim_fallback.server_loop import ServerLoop
+from sim_fallback.virtual_epuck import VirtualEpuck, serve_pty, serve_tcp
 
 FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2",
             "epuck2-wifi": "epuck2-wifi"}

@@ -14,7 +14,8 @@ from hil import epuck_codec as C
 from hil.epuck_link import LinkGroup, check_url, open_link, open_loopback_link
 from hil.link_evidence import STILL_SPAN_S
 from sim_fallback.sercom_firmware import quantise_epuck1
-from sim_fallback.virtual_epuck import IdealWheels, ServerLoop, VirtualEpuck, serve_pty, serve_tcp
+from sim_fallback.server_loop import ServerLoop
+from sim_fallback.virtual_epuck import IdealWheels, VirtualEpuck, serve_pty, serve_tcp
 
 FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2",
             "epuck2-wifi": "epuck2-wifi"}

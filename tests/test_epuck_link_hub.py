@@ -13,7 +13,8 @@ import pytest
 from test_epuck_link import arrival, is_stop, tick_until
 
 from hil.epuck_link import EpuckLink, LinkGroup, LinkTimeout, SerialTransport, open_link
-from sim_fallback.virtual_epuck import IdealWheels, ServerLoop, VirtualEpuck, serve_pty
+from sim_fallback.server_loop import ServerLoop
+from sim_fallback.virtual_epuck import IdealWheels, VirtualEpuck, serve_pty
 
 
 class Robots:

@@ -133,7 +133,8 @@ def test_l1_l2_against_the_twins_firmware_wifi_robot(no_leaks):
     """The same against the lab twin's WiFi robot (sim_fallback, the ESP32
     socket task, no TCP_NODELAY): a reversal or a stop its motors never took
     is never confirmed, and lands once the motors obey again."""
-    from sim_fallback.virtual_epuck import IdealWheels, ServerLoop, VirtualEpuck, serve_tcp
+    from sim_fallback.server_loop import ServerLoop
+    from sim_fallback.virtual_epuck import IdealWheels, VirtualEpuck, serve_tcp
     loop = ServerLoop()
     rb = VirtualEpuck(IdealWheels(), protocol="epuck2-wifi", name="t0")
     srv = serve_tcp(rb, loop=loop)

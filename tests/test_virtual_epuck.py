@@ -10,8 +10,8 @@ import serial
 
 from hil import epuck_codec as C
 from hil.model import RobotSpec
-from sim_fallback.virtual_epuck import (IdealWheels, ServerLoop, VirtualEpuck, serve_pty,
-                                        serve_tcp)
+from sim_fallback.server_loop import ServerLoop
+from sim_fallback.virtual_epuck import IdealWheels, VirtualEpuck, serve_pty, serve_tcp
 
 
 class FakeWheels:

@@ -23,7 +23,8 @@ from pathlib import Path
 
 import pytest
 
-from sim_fallback.virtual_epuck import ServerLoop, is_hardware_thread, run_as_hardware, run_as_pc
+from sim_fallback.realtime import is_hardware_thread, run_as_hardware, run_as_pc
+from sim_fallback.server_loop import ServerLoop
 
 ROOT = Path(__file__).resolve().parents[1]
 

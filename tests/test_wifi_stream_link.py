@@ -14,7 +14,8 @@ from hil import epuck_codec as C
 from hil.epuck_link import LINK_DEFAULTS, LinkGroup, open_link
 from hil.lab_config import RobotModel
 from sim_fallback.radio import RadioModel, radio_for
-from sim_fallback.virtual_epuck import IdealWheels, ServerLoop, VirtualEpuck, serve_pty, serve_tcp
+from sim_fallback.server_loop import ServerLoop
+from sim_fallback.virtual_epuck import IdealWheels, VirtualEpuck, serve_pty, serve_tcp
 
 
 def wifi_rig(period_s, tag_gap_s=0.001, n=1, radio=None, **opts):

@@ -1,0 +1,125 @@
+"""The in-process "cable" to a virtual robot (``robot.open_loopback()``): its
+``write`` runs the firmware synchronously, so a lockstep trial in simulated
+time is deterministic."""
+from __future__ import annotations
+
+import errno
+import threading
+import time
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from sim_fallback.virtual_epuck import VirtualEpuck
+
+
+class LoopbackPort:
+    """In-process transport to a :class:`VirtualEpuck` (the PC side's port).
+
+    ``write`` runs the firmware synchronously and queues its answer, so in a
+    lockstep trial everything a command does has happened when ``write``
+    returns.  Implements the link's transport interface: ``write(data)``,
+    ``read(timeout_s) -> bytes``, ``discard_input()``, ``close()``.
+    """
+
+    def __init__(self, robot: VirtualEpuck) -> None:
+        self._robot = robot
+        self._cv = threading.Condition()
+        self._rx = bytearray()
+        self._delayed: list[tuple[float, bytes]] = []
+        self._readers = 0                # threads waiting in read(): only they need a notify
+        self._closed = False
+        self._next_stream_t = None       # e-puck2 WiFi: when the next streamed packet is due
+        robot._attach(self)
+        robot.wifi_streaming = False     # a new connection: the socket task waits for a request
+        # no banner: the robot booted before this cable was plugged in
+
+    # robot -> PC
+    def send_unsolicited(self, data: bytes) -> None:
+        if not data or not self._robot.link_up:
+            return
+        with self._cv:
+            d = self._robot.reply_delay_s
+            if d > 0:
+                self._delayed.append((time.monotonic() + d, bytes(data)))
+            else:
+                self._rx += data
+            if self._readers:
+                self._cv.notify_all()
+
+    def link_changed(self, up: bool) -> None:
+        if not up:
+            with self._cv:
+                self._delayed.clear()
+
+    # PC side
+    def write(self, data: bytes) -> None:
+        if self._closed:
+            raise OSError(errno.EBADF, "loopback port is closed")
+        if not self._robot.link_up:
+            return                       # out of range: bytes vanish
+        self.send_unsolicited(self._robot.receive(bytes(data)))
+        if self._robot.wifi_streaming and self._next_stream_t is None:
+            self._next_stream_t = time.monotonic()
+
+    def _stream(self) -> None:
+        # WiFi streaming without a thread: packets "sent" up to now are made
+        # when the PC side looks (caller holds self._cv)
+        t = self._next_stream_t
+        if t is None or not self._robot.link_up:
+            return
+        now = time.monotonic()
+        period = self._robot.radio.wifi_period_s
+        if t <= now:
+            self._rx += self._robot.wifi_packet()
+            self._next_stream_t = max(t + period, now - period)
+
+    def _release(self) -> None:
+        if not self._delayed:
+            return
+        now = time.monotonic()
+        keep = []
+        for t, d in self._delayed:
+            if t <= now:
+                self._rx += d
+            else:
+                keep.append((t, d))
+        self._delayed = keep
+
+    def read(self, timeout_s: float) -> bytes:
+        deadline = time.monotonic() + max(0.0, timeout_s)
+        with self._cv:
+            while True:
+                if self._closed:
+                    raise OSError(errno.EBADF, "loopback port is closed")
+                self._release()
+                self._stream()
+                if self._rx:
+                    out = bytes(self._rx)
+                    self._rx.clear()
+                    return out
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return b""
+                if self._delayed:
+                    left = min(left, max(0.0, min(t for t, _ in self._delayed) - time.monotonic()))
+                if self._next_stream_t is not None:
+                    left = min(left, max(0.0, self._next_stream_t - time.monotonic()))
+                self._readers += 1
+                try:
+                    self._cv.wait(left)
+                finally:
+                    self._readers -= 1
+
+    def discard_input(self) -> int:
+        with self._cv:
+            self._release()
+            self._stream()
+            n = len(self._rx)
+            self._rx.clear()
+            return n
+
+    def close(self) -> None:
+        with self._cv:
+            self._closed = True
+            self._cv.notify_all()
+        self._robot._detach(self)
