@@ -17,6 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hil import epuck_codec as C
+from hil.epuck_codec import checks
 from hil.link_dialects import BinaryDialect, Verdict
 from sim_fallback.virtual_epuck import VirtualEpuck
 
@@ -81,8 +82,8 @@ def _outcome(fn, *a):
 @settings(max_examples=500, deadline=None)
 @given(_values, st.sampled_from([1000, 1200]))
 def test_choke_point_fast_paths_match_the_full_check(v, limit):
-    fast = _outcome(C._wheel_value, "left", v, limit)
-    full = _outcome(C._wheel_value_checked, "left", v, limit)
+    fast = _outcome(checks._wheel_value, "left", v, limit)
+    full = _outcome(checks._wheel_value_checked, "left", v, limit)
     assert fast == full
     if fast[0] == "ok":
         assert type(fast[1]) is int and -limit <= fast[1] <= limit

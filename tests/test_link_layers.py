@@ -7,6 +7,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hil import epuck_codec as C
+from hil.epuck_codec import text as codec_text
 from hil.epuck_link import LOOPBACK_URL, EpuckLink, MockTransport, open_link
 from hil.link_dialects import EpuckProtocol, check_protocol
 from hil.link_evidence import MIN_STEPS, STILL_SPAN_S, AppliedEvidence
@@ -27,7 +28,7 @@ class TextRobot:
             if not line:
                 continue
             self.heard.append(line)
-            cmd = C._parse_text_command(line)
+            cmd = codec_text._parse_text_command(line)
             if isinstance(cmd, C.SetSpeed):
                 self.speeds = (cmd.left, cmd.right)
                 out += b"d\r\n"
