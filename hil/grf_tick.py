@@ -9,11 +9,13 @@ from __future__ import annotations
 import numpy as np
 
 from . import grf_kernel as K
-from .grf_controller import (CB_CIRCLE, CB_NEIGHBOUR, CB_OBSTACLE, CB_PUSH, CB_REAL_CIRCLE, CB_REAL_NEIGHBOUR,
-                             CB_REAL_OBSTACLE, CB_REAL_PUSH, DBL_EPSILON, REAL_CIRCLE_FACTOR, REAL_CIRCLE_SCALE,
-                             REAL_NEIGHBOUR_SATURATION, REAL_NEIGHBOUR_SCALE, REAL_NO_SIDE_FACTOR,
-                             REAL_OBJECT_MASS_PER_PAIR, REAL_OBSTACLE_SCALE, REAL_PUSH_FACTOR, Decision, Draws,
-                             GRFParams, _cb_constants, choose_velocities, draw)
+from .grf_controller import Decision, Draws, choose_velocities, draw
+from .grf_energy_real import (CB_REAL_CIRCLE, CB_REAL_NEIGHBOUR, CB_REAL_OBSTACLE, CB_REAL_PUSH, REAL_CIRCLE_FACTOR,
+                              REAL_CIRCLE_SCALE, REAL_NEIGHBOUR_SATURATION, REAL_NEIGHBOUR_SCALE,
+                              REAL_NO_SIDE_FACTOR, REAL_OBJECT_MASS_PER_PAIR, REAL_OBSTACLE_SCALE,
+                              REAL_PUSH_FACTOR)
+from .grf_params import GRFParams
+from .grf_potentials import CB_CIRCLE, CB_NEIGHBOUR, CB_OBSTACLE, CB_PUSH, DBL_EPSILON, _cb_constants
 from .mocap_emulation import (N_OBSTACLE_BEAMS_REAL, OBSTACLE_BEAM_STEP_REAL, Sensing, beam_directions, sense,
                               sense_inputs, sense_outputs)
 
