@@ -445,6 +445,92 @@ def fit_latency(prep: _Prepared, c: dict, max_s: float = LATENCY_MAX_S,
     return float(res.x)
 
 
+def _search_axes(free: Sequence[str]) -> tuple[np.ndarray, np.ndarray, int | None]:
+    """The search runs in coordinates u with log constants z = M u: each constant's log,
+    except that traction and ground friction (when both are free) become their
+    (half log) product and ratio.  The ratio decides whether k robots move the object
+    (sharp); the product only the transients (a long shallow valley, in which a
+    simplex on the raw axes stalls).  Initial steps: 25 %, the product 20 %, the ratio 5 %.
+    Returns (M, initial steps, the product's axis or None)."""
+    n = len(free)
+    M = np.eye(n)
+    steps = np.full(n, 0.25)
+    scale_axis = None
+    if "traction_force_n" in free and "object_friction" in free:
+        i, j = free.index("traction_force_n"), free.index("object_friction")
+        M[i, i], M[i, j], M[j, i], M[j, j] = 1.0, 1.0, 1.0, -1.0
+        steps[i], steps[j] = 0.2, 0.05
+        scale_axis = i
+    return M, steps, scale_axis
+
+
+@dataclass
+class _Search:
+    """The constants' search in the coordinates of :func:`_search_axes`, within
+    the bounds of FIT_PARAMS; every loss it evaluates goes to ``count``."""
+
+    prep: _Prepared
+    free: list[str]
+    count: Callable[[float], None]
+    loss0: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.M, self.steps, self.scale_axis = _search_axes(self.free)
+        self.lo = np.log([max(FIT_PARAMS[p][0], 1e-3) for p in self.free])
+        self.hi = np.log([FIT_PARAMS[p][1] for p in self.free])
+
+    def start_u(self) -> np.ndarray:
+        z0 = np.log([max(self.prep.start[p], 1e-3) for p in self.free])
+        return np.linalg.inv(self.M) @ z0
+
+    def constants(self, u) -> dict:
+        z = np.clip(self.M @ np.asarray(u, float), self.lo, self.hi)
+        return {**self.prep.start, **dict(zip(self.free, np.exp(z)))}
+
+    def nelder_mead(self, u_from, budget: int, lat: float) -> tuple[np.ndarray, float]:
+        """A simplex from ``u_from`` (at most ``budget`` evaluations): (u, loss)."""
+        from scipy.optimize import minimize
+        n = len(self.free)
+
+        def objective(u):
+            v = self.prep.loss(self.constants(u), lat)
+            self.count(v)
+            return v * 1e6          # mm^2: keeps Nelder-Mead's tolerances meaningful
+        simplex = np.vstack([u_from] + [u_from + self.steps[i] * np.eye(n)[i] for i in range(n)])
+        res = minimize(objective, u_from, method="Nelder-Mead",
+                       options={"xatol": 0.003, "fatol": max(1e-4 * self.loss0 * 1e6, 1e-9),
+                                "maxfev": max(budget, n + 2), "initial_simplex": simplex})
+        return self.polish_scale(np.asarray(res.x, float), float(res.fun) / 1e6, lat)
+
+    def polish_scale(self, u, best: float, lat: float) -> tuple[np.ndarray, float]:
+        """A line search along the product (the weakest direction) from the simplex's end."""
+        if self.scale_axis is None:
+            return u, best
+        from scipy.optimize import minimize_scalar
+        k = self.scale_axis
+
+        def f(x):
+            uu = u.copy()
+            uu[k] = x
+            v = self.prep.loss(self.constants(uu), lat)
+            self.count(v)
+            return v
+        x0 = u[k]
+        r = minimize_scalar(f, bounds=(x0 - 0.3, x0 + 0.3), method="bounded",
+                            options={"xatol": 0.004, "maxiter": 14})
+        if r.fun < best:
+            u = u.copy()
+            u[k] = r.x
+            return u, float(r.fun)
+        return u, best
+
+
+def _check_latency(latency_s) -> None:
+    if latency_s is not None and not (isinstance(latency_s, (int, float)) and math.isfinite(latency_s)
+                                      and 0.0 <= latency_s <= LATENCY_MAX_S):
+        raise Sim2RealError(f"command latency {latency_s!r}: must be 0..{LATENCY_MAX_S} s")
+
+
 def fit_plant(recs: Sequence[Recording], scn: Scenario | None = None,
               settings: PlantSettings = PlantSettings(), fixed: dict | None = None,
               params: Sequence[str] = tuple(FIT_PARAMS), max_evals: int = 150,
@@ -458,13 +544,9 @@ def fit_plant(recs: Sequence[Recording], scn: Scenario | None = None,
     (a bounded search at the starting constants, then at the fitted ones, each
     followed by the constants' fit).  ``robust``: the Cauchy loss (scale ROBUST_FACTOR
     x the median tick error at the start) instead of the mean squared error."""
-    from scipy.optimize import minimize
-
     fixed = dict(fixed or {})
     free = _check_names(params, fixed)
-    if latency_s is not None and not (isinstance(latency_s, (int, float)) and math.isfinite(latency_s)
-                                      and 0.0 <= latency_s <= LATENCY_MAX_S):
-        raise Sim2RealError(f"command latency {latency_s!r}: must be 0..{LATENCY_MAX_S} s")
+    _check_latency(latency_s)
     prep = prepare_fit(recs, scn, settings, fixed, max_ticks, wheel_factors, calibration)
     start = prep.start
     period = min(r.period_s for r in recs)
@@ -475,82 +557,24 @@ def fit_plant(recs: Sequence[Recording], scn: Scenario | None = None,
         if progress:
             progress(evals["n"], v)
 
-    lo = np.log([max(FIT_PARAMS[p][0], 1e-3) for p in free])
-    hi = np.log([FIT_PARAMS[p][1] for p in free])
-    z0 = np.log([max(start[p], 1e-3) for p in free])
-    # The search runs in coordinates u with log constants z = M u: each constant's log,
-    # except that traction and ground friction (when both are free) become their
-    # (half log) product and ratio.  The ratio decides whether k robots move the object
-    # (sharp); the product only the transients (a long shallow valley, in which a
-    # simplex on the raw axes stalls).  Initial steps: 25 %, the product 20 %, the ratio 5 %.
-    n = len(free)
-    M = np.eye(n)
-    steps = np.full(n, 0.25)
-    scale_axis = None
-    if "traction_force_n" in free and "object_friction" in free:
-        i, j = free.index("traction_force_n"), free.index("object_friction")
-        M[i, i], M[i, j], M[j, i], M[j, j] = 1.0, 1.0, 1.0, -1.0
-        steps[i], steps[j] = 0.2, 0.05
-        scale_axis = i
-    M_inv = np.linalg.inv(M)
+    search = _Search(prep, free, count)
     if robust:
         prep.robust(start, 0.03 if latency_s is None else latency_s)
         count(0.0)
     lat = latency_s
     if lat is None:
         lat = fit_latency(prep, start, min(LATENCY_MAX_S, period), count)
-    loss0 = prep.loss(start, lat)
+    search.loss0 = loss0 = prep.loss(start, lat)
     count(loss0)
-
-    def consts_u(u):
-        z = np.clip(M @ np.asarray(u, float), lo, hi)
-        return {**start, **dict(zip(free, np.exp(z)))}
-
-    def run_nm(u_from, budget, lat):
-        def objective(u):
-            v = prep.loss(consts_u(u), lat)
-            count(v)
-            return v * 1e6          # mm^2: keeps Nelder-Mead's tolerances meaningful
-        simplex = np.vstack([u_from] + [u_from + steps[i] * np.eye(n)[i] for i in range(n)])
-        return minimize(objective, u_from, method="Nelder-Mead",
-                        options={"xatol": 0.003, "fatol": max(1e-4 * loss0 * 1e6, 1e-9),
-                                 "maxfev": max(budget, n + 2), "initial_simplex": simplex})
-
-    def polish_scale(u, best, lat):
-        """A line search along the product (the weakest direction) from the simplex's end."""
-        if scale_axis is None:
-            return u, best
-        from scipy.optimize import minimize_scalar
-
-        def f(x):
-            uu = u.copy()
-            uu[scale_axis] = x
-            v = prep.loss(consts_u(uu), lat)
-            count(v)
-            return v
-        x0 = u[scale_axis]
-        r = minimize_scalar(f, bounds=(x0 - 0.3, x0 + 0.3), method="bounded",
-                            options={"xatol": 0.004, "maxiter": 14})
-        if r.fun < best:
-            u = u.copy()
-            u[scale_axis] = r.x
-            return u, float(r.fun)
-        return u, best
-
-    u0 = M_inv @ z0
     budget = max_evals if latency_s is not None else max(max_evals * 2 // 3, 10)
-    res = run_nm(u0, budget, lat)
-    u, best = np.asarray(res.x, float), float(res.fun) / 1e6
-    u, best = polish_scale(u, best, lat)
+    u, best = search.nelder_mead(search.start_u(), budget, lat)
     if latency_s is None:
         # the latency again at the fitted constants; the constants again if it moved
-        lat2 = fit_latency(prep, consts_u(u), min(LATENCY_MAX_S, period), count)
+        lat2 = fit_latency(prep, search.constants(u), min(LATENCY_MAX_S, period), count)
         if abs(lat2 - lat) > 0.003:
             lat = lat2
-            res = run_nm(u, max(max_evals - evals["n"], 10), lat)
-            u, best = np.asarray(res.x, float), float(res.fun) / 1e6
-            u, best = polish_scale(u, best, lat)
-    z = np.clip(M @ u, lo, hi)
+            u, best = search.nelder_mead(u, max(max_evals - evals["n"], 10), lat)
+    z = np.clip(search.M @ u, search.lo, search.hi)
     fitted = {**start, **{p: float(v) for p, v in zip(free, np.exp(z))}}
     sens = sensitivity(prep, fitted, free, lat, count) if with_sensitivity else None
     return FitResult(fitted, free, best, loss0, evals["n"], prep.n_ticks,

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import math
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 
@@ -59,60 +60,65 @@ def _lab(path, scn):
     return cfg, lab_scn, body_map, cfg.wheel_calibrations(names)
 
 
-def cmd_sim2real(args) -> int:
-    from sim_fallback.plant import PlantSettings
+@dataclass
+class _Inputs:
+    """What ``hil sim2real`` was asked, checked: nothing is run or written yet."""
 
-    from .model import transform
-    from .scenarios import ScenarioError, get_scenario
-    from .sim2real import (Sim2RealError, closed_loop_runs, constants_of, fit_plant,
-                           load_recording, recorded_run, scenario_for,
-                           with_constants)
-    from .sim2real_report import write_sim2real_report
-    from .lab_config import LabConfigError
-    from .sources.base import BodyMap, BodyMapError
+    fixed: dict
+    latency: float | None          # None: fitted
+    params: list[str]
+    scn: object                    # the scenario asked for (None: the recording's)
+    scn0: object                   # the first recording's scenario
+    calibration: object
+    recs: list
+    out: Path
+    created: bool                  # --out did not exist before this run
 
-    prog = "hil sim2real"
+
+def _inputs(args) -> _Inputs:
+    """Check every argument and load the recordings (Sim2RealError & co. on bad input)."""
+    from .scenarios import get_scenario
+    from .sim2real import FIT_PARAMS, Sim2RealError, load_recording, scenario_for
+    from .sources.base import BodyMap
+
+    if not (1 <= args.seeds <= 100):
+        raise Sim2RealError(f"--seeds {args.seeds}: must be 1..100")
+    if not (20 <= args.max_ticks <= 5000):
+        raise Sim2RealError(f"--max-ticks {args.max_ticks}: must be 20..5000")
+    if not (10 <= args.max_evals <= 2000):
+        raise Sim2RealError(f"--max-evals {args.max_evals}: must be 10..2000")
+    fixed = _fixed(args.fix)
+    latency = _latency(args.latency)
+    params = [p.strip() for p in args.params.split(",") if p.strip()]
+    bad = [p for p in params if p not in FIT_PARAMS]
+    if bad or not params:
+        raise Sim2RealError(f"--params {args.params!r}: names from {', '.join(FIT_PARAMS)}")
+    if args.fit and not [p for p in params if p not in fixed]:
+        raise Sim2RealError(f"--fix: every constant of --params {args.params!r} is fixed: nothing to fit")
+    body_map = None
+    calibration = None
+    scn = get_scenario(args.scenario) if args.scenario else None
+    if args.config:
+        _, scn, body_map, calibration = _lab(args.config, scn)
+    if args.map:
+        if not Path(args.map).is_file():
+            raise Sim2RealError(f"--map {args.map}: no such file")
+        body_map = BodyMap.from_yaml(Path(args.map))
+    recs = [load_recording(p, body_map) for p in args.recording]
+    scn0 = scenario_for(recs[0], scn)
+    out = Path(args.out)
+    created = not out.exists()
     try:
-        if not (1 <= args.seeds <= 100):
-            raise Sim2RealError(f"--seeds {args.seeds}: must be 1..100")
-        if not (20 <= args.max_ticks <= 5000):
-            raise Sim2RealError(f"--max-ticks {args.max_ticks}: must be 20..5000")
-        if not (10 <= args.max_evals <= 2000):
-            raise Sim2RealError(f"--max-evals {args.max_evals}: must be 10..2000")
-        fixed = _fixed(args.fix)
-        latency = _latency(args.latency)
-        params = [p.strip() for p in args.params.split(",") if p.strip()]
-        from .sim2real import FIT_PARAMS
-        bad = [p for p in params if p not in FIT_PARAMS]
-        if bad or not params:
-            raise Sim2RealError(f"--params {args.params!r}: names from {', '.join(FIT_PARAMS)}")
-        if args.fit and not [p for p in params if p not in fixed]:
-            raise Sim2RealError(f"--fix: every constant of --params {args.params!r} is fixed: nothing to fit")
-        body_map = None
-        calibration = None
-        scn = get_scenario(args.scenario) if args.scenario else None
-        if args.config:
-            cfg, scn, body_map, calibration = _lab(args.config, scn)
-        if args.map:
-            if not Path(args.map).is_file():
-                raise Sim2RealError(f"--map {args.map}: no such file")
-            body_map = BodyMap.from_yaml(Path(args.map))
-        recs = [load_recording(p, body_map) for p in args.recording]
-        scn0 = scenario_for(recs[0], scn)
-        out = Path(args.out)
-        created = not out.exists()
-        try:
-            out.mkdir(parents=True, exist_ok=True)
-        except OSError as e:
-            raise Sim2RealError(f"--out {out}: cannot create ({e.strerror})") from None
-    except (Sim2RealError, ScenarioError, BodyMapError, LabConfigError) as e:
-        print(f"{prog}: {e}", file=sys.stderr)
-        return 2
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise Sim2RealError(f"--out {out}: cannot create ({e.strerror})") from None
+    return _Inputs(fixed, latency, params, scn, scn0, calibration, recs, out, created)
 
-    settings = PlantSettings()
-    show = sys.stderr.isatty() and not args.quiet
+
+def _progress(args, latency):
+    """A tqdm bar on a terminal (None otherwise) and the callback that moves it."""
     bar = None
-    if show:
+    if sys.stderr.isatty() and not args.quiet:
         from tqdm import tqdm
         total = args.max_evals + (40 if latency is None else 0) + (20 if args.sensitivity else 0)
         bar = tqdm(total=total if args.fit else args.seeds, file=sys.stderr,
@@ -124,20 +130,51 @@ def cmd_sim2real(args) -> int:
             if loss is not None:
                 bar.set_postfix_str(f"one-step error {math.sqrt(loss) * 1000:.2f} mm", refresh=False)
             bar.refresh()
+    return bar, progress
 
-    rec = recs[0]
+
+def _summary_line(real, sims, fit, out: Path) -> str:
+    tt = ", ".join("-" if s.transport_time_s is None else f"{s.transport_time_s:.1f}" for s in sims)
+    line = (f"recorded transport {real.transport_time_s if real.transport_time_s is not None else '-'} s; "
+            f"fallback {tt} s")
+    if fit is not None:
+        c = ", ".join(f"{k}={v:.3g}" for k, v in fit.constants.items())
+        line += f"; fitted {c} (command latency {fit.latency_s * 1000:.0f} ms)"
+    return f"{line}; report in {out / 'report.md'}"
+
+
+def cmd_sim2real(args) -> int:
+    from sim_fallback.plant import PlantSettings
+
+    from .lab_config import LabConfigError
+    from .model import transform
+    from .scenarios import ScenarioError
+    from .sim2real import Sim2RealError, closed_loop_runs, constants_of, fit_plant, recorded_run, with_constants
+    from .sim2real_report import write_sim2real_report
+    from .sources.base import BodyMapError
+
+    prog = "hil sim2real"
+    try:
+        inp = _inputs(args)
+    except (Sim2RealError, ScenarioError, BodyMapError, LabConfigError) as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 2
+    scn, scn0, out = inp.scn, inp.scn0, inp.out
+    settings = PlantSettings()
+    bar, progress = _progress(args, inp.latency)
+    rec = inp.recs[0]
     seeds = [rec.seed] + [rec.seed + 1000 + i for i in range(args.seeds - 1)]
     fit = wf = None
     refit = []
     if args.fit:
         try:
-            fit = fit_plant(recs, scn, settings, fixed=fixed, params=params, max_evals=args.max_evals,
-                            max_ticks=args.max_ticks, progress=progress, calibration=calibration,
-                            latency_s=latency, with_sensitivity=args.sensitivity)
+            fit = fit_plant(inp.recs, scn, settings, fixed=inp.fixed, params=inp.params, max_evals=args.max_evals,
+                            max_ticks=args.max_ticks, progress=progress, calibration=inp.calibration,
+                            latency_s=inp.latency, with_sensitivity=args.sensitivity)
         except Sim2RealError as e:        # e.g. no tick with a robot touching the object
             if bar is not None:
                 bar.close()
-            if created:
+            if inp.created:
                 try:
                     out.rmdir()            # nothing written: leave no empty --out folder behind
                 except OSError:
@@ -153,19 +190,13 @@ def cmd_sim2real(args) -> int:
     real = recorded_run(rec, scn)
     outline = transform(scn0.obj.outline, *rec.obj[0])
     write_sim2real_report(out, rec.path, real, sims, scn0.goals[-1], outline, constants_of(scn0, settings),
-                 fit, refit, wf)
+                          fit, refit, wf)
     if args.config and fit is not None:
         from .lab_config import load_lab_config, save_lab_config, updated
         cfg = load_lab_config(args.config)
         save_lab_config(updated(cfg, plant={k: float(v) for k, v in fit.constants.items()}), args.config)
         print(f"fitted plant constants written to {args.config} (plant:)")
-    tt = ", ".join("-" if s.transport_time_s is None else f"{s.transport_time_s:.1f}" for s in sims)
-    line = (f"recorded transport {real.transport_time_s if real.transport_time_s is not None else '-'} s; "
-            f"fallback {tt} s")
-    if fit is not None:
-        c = ", ".join(f"{k}={v:.3g}" for k, v in fit.constants.items())
-        line += f"; fitted {c} (command latency {fit.latency_s * 1000:.0f} ms)"
-    print(f"{line}; report in {out / 'report.md'}")
+    print(_summary_line(real, sims, fit, out))
     return 0
 
 
