@@ -7,6 +7,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from .limits import TICK_RATE_HZ
+
 PUSH_RULES = ("occlusion", "towards-goal", "towards-goal-contact")
 # |cross product| (m^2) below which a point counts as on a line: collinear
 # points must not be classified by rounding noise (a heading-dependent
@@ -100,7 +102,7 @@ class GRFParams:
     profile: str = "paper-sim"
     # Control ticks per second in the fallback (the plant's clock); hardware
     # trials run at the lab's tick_rate_hz.  The real node runs at 15 Hz.
-    control_rate_hz: float = 10.0
+    control_rate_hz: float = TICK_RATE_HZ
 
     def __post_init__(self):
         if self.saturation not in ("linf", "euclidean"):
