@@ -36,6 +36,7 @@ from .reset import RESET_BY, Reset, ResetFailed, ResetSettings
 
 HARDWARE = {"campaign": {"mode": "hardware"}}
 AUTO_RESUME = ("link", "poses", "battery")     # fault kinds that clear by themselves
+_RANK = {"pause": 0, "estop": 1, "halt": 2, "stop": 3}   # a control never weakens one already asked
 
 
 class CampaignPaused(Exception):
@@ -123,24 +124,34 @@ class Campaign:
         self.clear_for_s = clear_for_s
         self.rig = None
         self._fault: tuple[str, str] | None = None
-        self._request: tuple[str, str] | None = None    # ("pause" | "stop" | "estop", why)
-        self._resume = threading.Event()
+        self._request: tuple[str, str] | None = None    # ("pause" | "estop" | "halt" | "stop", why)
+        self._resume_asked = False
+        self._ctl = threading.Lock()     # every change of _request / _resume_asked / _wake, and their reads in a pause
+        self._wake = threading.Event()   # a control arrived: the pause's wait looks at once
         self._active = None      # the Reset or TrialRunner running now
         self.status: dict = {"state": rec["state"], "phase": rec["phase"]}
         self._last_battery_t = -math.inf
 
     # ------------------------------------------------------------ controls
+    def _ask(self, kind: str, why: str) -> None:
+        """Record a control (a stronger one already asked is kept: a stop is
+        never turned into a pause) and wake a pause's wait."""
+        with self._ctl:
+            cur = self._request
+            if cur is None or _RANK[kind] >= _RANK[cur[0]]:
+                self._request = (kind, why)
+            self._wake.set()
+
     def pause(self, why: str = "paused by request") -> None:
-        self._request = ("pause", why)
+        self._ask("pause", why)
         self._stop_active(why)
 
     def stop(self) -> None:
-        self._request = ("stop", "stopped by request")
-        self._resume.set()
+        self._ask("stop", "stopped by request")
         self._stop_active("stopped")
 
     def estop(self) -> None:
-        self._request = ("estop", "e-stop")
+        self._ask("estop", "e-stop")
         rig, act = self.rig, self._active
         if act is not None and hasattr(act, "estop"):
             act.estop()
@@ -149,13 +160,14 @@ class Campaign:
         self._stop_active("estop")
 
     def resume(self) -> None:
-        self._resume.set()
+        with self._ctl:
+            self._resume_asked = True
+            self._wake.set()
 
     def halt(self, why: str = "server shutdown") -> None:
         """End this process's run of the campaign, robots stopped, leaving it
         ``running`` in the store: the next start (a restarted server) resumes it."""
-        self._request = ("halt", why)
-        self._resume.set()
+        self._ask("halt", why)
         self._stop_active(why)
 
     def _stop_active(self, why: str) -> None:
@@ -241,6 +253,7 @@ class Campaign:
                             self.rig = self.open_rig()
                         except (RuntimeError, OSError) as e:
                             raise CampaignPaused("open", f"cannot open the lab: {e}") from None
+                        self._check_request()      # a control that came while the links opened
                     self._one_run(todo[0], jobs[todo[0]], len(jobs))
                 except CampaignPaused as p:
                     if not self._paused(p):
@@ -280,44 +293,71 @@ class Campaign:
         if rig is not None:
             rig.close()
 
+    def _take(self, p: CampaignPaused) -> CampaignPaused:
+        """The pause to handle now: a stop or halt asked meanwhile wins over
+        ``p``.  The controls are cleared here, before the pause is published,
+        so that one arriving after it (a stop while the e-stopped links close)
+        is seen by the wait, never wiped."""
+        with self._ctl:
+            req = self._request
+            if req is not None and _RANK[req[0]] > _RANK.get(p.kind, -1):
+                p = CampaignPaused(*req)
+            self._request, self._fault, self._resume_asked = None, None, False
+            self._wake.clear()
+        return p
+
     def _paused(self, p: CampaignPaused) -> bool:
-        """Record the pause, wait for it to clear; True: go on, False: return."""
-        self._halt_robots()
-        if p.kind == "halt":
-            self._set(state="running", reason=None, phase="waiting", waiting_for=f"a restart ({p.reason})")
-            self._event("halted", f"halted: {p.reason}; resumes when the server starts again")
-            return False
-        if p.kind == "stop":
-            self._set(state="stopped", reason=p.reason, phase=None, waiting_for=None)
-            self._event("stopped", p.reason)
-            return False
-        auto = p.kind in AUTO_RESUME
-        waiting = ("the fault to clear (or resume)" if auto else "resume")
-        self._set(state="paused", reason=p.reason, phase="waiting", waiting_for=waiting)
-        self._event("paused", f"paused: {p.reason}")
-        if p.kind == "estop":
-            self._close_rig()         # links latched; opened afresh on resume
-        self._request, self._fault = None, None
-        self._resume.clear()
+        """Record the pause, wait for it to clear; True: go on, False: return.
+        A control that comes during the wait (a stop, an e-stop, a pause of an
+        auto-resuming pause) is handled as a pause of its own."""
+        while True:
+            p = self._take(p)
+            self._halt_robots()
+            if p.kind == "halt":
+                self._set(state="running", reason=None, phase="waiting", waiting_for=f"a restart ({p.reason})")
+                self._event("halted", f"halted: {p.reason}; resumes when the server starts again")
+                return False
+            if p.kind == "stop":
+                self._set(state="stopped", reason=p.reason, phase=None, waiting_for=None)
+                self._event("stopped", p.reason)
+                return False
+            auto = p.kind in AUTO_RESUME
+            waiting = ("the fault to clear (or resume)" if auto else "resume")
+            self._set(state="paused", reason=p.reason, phase="waiting", waiting_for=waiting)
+            self._event("paused", f"paused: {p.reason}")
+            if p.kind == "estop":
+                self._close_rig()         # links latched; opened afresh on resume
+            nxt = self._wait_clear(auto)
+            if nxt is None:
+                self._set(state="running", reason=None, waiting_for=None)
+                self._event("resumed", "resumed")
+                return True
+            if nxt is False:
+                return False
+            p = nxt
+
+    def _wait_clear(self, auto: bool):
+        """Wait in a pause: None when it may go on (resume asked, or an auto
+        pause's fault clear for ``clear_for_s``), a new control as a
+        CampaignPaused, False when the CLI returns instead of waiting."""
         clear_since = None
-        while not self._resume.wait(0.2):
-            if self._request is not None and self._request[0] in ("stop", "halt"):
-                break
+        while True:
+            self._wake.wait(0.2)
+            with self._ctl:
+                self._wake.clear()
+                if self._request is not None:
+                    return CampaignPaused(*self._request)
+                if self._resume_asked:
+                    return None
             if auto and self.rig is not None:
                 f = self.faults()
                 if f is not None and f[1] != self.status.get("reason"):
                     self._set(reason=f[1])
                 clear_since = None if f is not None else (clear_since or time.monotonic())
                 if clear_since is not None and time.monotonic() - clear_since >= self.clear_for_s:
-                    break
+                    return None
             if not auto and self._resume_asked_by_return():
                 return False
-        if self._request is not None and self._request[0] in ("stop", "halt"):
-            return self._paused(CampaignPaused(*self._request))
-        self._request = None
-        self._set(state="running", reason=None, waiting_for=None)
-        self._event("resumed", "resumed")
-        return True
 
     return_on_pause = False       # the CLI returns on a pause that needs a person (it resumes by re-running)
 

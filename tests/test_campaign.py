@@ -149,3 +149,83 @@ def test_spec_and_lab_battery_field_are_bounded():
     for bad in (1.0, 9.0, float("nan")):
         with pytest.raises(ValidationError):
             RobotModel(name="e1", port="/dev/rfcomm0", rigid_body="e1", battery_min_v=bad)
+
+
+# ------------------------------------------------- controls reach every wait
+def _operator_rig():
+    """The plant with the object 0.3 m off its start: the reset waits for the (scripted) operator."""
+    rig = PlantRig(link="loopback", operator_delay_s=5.0)
+    ob = rig.plant.object_body
+    ob.position = (ob.position[0] + 0.3, ob.position[1])
+    return rig
+
+
+WAITS = {   # where the campaign is -> (a status that says so, the rig, reset by)
+    "operator wait": (lambda st: str(st.get("waiting_for") or "").startswith("the operator"), _operator_rig,
+                      "operator"),
+    "robots to their start poses": (lambda st: st.get("step") == "robots to their start poses" and
+                                    st.get("phase") == "reset", lambda: PlantRig(link="loopback"), "swarm"),
+    "trial": (lambda st: st.get("phase") == "trial" and st.get("t", 0) > 2, lambda: PlantRig(link="loopback"),
+              "swarm"),
+    "between runs": (lambda st: (st.get("event") or {}).get("kind") == "run", lambda: PlantRig(link="loopback"),
+                     "swarm"),
+}
+
+
+@pytest.mark.parametrize("how", ["stop", "e-stop, then stop once paused"])
+@pytest.mark.parametrize("where", list(WAITS))
+def test_a_stop_or_an_e_stop_ends_every_wait_with_the_robots_stopped(tmp_path, where, how):
+    """A stop (or an e-stop, then a stop the moment the e-stop pause is
+    published, while the latched links are still closing: the defect where the
+    pause's own clean-up wiped the stop) ends the campaign from each of its waits."""
+    at, make_rig, by = WAITS[where]
+    rig = make_rig()
+    store, cid, rig = _campaign(tmp_path, runs=2, rig=rig, reset_by=by)
+    c = Campaign(store, cid, lambda: rig)
+    asked = []
+
+    def on_status(st):
+        if not asked and at(st):
+            asked.append(where)
+            (c.stop if how == "stop" else c.estop)()
+        elif how != "stop" and st.get("state") == "paused" and st.get("reason") == "e-stop" and len(asked) == 1:
+            asked.append("stop")
+            c.stop()
+    c.on_status = on_status
+    result = {}
+    th = threading.Thread(target=lambda: result.setdefault("state", c.run()), daemon=True)
+    th.start()
+    th.join(120)
+    assert not th.is_alive(), f"the campaign still runs after a stop ({where}, {how}): {store.get(cid)}"
+    assert result["state"] == "stopped" and store.get(cid)["state"] == "stopped"
+    assert len(asked) == (1 if how == "stop" else 2)
+    assert store.done(cid) == ({0} if where == "between runs" else set())
+    assert all(rig.plant.commanded(i) == (0, 0) for i in range(rig.plant.n))
+    kinds = [e["kind"] for e in store.events(cid)]
+    assert kinds[-1] == "stopped" and "resumed" not in kinds
+    if how != "stop":
+        assert "paused: e-stop" in [e["text"] for e in store.events(cid)]
+
+
+def test_an_e_stop_during_an_auto_resuming_pause_waits_for_resume(tmp_path):
+    """A lost-link pause resumes by itself once the fault clears; an e-stop
+    that comes during it turns it into an e-stop pause that does not."""
+    store, cid, rig = _campaign(tmp_path, runs=1, rig=PlantRig(link="loopback"))
+    c = Campaign(store, cid, lambda: rig, clear_for_s=0.5)
+    seen = []
+
+    def on_status(st):
+        if not seen and st.get("phase") == "trial" and st.get("t", 0) > 1:
+            seen.append("fault")
+            c._fault = ("link", "lost link: r0 (test)")
+        elif seen == ["fault"] and st.get("state") == "paused":
+            seen.append("estop")
+            c.estop()
+        elif seen == ["fault", "estop"] and st.get("reason") == "e-stop":
+            seen.append("e-stop pause")
+    c.on_status = on_status
+    c.return_on_pause = True           # an e-stop pause returns (the CLI); the link pause does not
+    assert c.run() == "paused"
+    assert seen == ["fault", "estop", "e-stop pause"]
+    assert store.get(cid)["reason"] == "e-stop" and store.done(cid) == set()
+    assert "resumed" not in [e["kind"] for e in store.events(cid)]

@@ -7,8 +7,6 @@ from __future__ import annotations
 import socket
 import time
 
-import pytest
-
 from sim_fallback.lab_sim import LabSim, default_world
 from test_server_util import Server, free_port, wait_for
 
@@ -67,9 +65,6 @@ def test_a_campaign_survives_a_killed_server_and_ends_with_every_run_once(tmp_pa
     assert (out / "report.md").is_file()
 
 
-@pytest.mark.xfail(reason="known defect (closing note 2026-12-24): after an e-stop pause, POST /campaigns/{id}/stop "
-                          "does not reach the paused campaign's wait loop; the state stays 'paused (e-stop)'",
-                   strict=False)
 def test_pause_resume_stop_and_bad_requests(tmp_path):
     port = free_port(socket.SOCK_DGRAM)
     with _lab(port) as sim, Server(tmp_path / "data", sim.lab_config(pose_port=port)) as srv:
