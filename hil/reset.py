@@ -2,12 +2,14 @@
 the robots at the run's seeded start poses; measured.
 
 (a) the object: by the swarm (``by="swarm"``, the default: the GRF controller
-    with the start pose as its goal, a trial of its own on the same frames,
-    robot I/O and clock; reached when the object is within the task's delivery
-    radius, 0.1 m; when the swarm gives up, the operator is asked, as below,
-    and ``object_returned_by_swarm`` is False) or by an operator (``by="operator"``: the robots stand
-    still and the reset waits until the poses show the object within 5 cm of
-    its start pose);
+    taking the object to its start pose, a trial of its own on the same
+    frames, robot I/O and clock; the task delivers within 0.1 m of a goal, so
+    each pass aims 0.1 m beyond the start pose on the line from the object to
+    it, and a further pass (at most ``return_passes``) pushes again while the
+    object is more than 5 cm off; when the swarm gives up, the operator is
+    asked, as below, and ``object_returned_by_swarm`` is False) or by an
+    operator (``by="operator"``: the robots stand still and the reset waits
+    until the poses show the object within 5 cm of its start pose);
 (b) the robots: :func:`hil.goto_pose.drive_to_poses` to within 3 cm and 10 deg.
 
 Pushing does not set the object's yaw: it is measured, with no tolerance.
@@ -31,7 +33,27 @@ from .task import DELIVERY_RADIUS_M
 
 RESET_BY = ("swarm", "operator")
 OPERATOR_TOLERANCE_M = 0.05
-SWARM_TOLERANCE_M = DELIVERY_RADIUS_M
+SWARM_TOLERANCE_M = OPERATOR_TOLERANCE_M
+
+
+def _object_pose(frame: Frame | None) -> np.ndarray | None:
+    ob = frame.bodies.get("object") if frame is not None else None
+    return np.array([ob.x, ob.y, ob.yaw]) if ob is not None and ob.valid else None
+
+
+def _poses_now(frame: Frame | None, names: list[str]) -> dict:
+    """Every tracked pose now, rounded (x, y, yaw; None: not seen)."""
+    out = {}
+    for nm in [*names, "object"]:
+        b = frame.bodies.get(nm) if frame is not None else None
+        out[nm] = [round(float(b.x), 4), round(float(b.y), 4), round(float(b.yaw), 4)] if b is not None and b.valid else None
+    return out
+
+
+def _inside_arena(p: np.ndarray, arena, margin_m: float) -> np.ndarray:
+    """``p`` clipped to the arena (centred on the origin) less ``margin_m``."""
+    hx, hy = arena.width_m / 2 - margin_m, arena.height_m / 2 - margin_m
+    return np.array([min(max(float(p[0]), -hx), hx), min(max(float(p[1]), -hy), hy)])
 
 
 class ResetFailed(RuntimeError):
@@ -50,6 +72,8 @@ class ResetSettings:
     robots_timeout_s: float = 180.0
     hold_limit_s: float = 10.0            # stale poses / lost links this long: give up
     operator_fallback: bool = True        # the swarm did not bring it back: wait for the operator (bounded)
+    return_aim_m: float = DELIVERY_RADIUS_M   # each swarm pass aims this far beyond the start pose
+    return_passes: int = 3                # swarm passes at most (within object_timeout_s)
     goto: GotoParams = GotoParams()
 
     def __post_init__(self):
@@ -59,6 +83,10 @@ class ResetSettings:
             v = getattr(self, k)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{k} must be a positive number of seconds, got {v!r}")
+        if not (math.isfinite(self.return_aim_m) and 0 <= self.return_aim_m <= 2 * DELIVERY_RADIUS_M):
+            raise ValueError(f"return_aim_m must be in [0, {2 * DELIVERY_RADIUS_M}] m, got {self.return_aim_m!r}")
+        if not (isinstance(self.return_passes, int) and 1 <= self.return_passes <= 10):
+            raise ValueError(f"return_passes must be an integer in [1, 10], got {self.return_passes!r}")
 
 
 def object_error(frame: Frame | None, start: tuple[float, float, float]) -> tuple[float, float]:
@@ -126,13 +154,14 @@ class Reset:
         self.runner = None       # the swarm's return trial while it runs (stop / e-stop reach it)
 
     # ------------------------------------------------------------ object
-    def _swarm_return(self, start, seed: int) -> tuple[float, str]:
+    def _swarm_pass(self, goal, seed: int, timeout_s: float) -> tuple[float, str]:
+        """One GRF trial with ``goal`` as the object's goal (delivered within
+        the task's radius of it), at most ``timeout_s``: (seconds, ended by)."""
         from .builder import make_runner
         from .trial import TrialOptions
-        back = dataclasses.replace(self.scn, goals=((float(start[0]), float(start[1])),), goal_change=None,
-                                   failures=None, max_time_s=self.settings.object_timeout_s)
-        opts = TrialOptions(seed=seed, max_time_s=self.settings.object_timeout_s,
-                            stale_after_s=self.stale_after_s)
+        back = dataclasses.replace(self.scn, goals=((float(goal[0]), float(goal[1])),), goal_change=None,
+                                   failures=None, max_time_s=timeout_s)
+        opts = TrialOptions(seed=seed, max_time_s=timeout_s, stale_after_s=self.stale_after_s)
         clock = self.new_clock()               # a wall clock starts at its first reading, after the warm-up
         self.runner = make_runner(back, self.frames, self.io, clock, opts, self.names, self.calibration)
         self.runner.on_tick = lambda st: self.on_status(dict(st, phase="reset", step="object by the swarm"))
@@ -144,6 +173,35 @@ class Reset:
         finally:
             self.runner = None
         return float(clock.now()), res.ended_by
+
+    def _swarm_return(self, start, seed: int) -> tuple[float, str, list[dict]]:
+        """The object back by the swarm in up to ``return_passes`` passes
+        within ``object_timeout_s`` in all: each pass aims ``return_aim_m``
+        beyond the start pose, on the line from the object to it, so that the
+        task's delivery (within 0.1 m of its goal, reached from the object's
+        side) stops the object at the start pose rather than 0.1 m short of
+        it; a further pass only while the object is off by more than the
+        tolerance.  (seconds, how the last pass ended, the passes)."""
+        s = self.settings
+        t, how, passes = 0.0, "timeout", []
+        for k in range(s.return_passes):
+            ob = _object_pose(self.frames())
+            if ob is None:
+                return t, "object not seen", passes
+            off = np.array(start[:2]) - ob[:2]
+            d = float(np.hypot(*off))
+            if d <= SWARM_TOLERANCE_M or t >= s.object_timeout_s - 1.0:
+                break
+            goal = np.array(start[:2]) + off / max(d, 1e-9) * s.return_aim_m
+            goal = _inside_arena(goal, self.scn.arena, margin_m=DELIVERY_RADIUS_M)
+            dt, how = self._swarm_pass(goal, (seed + k) % 2 ** 32, s.object_timeout_s - t)
+            t += dt
+            e, _ = object_error(self.frames(), start)
+            passes.append({"goal": [round(float(v), 4) for v in goal], "duration_s": round(dt, 3),
+                           "ended_by": how, "object_error_m": _rounded(e, 4)})
+            if how != "delivered":
+                break
+        return t, how, passes
 
     def _operator_wait(self, start) -> tuple[float, str]:
         clock = self.new_clock()
@@ -179,7 +237,7 @@ class Reset:
         t_obj, how = 0.0, "already there"
         if not (math.isfinite(d0) and d0 <= min(tol, OPERATOR_TOLERANCE_M)):
             if s.by == "swarm":
-                t_obj, how = self._swarm_return(start, seed)
+                t_obj, how, rec["swarm_passes"] = self._swarm_return(start, seed)
             else:
                 t_obj, how = self._operator_wait(start)
         if self.stopping() or how in ("stopped", "estop"):
@@ -189,6 +247,8 @@ class Reset:
                    object_duration_s=round(t_obj, 3))
         if s.by == "swarm" and how != "already there":
             rec["object_returned_by_swarm"] = bool(math.isfinite(d) and d <= tol)
+            if not rec["object_returned_by_swarm"]:
+                rec["after_swarm"] = _poses_now(self.frames(), self.names)   # to replay the return
             if not rec["object_returned_by_swarm"] and s.operator_fallback and not self.stopping():
                 # the swarm gave up: a person is asked (page / CLI), the campaign waits
                 t_op, how = self._operator_wait(start)

@@ -150,6 +150,7 @@ def test_when_the_swarm_gives_up_the_operator_is_asked_and_the_record_says_so():
     rec = lab.reset(by="swarm", object_timeout_s=3.0).run(SCN.object_pose, tg)    # 3 s: the swarm cannot
     assert rec["by"] == "swarm" and rec["object_returned_by_swarm"] is False
     assert rec["operator_after_swarm_s"] >= 2.0 and lab.op.placements == 1
+    assert rec["after_swarm"]["object"][:2] == pytest.approx([0.5, 0.3], abs=0.05)   # where the swarm left it
     assert rec["object_error_m"] <= OPERATOR_TOLERANCE_M
 
 
@@ -160,3 +161,75 @@ def test_without_the_fallback_a_swarm_that_gives_up_fails_the_reset():
         lab.reset(by="swarm", object_timeout_s=3.0, operator_fallback=False).run(SCN.object_pose, _targets(8))
     assert "the swarm" in e.value.reason and e.value.record["object_returned_by_swarm"] is False
     assert lab.op.placements == 0
+
+
+def _after_a_delivery(seed):
+    """The plant where a real-robot trial of ``seed`` left it: the object
+    delivered (within 0.1 m of the goal, ~1 m from its start), the robots
+    round it."""
+    from hil.builder import make_runner
+    from hil.trial import TrialOptions
+    lab = _Lab(seed=seed)
+    res = make_runner(SCN, lab.frames, lab.io, lab.clock(), TrialOptions(seed=seed), NAMES).run()
+    assert res.ended_by == "delivered"
+    return lab
+
+
+def _object_off(lab):
+    ox, oy, _ = lab.plant.object_state()
+    return math.hypot(ox - SCN.object_pose[0], oy - SCN.object_pose[1])
+
+
+@pytest.mark.parametrize("seed", [1, 3])
+def test_the_swarm_returns_the_object_within_5_cm_not_just_the_delivery_radius(seed):
+    lab = _after_a_delivery(seed)
+    assert _object_off(lab) > 0.9
+    rec = lab.reset(by="swarm", object_timeout_s=600).run(SCN.object_pose, _targets(seed), seed=seed + 1)
+    assert _object_off(lab) <= 0.05 and rec["object_error_m"] == pytest.approx(_object_off(lab), abs=1e-3)
+    assert rec["object_returned_by_swarm"] is True and "operator_after_swarm_s" not in rec
+    assert rec["object_tolerance_m"] == SWARM_TOLERANCE_M == OPERATOR_TOLERANCE_M == 0.05
+    goal = np.array(rec["swarm_passes"][0]["goal"])
+    # the pass aimed 0.1 m beyond the start, on the far side from where the object was
+    assert np.hypot(*(goal - SCN.object_pose[:2])) == pytest.approx(0.1, abs=1e-3)
+    assert goal[0] < SCN.object_pose[0]
+
+
+def test_a_pass_that_ends_outside_the_tolerance_is_followed_by_another():
+    lab = _after_a_delivery(1)
+
+    class Nudged(Reset):
+        def _swarm_pass(self, goal, seed, timeout_s):
+            out = super()._swarm_pass(goal, seed, timeout_s)
+            if not hasattr(self, "nudged"):            # someone knocks it 8 cm sideways
+                self.nudged = True
+                ox, oy, oa = lab.plant.object_state()
+                lab.move_object(ox, oy + 0.08, oa)
+            return out
+
+    reset = Nudged(lab.frames, lab.io, lab.clock, SCN, NAMES, ResetSettings(object_timeout_s=600))
+    rec = reset.run(SCN.object_pose, _targets(1), seed=2)
+    passes = rec["swarm_passes"]
+    assert len(passes) == 2 and passes[0]["object_error_m"] > 0.05
+    assert rec["object_returned_by_swarm"] is True and _object_off(lab) <= 0.05
+    assert rec["object_duration_s"] == pytest.approx(sum(p["duration_s"] for p in passes), abs=1e-3)
+
+
+def test_a_swarm_return_that_stops_at_the_delivery_radius_is_not_in_tolerance_and_fails_with_the_reason():
+    lab = _after_a_delivery(1)
+    with pytest.raises(ResetFailed) as e:     # aimed at the start itself: it stops ~0.1 m short
+        lab.reset(by="swarm", object_timeout_s=600, return_aim_m=0.0, return_passes=1,
+                  operator_fallback=False).run(SCN.object_pose, _targets(1), seed=2)
+    rec = e.value.record
+    assert 0.05 < rec["object_error_m"] <= 0.1 and rec["object_returned_by_swarm"] is False
+    assert "tolerance 0.05 m" in e.value.reason and "the swarm" in e.value.reason
+    ox, oy, oa = lab.plant.object_state()
+    assert rec["after_swarm"]["object"] == pytest.approx([ox, oy, oa], abs=1e-3)    # where it was left
+    assert set(rec["after_swarm"]) == {*NAMES, "object"}
+    assert all(lab.plant.commanded(i) == (0, 0) for i in range(lab.plant.n))
+
+
+@pytest.mark.parametrize("kw", [{"return_aim_m": -0.01}, {"return_aim_m": float("nan")}, {"return_aim_m": 0.5},
+                                {"return_passes": 0}, {"return_passes": 2.5}])
+def test_return_settings_are_bounded(kw):
+    with pytest.raises(ValueError):
+        ResetSettings(**kw)
