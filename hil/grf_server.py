@@ -377,6 +377,8 @@ def cmd_serve(args) -> int:
         for sig in (signal.SIGHUP, signal.SIGQUIT):
             signal.signal(sig, lambda *_: os.kill(os.getpid(), signal.SIGTERM))
         guard = ConnectionGuard(limits.max_connections, args.header_timeout, args.body_timeout)
+        from .routes.estop import estop_door
+        guard.estop = estop_door(app)      # POST /estop answered at the connection (hil/server_conn.py)
         started = True
         uvicorn.run(app, host=args.host, port=args.port, log_level="warning", ws="auto",
                     http=guard.protocol_class(), backlog=limits.backlog, timeout_keep_alive=5,

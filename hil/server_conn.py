@@ -23,15 +23,30 @@ times out.  ``GuardedH11`` adds, per connection:
 start, and ``plan_limits`` keeps the cap (plus what accept bursts can add)
 below it; ``BoundedAcceptLoop`` bounds those bursts while the kernel's accept
 queue stays deep.
+
+**The e-stop door.**  With ``ConnectionGuard.estop`` set (``hil serve``: the
+app's :class:`hil.routes.estop.EstopDoor`), a ``POST /estop`` is answered here
+as soon as h11 has parsed its head, without the app's routing and middleware.
+Its answer is queued behind every request already handed to the app (a
+trial's start that came first is seen first, as with the route); meanwhile
+the connection's further bytes wait in h11's buffer.  Then the e-stop runs,
+one write sends the whole response, and those bytes are handled (a body is
+skipped, as uvicorn skips a body the app did not read; pipelined requests
+follow).  A request the app must see as it is (an Upgrade, proxy headers)
+takes the app's route.
 """
 from __future__ import annotations
 
 import asyncio
 import resource
+import time
 from dataclasses import dataclass
 
 import h11
-from uvicorn.protocols.http.h11_impl import H11Protocol
+from h11._connection import DEFAULT_MAX_INCOMPLETE_EVENT_SIZE
+from uvicorn.protocols.http.flow_control import CLOSE_HEADER
+from uvicorn.protocols.http.h11_impl import STATUS_PHRASES, H11Protocol
+from uvicorn.protocols.utils import get_client_addr
 
 from .server_guard import is_stop_request
 
@@ -91,6 +106,7 @@ class ConnectionGuard:
         self.waiting: dict["GuardedH11", None] = {}      # oldest first
         self.reading: dict["GuardedH11", None] = {}      # reading a request body, oldest first
         self.closing: set["GuardedH11"] = set()          # closed by us, connection_lost still to come
+        self.estop = None      # an EstopDoor (hil.routes.estop): POST /estop answered at the connection
         self.evicted = 0
         self.evicted_bodies = 0
         self.refused = 0
@@ -170,8 +186,38 @@ _BUSY = (b"HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\
          b"content-length: %d\r\n\r\n" % len(_BUSY_BODY)) + _BUSY_BODY
 
 
+_APP_HEADERS = frozenset({b"upgrade", b"x-forwarded-for", b"x-forwarded-proto"})
+
+
+class _EstopConnection(h11.Connection):
+    """h11's server side with the e-stop door: a parsed ``POST /estop`` head is
+    offered to ``door``; once taken (``held``) no further event is handed out
+    until it is answered (bytes that come meanwhile wait in h11's buffer)."""
+    door = None
+    held = False
+
+    def next_event(self):
+        if self.held:
+            return h11.NEED_DATA
+        event = super().next_event()
+        if (type(event) is h11.Request and event.target == b"/estop" and event.method == b"POST"
+                and self.door is not None and self.door(event)):
+            self.held = True
+            return h11.NEED_DATA
+        return event
+
+
 class GuardedH11(H11Protocol):
     guard: ConnectionGuard
+
+    def __init__(self, config, *args, **kwargs) -> None:
+        super().__init__(config, *args, **kwargs)
+        self._estop_headers: list | None = None     # an e-stop taken, its answer queued
+        self._close_after_estop = False
+        if self.guard.estop is not None:
+            size = config.h11_max_incomplete_event_size
+            self.conn = _EstopConnection(h11.SERVER, DEFAULT_MAX_INCOMPLETE_EVENT_SIZE if size is None else size)
+            self.conn.door = self._take_estop
 
     def connection_made(self, transport) -> None:  # type: ignore[override]
         self._read_timer: asyncio.TimerHandle | None = None
@@ -207,6 +253,52 @@ class GuardedH11(H11Protocol):
         super().on_response_complete()
         self._follow()
 
+    def shutdown(self) -> None:
+        if self._estop_headers is not None:
+            self._close_after_estop = True         # answered first, then closed
+            return
+        super().shutdown()
+
+    def send_400_response(self, msg: str) -> None:
+        if self.conn.our_state is not h11.SEND_RESPONSE:      # the e-stop was answered: a bad body after it
+            self.guard.close(self)
+            return
+        super().send_400_response(msg)
+
+    # ----------------------------------------------------- the e-stop door
+    def _take_estop(self, event) -> bool:
+        if self.transport.is_closing():
+            return False
+        headers = list(event.headers)        # names lower-case, as in the ASGI scope
+        if any(name in _APP_HEADERS for name, _ in headers):
+            return False
+        self._estop_headers = headers
+        self.loop.call_soon(self._answer_estop)     # behind the requests handed to the app before it
+        return True
+
+    def _answer_estop(self) -> None:
+        headers, self._estop_headers = self._estop_headers, None
+        self.conn.held = False
+        status, extra, body = self.guard.estop.answer(self.client, headers)
+        if self.transport.is_closing():              # closed meanwhile: the e-stop is done, nobody to tell
+            return
+        keep_alive = (time.monotonic() < self.deadline and CLOSE_HEADER not in headers
+                      and not self._close_after_estop)
+        out_headers = self.server_state.default_headers + extra + ([] if keep_alive else [CLOSE_HEADER])
+        if self.access_log:
+            self.access_logger.info('%s - "%s %s HTTP/%s" %d', get_client_addr({"client": self.client}),
+                                    "POST", "/estop", self.conn.their_http_version.decode("ascii"), status)
+        out = self.conn.send(h11.Response(status_code=status, headers=out_headers, reason=STATUS_PHRASES[status]))
+        out += self.conn.send(h11.Data(data=body)) + self.conn.send(h11.EndOfMessage())
+        self.transport.write(out)                    # one write: head and body
+        if self.conn.our_state is h11.MUST_CLOSE or not keep_alive:
+            self.conn.send(h11.ConnectionClosed())
+            self.transport.close()
+        H11Protocol.on_response_complete(self)       # keep-alive timer, reading resumed
+        if not self.transport.is_closing():
+            self.handle_events()                     # its body (skipped), pipelined requests
+        self._follow()
+
     def handle_websocket_upgrade(self, event) -> None:
         self._upgraded = True          # the transport now belongs to the WebSocket protocol
         self._disarm()
@@ -220,6 +312,11 @@ class GuardedH11(H11Protocol):
             return
         if self.transport.is_closing():
             self._disarm()
+            return
+        if self._estop_headers is not None:          # an e-stop about to be answered: not evictable
+            self._disarm()
+            self.guard.waiting.pop(self, None)
+            self.guard.reading.pop(self, None)
             return
         st = self.conn.their_state
         idle = self.cycle is None or self.cycle.response_complete
