@@ -19,8 +19,11 @@ rigs that run inside the server use them too.
 from __future__ import annotations
 
 import threading
+import weakref
 
 from .epuck_link import LinkGroup
+from .link_hub import deferred_wakes
+from .link_state import JobKind, LinkStatus
 
 __all__ = ["HeldLinks", "Lease", "held", "hold"]
 
@@ -65,6 +68,7 @@ class HeldLinks:
         self.error: str | None = None
         self.leases: set = set()
         self.estops = 0                 # e-stops latched (figures)
+        self._sweep: "weakref.WeakKeyDictionary" = weakref.WeakKeyDictionary()   # link -> its e-stop's stop seq
 
     # --------------------------------------------------------- lifecycle
     def open(self) -> LinkGroup | None:
@@ -131,13 +135,47 @@ class HeldLinks:
             self.leases.discard(lease)
 
     def estop(self) -> list[str]:
-        """Latched stop on every held link, at once (no thread, no port opened); the robots it hit."""
+        """Latched stop on every held link, at once (no thread, no port opened); the robots it hit.
+
+        Concurrent e-stops are one stop sweep: a link whose stop from an earlier
+        e-stop is still on its way (:meth:`_stop_on_its_way`) is left to it:
+        nothing but stops can be handed to a latched link, so that stop is the
+        robot's last command, and a link that fails sends a stop first when it
+        reconnects.  Every other link gets a new latched stop."""
         g = self.group
         if g is None:
             return []
-        g.estop()
+        todo = [link for link in g if not self._stop_on_its_way(link)]
+        if todo:
+            with deferred_wakes():                 # one wake-up of the link hub for the sweep
+                for link in todo:
+                    link.estop()
+                    self._sweep[link] = self._stop_handed_over(link)
         self.estops += 1
         return list(g.links)
+
+    @staticmethod
+    def _stop_handed_over(link) -> int:
+        """The sequence number of the stop waiting in the link's mailbox (0: none
+        seen there: refused, or already taken; the next e-stop then sends its own)."""
+        st = getattr(link, "st", None)
+        if st is None:
+            return 0
+        with st.cv:
+            job = st.pending
+            return job.seq if job is not None and job.kind is JobKind.STOP else 0
+
+    def _stop_on_its_way(self, link) -> bool:
+        """Whether the stop of an earlier e-stop is still on its way on ``link``:
+        latched since (only stops are handed over while latched), connected, that
+        stop neither acknowledged nor failed (lost or reconnected)."""
+        seq = self._sweep.get(link, 0)
+        st = getattr(link, "st", None)
+        if not seq or st is None:
+            return False
+        with st.cv:
+            return (st.estopped and st.status == LinkStatus.CONNECTED
+                    and max(st.acked_seq, st.failed_seq) < seq)
 
     def stop_all(self, timeout_s: float = 2.0) -> dict[str, bool]:
         """Stop every held robot and wait for the acknowledgements: {name: acknowledged}."""
