@@ -6,6 +6,7 @@ from __future__ import annotations
 import time
 
 from hil import epuck_codec as C
+from hil.epuck_codec.text import _parse_text_command
 from hil.epuck_link import EpuckLink, LinkGroup, MockTransport
 from hil.held_links import HeldLinks
 from hil.link_dialects import EpuckProtocol
@@ -23,7 +24,7 @@ class SlowAckRobot:
     def __call__(self, data: bytes) -> bytes:
         out = b""
         for line in data.split(b"\r"):
-            cmd = C._parse_text_command(line) if line else None
+            cmd = _parse_text_command(line) if line else None
             if isinstance(cmd, C.Stop):
                 self.stops += 1
                 out += b"" if self.hold else b"s\r\n"
