@@ -99,14 +99,27 @@ def _done(db) -> int:
             return 0
 
 
+def _phase(db) -> str | None:
+    with sqlite3.connect(db) as con:
+        try:
+            r = con.execute("SELECT phase FROM campaigns ORDER BY id DESC LIMIT 1").fetchone()
+        except sqlite3.OperationalError:
+            return None
+    return r[0] if r else None
+
+
 def test_a_campaign_killed_midway_resumes_and_ends_with_every_run_once(tmp_path):
-    runs = 3
+    """The issue's 10-run campaign (3 s trials): the CLI SIGKILLed midway, in a
+    run's trial, and run again, ends with each of the 10 runs once."""
+    runs = 10
     twin, lab, _ = start_twin(tmp_path, seed=None, world={"operator": {"delay_s": 1.0}})
     out = tmp_path / "out"
     try:
         p = _hardware_campaign(lab, out, runs)
         try:
-            _wait(lambda: _done(out / "campaign.sqlite") >= 1 or p.poll() is not None, 240, "a first run")
+            db = out / "campaign.sqlite"
+            _wait(lambda: (_done(db) >= runs // 2 - 1 and _phase(db) == "trial") or p.poll() is not None, 400,
+                  "a trial midway")
             assert p.poll() is None, p.stderr.read()
             p.send_signal(signal.SIGKILL)             # mid-campaign: no clean-up at all
             p.wait(10)
@@ -114,19 +127,23 @@ def test_a_campaign_killed_midway_resumes_and_ends_with_every_run_once(tmp_path)
             if p.poll() is None:
                 p.kill()
         killed_at = _done(out / "campaign.sqlite")
-        assert 1 <= killed_at < runs
+        assert runs // 2 - 1 <= killed_at < runs
         p2 = _hardware_campaign(lab, out, runs)
-        stdout, stderr = p2.communicate(timeout=600)
+        stdout, stderr = p2.communicate(timeout=900)
         assert p2.returncode == 0, stderr[-3000:]
         assert "resuming campaign 1" in stderr
+        assert f"resuming campaign 1 ({killed_at} of {runs} runs done)" in stderr
     finally:
         stop_twin(twin)
     with sqlite3.connect(out / "campaign.sqlite") as con:
-        assert sorted(r[0] for r in con.execute("SELECT run FROM campaign_runs")) == list(range(runs))
+        stored = {r[0]: json.loads(r[1]) for r in con.execute("SELECT run, row FROM campaign_runs")}
+    assert sorted(stored) == list(range(runs))
     rows = [json.loads(ln) for ln in (out / "runs.jsonl").read_text().splitlines() if ln.strip()]
     hw = [r for r in rows if r.get("mode") == "hardware"]
     assert sorted(r["campaign_run"] for r in hw) == list(range(runs))     # once each
+    assert all(r == stored[r["campaign_run"]] for r in hw)                # the same record in both
     assert len({r["seed"] for r in hw}) == runs
-    assert len([r for r in rows if r.get("mode") != "hardware"]) == runs  # the fallback pairs
+    fb = [r for r in rows if r.get("mode") != "hardware"]                 # the fallback pairs, once each
+    assert sorted(r["seed"] for r in fb) == sorted(r["seed"] for r in hw)
     assert all(r["reset"]["robots_max_error_m"] <= 0.03 for r in hw)
     assert "run by run beside the fallback" in (out / "report.md").read_text()

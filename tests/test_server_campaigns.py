@@ -10,7 +10,7 @@ import time
 from sim_fallback.lab_sim import LabSim, default_world
 from test_server_util import Server, free_port, wait_for
 
-RUNS = 3
+RUNS = 10          # the SIGKILL test: the 10-run campaign (short runs: 3 s trials)
 
 
 def _lab(port):
@@ -36,32 +36,40 @@ def test_a_campaign_survives_a_killed_server_and_ends_with_every_run_once(tmp_pa
             r = c.post("/campaigns", json=_body())
             assert r.status_code == 201, r.text
             cid = r.json()["id"]
-            wait_for(lambda: _status(c, cid)["runs_done"] >= 1, 240, every_s=0.5, what="a first run")
+            # midway, and in the middle of a run (its trial), so that run is not kept and is run again
+            wait_for(lambda: (lambda st: st["runs_done"] >= RUNS // 2 - 1 and (st["live"] or {}).get("phase")
+                              == "trial")(_status(c, cid)), 400, every_s=0.2, what="a trial midway")
             st = _status(c, cid)
-            assert st["runs_total"] == RUNS and st["state"] == "running"
+            assert st["runs_total"] == RUNS and st["state"] == "running" and st["runs_done"] < RUNS
             # the robots are the campaign's: no hardware trial meanwhile
             t = c.post("/trials", json={"mode": "hardware", "start": True})
             assert t.status_code == 409 and "campaign" in t.json()["detail"]
-            srv.kill()
+            srv.kill()                                         # SIGKILL: no clean-up at all
+            killed_at = st["runs_done"]
             srv = Server(tmp_path / "data", cfg).start()       # the same data folder
             c = srv.client()
-            wait_for(lambda: _status(c, cid)["state"] == "finished", 600, every_s=0.5, what="the campaign's end")
+            wait_for(lambda: _status(c, cid)["state"] == "finished", 900, every_s=0.5, what="the campaign's end")
             st = _status(c, cid)
             assert st["runs_done"] == RUNS
             texts = [e["text"] for e in st["events"]]
             assert any("server restarted: resuming" in t for t in texts), texts
+            assert any(f"running: {k} of {RUNS} runs done" in t for t in texts for k in (killed_at, killed_at + 1))
             assert sim.resets == 0                     # never the twin's teleport reset
         finally:
             srv.stop()
     import json
     import sqlite3
     with sqlite3.connect(tmp_path / "data" / "trials.sqlite") as con:
-        assert sorted(r[0] for r in con.execute("SELECT run FROM campaign_runs WHERE campaign_id = ?",
-                                                (cid,))) == list(range(RUNS))
+        stored = {r[0]: json.loads(r[1]) for r in con.execute(
+            "SELECT run, row FROM campaign_runs WHERE campaign_id = ?", (cid,))}
+    assert sorted(stored) == list(range(RUNS))
     out = tmp_path / "data" / "campaigns" / str(cid)
     rows = [json.loads(ln) for ln in (out / "runs.jsonl").read_text().splitlines() if ln.strip()]
     hw = [r for r in rows if r.get("mode") == "hardware"]
-    assert sorted(r["campaign_run"] for r in hw) == list(range(RUNS))
+    assert sorted(r["campaign_run"] for r in hw) == list(range(RUNS))        # each run once
+    assert all(r == stored[r["campaign_run"]] for r in hw)                    # the same record in both
+    assert len({r["seed"] for r in hw}) == RUNS
+    assert sorted(r["seed"] for r in rows if r.get("mode") != "hardware") == sorted(r["seed"] for r in hw)
     assert (out / "report.md").is_file()
 
 
