@@ -14,7 +14,7 @@ tolerance, the wall time and the load average it ran at.
 
 Goals (exit 1 when one is missed): the campaign finishes unattended (exit 0:
 no pause), every run recorded once, every reset within its tolerances
-(robots 3 cm / 10 deg, object 0.1 m by the swarm), and the hardware runs
+(robots 3 cm / 10 deg, object 5 cm), and the hardware runs
 deliver at least 70 % as often as the same seeds' fallback runs.
 
     python bench/bench_campaign.py                 # 10 runs, udp-json and natnet one after the other
@@ -98,12 +98,16 @@ def figures(out: Path) -> dict:
         "swarm_returns": len(swarm),
         "operator_after_swarm": sum(1 for x in rs if x.get("operator_after_swarm_s") is not None),
         "swarm_returns_in_tolerance": sum(bool(x["object_returned_by_swarm"]) for x in swarm),
+        "swarm_passes": _q([len(x["swarm_passes"]) for x in swarm if "swarm_passes" in x]),
         "per_run": [{"run": r["campaign_run"] + 1, "seed": r["seed"], "delivered": r["delivered"],
                      "transport_s": r["transport_time_s"],
                      "fallback": (p["transport_time_s"] if p and p["delivered"] else None),
                      "reset_s": r["reset"]["duration_s"], "robots_cm": round(r["reset"]["robots_max_error_m"] * 100, 2),
                      "heading_deg": r["reset"]["robots_max_heading_error_deg"],
-                     "object_cm": round(r["reset"]["object_error_m"] * 100, 2)} for r, p in zip(hw, pairs)],
+                     "object_cm": round(r["reset"]["object_error_m"] * 100, 2),
+                     "object_yaw_deg": r["reset"]["object_yaw_error_deg"],
+                     "swarm_in_tolerance": r["reset"].get("object_returned_by_swarm"),
+                     "operator_after_swarm_s": r["reset"].get("operator_after_swarm_s")} for r, p in zip(hw, pairs)],
     }
 
 
@@ -113,12 +117,19 @@ def one(pose_source: str, runs: int, folder: Path, extra: list[str], results: di
     t0 = time.monotonic()
     twin, lab = start_twin(folder, pose_source)
     out = folder / "out"
+    loads, done = [], threading.Event()
+
+    def sample_load():
+        while not done.wait(30.0):
+            loads.append(os.getloadavg()[0])
+    threading.Thread(target=sample_load, daemon=True).start()
     try:
         with open(folder / "campaign.log", "w") as log:
             r = subprocess.run([sys.executable, "-m", "hil.cli", "experiment", "real-robot", "--hardware",
                                 "--config", str(lab), "--runs", str(runs), "--out", str(out), *extra],
                                cwd=ROOT, env=ENV, stdout=log, stderr=subprocess.STDOUT)
     finally:
+        done.set()
         stop(twin)
     res = {"pose_source": pose_source, "exit": r.returncode, "wall_s": round(time.monotonic() - t0, 1),
            "load_before": [round(x, 2) for x in load0], "load_after": [round(x, 2) for x in os.getloadavg()],
@@ -136,7 +147,7 @@ def goals(res: dict, runs: int) -> list[str]:
     if res.get("runs") != runs or res.get("distinct_runs") != runs:
         missed.append(f"{res['pose_source']}: {res.get('runs')} runs recorded ({res.get('distinct_runs')} distinct), "
                       f"not {runs}")
-    for k, lim in (("reset_robots_cm", 3.0), ("reset_heading_deg", 10.0), ("reset_object_cm", 10.0)):
+    for k, lim in (("reset_robots_cm", 3.0), ("reset_heading_deg", 10.0), ("reset_object_cm", 5.0)):
         q = res.get(k)
         if q and q["max"] > lim:
             missed.append(f"{res['pose_source']}: reset {k} worst {q['max']} > {lim}")
@@ -155,6 +166,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="folder for the twins' labs and results (default: a temp folder)")
     p.add_argument("--set", dest="settings", nargs="+", default=[], metavar="KEY=VALUE")
     args = p.parse_args(argv)
+    if not 1 <= args.runs <= 1000:
+        p.error("--runs must be in [1, 1000]")
     runs = 2 if args.quick else args.runs
     sources = args.sources or (["udp-json"] if args.quick else ["udp-json", "natnet"])
     settings = args.settings + (["max_time_s=200"] if args.quick else [])

@@ -34,6 +34,8 @@ from .task import DELIVERY_RADIUS_M
 RESET_BY = ("swarm", "operator")
 OPERATOR_TOLERANCE_M = 0.05
 SWARM_TOLERANCE_M = OPERATOR_TOLERANCE_M
+PROGRESS_M = 0.03          # a swarm pass makes progress when the object comes this much closer to its goal
+ESCAPE_M = 0.35            # an escape pass's goal: this far from the object
 
 
 def _object_pose(frame: Frame | None) -> np.ndarray | None:
@@ -73,20 +75,22 @@ class ResetSettings:
     hold_limit_s: float = 10.0            # stale poses / lost links this long: give up
     operator_fallback: bool = True        # the swarm did not bring it back: wait for the operator (bounded)
     return_aim_m: float = DELIVERY_RADIUS_M   # each swarm pass aims this far beyond the start pose
-    return_passes: int = 3                # swarm passes at most (within object_timeout_s)
+    return_passes: int = 6                # swarm passes at most (within object_timeout_s)
+    stall_s: float = 150.0                # a return pass that brings the object no closer this long ends
+    escape_s: float = 90.0                # an escape pass's length
     goto: GotoParams = GotoParams()
 
     def __post_init__(self):
         if self.by not in RESET_BY:
             raise ValueError(f"reset by must be one of {RESET_BY}, got {self.by!r}")
-        for k in ("object_timeout_s", "robots_timeout_s", "hold_limit_s"):
+        for k in ("object_timeout_s", "robots_timeout_s", "hold_limit_s", "stall_s", "escape_s"):
             v = getattr(self, k)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{k} must be a positive number of seconds, got {v!r}")
         if not (math.isfinite(self.return_aim_m) and 0 <= self.return_aim_m <= 2 * DELIVERY_RADIUS_M):
             raise ValueError(f"return_aim_m must be in [0, {2 * DELIVERY_RADIUS_M}] m, got {self.return_aim_m!r}")
-        if not (isinstance(self.return_passes, int) and 1 <= self.return_passes <= 10):
-            raise ValueError(f"return_passes must be an integer in [1, 10], got {self.return_passes!r}")
+        if not (isinstance(self.return_passes, int) and 1 <= self.return_passes <= 20):
+            raise ValueError(f"return_passes must be an integer in [1, 20], got {self.return_passes!r}")
 
 
 def object_error(frame: Frame | None, start: tuple[float, float, float]) -> tuple[float, float]:
@@ -154,52 +158,79 @@ class Reset:
         self.runner = None       # the swarm's return trial while it runs (stop / e-stop reach it)
 
     # ------------------------------------------------------------ object
-    def _swarm_pass(self, goal, seed: int, timeout_s: float) -> tuple[float, str]:
+    def _swarm_pass(self, goal, seed: int, timeout_s: float, stall_s: float | None = None) -> tuple[float, str]:
         """One GRF trial with ``goal`` as the object's goal (delivered within
-        the task's radius of it), at most ``timeout_s``: (seconds, ended by)."""
+        the task's radius of it), at most ``timeout_s``; with ``stall_s``, it
+        ends ("stalled") once the object has come no closer to the goal by
+        ``PROGRESS_M`` for that long.  (seconds, ended by)."""
         from .builder import make_runner
         from .trial import TrialOptions
         back = dataclasses.replace(self.scn, goals=((float(goal[0]), float(goal[1])),), goal_change=None,
                                    failures=None, max_time_s=timeout_s)
         opts = TrialOptions(seed=seed, max_time_s=timeout_s, stale_after_s=self.stale_after_s)
         clock = self.new_clock()               # a wall clock starts at its first reading, after the warm-up
-        self.runner = make_runner(back, self.frames, self.io, clock, opts, self.names, self.calibration)
-        self.runner.on_tick = lambda st: self.on_status(dict(st, phase="reset", step="object by the swarm"))
+        runner = self.runner = make_runner(back, self.frames, self.io, clock, opts, self.names, self.calibration)
+        best = {"d": math.inf, "t": 0.0}
+
+        def tick(st):
+            self.on_status(dict(st, phase="reset", step="object by the swarm"))
+            d, t = st.get("distance_to_goal_m"), st.get("t", 0.0)
+            if d is not None and d < best["d"] - PROGRESS_M:
+                best.update(d=d, t=t)
+            if stall_s is not None and t - best["t"] >= stall_s:
+                runner.stop("stalled")
+        runner.on_tick = tick
         if self.stopping():
-            self.runner.stop("stopped")
-        self.runner.warm_up()
+            runner.stop("stopped")
+        runner.warm_up()
         try:
-            res = self.runner.run()
+            res = runner.run()
         finally:
             self.runner = None
         return float(clock.now()), res.ended_by
 
     def _swarm_return(self, start, seed: int) -> tuple[float, str, list[dict]]:
         """The object back by the swarm in up to ``return_passes`` passes
-        within ``object_timeout_s`` in all: each pass aims ``return_aim_m``
-        beyond the start pose, on the line from the object to it, so that the
-        task's delivery (within 0.1 m of its goal, reached from the object's
-        side) stops the object at the start pose rather than 0.1 m short of
-        it; a further pass only while the object is off by more than the
-        tolerance.  (seconds, how the last pass ended, the passes)."""
+        within ``object_timeout_s`` in all.  A return pass aims
+        ``return_aim_m`` beyond the start pose, on the line from the object
+        to it, so that the task's delivery (within 0.1 m of its goal, reached
+        from the object's side) stops the object at the start pose rather
+        than 0.1 m short of it; a further pass only while the object is off by
+        more than the tolerance.  A return pass that stalls (``stall_s``: the
+        object's end against a wall, one robot pushing it alone while the
+        others circle) is followed by an escape pass: a goal ``ESCAPE_M`` off
+        at 45 deg to either side of the way back (alternately), which turns
+        the object off the wall.  (seconds, how the last pass ended, the passes)."""
         s = self.settings
-        t, how, passes = 0.0, "timeout", []
+        t, how, passes, escapes = 0.0, "timeout", [], 0
         for k in range(s.return_passes):
             ob = _object_pose(self.frames())
             if ob is None:
                 return t, "object not seen", passes
             off = np.array(start[:2]) - ob[:2]
             d = float(np.hypot(*off))
-            if d <= SWARM_TOLERANCE_M or t >= s.object_timeout_s - 1.0:
+            left = s.object_timeout_s - t
+            if d <= SWARM_TOLERANCE_M or left < 1.0:
                 break
-            goal = np.array(start[:2]) + off / max(d, 1e-9) * s.return_aim_m
+            u = off / max(d, 1e-9)
+            escape = how == "stalled"
+            if escape:
+                a = math.radians(45.0) * (1 if escapes % 2 == 0 else -1)
+                escapes += 1
+                goal = ob[:2] + ESCAPE_M * np.array([u[0] * math.cos(a) - u[1] * math.sin(a),
+                                                     u[0] * math.sin(a) + u[1] * math.cos(a)])
+            else:
+                goal = np.array(start[:2]) + u * s.return_aim_m
             goal = _inside_arena(goal, self.scn.arena, margin_m=DELIVERY_RADIUS_M)
-            dt, how = self._swarm_pass(goal, (seed + k) % 2 ** 32, s.object_timeout_s - t)
+            dt, how = self._swarm_pass(goal, (seed + k) % 2 ** 32, min(left, s.escape_s) if escape else left,
+                                       None if escape else s.stall_s)
             t += dt
             e, _ = object_error(self.frames(), start)
-            passes.append({"goal": [round(float(v), 4) for v in goal], "duration_s": round(dt, 3),
-                           "ended_by": how, "object_error_m": _rounded(e, 4)})
-            if how != "delivered":
+            passes.append({"kind": "escape" if escape else "return", "goal": [round(float(v), 4) for v in goal],
+                           "duration_s": round(dt, 3), "ended_by": how, "object_error_m": _rounded(e, 4)})
+            if escape and how == "timeout":
+                how = "escaped"             # an escape's end is its time: the next pass returns
+            if how not in ("delivered", "stalled", "escaped"):
                 break
         return t, how, passes
 

@@ -198,8 +198,8 @@ def test_a_pass_that_ends_outside_the_tolerance_is_followed_by_another():
     lab = _after_a_delivery(1)
 
     class Nudged(Reset):
-        def _swarm_pass(self, goal, seed, timeout_s):
-            out = super()._swarm_pass(goal, seed, timeout_s)
+        def _swarm_pass(self, *a, **kw):
+            out = super()._swarm_pass(*a, **kw)
             if not hasattr(self, "nudged"):            # someone knocks it 8 cm sideways
                 self.nudged = True
                 ox, oy, oa = lab.plant.object_state()
@@ -233,3 +233,39 @@ def test_a_swarm_return_that_stops_at_the_delivery_radius_is_not_in_tolerance_an
 def test_return_settings_are_bounded(kw):
     with pytest.raises(ValueError):
         ResetSettings(**kw)
+
+
+# Where a real-robot trial that started with the object turned ~100 deg (left so by
+# an earlier swarm return: pushing does not set its yaw) delivered it: the long
+# axis along x, its far end 0.14 m from the wall at x = 1.  On the way back one
+# robot gets into that gap and pushes alone (it cannot: 1.5 N against 2.7 N of
+# friction) while the others circle; the twin's campaigns paused on it (run 6,
+# "the object is 1.077 m from its start pose after 600 s").
+TRAP_OBJECT = (0.6158, 0.0938, 1.76)
+TRAP_ROBOTS = np.array([[0.2812, 0.0636, 5.787], [0.2982, -0.0974, 18.7317], [0.3467, 0.0397, -0.7257],
+                        [0.3595, -0.029, 0.6071], [0.2938, -0.0046, 7.068]])
+
+
+def _trap_lab():
+    from sim_fallback.plant import Plant
+    from hil.fallback import plant_settings_for
+    from sim_fallback.plant import PlantSettings
+    lab = _Lab(seed=0)
+    lab.plant = Plant(SCN.arena, SCN.obj, TRAP_OBJECT, TRAP_ROBOTS, SCN.robot_spec,
+                      plant_settings_for(SCN, PlantSettings()))
+    lab.io = DirectPlantIO(lab.plant)
+    return lab
+
+
+def test_a_return_stuck_with_the_objects_end_at_the_wall_escapes_and_reaches_the_tolerance():
+    stuck = _trap_lab()       # without the escape (never "stalled"): the trap holds for the whole 600 s
+    with pytest.raises(ResetFailed) as e:
+        stuck.reset(by="swarm", object_timeout_s=600, stall_s=1e6, operator_fallback=False).run(
+            SCN.object_pose, _targets(1), seed=3)
+    assert e.value.record["object_error_m"] > 1.0
+    lab = _trap_lab()
+    rec = lab.reset(by="swarm", object_timeout_s=600, operator_fallback=False).run(SCN.object_pose, _targets(1), seed=3)
+    kinds = [p["kind"] for p in rec["swarm_passes"]]
+    assert kinds[0] == "return" and rec["swarm_passes"][0]["ended_by"] == "stalled" and "escape" in kinds
+    assert rec["object_returned_by_swarm"] is True and _object_off(lab) <= 0.05
+    assert rec["object_duration_s"] <= 600.0 + 1e-6
