@@ -158,7 +158,8 @@ class Reset:
         self.runner = None       # the swarm's return trial while it runs (stop / e-stop reach it)
 
     # ------------------------------------------------------------ object
-    def _swarm_pass(self, goal, seed: int, timeout_s: float, stall_s: float | None = None) -> tuple[float, str]:
+    def _swarm_pass(self, goal, seed: int, timeout_s: float, stall_s: float | None = None,
+                    step: str = "object by the swarm") -> tuple[float, str]:
         """One GRF trial with ``goal`` as the object's goal (delivered within
         the task's radius of it), at most ``timeout_s``; with ``stall_s``, it
         ends ("stalled") once the object has come no closer to the goal by
@@ -173,7 +174,7 @@ class Reset:
         best = {"d": math.inf, "t": 0.0}
 
         def tick(st):
-            self.on_status(dict(st, phase="reset", step="object by the swarm"))
+            self.on_status(dict(st, phase="reset", step=step))
             d, t = st.get("distance_to_goal_m"), st.get("t", 0.0)
             if d is not None and d < best["d"] - PROGRESS_M:
                 best.update(d=d, t=t)
@@ -222,11 +223,13 @@ class Reset:
             else:
                 goal = np.array(start[:2]) + u * s.return_aim_m
             goal = _inside_arena(goal, self.scn.arena, margin_m=DELIVERY_RADIUS_M)
+            kind = "escape" if escape else "return"
             dt, how = self._swarm_pass(goal, (seed + k) % 2 ** 32, min(left, s.escape_s) if escape else left,
-                                       None if escape else s.stall_s)
+                                       None if escape else s.stall_s,
+                                       step=f"object by the swarm ({kind} pass {k + 1})")
             t += dt
             e, _ = object_error(self.frames(), start)
-            passes.append({"kind": "escape" if escape else "return", "goal": [round(float(v), 4) for v in goal],
+            passes.append({"kind": kind, "goal": [round(float(v), 4) for v in goal],
                            "duration_s": round(dt, 3), "ended_by": how, "object_error_m": _rounded(e, 4)})
             if escape and how == "timeout":
                 how = "escaped"             # an escape's end is its time: the next pass returns
