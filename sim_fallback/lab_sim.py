@@ -104,7 +104,9 @@ from hil.limits import MARKER_DICTIONARY, twin_robot_name, twin_tracking_name
 from sim_fallback.plant import LAB_CONSTANTS, Plant, PlantSettings, with_lab_constants
 from sim_fallback.radio import RADIO_PROFILES, radio_for
 from sim_fallback.world_settings import FIRMWARE, WorldSettings, parse_world
-from sim_fallback.virtual_epuck import ServerLoop, VirtualEpuck, run_as_hardware, serve_pty, serve_tcp
+from sim_fallback.realtime import run_as_hardware
+from sim_fallback.server_loop import ServerLoop
+from sim_fallback.virtual_epuck import VirtualEpuck, serve_pty, serve_tcp
 
 WIFI_HOST_BASE = 10          # WiFi robot k listens on 127.0.0.(10 + k), port wifi_port (1000)
 POSE_SOURCES = ("udp-json", "natnet", "camera")
