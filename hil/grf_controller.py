@@ -138,6 +138,11 @@ def metropolis_scan(U: np.ndarray, uniform: np.ndarray, temperature: float = 1.0
     return idx.T
 
 
+def decision_from_kernel(out: np.ndarray, U: np.ndarray, push: np.ndarray) -> Decision:
+    """The Decision of a choice kernel's arrays (:mod:`hil.grf_kernel_call`, :mod:`hil.grf_tick`)."""
+    return Decision(out[:, 0:2], out[:, 2] > 0.5, out[:, 4] > 0.5, out[:, 3], U, push)
+
+
 def choose_velocities(sensing: Sensing, current: np.ndarray, params: GRFParams,
                       rng: np.random.Generator | None = None,
                       draws: Draws | None = None, backend: str | None = None) -> Decision:
@@ -155,10 +160,10 @@ def choose_velocities(sensing: Sensing, current: np.ndarray, params: GRFParams,
             raise ValueError("choose_velocities needs rng or draws")
         draws = draw(rng, n, params)
     if K.use_kernel(backend):
-        from .grf_tick import run_choose_kernel
-        dec = run_choose_kernel(sensing, current, params, draws, backend)
-        if dec is not None:
-            return dec
+        from .grf_kernel_call import run_choose_kernel
+        raw = run_choose_kernel(sensing, current, params, draws, backend)
+        if raw is not None:
+            return decision_from_kernel(*raw)
     samples = proposals(current, draws, params)
     U, pushing = energies(sensing, samples, params)
     idx = metropolis_scan(U, draws.uniform, params.temperature)

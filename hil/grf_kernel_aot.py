@@ -20,7 +20,7 @@ import tempfile
 MODULE = "hil_grf_kernels"
 NAMES = ("tick_kernel", "sense_kernel", "choose_kernel", "choose_kernel_real")
 _SOURCES = ("grf_kernel_jit.py", "grf_kernel.py", "grf_kernel_codes.py", "grf_kernel_aot.py", "grf_kernel_build.py",
-            "grf_tick.py", "mocap_emulation.py")
+            "grf_kernel_call.py", "grf_tick.py", "mocap_emulation.py")
 
 
 def _numba_version() -> str:

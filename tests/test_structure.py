@@ -9,7 +9,9 @@ calibration/; issue 22):
 * the module import graph, function-level (lazy) imports included, has no
   cycle.  Before: hil.builder <-> hil.fallback / hil.replay,
   hil.lab_config <-> hil.lab_convert, hil.held_links <-> hil.links, the
-  trial manager's three modules, the controller / kernel modules."""
+  controller / kernel modules (grf_controller <-> grf_tick, grf_kernel <->
+  grf_kernel_jit / grf_kernel_aot).  The trial manager's modules name each
+  other only under ``if TYPE_CHECKING:`` (annotations, not dependencies)."""
 from __future__ import annotations
 
 import ast
@@ -156,18 +158,8 @@ def test_the_name_check_finds_a_name_defined_twice():
     assert defined_twice(trees) == {"Job": ["a", "b"]}
 
 
-# The one cycle left, with why; removing it makes this test fail until the entry goes.
-KNOWN_CYCLES = {
-    ("hil.grf_controller", "hil.grf_tick"):
-        "choose_velocities (grf_controller) dispatches to the compiled kernel's wrapper in grf_tick, "
-        "which is built from the controller's constants and types (GRFParams, Decision, CB_*, REAL_*); "
-        "breaking it moves those into a leaf module, a restructuring of hil/grf_controller.py that "
-        "another engineer was editing in this session (issue 22)",
-}
-
-
 def test_the_module_import_graph_has_no_cycle():
-    assert [tuple(c) for c in cycles(import_graph(_modules()))] == list(KNOWN_CYCLES)
+    assert cycles(import_graph(_modules())) == []
 
 
 def test_the_cycle_check_finds_a_cycle_through_a_function_level_import():
