@@ -56,6 +56,7 @@ class CampaignSpec:
     reset_speed_mps: float = 0.07
     object_timeout_s: float = 600.0
     robots_timeout_s: float = 180.0
+    record_rrd: bool = True            # in the server: each run's trial.rrd, as a hardware trial's
 
     def __post_init__(self):
         from .experiments.spec import get_experiment
@@ -390,7 +391,7 @@ class Campaign:
                                   f"{rec['robots_max_error_m'] * 100:.1f} cm / {rec['robots_max_heading_error_deg']:.0f} deg, "
                                   f"object {rec['object_error_m'] * 100:.1f} cm)")
         self._set(phase="trial", waiting_for=None)
-        result = self._trial(scn, job, trial_set)
+        result = self._trial(k, scn, job, trial_set)
         if result.ended_by not in ("delivered", "timeout"):
             self._check_request()
             raise CampaignPaused("trial", f"run {k + 1} ended by {result.ended_by}")
@@ -406,30 +407,50 @@ class Campaign:
         elif st.get("step") and st["step"] != self.status.get("step"):
             self._set(phase="reset", step=st["step"], waiting_for=None)
 
-    def _trial(self, scn, job, trial_set: dict):
+    trials = None      # the server: (run index, job, scenario, rig) -> the run's CampaignTrial (hil/campaign_trials.py)
+
+    def _trial(self, k: int, scn, job, trial_set: dict):
+        """The run's trial on the rig; in the server, a trial of the trials table
+        recorded as every hardware trial is (``trials``)."""
         from .builder import make_runner
         from .trial import TrialOptions
         rig = self.rig
         extra = {k: v for k, v in trial_set.items() if k in ("neighbour_velocities", "stop_on_delivery")}
-        opts = TrialOptions(seed=job.seed, max_time_s=scn.max_time_s, stale_after_s=rig.stale_after_s, **extra)
-        runner = make_runner(scn, rig.frames, rig.io, rig.new_clock(), opts, rig.names, rig.calibration)
-        shown = {"t": -math.inf}
-
-        def tick(st):
-            self._watch(st)
-            if st["t"] - shown["t"] >= 1.0:
-                shown["t"] = st["t"]
-                self.on_status({"campaign": self.cid, "phase": "trial", "t": st["t"],
-                                "distance_to_goal_m": st.get("distance_to_goal_m")})
-        runner.on_tick = tick
-        self._active = runner
+        rec = self.trials(k, job, scn, rig) if self.trials is not None else None
+        opts = TrialOptions(seed=job.seed, max_time_s=scn.max_time_s, stale_after_s=rig.stale_after_s,
+                            record_path=rec.record_path if rec is not None else None, **extra)
+        clock = rig.new_clock()
+        result = error = None
         try:
+            runner = make_runner(scn, rig.frames, rig.io, clock, opts, rig.names, rig.calibration)
+            if rec is not None:
+                rec.attach(runner, clock)
+            shown = {"t": -math.inf}
+
+            def tick(st):
+                if rec is not None:
+                    rec.tick(st)
+                self._watch(st)
+                if st["t"] - shown["t"] >= 1.0:
+                    shown["t"] = st["t"]
+                    self.on_status({"campaign": self.cid, "phase": "trial", "t": st["t"],
+                                    "distance_to_goal_m": st.get("distance_to_goal_m")})
+            runner.on_tick = tick
+            self._active = runner
             if self._stopping():
                 runner.stop("stopped")
             runner.warm_up()                 # a wall clock starts at its first reading, after this
-            return runner.run()
+            result = runner.run()
+            if rec is not None:
+                result.trial_id = rec.id
+            return result
+        except Exception as e:
+            error = f"{type(e).__name__}: {e}"
+            raise
         finally:
             self._active = None
+            if rec is not None:
+                rec.end(result, error)
 
     def _row(self, k, job, result, rec, robots0, obj0, scn, names) -> dict:
         from .experiments.spec import canonical, variant_hash
@@ -445,7 +466,8 @@ class Campaign:
                 "waypoints_reached_s": s["waypoints_reached_s"], "failed_robots": s["failed_robots"],
                 "goal_changed_at_s": s["goal_changed_at_s"], "max_time_s": scn.max_time_s,
                 "reset": rec, "start_poses": np.round(robots0, 6).tolist(), "object_start": list(obj0),
-                "robot_names": list(names), "host": socket.gethostname(), "pid": os.getpid()}
+                "robot_names": list(names), "host": socket.gethostname(), "pid": os.getpid(),
+                "trial_id": getattr(result, "trial_id", None)}
 
     def _record(self, k: int, row: dict, result) -> None:
         """The trace file, then the run in SQLite (once), then runs.jsonl."""

@@ -16,7 +16,7 @@ import threading
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt
 
 from .campaign import Campaign, CampaignSpec
 from .campaign_store import CampaignStore
@@ -37,6 +37,7 @@ class CampaignRequest(BaseModel):
     robots_timeout_s: StrictFloat = Field(180.0, ge=1, le=7200, description="most time for the robots' drive")
     robot_names: Optional[list[Name]] = Field(None, min_length=1, max_length=64,
                                               description="configured robots to use (default all)")
+    record_rrd: StrictBool = Field(True, description="write each run's rerun recording (its trial's trial.rrd)")
 
 
 class CampaignService:
@@ -103,7 +104,7 @@ class CampaignService:
                                     out_dir=str(self.data_dir / "campaigns" / str(n)),
                                     robot_names=tuple(req.robot_names) if req.robot_names else None,
                                     reset_speed_mps=req.reset_speed_mps, object_timeout_s=req.object_timeout_s,
-                                    robots_timeout_s=req.robots_timeout_s)
+                                    robots_timeout_s=req.robots_timeout_s, record_rrd=req.record_rrd)
                 self._check_free()
                 cid = self.store.create(spec.to_dict())
         except (ExperimentError, ValueError) as e:
@@ -137,11 +138,20 @@ class CampaignService:
                     from .campaign_rigs import LabRig
                     return LabRig(cfg, list(spec.robot_names) if spec.robot_names else None)
                 c = Campaign(self.store, cid, open_rig, on_status=lambda st: self._publish(cid, st))
+                c.trials = self._trials(cid, spec, cfg)
                 th = threading.Thread(target=self._run, args=(cid, c, on_end), name=f"campaign-{cid}", daemon=True)
                 self.running[cid], self.threads[cid] = c, th
                 th.start()
                 return cid
         self.ctx.manager.start_robot_job(begin)
+
+    def _trials(self, cid: int, spec: CampaignSpec, cfg):
+        """Each run's trial, a trial of the server (hil/campaign_trials.py)."""
+        def begin(k, job, scn, rig):
+            from .campaign_trials import CampaignTrial
+            return CampaignTrial(self.ctx.manager, cfg, cid, k, job, scn, rig.names, rig.frames, rig.io,
+                                 getattr(rig, "latest", None), spec.record_rrd)
+        return begin
 
     def _run(self, cid: int, c: Campaign, on_end) -> None:
         try:

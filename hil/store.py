@@ -27,7 +27,9 @@ CREATE TABLE IF NOT EXISTS trials (
     ended_at REAL,
     ended_by TEXT,
     summary TEXT,
-    error TEXT
+    error TEXT,
+    campaign_id INTEGER,
+    campaign_run INTEGER
 );
 CREATE TABLE IF NOT EXISTS events (
     id INTEGER PRIMARY KEY AUTOINCREMENT,
@@ -159,6 +161,7 @@ class Store:
             self._db.execute("PRAGMA synchronous=NORMAL")
             self._db.execute("PRAGMA busy_timeout=2000")
             self._db.executescript(SCHEMA)
+            self._add_missing_columns()
         except (sqlite3.Error, OSError, StoreError) as e:
             if self._db is not None:
                 self._db.close()
@@ -171,6 +174,13 @@ class Store:
             if isinstance(e, StoreError):
                 raise
             raise StoreError(f"{self.path}: cannot open the trial store: {describe_storage_error(e)}") from None
+
+    def _add_missing_columns(self) -> None:
+        """A data folder from before a column was added gets it (NULL in its old rows)."""
+        have = {r[1] for r in self._db.execute("PRAGMA table_info(trials)")}
+        for col in ("campaign_id", "campaign_run"):
+            if col not in have:
+                self._db.execute(f"ALTER TABLE trials ADD COLUMN {col} INTEGER")
 
     def close(self) -> None:
         with self._lock:
@@ -218,9 +228,12 @@ class Store:
                 self._rollback()
                 raise self._error(e) from None
 
-    def create_trial(self, mode: str, request: dict) -> int:
-        return int(self._exec("INSERT INTO trials(mode, state, request, created_at) VALUES (?,?,?,?)",
-                              (mode, "created", json.dumps(request), time.time())))
+    def create_trial(self, mode: str, request: dict, campaign_id: int | None = None,
+                     campaign_run: int | None = None) -> int:
+        """A new trial row; a campaign's run (:mod:`hil.campaign_trials`) gives its campaign and run index."""
+        return int(self._exec("INSERT INTO trials(mode, state, request, created_at, campaign_id, campaign_run) "
+                              "VALUES (?,?,?,?,?,?)",
+                              (mode, "created", json.dumps(request), time.time(), campaign_id, campaign_run)))
 
     def set_state(self, trial_id: int, state: str, **fields) -> None:
         cols, args = ["state=?"], [state]

@@ -71,6 +71,13 @@ def test_a_campaign_survives_a_killed_server_and_ends_with_every_run_once(tmp_pa
     assert len({r["seed"] for r in hw}) == RUNS
     assert sorted(r["seed"] for r in rows if r.get("mode") != "hardware") == sorted(r["seed"] for r in hw)
     assert (out / "report.md").is_file()
+    with sqlite3.connect(tmp_path / "data" / "trials.sqlite") as con:
+        trials = list(con.execute("SELECT id, campaign_run, state FROM trials WHERE campaign_id = ?", (cid,)))
+    done = [(tid, k) for tid, k, state in trials if state == "finished"]
+    assert sorted(k for _, k in done) == list(range(RUNS))          # each run's trial once in the trials table
+    assert {stored[k]["trial_id"] for _, k in done} == {tid for tid, _ in done}
+    # the run the SIGKILL cut is a trial too, aborted by the restart; it is not a run of the campaign
+    assert all(state == "aborted" for _, _, state in trials if state != "finished")
 
 
 def test_pause_resume_stop_and_bad_requests(tmp_path):
@@ -101,3 +108,50 @@ def test_pause_resume_stop_and_bad_requests(tmp_path):
         wait_for(lambda: _status(c, cid)["state"] == "stopped", 30, every_s=0.2, what="stopped")
         assert c.get("/campaigns/999").status_code == 404
         assert c.post("/trials", json={"mode": "hardware", "max_time_s": 1.0, "start": True}).status_code == 201
+
+
+def test_each_campaign_run_is_a_trial_with_a_hardware_trials_records(tmp_path):
+    """Each run's trial is in the trials table (GET /trials) with its campaign
+    and run number, recorded as a hardware trial is: per-tick metrics rows,
+    events, poses.csv, trial.rrd, summary; the run's record names its trial."""
+    port = free_port(socket.SOCK_DGRAM)
+    with _lab(port) as sim, Server(tmp_path / "data", sim.lab_config(pose_port=port)) as srv:
+        c = srv.client()
+        hw = c.post("/trials", json={"mode": "hardware", "max_time_s": 1.0, "start": True, "record_rrd": False})
+        assert hw.status_code == 201, hw.text
+        wait_for(lambda: c.get(f"/trials/{hw.json()['id']}").json()["state"] in ("finished", "stopped"), 60,
+                 every_s=0.2, what="a hardware trial's end")
+        cid = c.post("/campaigns", json=dict(_body(2), record_rrd=True)).json()["id"]
+        try:
+            wait_for(lambda: _status(c, cid)["state"] == "finished", 240, every_s=0.5, what="the campaign's end")
+        except AssertionError:
+            raise AssertionError(f"the campaign did not end: {_status(c, cid)}") from None
+        listed = c.get("/trials").json()
+        runs = sorted((t for t in listed if t["campaign_id"] == cid), key=lambda t: t["campaign_run"])
+        assert [t["campaign_run"] for t in runs] == [0, 1], listed
+        assert all(t["mode"] == "hardware" and t["state"] == "finished" for t in runs), runs
+        plain = next(t for t in listed if t["id"] == hw.json()["id"])
+        assert plain["campaign_id"] is None and plain["campaign_run"] is None
+        import json
+        import sqlite3
+        with sqlite3.connect(tmp_path / "data" / "trials.sqlite") as con:
+            rows = {r[0]: json.loads(r[1]) for r in con.execute(
+                "SELECT run, row FROM campaign_runs WHERE campaign_id = ?", (cid,))}
+        for t in runs:
+            tid = t["id"]
+            st = c.get(f"/trials/{tid}").json()
+            assert st["request"]["campaign"] == cid and st["request"]["campaign_run"] == t["campaign_run"]
+            assert st["files"] == {"poses_csv": True, "recording_rrd": True}
+            row = rows[t["campaign_run"]]
+            assert row["trial_id"] == tid
+            assert st["summary"]["ended_by"] == row["ended_by"] and st["summary"]["seed"] == row["seed"]
+            metrics = c.get(f"/trials/{tid}/metrics", params={"limit": 1000}).json()
+            ticks = metrics if isinstance(metrics, list) else metrics.get("rows", metrics.get("metrics"))
+            assert len(ticks) >= 20 and len(ticks) == st["ticks"] == st["summary"]["ticks_recorded"]
+            assert ticks[0]["robots"] is not None
+            csv = c.get(f"/trials/{tid}/poses.csv")
+            assert csv.status_code == 200 and len(csv.text.splitlines()) > len(ticks)   # header + a row a tick
+            assert c.get(f"/trials/{tid}/recording.rrd").status_code == 200
+            assert any(e["text"].startswith("ended: finished") for e in c.get(f"/trials/{tid}/events").json())
+            assert (tmp_path / "data" / "trials" / str(tid) / "summary.json").is_file()
+        assert sim.resets == 1          # the plain hardware trial's teleport; never a campaign run's

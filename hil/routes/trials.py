@@ -53,7 +53,8 @@ def list_trials(limit: int = Query(50, ge=1, le=1000), ctx: ServerContext = Depe
         out.append({"id": t["id"], "mode": t["mode"],
                     "state": displayed_state(t["state"], h.state if h else None),
                     "created_at": t["created_at"], "started_at": t["started_at"],
-                    "ended_at": t["ended_at"], "ended_by": t["ended_by"]})
+                    "ended_at": t["ended_at"], "ended_by": t["ended_by"],
+                    "campaign_id": t.get("campaign_id"), "campaign_run": t.get("campaign_run")})
     return out
 
 

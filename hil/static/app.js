@@ -371,7 +371,8 @@ async function refreshTrials() {
     $("trials").innerHTML = "";
     for (const t of ts) {
       const li = document.createElement("li");
-      li.textContent = `#${t.id} ${t.mode} ${t.state}${t.ended_by ? " (" + t.ended_by + ")" : ""}`;
+      const run = t.campaign_id != null ? ` campaign ${t.campaign_id} run ${t.campaign_run + 1}` : "";
+      li.textContent = `#${t.id} ${t.mode}${run} ${t.state}${t.ended_by ? " (" + t.ended_by + ")" : ""}`;
       li.dataset.state = t.state; li.dataset.id = t.id;
       const when = document.createElement("span"); when.className = "when";
       when.textContent = trialTimes(t); li.appendChild(when);
