@@ -52,6 +52,9 @@ class CampaignService:
         before = mgr.robots_busy
         mgr.robots_busy = lambda: self.busy() or before()
         mgr.estop_hooks = (*mgr.estop_hooks, self._estop_hook)
+        # the health panel: the campaign's robots whatever its phase (hil.live_health.health_message)
+        mgr.health_hooks = (*getattr(mgr, "health_hooks", ()), self._health)
+        self._views: dict[int, object] = {}
 
     # ---------------------------------------------------------------- state
     def busy(self) -> str | None:
@@ -68,6 +71,30 @@ class CampaignService:
             if c.rig is not None:
                 names |= set(c.rig.names)
         return hit, names
+
+    def _health(self, hw, cfg) -> dict | None:
+        """The health panel's figures while a campaign holds the robots: its run's
+        trial's (a hardware trial's own), else its rig's links and pose reader."""
+        from .live_health import trial_health
+        for cid, c in list(self.running.items()):
+            rig = c.rig
+            if hw is not None and hw.extra.get("campaign") == cid:
+                body = trial_health(hw, hw.cfg or cfg)
+            elif rig is not None and hasattr(rig, "io"):
+                v = self._views.get(cid)
+                if v is None or v.rig is not rig:
+                    v = self._views[cid] = _RigView(rig)
+                body = trial_health(v, cfg)
+            else:
+                continue
+            phase = c.status.get("phase")
+            body.update(source="campaign", campaign=cid, phase=phase)
+            for e in body["robots"]:
+                e["in_campaign"] = cid
+                if not e.get("trial_state"):
+                    e["trial_state"] = phase           # reset / waiting: what the robot is in
+            return body
+        return None
 
     # ------------------------------------------------------------------ API
     def _after_estop(self, estop_gen: int | None) -> None:
@@ -162,6 +189,7 @@ class CampaignService:
             self.store.event(cid, "paused", f"paused: error: {type(e).__name__}: {e}")
         finally:
             self.running.pop(cid, None)
+            self._views.pop(cid, None)
             on_end()
 
     def _publish(self, cid: int, st: dict) -> None:
@@ -241,3 +269,14 @@ class CampaignService:
         for cid, th in list(self.threads.items()):
             th.join(timeout_s)
         self.store.close()
+
+
+class _RigView:
+    """A campaign's rig as :func:`hil.live_health.trial_health` reads a trial's
+    handle (links, pose reader, robot names; no trial of its own)."""
+
+    def __init__(self, rig):
+        self.rig, self.io, self.latest = rig, rig.io, getattr(rig, "latest", None)
+        self.robot_names = list(rig.names)
+        self.id = self.runner = None
+        self.status: dict = {}

@@ -37,6 +37,7 @@ class CampaignTrial:
         h = self.h = TrialHandle(m, tid, req, scn, cfg, m.trial_dir(tid), list(names))
         h.dir.mkdir(parents=True, exist_ok=True)
         h.io, h.latest = io, latest
+        h.extra["campaign"], h.extra["campaign_run"] = cid, k
         self.frames = frames
         self.writer = None
         m.store.event(tid, f"created (hardware, campaign {cid} run {k + 1}, scenario {scn.name}, "

@@ -334,8 +334,10 @@ class HealthCadence:
 
 
 def health_message(manager) -> dict:
-    """The ``health`` WebSocket message: the running hardware trial's figures,
-    else the standby monitor's (opened by this call when a page watches)."""
+    """The ``health`` WebSocket message: a running campaign's figures (its
+    ``health_hooks``: the links and pose reader it holds, in its resets and
+    waits as in its trials), else the running hardware trial's, else the
+    standby monitor's (opened by this call when a page watches)."""
     cfg = manager.get_config()
     msg = {"type": "health", "wall_time": time.time(), "live_rerun": {}}
     for h in list(manager.handles.values()):
@@ -343,7 +345,14 @@ def health_message(manager) -> dict:
         if url and h.state in ("starting", "running"):
             msg["live_rerun"][str(h.id)] = url
     hw = manager.running_hardware()
-    if hw is not None:
+    body = None
+    for hook in getattr(manager, "health_hooks", ()):     # a campaign: its rig's links and pose reader
+        body = hook(hw, cfg)
+        if body is not None:
+            break
+    if body is not None:
+        pass
+    elif hw is not None:
         body = trial_health(hw, hw.cfg or cfg)
     else:
         standby = manager.standby

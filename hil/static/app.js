@@ -234,7 +234,9 @@ const fmt = (v, d = 1, unit = "") => (v == null || !Number.isFinite(v) ? "–" :
 function showHealth(m) {
   view.health = m; view.healthAt = performance.now(); view.healthCount += 1;
   if (m.error && !m.robots) { $("health-error").textContent = m.error; return; }
-  $("health-source").textContent = m.source === "trial" ? `(trial ${m.trial})` : m.source === "standby" ? "(standby: links open, no trial)" : "(not connected)";
+  $("health-source").textContent = m.source === "trial" ? `(trial ${m.trial})`
+    : m.source === "campaign" ? `(campaign ${m.campaign}${m.trial ? ", trial " + m.trial : ""}${m.phase ? ": " + m.phase : ""})`
+    : m.source === "standby" ? "(standby: links open, no trial)" : "(not connected)";
   const tb = $("health").tBodies[0];
   tb.innerHTML = "";
   for (const r of m.robots || []) {
