@@ -232,13 +232,13 @@ class TrialManager:
             if n >= MAX_CHILD_TRIALS:
                 raise Conflict(f"{n} fallback/replay trials are running (at most {MAX_CHILD_TRIALS})")
         else:
+            busy = self.robots_busy()       # first: a campaign's run is a hardware trial too, and the reason
+            if busy:
+                raise Conflict(busy)
             other = self.running_hardware()
             if other is not None:
                 raise Conflict(f"hardware trial {other.id} is {other.state}: "
                                "only one hardware trial may run at a time")
-            busy = self.robots_busy()
-            if busy:
-                raise Conflict(busy)
 
     def start_robot_job(self, start: Callable[[Callable[[], None]], int]) -> int:
         """Start something that drives the configured robots outside a trial
