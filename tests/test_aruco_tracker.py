@@ -385,6 +385,27 @@ def test_every_marker_plain_opencv_finds_on_photos_is_tracked(seeds):
     assert missed == {}
 
 
+# Photos (of 1000 seeds) on which the tracker missed a marker plain OpenCV finds, by why:
+# the half-size outline fit kept 5-7 vertices (62, 183, 223: a ~20 px marker turned 45 degrees);
+# only OpenCV's 3 px threshold window outlines the marker (233, 286, 349, 573: a finger or the
+# board's edge touches it; 493, 503); the marker's outline lies in a hole of the chessboard's
+# outline at half size (859); the crop framed on a larger outline read it only with corrected
+# bits (340, 517).
+MISSED_BEFORE = {62: 5, 183: 5, 223: 6, 233: 12, 286: 0, 340: 10, 349: 16, 493: 2, 503: 0,
+                 517: 12, 573: 13, 859: 13}
+
+
+@pytest.mark.parametrize("seed", sorted(MISSED_BEFORE))
+def test_the_markers_plain_opencv_found_and_we_missed_are_tracked(seed):
+    img, rvec, tvec = charuco_photo(seed)
+    mid = MISSED_BEFORE[seed]
+    assert mid in _plain_ids(img)
+    res = _photo_tracker(seed, rvec, tvec).process_detailed(img, 0.0)
+    assert mid in {d.marker_id for d in res.detections}, res.rejected
+    assert res.frame.bodies[f"m{mid}"].valid
+    assert _plain_ids(img) <= {d.marker_id for d in res.detections}
+
+
 def test_a_marker_opencv_reads_with_corrected_bits_is_not_unconfirmed():
     """The miss mechanism: in photo 0, marker 11 is no marker for the fast first pass
     (its small threshold window does not close the outline); the rescue pass re-reads

@@ -255,7 +255,7 @@ def test_an_opencv_assertion_in_the_rescue_pass_skips_the_crop():
     class Raising:
         def detectMarkers(self, img):
             raise cv2.error("(-215:Assertion failed) nContours.size() >= 2")
-    tr.rescue_detector = Raising()
+    tr.rescue_detector = tr.small_window_detector = tr.exact_detector = Raising()
     here = cam.render({"r0": BodyPose(0.3, -0.2, 0.7)})
     res = tr.process_detailed(here, 0.0)
     assert tr.detect_errors >= 1 and not res.frame.bodies["r0"].valid

@@ -95,6 +95,51 @@ def _has_cells_of_two_shades(gray, quad: np.ndarray, marker_size: int, px_per_ce
     return inner_hi - dark >= 0.25 * (bright - dark)
 
 
+def _unread_candidates(candidates, found) -> list[tuple]:
+    """The candidate quads worth a crop read, in order, as (quad, lo, hi, size, cx, cy)
+    (bounding box, its larger side, its centre): not over a marker already found
+    (``found``: corner arrays; the inside or the outline of a marker), not the same
+    quad as an earlier candidate (the same outline from another candidate source)."""
+    if not candidates:
+        return []
+    q = np.stack(candidates)
+    lo, hi = q.min(axis=1), q.max(axis=1)
+    size = (hi - lo).max(axis=1)
+    ctr = 0.5 * (lo + hi)
+    keep = np.ones(len(q), bool)
+    if found:
+        f = np.stack([c.mean(axis=0) for c in found])
+        d = np.abs(ctr[:, None, :] - f[None, :, :]).max(axis=2)
+        keep &= ~(d < 0.5 * size[:, None]).any(axis=1)
+    out, kept = [], []
+    for k in np.flatnonzero(keep):
+        s, (cx, cy) = float(size[k]), ctr[k].tolist()
+        if any(abs(kx - cx) < 0.2 * s and abs(ky - cy) < 0.2 * s and 0.7 < ks / s < 1.4
+               for kx, ky, ks in kept):
+            continue
+        kept.append((cx, cy, s))
+        out.append((q[k], lo[k], hi[k], s, cx, cy))
+    return out
+
+
+def _quad_outline(contour, eps: float):
+    """The convex quad a contour outlines, or None.  ``eps``: the polygon fit's
+    tolerance (OpenCV's ``polygonalApproxAccuracyRate`` x perimeter).  At half
+    size a marker of ~20 px is a ~10 px outline whose blurred corners the fit
+    at ``eps`` (under a pixel) keeps as 5 or 6 vertices; those get a second fit
+    at twice the tolerance (a marker turned 45 degrees in a white ChArUco
+    square, photos 62 and 183 of bench/bench_aruco_photos.py: plain OpenCV
+    reads it, the first pass does not outline it)."""
+    a = cv2.approxPolyDP(contour, eps, True)
+    for k in (2.0, 3.0):
+        if not 4 < len(a) <= 8:
+            break
+        a = cv2.approxPolyDP(contour, k * eps, True)
+    if len(a) == 4 and cv2.isContourConvex(a):
+        return a.reshape(4, 2)
+    return None
+
+
 class RescuePass:
     """The rescue pass's methods (state lives on the tracker: detectors, registry,
     ``max_rescue``, counters)."""
@@ -117,6 +162,48 @@ class RescuePass:
         plain = cv2.aruco.DetectorParameters()
         plain.cornerRefinementMethod = self.params.cornerRefinementMethod   # corners as the first pass's
         self.exact_detector = cv2.aruco.ArucoDetector(self.dictionary, plain)
+        small = cv2.aruco.DetectorParameters()
+        small.adaptiveThreshWinSizeMin = small.adaptiveThreshWinSizeMax = 3
+        small.cornerRefinementMethod = self.params.cornerRefinementMethod
+        small.errorCorrectionRate = self.params.errorCorrectionRate
+        self.small_window_detector = cv2.aruco.ArucoDetector(self.dictionary, small)
+        self.small_window_pass = True
+
+    def _rescue_all(self, gray, rejected, corners, ids):
+        """The whole rescue after the first pass: the small-window pass, then the
+        crop re-reads of the remaining candidates."""
+        cands = [np.asarray(r, np.float64).reshape(4, 2) for r in (rejected if rejected is not None else ())]
+        if self.small_window_pass:
+            corners, ids, more = self._small_window_read(gray, corners, ids)
+            cands += more
+        if self.half_scale_candidates:
+            cands += self._half_scale_candidates(gray)
+        if cands:
+            corners, ids = self._rescue(gray, cands, corners, ids)
+        return corners, ids
+
+    def _small_window_read(self, gray, corners, ids):
+        """OpenCV's detector with its smallest default threshold window (3 px) on the
+        whole image: configured markers it reads that the first pass did not join
+        (trusted: the first pass's bit correction); its rejected quads are returned
+        as candidates."""
+        try:
+            c3, i3, rej = self.small_window_detector.detectMarkers(gray)
+        except cv2.error:
+            self.detect_errors += 1
+            return corners, ids, []
+        have = set(int(i) for i in ids)
+        configured = self.registry.markers.keys() | self.registry.floor_markers.keys()
+        add_c, add_i = [], []
+        for c, i in zip(c3, normalise_ids(i3)):
+            if int(i) not in have and int(i) in configured:
+                have.add(int(i))
+                add_c.append(np.asarray(c, np.float64).reshape(4, 2))
+                add_i.append(int(i))
+        if add_i:
+            corners = corners + add_c
+            ids = np.concatenate([ids, np.asarray(add_i, np.int64)])
+        return corners, ids, [np.asarray(r, np.float64).reshape(4, 2) for r in (rej if rej is not None else ())]
 
     def _rescue_plausible(self, spec, floor_corners, t: float) -> bool:
         """A rescued marker counts only near where its body was last tracked, recently."""
@@ -140,17 +227,18 @@ class RescuePass:
         small = cv2.resize(gray[:h // 2 * 2, :w // 2 * 2], (w // 2, h // 2), interpolation=cv2.INTER_AREA)
         th = cv2.adaptiveThreshold(small, 255, cv2.ADAPTIVE_THRESH_MEAN_C, cv2.THRESH_BINARY_INV, 7,
                                    self.params.adaptiveThreshConstant)
-        contours, _ = cv2.findContours(th, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+        contours, tree = cv2.findContours(th, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
         lo = max(8.0, self.params.minMarkerPerimeterRate * max(w, h) / 2)
         hi = self.params.maxMarkerPerimeterRate * max(w, h) / 2
         quads = []
-        for c in contours:
-            n = len(c)
-            if n < lo or n > hi:
-                continue
-            a = cv2.approxPolyDP(c, self.params.polygonalApproxAccuracyRate * n, True)
-            if len(a) == 4 and cv2.isContourConvex(a):
-                quads.append((a.reshape(4, 2).astype(np.float64) + 0.5) * 2.0 - 0.5)
+        if tree is None:
+            return []
+        n_px = np.fromiter(map(len, contours), np.int64, len(contours))
+        for k in np.flatnonzero((tree[0, :, 3] < 0) & (n_px >= lo) & (n_px <= hi)).tolist():
+            c = contours[k]
+            a = _quad_outline(c, self.params.polygonalApproxAccuracyRate * len(c))
+            if a is not None:
+                quads.append((a.astype(np.float64) + 0.5) * 2.0 - 0.5)
         return quads
 
     def _rescue(self, gray, candidates, corners, ids):
@@ -166,27 +254,18 @@ class RescuePass:
         configured = set(self.registry.markers) | set(self.registry.floor_markers)
         corrected: set[int] = set()
         h, w = gray.shape[:2]
-        found_at = [c.mean(axis=0).tolist() for c in corners]
+        found_at: list[list[float]] = []     # markers the rescue adds
         extra_c, extra_i = [], []
-        read_at: list[tuple[float, float, float]] = []
         n_read = 0
-        for q in candidates:
+        for q, lo, hi, size, cx, cy in _unread_candidates(candidates, corners):
             if n_read >= self.max_rescue:
                 break
-            lo, hi = q.min(axis=0), q.max(axis=0)
-            size = float(max(hi[0] - lo[0], hi[1] - lo[1]))
-            cx, cy = (lo + hi).tolist()
-            cx, cy = 0.5 * cx, 0.5 * cy
             if any(abs(fx - cx) < 0.5 * size and abs(fy - cy) < 0.5 * size for fx, fy in found_at):
-                continue   # the inside (or the outline) of a marker already found
-            if any(abs(fx - cx) < 0.2 * size and abs(fy - cy) < 0.2 * size and 0.7 < s / size < 1.4
-                   for fx, fy, s in read_at):
-                continue   # the same quad from the other candidate source: read already
+                continue   # the inside (or the outline) of a marker the rescue found
             centre = q.mean(axis=0)
             if not _has_cells_of_two_shades(gray, q, self.dictionary.markerSize):
                 continue
             n_read += 1
-            read_at.append((cx, cy, size))
             pad = max(8.0, 0.5 * size)
             x0, y0 = max(int(lo[0] - pad), 0), max(int(lo[1] - pad), 0)
             x1, y1 = min(int(hi[0] + pad) + 1, w), min(int(hi[1] + pad) + 1, h)
@@ -195,7 +274,7 @@ class RescuePass:
             crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
             for c, i, trusted in self._read_crop(crop, centre - [x0, y0], pad, have, configured):
                 c = c + [x0, y0]
-                if not trusted:
+                if not trusted and not self._plain_reads_at(gray, c, i):
                     corrected.add(i)
                 have.add(i)
                 found_at.append(c.mean(axis=0).tolist())
@@ -208,6 +287,21 @@ class RescuePass:
             corners = corners + extra_c
             ids = np.concatenate([ids, np.asarray(extra_i, np.int64)])
         return corners, ids
+
+    def _plain_reads_at(self, gray, corners, marker_id: int) -> bool:
+        """Does OpenCV's default detector read ``marker_id`` at ``corners`` (full-image
+        pixels) in a crop framed on the marker itself (a margin of one marker side)?
+        The candidate's own crop can be framed on a larger outline (a ChArUco square)
+        where the default detector's windows see the marker differently."""
+        h, w = gray.shape[:2]
+        lo, hi = corners.min(axis=0), corners.max(axis=0)
+        pad = max(8.0, float(max(hi - lo)))
+        x0, y0 = max(int(lo[0] - pad), 0), max(int(lo[1] - pad), 0)
+        x1, y1 = min(int(hi[0] + pad) + 1, w), min(int(hi[1] + pad) + 1, h)
+        crop = np.ascontiguousarray(gray[y0:y1, x0:x1])
+        centre = corners.mean(axis=0) - [x0, y0]
+        return any(i == marker_id for _, i in self._detect_in(self.exact_detector, crop, centre, pad,
+                                                                (), {marker_id}))
 
     def _detect_in(self, det, crop, centre, pad, have, configured) -> list[tuple[np.ndarray, int]]:
         """Configured, not yet found markers ``det`` reads at the candidate's centre
@@ -229,22 +323,13 @@ class RescuePass:
     def _read_crop(self, crop, centre, pad, have, configured) -> list[tuple[np.ndarray, int, bool]]:
         """(corners in the crop, id, trusted) of the candidate's marker.  Trusted: read
         with no more bit correction than the first pass allows, by the rescue's own
-        parameters or by OpenCV's default detector (what plain OpenCV reads); else
-        read only with corrected bits (needs a prior in :meth:`process_detailed`)."""
+        parameters or (nothing read) by OpenCV's default detector; a read with
+        corrected bits only is checked by :meth:`_plain_reads_at` in :meth:`_rescue`."""
         found = self._detect_in(self.rescue_detector, crop, centre, pad, have, configured)
         if not found:
             if not self.plain_fallback:
                 return []
             return [(c, i, True) for c, i in self._detect_in(self.exact_detector, crop, centre, pad,
                                                               have, configured)]
-        out = []
-        strict = plain = None
-        for c, i in found:
-            if strict is None:
-                strict = {j for _, j in self._detect_in(self.strict_detector, crop, centre, pad, have,
-                                                         configured)}
-            if i not in strict and plain is None:
-                plain = {j for _, j in self._detect_in(self.exact_detector, crop, centre, pad, have,
-                                                        configured)}
-            out.append((c, i, i in strict or i in (plain or ())))
-        return out
+        strict = {j for _, j in self._detect_in(self.strict_detector, crop, centre, pad, have, configured)}
+        return [(c, i, i in strict) for c, i in found]

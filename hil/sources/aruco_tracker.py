@@ -418,11 +418,7 @@ class ArucoTracker(RescuePass):
         self.last_rescued = 0
         self._rescued_ids = set()
         if self.rescue_rejected:
-            cands = [np.asarray(r, np.float64).reshape(4, 2) for r in (rejected if rejected is not None else ())]
-            if self.half_scale_candidates:
-                cands += self._half_scale_candidates(gray)
-            if cands:
-                out, ids = self._rescue(gray, cands, out, ids)
+            out, ids = self._rescue_all(gray, rejected, out, ids)
         return out, ids
 
     def undistort(self, pts) -> np.ndarray:
