@@ -95,23 +95,31 @@ def _has_cells_of_two_shades(gray, quad: np.ndarray, marker_size: int, px_per_ce
     return inner_hi - dark >= 0.25 * (bright - dark)
 
 
-def _unread_candidates(candidates, found) -> list[tuple]:
+def _boxes(quads):
+    """Bounding boxes of (n, 4, 2) quads: lo, hi, larger side, centre."""
+    lo, hi = quads.min(axis=1), quads.max(axis=1)
+    return lo, hi, (hi - lo).max(axis=1), 0.5 * (lo + hi)
+
+
+def _unread_candidates(candidates, found, earlier=()) -> list[tuple]:
     """The candidate quads worth a crop read, in order, as (quad, lo, hi, size, cx, cy)
     (bounding box, its larger side, its centre): not over a marker already found
     (``found``: corner arrays; the inside or the outline of a marker), not the same
-    quad as an earlier candidate (the same outline from another candidate source)."""
+    quad as an earlier candidate or one of ``earlier`` (the same outline from another
+    candidate source)."""
     if not candidates:
         return []
     q = np.stack(candidates)
-    lo, hi = q.min(axis=1), q.max(axis=1)
-    size = (hi - lo).max(axis=1)
-    ctr = 0.5 * (lo + hi)
+    lo, hi, size, ctr = _boxes(q)
     keep = np.ones(len(q), bool)
     if found:
         f = np.stack([c.mean(axis=0) for c in found])
         d = np.abs(ctr[:, None, :] - f[None, :, :]).max(axis=2)
         keep &= ~(d < 0.5 * size[:, None]).any(axis=1)
     out, kept = [], []
+    if len(earlier):
+        _, _, es, ec = _boxes(np.stack(earlier))
+        kept = [(x, y, s) for (x, y), s in zip(ec.tolist(), es.tolist())]
     for k in np.flatnonzero(keep):
         s, (cx, cy) = float(size[k]), ctr[k].tolist()
         if any(abs(kx - cx) < 0.2 * s and abs(ky - cy) < 0.2 * s and 0.7 < ks / s < 1.4
@@ -169,17 +177,23 @@ class RescuePass:
         self.small_window_detector = cv2.aruco.ArucoDetector(self.dictionary, small)
         self.small_window_pass = True
 
-    def _rescue_all(self, gray, rejected, corners, ids):
-        """The whole rescue after the first pass: the small-window pass, then the
-        crop re-reads of the remaining candidates."""
+    def _rescue_all(self, gray, rejected, corners, ids, wanted=None):
+        """The whole rescue after the first pass, until every ``wanted`` id (None:
+        every configured one) is found: crop re-reads of the first pass's rejected
+        quads and the half-size outlines; then OpenCV's 3 px window pass over the
+        whole image and crop re-reads of its rejected quads."""
+        self.last_rescue_reads = 0
+        wanted = set(self.registry.markers) | set(self.registry.floor_markers) if wanted is None \
+            else set(wanted)
+        if wanted <= set(ids.tolist()):
+            return corners, ids
         cands = [np.asarray(r, np.float64).reshape(4, 2) for r in (rejected if rejected is not None else ())]
-        if self.small_window_pass:
-            corners, ids, more = self._small_window_read(gray, corners, ids)
-            cands += more
         if self.half_scale_candidates:
             cands += self._half_scale_candidates(gray)
-        if cands:
-            corners, ids = self._rescue(gray, cands, corners, ids)
+        corners, ids = self._rescue(gray, cands, corners, ids)
+        if self.small_window_pass and not wanted <= set(ids.tolist()):
+            corners, ids, more = self._small_window_read(gray, corners, ids)
+            corners, ids = self._rescue(gray, more, corners, ids, earlier=cands)
         return corners, ids
 
     def _small_window_read(self, gray, corners, ids):
@@ -201,6 +215,7 @@ class RescuePass:
                 add_c.append(np.asarray(c, np.float64).reshape(4, 2))
                 add_i.append(int(i))
         if add_i:
+            self.last_rescued += len(add_i)
             corners = corners + add_c
             ids = np.concatenate([ids, np.asarray(add_i, np.int64)])
         return corners, ids, [np.asarray(r, np.float64).reshape(4, 2) for r in (rej if rej is not None else ())]
@@ -241,7 +256,7 @@ class RescuePass:
                 quads.append((a.astype(np.float64) + 0.5) * 2.0 - 0.5)
         return quads
 
-    def _rescue(self, gray, candidates, corners, ids):
+    def _rescue(self, gray, candidates, corners, ids, earlier=()):
         """Re-read candidate quads (the first pass's rejected ones, then the half-size
         outlines) in crops around them; only configured ids are kept (the position
         check follows in :meth:`process_detailed`).
@@ -257,7 +272,7 @@ class RescuePass:
         found_at: list[list[float]] = []     # markers the rescue adds
         extra_c, extra_i = [], []
         n_read = 0
-        for q, lo, hi, size, cx, cy in _unread_candidates(candidates, corners):
+        for q, lo, hi, size, cx, cy in _unread_candidates(candidates, corners, earlier):
             if n_read >= self.max_rescue:
                 break
             if any(abs(fx - cx) < 0.5 * size and abs(fy - cy) < 0.5 * size for fx, fy in found_at):
@@ -280,10 +295,10 @@ class RescuePass:
                 found_at.append(c.mean(axis=0).tolist())
                 extra_c.append(c)
                 extra_i.append(i)
-        self.last_rescue_reads = n_read
+        self.last_rescue_reads += n_read
         if extra_i:
-            self.last_rescued = len(extra_i)
-            self._rescued_ids = corrected
+            self.last_rescued += len(extra_i)
+            self._rescued_ids |= corrected
             corners = corners + extra_c
             ids = np.concatenate([ids, np.asarray(extra_i, np.int64)])
         return corners, ids

@@ -26,19 +26,16 @@ Pipeline per image (``ArucoTracker.process``):
 The processing time of every call is recorded (``last_latency_s``,
 ``latency_summary()``).
 
-``VideoFrameSource`` wraps a ``cv2.VideoCapture`` (device index, URL or video
-file) and yields Frames with timestamps (file: the frame's position in the
-video; live: the injected clock at grab time).
+``VideoFrameSource`` (:mod:`hil.sources.aruco_video`, re-exported here) wraps a
+``cv2.VideoCapture`` and feeds its images to a tracker.
 """
 from __future__ import annotations
 
 import math
-import os
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Iterator, Mapping
+from typing import Callable, Iterable, Mapping
 
 import cv2
 import numpy as np
@@ -50,6 +47,7 @@ from hil.sources.aruco_rescue import (RescuePass, _has_cells_of_two_shades,  # n
                                       rescue_detector_parameters)
 from hil.sources.camera_model import (CameraIntrinsics, FloorHomography, FloorMarker,
                                       MarkerMount)
+from hil.sources.aruco_video import VideoFrameSource
 
 __all__ = ["MarkerSpec", "MarkerRegistry", "ArucoTracker", "TrackResult", "Detection",
            "VideoFrameSource", "normalise_ids", "fast_detector_parameters",
@@ -381,19 +379,20 @@ class ArucoTracker(RescuePass):
             return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         return image
 
-    def detect(self, image, use_roi: bool = True) -> tuple[list[np.ndarray], np.ndarray]:
+    def detect(self, image, use_roi: bool = True, wanted=None) -> tuple[list[np.ndarray], np.ndarray]:
         """Raw detection: list of (4, 2) float64 corners (distorted pixels of
-        the full image) and ids (N,)."""
+        the full image) and ids (N,).  ``wanted``: the ids the caller uses (None:
+        every configured one); when the first pass found them all, no rescue."""
         gray = self._gray(image)
         roi = self.detection_roi(gray.shape) if use_roi else None
         if roi is None:
-            return self._detect(gray)
+            return self._detect(gray, wanted)
         x0, y0, x1, y1 = roi
-        corners, ids = self._detect(np.ascontiguousarray(gray[y0:y1, x0:x1]))
+        corners, ids = self._detect(np.ascontiguousarray(gray[y0:y1, x0:x1]), wanted)
         off = np.array([x0, y0], np.float64)
         return [c + off for c in corners], ids
 
-    def _detect(self, gray) -> tuple[list[np.ndarray], np.ndarray]:
+    def _detect(self, gray, wanted=None) -> tuple[list[np.ndarray], np.ndarray]:
         s = self.detect_scale
         if s < 1.0:
             small = cv2.resize(gray, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
@@ -418,7 +417,7 @@ class ArucoTracker(RescuePass):
         self.last_rescued = 0
         self._rescued_ids = set()
         if self.rescue_rejected:
-            out, ids = self._rescue_all(gray, rejected, out, ids)
+            out, ids = self._rescue_all(gray, rejected, out, ids, wanted)
         return out, ids
 
     def undistort(self, pts) -> np.ndarray:
@@ -474,7 +473,7 @@ class ArucoTracker(RescuePass):
         t0 = self.clock()
         if self.homography is None:
             raise RuntimeError("no floor homography: pass one or call calibrate_floor()")
-        corners, ids = self.detect(image)
+        corners, ids = self.detect(image, wanted=self.registry.markers.keys())
         rejected: dict[str, list[int]] = {}
         reg = self.registry.markers
         counts: dict[int, int] = {}
@@ -556,108 +555,6 @@ class ArucoTracker(RescuePass):
         a = np.asarray(self.latencies_s)
         return {"n": len(a), "median_s": float(np.median(a)),
                 "p99_s": float(np.percentile(a, 99)), "max_s": float(a.max())}
-
-
-# ------------------------------------------------------------- frame source
-class VideoFrameSource:
-    """Frames from a ``cv2.VideoCapture`` (device index, URL or video file)
-    through an :class:`ArucoTracker`.
-
-    Timestamps: for a video file, the frame's position in the file
-    (``CAP_PROP_POS_MSEC``, falling back to index / fps); for a live camera,
-    ``clock()`` read right after the frame is grabbed (default
-    ``time.monotonic``; inject the trial runner's clock).
-
-    Iterating yields Frames until the capture ends; ``images()`` yields
-    (t, index, image) without tracking.
-    """
-
-    def __init__(self, source, tracker: ArucoTracker, clock: Callable[[], float] | None = None,
-                 width: int | None = None, height: int | None = None, fps: float | None = None,
-                 fourcc: str | None = "MJPG", api_preference: int = cv2.CAP_ANY,
-                 capture: "cv2.VideoCapture | None" = None):
-        self.source = source
-        self.tracker = tracker
-        self.clock = clock or time.monotonic
-        self.is_file = isinstance(source, (str, os.PathLike)) and os.path.exists(str(source))
-        self._settings = (width, height, fps, fourcc, api_preference)
-        self.cap = capture
-        self.index = 0
-        self._fps = None
-        # close() from another thread must not release the capture inside a
-        # grab / retrieve (FFmpeg then crashes the process)
-        self._cap_lock = threading.Lock()
-        self._closed = False
-
-    def open(self) -> "VideoFrameSource":
-        self._closed = False
-        if self.cap is None:
-            width, height, fps, fourcc, api = self._settings
-            src = self.source if isinstance(self.source, int) else str(self.source)
-            self.cap = cv2.VideoCapture(src, api)
-            if not self.cap.isOpened():
-                raise OSError(f"cannot open video source {self.source!r}")
-            if not self.is_file:
-                if fourcc:
-                    self.cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc))
-                if width:
-                    self.cap.set(cv2.CAP_PROP_FRAME_WIDTH, width)
-                if height:
-                    self.cap.set(cv2.CAP_PROP_FRAME_HEIGHT, height)
-                if fps:
-                    self.cap.set(cv2.CAP_PROP_FPS, fps)
-        f = self.cap.get(cv2.CAP_PROP_FPS)
-        self._fps = f if f and f > 0 else None
-        return self
-
-    def close(self) -> None:
-        with self._cap_lock:
-            self._closed = True
-            if self.cap is not None:
-                self.cap.release()
-                self.cap = None
-
-    def __enter__(self):
-        return self.open()
-
-    def __exit__(self, *exc):
-        self.close()
-
-    def read(self):
-        """Next (t, index, image), or None at the end / on a failed grab."""
-        if self.cap is None and not self._closed:
-            self.open()
-        with self._cap_lock:
-            if self.cap is None:
-                return None          # closed
-            if not self.cap.grab():
-                return None
-            t_grab = self.clock()
-            ok, image = self.cap.retrieve()
-        if not ok or image is None:
-            return None
-        if self.is_file:
-            ms = self.cap.get(cv2.CAP_PROP_POS_MSEC)
-            if ms and ms > 0 or self.index == 0:
-                t = (ms or 0.0) / 1000.0
-            else:
-                t = self.index / self._fps if self._fps else float(self.index)
-        else:
-            t = t_grab
-        idx = self.index
-        self.index += 1
-        return t, idx, image
-
-    def images(self) -> Iterator[tuple[float, int, np.ndarray]]:
-        while True:
-            item = self.read()
-            if item is None:
-                return
-            yield item
-
-    def __iter__(self) -> Iterator[Frame]:
-        for t, idx, image in self.images():
-            yield self.tracker.process(image, t, idx)
 
 
 # ------------------------------------------------------- from the lab file
