@@ -98,20 +98,14 @@ _KIND_WORDS = ("position", "rotation", "marker", "error", "quality")
 _KINDS = {"rotation": "Rotation", "position": "Position"}   # read in any case
 
 
-def _needs_strip(line: str) -> bool:
-    """Could a cell of ``line`` have white space around it?  Cheap and conservative:
-    any non-ASCII or non-printable character (tabs...) or a space next to a comma,
-    a quote or an end of the line says yes."""
-    return (not line.isascii() or not line.isprintable() or line[:1] == " " or line[-1:] == " "
-            or ", " in line or " ," in line or '" ' in line or ' "' in line)
-
-
 def _csv_row(line: str) -> list[str]:
-    """The cells of one header line, stripped of surrounding white space."""
+    """The cells of one header line, stripped of surrounding white space (stripping
+    every cell costs less than looking for white space first: on a 767-column row,
+    30 us against 100 us)."""
     if not line.strip():
         return []
     cells = next(csv.reader([line])) if '"' in line else line.split(",")
-    return [c.strip() for c in cells] if _needs_strip(line) else cells
+    return [c.strip() for c in cells]
 
 
 class _ByteLines:

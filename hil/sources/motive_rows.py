@@ -40,6 +40,61 @@ def _skip_cell(buf, pos, n):
     return pos, _LF, True
 
 
+@_jit
+def _read_number(buf, pos, n, pow10):
+    """One plain decimal cell from ``pos``: (position of the byte after it, that byte
+    or LF at the end, value (NaN for an empty cell), ok)."""
+    c = buf[pos] if pos < n else _LF
+    neg = False
+    if c == _MINUS:
+        neg = True
+        pos += 1
+        c = buf[pos] if pos < n else _LF
+    m = 0
+    nd = 0
+    k = 0
+    dot = False
+    while True:
+        if 48 <= c <= 57:
+            if nd == 18:
+                return pos, c, 0.0, False
+            m = m * 10 + (c - 48)
+            nd += 1
+            if dot:
+                k += 1
+        elif c == _DOT and not dot:
+            dot = True
+        else:
+            break
+        pos += 1
+        c = buf[pos] if pos < n else _LF
+    # c: the byte after the cell (or LF at the end of the buffer)
+    if c != _COMMA and c != _CR and c != _LF:
+        return pos, c, 0.0, False
+    if nd == 0:
+        return pos, c, np.nan, not (neg or dot)
+    if m > _MAX_EXACT or k > 22:
+        return pos, c, 0.0, False
+    v = m / pow10[k]
+    return pos, c, -v if neg else v, True
+
+
+@_jit
+def _skip_rest(buf, pos, n):
+    """Past the rest of a line (to its CR or LF): (position, ok).  Quotes after the
+    needed cells cannot move them (the exact parser's csv split agrees with a comma
+    split up to the first quote); only non-ASCII bytes go to it, for it to check
+    they are UTF-8."""
+    high = 0
+    while pos < n:
+        c = buf[pos]
+        if c == _CR or c == _LF:
+            break
+        high |= c
+        pos += 1
+    return pos, high < 128
+
+
 def _scan_rows(buf, pos, n_lines, slots, out, pow10=_POW10):
     """Parse up to ``n_lines`` lines of ``buf`` (uint8) from byte ``pos``.
 
@@ -57,61 +112,18 @@ def _scan_rows(buf, pos, n_lines, slots, out, pow10=_POW10):
             s = slots[j]
             if s < 0:
                 pos, c, ok = _skip_cell(buf, pos, n)
-                if not ok:
-                    return row, pos, False
             else:
-                c = buf[pos] if pos < n else _LF
-                neg = False
-                if c == _MINUS:
-                    neg = True
-                    pos += 1
-                    c = buf[pos] if pos < n else _LF
-                m = 0
-                nd = 0
-                k = 0
-                dot = False
-                while True:
-                    if 48 <= c <= 57:
-                        if nd == 18:
-                            return row, pos, False
-                        m = m * 10 + (c - 48)
-                        nd += 1
-                        if dot:
-                            k += 1
-                    elif c == _DOT and not dot:
-                        dot = True
-                    else:
-                        break
-                    pos += 1
-                    c = buf[pos] if pos < n else _LF
-                # c: the byte after the cell (or LF at the end of the buffer)
-                if c != _COMMA and c != _CR and c != _LF:
-                    return row, pos, False
-                if nd == 0:
-                    if neg or dot:
-                        return row, pos, False
-                    out[row, s] = np.nan
-                else:
-                    if m > _MAX_EXACT or k > 22:
-                        return row, pos, False
-                    v = m / pow10[k]
-                    out[row, s] = -v if neg else v
+                pos, c, v, ok = _read_number(buf, pos, n, pow10)
+                out[row, s] = v
+            if not ok:
+                return row, pos, False
             j += 1
             if c != _COMMA:
                 break           # end of line
             pos += 1
             if j == need:      # every needed cell read: skip the rest of the line
-                # (quotes after the needed cells cannot move them: the exact parser's
-                # csv split agrees with a comma split up to the first quote; only
-                # non-ASCII bytes go to it, for it to check they are UTF-8)
-                high = 0
-                while pos < n:
-                    c = buf[pos]
-                    if c == _CR or c == _LF:
-                        break
-                    high |= c
-                    pos += 1
-                if high >= 128:
+                pos, ok = _skip_rest(buf, pos, n)
+                if not ok:
                     return row, pos, False
                 break
         if j < need:
