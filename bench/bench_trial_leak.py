@@ -1,12 +1,16 @@
 """Bench (issue 21 item 9): the server's threads and RSS after N trials.
 
-``hil serve`` (no lab) runs N short fallback trials one after another
-(simulated time, seeded), plus ``--hardware`` short hardware trials on the
-lab twin when given.  Baseline: after the first trial.  Goal: at most +1
+``hil serve`` on the lab twin (3 robots) runs N short trials one after
+another: every ``--hardware-every``-th a hardware trial (rerun recording on,
+stopped after a few ticks), the others fallback trials (simulated time,
+seeded); default 200 trials, half of each.  Baseline: after one trial of
+each kind (first imports, the held links' first use).  Each figure is read
+from the idle server: 1.5 s after the trial, the median of 10 readings
+(right after a trial its rerun stream's buffers are still held: +-5 MB).  Goal: at most +1
 thread and +5 MB RSS after all of them.  Exit status 1 on a miss; the load is
 printed.
 
-    python bench/bench_trial_leak.py [--trials 200] [--hardware 0] [--quick]
+    python bench/bench_trial_leak.py [--trials 200] [--hardware-every 2] [--quick]
 """
 from __future__ import annotations
 
@@ -17,6 +21,17 @@ import time
 
 sys.path.insert(0, os.path.dirname(__file__))
 from lab_server import LabServer, load_average  # noqa: E402
+
+
+def settled(pid: int, wait_s: float = 1.5, samples: int = 10) -> tuple[int, float]:
+    """(threads, RSS MB) of the idle server: after ``wait_s`` (a trial's rerun
+    stream and writer let go of their buffers), the median of ``samples`` readings 0.1 s apart."""
+    time.sleep(wait_s)
+    got = []
+    for _ in range(samples):
+        got.append(threads_rss(pid))
+        time.sleep(0.1)
+    return max(t for t, _ in got), sorted(r for _, r in got)[samples // 2]
 
 
 def threads_rss(pid: int) -> tuple[int, float]:
@@ -50,34 +65,32 @@ def run_one(c, mode: str, seed: int) -> str:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=200)
-    ap.add_argument("--hardware", type=int, default=0, help="hardware trials after the fallback ones")
-    ap.add_argument("--quick", action="store_true", help="30 fallback trials, 5 hardware")
+    ap.add_argument("--hardware-every", type=int, default=2, metavar="K",
+                    help="every K-th trial on the robots (0: fallback only)")
+    ap.add_argument("--quick", action="store_true", help="30 trials")
     a = ap.parse_args(argv)
     if a.quick:
-        a.trials, a.hardware = 30, 5
+        a.trials = 30
     print(f"load before: {load_average()}")
     with LabServer(3, prefix="bench-trial-leak-") as lab:
         pid = lab.procs[1].pid
         run_one(lab.c, "fallback", 0)
-        if a.hardware:
+        if a.hardware_every:
             run_one(lab.c, "hardware", 0)
-        time.sleep(1.0)
-        th0, rss0 = threads_rss(pid)
+        th0, rss0 = settled(pid)
         states = {}
         for i in range(a.trials):
-            s = run_one(lab.c, "fallback", i + 1)
-            states[s] = states.get(s, 0) + 1
-            if (i + 1) % 50 == 0:
-                print(f"  {i + 1} fallback trials: threads {threads_rss(pid)[0]}, RSS {threads_rss(pid)[1]:.1f} MB; "
-                      f"load {load_average()}", flush=True)
-        for i in range(a.hardware):
-            s = run_one(lab.c, "hardware", i + 1)
-            states["hw " + s] = states.get("hw " + s, 0) + 1
-        time.sleep(1.5)
-        th1, rss1 = threads_rss(pid)
+            mode = "hardware" if a.hardware_every and (i + 1) % a.hardware_every == 0 else "fallback"
+            s = run_one(lab.c, mode, i + 1)
+            key = f"{mode} {s}"
+            states[key] = states.get(key, 0) + 1
+            if (i + 1) % 25 == 0:
+                th, rss = threads_rss(pid)
+                print(f"  {i + 1} trials: threads {th}, RSS {rss:.1f} MB; load {load_average()}", flush=True)
+        th1, rss1 = settled(pid)
     ok = th1 <= th0 + 1 and rss1 <= rss0 + 5.0
-    print(f"after {a.trials} fallback + {a.hardware} hardware trials {states}: threads {th0} -> {th1} "
-          f"(goal <= +1), RSS {rss0:.1f} -> {rss1:.1f} MB (+{rss1 - rss0:.1f}, goal <= +5); load {load_average()}")
+    print(f"after {a.trials} trials {states}: threads {th0} -> {th1} (goal <= +1), "
+          f"RSS {rss0:.1f} -> {rss1:.1f} MB (+{rss1 - rss0:.1f}, goal <= +5); load {load_average()}")
     print("PASS" if ok else "MISS")
     return 0 if ok else 1
 

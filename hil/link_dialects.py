@@ -131,7 +131,9 @@ class TextDialect:
 _GET_SPEED = C.GetSpeed()                   # immutable: one instance serves every chain
 
 
-_DRIVE_CACHE = 4096                         # (left, right) exchanges kept per link
+# (left, right) exchanges kept per link.  The server holds its links for its whole life (issue 21):
+# 4096 of them were ~1.3 MB per link, grown over the first few hundred trials
+_DRIVE_CACHE = 256
 
 
 class BinaryDialect:
