@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import time
 
-WRITER_DRAIN_S = 30.0
-
 
 class CampaignTrial:
     """One campaign run's trial (see module doc); ``begin`` before the runner is
@@ -75,8 +73,5 @@ class CampaignTrial:
         if summary is None and h.runner is not None and getattr(h.runner, "result", None) is not None:
             summary = h.runner.result.summary()
         if self.writer is not None:
-            if not self.writer.close(WRITER_DRAIN_S):
-                error = error or f"tick recording still stalled {WRITER_DRAIN_S:.0f} s after the trial ended"
-            elif self.writer.error:
-                error = error or f"recording failed: {self.writer.error}"
+            error = self.writer.finish(error)
         self.m._finish(h, summary, error)

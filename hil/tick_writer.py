@@ -17,6 +17,7 @@ import threading
 from typing import Callable
 
 _END = object()
+DRAIN_S = 30.0     # how long a trial's end waits for its queued tick rows
 
 
 class TickWriter:
@@ -40,6 +41,15 @@ class TickWriter:
         self._q.put(_END)
         self._thread.join(timeout_s)
         return not self._thread.is_alive()
+
+    def finish(self, error: str | None) -> str | None:
+        """Close at a trial's end: the trial's ``error``, else why its rows were not
+        all written (a stalled store or a failed write), else None."""
+        if not self.close(DRAIN_S):
+            return error or f"tick recording still stalled {DRAIN_S:.0f} s after the trial ended"
+        if self.error:
+            return error or f"recording failed: {self.error}"
+        return error
 
     def _run(self) -> None:
         end = False

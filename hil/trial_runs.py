@@ -17,7 +17,6 @@ from .trial_requests import live_rerun_target
 if TYPE_CHECKING:
     from .trial_manager import TrialManager
 
-WRITER_DRAIN_S = 30.0         # how long a hardware trial's end waits for its queued tick rows
 
 
 def error_text(e: Exception) -> str:
@@ -107,10 +106,7 @@ def run_hardware(m: "TrialManager", h: TrialHandle) -> None:
             except Exception:
                 pass
         if writer is not None:
-            if not writer.close(WRITER_DRAIN_S):
-                error = error or f"tick recording still stalled {WRITER_DRAIN_S:.0f} s after the trial ended"
-            elif writer.error:
-                error = error or f"recording failed: {writer.error}"
+            error = writer.finish(error)
         m._finish(h, summary, error)
 
 def run_child(m: "TrialManager", h: TrialHandle) -> None:
