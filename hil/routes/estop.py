@@ -19,6 +19,7 @@ from fastapi import APIRouter, Depends
 from pydantic import TypeAdapter
 
 from ..api_models import EstopResult
+from ..server_guard import NO_FRAMING, GuardMiddleware, _headers, presented_token, token_ok
 from .deps import get_manager
 
 router = APIRouter()
@@ -38,7 +39,6 @@ class EstopDoor:
     def __init__(self, manager, access_log, token: str | None):
         self.manager, self.log, self.token = manager, access_log, token
         self._result = TypeAdapter(EstopResult)     # FastAPI's response_model serialisation
-        from ..server_guard import NO_FRAMING
         self._tail = list(NO_FRAMING)
 
     def answer(self, client, headers) -> tuple[int, list[tuple[bytes, bytes]], bytes]:
@@ -58,7 +58,6 @@ class EstopDoor:
                         (b"content-type", b"application/json"), *self._tail], body
 
     def _token_seen(self, headers) -> str:
-        from ..server_guard import _headers, presented_token, token_ok
         got = presented_token(_headers({"headers": headers}))
         return "none" if got is None else ("valid" if token_ok(got, self.token) else "invalid")
 
@@ -66,7 +65,6 @@ class EstopDoor:
 def estop_door(app) -> EstopDoor | None:
     """The door for ``app`` (built by :func:`hil.grf_server.create_app`), with its
     guard middleware's access log and token; None when the app has no guard."""
-    from ..server_guard import GuardMiddleware
     for m in getattr(app, "user_middleware", ()):
         if m.cls is GuardMiddleware:
             return EstopDoor(app.state.ctx.manager, m.kwargs["access_log"], m.kwargs["token"])
