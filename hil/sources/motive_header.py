@@ -47,6 +47,14 @@ class ColumnGroup:
         return self.columns.get((kind, axis))
 
 
+def _group(type_: str, name: str, id_: str, parent: str, columns: dict) -> ColumnGroup:
+    """A ColumnGroup without the frozen dataclass's per-field ``object.__setattr__``
+    (a 767-column export has about 190 groups: a fifth of its header time)."""
+    g = object.__new__(ColumnGroup)
+    g.__dict__.update(type=type_, name=name, id=id_, parent=parent, columns=columns)
+    return g
+
+
 @dataclass(frozen=True)
 class MotiveMetadata:
     """What the header says.  ``raw`` holds every key/value pair of row 1."""
@@ -360,15 +368,15 @@ def _groups(labelled, kind_cells, axis, n_lead: int, width: int) -> list[ColumnG
         a, b = js[0], js[-1] + 1
         cols = dict(zip(zip(K[a:b], A[a:b]), js))
         if len(cols) == b - a:
-            groups.append(ColumnGroup(*key, cols))
+            groups.append(_group(*key, cols))
             continue
         cols = {}   # a (kind, axis) repeats: a new asset of the same name starts there
         for j in js:
             if (K[j], A[j]) in cols:
-                groups.append(ColumnGroup(*key, cols))
+                groups.append(_group(*key, cols))
                 cols = {}
             cols[(K[j], A[j])] = j
-        groups.append(ColumnGroup(*key, cols))
+        groups.append(_group(*key, cols))
     return groups
 
 
