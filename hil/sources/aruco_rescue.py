@@ -10,7 +10,11 @@ first-pass marker) when it needs no more bit correction than the first pass
 allows, with the rescue's parameters or OpenCV's default detector (so a marker
 plain ``cv2.aruco.ArucoDetector`` reads at the candidate is never lost for want
 of trust); a read that needs the rescue's permissive correction is kept only
-for a body tracked nearby shortly before (``ArucoTracker.process_detailed``).
+for a body tracked nearby shortly before (``ArucoTracker.process_detailed``),
+unless OpenCV's default detector reads it in a crop framed on the marker.  When
+the crop re-reads leave a wanted marker unfound, OpenCV's detector with its
+smallest default threshold window (3 px) reads the whole image, and its rejected
+quads are re-read too.
 """
 from __future__ import annotations
 

@@ -244,7 +244,12 @@ class ArucoTracker(RescuePass):
         in is read by OpenCV's default detector too) are on by default: they
         catch the markers plain OpenCV reads that the fast pass does not; off,
         the rescue costs less on cluttered 1080p images (about 12 instead of
-        19 ms per frame of CPU at load 10, first pass 5 ms).
+        19 ms per frame of CPU at load 10, first pass 5 ms).  ``small_window_pass`` (on):
+        when the crop re-reads leave a wanted marker unfound, OpenCV's detector
+        with its 3 px threshold window reads the whole image (markers only that
+        window outlines: touched by a finger, an edge), its rejected quads
+        re-read in crops.  The rescue stops as soon as every wanted marker (when
+        tracking: every body marker) is found.
     max_fit_rms_frac : reject a body whose rigid-fit residual exceeds this
         fraction of its marker side (a mangled detection).
     report_missing : registered bodies not seen appear with valid=False (their
@@ -282,6 +287,7 @@ class ArucoTracker(RescuePass):
         self.max_rescue = int(max_rescue)
         self._init_rescue(rescue_params if rescue_params is not None else rescue_detector_parameters())
         self.last_rescued = 0
+        self._wanted = None      # ids the rescue looks for (None: every configured one)
         self.last_rescue_reads = 0   # crops re-read by the last rescue pass
         self.detect_errors = 0   # OpenCV assertions inside detectMarkers (frame or crop skipped)
         self.rescue_radius_m = float(rescue_radius_m)
@@ -379,20 +385,20 @@ class ArucoTracker(RescuePass):
             return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         return image
 
-    def detect(self, image, use_roi: bool = True, wanted=None) -> tuple[list[np.ndarray], np.ndarray]:
+    def detect(self, image, use_roi: bool = True) -> tuple[list[np.ndarray], np.ndarray]:
         """Raw detection: list of (4, 2) float64 corners (distorted pixels of
-        the full image) and ids (N,).  ``wanted``: the ids the caller uses (None:
-        every configured one); when the first pass found them all, no rescue."""
+        the full image) and ids (N,).  The rescue stops once every configured
+        marker is found (inside :meth:`process_detailed`: every body marker)."""
         gray = self._gray(image)
         roi = self.detection_roi(gray.shape) if use_roi else None
         if roi is None:
-            return self._detect(gray, wanted)
+            return self._detect(gray)
         x0, y0, x1, y1 = roi
-        corners, ids = self._detect(np.ascontiguousarray(gray[y0:y1, x0:x1]), wanted)
+        corners, ids = self._detect(np.ascontiguousarray(gray[y0:y1, x0:x1]))
         off = np.array([x0, y0], np.float64)
         return [c + off for c in corners], ids
 
-    def _detect(self, gray, wanted=None) -> tuple[list[np.ndarray], np.ndarray]:
+    def _detect(self, gray) -> tuple[list[np.ndarray], np.ndarray]:
         s = self.detect_scale
         if s < 1.0:
             small = cv2.resize(gray, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
@@ -417,7 +423,7 @@ class ArucoTracker(RescuePass):
         self.last_rescued = 0
         self._rescued_ids = set()
         if self.rescue_rejected:
-            out, ids = self._rescue_all(gray, rejected, out, ids, wanted)
+            out, ids = self._rescue_all(gray, rejected, out, ids, self._wanted)
         return out, ids
 
     def undistort(self, pts) -> np.ndarray:
@@ -473,7 +479,11 @@ class ArucoTracker(RescuePass):
         t0 = self.clock()
         if self.homography is None:
             raise RuntimeError("no floor homography: pass one or call calibrate_floor()")
-        corners, ids = self.detect(image, wanted=self.registry.markers.keys())
+        self._wanted = self.registry.markers.keys()   # the rescue's targets: body markers
+        try:
+            corners, ids = self.detect(image)
+        finally:
+            self._wanted = None
         rejected: dict[str, list[int]] = {}
         reg = self.registry.markers
         counts: dict[int, int] = {}
