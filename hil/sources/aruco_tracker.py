@@ -520,6 +520,29 @@ class ArucoTracker(RescuePass):
                     continue
                 detections.append(Detection(i, reg[i].body, c, und[4 * k:4 * k + 4], fc))
 
+        bodies, fit_rms = self._fit_bodies(detections, float(t), rejected)
+        if self.report_missing:
+            for body in self.registry.bodies:
+                if body not in bodies:
+                    last = self._last_pose.get(body)
+                    bodies[body] = (BodyPose(last.x, last.y, last.yaw, False) if last is not None
+                                    else BodyPose(math.nan, math.nan, math.nan, False))
+
+        if index is None:
+            index = self._frame_count
+        self._frame_count += 1
+        frame = Frame(float(t), bodies, index)
+        latency = self.clock() - t0
+        self.last_latency_s = latency
+        self.latencies_s.append(latency)
+        result = TrackResult(frame, latency, detections, rejected, fit_rms)
+        self.last_result = result
+        return result
+
+    def _fit_bodies(self, detections, t: float, rejected) -> tuple[dict[str, BodyPose], dict[str, float]]:
+        """Each body's pose from its accepted markers (rigid fit of their corner layout);
+        a fit worse than ``max_fit_rms_frac`` of the marker side is rejected ("bad_fit")."""
+        reg = self.registry.markers
         by_body: dict[str, list[Detection]] = {}
         for d in detections:
             by_body.setdefault(d.body, []).append(d)
@@ -538,25 +561,8 @@ class ArucoTracker(RescuePass):
             pose = BodyPose(x, y, yaw, True)
             bodies[body] = pose
             self._last_pose[body] = pose
-            self._last_tracked[body] = (float(t), x, y)
-
-        if self.report_missing:
-            for body in self.registry.bodies:
-                if body not in bodies:
-                    last = self._last_pose.get(body)
-                    bodies[body] = (BodyPose(last.x, last.y, last.yaw, False) if last is not None
-                                    else BodyPose(math.nan, math.nan, math.nan, False))
-
-        if index is None:
-            index = self._frame_count
-        self._frame_count += 1
-        frame = Frame(float(t), bodies, index)
-        latency = self.clock() - t0
-        self.last_latency_s = latency
-        self.latencies_s.append(latency)
-        result = TrackResult(frame, latency, detections, rejected, fit_rms)
-        self.last_result = result
-        return result
+            self._last_tracked[body] = (t, x, y)
+        return bodies, fit_rms
 
     def latency_summary(self) -> dict[str, float]:
         """Processing time over the recent frames: median, p99, max (seconds)."""
