@@ -610,7 +610,7 @@ def main(argv=None) -> int:
     p.add_argument("--realtime", action="store_true",
                    help="run as hardware does: every thread of the twin in the real-time round-robin "
                         "class, so other load on the machine cannot silence the robots "
-                        "(sim_fallback.virtual_epuck.run_as_hardware)")
+                        "(sim_fallback.realtime.run_as_hardware)")
     p.add_argument("--status-every", type=float, default=0.0,
                    help="print robots' commanded speeds as JSON every N s (0: never)")
     args = p.parse_args(argv)
