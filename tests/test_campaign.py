@@ -229,3 +229,14 @@ def test_an_e_stop_during_an_auto_resuming_pause_waits_for_resume(tmp_path):
     assert seen == ["fault", "estop", "e-stop pause"]
     assert store.get(cid)["reason"] == "e-stop" and store.done(cid) == set()
     assert "resumed" not in [e["kind"] for e in store.events(cid)]
+
+
+def test_an_implausible_battery_figure_is_no_reading_not_a_low_battery():
+    """A link going down once gave 0.30 V on the twin: that paused the campaign
+    on "low battery" before the link's loss was seen."""
+    from hil.campaign_rigs import _battery_from_health
+    from hil.live_health import BATTERY_V_PER_RAW
+    got = _battery_from_health({"a": {"battery_raw": 245, "state": "connected"},
+                                "b": {"battery_raw": 2800, "state": "connected"},
+                                "c": {"battery_raw": 3400, "state": "lost"}, "d": {}})
+    assert got == {"a": None, "b": 2800 * BATTERY_V_PER_RAW, "c": None, "d": None}
