@@ -9,15 +9,14 @@ import glob
 import math
 from pathlib import Path
 
-from hil.limits import BOARD_DICTIONARY
-from hil.cli_args import MAX_ROBOTS, MAX_SEED, id_list, number
+from hil.limits import BOARD_DICTIONARY, robot_names
+from hil.cli_args import MAX_ROBOTS, MAX_SEED, SEED, id_list, number
 
 from .errors import CalibrationError
 
 __all__ = ["add_calibrate_parser"]
 
 DEFAULT_DIR = Path("out/calibration")
-SEED = number(0, MAX_SEED, integer=True)
 
 
 # ------------------------------------------------------------------ helpers
@@ -52,13 +51,8 @@ def _intrinsics(path, what: str = "--camera"):
 
 
 def _virtual_camera(arena=(2.0, 2.0), floor_markers=None, seed=0):
-    from hil.camera_tracking import CameraSettings
-    from sim_fallback.virtual_camera import ImageEffects, VirtualCamera
-    cs = CameraSettings()
-    return VirtualCamera(arena_size=arena, image_size=cs.image_size, dist=cs.distortion,
-                         corner_markers=floor_markers,
-                         effects=ImageEffects(blur_sigma_px=cs.blur_sigma_px, noise_sigma=cs.noise_sigma),
-                         supersample=4, seed=seed)
+    from hil.camera_tracking import virtual_camera
+    return virtual_camera(arena, seed=seed, supersample=4, corner_markers=floor_markers)
 
 
 def _hold_devices(cfg=None, what: str = "", camera: str | None = None):
@@ -250,11 +244,12 @@ def _cmd_robots(args) -> int:
         hidden = None
         if args.stuck:
             n = args.robots if args.robots is not None else 5
-            hidden = HiddenMiscalibration.random([f"r{i}" for i in range(n)], args.seed, height_m=0.05)
+            names = robot_names(n)
+            hidden = HiddenMiscalibration.random(names, args.seed, height_m=0.05)
             for nm in args.stuck.split(","):
                 if nm not in hidden.marker_ids:
-                    raise CalibrationError(f"--stuck {nm}: no such robot (r0..r{n - 1})")
-                hidden.wheel_factors[int(nm[1:])] = 0.0
+                    raise CalibrationError(f"--stuck {nm}: no such robot ({names[0]}..{names[-1]})")
+                hidden.wheel_factors[names.index(nm)] = 0.0
         rig = FallbackRig(n_robots=args.robots, seed=args.seed, hidden=hidden)
         print(f"fallback rig: {len(rig.robot_names)} robots with hidden miscalibration (seed {args.seed}); "
               f"candidate marker ids {rig.candidate_ids}, mapping unknown to the routine")

@@ -8,7 +8,9 @@ thread and its fallback / replay children) all build their trials here, one
 small builder per mode:
 
 * :func:`build_fallback`: the simulated lab (:func:`simulated_lab`: the
-  pymunk plant of a scenario, with a lab's plant constants) behind the robot
+  pymunk plant of a scenario, with a lab's plant constants, or of the lab
+  twin's typed world settings, the one description the twin builds its
+  plant from too: :func:`world_lab`) behind the robot
   I/O of :func:`robot_io` (``direct`` or the e-puck byte path), poses from the
   plant or the virtual camera;
 * :func:`build_replay`: a checked recording (:func:`plan_recording`) in open
@@ -31,6 +33,7 @@ import numpy as np
 
 from . import clock as clocks
 from .limits import OBJECT, robot_names as default_robot_names
+from .scenarios import control_period_s  # noqa: F401 (the control rate: one definition, scenarios)
 from .trial import TrialOptions, TrialRunner
 
 # ------------------------------------------------------------- end reasons
@@ -39,12 +42,6 @@ FINISHED = ("delivered", "timeout", SOURCE_ENDED)   # ends that make a trial "fi
 
 
 # ------------------------------------------------------------------- rates
-def control_period_s(scn) -> float:
-    """A simulated or replayed trial's control period: the controller
-    profile's rate (10 Hz paper-sim, 15 Hz paper-real: real.cpp main(), ros::Rate rate(15))."""
-    return 1.0 / scn.params.control_rate_hz
-
-
 def hardware_period_s(cfg) -> float:
     """A hardware trial's control period: the lab's ``tick_rate_hz``."""
     return 1.0 / float(cfg.tick_rate_hz)
@@ -105,7 +102,7 @@ class TrialParts:
     @property
     def direct_io(self) -> bool:
         """Commands straight into the plant (no link: stopping it is safe from any thread)."""
-        from .fallback import DirectPlantIO
+        from .fallback_plant import DirectPlantIO
         return isinstance(self.io, DirectPlantIO)
 
     def runner(self) -> TrialRunner:
@@ -142,6 +139,23 @@ class TrialParts:
 
 
 # -------------------------------------------------------- the simulated lab
+def world_lab(scn, world, settings=None):
+    """``scn`` in the lab twin's world (``world``: a
+    :class:`sim_fallback.world_settings.WorldSettings` or its dict): the world's
+    arena, object and its start pose, robots (count, spec, start poses, names)
+    and plant constants, read through the same accessors the twin
+    (:class:`sim_fallback.lab_sim.LabSim`) builds its plant with.  The
+    scenario keeps its goals and controller.  Returns (scenario, plant settings,
+    robot poses, hidden wheel factors, robot names)."""
+    from sim_fallback.plant import PlantSettings
+    from sim_fallback.world_settings import parse_world
+    ws = parse_world(world)
+    scn = replace(scn, arena=ws.arena_spec(), obj=ws.object_spec(), object_pose=ws.object_pose(),
+                  n_robots=len(ws.robots), robot_spec=ws.robot_spec())
+    return scn, ws.plant_settings(settings or PlantSettings()), ws.robot_poses(), ws.wheel_factors(), \
+        ws.robot_names()
+
+
 def simulated_lab(scn, seed: int, settings=None, constants: dict | None = None,
                   robot_poses: np.ndarray | None = None, wheel_factors: np.ndarray | None = None):
     """The pymunk plant of ``scn`` (robots placed from ``seed`` unless
@@ -150,7 +164,7 @@ def simulated_lab(scn, seed: int, settings=None, constants: dict | None = None,
     constants may change the scenario's object."""
     from sim_fallback.plant import PlantSettings
 
-    from .fallback import build_plant, with_constants
+    from .fallback_plant import build_plant, with_constants
     settings = settings or PlantSettings()
     if constants:
         scn, settings = with_constants(scn, settings, constants)
@@ -163,7 +177,7 @@ def robot_io(plant, link: str = "direct", protocol: str = "epuck1-binary", locks
     """The robot I/O into ``plant``: ``direct`` (wheel commands into the plant,
     no bytes) or virtual e-pucks over the byte path (``loopback``, ``pty``, ``tcp``)."""
     if link == "direct":
-        from .fallback import DirectPlantIO
+        from .fallback_plant import DirectPlantIO
         return DirectPlantIO(plant)
     from .link_io import open_fallback_links
     return open_fallback_links(plant, link, protocol, lockstep=lockstep, names=names)
@@ -172,14 +186,21 @@ def robot_io(plant, link: str = "direct", protocol: str = "epuck1-binary", locks
 def build_fallback(scn, options: TrialOptions = TrialOptions(), *, settings=None, constants: dict | None = None,
                    link: str = "direct", protocol: str = "epuck1-binary", realtime: bool = False,
                    realtime_factor: float | None = None, tracking: str = "sim",
-                   robot_poses: np.ndarray | None = None, wheel_factors: np.ndarray | None = None) -> TrialParts:
+                   robot_poses: np.ndarray | None = None, wheel_factors: np.ndarray | None = None,
+                   world=None) -> TrialParts:
     """A fallback trial: the simulated lab of ``scn`` on simulated time (paced
-    by ``realtime_factor``) or wall time (``realtime``)."""
+    by ``realtime_factor``) or wall time (``realtime``).  ``world`` (the lab
+    twin's world settings, :func:`world_lab`): the simulated lab is the twin's
+    (its arena, object, robots by name, start poses, plant constants and hidden
+    wheel factors) instead of the scenario's seeded one."""
     if tracking not in ("sim", "camera"):
         raise ValueError(f"tracking must be 'sim' or 'camera', got {tracking!r}")
+    names = None
+    if world is not None:
+        scn, settings, robot_poses, wheel_factors, names = world_lab(scn, world, settings)
     scn, plant = simulated_lab(scn, options.seed, settings, constants, robot_poses, wheel_factors)
-    names = default_robot_names(scn.n_robots)
-    io = robot_io(plant, link, protocol, lockstep=not realtime)
+    names = names or default_robot_names(scn.n_robots)
+    io = robot_io(plant, link, protocol, lockstep=not realtime, names=names)
     period = control_period_s(scn)
     if realtime:
         clock = clocks.WallClock(period, advance=plant.step)
@@ -254,6 +275,17 @@ def build_replay(plan, scn, options: TrialOptions = TrialOptions(), *, closed_lo
     opts = replace(options, stop_on_delivery=False, max_time_s=float("inf"))
     return TrialParts("replay", scn, ServedFrames(frames), io, clock, opts, list(robots), plant=plant,
                       closers=[io.close, frames.close])
+
+
+def replay(path, scn, map_path=None,
+           options: TrialOptions = TrialOptions(), closed_loop: bool = False,
+           link: str = "loopback", protocol: str = "epuck1-binary", lab=None):
+    """Replay ``path``; ``lab``: a :class:`~hil.lab_config.LabConfig` whose
+    arena, object, goal, floor transform and body map are used (built by
+    :func:`hil.builder.plan_recording` and :func:`hil.builder.build_replay`)."""
+    plan, scn = plan_recording(path, scn, lab, map_path)
+    with build_replay(plan, scn, options, closed_loop=closed_loop, link=link, protocol=protocol) as parts:
+        return parts.runner().run()
 
 
 # ----------------------------------------------------------------- hardware

@@ -33,10 +33,10 @@ from .atomic_file import write_text_atomic
 from .cli_args import in_file, number
 from .device_lock import DeviceLockError, DeviceLocks, lab_devices
 from .lab_config import LabConfig, LabConfigError, is_loopback, lab_folders, parse_lab_config, save_lab_config
+from .routes.info import STATIC
 from .routes.uploads import MAX_BODY_BYTES, MAX_IMAGE_BYTES, MAX_UPLOAD_BYTES  # noqa: F401 (the server's limits)
 from .store import StoreError, describe_storage_error, private_data_folder
 
-STATIC = Path(__file__).with_name("static")
 
 
 # ---------------------------------------------------------------- settings
@@ -377,6 +377,8 @@ def cmd_serve(args) -> int:
         for sig in (signal.SIGHUP, signal.SIGQUIT):
             signal.signal(sig, lambda *_: os.kill(os.getpid(), signal.SIGTERM))
         guard = ConnectionGuard(limits.max_connections, args.header_timeout, args.body_timeout)
+        from .routes.estop import estop_door
+        guard.estop = estop_door(app)      # POST /estop answered at the connection (hil/server_conn.py)
         started = True
         uvicorn.run(app, host=args.host, port=args.port, log_level="warning", ws="auto",
                     http=guard.protocol_class(), backlog=limits.backlog, timeout_keep_alive=5,
