@@ -18,11 +18,11 @@ from typing import Annotated, Literal, Optional
 
 from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt
 
+from .api_models import Name        # one request-name type
 from .campaign import Campaign, CampaignSpec
 from .campaign_store import CampaignStore
 
 SetItem = Annotated[str, Field(min_length=3, max_length=120, pattern=r"^[A-Za-z0-9_.]+=[A-Za-z0-9_.+-]+$")]
-from .api_models import Name  # noqa: E402 (one request-name type)
 
 
 class CampaignRequest(BaseModel):
