@@ -624,3 +624,9 @@ def is_loopback(host: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+if __name__ == "__main__":    # the lab file's command is hil.lab_convert's (it converts; this module is the model)
+    import sys
+    print("lab configuration: the command is `python -m hil.lab_convert check|convert FILE`", file=sys.stderr)
+    raise SystemExit(2)

@@ -134,7 +134,7 @@ def test_the_cli_refuses_the_lab_file_with_one_line(tmp_path, victim):
     lab = tmp_path / "lab.yaml"
     for data in (_lab(f"spy:///dev/null?file={victim}"), {"pose_source": {"kind": "udp-json", "key_file": "/etc/shadow"}}):
         lab.write_text(yaml.safe_dump(data))
-        for cmd in (["-m", "hil.lab_config", "check", str(lab)],
+        for cmd in (["-m", "hil.lab_convert", "check", str(lab)],
                     ["-m", "hil.cli", "serve", "--config", str(lab), "--data", str(tmp_path / "d"), "--port", "1"]):
             r = subprocess.run([sys.executable, *cmd], cwd=ROOT, capture_output=True, text=True, timeout=60)
             assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, (cmd, r.stderr)
