@@ -16,7 +16,7 @@ import threading
 from pathlib import Path
 from typing import Annotated, Literal, Optional
 
-from pydantic import BaseModel, ConfigDict, Field, StrictFloat, StrictInt
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt
 
 from .api_models import Name        # one request-name type
 from .campaign import Campaign, CampaignSpec
@@ -37,6 +37,7 @@ class CampaignRequest(BaseModel):
     robots_timeout_s: StrictFloat = Field(180.0, ge=1, le=7200, description="most time for the robots' drive")
     robot_names: Optional[list[Name]] = Field(None, min_length=1, max_length=64,
                                               description="configured robots to use (default all)")
+    record_rrd: StrictBool = Field(True, description="write each run's rerun recording (its trial's trial.rrd)")
 
 
 class CampaignService:
@@ -51,6 +52,9 @@ class CampaignService:
         before = mgr.robots_busy
         mgr.robots_busy = lambda: self.busy() or before()
         mgr.estop_hooks = (*mgr.estop_hooks, self._estop_hook)
+        # the health panel: the campaign's robots whatever its phase (hil.live_health.health_message)
+        mgr.health_hooks = (*getattr(mgr, "health_hooks", ()), self._health)
+        self._views: dict[int, object] = {}
 
     # ---------------------------------------------------------------- state
     def busy(self) -> str | None:
@@ -67,6 +71,30 @@ class CampaignService:
             if c.rig is not None:
                 names |= set(c.rig.names)
         return hit, names
+
+    def _health(self, hw, cfg) -> dict | None:
+        """The health panel's figures while a campaign holds the robots: its run's
+        trial's (a hardware trial's own), else its rig's links and pose reader."""
+        from .live_health import trial_health
+        for cid, c in list(self.running.items()):
+            rig = c.rig
+            if hw is not None and hw.extra.get("campaign") == cid:
+                body = trial_health(hw, hw.cfg or cfg)
+            elif rig is not None and hasattr(rig, "io"):
+                v = self._views.get(cid)
+                if v is None or v.rig is not rig:
+                    v = self._views[cid] = _RigView(rig)
+                body = trial_health(v, cfg)
+            else:
+                continue
+            phase = c.status.get("phase")
+            body.update(source="campaign", campaign=cid, phase=phase)
+            for e in body["robots"]:
+                e["in_campaign"] = cid
+                if not e.get("trial_state"):
+                    e["trial_state"] = phase           # reset / waiting: what the robot is in
+            return body
+        return None
 
     # ------------------------------------------------------------------ API
     def _after_estop(self, estop_gen: int | None) -> None:
@@ -103,7 +131,7 @@ class CampaignService:
                                     out_dir=str(self.data_dir / "campaigns" / str(n)),
                                     robot_names=tuple(req.robot_names) if req.robot_names else None,
                                     reset_speed_mps=req.reset_speed_mps, object_timeout_s=req.object_timeout_s,
-                                    robots_timeout_s=req.robots_timeout_s)
+                                    robots_timeout_s=req.robots_timeout_s, record_rrd=req.record_rrd)
                 self._check_free()
                 cid = self.store.create(spec.to_dict())
         except (ExperimentError, ValueError) as e:
@@ -137,11 +165,20 @@ class CampaignService:
                     from .campaign_rigs import LabRig
                     return LabRig(cfg, list(spec.robot_names) if spec.robot_names else None)
                 c = Campaign(self.store, cid, open_rig, on_status=lambda st: self._publish(cid, st))
+                c.trials = self._trials(cid, spec, cfg)
                 th = threading.Thread(target=self._run, args=(cid, c, on_end), name=f"campaign-{cid}", daemon=True)
                 self.running[cid], self.threads[cid] = c, th
                 th.start()
                 return cid
         self.ctx.manager.start_robot_job(begin)
+
+    def _trials(self, cid: int, spec: CampaignSpec, cfg):
+        """Each run's trial, a trial of the server (hil/campaign_trials.py)."""
+        def begin(k, job, scn, rig):
+            from .campaign_trials import CampaignTrial
+            return CampaignTrial(self.ctx.manager, cfg, cid, k, job, scn, rig.names, rig.frames, rig.io,
+                                 getattr(rig, "latest", None), spec.record_rrd)
+        return begin
 
     def _run(self, cid: int, c: Campaign, on_end) -> None:
         try:
@@ -152,6 +189,7 @@ class CampaignService:
             self.store.event(cid, "paused", f"paused: error: {type(e).__name__}: {e}")
         finally:
             self.running.pop(cid, None)
+            self._views.pop(cid, None)
             on_end()
 
     def _publish(self, cid: int, st: dict) -> None:
@@ -231,3 +269,14 @@ class CampaignService:
         for cid, th in list(self.threads.items()):
             th.join(timeout_s)
         self.store.close()
+
+
+class _RigView:
+    """A campaign's rig as :func:`hil.live_health.trial_health` reads a trial's
+    handle (links, pose reader, robot names; no trial of its own)."""
+
+    def __init__(self, rig):
+        self.rig, self.io, self.latest = rig, rig.io, getattr(rig, "latest", None)
+        self.robot_names = list(rig.names)
+        self.id = self.runner = None
+        self.status: dict = {}
