@@ -258,6 +258,23 @@ class Reset:
         finally:
             self.io.stop_all()
 
+    def _robots_to(self, robot_starts: np.ndarray, step: str):
+        """The robots to ``robot_starts``, each moved just clear of the object
+        where it is now: (the go-to-pose outcome, the largest such move, m)."""
+        s = self.settings
+        ob = _object_pose(self.frames())
+        shift = 0.0
+        if ob is not None:
+            from .model import transform
+            robot_starts, shift = clear_of_object(robot_starts, transform(self.scn.obj.outline, *ob),
+                                                  self.scn.robot_spec.radius_m)
+        out = drive_to_poses(self.frames, self.io, self.new_clock(), self.names, robot_starts, self.scn.arena,
+                             self.scn.obj.outline, "object", self.scn.robot_spec, s.goto, self.calibration,
+                             timeout_s=s.robots_timeout_s, stale_after_s=self.stale_after_s,
+                             hold_limit_s=s.hold_limit_s, stopping=self.stopping,
+                             on_tick=lambda st: self.on_status(dict(st, phase="reset", step=step)))
+        return out, round(shift, 4)
+
     # --------------------------------------------------------------- run
     def run(self, object_start, robot_starts: np.ndarray, seed: int = 0) -> dict:
         """Reset for a run; the ``reset`` record of the run (ResetFailed when
@@ -284,10 +301,13 @@ class Reset:
             if not rec["object_returned_by_swarm"]:
                 rec["after_swarm"] = _poses_now(self.frames(), self.names)   # to replay the return
             if not rec["object_returned_by_swarm"] and s.operator_fallback and not self.stopping():
-                # the swarm gave up: a person is asked (page / CLI), the campaign waits
+                # the swarm gave up: the robots first make way (to their start poses, which
+                # are clear of the object's start), then a person is asked (page / CLI)
+                park, _ = self._robots_to(robot_starts, "robots out of the operator's way")
+                rec["parked_s"] = park.duration_s
                 t_op, how = self._operator_wait(start)
                 rec["operator_after_swarm_s"] = round(t_op, 3)
-                t_obj += t_op
+                t_obj += park.duration_s + t_op
                 d, yaw_deg = object_error(self.frames(), start)
                 rec.update(object_error_m=_rounded(d, 4), object_yaw_error_deg=_rounded(yaw_deg, 2),
                            object_duration_s=round(t_obj, 3))
@@ -297,20 +317,7 @@ class Reset:
                               f"({'the swarm' if s.by == 'swarm' else 'waiting for the operator'}; "
                               f"tolerance {tol:.2f} m)", rec)
         # (b) the robots to their seeded start poses (clear of the object where it is)
-        ob = (self.frames().bodies.get("object") if self.frames() is not None else None)
-        shift = 0.0
-        if ob is not None and ob.valid:
-            from .model import transform
-            robot_starts, shift = clear_of_object(robot_starts, transform(self.scn.obj.outline, ob.x, ob.y, ob.yaw),
-                                                  self.scn.robot_spec.radius_m)
-        rec["start_pose_shift_m"] = round(shift, 4)
-        clock = self.new_clock()
-        out = drive_to_poses(self.frames, self.io, clock, self.names, robot_starts, self.scn.arena,
-                             self.scn.obj.outline, "object", self.scn.robot_spec, s.goto, self.calibration,
-                             timeout_s=s.robots_timeout_s, stale_after_s=self.stale_after_s,
-                             hold_limit_s=s.hold_limit_s, stopping=self.stopping,
-                             on_tick=lambda st: self.on_status(dict(st, phase="reset",
-                                                                    step="robots to their start poses")))
+        out, rec["start_pose_shift_m"] = self._robots_to(robot_starts, "robots to their start poses")
         d, yaw_deg = object_error(self.frames(), start)    # the robots may have nudged it
         rec.update(robots_max_error_m=_rounded(out.max_position_error_m, 4),
                    robots_max_heading_error_deg=_rounded(out.max_heading_error_deg, 2),

@@ -149,7 +149,7 @@ def test_when_the_swarm_gives_up_the_operator_is_asked_and_the_record_says_so():
     tg = _targets(8)
     rec = lab.reset(by="swarm", object_timeout_s=3.0).run(SCN.object_pose, tg)    # 3 s: the swarm cannot
     assert rec["by"] == "swarm" and rec["object_returned_by_swarm"] is False
-    assert rec["operator_after_swarm_s"] >= 2.0 and lab.op.placements == 1
+    assert rec["parked_s"] + rec["operator_after_swarm_s"] >= 2.0 and lab.op.placements == 1
     assert rec["after_swarm"]["object"][:2] == pytest.approx([0.5, 0.3], abs=0.05)   # where the swarm left it
     assert rec["object_error_m"] <= OPERATOR_TOLERANCE_M
 
@@ -269,3 +269,26 @@ def test_a_return_stuck_with_the_objects_end_at_the_wall_escapes_and_reaches_the
     assert kinds[0] == "return" and rec["swarm_passes"][0]["ended_by"] == "stalled" and "escape" in kinds
     assert rec["object_returned_by_swarm"] is True and _object_off(lab) <= 0.05
     assert rec["object_duration_s"] <= 600.0 + 1e-6
+
+
+def test_when_the_swarm_gives_up_the_robots_make_way_before_the_operator_is_asked():
+    # a robot stands where the object goes: the (scripted) operator cannot put it there
+    tg = _targets(8)
+    poses = tg.copy()
+    poses[0] = (SCN.object_pose[0], SCN.object_pose[1], 0.0)      # inside the object's start outline
+    from hil.fallback import plant_settings_for
+    from sim_fallback.plant import Plant, PlantSettings
+    lab = _Lab(seed=4)
+    lab.plant = Plant(SCN.arena, SCN.obj, (0.5, 0.3, 1.0), poses, SCN.robot_spec,
+                      plant_settings_for(SCN, PlantSettings()))
+    lab.io = DirectPlantIO(lab.plant)
+    lab.op = ScriptedOperator(lab.plant, SCN.object_pose, 0.1)
+    assert not lab.op._start_is_clear()
+    # 0.5 s: no swarm pass (under 1 s left), the robots stay where they are
+    rec = lab.reset(by="swarm", object_timeout_s=0.5).run(SCN.object_pose, tg)
+    assert lab.op.placements == 1 and rec["object_error_m"] <= OPERATOR_TOLERANCE_M
+    assert rec["object_returned_by_swarm"] is False and rec["parked_s"] > 0
+    swarm_s = sum(p["duration_s"] for p in rec["swarm_passes"])
+    assert rec["object_duration_s"] == pytest.approx(swarm_s + rec["parked_s"] + rec["operator_after_swarm_s"], abs=1e-3)
+    d, h = _robot_errors(lab.plant, tg)
+    assert d.max() <= 0.03 and h.max() <= 10.0
