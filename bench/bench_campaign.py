@@ -116,13 +116,13 @@ def one(pose_source: str, runs: int, folder: Path, extra: list[str], results: di
     load0 = os.getloadavg()
     t0 = time.monotonic()
     twin, lab = start_twin(folder, pose_source)
-    out = folder / "out"
     loads, done = [], threading.Event()
 
     def sample_load():
         while not done.wait(30.0):
             loads.append(os.getloadavg()[0])
     threading.Thread(target=sample_load, daemon=True).start()
+    out = folder / "out"
     try:
         with open(folder / "campaign.log", "w") as log:
             r = subprocess.run([sys.executable, "-m", "hil.cli", "experiment", "real-robot", "--hardware",
@@ -133,6 +133,9 @@ def one(pose_source: str, runs: int, folder: Path, extra: list[str], results: di
         stop(twin)
     res = {"pose_source": pose_source, "exit": r.returncode, "wall_s": round(time.monotonic() - t0, 1),
            "load_before": [round(x, 2) for x in load0], "load_after": [round(x, 2) for x in os.getloadavg()],
+           "load_1min_during": ({"min": round(min(loads), 2), "median": round(float(np.median(loads)), 2),
+                                 "max": round(max(loads), 2)} if loads else None),
+           "ended_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
            "folder": str(folder)}
     if (out / "runs.jsonl").exists():
         res.update(figures(out))

@@ -52,6 +52,13 @@ def _poses_now(frame: Frame | None, names: list[str]) -> dict:
     return out
 
 
+def _who(by: str, rec: dict) -> str:
+    if by != "swarm":
+        return "waiting for the operator"
+    op = rec.get("operator_after_swarm_s")
+    return "the swarm" if op is None else f"the swarm, then {op:.0f} s waiting for the operator"
+
+
 def _inside_arena(p: np.ndarray, arena, margin_m: float) -> np.ndarray:
     """``p`` clipped to the arena (centred on the origin) less ``margin_m``."""
     hx, hy = arena.width_m / 2 - margin_m, arena.height_m / 2 - margin_m
@@ -314,7 +321,7 @@ class Reset:
         if not (math.isfinite(d) and d <= tol):
             where = f"{d:.3f} m" if math.isfinite(d) else "not seen"
             raise ResetFailed(f"reset: the object is {where} from its start pose after {t_obj:.0f} s "
-                              f"({'the swarm' if s.by == 'swarm' else 'waiting for the operator'}; "
+                              f"({_who(s.by, rec)}; "
                               f"tolerance {tol:.2f} m)", rec)
         # (b) the robots to their seeded start poses (clear of the object where it is)
         out, rec["start_pose_shift_m"] = self._robots_to(robot_starts, "robots to their start poses")

@@ -292,3 +292,12 @@ def test_when_the_swarm_gives_up_the_robots_make_way_before_the_operator_is_aske
     assert rec["object_duration_s"] == pytest.approx(swarm_s + rec["parked_s"] + rec["operator_after_swarm_s"], abs=1e-3)
     d, h = _robot_errors(lab.plant, tg)
     assert d.max() <= 0.03 and h.max() <= 10.0
+
+
+def test_a_swarm_return_then_no_operator_in_time_fails_naming_both():
+    lab = _Lab(seed=4)                 # no scripted operator: nobody puts it back
+    lab.move_object(0.5, 0.3, 1.0)
+    with pytest.raises(ResetFailed) as e:
+        lab.reset(by="swarm", object_timeout_s=3.0).run(SCN.object_pose, _targets(8))
+    assert "the swarm, then 3 s waiting for the operator" in e.value.reason
+    assert e.value.record["operator_after_swarm_s"] == pytest.approx(3.0, abs=0.2)
