@@ -103,13 +103,11 @@ from hil.model import EPUCK1, BodyPose
 from hil.limits import MARKER_DICTIONARY, twin_robot_name, twin_tracking_name
 from sim_fallback.plant import LAB_CONSTANTS, Plant, PlantSettings, with_lab_constants
 from sim_fallback.radio import RADIO_PROFILES, radio_for
-from sim_fallback.world_settings import WorldSettings, parse_world
+from sim_fallback.world_settings import FIRMWARE, WorldSettings, parse_world
 from sim_fallback.realtime import run_as_hardware
 from sim_fallback.server_loop import ServerLoop
 from sim_fallback.virtual_epuck import VirtualEpuck, serve_pty, serve_tcp
 
-FIRMWARE = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1", "epuck2": "epuck2",
-            "epuck2-wifi": "epuck2-wifi"}
 WIFI_HOST_BASE = 10          # WiFi robot k listens on 127.0.0.(10 + k), port wifi_port (1000)
 POSE_SOURCES = ("udp-json", "natnet", "camera")
 
@@ -612,7 +610,7 @@ def main(argv=None) -> int:
     p.add_argument("--realtime", action="store_true",
                    help="run as hardware does: every thread of the twin in the real-time round-robin "
                         "class, so other load on the machine cannot silence the robots "
-                        "(sim_fallback.virtual_epuck.run_as_hardware)")
+                        "(sim_fallback.realtime.run_as_hardware)")
     p.add_argument("--status-every", type=float, default=0.0,
                    help="print robots' commanded speeds as JSON every N s (0: never)")
     args = p.parse_args(argv)

@@ -39,7 +39,7 @@ from __future__ import annotations
 from .checks import INT16_MAX, INT16_MIN, UnsafeWheelCommand, check_wheel_steps, wrap_int16
 from .messages import (Ack, Actuators, Ambient, Banner, Battery, Command, CommandNotFound, Empty, GetAmbient,
                        GetBattery, GetProximity, GetSensors, GetSpeed, GetSteps, GetVersion, Image, Proximity,
-                       Reply, Reset, SensorPacket, SetActuators, SetBodyLed, SetFrontLed, SetLed, SetRgb,
+                       Reply, ResetRobot, SensorPacket, SetActuators, SetBodyLed, SetFrontLed, SetLed, SetRgb,
                        SetSpeed, SetSteps, Speeds, Steps, Stop, Stray, UnknownCommand, Version, is_noise)
 from .text import (BANNER, NOT_FOUND_LINE, TEXT_LINE_MAX, TextCommandParser, TextReplyDecoder,
                    encode_text_command, encode_text_reply)
@@ -57,7 +57,7 @@ __all__ = ["Ack", "Actuators", "Ambient", "BANNER", "BINARY_ARG_SIZES", "BINARY_
            "EPUCK2_ONLY_OPS", "Empty", "GetAmbient", "GetBattery", "GetProximity", "GetSensors", "GetSpeed",
            "GetSteps", "GetVersion", "INT16_MAX", "INT16_MIN", "Image", "NOT_FOUND_LINE", "OP_GET_BATTERY",
            "OP_GET_PROXIMITY", "OP_GET_SENSORS", "OP_GET_SPEED", "OP_GET_STEPS", "OP_SET_ACTUATORS",
-           "OP_SET_LED", "OP_SET_RGB", "OP_SET_SPEED", "OP_SET_STEPS", "Proximity", "Reply", "Reset",
+           "OP_SET_LED", "OP_SET_RGB", "OP_SET_SPEED", "OP_SET_STEPS", "Proximity", "Reply", "ResetRobot",
            "SensorPacket", "SercomParser", "SetActuators", "SetBodyLed", "SetFrontLed", "SetLed", "SetRgb",
            "SetSpeed", "SetSteps", "Speeds", "Steps", "Stop", "Stray", "TEXT_LINE_MAX", "TextCommandParser",
            "TextReplyDecoder", "UnknownCommand", "UnsafeWheelCommand", "Version", "WIFI_IMAGE_SIZE",

@@ -74,7 +74,7 @@ class GetVersion:        # V (text only)
 
 
 @dataclass(frozen=True)
-class Reset:             # R (text only)
+class ResetRobot:             # R (text only)
     pass
 
 
@@ -133,7 +133,7 @@ class UnknownCommand:
 
 Command = Union[SetSpeed, GetSpeed, GetSteps, SetSteps, Stop, SetLed, SetBodyLed,
                 SetFrontLed, GetProximity, GetAmbient, GetBattery, GetVersion,
-                Reset, SetActuators, GetSensors, SetRgb]
+                ResetRobot, SetActuators, GetSensors, SetRgb]
 
 # ==================================================================== replies
 @dataclass(frozen=True)

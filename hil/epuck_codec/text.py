@@ -6,7 +6,7 @@ from __future__ import annotations
 from typing import Sequence
 
 from .messages import (Ack, Ambient, Banner, Battery, Command, CommandNotFound, GetAmbient, GetBattery,
-                       GetProximity, GetSpeed, GetSteps, GetVersion, Proximity, Reply, Reset, SetBodyLed,
+                       GetProximity, GetSpeed, GetSteps, GetVersion, Proximity, Reply, ResetRobot, SetBodyLed,
                        SetFrontLed, SetLed, SetSpeed, SetSteps, Speeds, Steps, Stop, Stray, UnknownCommand,
                        Version)
 
@@ -38,7 +38,7 @@ def encode_text_command(cmd: Command) -> bytes:
 
 
 _TEXT_NOARG = {GetSpeed: "E", GetSteps: "Q", Stop: "S", GetProximity: "N",
-               GetAmbient: "O", GetBattery: "b", GetVersion: "V", Reset: "R"}
+               GetAmbient: "O", GetBattery: "b", GetVersion: "V", ResetRobot: "R"}
 _TEXT_NOARG_BY_LETTER = {v: k for k, v in _TEXT_NOARG.items()}
 
 

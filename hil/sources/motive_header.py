@@ -47,6 +47,14 @@ class ColumnGroup:
         return self.columns.get((kind, axis))
 
 
+def _group(type_: str, name: str, id_: str, parent: str, columns: dict) -> ColumnGroup:
+    """A ColumnGroup without the frozen dataclass's per-field ``object.__setattr__``
+    (a 767-column export has about 190 groups: a fifth of its header time)."""
+    g = object.__new__(ColumnGroup)
+    g.__dict__.update(type=type_, name=name, id=id_, parent=parent, columns=columns)
+    return g
+
+
 @dataclass(frozen=True)
 class MotiveMetadata:
     """What the header says.  ``raw`` holds every key/value pair of row 1."""
@@ -98,20 +106,14 @@ _KIND_WORDS = ("position", "rotation", "marker", "error", "quality")
 _KINDS = {"rotation": "Rotation", "position": "Position"}   # read in any case
 
 
-def _needs_strip(line: str) -> bool:
-    """Could a cell of ``line`` have white space around it?  Cheap and conservative:
-    any non-ASCII or non-printable character (tabs...) or a space next to a comma,
-    a quote or an end of the line says yes."""
-    return (not line.isascii() or not line.isprintable() or line[:1] == " " or line[-1:] == " "
-            or ", " in line or " ," in line or '" ' in line or ' "' in line)
-
-
 def _csv_row(line: str) -> list[str]:
-    """The cells of one header line, stripped of surrounding white space."""
+    """The cells of one header line, stripped of surrounding white space (stripping
+    every cell costs less than looking for white space first: on a 767-column row,
+    30 us against 100 us)."""
     if not line.strip():
         return []
     cells = next(csv.reader([line])) if '"' in line else line.split(",")
-    return [c.strip() for c in cells] if _needs_strip(line) else cells
+    return [c.strip() for c in cells]
 
 
 class _ByteLines:
@@ -366,15 +368,15 @@ def _groups(labelled, kind_cells, axis, n_lead: int, width: int) -> list[ColumnG
         a, b = js[0], js[-1] + 1
         cols = dict(zip(zip(K[a:b], A[a:b]), js))
         if len(cols) == b - a:
-            groups.append(ColumnGroup(*key, cols))
+            groups.append(_group(*key, cols))
             continue
         cols = {}   # a (kind, axis) repeats: a new asset of the same name starts there
         for j in js:
             if (K[j], A[j]) in cols:
-                groups.append(ColumnGroup(*key, cols))
+                groups.append(_group(*key, cols))
                 cols = {}
             cols[(K[j], A[j])] = j
-        groups.append(ColumnGroup(*key, cols))
+        groups.append(_group(*key, cols))
     return groups
 
 

@@ -234,7 +234,9 @@ const fmt = (v, d = 1, unit = "") => (v == null || !Number.isFinite(v) ? "–" :
 function showHealth(m) {
   view.health = m; view.healthAt = performance.now(); view.healthCount += 1;
   if (m.error && !m.robots) { $("health-error").textContent = m.error; return; }
-  $("health-source").textContent = m.source === "trial" ? `(trial ${m.trial})` : m.source === "standby" ? "(standby: links open, no trial)" : "(not connected)";
+  $("health-source").textContent = m.source === "trial" ? `(trial ${m.trial})`
+    : m.source === "campaign" ? `(campaign ${m.campaign}${m.trial ? ", trial " + m.trial : ""}${m.phase ? ": " + m.phase : ""})`
+    : m.source === "standby" ? "(standby: links open, no trial)" : "(not connected)";
   const tb = $("health").tBodies[0];
   tb.innerHTML = "";
   for (const r of m.robots || []) {
@@ -371,7 +373,8 @@ async function refreshTrials() {
     $("trials").innerHTML = "";
     for (const t of ts) {
       const li = document.createElement("li");
-      li.textContent = `#${t.id} ${t.mode} ${t.state}${t.ended_by ? " (" + t.ended_by + ")" : ""}`;
+      const run = t.campaign_id != null ? ` campaign ${t.campaign_id} run ${t.campaign_run + 1}` : "";
+      li.textContent = `#${t.id} ${t.mode}${run} ${t.state}${t.ended_by ? " (" + t.ended_by + ")" : ""}`;
       li.dataset.state = t.state; li.dataset.id = t.id;
       const when = document.createElement("span"); when.className = "when";
       when.textContent = trialTimes(t); li.appendChild(when);
