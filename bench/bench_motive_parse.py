@@ -12,7 +12,7 @@ arrays streamed in chunks (``MotiveCsvSource.iter_blocks``), on:
   still tokenised) and ``include_points=True`` (every marker parsed too); and
   as a short take (2379 frames, like the real 177-column export of the issue,
   20 passes per run: the cost of opening a file counts);
-* ``real``: /work/shared/testdata/motive/motive_1_23_decar.csv (a real
+* ``real``: ../shared/testdata/motive/motive_1_23_decar.csv (a real
   marker-heavy export), when present (repeated to 20 passes per run, it is
   short);
 * ``skeleton``: a Motive 1.25 skeleton export of our own writer
@@ -57,9 +57,11 @@ from hil.sources.motive_csv import MotiveCsvSource, MotiveCsvWriter
 
 GOAL_FPS = 100_000
 GOAL_SKELETON = {"skeleton bones": 50_000, "skeleton + points": 20_000}
-REAL_WIDE = Path("/work/shared/testdata/motive/motive_1_23_decar.csv")
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
+from shared_data import MOTIVE_TESTDATA  # noqa: E402  (../shared, or $HIL_SHARED)
+
+REAL_WIDE = MOTIVE_TESTDATA / "motive_1_23_decar.csv"
 from motive_skeleton_export import make_skeleton_export  # noqa: E402  (our own writer)
 
 

@@ -278,12 +278,15 @@ class EpuckLink:
             return False
         return self.wait_acked(seq, timeout_s)
 
-    def estop(self) -> None:
-        """Latched stop from any thread: stop now, refuse drives until released."""
+    def estop(self) -> int:
+        """Latched stop from any thread: stop now, refuse drives until released.
+        Returns the stop's sequence number (0: not handed over, the link is down;
+        its reconnection sends a stop first)."""
         with self.st.cv:
             self.st.estopped = True
-            self._request_stop()
+            seq = self._request_stop()
         self._pump()
+        return seq
 
     def release_estop(self) -> None:
         with self.st.cv:

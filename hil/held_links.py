@@ -150,8 +150,10 @@ class HeldLinks:
         if todo:
             with deferred_wakes():                 # one wake-up of the link hub for the sweep
                 for link in todo:
-                    link.estop()
-                    self._sweep[link] = self._stop_handed_over(link)
+                    seq = link.estop()
+                    # the stop's own number (read from the mailbox afterwards, the link
+                    # thread may already have taken it: the next e-stop sent another)
+                    self._sweep[link] = seq if isinstance(seq, int) else self._stop_handed_over(link)
         self.estops += 1
         return list(g.links)
 

@@ -121,9 +121,13 @@ def test_l3_latency_counts_from_the_write_each_reply_answers(no_leaks):
               f"pipelined {h['pipelined']}, timeouts {h['timeouts']}")
         assert h["timeouts"] == 0 and h["pipelined"] > 0 and max(delays) >= 0.25
         # a reply's latency (written -> reply read) is longer than the time the
-        # robot's radio held that reply, reply by reply: so is every percentile
-        assert h["latency_ms_median"] >= robot_ms[0.5]
-        assert h["latency_ms_p99"] >= robot_ms[0.99]
+        # robot's radio held that reply, reply by reply: so is every percentile,
+        # up to the two sets' different members (the link's window also holds the
+        # last stop's reply) and the robot's own clock reads: 1 ms.  Counted from
+        # the newest write instead, the median falls by a pipelined reply's wait
+        # (hundreds of ms at these delays)
+        assert h["latency_ms_median"] >= robot_ms[0.5] - 1.0
+        assert h["latency_ms_p99"] >= robot_ms[0.99] - 1.0
     finally:
         link.close()
         robot.close()

@@ -10,15 +10,13 @@ from hypothesis import given, settings, HealthCheck, strategies as st
 
 import hil.sources.motive_rows  # noqa: F401  (numba loaded: the compiled scanner reads even short files)
 from hil.model import BodyPose, Frame
+from shared_data import MOTIVE_TESTDATA
 from hil.sources.motive_csv import (
     FloorTransform, MotiveCsvError, MotiveCsvSource, MotiveCsvWriter, MotiveFrame,
     read_motive_metadata, write_motive_csv, yaw_from_euler, yaw_from_quaternion,
 )
 
-# ../shared/testdata next to the repository (in a git worktree: /work/shared/testdata)
-TESTDATA = next((p for p in (Path(__file__).resolve().parents[2] / "shared" / "testdata" / "motive",
-                             Path("/work/shared/testdata/motive")) if p.is_dir()),
-                Path(__file__).resolve().parents[2] / "shared" / "testdata" / "motive")
+TESTDATA = MOTIVE_TESTDATA      # ../shared/testdata/motive (tests/shared_data.py)
 MOVEMENT = TESTDATA / "motive_1_23_movement_data.csv"
 DECAR = TESTDATA / "motive_1_23_decar.csv"
 needs_real = pytest.mark.skipif(

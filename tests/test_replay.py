@@ -10,6 +10,7 @@ from hil.builder import replay
 from hil.replay import ReplayError
 from hil.scenarios import get_scenario
 from hil.sources.motive_csv import MotiveCsvSource, read_motive_metadata
+from shared_data import MOTIVE_TESTDATA
 from hil.trial import TrialOptions
 
 
@@ -65,10 +66,9 @@ def test_closed_loop_replay_runs_from_first_frame(recorded, tmp_path):
 
 
 def test_replay_of_real_motive_export_needs_a_map(tmp_path):
-    from pathlib import Path
-    real = Path(__file__).resolve().parents[2] / "shared" / "testdata" / "motive" / "motive_1_23_movement_data.csv"
+    real = MOTIVE_TESTDATA / "motive_1_23_movement_data.csv"
     if not real.exists():
-        pytest.skip("../shared/testdata is absent (fresh clone)")
+        pytest.skip(f"real Motive exports not present ({real.parent}); they are read from shared/, never copied")
     with pytest.raises(ReplayError, match="no body named 'object'"):
         replay(real, get_scenario("real-robot"))
 

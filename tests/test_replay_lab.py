@@ -16,13 +16,11 @@ import pytest
 import yaml
 
 from hil.model import BodyPose, Frame
+from shared_data import MOTIVE_TESTDATA
 from hil.sources.motive_csv import MotiveCsvWriter, read_motive_metadata
 
 ROOT = Path(__file__).resolve().parents[1]
-# ../shared/testdata next to the repository (in a git worktree: /work/shared/testdata)
-TESTDATA = next((p for p in (ROOT.parent / "shared" / "testdata" / "motive",
-                             Path("/work/shared/testdata/motive")) if p.is_dir()),
-                ROOT.parent / "shared" / "testdata" / "motive")
+TESTDATA = MOTIVE_TESTDATA      # ../shared/testdata/motive (tests/shared_data.py)
 MOVEMENT = TESTDATA / "motive_1_23_movement_data.csv"   # 1.23, rigid bodies device02/03/05
 DECAR = TESTDATA / "motive_1_23_decar.csv"              # 1.23, one rigid body, its markers, markers
 needs_real = pytest.mark.skipif(not MOVEMENT.is_file() or not DECAR.is_file(),

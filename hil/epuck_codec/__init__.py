@@ -2,7 +2,7 @@
 
 Both sides of every protocol live here, so the PC link (``hil.epuck_link``) and
 the fallback's virtual robot (``sim_fallback.virtual_epuck``) share one
-definition of the bytes (see ``/work/shared/reference/epuck_protocol.md``):
+definition of the bytes (see ``epuck_protocol.md`` in the reference folder beside the repository):
 
 * e-puck1 "SerCom" text mode: :func:`encode_text_command` (PC side),
   :class:`TextCommandParser` (robot side), :func:`encode_text_reply` (robot
