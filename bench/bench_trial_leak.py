@@ -3,8 +3,11 @@
 ``hil serve`` on the lab twin (3 robots) runs N short trials one after
 another: every ``--hardware-every``-th a hardware trial (rerun recording on,
 stopped after a few ticks), the others fallback trials (simulated time,
-seeded); default 200 trials, half of each.  Baseline: after one trial of
-each kind (first imports, the held links' first use).  Each figure is read
+seeded); default 200 trials, half of each.  Baseline: after ``--warmup``
+trials (default 20, alternating like the run; printed): the first trials
+load the remaining imports, compile the first kernels and fill the bounded
+caches (~5 MB, once per server life), which is start-up cost, not growth per
+trial.  Each figure is read
 from the idle server: 1.5 s after the trial, the median of 10 readings
 (right after a trial its rerun stream's buffers are still held: +-5 MB).  Goal: at most +1
 thread and +5 MB RSS after all of them.  Exit status 1 on a miss; the load is
@@ -67,6 +70,8 @@ def main(argv=None) -> int:
     ap.add_argument("--trials", type=int, default=200)
     ap.add_argument("--hardware-every", type=int, default=2, metavar="K",
                     help="every K-th trial on the robots (0: fallback only)")
+    ap.add_argument("--warmup", type=int, default=20, metavar="N",
+                    help="trials run before the baseline is read (at least one of each kind)")
     ap.add_argument("--quick", action="store_true", help="30 trials")
     a = ap.parse_args(argv)
     if a.quick:
@@ -74,10 +79,14 @@ def main(argv=None) -> int:
     print(f"load before: {load_average()}")
     with LabServer(3, prefix="bench-trial-leak-") as lab:
         pid = lab.procs[1].pid
-        run_one(lab.c, "fallback", 0)
-        if a.hardware_every:
-            run_one(lab.c, "hardware", 0)
+        kinds = ["fallback", "hardware"] if a.hardware_every else ["fallback"]
+        for i in range(max(a.warmup, len(kinds))):
+            mode = kinds[i % len(kinds)] if i < len(kinds) else (
+                "hardware" if a.hardware_every and (i + 1) % a.hardware_every == 0 else "fallback")
+            run_one(lab.c, mode, 10_000 + i)
         th0, rss0 = settled(pid)
+        print(f"baseline after {max(a.warmup, len(kinds))} warm-up trials: threads {th0}, RSS {rss0:.1f} MB; "
+              f"load {load_average()}", flush=True)
         states = {}
         for i in range(a.trials):
             mode = "hardware" if a.hardware_every and (i + 1) % a.hardware_every == 0 else "fallback"
