@@ -24,13 +24,25 @@ machine's few cores would delay its wake-up (the tick jitter).
 from __future__ import annotations
 
 import logging
+import os
 import socket
 import time
 from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
-import rerun as rr
+
+# rerun's native code allocates through its own mimalloc, which keeps the pages
+# of a thread that has ended ("abandoned") until another thread reuses them.
+# Every trial's stream ends its batcher, writer and gRPC server threads, so the
+# idle server's RSS crept up ~100-150 KB per hardware trial (measured: /proc
+# smaps, growth in mimalloc's 1 GiB arena; malloc_trim and MALLOC_ARENA_MAX do
+# not reach it).  Purging abandoned pages returns them: read by mimalloc when
+# rerun_bindings loads, so set before the import; a value the user set wins.
+MIMALLOC_SETTINGS = {"MIMALLOC_ABANDONED_PAGE_PURGE": "1"}
+for _k, _v in MIMALLOC_SETTINGS.items():
+    os.environ.setdefault(_k, _v)
+import rerun as rr  # noqa: E402
 
 from .model import Arena, rectangle
 

@@ -35,7 +35,6 @@ from pathlib import Path
 from typing import Callable
 
 from .builder import FINISHED
-from .heap_trim import release_free_heap
 from .jsonable import jsonable as _jsonable
 from .lab_config import LabConfig
 from .limits import robot_names
@@ -452,7 +451,6 @@ class TrialManager:
         h.extra.pop("pose_source_stats", None)
         if rec is not None:
             _release_rerun_streams()
-            release_free_heap()       # the stream's freed native memory back to the system (heap_trim)
 
     def _announce_live(self, h: TrialHandle, url: str | None) -> None:
         if url:

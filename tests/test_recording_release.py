@@ -1,17 +1,15 @@
 """Issue 21 item 9 (memory): a trial's rerun stream lets go of everything
 when its trial ends: the live gRPC server stops serving, rerun's threads end,
-and the freed native heap is handed back to the system."""
+and rerun's allocator returns the pages of those ended threads."""
 from __future__ import annotations
 
+import os
 import socket
-import threading
-import types
+import subprocess
+import sys
 
 import numpy as np
-import pytest
-
 import hil.trial_manager as tm
-from hil.heap_trim import release_free_heap
 from hil.recording import TrialRecorder, free_loopback_port
 
 
@@ -50,42 +48,22 @@ def test_closed_recorder_stops_its_live_server_and_threads(tmp_path):
     assert (tmp_path / "t.rrd").stat().st_size > 0
 
 
-def test_release_of_a_recorded_trial_returns_the_free_heap(monkeypatch):
-    """TrialManager._release drops the recorder and then trims the C heap
-    (the freed memory of the stream's threads goes back: RSS stays flat over
-    hundreds of trials, see bench/bench_trial_leak.py); a trial without a
-    recorder (fallback: recorded in its child process) does not trim."""
-    calls = []
-    monkeypatch.setattr(tm, "release_free_heap", lambda: calls.append(1) or True)
-    monkeypatch.setattr(tm, "_release_rerun_streams", lambda: None)
-
-    def handle(recorder):
-        runner = types.SimpleNamespace(recorder=recorder)
-        return types.SimpleNamespace(id="t1", store_error=None, runner=runner, io=1, latest=1, clock=1,
-                                     csv=1, proc=1, ctrl=1, extra={})
-    rec = types.SimpleNamespace(rec=object())
-    h = handle(rec)
-    mgr = types.SimpleNamespace(_lock=threading.Lock(), handles={"t1": h})
-    tm.TrialManager._release(mgr, h)
-    assert calls == [1] and mgr.handles == {} and rec.rec is None and h.runner is None
-    h2 = handle(None)
-    tm.TrialManager._release(types.SimpleNamespace(_lock=threading.Lock(), handles={"t1": h2}), h2)
-    assert calls == [1]
+def mimalloc_options(env: dict) -> str:
+    """mimalloc's option report (MIMALLOC_VERBOSE) of a fresh process that imports hil.recording."""
+    env = {**{k: v for k, v in os.environ.items() if not k.startswith("MIMALLOC_")}, **env,
+           "MIMALLOC_VERBOSE": "1"}
+    out = subprocess.run([sys.executable, "-c", "import hil.recording"], env=env,
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return out.stderr
 
 
-@pytest.mark.skipif(not release_free_heap(), reason="needs glibc's malloc_trim")
-def test_release_free_heap_is_safe_to_call_repeatedly_and_from_threads():
-    errors = []
+def test_rerun_allocator_purges_pages_of_ended_threads():
+    """Each trial's stream ends its threads; rerun's allocator (mimalloc)
+    must give their pages back (else the idle server grows ~100 KB per
+    hardware trial): importing the recorder turns that on before rerun loads."""
+    assert "option 'abandoned_page_purge': 1" in mimalloc_options({})
 
-    def run():
-        try:
-            for _ in range(20):
-                assert release_free_heap()
-        except Exception as e:       # pragma: no cover - shown by the assert below
-            errors.append(e)
-    ts = [threading.Thread(target=run) for _ in range(4)]
-    for t in ts:
-        t.start()
-    for t in ts:
-        t.join()
-    assert not errors
+
+def test_a_users_mimalloc_setting_wins():
+    assert "option 'abandoned_page_purge': 0" in mimalloc_options({"MIMALLOC_ABANDONED_PAGE_PURGE": "0"})
