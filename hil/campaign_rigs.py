@@ -15,8 +15,7 @@ import dataclasses
 
 import numpy as np
 
-from .limits import robot_names
-from .live_health import BATTERY_LOW_RAW, BATTERY_V_PER_RAW
+from .limits import BATTERY_LOW_RAW, BATTERY_V_PER_RAW, robot_names
 
 DEFAULT_BATTERY_MIN_V = round(BATTERY_LOW_RAW * BATTERY_V_PER_RAW, 3)
 # below this no answering e-puck's battery reads (the firmware switches off at 2600 raw, 3.17 V): the

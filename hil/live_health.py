@@ -22,7 +22,7 @@ import math
 import threading
 import time
 
-from .limits import BATTERY_LOW_RAW, BATTERY_V_PER_RAW  # noqa: F401 (campaign_rigs takes them from here)
+from .limits import BATTERY_LOW_RAW, BATTERY_V_PER_RAW
 
 LINK_STATES = {"connected": "ok", "lost": "lost", "connecting": "reconnecting",
                "reconnecting": "reconnecting", "closed": "closed"}

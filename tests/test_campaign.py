@@ -235,7 +235,7 @@ def test_an_implausible_battery_figure_is_no_reading_not_a_low_battery():
     """A link going down once gave 0.30 V on the twin: that paused the campaign
     on "low battery" before the link's loss was seen."""
     from hil.campaign_rigs import _battery_from_health
-    from hil.live_health import BATTERY_V_PER_RAW
+    from hil.limits import BATTERY_V_PER_RAW
     got = _battery_from_health({"a": {"battery_raw": 245, "state": "connected"},
                                 "b": {"battery_raw": 2800, "state": "connected"},
                                 "c": {"battery_raw": 3400, "state": "lost"}, "d": {}})
