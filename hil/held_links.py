@@ -24,7 +24,7 @@ import weakref
 
 from .epuck_link import LinkGroup
 from .link_hub import deferred_wakes
-from .link_state import JobKind, LinkStatus
+from .link_state import LinkStatus
 
 __all__ = ["HeldLinks", "Lease", "held", "hold", "ping_link"]
 
@@ -150,23 +150,9 @@ class HeldLinks:
         if todo:
             with deferred_wakes():                 # one wake-up of the link hub for the sweep
                 for link in todo:
-                    seq = link.estop()
-                    # the stop's own number (read from the mailbox afterwards, the link
-                    # thread may already have taken it: the next e-stop sent another)
-                    self._sweep[link] = seq if isinstance(seq, int) else self._stop_handed_over(link)
+                    self._sweep[link] = link.estop() or 0     # its stop's number (0: not handed over)
         self.estops += 1
         return list(g.links)
-
-    @staticmethod
-    def _stop_handed_over(link) -> int:
-        """The sequence number of the stop waiting in the link's mailbox (0: none
-        seen there: refused, or already taken; the next e-stop then sends its own)."""
-        st = getattr(link, "st", None)
-        if st is None:
-            return 0
-        with st.cv:
-            job = st.pending
-            return job.seq if job is not None and job.kind is JobKind.STOP else 0
 
     def _stop_on_its_way(self, link) -> bool:
         """Whether the stop of an earlier e-stop is still on its way on ``link``:
