@@ -36,6 +36,7 @@ from collections.abc import Callable, Generator
 
 READ, IDLE, CALL = "read", "idle", "call"
 POLL_S = 0.002          # a transport without a file descriptor is polled this often
+MAX_WAIT_S = 0.25       # the hub never sleeps longer: a lost wake-up costs at most this
 
 _tls = threading.local()
 
@@ -150,6 +151,7 @@ class LinkHub:
         self._closed = False
         self._count = 0
         self.errors: collections.deque = collections.deque(maxlen=100)   # the latest, for diagnosis
+        self.lost_wakes = 0             # wake-ups only the MAX_WAIT_S cap delivered
         self._tasks: list[LinkTask] = []
         self._new: collections.deque = collections.deque()
         self._woken: collections.deque = collections.deque()
@@ -193,8 +195,11 @@ class LinkHub:
         return None if timeout is None else max(0.0, timeout)
 
     def _once(self) -> None:
-        events = self._sel.select(self._timeout(time.monotonic()))
-        self._signalled = False        # before taking the queues: a later wake signals again
+        timeout = self._timeout(time.monotonic())
+        capped = timeout is None or timeout > MAX_WAIT_S
+        events = self._sel.select(MAX_WAIT_S if capped else timeout)
+        if capped and not events and (self._new or self._woken or self._results):
+            self.lost_wakes += 1        # work was queued but nobody woke us: a bug, counted
         ready: dict[LinkTask, int] = {}
         for key, mask in events:
             if key.data is None:
@@ -205,6 +210,13 @@ class LinkHub:
                     pass
             else:
                 ready[key.data] = mask
+        # After draining the pipe, before taking the queues: a wake from now on
+        # writes a new byte (the next select returns at once), and a wake that
+        # saw the flag still set has queued its task before this point.  The
+        # other order (clear, then drain) could drain a wake's byte and leave
+        # the flag set with an empty pipe: every later wake was then skipped
+        # and a hub with only untimed waits slept for ever.
+        self._signalled = False
         while self._new:
             t = self._new.popleft()
             self._tasks.append(t)

@@ -198,3 +198,56 @@ def test_a_crashing_conversation_stops_its_robot_and_spares_the_others(robots, c
     assert g.send_all({"r1": (33, 3), "r2": (33, 4)}, wait=True) == {"r1": True, "r2": True}
     assert r.robots[1].speeds == (33, 3) and r.robots[2].speeds == (33, 4)
     assert "a bug in the dialect" in capsys.readouterr().err
+
+
+def test_no_wake_up_is_lost_when_wakes_race_the_hub(no_leaks):
+    """Two threads wake two untimed conversations as fast as the hub serves
+    them, with the GIL switching every microsecond so a wake lands anywhere in
+    the hub's loop.  Every wake is served at once and none waits for the
+    hub's safety cap (``lost_wakes``).  Before the fix the hub cleared its
+    'signalled' flag before draining the wake pipe: a wake drained there left
+    the flag set, later wakes were skipped, and a hub with only untimed waits
+    (robots idle, a close pending) slept for ever: in CI every later link
+    test then failed on the stuck hub thread."""
+    import sys
+
+    from hil.link_hub import IDLE, LinkHub, LinkTask
+
+    served = [0, 0]
+    stop = threading.Event()
+
+    def conversation(i):
+        while not stop.is_set():
+            yield (IDLE, None)
+            served[i] += 1
+
+    tasks = [LinkHub.start(LinkTask(conversation(i), lambda: None, lambda err: None)) for i in range(2)]
+    hub = tasks[0].hub
+    slow = []
+
+    def waker(i, n=15000):
+        for k in range(n):
+            before = served[i]
+            tasks[i].wake()
+            t0 = time.monotonic()
+            while served[i] == before:
+                if time.monotonic() - t0 > 1.0:
+                    slow.append((i, k))
+                    break
+                time.sleep(0)
+
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        threads = [threading.Thread(target=waker, args=(i,)) for i in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        sys.setswitchinterval(old)
+        stop.set()
+        for t in tasks:
+            t.wake()
+    assert hub.lost_wakes == 0 and not slow, (hub.lost_wakes, slow[:5])
+    assert min(served) >= 15000
