@@ -205,8 +205,13 @@ class RescuePass:
         whole image: configured markers it reads that the first pass did not join
         (trusted: the first pass's bit correction); its rejected quads are returned
         as candidates."""
+        masked = gray.copy()            # markers already found: white, nothing to re-read there
+        for c in corners:
+            q = np.asarray(c, np.float64).reshape(4, 2)
+            mid = q.mean(axis=0)
+            cv2.fillConvexPoly(masked, np.rint((q - mid) * 1.1 + mid).astype(np.int32), 255)
         try:
-            c3, i3, rej = self.small_window_detector.detectMarkers(gray)
+            c3, i3, rej = self.small_window_detector.detectMarkers(masked)
         except cv2.error:
             self.detect_errors += 1
             return corners, ids, []
