@@ -146,8 +146,11 @@ class SlowAckBtRobot:
         return b"z,Command not found\r\n" if line else None
 
     def _flush(self) -> None:
-        os.write(self.master, b"".join(rep for _, rep in self._queue))
+        # the clock is read before the write: read after it, a preemption between
+        # the two (tens of ms on a loaded machine) counted as radio hold, and the
+        # robot's hold came out longer than the link's whole latency (CI, 2026-12-24)
         now = time.monotonic()
+        os.write(self.master, b"".join(rep for _, rep in self._queue))
         self.ack_delays += [now - t for t, _ in self._queue]
         self._queue.clear()
         self._hold_end = None
