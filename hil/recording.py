@@ -2,7 +2,7 @@
 sensed points, chosen velocities and the distance-to-goal plot.
 
 The recording goes to an ``.rrd`` file and, when asked, also to a live gRPC
-stream served by rerun itself (:class:`rerun.GrpcServerSink`) on loopback, so
+stream served by rerun itself (:class:`rerun.RelayServerSink`, called GrpcServerSink before 0.47) on loopback, so
 a viewer can watch the trial while it runs::
 
     rerun --connect rerun+http://127.0.0.1:<port>/proxy
@@ -67,6 +67,12 @@ def free_loopback_port(host: str = "127.0.0.1") -> int:
         return s.getsockname()[1]
 
 
+def _server_sink(rr):
+    """rerun's gRPC server sink: ``RelayServerSink`` (0.47 on), ``GrpcServerSink``
+    before (a deprecated alias since 0.47)."""
+    return getattr(rr, "RelayServerSink", None) or rr.GrpcServerSink
+
+
 def live_url(host: str, port: int) -> str:
     return f"rerun+http://{host}:{int(port)}/proxy"
 
@@ -96,8 +102,8 @@ class TrialRecorder:
             host, port = serve
             for attempt in range(3):       # the port may have been taken since it was chosen
                 try:
-                    self.rec.set_sinks(*sinks, rr.GrpcServerSink(bind_ip=host, port=int(port),
-                                                                 server_memory_limit=LIVE_MEMORY_LIMIT))
+                    self.rec.set_sinks(*sinks, _server_sink(rr)(bind_ip=host, port=int(port),
+                                                                server_memory_limit=LIVE_MEMORY_LIMIT))
                     self.live_url = live_url(host, port)
                     break
                 except RuntimeError as e:

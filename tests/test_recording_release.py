@@ -7,8 +7,10 @@ import os
 import socket
 import subprocess
 import sys
+import time
 
 import numpy as np
+
 import hil.trial_manager as tm
 from hil.recording import TrialRecorder, free_loopback_port
 
@@ -44,6 +46,11 @@ def test_closed_recorder_stops_its_live_server_and_threads(tmp_path):
     r.rec = None
     tm._release_rerun_streams()
     assert not serving(port)
+    # rerun's native threads end shortly after the release (seen: 2 of 12 runs still
+    # had two a moment later): up to 3 s to wind down; a leaked thread never does
+    deadline = time.monotonic() + 3.0
+    while os_threads() > before and time.monotonic() < deadline:
+        time.sleep(0.02)
     assert os_threads() <= before, (before, os_threads())
     assert (tmp_path / "t.rrd").stat().st_size > 0
 
