@@ -123,14 +123,14 @@ class PoseBlock:
 
 # ------------------------------------------------------- data-row plumbing
 class _LineCursor:
-    """A forward-only position in a file: ``line`` lines and ``offset`` bytes consumed.
+    """A forward-only position in a binary file object: ``line`` lines and ``offset`` bytes consumed.
 
     Lines end as Python's universal newlines end them (``\n``, ``\r\n`` or ``\r``),
     as the header reader and the scanner count them.  :meth:`take` decodes lines
     for the exact parser."""
 
-    def __init__(self, path: str):
-        self._f = open(path, "rb")
+    def __init__(self, f):
+        self._f = f
         self.line = 0
         self.offset = 0
 
@@ -177,7 +177,7 @@ class MotiveCsvSource(PoseSource):
             raise ValueError(f"speed must be positive, got {speed}")
         self.speed = float(speed)
         self.chunk_lines = max(1, int(chunk_lines))
-        self._hdr, self.metadata, self._data_offset = read_header(self.path)
+        self._hdr, self.metadata, self._data_offset, self._data = read_header(self.path)
         self._started = False
         self._cursor: _LineCursor | None = None
         self._setup_columns()
@@ -187,26 +187,24 @@ class MotiveCsvSource(PoseSource):
         h, md = self._hdr, self.metadata
         self._unit = _UNIT_SCALE[md.length_units.lower()]
         self._quat = md.rotation_type == "Quaternion"
-        bodies = h.bodies + (h.bones if self.include_bones else [])
-        self._names = tuple(n for n, _ in bodies)
+        kinds = ("rigid body", "bone") if self.include_bones else ("rigid body",)
+        self._names = tuple(n for k in kinds for n in h.poses[k][0])
         self.body_names = self._names   # the bodies of every frame / block, in column order
-        axes = "XYZW" if self._quat else "XYZ"
-        rot = [[g.col("Rotation", a) for a in axes] for _, g in bodies]
-        pos = [[g.col("Position", a) for a in "XYZ"] for _, g in bodies]
+        n_rot = 4 if self._quat else 3
+        rot = np.concatenate([h.poses[k][2][:, :n_rot] for k in kinds])
+        pos = np.concatenate([h.poses[k][1] for k in kinds])
+        if (rot < 0).any():     # no Rotation W where another body has one (no Rotation Type)
+            raise KeyError(None)
         # point groups by the PoseBlock / MotiveFrame dict they fill, in column order
-        self._point_groups = [("rigid_body_markers", h.rbm), ("bone_markers", h.bmk),
-                              ("markers", h.mk)] if self.include_points else []
-        pts = [[g.col("Position", a) for a in "XYZ"] for _, gs in self._point_groups for g in gs]
-        lead = [h.lead["frame"], h.lead["time"]]
-        # unique, sorted list of columns to read, and where each lands
-        self._use = sorted(set(lead + [c for r in rot + pos + pts for c in r]))
-        self._pos = {c: i for i, c in enumerate(self._use)}
-        self._need = max(self._use) + 1
-
-        def where(rows, width):
-            return np.array([[self._pos[c] for c in r] for r in rows], np.intp).reshape(len(rows), width)
-        self._rot_ix, self._pos_ix, self._pt_ix = where(rot, len(axes)), where(pos, 3), where(pts, 3)
-        self._f_ix, self._t_ix = self._pos[lead[0]], self._pos[lead[1]]
+        self._point_groups = [(attr, names) for attr, names, _ in h.points] if self.include_points else []
+        pts = np.concatenate([c for _, _, c in h.points]) if self.include_points else np.empty((0, 3), np.int64)
+        lead = np.array([h.lead["frame"], h.lead["time"]], np.int64)
+        # unique, sorted columns to read, and where each lands
+        use = np.unique(np.concatenate([lead, rot.ravel(), pos.ravel(), pts.ravel()]))
+        self._use = use.tolist()
+        self._need = self._use[-1] + 1
+        self._rot_ix, self._pos_ix, self._pt_ix = (np.searchsorted(use, c) for c in (rot, pos, pts))
+        self._f_ix, self._t_ix = (int(i) for i in np.searchsorted(use, lead))
         self._numeric_only = True   # False: every chunk by the exact parser (tests compare the two)
 
     # parsing
@@ -242,8 +240,8 @@ class MotiveCsvSource(PoseSource):
         return arr
 
     def _check_leading(self, arr, line_numbers):
-        f = arr[:, self._pos[self._hdr.lead["frame"]]]
-        t = arr[:, self._pos[self._hdr.lead["time"]]]
+        f = arr[:, self._f_ix]
+        t = arr[:, self._t_ix]
         bad = ~np.isfinite(f) | ~np.isfinite(t)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
@@ -274,10 +272,10 @@ class MotiveCsvSource(PoseSource):
             qx, qy, _, qh = tf.to_floor(Q[..., 0], Q[..., 1], Q[..., 2], 0.0)
             pts = np.stack([qx, qy, qh], axis=2)
             i = 0
-            for attr, gs in self._point_groups:
+            for attr, names in self._point_groups:
                 d = getattr(blk, attr)
-                for g in gs:
-                    d[g.name] = pts[:, i]
+                for name in names:
+                    d[name] = pts[:, i]
                     i += 1
         return blk
 
@@ -302,7 +300,8 @@ class MotiveCsvSource(PoseSource):
 
     def _cursor_at_data(self) -> _LineCursor:
         if self._cursor is None:
-            self._cursor = _LineCursor(self.path)
+            f = io.BytesIO(self._data) if self._data is not None else open(self.path, "rb")
+            self._cursor = _LineCursor(f)
             self._cursor.seek(self._hdr.lineno, self._data_offset)
         return self._cursor
 
@@ -317,8 +316,9 @@ class MotiveCsvSource(PoseSource):
             yield self._parse_slow(lines, first)
 
     def _arrays_fast(self) -> Iterator[np.ndarray]:
-        """Chunks parsed by the compiled scanner (:mod:`hil.sources.motive_rows`) from a
-        memory map of the file, the exact parser as fallback.
+        """Chunks parsed by the compiled scanner (:mod:`hil.sources.motive_rows`) from the
+        file's bytes (read whole when small) or a memory map of it, the exact parser
+        as fallback.
 
         The scanner reads chunk k (data lines k*C .. (k+1)*C - 1) when every line of
         it holds only plain decimals or empty cells and a frame number and a time;
@@ -326,20 +326,26 @@ class MotiveCsvSource(PoseSource):
         exact parser reads that same chunk, and the scanner goes on from the next.
         So every error is the exact parser's: file, line, column."""
         C = self.chunk_lines
-        cur = self._cursor_at_data()
-        line, pos = cur.line, cur.offset
-        with open(self.path, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            if size <= pos:
-                return
-            scan_rows = _scanner(size - pos)
-            if scan_rows is None:
-                yield from self._arrays_exact()
-                return
-            mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        line, pos = self._hdr.lineno, self._data_offset
+        mm = None
+        if self._data is not None:
+            size = len(self._data)
+        else:
+            with open(self.path, "rb") as f:
+                size = os.fstat(f.fileno()).st_size
+                if size > pos:
+                    mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        if size <= pos:
+            return
+        scan_rows = _scanner(size - pos)
+        if scan_rows is None:
+            if mm is not None:
+                mm.close()
+            yield from self._arrays_exact()
+            return
         buf = None
         try:
-            buf = np.frombuffer(mm, np.uint8)
+            buf = np.frombuffer(self._data if mm is None else mm, np.uint8)
             slots = np.full(self._need, -1, np.int64)
             slots[self._use] = np.arange(len(self._use))
             # a row has at least one byte per cell: no chunk needs more rows than this
@@ -352,12 +358,14 @@ class MotiveCsvSource(PoseSource):
                     yield a
                     line, pos = line + rows, end
                     continue
+                cur = self._cursor_at_data()
                 cur.seek(line, pos)
                 yield self._parse_slow(cur.take(C), line + 1)
                 line, pos = cur.line, cur.offset
         finally:
             del buf   # the map cannot close while an array looks into it
-            mm.close()
+            if mm is not None:
+                mm.close()
 
     def _frames(self) -> Iterator[Frame]:
         names = self._names

@@ -6,13 +6,18 @@ describes the format versions and header layouts accepted).
 from __future__ import annotations
 
 import codecs
-import csv
-import itertools
+import io
 import os
+import sys
 from dataclasses import dataclass
 from typing import Iterator
 
+import numpy as np
+
 from hil.sources.motive_floor import _UNIT_SCALE
+from hil.sources.motive_layout import (  # noqa: F401  (ColumnGroup: re-exported)
+    BONE, BONE_MARKER, MARKER, RIGID_BODY, RIGID_BODY_MARKER, ColumnGroup, Layout, _csv_row, make_row,
+)
 
 
 # ------------------------------------------------------------------- errors
@@ -33,26 +38,26 @@ class MotiveCsvError(ValueError):
         super().__init__(f"{where}: {message}")
 
 
-@dataclass(frozen=True)
-class ColumnGroup:
-    """One asset's columns: (kind, axis) -> 0-based column index."""
+class _LazyGroups:
+    """``MotiveMetadata.groups``: a tuple of :class:`ColumnGroup`, given either as one
+    or as the header's :class:`~hil.sources.motive_layout.Layout`, whose groups are
+    then built on first use (a 767-column export has about 190: building them costs
+    more than the rest of the header).  A dataclass field whose class access raises
+    AttributeError has no default; repr, == and ``replace`` see the tuple."""
 
-    type: str
-    name: str
-    id: str
-    parent: str
-    columns: dict
+    def __set_name__(self, owner, name):
+        self._key = "_" + name
 
-    def col(self, kind: str, axis: str) -> int | None:
-        return self.columns.get((kind, axis))
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            raise AttributeError(self._key[1:])
+        v = obj.__dict__[self._key]
+        if not isinstance(v, tuple):
+            v = obj.__dict__[self._key] = v.column_groups()
+        return v
 
-
-def _group(type_: str, name: str, id_: str, parent: str, columns: dict) -> ColumnGroup:
-    """A ColumnGroup without the frozen dataclass's per-field ``object.__setattr__``
-    (a 767-column export has about 190 groups: a fifth of its header time)."""
-    g = object.__new__(ColumnGroup)
-    g.__dict__.update(type=type_, name=name, id=id_, parent=parent, columns=columns)
-    return g
+    def __set__(self, obj, value):
+        obj.__dict__[self._key] = value if hasattr(value, "column_groups") else tuple(value)
 
 
 @dataclass(frozen=True)
@@ -74,7 +79,7 @@ class MotiveMetadata:
     rigid_bodies: tuple[str, ...]
     rigid_body_markers: tuple[str, ...]
     markers: tuple[str, ...]
-    groups: tuple[ColumnGroup, ...]
+    groups: tuple[ColumnGroup, ...] = _LazyGroups()  # type: ignore[assignment]
     has_timecode: bool
     n_columns: int
     header_lines: int  # number of lines before the first data row
@@ -101,19 +106,7 @@ class MotiveMetadata:
 _LEADING = {"frame": "frame", "time (seconds)": "time", "time": "time", "timecode": "timecode",
             "time code": "timecode"}
 _LABELS = {"type", "name", "id", "parent"}
-_MARKER_TYPES = {"marker", "rigid body marker", "bone marker", "unlabeled", "unlabeled marker"}
 _KIND_WORDS = ("position", "rotation", "marker", "error", "quality")
-_KINDS = {"rotation": "Rotation", "position": "Position"}   # read in any case
-
-
-def _csv_row(line: str) -> list[str]:
-    """The cells of one header line, stripped of surrounding white space (stripping
-    every cell costs less than looking for white space first: on a 767-column row,
-    30 us against 100 us)."""
-    if not line.strip():
-        return []
-    cells = next(csv.reader([line])) if '"' in line else line.split(",")
-    return [c.strip() for c in cells]
 
 
 class _ByteLines:
@@ -168,13 +161,18 @@ def _num(raw: dict, key: str, kind=float):
         return None
 
 
-class _Header:
-    """Parse rows 1..axis row from an iterator of lines; keeps the line count."""
 
-    def __init__(self, path: str, lines: Iterator[str]):
+class _Header:
+    """Parse rows 1..axis row from an iterator of lines; keeps the line count.
+
+    ``rows``: :mod:`hil.sources.motive_rows` to split the wide rows compiled, or None
+    (Python)."""
+
+    def __init__(self, path: str, lines: Iterator[str], rows=None):
         self.path = path
         self.lineno = 0
         self._lines = lines
+        self._rows = rows
 
     def _next(self) -> str | None:
         try:
@@ -194,26 +192,25 @@ class _Header:
         rows, axis = self._header_rows()
         axis_line = self.lineno
         lead, n_lead = self._lead(axis, axis_line)
-        width = max([len(axis)] + [len(c) for _, c in rows])
-        if not any(c.strip() for c in axis[n_lead:]) and \
-                not any(c.strip() for _, cells in rows for c in cells[n_lead:]):
+        width = max([axis.n] + [r.n for _, r in rows])
+        if not axis.any_text(n_lead) and not any(r.any_text(n_lead) for _, r in rows):
             raise self.err("this file holds no rigid bodies or markers (no asset columns after "
                            "Frame and Time): export them from Motive", line=axis_line,
                            column=n_lead + 1)
         labelled, kind_row = self._which_rows(rows, n_lead, axis_line)
-        groups = _groups(labelled, kind_row[1], axis, n_lead, width)
+        layout = Layout(labelled, kind_row[1], axis, n_lead, width)
         rot_type = raw.get("Rotation Type") or ""
         units = raw.get("Length Units") or "Meters"
         if units.lower() not in _UNIT_SCALE:
             raise self.err(f"unknown Length Units {units!r}", line=1)
         if rot_type and rot_type != "Quaternion" and sorted(rot_type.upper()) != ["X", "Y", "Z"]:
             raise self.err(f"unknown Rotation Type {rot_type!r}", line=1)
-        bodies, bones, rbm, bmk, mk = self._assets(groups, rot_type, axis_line)
+        self.poses = self._poses(layout, rot_type, axis_line)
+        self.points = self._points(layout)
         if not rot_type:
-            rot_type = "Quaternion" if any(g.col("Rotation", "W") is not None for _, g in bodies + bones) \
+            rot_type = "Quaternion" if any((r[:, 3] >= 0).any() for _, _, r in self.poses.values()) \
                 else "XYZ"
-        self.lead, self.bodies, self.bones = lead, bodies, bones
-        self.rbm, self.bmk, self.mk = rbm, bmk, mk
+        self.lead = lead
         return MotiveMetadata(
             path=self.path, format_version=version, take_name=raw.get("Take Name"),
             capture_frame_rate=_num(raw, "Capture Frame Rate"),
@@ -223,17 +220,17 @@ class _Header:
             total_exported_frames=_num(raw, "Total Exported Frames", int),
             rotation_type=rot_type, length_units=units,
             coordinate_space=raw.get("Coordinate Space"), raw=raw,
-            rigid_bodies=tuple(n for n, _ in bodies),
-            rigid_body_markers=tuple(g.name for g in rbm), markers=tuple(g.name for g in mk),
-            groups=tuple(groups), has_timecode="timecode" in lead, n_columns=width,
-            header_lines=axis_line, bones=tuple(n for n, _ in bones),
-            bone_markers=tuple(g.name for g in bmk))
+            rigid_bodies=tuple(self.poses["rigid body"][0]),
+            rigid_body_markers=tuple(self.points[0][1]), markers=tuple(self.points[2][1]),
+            groups=layout, has_timecode="timecode" in lead, n_columns=width,
+            header_lines=axis_line, bones=tuple(self.poses["bone"][0]),
+            bone_markers=tuple(self.points[1][1]))
 
     def _row1(self) -> tuple[dict, str]:
         first = self._next()
         if first is None:
             raise self.err("empty file: no Motive header", line=1)
-        row1 = _csv_row(first.lstrip("\ufeff"))
+        row1 = _row1_cells(first.lstrip("\ufeff"))
         if not row1 or row1[0].strip() != "Format Version":
             raise self.err("not a Motive CSV export: row 1 must start with 'Format Version'",
                            line=1, column=1)
@@ -247,29 +244,29 @@ class _Header:
             raise self.err("row 1 has no 'Format Version' value", line=1, column=2)
         return raw, version
 
-    def _header_rows(self) -> tuple[list[tuple[int, list[str]]], list[str]]:
+    def _header_rows(self):
         """The rows after row 1 up to the axis row (a cell 'Frame', any case, among the
-        first columns), and the axis row's cells."""
-        rows: list[tuple[int, list[str]]] = []
+        first columns), and the axis row."""
+        rows: list = []
         while True:
             line = self._next()
             if line is None:
                 raise self.err("file ends inside the header: no axis row (Frame,Time,...) found",
                                line=self.lineno + 1, column=1)
-            cells = _csv_row(line)
-            if not rows and not any(c.strip() for c in cells):
+            row = make_row(line, self._rows)
+            if not rows and not row.any_text(0):
                 continue  # row 2 (empty or only commas)
-            if any(c.strip().lower() == "frame" for c in cells[:3]):
-                return rows, [c.strip() for c in cells]
-            rows.append((self.lineno, cells))
+            if any(c.lower() == "frame" for c in row.prefix(3)):
+                return rows, row
+            rows.append((self.lineno, row))
             if len(rows) > 8:
                 raise self.err("no axis row (Frame,Time,...) within the header", column=1)
 
-    def _lead(self, axis: list[str], axis_line: int) -> tuple[dict[str, int], int]:
+    def _lead(self, axis, axis_line: int) -> tuple[dict[str, int], int]:
         lead: dict[str, int] = {}
         n_lead = 0
-        for j, c in enumerate(axis):
-            role = _LEADING.get(c.lower())
+        for j in range(axis.n):
+            role = _LEADING.get(axis.cell(j).lower())
             if role is None:
                 break
             lead[role] = j
@@ -282,17 +279,17 @@ class _Header:
         return lead, n_lead
 
     def _which_rows(self, rows, n_lead: int, axis_line: int):
-        """{type, name, id[, parent]: (line, cells)} and the Rotation/Position row."""
-        labelled: dict[str, tuple[int, list[str]]] = {}
-        unlabelled: list[tuple[int, list[str]]] = []
-        for ln, cells in rows:
-            label = next((c.strip().lower() for c in cells[:n_lead] if c.strip()), None)
+        """{type, name, id[, parent]: (line, row)} and the Rotation/Position row."""
+        labelled: dict = {}
+        unlabelled: list = []
+        for ln, row in rows:
+            label = next((c.lower() for c in row.prefix(n_lead) if c), None)
             if label in _LABELS:
-                labelled[label] = (ln, cells)
+                labelled[label] = (ln, row)
             else:
-                unlabelled.append((ln, cells))
+                unlabelled.append((ln, row))
         kind_row = None
-        if unlabelled and any(w in c.lower() for c in unlabelled[-1][1] for w in _KIND_WORDS):
+        if unlabelled and unlabelled[-1][1].has_word(_KIND_WORDS):
             kind_row = unlabelled.pop()
         if kind_row is None:
             raise self.err("missing header row naming Rotation/Position columns "
@@ -316,77 +313,89 @@ class _Header:
                 labelled[key] = r
         return labelled, kind_row
 
-    def _assets(self, groups, rot_type: str, axis_line: int):
-        """Rigid bodies and bones ((name, group): every pose column checked), rigid-body
-        markers, bone markers and markers (groups with a Position X, Y, Z)."""
-        bodies, bones, rbm, bmk, mk = [], [], [], [], []
-        used = set()
-        marker_lists = {"rigid body marker": rbm, "bone marker": bmk}
-        for g in groups:
-            t = g.type.lower()
-            cols = g.columns
-            if t in ("rigid body", "bone"):
-                name = g.name if g.name not in used else f"{g.name}#{g.id}"
-                used.add(name)
-                want = "XYZW" if (rot_type or "Quaternion") == "Quaternion" else "XYZ"
-                if not rot_type:
-                    want = "XYZW" if ("Rotation", "W") in cols else "XYZ"
-                missing = [("Position", a) for a in "XYZ" if ("Position", a) not in cols] + \
-                    [("Rotation", a) for a in want if ("Rotation", a) not in cols]
-                if missing:
-                    raise self.err(f"{t} {g.name!r} has no {' '.join(missing[0])} column",
-                                   line=axis_line, column=min(cols.values()) + 1)
-                (bodies if t == "rigid body" else bones).append((name, g))
-            elif t in _MARKER_TYPES and ("Position", "X") in cols and ("Position", "Y") in cols \
-                    and ("Position", "Z") in cols:
-                marker_lists.get(t, mk).append(g)
-        return bodies, bones, rbm, bmk, mk
+    def _poses(self, lay: Layout, rot_type: str, axis_line: int) -> dict:
+        """Rigid bodies and bones, every pose column checked: {"rigid body" / "bone":
+        (names, Position X, Y, Z columns (k, 3), Rotation X, Y, Z, W columns (k, 4),
+        -1 where a body has no W)}.  A name already used is made name#ID."""
+        gs = np.flatnonzero((lay.category == RIGID_BODY) | (lay.category == BONE))
+        pairs = [("Position", a) for a in "XYZ"] + [("Rotation", a) for a in "XYZW"]
+        cols = lay.columns(gs, pairs)
+        need = cols[:, :7] if rot_type == "Quaternion" else cols[:, :6]
+        bad = np.flatnonzero((need < 0).any(axis=1))
+        if len(bad):
+            g = int(gs[bad[0]])
+            kind, ax = pairs[int(np.flatnonzero(need[bad[0]] < 0)[0])]
+            raise self.err(f"{lay.types[g].lower()} {lay.names[g]!r} has no {kind} {ax} column",
+                           line=axis_line, column=int(lay.starts[g]) + 1)
+        out = {"rigid body": ([], [], []), "bone": ([], [], [])}
+        used: set[str] = set()
+        ids = None
+        for i, g in enumerate(gs.tolist()):
+            name = lay.names[g]
+            if name in used:
+                ids = ids if ids is not None else lay.ids()
+                name = f"{name}#{ids[g]}"
+            used.add(name)
+            names, _, rows = out["rigid body" if lay.category[g] == RIGID_BODY else "bone"]
+            names.append(name)
+            rows.append(i)
+        return {k: (names, cols[rows, :3].reshape(-1, 3), cols[rows, 3:].reshape(-1, 4))
+                for k, (names, _, rows) in out.items()}
+
+    def _points(self, lay: Layout) -> list:
+        """[(attribute, names, Position X, Y, Z columns (m, 3))] for rigid-body markers,
+        bone markers and markers (Marker and Unlabeled): groups with all three."""
+        xyz = lay.columns(np.arange(len(lay.starts)), [("Position", a) for a in "XYZ"])
+        ok = (xyz >= 0).all(axis=1)
+        out = []
+        for attr, cat in (("rigid_body_markers", RIGID_BODY_MARKER), ("bone_markers", BONE_MARKER),
+                          ("markers", MARKER)):
+            gs = np.flatnonzero(ok & (lay.category == cat))
+            out.append((attr, [lay.names[g] for g in gs.tolist()], xyz[gs]))
+        return out
 
 
-def _padded(cells: list[str], width: int) -> list[str]:
-    return cells[:width] + [""] * (width - len(cells))
+def _row1_cells(line: str) -> list[str]:
+    """Row 1's cells, as :func:`_csv_row` gives them but for a trailing run of empty
+    cells (a wide export pads row 1 with commas) cut to at most one."""
+    if '"' in line:
+        return _csv_row(line)
+    cells = _csv_row(line.rstrip(", \t\x0b\x0c\x1c\x1d\x1e\x1f"))
+    if len(cells) % 2 and len(cells) < line.count(",") + 1:
+        cells.append("")   # a key's empty value
+    return cells
 
 
-def _groups(labelled, kind_cells, axis, n_lead: int, width: int) -> list[ColumnGroup]:
-    """Consecutive columns of one asset (same Type, Name, ID, Parent), each
-    (kind, axis) once, as groups; kinds and axes in canonical case."""
-    empty = [""] * width
-    T, N, I, P = (_padded(labelled[k][1], width) if k in labelled else empty
-                  for k in ("type", "name", "id", "parent"))
-    K, A = _padded(kind_cells, width), _padded(axis, width)
-    canon = {k: _KINDS.get(k.lower(), k) for k in set(K)}
-    if any(k != v for k, v in canon.items()):
-        K = [canon[k] for k in K]
-    if any(a != a.upper() for a in set(A)):
-        A = [a.upper() for a in A]
-    keys = list(zip(T, N, I, P))
-    groups: list[ColumnGroup] = []
-    for key, run in itertools.groupby(range(n_lead, width), keys.__getitem__):
-        if not key[0]:
-            continue  # padding
-        js = list(run)
-        a, b = js[0], js[-1] + 1
-        cols = dict(zip(zip(K[a:b], A[a:b]), js))
-        if len(cols) == b - a:
-            groups.append(_group(*key, cols))
-            continue
-        cols = {}   # a (kind, axis) repeats: a new asset of the same name starts there
-        for j in js:
-            if (K[j], A[j]) in cols:
-                groups.append(_group(*key, cols))
-                cols = {}
-            cols[(K[j], A[j])] = j
-        groups.append(_group(*key, cols))
-    return groups
+SMALL_FILE = 1 << 20     # read whole (no memory map) up to this size
+FAST_HEADER_MIN_BYTES = 8 << 20
 
 
-def read_header(path: str | os.PathLike) -> tuple[_Header, MotiveMetadata, int]:
-    """The parsed header, its metadata and the byte offset of the first data line."""
+def _compiled_rows(size: int):
+    """:mod:`hil.sources.motive_rows` when it is already loaded (numba imported) or the
+    file is large enough for the data rows to load it anyway; else None (Python)."""
+    if "numba" not in sys.modules and size < FAST_HEADER_MIN_BYTES:
+        return None
+    try:
+        from hil.sources import motive_rows
+    except ImportError:
+        return None
+    return motive_rows
+
+
+def read_header(path: str | os.PathLike, compiled: bool | None = None):
+    """(the parsed header, its metadata, the byte offset of the first data line, the
+    file's bytes or None): a file of up to ``SMALL_FILE`` bytes is read whole, once,
+    and its data rows are scanned from those bytes.  ``compiled``: split the header
+    rows with the compiled helpers (None: when they pay, see :func:`_compiled_rows`)."""
     with open(path, "rb") as f:
-        lines = _ByteLines(f)
-        hdr = _Header(str(path), lines)
+        size = os.fstat(f.fileno()).st_size
+        data = f.read() if size <= SMALL_FILE else None
+        rows = _compiled_rows(size) if compiled is None else \
+            (_compiled_rows(1 << 62) if compiled else None)
+        lines = _ByteLines(io.BytesIO(data) if data is not None else f)
+        hdr = _Header(str(path), lines, rows)
         md = hdr.parse()
-        return hdr, md, lines.offset
+        return hdr, md, lines.offset, data
 
 
 def read_motive_metadata(path: str | os.PathLike) -> MotiveMetadata:

@@ -139,3 +139,111 @@ def _scan_rows(buf, pos, n_lines, slots, out, pow10=_POW10):
 
 
 scan_rows = _jit(_scan_rows)
+
+
+# ------------------------------------------------------------ header rows
+# The header's cells, for hil.sources.motive_layout: one ASCII line without
+# quotes as (start, end) of each comma-separated cell with white space
+# stripped as str.strip strips it (ASCII: space, \t, \n, \x0b, \x0c, \r, \x1c-\x1f),
+# and which cells hold the same text.
+
+@_jit
+def _is_space(c):
+    return c == 32 or 9 <= c <= 13 or 28 <= c <= 31
+
+
+@_jit
+def split_cells(buf):
+    """(starts, ends): the stripped bounds of every comma-separated cell of ``buf``."""
+    n = buf.shape[0]
+    k = 1
+    for i in range(n):
+        if buf[i] == _COMMA:
+            k += 1
+    starts = np.empty(k, np.int64)
+    ends = np.empty(k, np.int64)
+    j = 0
+    a = 0
+    for i in range(n + 1):
+        if i == n or buf[i] == _COMMA:
+            s, e = a, i
+            while s < e and _is_space(buf[s]):
+                s += 1
+            while e > s and _is_space(buf[e - 1]):
+                e -= 1
+            starts[j] = s
+            ends[j] = e
+            j += 1
+            a = i + 1
+    return starts, ends
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _eq(buf, sa, la, sb, lb):
+    """buf[sa:sa + la] == buf[sb:sb + lb]."""
+    if la != lb:
+        return False
+    for k in range(la):
+        if buf[sa + k] != buf[sb + k]:
+            return False
+    return True
+
+
+@_jit
+def cell_changes(buf, starts, ends, width):
+    """ch[j] (j < width): cell j differs from cell j - 1 (cells past the row are
+    empty); ch[0] True."""
+    n = min(starts.shape[0], width)
+    ch = np.zeros(width, np.bool_)
+    ch[0] = True
+    for j in range(1, n):
+        ch[j] = not _eq(buf, starts[j], ends[j] - starts[j], starts[j - 1], ends[j - 1] - starts[j - 1])
+    if 0 < n < width:
+        ch[n] = ends[n - 1] > starts[n - 1]   # the last cell, then empty ones
+    return ch
+
+
+@_jit
+def _pack(buf, s, ln):
+    """Up to the first and the last 8 bytes of buf[s:s + ln] as two integers."""
+    head = 0
+    tail = 0
+    for k in range(min(ln, 8)):
+        head = (head << 8) | buf[s + k]
+        tail = (tail << 8) | buf[s + ln - 1 - k]
+    return head, tail
+
+
+@_jit
+def cell_codes(buf, starts, ends, width, most):
+    """(codes, firsts, count): codes[j] numbers the distinct texts of cells 0 ..
+    width - 1 (past the row: empty) by first appearance, firsts[c] is the first
+    cell holding text c; count -1 when there are more than ``most`` texts."""
+    n = starts.shape[0]
+    codes = np.empty(width, np.int64)
+    firsts = np.empty(most, np.int64)
+    fs = np.empty(most, np.int64)   # text c: start, length, first and last 8 bytes
+    fl = np.empty(most, np.int64)
+    fh = np.empty(most, np.int64)
+    ft = np.empty(most, np.int64)
+    count = 0
+    for j in range(width):
+        s = starts[j] if j < n else 0
+        ln = ends[j] - starts[j] if j < n else 0
+        h, t = _pack(buf, s, ln)
+        c = 0
+        while c < count:
+            if fl[c] == ln and fh[c] == h and ft[c] == t and (ln <= 16 or _eq(buf, s, ln, fs[c], ln)):
+                break
+            c += 1
+        if c == count:
+            if count == most:
+                return codes, firsts, -1
+            firsts[count] = j
+            fs[count] = s
+            fl[count] = ln
+            fh[count] = h
+            ft[count] = t
+            count += 1
+        codes[j] = c
+    return codes, firsts[:count], count

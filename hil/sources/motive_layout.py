@@ -1,0 +1,256 @@
+"""Motive CSV header rows as cells, and the column layout they describe, in arrays.
+
+Part of the Motive CSV reader (:mod:`hil.sources.motive_header` reads the header
+rows; this module holds the per-column work).  A 767-column export has about
+190 assets: building a Python object per column (or per asset) is most of the
+cost of opening a short take, so the layout is kept as arrays (a code per
+column, a column per asset and (kind, axis)) and the :class:`ColumnGroup` objects
+of ``MotiveMetadata.groups`` are built only when someone asks for them.
+
+A header line is a :class:`_PyRow` (its cells split and stripped in Python, the
+reference) or, when the compiled helpers of :mod:`hil.sources.motive_rows` are
+in use and the line is ASCII without quotes, a :class:`_FastRow` (cell bounds,
+"same text as the cell before" and "which distinct text" computed from the
+bytes, compiled; strings made only for the cells asked for).  Both answer the
+same questions with the same answers (tests compare them).
+"""
+from __future__ import annotations
+
+import csv
+import operator
+from dataclasses import dataclass
+
+import numpy as np
+
+
+def _csv_row(line: str) -> list[str]:
+    """The cells of one header line, stripped of surrounding white space (stripping
+    every cell costs less than looking for white space first: on a 767-column row,
+    30 us against 100 us)."""
+    if not line.strip():
+        return []
+    cells = next(csv.reader([line])) if '"' in line else line.split(",")
+    return [c.strip() for c in cells]
+
+
+class _PyRow:
+    """One header line's cells, split and stripped in Python (cells past the row: "")."""
+
+    __slots__ = ("cells", "n", "line")
+
+    def __init__(self, line: str):
+        self.line = line
+        self.cells = _csv_row(line)
+        self.n = len(self.cells)
+
+    def cell(self, j: int) -> str:
+        return self.cells[j] if j < self.n else ""
+
+    def prefix(self, k: int) -> list[str]:
+        return self.cells[:k]
+
+    def at(self, js) -> list[str]:
+        cells, n = self.cells, self.n
+        return [cells[j] if j < n else "" for j in np.asarray(js).tolist()]
+
+    def any_text(self, j0: int) -> bool:
+        return any(self.cells[j0:])
+
+    def has_word(self, words) -> bool:
+        return any(w in c.lower() for c in self.cells for w in words)
+
+    def _padded(self, width: int) -> list[str]:
+        return self.cells[:width] + [""] * (width - self.n)
+
+    def changes(self, width: int) -> np.ndarray:
+        c = self._padded(width)
+        return np.array([True] + list(map(operator.ne, c[1:], c[:-1])), bool)[:width]
+
+    def codes(self, width: int) -> tuple[np.ndarray, list[str]]:
+        seen: dict[str, int] = {}
+        codes = [seen.setdefault(c, len(seen)) for c in self._padded(width)]
+        return np.array(codes, np.int64), list(seen)
+
+
+class _FastRow:
+    """One ASCII header line without quotes, its cells found by the compiled helpers."""
+
+    __slots__ = ("line", "n", "_buf", "_s", "_e", "_rows")
+
+    def __init__(self, line: str, rows):
+        self.line = line
+        self._rows = rows
+        self._buf = np.frombuffer(line.encode("ascii"), np.uint8)
+        if line.strip():
+            self._s, self._e = rows.split_cells(self._buf)
+        else:
+            self._s = self._e = np.empty(0, np.int64)
+        self.n = len(self._s)
+
+    def cell(self, j: int) -> str:
+        return self.line[int(self._s[j]):int(self._e[j])] if j < self.n else ""
+
+    def prefix(self, k: int) -> list[str]:
+        return [self.cell(j) for j in range(min(k, self.n))]
+
+    def at(self, js) -> list[str]:
+        js = np.asarray(js, np.int64)
+        inside = js < self.n
+        line = self.line
+        if inside.all():
+            return [line[a:b] for a, b in zip(self._s[js].tolist(), self._e[js].tolist())]
+        return [self.cell(j) for j in js.tolist()]
+
+    def any_text(self, j0: int) -> bool:
+        return bool((self._e[j0:] > self._s[j0:]).any())
+
+    def has_word(self, words) -> bool:
+        low = self.line.lower()   # a word holds no comma: in the line is in a cell
+        return any(w in low for w in words)
+
+    def changes(self, width: int) -> np.ndarray:
+        return self._rows.cell_changes(self._buf, self._s, self._e, width)
+
+    def codes(self, width: int) -> tuple[np.ndarray, list[str]]:
+        codes, firsts, count = self._rows.cell_codes(self._buf, self._s, self._e, width, 64)
+        if count < 0:   # many distinct texts: a dict is quicker than pairwise compares
+            return _PyRow(self.line).codes(width)
+        return codes, self.at(firsts)
+
+
+def make_row(line: str, rows=None):
+    """The row of ``line``: fast when ``rows`` (:mod:`hil.sources.motive_rows`) is given
+    and the line is ASCII without quotes."""
+    if rows is not None and line.isascii() and '"' not in line:
+        return _FastRow(line, rows)
+    return _PyRow(line)
+
+
+# ------------------------------------------------------------- the layout
+@dataclass(frozen=True)
+class ColumnGroup:
+    """One asset's columns: (kind, axis) -> 0-based column index."""
+
+    type: str
+    name: str
+    id: str
+    parent: str
+    columns: dict
+
+    def col(self, kind: str, axis: str) -> int | None:
+        return self.columns.get((kind, axis))
+
+
+def _group(type_: str, name: str, id_: str, parent: str, columns: dict) -> ColumnGroup:
+    """A ColumnGroup without the frozen dataclass's per-field ``object.__setattr__``."""
+    g = object.__new__(ColumnGroup)
+    g.__dict__.update(type=type_, name=name, id=id_, parent=parent, columns=columns)
+    return g
+
+
+_KINDS = {"rotation": "Rotation", "position": "Position"}   # read in any case
+_CATEGORY = {"rigid body": 1, "bone": 2, "rigid body marker": 3, "bone marker": 4,
+             "marker": 5, "unlabeled": 5, "unlabeled marker": 5}
+RIGID_BODY, BONE, RIGID_BODY_MARKER, BONE_MARKER, MARKER = 1, 2, 3, 4, 5
+
+
+def _dedupe(values: list[str]) -> tuple[np.ndarray, list[str]]:
+    """(code of each value among the distinct ones, the distinct ones)."""
+    seen: dict[str, int] = {}
+    return np.array([seen.setdefault(v, len(seen)) for v in values], np.int64), list(seen)
+
+
+class Layout:
+    """The assets of a header: group g spans columns ``starts[g]`` .. ``ends[g]`` - 1,
+    has ``types[g]``, ``names[g]``, ``category[g]`` (RIGID_BODY ... MARKER, 0 for
+    other types) and ``matrix[g, code]`` = the column of each (kind, axis) code, -1
+    where it has none."""
+
+    def __init__(self, labelled: dict, kind_row, axis, n_lead: int, width: int):
+        empty = _PyRow("")
+        T, N, I, P = (labelled[k][1] if k in labelled else empty for k in ("type", "name", "id", "parent"))
+        self._rows = (T, N, I, P)
+        kc, kv = kind_row.codes(width)
+        ac, av = axis.codes(width)
+        kmap, self.kinds = _dedupe([_KINDS.get(k.lower(), k) for k in kv])
+        amap, self.axes = _dedupe([a.upper() for a in av])
+        n_ax = len(self.axes)
+        kac = kmap[kc] * n_ax + amap[ac]
+        tc, tv = T.codes(width)
+        ch = N.changes(width) | I.changes(width) | P.changes(width)
+        ch[1:] |= tc[1:] != tc[:-1]
+        ch[n_lead] = True
+        b = np.flatnonzero(ch[n_lead:]) + n_lead
+        e = np.append(b[1:], width)
+        typed = np.array([v != "" for v in tv])[tc[b]]   # an empty type: padding
+        b, e = b[typed], e[typed]
+        n_codes = len(self.kinds) * n_ax
+        starts, ends = _split_repeats(b, e, kac, n_codes)
+        self.starts, self.ends = starts, ends
+        gid, cols = _spans(starts, ends)
+        self.matrix = np.full((len(starts), max(n_codes, 1)), -1, np.int64)
+        self.matrix[gid, kac[cols]] = cols
+        self._kac = kac
+        self.types = [tv[c] for c in tc[starts].tolist()]
+        cat = np.array([_CATEGORY.get(v.lower(), 0) for v in tv], np.int64)
+        self.category = cat[tc[starts]]
+        self.names = N.at(starts)
+
+    def code(self, kind: str, axis: str) -> int:
+        try:
+            return self.kinds.index(kind) * len(self.axes) + self.axes.index(axis)
+        except ValueError:
+            return -1
+
+    def columns(self, groups: np.ndarray, pairs) -> np.ndarray:
+        """(len(groups), len(pairs)): the column of each (kind, axis) of each group, -1 if none."""
+        codes = [self.code(k, a) for k, a in pairs]
+        out = self.matrix[np.asarray(groups, np.int64)][:, [max(c, 0) for c in codes]]
+        out[:, [c < 0 for c in codes]] = -1
+        return out
+
+    def ids(self) -> list[str]:
+        return self._rows[2].at(self.starts)
+
+    def column_groups(self) -> tuple[ColumnGroup, ...]:
+        """Every group as a :class:`ColumnGroup` (built on demand)."""
+        T, N, I, P = self._rows
+        starts = self.starts
+        ids, parents = I.at(starts), P.at(starts)
+        pairs = [(k, a) for k in self.kinds for a in self.axes]
+        kac = self._kac.tolist()
+        return tuple(_group(t, n, i, p, {pairs[kac[j]]: j for j in range(a, b)})
+                     for t, n, i, p, a, b in zip(self.types, self.names, ids, parents,
+                                                 starts.tolist(), self.ends.tolist()))
+
+
+def _spans(b: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(span index, column) of every column of the spans [b, e), in order."""
+    lengths = e - b
+    first = np.repeat(b - (np.cumsum(lengths) - lengths), lengths)
+    return np.repeat(np.arange(len(b)), lengths), np.arange(int(lengths.sum())) + first
+
+
+def _split_repeats(b: np.ndarray, e: np.ndarray, kac: np.ndarray, n_codes: int):
+    """Runs [b, e) of one (Type, Name, ID, Parent) -> groups: a run in which a (kind,
+    axis) repeats holds several assets of the same name, a new one starting at each
+    repeat."""
+    rid, cols = _spans(b, e)
+    n_codes = max(n_codes, 1)
+    counts = np.bincount(rid * n_codes + kac[cols], minlength=len(b) * n_codes)
+    repeats = (counts.reshape(len(b), n_codes) > 1).any(axis=1)
+    if not repeats.any():
+        return b, e
+    starts, ends = [], []
+    for r, (a, z) in enumerate(zip(b.tolist(), e.tolist())):
+        if repeats[r]:
+            seen: set[int] = set()
+            for j in range(a, z):
+                if kac[j] in seen:
+                    starts.append(a)
+                    ends.append(j)
+                    a, seen = j, set()
+                seen.add(kac[j])
+        starts.append(a)
+        ends.append(z)
+    return np.array(starts, np.int64), np.array(ends, np.int64)
