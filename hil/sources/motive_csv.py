@@ -201,7 +201,7 @@ class MotiveCsvSource(PoseSource):
         lead = np.array([h.lead["frame"], h.lead["time"]], np.int64)
         # unique, sorted columns to read, and where each lands
         use = np.unique(np.concatenate([lead, rot.ravel(), pos.ravel(), pts.ravel()]))
-        self._use = use.tolist()
+        self._use, self._use_ix = use.tolist(), use
         self._need = self._use[-1] + 1
         self._rot_ix, self._pos_ix, self._pt_ix = (np.searchsorted(use, c) for c in (rot, pos, pts))
         self._f_ix, self._t_ix = (int(i) for i in np.searchsorted(use, lead))
@@ -347,12 +347,13 @@ class MotiveCsvSource(PoseSource):
         try:
             buf = np.frombuffer(self._data if mm is None else mm, np.uint8)
             slots = np.full(self._need, -1, np.int64)
-            slots[self._use] = np.arange(len(self._use))
+            slots[self._use_ix] = np.arange(len(self._use_ix))
             # a row has at least one byte per cell: no chunk needs more rows than this
-            out = np.empty((min(C, (size - pos) // self._need + 1), len(self._use)))
+            out = np.empty((min(C, (size - pos) // self._need + 1), len(self._use_ix)))
             fc, tc = self._f_ix, self._t_ix
+            wide = self._need < self.metadata.n_columns   # cells after the last one read
             while pos < size:
-                rows, end, ok = scan_rows(buf, pos, C, slots, out)
+                rows, end, ok = scan_rows(buf, pos, C, slots, out, wide)
                 a = out[:rows]
                 if ok and np.isfinite(a[:, fc]).all() and np.isfinite(a[:, tc]).all():
                     yield a

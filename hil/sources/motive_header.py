@@ -16,7 +16,7 @@ import numpy as np
 
 from hil.sources.motive_floor import _UNIT_SCALE
 from hil.sources.motive_layout import (  # noqa: F401  (ColumnGroup: re-exported)
-    BONE, BONE_MARKER, MARKER, RIGID_BODY, RIGID_BODY_MARKER, ColumnGroup, Layout, _csv_row, make_row,
+    _BLANK, BONE, BONE_MARKER, MARKER, RIGID_BODY, RIGID_BODY_MARKER, ColumnGroup, Layout, _csv_row, make_row,
 )
 
 
@@ -253,6 +253,8 @@ class _Header:
             if line is None:
                 raise self.err("file ends inside the header: no axis row (Frame,Time,...) found",
                                line=self.lineno + 1, column=1)
+            if not rows and not line.strip(_BLANK):
+                continue  # row 2: only commas (and white space)
             row = make_row(line, self._rows)
             if not rows and not row.any_text(0):
                 continue  # row 2 (empty or only commas)
@@ -327,20 +329,19 @@ class _Header:
             kind, ax = pairs[int(np.flatnonzero(need[bad[0]] < 0)[0])]
             raise self.err(f"{lay.types[g].lower()} {lay.names[g]!r} has no {kind} {ax} column",
                            line=axis_line, column=int(lay.starts[g]) + 1)
-        out = {"rigid body": ([], [], []), "bone": ([], [], [])}
-        used: set[str] = set()
-        ids = None
-        for i, g in enumerate(gs.tolist()):
-            name = lay.names[g]
-            if name in used:
-                ids = ids if ids is not None else lay.ids()
-                name = f"{name}#{ids[g]}"
-            used.add(name)
-            names, _, rows = out["rigid body" if lay.category[g] == RIGID_BODY else "bone"]
-            names.append(name)
-            rows.append(i)
-        return {k: (names, cols[rows, :3].reshape(-1, 3), cols[rows, 3:].reshape(-1, 4))
-                for k, (names, _, rows) in out.items()}
+        names = [lay.names[g] for g in gs.tolist()]
+        if len(set(names)) < len(names):   # a name already used: name#ID
+            used: set[str] = set()
+            ids = lay.ids()
+            for i, g in enumerate(gs.tolist()):
+                if names[i] in used:
+                    names[i] = f"{names[i]}#{ids[g]}"
+                used.add(names[i])
+        out = {}
+        for kind, cat in (("rigid body", RIGID_BODY), ("bone", BONE)):
+            mine = np.flatnonzero(lay.category[gs] == cat)
+            out[kind] = ([names[i] for i in mine.tolist()], cols[mine, :3], cols[mine, 3:])
+        return out
 
     def _points(self, lay: Layout) -> list:
         """[(attribute, names, Position X, Y, Z columns (m, 3))] for rigid-body markers,
@@ -360,7 +361,7 @@ def _row1_cells(line: str) -> list[str]:
     cells (a wide export pads row 1 with commas) cut to at most one."""
     if '"' in line:
         return _csv_row(line)
-    cells = _csv_row(line.rstrip(", \t\x0b\x0c\x1c\x1d\x1e\x1f"))
+    cells = _csv_row(line.rstrip(_BLANK))
     if len(cells) % 2 and len(cells) < line.count(",") + 1:
         cells.append("")   # a key's empty value
     return cells

@@ -63,6 +63,10 @@ class _PyRow:
         return self.cells[:width] + [""] * (width - self.n)
 
     def changes(self, width: int) -> np.ndarray:
+        if not self.n:   # an absent row (no Parent row): no change anywhere
+            ch = np.zeros(width, bool)
+            ch[:1] = True
+            return ch
         c = self._padded(width)
         return np.array([True] + list(map(operator.ne, c[1:], c[:-1])), bool)[:width]
 
@@ -73,55 +77,69 @@ class _PyRow:
 
 
 class _FastRow:
-    """One ASCII header line without quotes, its cells found by the compiled helpers."""
+    """One ASCII header line without quotes and not blank: its first cells read in
+    Python, the whole row (cell bounds, changes, codes) by one call of the compiled
+    :func:`~hil.sources.motive_rows.row_cells` when the layout asks."""
 
-    __slots__ = ("line", "n", "_buf", "_s", "_e", "_rows")
+    __slots__ = ("line", "n", "_rows", "_width", "_s", "_e", "_ch", "_codes", "_firsts", "_count")
 
     def __init__(self, line: str, rows):
         self.line = line
         self._rows = rows
-        self._buf = np.frombuffer(line.encode("ascii"), np.uint8)
-        if line.strip():
-            self._s, self._e = rows.split_cells(self._buf)
-        else:
-            self._s = self._e = np.empty(0, np.int64)
-        self.n = len(self._s)
+        self._width = -1
+        self.n = line.count(",") + 1
+
+    def _cells(self, width: int, codes: bool = False) -> None:
+        """Compute the row for ``width`` columns (and the codes of its texts: asked only
+        of rows with few, Type, kind and axis)."""
+        if width != self._width or (codes and self._count == -2):
+            buf = np.frombuffer(self.line.encode("ascii"), np.uint8)
+            self._s, self._e, self._ch, self._codes, self._firsts, self._count = \
+                self._rows.row_cells(buf, max(width, self.n), 64 if codes else 0)
+            if not codes:
+                self._count = -2
+            self._width = max(width, self.n)
 
     def cell(self, j: int) -> str:
-        return self.line[int(self._s[j]):int(self._e[j])] if j < self.n else ""
+        return self.prefix(j + 1)[j] if j < self.n else ""
 
     def prefix(self, k: int) -> list[str]:
-        return [self.cell(j) for j in range(min(k, self.n))]
+        return [c.strip() for c in self.line.split(",", k)[:k]]
 
     def at(self, js) -> list[str]:
+        self._cells(self._width)
         js = np.asarray(js, np.int64)
-        inside = js < self.n
         line = self.line
-        if inside.all():
+        if (js < self.n).all():
             return [line[a:b] for a, b in zip(self._s[js].tolist(), self._e[js].tolist())]
-        return [self.cell(j) for j in js.tolist()]
+        return [line[self._s[j]:self._e[j]] if j < self.n else "" for j in js.tolist()]
 
     def any_text(self, j0: int) -> bool:
-        return bool((self._e[j0:] > self._s[j0:]).any())
+        rest = self.line.split(",", j0)   # cells j0, j0 + 1, ... as one string
+        return len(rest) > j0 and bool(rest[j0].strip(_BLANK))
 
     def has_word(self, words) -> bool:
         low = self.line.lower()   # a word holds no comma: in the line is in a cell
         return any(w in low for w in words)
 
     def changes(self, width: int) -> np.ndarray:
-        return self._rows.cell_changes(self._buf, self._s, self._e, width)
+        self._cells(width)
+        return self._ch[:width]
 
     def codes(self, width: int) -> tuple[np.ndarray, list[str]]:
-        codes, firsts, count = self._rows.cell_codes(self._buf, self._s, self._e, width, 64)
-        if count < 0:   # many distinct texts: a dict is quicker than pairwise compares
+        self._cells(width, codes=True)
+        if self._count < 0:   # many distinct texts: a dict is quicker than pairwise compares
             return _PyRow(self.line).codes(width)
-        return codes, self.at(firsts)
+        return self._codes[:width], self.at(self._firsts)
+
+
+_BLANK = ", \t\n\r\x0b\x0c\x1c\x1d\x1e\x1f"   # commas and ASCII white space
 
 
 def make_row(line: str, rows=None):
     """The row of ``line``: fast when ``rows`` (:mod:`hil.sources.motive_rows`) is given
-    and the line is ASCII without quotes."""
-    if rows is not None and line.isascii() and '"' not in line:
+    and the line is ASCII without quotes and not blank."""
+    if rows is not None and line.isascii() and '"' not in line and line.strip():
         return _FastRow(line, rows)
     return _PyRow(line)
 
@@ -185,10 +203,9 @@ class Layout:
         typed = np.array([v != "" for v in tv])[tc[b]]   # an empty type: padding
         b, e = b[typed], e[typed]
         n_codes = len(self.kinds) * n_ax
-        starts, ends = _split_repeats(b, e, kac, n_codes)
+        starts, ends, gid, cols = _split_repeats(b, e, kac, n_codes)
         self.starts, self.ends = starts, ends
-        gid, cols = _spans(starts, ends)
-        self.matrix = np.full((len(starts), max(n_codes, 1)), -1, np.int64)
+        self.matrix = np.full((len(starts), n_codes), -1, np.int64)
         self.matrix[gid, kac[cols]] = cols
         self._kac = kac
         self.types = [tv[c] for c in tc[starts].tolist()]
@@ -232,15 +249,14 @@ def _spans(b: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _split_repeats(b: np.ndarray, e: np.ndarray, kac: np.ndarray, n_codes: int):
-    """Runs [b, e) of one (Type, Name, ID, Parent) -> groups: a run in which a (kind,
-    axis) repeats holds several assets of the same name, a new one starting at each
-    repeat."""
+    """Runs [b, e) of one (Type, Name, ID, Parent) -> groups (starts, ends, and the
+    group and column of each of their columns): a run in which a (kind, axis)
+    repeats holds several assets of the same name, a new one starting at each repeat."""
     rid, cols = _spans(b, e)
-    n_codes = max(n_codes, 1)
     counts = np.bincount(rid * n_codes + kac[cols], minlength=len(b) * n_codes)
+    if not len(counts) or counts.max() < 2:
+        return b, e, rid, cols
     repeats = (counts.reshape(len(b), n_codes) > 1).any(axis=1)
-    if not repeats.any():
-        return b, e
     starts, ends = [], []
     for r, (a, z) in enumerate(zip(b.tolist(), e.tolist())):
         if repeats[r]:
@@ -253,4 +269,5 @@ def _split_repeats(b: np.ndarray, e: np.ndarray, kac: np.ndarray, n_codes: int):
                 seen.add(kac[j])
         starts.append(a)
         ends.append(z)
-    return np.array(starts, np.int64), np.array(ends, np.int64)
+    b, e = np.array(starts, np.int64), np.array(ends, np.int64)
+    return (b, e) + _spans(b, e)

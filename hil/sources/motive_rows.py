@@ -95,16 +95,19 @@ def _skip_rest(buf, pos, n):
     return pos, high < 128
 
 
-def _scan_rows(buf, pos, n_lines, slots, out, pow10=_POW10):
+def _scan_rows(buf, pos, n_lines, slots, out, ends, pow10):
     """Parse up to ``n_lines`` lines of ``buf`` (uint8) from byte ``pos``.
 
     ``slots[j]``: the output column of file column j, or -1 to skip it; every
     line must have at least ``len(slots)`` cells (later cells are skipped).
     ``out``: (>= n_lines, n_out) float64, NaN for empty cells.
+    ``ends[r]`` (r < len(ends)): where line r ends (:func:`_line_ends`), for
+    skipping the cells after the needed ones at once.
     Returns (lines read, byte position after them, ok).  With ok False, the
     values of the line it stopped on are undefined."""
     n = buf.shape[0]
     need = slots.shape[0]
+    n_ends = ends.shape[0]
     row = 0
     while row < n_lines and pos < n:
         j = 0
@@ -122,6 +125,9 @@ def _scan_rows(buf, pos, n_lines, slots, out, pow10=_POW10):
                 break           # end of line
             pos += 1
             if j == need:      # every needed cell read: skip the rest of the line
+                if row < n_ends:
+                    pos = ends[row]
+                    break
                 pos, ok = _skip_rest(buf, pos, n)
                 if not ok:
                     return row, pos, False
@@ -138,7 +144,55 @@ def _scan_rows(buf, pos, n_lines, slots, out, pow10=_POW10):
     return row, pos, True
 
 
-scan_rows = _jit(_scan_rows)
+_BELOW = np.uint64(0x0E0E0E0E0E0E0E0E)   # 14 in every byte: CR (13) and LF (10) are below
+_HIGH = np.uint64(0x8080808080808080)
+
+
+@_jit
+def _line_ends(buf, words, pos, n_lines, ends):
+    """Where each of the next ``n_lines`` lines from ``pos`` ends (the position of its
+    CR or LF, or the end of ``buf``), into ``ends``: how many lines were found before
+    the end of ``buf`` or a line with a non-ASCII byte (those the scanner reads byte by
+    byte).  ``words``: ``buf`` as 8-byte words, read a word at a time while none of its
+    bytes is below 14 (CR, LF and a few controls) or non-ASCII."""
+    n = buf.shape[0]
+    n_words = words.shape[0]
+    k = 0
+    while k < n_lines and pos < n:
+        while pos < n:
+            if pos & 7 == 0 and (pos >> 3) < n_words:
+                w = words[pos >> 3]
+                if ((w - _BELOW) | w) & _HIGH == 0:
+                    pos += 8
+                    continue
+            c = buf[pos]
+            if c == _CR or c == _LF:
+                break
+            if c >= 128:
+                return k
+            pos += 1
+        ends[k] = pos
+        k += 1
+        if pos + 1 < n and buf[pos] == _CR and buf[pos + 1] == _LF:
+            pos += 2
+        else:
+            pos += 1
+    return k
+
+
+_scan_rows_jit = _jit(_scan_rows)
+_NO_ENDS = np.empty(0, np.int64)
+
+
+def scan_rows(buf, pos, n_lines, slots, out, wide=False):
+    """:func:`_scan_rows`; ``wide``: the lines hold more cells than ``len(slots)``
+    (their line ends are then found first, a word at a time)."""
+    ends = _NO_ENDS
+    if wide:
+        n = len(buf)
+        ends = np.empty(n_lines, np.int64)
+        ends = ends[:_line_ends(buf, buf[:n - n % 8].view(np.uint64), pos, n_lines, ends)]
+    return _scan_rows_jit(buf, pos, n_lines, slots, out, ends, _POW10)
 
 
 # ------------------------------------------------------------ header rows
@@ -247,3 +301,12 @@ def cell_codes(buf, starts, ends, width, most):
             count += 1
         codes[j] = c
     return codes, firsts[:count], count
+
+
+@_jit
+def row_cells(buf, width, most):
+    """All the layout asks of one header row, in one call: (starts, ends) of its cells
+    (:func:`split_cells`), :func:`cell_changes` and :func:`cell_codes` over ``width``."""
+    starts, ends = split_cells(buf)
+    codes, firsts, count = cell_codes(buf, starts, ends, width, most)
+    return starts, ends, cell_changes(buf, starts, ends, width), codes, firsts, count
