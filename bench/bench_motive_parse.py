@@ -27,9 +27,9 @@ arrays streamed in chunks (``MotiveCsvSource.iter_blocks``), on:
   machine does at C speed right now, to read the figures against).
 
 Goals: the poses figures (narrow, wide, real) >= 100,000 frames/s (median);
-the long skeleton take >= 50,000 frames/s with bones and >= 20,000 with every
-marker; the wide file with every marker and the short skeleton take are
-reported beside them.  Two figures
+the skeleton takes, long and short (31 frames: at 50,000 frames/s the whole open
+and parse of the file takes 0.62 ms), >= 50,000 frames/s with bones and >= 20,000
+with every marker; the wide file with every marker is reported beside them.  Two figures
 per line: by wall clock, and per second of CPU time used by this process (all
 its threads: Arrow's and the prefetch worker).  On the shared 2-core machine
 wall-clock figures depend on what else runs (the load average is printed);
@@ -56,7 +56,8 @@ import numpy as np
 from hil.sources.motive_csv import MotiveCsvSource, MotiveCsvWriter
 
 GOAL_FPS = 100_000
-GOAL_SKELETON = {"skeleton bones": 50_000, "skeleton + points": 20_000}
+GOAL_SKELETON = {"skeleton bones": 50_000, "skeleton + points": 20_000,
+                 "short skeleton bones": 50_000, "short skeleton + points": 20_000}
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 from shared_data import MOTIVE_TESTDATA  # noqa: E402  (../shared, or $HIL_SHARED)
@@ -292,7 +293,7 @@ def skeleton(d: Path, n_long: int, runs: int, results: dict, info: dict) -> None
     for label, pts in (("short skeleton bones", False), ("short skeleton + points", True)):
         mw, mc = measure(f"skeleton 31 frames (bones{' + points' if pts else ''}), {passes} passes",
                          lambda: time_blocks(short_p, pts, passes, True), runs, 31 * passes)
-        info[label] = (mw, mc)
+        results[label] = (mw, mc)
         print(f"{'':34} = {31 / mc * 1e3:.2f} ms of CPU per open of a 31-frame take")
 
 

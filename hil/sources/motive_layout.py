@@ -92,13 +92,14 @@ class _FastRow:
     def _cells(self, width: int, codes: bool = False) -> None:
         """Compute the row for ``width`` columns (and the codes of its texts: asked only
         of rows with few, Type, kind and axis)."""
+        width = max(width, self.n)
         if width != self._width or (codes and self._count == -2):
             buf = np.frombuffer(self.line.encode("ascii"), np.uint8)
             self._s, self._e, self._ch, self._codes, self._firsts, self._count = \
-                self._rows.row_cells(buf, max(width, self.n), 64 if codes else 0)
+                self._rows.row_cells(buf, self.n, width, 64 if codes else 0)
             if not codes:
                 self._count = -2
-            self._width = max(width, self.n)
+            self._width = width
 
     def cell(self, j: int) -> str:
         return self.prefix(j + 1)[j] if j < self.n else ""

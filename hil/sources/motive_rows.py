@@ -207,28 +207,30 @@ def _is_space(c):
 
 
 @_jit
-def split_cells(buf):
-    """(starts, ends): the stripped bounds of every comma-separated cell of ``buf``."""
+def _strip(buf, s, e):
+    """The bounds of buf[s:e] without white space at either end."""
+    while s < e and _is_space(buf[s]):
+        s += 1
+    while e > s and _is_space(buf[e - 1]):
+        e -= 1
+    return s, e
+
+
+@_jit
+def split_cells(buf, k):
+    """(starts, ends): the stripped bounds of the ``k`` comma-separated cells of ``buf``
+    (``k``: its commas + 1)."""
     n = buf.shape[0]
-    k = 1
-    for i in range(n):
-        if buf[i] == _COMMA:
-            k += 1
     starts = np.empty(k, np.int64)
     ends = np.empty(k, np.int64)
     j = 0
     a = 0
-    for i in range(n + 1):
-        if i == n or buf[i] == _COMMA:
-            s, e = a, i
-            while s < e and _is_space(buf[s]):
-                s += 1
-            while e > s and _is_space(buf[e - 1]):
-                e -= 1
-            starts[j] = s
-            ends[j] = e
+    for i in range(n):
+        if buf[i] == _COMMA:
+            starts[j], ends[j] = _strip(buf, a, i)
             j += 1
             a = i + 1
+    starts[j], ends[j] = _strip(buf, a, n)
     return starts, ends
 
 
@@ -284,6 +286,9 @@ def cell_codes(buf, starts, ends, width, most):
     for j in range(width):
         s = starts[j] if j < n else 0
         ln = ends[j] - starts[j] if j < n else 0
+        if j > 0 and ln == fl[codes[j - 1]] and _eq(buf, s, ln, fs[codes[j - 1]], ln):
+            codes[j] = codes[j - 1]   # as the cell before (runs of one Type, kind)
+            continue
         h, t = _pack(buf, s, ln)
         c = 0
         while c < count:
@@ -304,9 +309,10 @@ def cell_codes(buf, starts, ends, width, most):
 
 
 @_jit
-def row_cells(buf, width, most):
-    """All the layout asks of one header row, in one call: (starts, ends) of its cells
-    (:func:`split_cells`), :func:`cell_changes` and :func:`cell_codes` over ``width``."""
-    starts, ends = split_cells(buf)
+def row_cells(buf, k, width, most):
+    """All the layout asks of one header row of ``k`` cells, in one call: (starts, ends)
+    of its cells (:func:`split_cells`), :func:`cell_changes` and :func:`cell_codes`
+    over ``width``."""
+    starts, ends = split_cells(buf, k)
     codes, firsts, count = cell_codes(buf, starts, ends, width, most)
     return starts, ends, cell_changes(buf, starts, ends, width), codes, firsts, count
