@@ -198,13 +198,15 @@ class MotiveCsvSource(PoseSource):
         # point groups by the PoseBlock / MotiveFrame dict they fill, in column order
         self._point_groups = [(attr, names) for attr, names, _ in h.points] if self.include_points else []
         pts = np.concatenate([c for _, _, c in h.points]) if self.include_points else np.empty((0, 3), np.int64)
-        lead = np.array([h.lead["frame"], h.lead["time"]], np.int64)
         # unique, sorted columns to read, and where each lands
-        use = np.unique(np.concatenate([lead, rot.ravel(), pos.ravel(), pts.ravel()]))
+        use, where = np.unique(np.concatenate([[h.lead["frame"], h.lead["time"]], rot.ravel(), pos.ravel(),
+                                               pts.ravel()]).astype(np.int64), return_inverse=True)
         self._use, self._use_ix = use.tolist(), use
         self._need = self._use[-1] + 1
-        self._rot_ix, self._pos_ix, self._pt_ix = (np.searchsorted(use, c) for c in (rot, pos, pts))
-        self._f_ix, self._t_ix = (int(i) for i in np.searchsorted(use, lead))
+        a, b = 2 + rot.size, 2 + rot.size + pos.size
+        self._rot_ix, self._pos_ix = where[2:a].reshape(rot.shape), where[a:b].reshape(pos.shape)
+        self._pt_ix = where[b:].reshape(pts.shape)
+        self._f_ix, self._t_ix = int(where[0]), int(where[1])
         self._numeric_only = True   # False: every chunk by the exact parser (tests compare the two)
 
     # parsing
@@ -264,19 +266,18 @@ class MotiveCsvSource(PoseSource):
         valid = np.isfinite(P).all(axis=2) & np.isfinite(R).all(axis=2)
         x, y, yaw, _ = tf.to_floor(P[..., 0], P[..., 1], P[..., 2], yaw_up)
         yaw = np.pi - np.mod(np.pi - yaw, 2 * np.pi)
-        lost = ~valid
-        x[lost] = y[lost] = yaw[lost] = np.nan
+        if not valid.all():
+            lost = ~valid
+            x[lost] = y[lost] = yaw[lost] = np.nan
         blk = PoseBlock(self._names, frame, t, x, y, yaw, valid)
         if self._point_groups:
             Q = arr[:, self._pt_ix] * u   # (n, m, 3)
             qx, qy, _, qh = tf.to_floor(Q[..., 0], Q[..., 1], Q[..., 2], 0.0)
-            pts = np.stack([qx, qy, qh], axis=2)
+            pts = list(np.stack([qx, qy, qh], axis=2).transpose(1, 0, 2))   # pts[i]: marker i, (n, 3)
             i = 0
             for attr, names in self._point_groups:
-                d = getattr(blk, attr)
-                for name in names:
-                    d[name] = pts[:, i]
-                    i += 1
+                getattr(blk, attr).update(zip(names, pts[i:i + len(names)]))
+                i += len(names)
         return blk
 
     def iter_blocks(self) -> Iterator[PoseBlock]:

@@ -146,7 +146,9 @@ class _ByteLines:
                 self.offset += len(buf) - at
                 return buf[at:].decode("utf-8")
             more = self._f.read(self._READ)
-            self._check.decode(more, final=not more)  # not UTF-8: fail here, as a text file would
+            # not UTF-8: fail here, as a text file would (ASCII after whole characters is)
+            if not (more.isascii() and not self._check.getstate()[0]):
+                self._check.decode(more, final=not more)
             self._eof = not more
             self._buf, self._at = buf[at:] + more, 0
 
@@ -319,17 +321,19 @@ class _Header:
         """Rigid bodies and bones, every pose column checked: {"rigid body" / "bone":
         (names, Position X, Y, Z columns (k, 3), Rotation X, Y, Z, W columns (k, 4),
         -1 where a body has no W)}.  A name already used is made name#ID."""
-        gs = np.flatnonzero((lay.category == RIGID_BODY) | (lay.category == BONE))
-        pairs = [("Position", a) for a in "XYZ"] + [("Rotation", a) for a in "XYZW"]
-        cols = lay.columns(gs, pairs)
+        cat = lay.category
+        gs = np.flatnonzero((cat == RIGID_BODY) | (cat == BONE))
+        cols = lay.columns(gs, _POSE_COLUMNS)
         need = cols[:, :7] if rot_type == "Quaternion" else cols[:, :6]
-        bad = np.flatnonzero((need < 0).any(axis=1))
-        if len(bad):
-            g = int(gs[bad[0]])
-            kind, ax = pairs[int(np.flatnonzero(need[bad[0]] < 0)[0])]
-            raise self.err(f"{lay.types[g].lower()} {lay.names[g]!r} has no {kind} {ax} column",
+        bad = need < 0
+        if bad.any():
+            i = int(np.flatnonzero(bad.any(axis=1))[0])
+            g = int(gs[i])
+            kind, ax = _POSE_COLUMNS[int(np.flatnonzero(bad[i])[0])]
+            raise self.err(f"{lay.type_of(g).lower()} {lay.names[g]!r} has no {kind} {ax} column",
                            line=axis_line, column=int(lay.starts[g]) + 1)
-        names = [lay.names[g] for g in gs.tolist()]
+        all_names = lay.names
+        names = [all_names[g] for g in gs.tolist()]
         if len(set(names)) < len(names):   # a name already used: name#ID
             used: set[str] = set()
             ids = lay.ids()
@@ -337,23 +341,32 @@ class _Header:
                 if names[i] in used:
                     names[i] = f"{names[i]}#{ids[g]}"
                 used.add(names[i])
+        is_body = cat[gs] == RIGID_BODY
+        if is_body.all() or not is_body.any():   # one kind only: no split
+            empty = ([], cols[:0, :3], cols[:0, 3:])
+            one = (names, cols[:, :3], cols[:, 3:])
+            return {"rigid body": one, "bone": empty} if len(gs) and is_body[0] else \
+                {"rigid body": empty, "bone": one}
         out = {}
-        for kind, cat in (("rigid body", RIGID_BODY), ("bone", BONE)):
-            mine = np.flatnonzero(lay.category[gs] == cat)
+        for kind, mine in (("rigid body", np.flatnonzero(is_body)), ("bone", np.flatnonzero(~is_body))):
             out[kind] = ([names[i] for i in mine.tolist()], cols[mine, :3], cols[mine, 3:])
         return out
 
     def _points(self, lay: Layout) -> list:
         """[(attribute, names, Position X, Y, Z columns (m, 3))] for rigid-body markers,
         bone markers and markers (Marker and Unlabeled): groups with all three."""
-        xyz = lay.columns(np.arange(len(lay.starts)), [("Position", a) for a in "XYZ"])
-        ok = (xyz >= 0).all(axis=1)
+        xyz = lay.columns(None, _POSE_COLUMNS[:3])
+        cat = np.where((xyz >= 0).all(axis=1), lay.category, 0)
+        names = lay.names
         out = []
-        for attr, cat in (("rigid_body_markers", RIGID_BODY_MARKER), ("bone_markers", BONE_MARKER),
-                          ("markers", MARKER)):
-            gs = np.flatnonzero(ok & (lay.category == cat))
-            out.append((attr, [lay.names[g] for g in gs.tolist()], xyz[gs]))
+        for attr, c in (("rigid_body_markers", RIGID_BODY_MARKER), ("bone_markers", BONE_MARKER),
+                        ("markers", MARKER)):
+            gs = np.flatnonzero(cat == c)
+            out.append((attr, [names[g] for g in gs.tolist()], xyz[gs]))
         return out
+
+
+_POSE_COLUMNS = [("Position", a) for a in "XYZ"] + [("Rotation", a) for a in "XYZW"]
 
 
 def _row1_cells(line: str) -> list[str]:

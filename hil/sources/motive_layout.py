@@ -181,7 +181,7 @@ def _dedupe(values: list[str]) -> tuple[np.ndarray, list[str]]:
 
 class Layout:
     """The assets of a header: group g spans columns ``starts[g]`` .. ``ends[g]`` - 1,
-    has ``types[g]``, ``names[g]``, ``category[g]`` (RIGID_BODY ... MARKER, 0 for
+    has type ``type_of(g)``, ``names[g]``, ``category[g]`` (RIGID_BODY ... MARKER, 0 for
     other types) and ``matrix[g, code]`` = the column of each (kind, axis) code, -1
     where it has none."""
 
@@ -209,9 +209,9 @@ class Layout:
         self.matrix = np.full((len(starts), n_codes), -1, np.int64)
         self.matrix[gid, kac[cols]] = cols
         self._kac = kac
-        self.types = [tv[c] for c in tc[starts].tolist()]
+        self._type_values, self._type_codes = tv, tc[starts]
         cat = np.array([_CATEGORY.get(v.lower(), 0) for v in tv], np.int64)
-        self.category = cat[tc[starts]]
+        self.category = cat[self._type_codes]
         self.names = N.at(starts)
 
     def code(self, kind: str, axis: str) -> int:
@@ -220,12 +220,18 @@ class Layout:
         except ValueError:
             return -1
 
-    def columns(self, groups: np.ndarray, pairs) -> np.ndarray:
-        """(len(groups), len(pairs)): the column of each (kind, axis) of each group, -1 if none."""
+    def columns(self, groups: np.ndarray | None, pairs) -> np.ndarray:
+        """(len(groups), len(pairs)): the column of each (kind, axis) of each group (None:
+        every group), -1 if none."""
         codes = [self.code(k, a) for k, a in pairs]
-        out = self.matrix[np.asarray(groups, np.int64)][:, [max(c, 0) for c in codes]]
-        out[:, [c < 0 for c in codes]] = -1
+        m = self.matrix if groups is None else self.matrix[groups]
+        out = m[:, [max(c, 0) for c in codes]]
+        if min(codes) < 0:
+            out[:, [c < 0 for c in codes]] = -1
         return out
+
+    def type_of(self, g: int) -> str:
+        return self._type_values[self._type_codes[g]]
 
     def ids(self) -> list[str]:
         return self._rows[2].at(self.starts)
@@ -237,8 +243,9 @@ class Layout:
         ids, parents = I.at(starts), P.at(starts)
         pairs = [(k, a) for k in self.kinds for a in self.axes]
         kac = self._kac.tolist()
+        types = [self._type_values[c] for c in self._type_codes.tolist()]
         return tuple(_group(t, n, i, p, {pairs[kac[j]]: j for j in range(a, b)})
-                     for t, n, i, p, a, b in zip(self.types, self.names, ids, parents,
+                     for t, n, i, p, a, b in zip(types, self.names, ids, parents,
                                                  starts.tolist(), self.ends.tolist()))
 
 
