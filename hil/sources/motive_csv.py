@@ -9,8 +9,13 @@ header rows, 1.23's ``,Type`` / ``,Name`` / ``,ID`` labels, an extra ``Parent``
 row and a leading ``TimeCode`` column are all accepted; header labels, kinds
 (``Rotation``/``Position``) and axis letters (``X``, ``w``...) in any case.  An
 export with no asset columns is refused: "this file holds no rigid bodies or
-markers".  The data rows are streamed in chunks of ``chunk_lines`` lines from a
-memory map of the file (a large take is never read into memory whole); chunks
+markers".  The header's per-column work is done in arrays
+(:mod:`hil.sources.motive_layout`: its rows split and compared by compiled helpers
+when numba is loaded, in Python otherwise, with the same result), and
+``MotiveMetadata.groups`` is built on first use.  The data rows are streamed in chunks of ``chunk_lines`` lines from the
+file's bytes, read once with the header when the file is at most 1 MB (a short
+take: opening it is most of its cost), else from a memory map of the file (a
+large take is never read into memory whole); chunks
 are parsed by a compiled scanner of plain decimal cells
 (:mod:`hil.sources.motive_rows`, exact: the same floats as ``float()``; used
 once numba is loaded, or for 8 MB of data rows or more, which pay for
@@ -80,7 +85,7 @@ from hil.model import BodyPose, Frame
 from hil.sources.base import Clock, PoseSource
 from hil.sources.motive_floor import _UNIT_SCALE, FloorTransform, yaw_from_euler, yaw_from_quaternion
 from hil.sources.motive_header import (
-    ColumnGroup, MotiveCsvError, MotiveMetadata, read_header, read_motive_metadata,
+    COMPILED_MIN_BYTES, ColumnGroup, MotiveCsvError, MotiveMetadata, read_header, read_motive_metadata,
 )
 from hil.sources.motive_writer import (STACK_RECORDING_KEY, STACK_RECORDING_VALUE, MotiveCsvWriter,  # noqa: F401
                                       is_stack_recording, write_motive_csv)
@@ -408,7 +413,7 @@ class MotiveCsvSource(PoseSource):
             self._cursor.close()
 
 
-SCANNER_MIN_BYTES = 8 << 20
+SCANNER_MIN_BYTES = COMPILED_MIN_BYTES
 
 
 def _scanner(data_bytes: int):

@@ -381,13 +381,13 @@ def _row1_cells(line: str) -> list[str]:
 
 
 SMALL_FILE = 1 << 20     # read whole (no memory map) up to this size
-FAST_HEADER_MIN_BYTES = 8 << 20
+COMPILED_MIN_BYTES = 8 << 20   # numba's start-up pays from this size (see motive_csv._scanner)
 
 
 def _compiled_rows(size: int):
     """:mod:`hil.sources.motive_rows` when it is already loaded (numba imported) or the
     file is large enough for the data rows to load it anyway; else None (Python)."""
-    if "numba" not in sys.modules and size < FAST_HEADER_MIN_BYTES:
+    if "numba" not in sys.modules and size < COMPILED_MIN_BYTES:
         return None
     try:
         from hil.sources import motive_rows

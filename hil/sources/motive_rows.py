@@ -10,6 +10,11 @@ decimals, and for those it is exact: a decimal with mantissa m <= 2**53 and k <=
 fraction digits is m / 10**k, one correctly rounded IEEE division of two exactly
 representable numbers, which is the value ``float()`` gives for the same text.
 
+Also here, for the same reader: :func:`row_cells`, the compiled helper that
+splits a header row and compares its cells (:mod:`hil.sources.motive_layout`),
+and the line ends of a chunk found a word at a time before the scan when the
+lines hold cells after the last one read (``scan_rows(..., wide=True)``).
+
 Imported on first use by the reader (numba's start-up is paid only by a process
 that reads a Motive CSV's data rows).  Lines end as Python's universal newlines end them (``\\n``, ``\\r\\n``, ``\\r``),
 so the scanner's line count is the text-mode reader's.
