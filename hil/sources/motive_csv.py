@@ -161,6 +161,9 @@ class _LineCursor:
 
 
 # ------------------------------------------------------------ the reader
+_DEFAULT_TRANSFORM = FloorTransform()   # frozen: one for every source without its own
+
+
 class MotiveCsvSource(PoseSource):
     """Stream a Motive CSV export as :class:`Frame` objects (or :class:`PoseBlock` arrays).
 
@@ -175,7 +178,7 @@ class MotiveCsvSource(PoseSource):
                  chunk_lines: int = 4096, include_bones: bool = False):
         self.path = str(path)
         self.include_bones = include_bones
-        self.transform = transform or FloorTransform()
+        self.transform = transform or _DEFAULT_TRANSFORM
         self.include_points = include_points
         self.clock = clock
         if speed <= 0:
