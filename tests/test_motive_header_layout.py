@@ -260,3 +260,19 @@ def test_scanner_finding_line_ends_first_reads_as_without(lines, eols, need, n_l
         rows, end, ok = scan_rows(buf, 0, n_lines, slots, out, wide)
         got.append((rows, ok, end if ok else None, out[:rows].tobytes()))
     assert got[0] == got[1]
+
+
+def test_metadata_pickles_and_copies_with_its_groups(tmp_path):
+    """A replay plan (its MotiveMetadata) is pickled to the trial's child process: the
+    groups, built on first use, must go with it whether or not they were asked for."""
+    import copy
+    import pickle
+    p = tmp_path / "s.csv"
+    make_skeleton_export(p, 3)
+    for touch in (False, True):
+        md = read_header(p)[1]
+        if touch:
+            md.groups
+        back = pickle.loads(pickle.dumps(md))
+        assert back == md and back.groups == read_header(p)[1].groups and len(back.groups) == 187
+        assert copy.deepcopy(md) == md and copy.copy(md).bones == md.bones

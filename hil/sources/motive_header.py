@@ -86,6 +86,12 @@ class MotiveMetadata:
     bones: tuple[str, ...] = ()   # skeleton bones (Type "Bone"): poses like rigid bodies
     bone_markers: tuple[str, ...] = ()  # where a skeleton puts its markers (Type "Bone Marker")
 
+    def __getstate__(self):
+        """For pickle and copy (a replay plan goes to a child process): the groups built."""
+        state = dict(self.__dict__)
+        state["_groups"] = self.groups
+        return state
+
     def describe(self) -> str:
         """What the export holds, in words ("3 rigid bodies (a, b, c), 12 markers")."""
         def names(ns):
