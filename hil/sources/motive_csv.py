@@ -360,7 +360,8 @@ class MotiveCsvSource(PoseSource):
             # a row has at least one byte per cell: no chunk needs more rows than this
             out = np.empty((min(C, (size - pos) // self._need + 1), len(self._use_ix)))
             fc, tc = self._f_ix, self._t_ix
-            wide = self._need < self.metadata.n_columns   # cells after the last one read
+            # a third of the cells or more after the last one read: find the line ends first
+            wide = (self.metadata.n_columns - self._need) * 3 >= self.metadata.n_columns
             while pos < size:
                 rows, end, ok = scan_rows(buf, pos, C, slots, out, wide)
                 a = out[:rows]

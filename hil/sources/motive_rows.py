@@ -13,7 +13,9 @@ representable numbers, which is the value ``float()`` gives for the same text.
 Also here, for the same reader: :func:`row_cells`, the compiled helper that
 splits a header row and compares its cells (:mod:`hil.sources.motive_layout`),
 and the line ends of a chunk found a word at a time before the scan when the
-lines hold cells after the last one read (``scan_rows(..., wide=True)``).
+lines hold many cells after the last one read (``scan_rows(..., wide=True)``:
+the reader asks it when a third of the columns or more come after the last one
+it reads, as in a skeleton export read for its bones only).
 
 Imported on first use by the reader (numba's start-up is paid only by a process
 that reads a Motive CSV's data rows).  Lines end as Python's universal newlines end them (``\\n``, ``\\r\\n``, ``\\r``),
