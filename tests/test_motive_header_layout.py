@@ -276,3 +276,31 @@ def test_metadata_pickles_and_copies_with_its_groups(tmp_path):
         back = pickle.loads(pickle.dumps(md))
         assert back == md and back.groups == read_header(p)[1].groups and len(back.groups) == 187
         assert copy.deepcopy(md) == md and copy.copy(md).bones == md.bones
+
+
+_value = st.one_of(st.floats(-1e4, 1e4), st.floats(-1.0, 1.0), st.just(float("nan")), st.just(0.0),
+                   st.just(-0.0), st.floats(-1e300, 1e300), st.just(float("inf")))
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=st.integers(0, 2**31), specials=st.lists(_value, min_size=1, max_size=40),
+       up=st.sampled_from(["Y", "Z"]), rot=st.floats(-4, 4), scale=st.floats(0.01, 100),
+       ox=st.floats(-10, 10), oy=st.floats(-10, 10))
+def test_compiled_block_terms_equal_numpys_to_the_bit(tmp_path, seed, specials, up, rot, scale, ox, oy):
+    from hil.sources.motive_floor import FloorTransform
+    p = tmp_path / "s.csv"
+    if not p.exists():
+        make_skeleton_export(p, 2)
+    rng = np.random.default_rng(seed)
+    tf = FloorTransform(up_axis=up, rotation_rad=rot, scale=scale, offset_x_m=ox, offset_y_m=oy)
+    with MotiveCsvSource(p, tf, include_bones=True) as src:
+        arr = rng.normal(0, 500, size=(9, len(src._use)))
+        arr[:, :len(src._use) // 2] /= 500           # quaternion-sized and position-sized cells
+        flat = arr.reshape(-1)
+        flat[rng.integers(0, flat.size, len(specials))] = specials
+        got = []
+        for compiled in (True, False):
+            src._compiled_block = compiled
+            b = src._block(arr)
+            got.append([getattr(b, a).tobytes() for a in ("frame", "t", "x", "y", "yaw", "valid")])
+    assert got[0] == got[1]

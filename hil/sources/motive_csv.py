@@ -216,6 +216,7 @@ class MotiveCsvSource(PoseSource):
         self._pt_ix = where[b:].reshape(pts.shape)
         self._f_ix, self._t_ix = int(where[0]), int(where[1])
         self._numeric_only = True   # False: every chunk by the exact parser (tests compare the two)
+        self._compiled_block = True   # False: the block's terms by numpy (tests compare the two)
 
     # parsing
     def _parse_slow(self, lines: Sequence[str], first_line: int):
@@ -260,19 +261,21 @@ class MotiveCsvSource(PoseSource):
                                  line_numbers[i] if line_numbers else None, col + 1)
 
     def _block(self, arr: np.ndarray) -> PoseBlock:
-        """Rows (n, len(_use)) -> poses of every body and points of every marker at once."""
+        """Rows (n, len(_use)) -> poses of every body and points of every marker at once
+        (the element-wise terms of quaternion poses compiled when
+        :mod:`hil.sources.motive_rows` is loaded: the same operations in the same order,
+        the same values; a lost body's are NaN either way)."""
         u, tf = self._unit, self.transform
         frame = arr[:, self._f_ix].astype(np.int64)
         t = arr[:, self._t_ix].copy()
-        R = arr[:, self._rot_ix]          # (n, k, 4 or 3)
-        P = arr[:, self._pos_ix] * u      # (n, k, 3) metres
-        if self._quat:
-            yaw_up = yaw_from_quaternion(R[..., 0], R[..., 1], R[..., 2], R[..., 3], up_axis=tf.up_axis)
+        rows = sys.modules.get("hil.sources.motive_rows") if self._compiled_block else None
+        fl = (tf.up_axis == "Y", math.cos(tf.rotation_rad), math.sin(tf.rotation_rad), float(tf.scale),
+              float(tf.offset_x_m), float(tf.offset_y_m))
+        if rows is not None and self._quat:
+            num, den, x, y, valid = rows.pose_terms(arr, self._rot_ix, self._pos_ix, u, *fl)
+            yaw = np.arctan2(num, den) + tf.rotation_rad
         else:
-            yaw_up = yaw_from_euler(R[..., 0], R[..., 1], R[..., 2],
-                                    order=self.metadata.rotation_type.upper(), up_axis=tf.up_axis)
-        valid = np.isfinite(P).all(axis=2) & np.isfinite(R).all(axis=2)
-        x, y, yaw, _ = tf.to_floor(P[..., 0], P[..., 1], P[..., 2], yaw_up)
+            x, y, yaw, valid = self._poses_numpy(arr)
         yaw = np.pi - np.mod(np.pi - yaw, 2 * np.pi)
         if not valid.all():
             lost = ~valid
@@ -287,6 +290,20 @@ class MotiveCsvSource(PoseSource):
                 getattr(blk, attr).update(zip(names, pts[i:i + len(names)]))
                 i += len(names)
         return blk
+
+    def _poses_numpy(self, arr: np.ndarray):
+        """(x, y, yaw, valid) of every body, by numpy (yaw before wrapping to (-pi, pi])."""
+        u, tf = self._unit, self.transform
+        R = arr[:, self._rot_ix]          # (n, k, 4 or 3)
+        P = arr[:, self._pos_ix] * u      # (n, k, 3) metres
+        if self._quat:
+            yaw_up = yaw_from_quaternion(R[..., 0], R[..., 1], R[..., 2], R[..., 3], up_axis=tf.up_axis)
+        else:
+            yaw_up = yaw_from_euler(R[..., 0], R[..., 1], R[..., 2],
+                                    order=self.metadata.rotation_type.upper(), up_axis=tf.up_axis)
+        valid = np.isfinite(P).all(axis=2) & np.isfinite(R).all(axis=2)
+        x, y, yaw, _ = tf.to_floor(P[..., 0], P[..., 1], P[..., 2], yaw_up)
+        return x, y, yaw, valid
 
     def iter_blocks(self) -> Iterator[PoseBlock]:
         """Stream the data rows as :class:`PoseBlock` chunks (the fast interface).

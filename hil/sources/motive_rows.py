@@ -323,3 +323,37 @@ def row_cells(buf, k, width, most):
     starts, ends = split_cells(buf, k)
     codes, firsts, count = cell_codes(buf, starts, ends, width, most)
     return starts, ends, cell_changes(buf, starts, ends, width), codes, firsts, count
+
+
+# ------------------------------------------------------------ block terms
+# The element-wise terms of MotiveCsvSource._block for quaternion poses in one
+# pass: the same float operations in the same order as the numpy expressions of
+# hil.sources.motive_floor, so the same values to the bit wherever the pose is
+# valid (every cell finite; a lost body's values are NaN either way).  A 31-row
+# block of 51 bones is otherwise some 30 numpy calls on small arrays.
+
+@_jit
+def pose_terms(arr, rot_ix, pos_ix, u, up_y, c, s, k, ox, oy):
+    """(atan2 numerator, atan2 denominator, x, y, valid), each (n, bodies), of quaternion
+    poses: ``yaw_from_quaternion``'s terms and ``FloorTransform.to_floor``'s x, y."""
+    n, m = arr.shape[0], rot_ix.shape[0]
+    num, den = np.empty((n, m)), np.empty((n, m))
+    x, y = np.empty((n, m)), np.empty((n, m))
+    valid = np.empty((n, m), np.bool_)
+    for i in range(n):
+        for j in range(m):
+            qx, qy = arr[i, rot_ix[j, 0]], arr[i, rot_ix[j, 1]]
+            qz, qw = arr[i, rot_ix[j, 2]], arr[i, rot_ix[j, 3]]
+            X, Y, Z = arr[i, pos_ix[j, 0]] * u, arr[i, pos_ix[j, 1]] * u, arr[i, pos_ix[j, 2]] * u
+            den[i, j] = qw * qw + qx * qx - qy * qy - qz * qz
+            if up_y:
+                num[i, j] = -(2.0 * (qx * qz - qw * qy))
+                fx, fy = X, -Z
+            else:
+                num[i, j] = 2.0 * (qx * qy + qw * qz)
+                fx, fy = X, Y
+            x[i, j] = ox + k * (c * fx - s * fy)
+            y[i, j] = oy + k * (s * fx + c * fy)
+            valid[i, j] = (np.isfinite(X) and np.isfinite(Y) and np.isfinite(Z) and np.isfinite(qx)
+                           and np.isfinite(qy) and np.isfinite(qz) and np.isfinite(qw))
+    return num, den, x, y, valid
