@@ -196,7 +196,7 @@ class MotiveCsvSource(PoseSource):
         self._unit = _UNIT_SCALE[md.length_units.lower()]
         self._quat = md.rotation_type == "Quaternion"
         kinds = ("rigid body", "bone") if self.include_bones else ("rigid body",)
-        self._names = tuple(n for k in kinds for n in h.poses[k][0])
+        self._names = tuple(h.poses["rigid body"][0] + (h.poses["bone"][0] if self.include_bones else []))
         self.body_names = self._names   # the bodies of every frame / block, in column order
         n_rot = 4 if self._quat else 3
         rot = np.concatenate([h.poses[k][2][:, :n_rot] for k in kinds])
@@ -207,8 +207,12 @@ class MotiveCsvSource(PoseSource):
         self._point_groups = [(attr, names) for attr, names, _ in h.points] if self.include_points else []
         pts = np.concatenate([c for _, _, c in h.points]) if self.include_points else np.empty((0, 3), np.int64)
         # unique, sorted columns to read, and where each lands
-        use, where = np.unique(np.concatenate([[h.lead["frame"], h.lead["time"]], rot.ravel(), pos.ravel(),
-                                               pts.ravel()]).astype(np.int64), return_inverse=True)
+        cols = np.concatenate([[h.lead["frame"], h.lead["time"]], rot.ravel(), pos.ravel(),
+                               pts.ravel()]).astype(np.int64)
+        read = np.zeros(int(cols.max()) + 1, bool)
+        read[cols] = True
+        use = np.flatnonzero(read)
+        where = (np.cumsum(read) - 1)[cols]
         self._use, self._use_ix = use.tolist(), use
         self._need = self._use[-1] + 1
         a, b = 2 + rot.size, 2 + rot.size + pos.size

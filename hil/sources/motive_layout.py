@@ -90,25 +90,32 @@ class _FastRow:
         self.n = line.count(",") + 1
 
     def _cells(self, width: int, codes: bool = False) -> None:
-        """Compute the row for ``width`` columns (and the codes of its texts: asked only
-        of rows with few, Type, kind and axis)."""
+        """Compute the row for ``width`` columns: its cells and their codes (asked only of
+        rows with few texts: Type, kind and axis) or their changes (the others)."""
         width = max(width, self.n)
-        if width != self._width or (codes and self._count == -2):
+        if width != self._width or codes != (self._count != -2):
             buf = np.frombuffer(self.line.encode("ascii"), np.uint8)
             self._s, self._e, self._ch, self._codes, self._firsts, self._count = \
                 self._rows.row_cells(buf, self.n, width, 64 if codes else 0)
-            if not codes:
-                self._count = -2
             self._width = width
 
     def cell(self, j: int) -> str:
         return self.prefix(j + 1)[j] if j < self.n else ""
 
     def prefix(self, k: int) -> list[str]:
-        return [c.strip() for c in self.line.split(",", k)[:k]]
+        line, out, a = self.line, [], 0
+        for _ in range(k):   # (not split(",", k): it would copy the rest of a long line)
+            b = line.find(",", a)
+            if b < 0:
+                out.append(line[a:].strip())
+                break
+            out.append(line[a:b].strip())
+            a = b + 1
+        return out
 
     def at(self, js) -> list[str]:
-        self._cells(self._width)
+        if self._width < 0:   # nothing asked yet: the cells
+            self._cells(self.n)
         js = np.asarray(js, np.int64)
         line = self.line
         if (js < self.n).all():
@@ -116,8 +123,14 @@ class _FastRow:
         return [line[self._s[j]:self._e[j]] if j < self.n else "" for j in js.tolist()]
 
     def any_text(self, j0: int) -> bool:
-        rest = self.line.split(",", j0)   # cells j0, j0 + 1, ... as one string
-        return len(rest) > j0 and bool(rest[j0].strip(_BLANK))
+        """A cell j0 or after holds text: the line holds a character that is not a comma
+        or white space after its j0-th comma."""
+        line, a = self.line, 0
+        for _ in range(j0):
+            a = line.find(",", a) + 1
+            if a == 0:
+                return False
+        return len(line.rstrip(_BLANK)) > a
 
     def has_word(self, words) -> bool:
         low = self.line.lower()   # a word holds no comma: in the line is in a cell

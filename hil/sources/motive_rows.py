@@ -224,12 +224,12 @@ def _strip(buf, s, e):
 
 
 @_jit
-def split_cells(buf, k):
+def split_cells(buf, k, width=0):
     """(starts, ends): the stripped bounds of the ``k`` comma-separated cells of ``buf``
-    (``k``: its commas + 1)."""
+    (``k``: its commas + 1), then empty cells (0, 0) up to ``width``."""
     n = buf.shape[0]
-    starts = np.empty(k, np.int64)
-    ends = np.empty(k, np.int64)
+    starts = np.zeros(max(k, width), np.int64)
+    ends = np.zeros(max(k, width), np.int64)
     j = 0
     a = 0
     for i in range(n):
@@ -255,7 +255,7 @@ def _eq(buf, sa, la, sb, lb):
 @_jit
 def cell_changes(buf, starts, ends, width):
     """ch[j] (j < width): cell j differs from cell j - 1 (cells past the row are
-    empty); ch[0] True."""
+    empty: ``starts``, ``ends`` hold (0, 0) for them, or end before); ch[0] True."""
     n = min(starts.shape[0], width)
     ch = np.zeros(width, np.bool_)
     ch[0] = True
@@ -280,9 +280,9 @@ def _pack(buf, s, ln):
 @_jit
 def cell_codes(buf, starts, ends, width, most):
     """(codes, firsts, count): codes[j] numbers the distinct texts of cells 0 ..
-    width - 1 (past the row: empty) by first appearance, firsts[c] is the first
-    cell holding text c; count -1 when there are more than ``most`` texts."""
-    n = starts.shape[0]
+    width - 1 by first appearance (``starts``, ``ends``: one per cell up to ``width``,
+    (0, 0) past the row), firsts[c] is the first cell holding text c; count -1 when
+    there are more than ``most`` texts."""
     codes = np.empty(width, np.int64)
     firsts = np.empty(most, np.int64)
     fs = np.empty(most, np.int64)   # text c: start, length, first and last 8 bytes
@@ -291,11 +291,13 @@ def cell_codes(buf, starts, ends, width, most):
     ft = np.empty(most, np.int64)
     count = 0
     for j in range(width):
-        s = starts[j] if j < n else 0
-        ln = ends[j] - starts[j] if j < n else 0
-        if j > 0 and ln == fl[codes[j - 1]] and _eq(buf, s, ln, fs[codes[j - 1]], ln):
-            codes[j] = codes[j - 1]   # as the cell before (runs of one Type, kind)
-            continue
+        s = starts[j]
+        ln = ends[j] - s
+        if j > 0:
+            p = codes[j - 1]
+            if ln == fl[p] and _eq(buf, s, ln, fs[p], ln):
+                codes[j] = p   # as the cell before (runs of one Type, kind)
+                continue
         h, t = _pack(buf, s, ln)
         c = 0
         while c < count:
@@ -317,12 +319,17 @@ def cell_codes(buf, starts, ends, width, most):
 
 @_jit
 def row_cells(buf, k, width, most):
-    """All the layout asks of one header row of ``k`` cells, in one call: (starts, ends)
-    of its cells (:func:`split_cells`), :func:`cell_changes` and :func:`cell_codes`
-    over ``width``."""
-    starts, ends = split_cells(buf, k)
-    codes, firsts, count = cell_codes(buf, starts, ends, width, most)
-    return starts, ends, cell_changes(buf, starts, ends, width), codes, firsts, count
+    """What the layout asks of one header row of ``k`` cells, in one call: (starts,
+    ends) of its cells (:func:`split_cells`, padded to ``width``), and either (most >
+    0: a row of few texts, Type, kind, axis) :func:`cell_codes` or (most 0)
+    :func:`cell_changes` over ``width``: (starts, ends, changes, codes, firsts, count),
+    the other two empty (count -2 when not asked)."""
+    starts, ends = split_cells(buf, k, width)
+    if most > 0:
+        codes, firsts, count = cell_codes(buf, starts, ends, width, most)
+        return starts, ends, np.zeros(0, np.bool_), codes, firsts, count
+    ch = cell_changes(buf, starts, ends, width)
+    return starts, ends, ch, np.zeros(0, np.int64), np.zeros(0, np.int64), -2
 
 
 # ------------------------------------------------------------ block terms
