@@ -298,9 +298,11 @@ def test_compiled_block_terms_equal_numpys_to_the_bit(tmp_path, seed, specials, 
         arr[:, :len(src._use) // 2] /= 500           # quaternion-sized and position-sized cells
         flat = arr.reshape(-1)
         flat[rng.integers(0, flat.size, len(specials))] = specials
+        arr[:, src._f_ix], arr[:, src._t_ix] = np.arange(9), np.arange(9) / 120
         got = []
         for compiled in (True, False):
             src._compiled_block = compiled
-            b = src._block(arr)
+            with np.errstate(invalid="ignore", over="ignore"):   # inf - inf, 1e300 ** 2
+                b = src._block(arr)
             got.append([getattr(b, a).tobytes() for a in ("frame", "t", "x", "y", "yaw", "valid")])
     assert got[0] == got[1]
