@@ -206,7 +206,7 @@ class _Header:
                            "Frame and Time): export them from Motive", line=axis_line,
                            column=n_lead + 1)
         labelled, kind_row = self._which_rows(rows, n_lead, axis_line)
-        layout = Layout(labelled, kind_row[1], axis, n_lead, width)
+        layout = Layout(labelled, kind_row[1], axis, n_lead, width, self._rows)
         rot_type = raw.get("Rotation Type") or ""
         units = raw.get("Length Units") or "Meters"
         if units.lower() not in _UNIT_SCALE:

@@ -198,7 +198,7 @@ class Layout:
     other types) and ``matrix[g, code]`` = the column of each (kind, axis) code, -1
     where it has none."""
 
-    def __init__(self, labelled: dict, kind_row, axis, n_lead: int, width: int):
+    def __init__(self, labelled: dict, kind_row, axis, n_lead: int, width: int, rows=None):
         empty = _PyRow("")
         T, N, I, P = (labelled[k][1] if k in labelled else empty for k in ("type", "name", "id", "parent"))
         self._rows = (T, N, I, P)
@@ -210,17 +210,20 @@ class Layout:
         kac = kmap[kc] * n_ax + amap[ac]
         tc, tv = T.codes(width)
         ch = N.changes(width) | I.changes(width) | P.changes(width)
-        ch[1:] |= tc[1:] != tc[:-1]
-        ch[n_lead] = True
-        b = np.flatnonzero(ch[n_lead:]) + n_lead
-        e = np.append(b[1:], width)
-        typed = np.array([v != "" for v in tv])[tc[b]]   # an empty type: padding
-        b, e = b[typed], e[typed]
+        typed = np.array([v != "" for v in tv])   # an empty type: padding
         n_codes = len(self.kinds) * n_ax
-        starts, ends, gid, cols = _split_repeats(b, e, kac, n_codes)
+        if rows is not None:   # the same groups, compiled
+            starts, ends, self.matrix = rows.column_groups(ch, tc, typed, kac, n_lead, width, n_codes)
+        else:
+            ch[1:] |= tc[1:] != tc[:-1]
+            ch[n_lead] = True
+            b = np.flatnonzero(ch[n_lead:]) + n_lead
+            e = np.append(b[1:], width)
+            b, e = b[typed[tc[b]]], e[typed[tc[b]]]
+            starts, ends, gid, cols = _split_repeats(b, e, kac, n_codes)
+            self.matrix = np.full((len(starts), n_codes), -1, np.int64)
+            self.matrix[gid, kac[cols]] = cols
         self.starts, self.ends = starts, ends
-        self.matrix = np.full((len(starts), n_codes), -1, np.int64)
-        self.matrix[gid, kac[cols]] = cols
         self._kac = kac
         self._type_values, self._type_codes = tv, tc[starts]
         cat = np.array([_CATEGORY.get(v.lower(), 0) for v in tv], np.int64)

@@ -332,6 +332,38 @@ def row_cells(buf, k, width, most):
     return starts, ends, ch, np.zeros(0, np.int64), np.zeros(0, np.int64), -2
 
 
+@_jit
+def column_groups(ch, tc, typed, kac, n_lead, width, n_codes):
+    """The asset groups of a header, as :class:`hil.sources.motive_layout.Layout` finds
+    them with numpy (a test compares the two): runs of columns from ``n_lead`` where
+    neither ``ch`` (Name, ID or Parent changes) nor the Type code ``tc`` changes, runs of
+    a Type with ``typed[code]`` False skipped, a new group at each (kind, axis) code
+    ``kac`` repeated within one.  (starts, ends, matrix[group, code] = column or -1)."""
+    starts = np.empty(width, np.int64)
+    ends = np.empty(width, np.int64)
+    seen = np.full(max(n_codes, 1), -1, np.int64)   # the last group each code was seen in
+    g = -1
+    keep = False
+    for j in range(n_lead, width):
+        new_run = j == n_lead or ch[j] or tc[j] != tc[j - 1]
+        if new_run:
+            keep = typed[tc[j]]
+        if not keep:
+            continue
+        code = kac[j]
+        if new_run or seen[code] == g:
+            g += 1
+            starts[g] = j
+        seen[code] = g
+        ends[g] = j + 1
+    n = g + 1
+    matrix = np.full((n, n_codes), -1, np.int64)
+    for gg in range(n):
+        for j in range(starts[gg], ends[gg]):
+            matrix[gg, kac[j]] = j
+    return starts[:n].copy(), ends[:n].copy(), matrix
+
+
 # ------------------------------------------------------------ block terms
 # The element-wise terms of MotiveCsvSource._block for quaternion poses in one
 # pass: the same float operations in the same order as the numpy expressions of
