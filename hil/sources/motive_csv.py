@@ -9,8 +9,13 @@ header rows, 1.23's ``,Type`` / ``,Name`` / ``,ID`` labels, an extra ``Parent``
 row and a leading ``TimeCode`` column are all accepted; header labels, kinds
 (``Rotation``/``Position``) and axis letters (``X``, ``w``...) in any case.  An
 export with no asset columns is refused: "this file holds no rigid bodies or
-markers".  The data rows are streamed in chunks of ``chunk_lines`` lines from a
-memory map of the file (a large take is never read into memory whole); chunks
+markers".  The header's per-column work is done in arrays
+(:mod:`hil.sources.motive_layout`: its rows split and compared by compiled helpers
+when numba is loaded, in Python otherwise, with the same result), and
+``MotiveMetadata.groups`` is built on first use.  The data rows are streamed in chunks of ``chunk_lines`` lines from the
+file's bytes, read once with the header when the file is at most 1 MB (a short
+take: opening it is most of its cost), else from a memory map of the file (a
+large take is never read into memory whole); chunks
 are parsed by a compiled scanner of plain decimal cells
 (:mod:`hil.sources.motive_rows`, exact: the same floats as ``float()``; used
 once numba is loaded, or for 8 MB of data rows or more, which pay for
@@ -80,7 +85,7 @@ from hil.model import BodyPose, Frame
 from hil.sources.base import Clock, PoseSource
 from hil.sources.motive_floor import _UNIT_SCALE, FloorTransform, yaw_from_euler, yaw_from_quaternion
 from hil.sources.motive_header import (
-    ColumnGroup, MotiveCsvError, MotiveMetadata, read_header, read_motive_metadata,
+    COMPILED_MIN_BYTES, ColumnGroup, MotiveCsvError, MotiveMetadata, read_header, read_motive_metadata,
 )
 from hil.sources.motive_writer import (STACK_RECORDING_KEY, STACK_RECORDING_VALUE, MotiveCsvWriter,  # noqa: F401
                                       is_stack_recording, write_motive_csv)
@@ -123,14 +128,14 @@ class PoseBlock:
 
 # ------------------------------------------------------- data-row plumbing
 class _LineCursor:
-    """A forward-only position in a file: ``line`` lines and ``offset`` bytes consumed.
+    """A forward-only position in a binary file object: ``line`` lines and ``offset`` bytes consumed.
 
     Lines end as Python's universal newlines end them (``\n``, ``\r\n`` or ``\r``),
     as the header reader and the scanner count them.  :meth:`take` decodes lines
     for the exact parser."""
 
-    def __init__(self, path: str):
-        self._f = open(path, "rb")
+    def __init__(self, f):
+        self._f = f
         self.line = 0
         self.offset = 0
 
@@ -156,6 +161,9 @@ class _LineCursor:
 
 
 # ------------------------------------------------------------ the reader
+_DEFAULT_TRANSFORM = FloorTransform()   # frozen: one for every source without its own
+
+
 class MotiveCsvSource(PoseSource):
     """Stream a Motive CSV export as :class:`Frame` objects (or :class:`PoseBlock` arrays).
 
@@ -170,14 +178,14 @@ class MotiveCsvSource(PoseSource):
                  chunk_lines: int = 4096, include_bones: bool = False):
         self.path = str(path)
         self.include_bones = include_bones
-        self.transform = transform or FloorTransform()
+        self.transform = transform or _DEFAULT_TRANSFORM
         self.include_points = include_points
         self.clock = clock
         if speed <= 0:
             raise ValueError(f"speed must be positive, got {speed}")
         self.speed = float(speed)
         self.chunk_lines = max(1, int(chunk_lines))
-        self._hdr, self.metadata, self._data_offset = read_header(self.path)
+        self._hdr, self.metadata, self._data_offset, self._data = read_header(self.path)
         self._started = False
         self._cursor: _LineCursor | None = None
         self._setup_columns()
@@ -187,27 +195,32 @@ class MotiveCsvSource(PoseSource):
         h, md = self._hdr, self.metadata
         self._unit = _UNIT_SCALE[md.length_units.lower()]
         self._quat = md.rotation_type == "Quaternion"
-        bodies = h.bodies + (h.bones if self.include_bones else [])
-        self._names = tuple(n for n, _ in bodies)
+        kinds = ("rigid body", "bone") if self.include_bones else ("rigid body",)
+        self._names = tuple(h.poses["rigid body"][0] + (h.poses["bone"][0] if self.include_bones else []))
         self.body_names = self._names   # the bodies of every frame / block, in column order
-        axes = "XYZW" if self._quat else "XYZ"
-        rot = [[g.col("Rotation", a) for a in axes] for _, g in bodies]
-        pos = [[g.col("Position", a) for a in "XYZ"] for _, g in bodies]
+        n_rot = 4 if self._quat else 3
+        rot = np.concatenate([h.poses[k][2][:, :n_rot] for k in kinds])
+        pos = np.concatenate([h.poses[k][1] for k in kinds])
+        if (rot < 0).any():     # no Rotation W where another body has one (no Rotation Type)
+            raise KeyError(None)
         # point groups by the PoseBlock / MotiveFrame dict they fill, in column order
-        self._point_groups = [("rigid_body_markers", h.rbm), ("bone_markers", h.bmk),
-                              ("markers", h.mk)] if self.include_points else []
-        pts = [[g.col("Position", a) for a in "XYZ"] for _, gs in self._point_groups for g in gs]
-        lead = [h.lead["frame"], h.lead["time"]]
-        # unique, sorted list of columns to read, and where each lands
-        self._use = sorted(set(lead + [c for r in rot + pos + pts for c in r]))
-        self._pos = {c: i for i, c in enumerate(self._use)}
-        self._need = max(self._use) + 1
-
-        def where(rows, width):
-            return np.array([[self._pos[c] for c in r] for r in rows], np.intp).reshape(len(rows), width)
-        self._rot_ix, self._pos_ix, self._pt_ix = where(rot, len(axes)), where(pos, 3), where(pts, 3)
-        self._f_ix, self._t_ix = self._pos[lead[0]], self._pos[lead[1]]
+        self._point_groups = [(attr, names) for attr, names, _ in h.points] if self.include_points else []
+        pts = np.concatenate([c for _, _, c in h.points]) if self.include_points else np.empty((0, 3), np.int64)
+        # unique, sorted columns to read, and where each lands
+        cols = np.concatenate([[h.lead["frame"], h.lead["time"]], rot.ravel(), pos.ravel(),
+                               pts.ravel()]).astype(np.int64)
+        read = np.zeros(int(cols.max()) + 1, bool)
+        read[cols] = True
+        use = np.flatnonzero(read)
+        where = (np.cumsum(read) - 1)[cols]
+        self._use, self._use_ix = use.tolist(), use
+        self._need = self._use[-1] + 1
+        a, b = 2 + rot.size, 2 + rot.size + pos.size
+        self._rot_ix, self._pos_ix = where[2:a].reshape(rot.shape), where[a:b].reshape(pos.shape)
+        self._pt_ix = where[b:].reshape(pts.shape)
+        self._f_ix, self._t_ix = int(where[0]), int(where[1])
         self._numeric_only = True   # False: every chunk by the exact parser (tests compare the two)
+        self._compiled_block = True   # False: the block's terms by numpy (tests compare the two)
 
     # parsing
     def _parse_slow(self, lines: Sequence[str], first_line: int):
@@ -242,8 +255,8 @@ class MotiveCsvSource(PoseSource):
         return arr
 
     def _check_leading(self, arr, line_numbers):
-        f = arr[:, self._pos[self._hdr.lead["frame"]]]
-        t = arr[:, self._pos[self._hdr.lead["time"]]]
+        f = arr[:, self._f_ix]
+        t = arr[:, self._t_ix]
         bad = ~np.isfinite(f) | ~np.isfinite(t)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
@@ -252,10 +265,39 @@ class MotiveCsvSource(PoseSource):
                                  line_numbers[i] if line_numbers else None, col + 1)
 
     def _block(self, arr: np.ndarray) -> PoseBlock:
-        """Rows (n, len(_use)) -> poses of every body and points of every marker at once."""
+        """Rows (n, len(_use)) -> poses of every body and points of every marker at once
+        (the element-wise terms of quaternion poses compiled when
+        :mod:`hil.sources.motive_rows` is loaded: the same operations in the same order,
+        the same values; a lost body's are NaN either way)."""
         u, tf = self._unit, self.transform
         frame = arr[:, self._f_ix].astype(np.int64)
         t = arr[:, self._t_ix].copy()
+        rows = sys.modules.get("hil.sources.motive_rows") if self._compiled_block else None
+        fl = (tf.up_axis == "Y", math.cos(tf.rotation_rad), math.sin(tf.rotation_rad), float(tf.scale),
+              float(tf.offset_x_m), float(tf.offset_y_m))
+        if rows is not None and self._quat:
+            num, den, x, y, valid = rows.pose_terms(arr, self._rot_ix, self._pos_ix, u, *fl)
+            yaw = np.arctan2(num, den) + tf.rotation_rad
+        else:
+            x, y, yaw, valid = self._poses_numpy(arr)
+        yaw = np.pi - np.mod(np.pi - yaw, 2 * np.pi)
+        if not valid.all():
+            lost = ~valid
+            x[lost] = y[lost] = yaw[lost] = np.nan
+        blk = PoseBlock(self._names, frame, t, x, y, yaw, valid)
+        if self._point_groups:
+            Q = arr[:, self._pt_ix] * u   # (n, m, 3)
+            qx, qy, _, qh = tf.to_floor(Q[..., 0], Q[..., 1], Q[..., 2], 0.0)
+            pts = list(np.stack([qx, qy, qh], axis=2).transpose(1, 0, 2))   # pts[i]: marker i, (n, 3)
+            i = 0
+            for attr, names in self._point_groups:
+                getattr(blk, attr).update(zip(names, pts[i:i + len(names)]))
+                i += len(names)
+        return blk
+
+    def _poses_numpy(self, arr: np.ndarray):
+        """(x, y, yaw, valid) of every body, by numpy (yaw before wrapping to (-pi, pi])."""
+        u, tf = self._unit, self.transform
         R = arr[:, self._rot_ix]          # (n, k, 4 or 3)
         P = arr[:, self._pos_ix] * u      # (n, k, 3) metres
         if self._quat:
@@ -265,21 +307,7 @@ class MotiveCsvSource(PoseSource):
                                     order=self.metadata.rotation_type.upper(), up_axis=tf.up_axis)
         valid = np.isfinite(P).all(axis=2) & np.isfinite(R).all(axis=2)
         x, y, yaw, _ = tf.to_floor(P[..., 0], P[..., 1], P[..., 2], yaw_up)
-        yaw = np.pi - np.mod(np.pi - yaw, 2 * np.pi)
-        lost = ~valid
-        x[lost] = y[lost] = yaw[lost] = np.nan
-        blk = PoseBlock(self._names, frame, t, x, y, yaw, valid)
-        if self._point_groups:
-            Q = arr[:, self._pt_ix] * u   # (n, m, 3)
-            qx, qy, _, qh = tf.to_floor(Q[..., 0], Q[..., 1], Q[..., 2], 0.0)
-            pts = np.stack([qx, qy, qh], axis=2)
-            i = 0
-            for attr, gs in self._point_groups:
-                d = getattr(blk, attr)
-                for g in gs:
-                    d[g.name] = pts[:, i]
-                    i += 1
-        return blk
+        return x, y, yaw, valid
 
     def iter_blocks(self) -> Iterator[PoseBlock]:
         """Stream the data rows as :class:`PoseBlock` chunks (the fast interface).
@@ -302,7 +330,8 @@ class MotiveCsvSource(PoseSource):
 
     def _cursor_at_data(self) -> _LineCursor:
         if self._cursor is None:
-            self._cursor = _LineCursor(self.path)
+            f = io.BytesIO(self._data) if self._data is not None else open(self.path, "rb")
+            self._cursor = _LineCursor(f)
             self._cursor.seek(self._hdr.lineno, self._data_offset)
         return self._cursor
 
@@ -317,8 +346,9 @@ class MotiveCsvSource(PoseSource):
             yield self._parse_slow(lines, first)
 
     def _arrays_fast(self) -> Iterator[np.ndarray]:
-        """Chunks parsed by the compiled scanner (:mod:`hil.sources.motive_rows`) from a
-        memory map of the file, the exact parser as fallback.
+        """Chunks parsed by the compiled scanner (:mod:`hil.sources.motive_rows`) from the
+        file's bytes (read whole when small) or a memory map of it, the exact parser
+        as fallback.
 
         The scanner reads chunk k (data lines k*C .. (k+1)*C - 1) when every line of
         it holds only plain decimals or empty cells and a frame number and a time;
@@ -326,38 +356,48 @@ class MotiveCsvSource(PoseSource):
         exact parser reads that same chunk, and the scanner goes on from the next.
         So every error is the exact parser's: file, line, column."""
         C = self.chunk_lines
-        cur = self._cursor_at_data()
-        line, pos = cur.line, cur.offset
-        with open(self.path, "rb") as f:
-            size = os.fstat(f.fileno()).st_size
-            if size <= pos:
-                return
-            scan_rows = _scanner(size - pos)
-            if scan_rows is None:
-                yield from self._arrays_exact()
-                return
-            mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        line, pos = self._hdr.lineno, self._data_offset
+        mm = None
+        if self._data is not None:
+            size = len(self._data)
+        else:
+            with open(self.path, "rb") as f:
+                size = os.fstat(f.fileno()).st_size
+                if size > pos:
+                    mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ)
+        if size <= pos:
+            return
+        scan_rows = _scanner(size - pos)
+        if scan_rows is None:
+            if mm is not None:
+                mm.close()
+            yield from self._arrays_exact()
+            return
         buf = None
         try:
-            buf = np.frombuffer(mm, np.uint8)
+            buf = np.frombuffer(self._data if mm is None else mm, np.uint8)
             slots = np.full(self._need, -1, np.int64)
-            slots[self._use] = np.arange(len(self._use))
+            slots[self._use_ix] = np.arange(len(self._use_ix))
             # a row has at least one byte per cell: no chunk needs more rows than this
-            out = np.empty((min(C, (size - pos) // self._need + 1), len(self._use)))
+            out = np.empty((min(C, (size - pos) // self._need + 1), len(self._use_ix)))
             fc, tc = self._f_ix, self._t_ix
+            # a third of the cells or more after the last one read: find the line ends first
+            wide = (self.metadata.n_columns - self._need) * 3 >= self.metadata.n_columns
             while pos < size:
-                rows, end, ok = scan_rows(buf, pos, C, slots, out)
+                rows, end, ok = scan_rows(buf, pos, C, slots, out, wide)
                 a = out[:rows]
                 if ok and np.isfinite(a[:, fc]).all() and np.isfinite(a[:, tc]).all():
                     yield a
                     line, pos = line + rows, end
                     continue
+                cur = self._cursor_at_data()
                 cur.seek(line, pos)
                 yield self._parse_slow(cur.take(C), line + 1)
                 line, pos = cur.line, cur.offset
         finally:
             del buf   # the map cannot close while an array looks into it
-            mm.close()
+            if mm is not None:
+                mm.close()
 
     def _frames(self) -> Iterator[Frame]:
         names = self._names
@@ -398,7 +438,7 @@ class MotiveCsvSource(PoseSource):
             self._cursor.close()
 
 
-SCANNER_MIN_BYTES = 8 << 20
+SCANNER_MIN_BYTES = COMPILED_MIN_BYTES
 
 
 def _scanner(data_bytes: int):
