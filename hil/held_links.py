@@ -150,7 +150,7 @@ class HeldLinks:
         if todo:
             with deferred_wakes():                 # one wake-up of the link hub for the sweep
                 for link in todo:
-                    self._sweep[link] = link.estop() or 0     # its stop's number (0: not handed over)
+                    self._sweep[link] = link.estop()     # its stop's number (0: not handed over)
         self.estops += 1
         return list(g.links)
 
