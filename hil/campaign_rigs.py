@@ -15,12 +15,9 @@ import dataclasses
 
 import numpy as np
 
-from .limits import BATTERY_LOW_RAW, BATTERY_V_PER_RAW, robot_names
+from .limits import BATTERY_LOW_RAW, BATTERY_PLAUSIBLE_MIN_V, BATTERY_V_PER_RAW, robot_names
 
 DEFAULT_BATTERY_MIN_V = round(BATTERY_LOW_RAW * BATTERY_V_PER_RAW, 3)
-# below this no answering e-puck's battery reads (the firmware switches off at 2600 raw, 3.17 V): the
-# figure of a link going down (seen on the twin: 0.30 V as e2's radio closed), not a low battery
-PLAUSIBLE_BATTERY_MIN_V = 2.0
 
 
 def _battery_from_health(health: dict) -> dict[str, float | None]:
@@ -29,7 +26,7 @@ def _battery_from_health(health: dict) -> dict[str, float | None]:
         h = h or {}
         raw = h.get("battery_raw")
         # no reading: none yet, a link that is not connected, or an implausible figure (0 V, a dying link)
-        ok = (isinstance(raw, (int, float)) and raw * BATTERY_V_PER_RAW >= PLAUSIBLE_BATTERY_MIN_V
+        ok = (isinstance(raw, (int, float)) and raw * BATTERY_V_PER_RAW >= BATTERY_PLAUSIBLE_MIN_V
               and h.get("state") in (None, "connected"))
         out[name] = raw * BATTERY_V_PER_RAW if ok else None
     return out

@@ -27,6 +27,9 @@ TICK_PERIOD_S = 1.0 / TICK_RATE_HZ
 # --------------------------------------------------------------- battery
 BATTERY_V_PER_RAW = 1.0 / 819.2     # e-puck2 firmware's battery scale (reference/epuck_protocol.md)
 BATTERY_LOW_RAW = 2900              # "low" in the firmware; off at 2600
+# below this no answering e-puck's battery reads (the firmware switches off at 2600 raw, 3.17 V): the
+# figure of a link going down (seen on the twin: 0.30 V as e2's radio closed), not a low battery
+BATTERY_PLAUSIBLE_MIN_V = 2.0
 
 # ------------------------------------------------------------------ names
 OBJECT = "object"                # the pushed object's body name in every frame
