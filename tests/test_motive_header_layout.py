@@ -306,3 +306,24 @@ def test_compiled_block_terms_equal_numpys_to_the_bit(tmp_path, seed, specials, 
                 b = src._block(arr)
             got.append([getattr(b, a).tobytes() for a in ("frame", "t", "x", "y", "yaw", "valid")])
     assert got[0] == got[1]
+
+
+def test_bodies_that_disagree_on_a_w_column_without_a_rotation_type_are_one_error(tmp_path):
+    """No Rotation Type in row 1, body a with a Rotation W column and body b without:
+    the file is quaternions (a has W), so b is refused by name, line and column.
+    Before, the reader raised a bare KeyError(None) (a traceback in the CLI)."""
+    cells = [("Rotation", ax) for ax in "XYZW"] + [("Position", ax) for ax in "XYZ"]
+    b_cells = [("Rotation", ax) for ax in "XYZ"] + [("Position", ax) for ax in "XYZ"]
+    cols = [("a", "1", k, ax) for k, ax in cells] + [("b", "2", k, ax) for k, ax in b_cells]
+    rows = ["Format Version,1.23,Take Name,t,Capture Frame Rate,120,Export Frame Rate,120,"
+            "Total Exported Frames,1,Length Units,Meters", "",
+            ",," + ",".join("Rigid Body" for _ in cols), ",," + ",".join(c[0] for c in cols),
+            ",," + ",".join(c[1] for c in cols), ",," + ",".join(c[2] for c in cols),
+            "Frame,Time (Seconds)," + ",".join(c[3] for c in cols),
+            "0,0," + ",".join("1" if c[3] == "W" else "0" for c in cols)]
+    path = tmp_path / "mixed_w.csv"
+    path.write_text("\n".join(rows) + "\n")
+    with pytest.raises(MotiveCsvError) as e:
+        list(MotiveCsvSource(path).iter_blocks())
+    assert "rigid body 'b' has no Rotation W column" in str(e.value)
+    assert (e.value.line, e.value.column) == (7, 10)

@@ -201,8 +201,6 @@ class MotiveCsvSource(PoseSource):
         n_rot = 4 if self._quat else 3
         rot = np.concatenate([h.poses[k][2][:, :n_rot] for k in kinds])
         pos = np.concatenate([h.poses[k][1] for k in kinds])
-        if (rot < 0).any():     # no Rotation W where another body has one (no Rotation Type)
-            raise KeyError(None)
         # point groups by the PoseBlock / MotiveFrame dict they fill, in column order
         self._point_groups = [(attr, names) for attr, names, _ in h.points] if self.include_points else []
         pts = np.concatenate([c for _, _, c in h.points]) if self.include_points else np.empty((0, 3), np.int64)

@@ -332,6 +332,8 @@ class _Header:
         cols = lay.columns(gs, _POSE_COLUMNS)
         need = cols[:, :7] if rot_type == "Quaternion" else cols[:, :6]
         bad = need < 0
+        if not bad.any() and not rot_type and (cols[:, 6] >= 0).any():
+            bad = cols[:, :7] < 0    # no Rotation Type, some body has a W: quaternions, every body needs W
         if bad.any():
             i = int(np.flatnonzero(bad.any(axis=1))[0])
             g = int(gs[i])
