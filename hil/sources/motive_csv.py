@@ -85,7 +85,7 @@ from hil.model import BodyPose, Frame
 from hil.sources.base import Clock, PoseSource
 from hil.sources.motive_floor import _UNIT_SCALE, FloorTransform, yaw_from_euler, yaw_from_quaternion
 from hil.sources.motive_header import (
-    COMPILED_MIN_BYTES, ColumnGroup, MotiveCsvError, MotiveMetadata, read_header, read_motive_metadata,
+    ColumnGroup, MotiveCsvError, MotiveMetadata, _compiled_rows, read_header, read_motive_metadata,
 )
 from hil.sources.motive_writer import (STACK_RECORDING_KEY, STACK_RECORDING_VALUE, MotiveCsvWriter,  # noqa: F401
                                       is_stack_recording, write_motive_csv)
@@ -436,22 +436,14 @@ class MotiveCsvSource(PoseSource):
             self._cursor.close()
 
 
-SCANNER_MIN_BYTES = COMPILED_MIN_BYTES
-
-
 def _scanner(data_bytes: int):
-    """The compiled row scanner, when it pays: numba already loaded (a process that
-    runs the controller has it) or at least ``SCANNER_MIN_BYTES`` of data rows
-    (numba's start-up, about 1.5 s here, is then less than the exact parser's
-    time).  None otherwise, and where numba does not import: the exact parser
-    reads every chunk (the same frames, slower)."""
-    if "numba" not in sys.modules and data_bytes < SCANNER_MIN_BYTES:
-        return None
-    try:
-        from hil.sources.motive_rows import scan_rows
-    except ImportError:
-        return None
-    return scan_rows
+    """The compiled row scanner when it pays (:func:`~hil.sources.motive_header._compiled_rows`:
+    numba already loaded, as in a process that runs the controller, or at least
+    ``COMPILED_MIN_BYTES`` of data rows, where numba's start-up of about 1.5 s costs less
+    than the exact parser's time).  None otherwise, and where numba does not import: the
+    exact parser reads every chunk (the same frames, slower)."""
+    rows = _compiled_rows(data_bytes)
+    return rows.scan_rows if rows is not None else None
 
 
 def _is_plain(cls, sample: tuple) -> bool:

@@ -392,10 +392,11 @@ SMALL_FILE = 1 << 20     # read whole (no memory map) up to this size
 COMPILED_MIN_BYTES = 8 << 20   # numba's start-up pays from this size (see motive_csv._scanner)
 
 
-def _compiled_rows(size: int):
-    """:mod:`hil.sources.motive_rows` when it is already loaded (numba imported) or the
-    file is large enough for the data rows to load it anyway; else None (Python)."""
-    if "numba" not in sys.modules and size < COMPILED_MIN_BYTES:
+def _compiled_rows(size: int, force: bool = False):
+    """:mod:`hil.sources.motive_rows` when it is already loaded (numba imported), the
+    file is large enough for the data rows to load it anyway, or ``force``; else None
+    (Python, also where numba does not import)."""
+    if not force and "numba" not in sys.modules and size < COMPILED_MIN_BYTES:
         return None
     try:
         from hil.sources import motive_rows
@@ -412,8 +413,10 @@ def read_header(path: str | os.PathLike, compiled: bool | None = None):
     with open(path, "rb") as f:
         size = os.fstat(f.fileno()).st_size
         data = f.read() if size <= SMALL_FILE else None
-        rows = _compiled_rows(size) if compiled is None else \
-            (_compiled_rows(1 << 62) if compiled else None)
+        if compiled is None:
+            rows = _compiled_rows(size)
+        else:
+            rows = _compiled_rows(size, force=True) if compiled else None
         lines = _ByteLines(io.BytesIO(data) if data is not None else f)
         hdr = _Header(str(path), lines, rows)
         md = hdr.parse()
