@@ -196,7 +196,7 @@ class MotiveCsvSource(PoseSource):
         self._unit = _UNIT_SCALE[md.length_units.lower()]
         self._quat = md.rotation_type == "Quaternion"
         kinds = ("rigid body", "bone") if self.include_bones else ("rigid body",)
-        self._names = tuple(h.poses["rigid body"][0] + (h.poses["bone"][0] if self.include_bones else []))
+        self._names = tuple(name for k in kinds for name in h.poses[k][0])
         self.body_names = self._names   # the bodies of every frame / block, in column order
         n_rot = 4 if self._quat else 3
         rot = np.concatenate([h.poses[k][2][:, :n_rot] for k in kinds])

@@ -36,10 +36,9 @@ def _csv_row(line: str) -> list[str]:
 class _PyRow:
     """One header line's cells, split and stripped in Python (cells past the row: "")."""
 
-    __slots__ = ("cells", "n", "line")
+    __slots__ = ("cells", "n")
 
     def __init__(self, line: str):
-        self.line = line
         self.cells = _csv_row(line)
         self.n = len(self.cells)
 
@@ -71,9 +70,7 @@ class _PyRow:
         return np.array([True] + list(map(operator.ne, c[1:], c[:-1])), bool)[:width]
 
     def codes(self, width: int) -> tuple[np.ndarray, list[str]]:
-        seen: dict[str, int] = {}
-        codes = [seen.setdefault(c, len(seen)) for c in self._padded(width)]
-        return np.array(codes, np.int64), list(seen)
+        return _dedupe(self._padded(width))
 
 
 class _FastRow:
