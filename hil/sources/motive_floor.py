@@ -42,6 +42,7 @@ class FloorTransform:
 
     def to_floor(self, X, Y, Z, yaw_up):
         """Motive position (metres) and yaw about the up axis -> arena (x, y, yaw, height)."""
+        # mirrored, compiled, by motive_rows.pose_terms for quaternion blocks (a test compares the two to the bit)
         fx, fy, h = self.floor_xy_h(X, Y, Z)
         c, s, k = math.cos(self.rotation_rad), math.sin(self.rotation_rad), self.scale
         x = self.offset_x_m + k * (c * fx - s * fy)
