@@ -171,7 +171,8 @@ class EpuckLink:
         self._connect = connect
         self.dialect = dialect_for(kind)
         self.st = LinkState(self.options)
-        self.st.wake = self._wake
+        if not self.inline:                     # an inline link's caller is its worker
+            self.st.wake = self._wake
         self.tr: Transport | None = None
         # e-puck2 WiFi (threaded worker): the sensor stream is read continuously
         self.streaming = kind is EpuckProtocol.EPUCK2_WIFI and not self.inline
@@ -207,7 +208,7 @@ class EpuckLink:
     def check_speeds(self, left_steps_per_s, right_steps_per_s) -> tuple[int, int]:
         """The codec's choke point with this link's firmware limit (raises on
         a non-finite or out-of-range value; see ``epuck_codec.check_wheel_steps``)."""
-        return C.check_wheel_steps(left_steps_per_s, right_steps_per_s, self.max_steps_per_s)
+        return C.check_wheel_steps(left_steps_per_s, right_steps_per_s, self.options.max_steps_per_s)
 
     def command_speeds(self, left_steps_per_s, right_steps_per_s) -> int:
         """Hand wheel speeds to the worker (latest wins); never blocks.
@@ -223,15 +224,17 @@ class EpuckLink:
         """:meth:`command_speeds` after its check (``left``, ``right``: what
         :meth:`check_speeds` returned); :meth:`LinkGroup.send_all` checks every
         robot first and hands over through here, so each value is checked once."""
-        if self.inline:
+        inline = self.options.inline
+        if inline:
             self._inline_reconnect()
         st = self.st
-        with st.cv:
+        with st.lock:
             if not st.accepts_commands() or st.estopped:
                 st.count["refused_commands"] += 1
                 return 0
             seq = st.hand_over(JobKind.DRIVE, left, right)
-        self._pump()
+        if inline:
+            self._pump()
         return seq
 
     def _wake(self) -> None:
@@ -246,10 +249,10 @@ class EpuckLink:
         if not self.inline:
             return
         with self._inline_lock:
-            with self.st.cv:
+            with self.st.lock:
                 job, self.st.pending = self.st.pending, None
             if job is not None and self.tr is not None:
-                self._sync(self.conversation.run_job(job))
+                self.conversation.run_inline(job)
 
     def _inline_reconnect(self) -> None:
         """Inline links: reopen a lost port, at most once per back-off period."""
@@ -540,6 +543,9 @@ class LinkGroup:
             if link.name in self.links:
                 raise ValueError(f"two links are named {link.name!r}")
             self.links[link.name] = link
+        # a link's driver is fixed when it is made: only hub links need the
+        # one deferred wake-up per tick
+        self._hub = any(link.io is IoMode.HUB for link in self.links.values())
 
     def __getitem__(self, name: str) -> EpuckLink:
         return self.links[name]
@@ -560,24 +566,28 @@ class LinkGroup:
         ``wait=False``: returns at once (None).  ``wait=True`` (lockstep):
         returns when each command is acknowledged or its link is lost/refused,
         as {name: acknowledged}."""
-        unknown = [n for n in commands if n not in self.links]
+        links = self.links
+        unknown = [n for n in commands if n not in links]
         if unknown:
-            raise KeyError(f"no link named {unknown} (known: {sorted(self.links)})")
+            raise KeyError(f"no link named {unknown} (known: {sorted(links)})")
         # every command is checked before any is sent: a refused value
         # (UnsafeWheelCommand) leaves no robot with half a tick's commands
-        checked = {}
+        checked = []
         for n, (l, r) in commands.items():
+            link = links[n]
             try:
-                checked[n] = self.links[n].check_speeds(l, r)
+                checked.append((n, link, *link.check_speeds(l, r)))
             except (TypeError, ValueError) as e:
                 raise type(e)(f"robot {n}: {e}") from None
-        with deferred_wakes():          # hub links: one wake-up for the whole tick
-            seqs = {n: self.links[n]._hand_over_checked(l, r) for n, (l, r) in checked.items()}
+        if self._hub:
+            with deferred_wakes():      # hub links: one wake-up for the whole tick
+                seqs = [(n, link, link._hand_over_checked(l, r)) for n, link, l, r in checked]
+        else:
+            seqs = [(n, link, link._hand_over_checked(l, r)) for n, link, l, r in checked]
         if not wait:
             return None
         deadline = time.monotonic() + (self._default_wait() if timeout_s is None else timeout_s)
-        return {n: self.links[n].wait_acked(s, max(0.0, deadline - time.monotonic()))
-                for n, s in seqs.items()}
+        return {n: link.wait_acked(s, max(0.0, deadline - time.monotonic())) for n, link, s in seqs}
 
     def stop_all(self, wait_ack: bool = True, timeout_s: float = 0.5) -> dict[str, bool]:
         """Stop every robot; {name: acknowledged}."""

@@ -176,7 +176,7 @@ class BinaryDialect:
         def accept(rep):                    # the speed echo must be exactly the command
             ok = type(rep) is C.Speeds and rep.left == left and rep.right == right
             return Verdict.ACK if ok else Verdict.RETRY
-        return self._chain_ex([C.SetSpeed(left, right), _GET_SPEED], accept)
+        return Exchange(C.encode_drive_chain(left, right), [C.SetSpeed(left, right), _GET_SPEED], accept)
 
     def stop(self) -> Exchange:
         return self.drive(0, 0)

@@ -38,6 +38,13 @@ class RequestReply:
         self.decoder = self.dialect.new_decoder()
         self._dirty = True                  # drain before the first write on a fresh port
         self._ex_job: LinkJob | None = None
+        # inline (lockstep) links read in the caller's thread: the conversation
+        # calls the read itself instead of yielding it to run_here (the same
+        # call with the same timeout, one generator round trip less a reply)
+        self._read_now = self._read_port if link.options.inline else None
+
+    def _read_port(self, timeout_s: float) -> bytes:
+        return self.link.tr.read(timeout_s)
 
     # ------------------------------------------------------------ worker
     def connect(self):
@@ -88,13 +95,15 @@ class RequestReply:
         finally:
             self.link.release()
 
-    def run_job(self, job: LinkJob):
+    def _job_exchange(self, job: LinkJob) -> Exchange:
         if job.kind is JobKind.DRIVE:
-            ex = self.dialect.drive(job.left, job.right)
-        elif job.kind is JobKind.STOP:
-            ex = self.dialect.stop()
-        else:
-            ex = self.dialect.poll(self.st.speeds)
+            return self.dialect.drive(job.left, job.right)
+        if job.kind is JobKind.STOP:
+            return self.dialect.stop()
+        return self.dialect.poll(self.st.speeds)
+
+    def run_job(self, job: LinkJob):
+        ex = self._job_exchange(job)
         poll = job.kind is JobKind.POLL
         try:
             # inline (lockstep) links: exactly one exchange per command, as before
@@ -106,11 +115,34 @@ class RequestReply:
         done = self._ex_job or job          # a later command may have been pipelined
         self.st.acked(done.kind, done.seq, done.left, done.right)
 
+    def run_inline(self, job: LinkJob) -> None:
+        """Inline links (the caller's thread): :meth:`run_job`, where a reply
+        the port already holds when the write returns (the in-process
+        loopback) is read and judged at once, without a generator; any other
+        course (no reply yet, part of one, a retry, an error) goes on in
+        :meth:`exchange` from where it stands."""
+        ex = self._job_exchange(job)
+        try:
+            try:
+                outstanding = self._start(ex, None if job.kind is JobKind.POLL else job.t_enqueued, None)
+                data = self._read_now(0.0)
+                verdict = None
+                if data:
+                    verdict, _ = self._replies(data, ex, outstanding, self.link.options.max_retries > 0)
+            except LinkError:
+                raise
+            except Exception as e:         # transport-specific errors (OSError, ...)
+                raise LinkError(f"{self.link.name}: {e!r}") from e
+            if verdict is not Verdict.ACK:
+                self.link._sync(self.exchange(ex, started=(outstanding, verdict)))
+        except LinkError as e:
+            self.link.lose(e)
+            return
+        self.st.acked(job.kind, job.seq, job.left, job.right)
+
     # ---------------------------------------------------------- exchange
     def _observe(self, rep) -> None:
         st = self.st
-        if type(rep) is C.Speeds:           # a drive's acknowledgement: nothing to note
-            return
         if isinstance(rep, C.Battery):
             st.battery_raw, st.battery_t = rep.raw, time.monotonic()
         elif isinstance(rep, C.SensorPacket):
@@ -147,39 +179,50 @@ class RequestReply:
         self._ex_job = nxt
         return ex
 
-    def exchange(self, ex: Exchange, t_enqueued: float | None = None, job: LinkJob | None = None):
-        """Write one request and read until it is acknowledged (or raise).
-
-        With ``job`` (a worker's drive/stop/poll), newer commands handed over
-        meanwhile are pipelined (see the module doc).  Returns the reply."""
+    def _start(self, ex: Exchange, t_enqueued: float | None, job: LinkJob | None) -> collections.deque:
+        """Write an exchange's request; the outstanding write times (oldest first)."""
         st = self.st
         st.count["exchanges"] += 1
         self._ex_job = job
+        t0 = self._send(ex, self.dialect.drain_before_write or self._dirty)
+        self._dirty = False
+        st.record_write(t_enqueued, t0)
+        return collections.deque([t0])
+
+    def exchange(self, ex: Exchange, t_enqueued: float | None = None, job: LinkJob | None = None,
+                 started: tuple | None = None):
+        """Write one request and read until it is acknowledged (or raise).
+
+        With ``job`` (a worker's drive/stop/poll), newer commands handed over
+        meanwhile are pipelined (see the module doc).  ``started``:
+        (outstanding write times, verdict of the replies read so far) of a
+        request :meth:`run_inline` wrote already.  Returns the reply."""
+        st = self.st
+        opt = self.link.options
         try:
-            t0 = self._send(ex, self.dialect.drain_before_write or self._dirty)
-            self._dirty = False
-            st.record_write(t_enqueued, t0)
+            outstanding, verdict = started or (self._start(ex, t_enqueued, job), None)
             retries = 0
-            outstanding = collections.deque([t0])     # write times, oldest first
             while True:
-                if job is not None and len(outstanding) < MAX_OUTSTANDING:
-                    ex = self._pipeline(outstanding) or ex
-                deadline = outstanding[0] + self.link.options.timeout_s
-                # read first: a preempted worker must not time out on a reply
-                # that is already waiting
-                data = yield (READ, max(0.0, deadline - time.monotonic()))
-                if not data:
-                    if time.monotonic() >= deadline:
-                        raise LinkTimeout(f"{self.link.name}: no acknowledgement within "
-                                          f"{self.link.options.timeout_s * 1000:.0f} ms")
-                    continue
-                verdict, rep = self._replies(data, ex, outstanding, retries < self.link.options.max_retries)
-                if verdict is Verdict.ACK:
-                    return rep
                 if verdict is Verdict.RETRY:
                     retries += 1
                     st.count["retries"] += 1
                     outstanding = collections.deque([self._send(ex, True)])
+                if job is not None and len(outstanding) < MAX_OUTSTANDING:
+                    ex = self._pipeline(outstanding) or ex
+                deadline = outstanding[0] + opt.timeout_s
+                # read first: a preempted worker must not time out on a reply
+                # that is already waiting
+                wait = max(0.0, deadline - time.monotonic())
+                data = self._read_now(wait) if self._read_now is not None else (yield (READ, wait))
+                verdict = None
+                if not data:
+                    if time.monotonic() >= deadline:
+                        raise LinkTimeout(f"{self.link.name}: no acknowledgement within "
+                                          f"{opt.timeout_s * 1000:.0f} ms")
+                    continue
+                verdict, rep = self._replies(data, ex, outstanding, retries < opt.max_retries)
+                if verdict is Verdict.ACK:
+                    return rep
         except LinkError:
             raise
         except Exception as e:             # transport-specific errors (OSError, ...)
@@ -191,7 +234,8 @@ class RequestReply:
         ``may_retry``), else (None, None)."""
         st = self.st
         for rep in self.decoder.feed(data):
-            self._observe(rep)
+            if type(rep) is not C.Speeds:    # a drive's acknowledgement: nothing to note
+                self._observe(rep)
             if len(outstanding) > 1:           # an older request's reply
                 if self.dialect.answers(rep):
                     # its latency runs from its own write (the oldest

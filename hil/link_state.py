@@ -134,7 +134,10 @@ class LinkState:
 
     def __init__(self, options: LinkOptions) -> None:
         self.options = options
-        self.cv = threading.Condition()
+        # cv's lock, held as ``with st.lock`` on the per-command paths: the
+        # same lock as ``with st.cv`` without Condition's Python-level enter/exit
+        self.lock = threading.RLock()
+        self.cv = threading.Condition(self.lock)
         self.status = LinkStatus.CONNECTING
         self.pending: LinkJob | None = None
         self.seq = self.acked_seq = self.failed_seq = 0
@@ -148,7 +151,7 @@ class LinkState:
         self.battery_raw: int | None = None
         self.battery_t: float | None = None
         self.last_error = ""
-        self.wake = lambda: None              # set by the link: end the worker's wait
+        self.wake = None                      # set by a link with a worker: end its wait
 
     # ------------------------------------------------ caller side (cv held)
     def hand_over(self, kind: JobKind, left: int = 0, right: int = 0) -> int:
@@ -159,7 +162,8 @@ class LinkState:
             self.last_cmd_t = now
         self.pending = LinkJob(kind, self.seq, left, right, now)
         self.cv.notify_all()
-        self.wake()
+        if self.wake is not None:
+            self.wake()
         return self.seq
 
     def accepts_commands(self) -> bool:
@@ -183,7 +187,7 @@ class LinkState:
 
     def acked(self, kind: JobKind, seq: int, left: int, right: int) -> None:
         """A drive/stop (or poll) acknowledged."""
-        with self.cv:
+        with self.lock:
             if kind is not JobKind.POLL:
                 self.speeds = (left, right)
                 self.acked_seq = max(self.acked_seq, seq)

@@ -117,3 +117,18 @@ def test_binary_decoder_shortcut_matches_the_general_path(data, n_expected):
     got_a = a.feed(data)                              # may take the one-reply shortcut
     got_b = [r for k in range(len(data)) for r in b.feed(data[k:k + 1])]   # never does
     assert got_a == got_b and a.pending == b.pending and a.unexpected_bytes == b.unexpected_bytes
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.integers(-40000, 40000), st.integers(-40000, 40000))
+def test_one_pack_drive_chain_is_the_codec_chain(left, right):
+    """``encode_drive_chain`` (the dialect's drive bytes) against the general
+    chain encoder: the same bytes for every int16 pair, the same refusal
+    outside int16."""
+    try:
+        want = C.encode_binary_chain([C.SetSpeed(left, right), C.GetSpeed()])
+    except ValueError:
+        with pytest.raises(ValueError):
+            C.encode_drive_chain(left, right)
+        return
+    assert C.encode_drive_chain(left, right) == want

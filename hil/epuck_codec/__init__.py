@@ -46,7 +46,7 @@ from .text import (BANNER, NOT_FOUND_LINE, TEXT_LINE_MAX, TextCommandParser, Tex
 from .binary import (BINARY_ARG_SIZES, BINARY_REPLY_SIZES, BinaryCommandParser, BinaryReplyDecoder,
                      EPUCK2_ONLY_OPS, OP_GET_BATTERY, OP_GET_PROXIMITY, OP_GET_SENSORS, OP_GET_SPEED,
                      OP_GET_STEPS, OP_SET_ACTUATORS, OP_SET_LED, OP_SET_RGB, OP_SET_SPEED, OP_SET_STEPS,
-                     encode_binary_chain, encode_binary_replies, reply_size)
+                     encode_binary_chain, encode_binary_replies, encode_drive_chain, reply_size)
 from .sercom import SercomParser
 from .wifi import (WIFI_IMAGE_SIZE, WIFI_REQUEST_SIZE, WIFI_REQUEST_START, WIFI_REQ_IMAGE, WIFI_REQ_SENSORS,
                    WIFI_SENSORS_SIZE, WIFI_TAG_EMPTY, WIFI_TAG_IMAGE, WIFI_TAG_SENSORS, WifiReplyDecoder,
@@ -63,6 +63,6 @@ __all__ = ["Ack", "Actuators", "Ambient", "BANNER", "BINARY_ARG_SIZES", "BINARY_
            "TextReplyDecoder", "UnknownCommand", "UnsafeWheelCommand", "Version", "WIFI_IMAGE_SIZE",
            "WIFI_REQUEST_SIZE", "WIFI_REQUEST_START", "WIFI_REQ_IMAGE", "WIFI_REQ_SENSORS",
            "WIFI_SENSORS_SIZE", "WIFI_TAG_EMPTY", "WIFI_TAG_IMAGE", "WIFI_TAG_SENSORS", "WifiReplyDecoder",
-           "WifiRequest", "WifiRequestParser", "check_wheel_steps", "encode_binary_chain",
+           "WifiRequest", "WifiRequestParser", "check_wheel_steps", "encode_binary_chain", "encode_drive_chain",
            "encode_binary_replies", "encode_text_command", "encode_text_reply", "encode_wifi_reply",
            "encode_wifi_request", "is_noise", "reply_size", "wrap_int16"]

@@ -73,6 +73,16 @@ def encode_binary_chain(cmds: Iterable[Command]) -> bytes:
     return b"".join(_encode_binary_command(c) for c in cmds) + b"\x00"
 
 
+_DRIVE_CHAIN = struct.Struct("<BhhBB")      # -D left right -E 00
+
+
+def encode_drive_chain(left: int, right: int) -> bytes:
+    """``encode_binary_chain([SetSpeed(left, right), GetSpeed()])`` in one
+    pack: the chain every e-puck1 binary drive is (a link sends one a tick)."""
+    return _DRIVE_CHAIN.pack(OP_SET_SPEED, _check_int16("left", left), _check_int16("right", right),
+                             OP_GET_SPEED, 0)
+
+
 def reply_size(cmds: Iterable[Command]) -> int:
     """Bytes the robot answers to a binary chain (0: no reply at all)."""
     return sum(BINARY_REPLY_SIZES.get(type(c), 0) for c in cmds)
