@@ -225,7 +225,7 @@ class EpuckLink:
         :meth:`check_speeds` returned); :meth:`LinkGroup.send_all` checks every
         robot first and hands over through here, so each value is checked once."""
         inline = self.options.inline
-        if inline:
+        if inline and self.tr is None:
             self._inline_reconnect()
         st = self.st
         with st.lock:
@@ -304,8 +304,12 @@ class EpuckLink:
         if st.acked_seq >= seq:             # already acknowledged (inline links): no lock needed,
             return True                     # the counter only grows
         with st.cv:
-            st.cv.wait_for(lambda: st.acked_seq >= seq or st.failed_seq >= seq
-                           or st.status == LinkStatus.CLOSED, timeout_s)
+            st.ack_waiters += 1             # acked() notifies only while someone waits here
+            try:
+                st.cv.wait_for(lambda: st.acked_seq >= seq or st.failed_seq >= seq
+                               or st.status == LinkStatus.CLOSED, timeout_s)
+            finally:
+                st.ack_waiters -= 1
             return st.acked_seq >= seq
 
     def wait_connected(self, timeout_s: float) -> bool:
@@ -612,8 +616,8 @@ class LinkGroup:
     def lost(self) -> list[str]:
         """Links that cannot carry commands: lost, or closed under a running
         trial (a crashed worker stopped its robot and ended)."""
-        return [n for n, l in self.links.items()
-                if l.state == LinkStatus.LOST or (l.state == LinkStatus.CLOSED and not self._closing)]
+        lost, closed = LinkStatus.LOST, (LinkStatus.CLOSED if not self._closing else None)
+        return [n for n, l in self.links.items() if l.st.status is lost or l.st.status is closed]
 
     def states(self) -> dict[str, str]:
         return {n: l.state for n, l in self.links.items()}

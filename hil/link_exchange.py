@@ -125,7 +125,7 @@ class RequestReply:
         try:
             try:
                 outstanding = self._start(ex, None if job.kind is JobKind.POLL else job.t_enqueued, None)
-                data = self._read_now(0.0)
+                data = self.link.tr.read(0.0)       # what _read_now(0.0) reads
                 verdict = None
                 if data:
                     verdict, _ = self._replies(data, ex, outstanding, self.link.options.max_retries > 0)

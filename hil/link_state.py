@@ -51,6 +51,7 @@ class LinkJob(NamedTuple):
     t_enqueued: float
 
 
+_new_job = tuple.__new__        # LinkJob(...) without the namedtuple's Python-level __new__ (per command)
 _UNSET = object()
 
 
@@ -141,6 +142,7 @@ class LinkState:
         self.status = LinkStatus.CONNECTING
         self.pending: LinkJob | None = None
         self.seq = self.acked_seq = self.failed_seq = 0
+        self.ack_waiters = 0                  # threads waiting in EpuckLink.wait_acked
         self.closing = self.estopped = self.ever_connected = False
         self.speeds = (0, 0)                  # last acknowledged
         self.last_req = (0, 0)                # WiFi: the speeds last written
@@ -160,8 +162,10 @@ class LinkState:
         now = time.monotonic()
         if kind is JobKind.DRIVE:
             self.last_cmd_t = now
-        self.pending = LinkJob(kind, self.seq, left, right, now)
-        self.cv.notify_all()
+        self.pending = _new_job(LinkJob, (kind, self.seq, left, right, now))
+        # no cv.notify_all(): nothing waits on cv for the mailbox (cv's
+        # waiters wait for acknowledgements and status); a worker is woken
+        # by wake() (its pipe, or the hub)
         if self.wake is not None:
             self.wake()
         return self.seq
@@ -193,7 +197,8 @@ class LinkState:
                 self.acked_seq = max(self.acked_seq, seq)
             if kind is JobKind.STOP:
                 self.count["stops_acked"] += 1
-            self.cv.notify_all()
+            if self.ack_waiters:            # threads in EpuckLink.wait_acked (counted under this lock)
+                self.cv.notify_all()
 
     def connected(self) -> None:
         with self.cv:
