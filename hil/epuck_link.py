@@ -246,7 +246,7 @@ class EpuckLink:
 
     def _pump(self) -> None:
         """Inline links: run the pending job now, in the caller's thread."""
-        if not self.inline:
+        if not self.options.inline:
             return
         with self._inline_lock:
             with self.st.lock:
