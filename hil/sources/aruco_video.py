@@ -3,6 +3,14 @@
 ``VideoFrameSource`` wraps a capture (device index, URL or video file) and yields
 Frames with timestamps (file: the frame's position in the video; live: the
 injected clock at grab time).  Re-exported by :mod:`hil.sources.aruco_tracker`.
+
+A live camera is read in a thread of its own that keeps only the newest frame
+(``newest_only``): a camera does not wait for its reader, so a tracker that
+takes longer than a frame period (a loaded lab PC) and reads one frame after
+the other would work through a queue of old frames (the socket's and FFmpeg's
+buffers of an MJPEG stream, the driver's of a USB camera): seconds behind,
+each stamped with the time it was read, and a trial would steer the robots on
+them.  A video file is read frame by frame, none skipped.
 """
 from __future__ import annotations
 
@@ -32,6 +40,12 @@ class VideoFrameSource:
     ``clock()`` read right after the frame is grabbed (default
     ``time.monotonic``; inject the trial runner's clock).
 
+    ``newest_only`` (default: live sources yes, video files no): frames are
+    grabbed in a thread as they come and :meth:`read` returns the newest one
+    not yet read (waiting for it); the others are dropped (counted in
+    ``frames_dropped``; ``index`` counts every frame grabbed, so a dropped
+    frame leaves a gap in the indices).
+
     Iterating yields Frames until the capture ends; ``images()`` yields
     (t, index, image) without tracking.
     """
@@ -39,7 +53,7 @@ class VideoFrameSource:
     def __init__(self, source, tracker: ArucoTracker, clock: Callable[[], float] | None = None,
                  width: int | None = None, height: int | None = None, fps: float | None = None,
                  fourcc: str | None = "MJPG", api_preference: int = cv2.CAP_ANY,
-                 capture: "cv2.VideoCapture | None" = None):
+                 capture: "cv2.VideoCapture | None" = None, newest_only: bool | None = None):
         self.source = source
         self.tracker = tracker
         self.clock = clock or time.monotonic
@@ -52,6 +66,11 @@ class VideoFrameSource:
         # grab / retrieve (FFmpeg then crashes the process)
         self._cap_lock = threading.Lock()
         self._closed = False
+        self.newest_only = (not self.is_file) if newest_only is None else bool(newest_only)
+        self.frames_dropped = 0
+        self._cond = threading.Condition()
+        self._newest = None              # the newest grabbed (t, index, image) not yet read
+        self._reader: threading.Thread | None = None
 
     def open(self) -> "VideoFrameSource":
         self._closed = False
@@ -72,6 +91,10 @@ class VideoFrameSource:
                     self.cap.set(cv2.CAP_PROP_FPS, fps)
         f = self.cap.get(cv2.CAP_PROP_FPS)
         self._fps = f if f and f > 0 else None
+        if self.newest_only and (self._reader is None or not self._reader.is_alive()):
+            self._newest = None
+            self._reader = threading.Thread(target=self._read_frames, name="camera-frames", daemon=True)
+            self._reader.start()
         return self
 
     def close(self) -> None:
@@ -80,6 +103,11 @@ class VideoFrameSource:
             if self.cap is not None:
                 self.cap.release()
                 self.cap = None
+        with self._cond:
+            self._cond.notify_all()
+        r = self._reader
+        if r is not None and r is not threading.current_thread():
+            r.join(2.0)
 
     def __enter__(self):
         return self.open()
@@ -88,9 +116,37 @@ class VideoFrameSource:
         self.close()
 
     def read(self):
-        """Next (t, index, image), or None at the end / on a failed grab."""
+        """Next (t, index, image), or None at the end / on a failed grab (newest_only:
+        the newest frame grabbed since the last read, waiting for one)."""
         if self.cap is None and not self._closed:
             self.open()
+        if self._reader is None:
+            return self._grab()
+        with self._cond:
+            while self._newest is None and self._reader.is_alive() and not self._closed:
+                self._cond.wait(0.5)
+            item, self._newest = self._newest, None
+        return item
+
+    def _read_frames(self) -> None:
+        """The reader thread (newest_only): every frame grabbed as it comes, only the newest kept."""
+        while True:
+            try:
+                item = self._grab()
+            except (OSError, ValueError, cv2.error):
+                item = None
+            if item is None:
+                with self._cond:
+                    self._cond.notify_all()
+                return
+            with self._cond:
+                if self._newest is not None:
+                    self.frames_dropped += 1
+                self._newest = item
+                self._cond.notify_all()
+
+    def _grab(self):
+        """The capture's next (t, index, image), or None at the end / on a failed grab / closed."""
         with self._cap_lock:
             if self.cap is None:
                 return None          # closed
