@@ -90,6 +90,35 @@ def test_a_slow_reader_of_a_live_stream_gets_the_newest_frame(stream):
         src.close()
 
 
+def test_the_camera_pose_source_counts_the_frames_it_skipped(stream):
+    """GET /trials/{id} shows them (``pose_source``): a lab sees its tracker lag."""
+    from hil.sources.factory import CameraPoseSource
+
+    class SlowTracker:
+        def __init__(self):
+            self.n = 0
+
+        def process(self, image, t, idx):
+            time.sleep(0.15)
+            self.n += 1
+            return idx
+
+        def latency_summary(self):
+            return {"n": self.n, "median_s": 0.15, "p99_s": 0.15, "max_s": 0.15}
+
+    _, st = stream
+    src = CameraPoseSource(VideoFrameSource(st.url, SlowTracker()).open())
+    try:
+        it = iter(src)
+        got = [next(it) for _ in range(6)]
+        s = src.stats()
+    finally:
+        src.close()
+    assert got == sorted(got) and len(set(got)) == 6
+    assert s["kind"] == "camera" and s["frames_dropped"] > 0 and s["frames_grabbed"] > got[-1]
+    assert s["tracking_ms_median"] == 150.0
+
+
 def test_a_video_file_is_read_frame_by_frame_none_skipped(tmp_path):
     path = tmp_path / "count.avi"
     writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (W, H), False)

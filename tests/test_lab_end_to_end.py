@@ -178,7 +178,10 @@ def test_camera_trial_after_a_delivered_one_starts_from_the_reset(tmp_path):
                 print(f"camera trial {k + 1}: {s['ended_by']}, transport {s['transport_time_s']} s, "
                       f"final distance {s['final_distance_m']}")
                 assert any("lab twin reset" in e for e in events)
-                assert s["delivered"], (k, s, events[-5:])
+                # (the final distance tells a stall beside the goal (about 0.2 m) from a
+                # trial that never moved the object (0.55 m); the last events seldom do)
+                assert s["delivered"], (k, s["ended_by"], s["final_distance_m"], s["time_to_first_contact_s"],
+                                        events[-5:])
             # both moved the object 0.55 m: at the robots' top speed (0.13 m/s) no
             # faster than ~4 s, never 0.0 s
             for delivered, t, _ in got:

@@ -53,6 +53,15 @@ class CameraPoseSource(PoseSource):
     def _close(self) -> None:
         self.video.close()
 
+    def stats(self) -> dict:
+        """Frames grabbed, frames skipped for a newer one (a tracker slower than the
+        camera, see :mod:`hil.sources.aruco_video`), tracking time per frame."""
+        v = self.video
+        lat = v.tracker.latency_summary() if v.tracker is not None else {"n": 0}
+        return {"kind": "camera", "frames_grabbed": v.index, "frames_dropped": v.frames_dropped,
+                "tracking_ms_median": round(1000 * lat["median_s"], 2) if lat.get("n") else None,
+                "tracking_ms_p99": round(1000 * lat["p99_s"], 2) if lat.get("n") else None}
+
 
 def open_camera_source(cfg: LabConfig) -> PoseSource:
     """The camera pose source a lab configuration describes (tracking names:
