@@ -160,9 +160,16 @@ def test_camera_trial_after_a_delivered_one_starts_from_the_reset(tmp_path):
     "delivered" in 0.0 s: its first camera frame had been rendered before the
     reset and showed the object at the goal.  (No hidden miscalibration, so no
     robot calibration is needed; a goal 0.55 m from the start keeps it short.  The
-    camera sends each frame 0.3 s after it read the world, as an IP camera does:
-    a frame of the old world is then always on its way when the reset comes.)"""
-    twin, lab, _ = start_twin(tmp_path, seed=None, pose_source="camera", world={"camera": {"latency_s": 0.3}})
+    camera sends each frame 0.2 s after it read the world, as an IP camera does:
+    at 10 fps a frame of the old world is then always on its way when the reset
+    comes.  Not more: the trial steers on poses one camera latency plus up to a
+    frame and a tick old, and the paper's controller, given poses 0.4-0.5 s old,
+    now and then pushes the object past the goal's side and stalls there, about
+    0.2 m off (in the fallback with poses delayed 0.3 / 0.4 / 0.5 s: 0 of 60, 4 of
+    40, 6 of 60 trials; 0.2 s: 0 of 60).  With 0.3 s it failed 1 run in 8 even
+    with the camera read newest-frame-first (load 5-13); read frame by frame, a
+    slow tracker's poses seconds old made it fail every time.)"""
+    twin, lab, _ = start_twin(tmp_path, seed=None, pose_source="camera", world={"camera": {"latency_s": 0.2}})
     try:
         with Server(tmp_path / "data", extra=("--config", str(lab))) as srv:
             c = srv.client()
