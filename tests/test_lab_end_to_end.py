@@ -165,8 +165,8 @@ def test_camera_trial_after_a_delivered_one_starts_from_the_reset(tmp_path):
     comes.  Not more: the trial steers on poses one camera latency plus up to a
     frame and a tick old, and the paper's controller, given poses 0.4-0.5 s old,
     now and then pushes the object past the goal's side and stalls there, about
-    0.2 m off (in the fallback with poses delayed 0.3 / 0.4 / 0.5 s: 0 of 60, 4 of
-    40, 6 of 60 trials; 0.2 s: 0 of 60).  With 0.3 s it failed 1 run in 8 even
+    0.2 m off (bench/bench_pose_delay.py, 60 seeded fallback trials with poses 0.2 /
+    0.3 / 0.4 / 0.5 s old: 0, 0, 6, 6 stalled).  With 0.3 s it failed 1 run in 8 even
     with the camera read newest-frame-first (load 5-13); read frame by frame, a
     slow tracker's poses seconds old made it fail every time.)"""
     twin, lab, _ = start_twin(tmp_path, seed=None, pose_source="camera", world={"camera": {"latency_s": 0.2}})
