@@ -160,9 +160,16 @@ def test_camera_trial_after_a_delivered_one_starts_from_the_reset(tmp_path):
     "delivered" in 0.0 s: its first camera frame had been rendered before the
     reset and showed the object at the goal.  (No hidden miscalibration, so no
     robot calibration is needed; a goal 0.55 m from the start keeps it short.  The
-    camera sends each frame 0.3 s after it read the world, as an IP camera does:
-    a frame of the old world is then always on its way when the reset comes.)"""
-    twin, lab, _ = start_twin(tmp_path, seed=None, pose_source="camera", world={"camera": {"latency_s": 0.3}})
+    camera sends each frame 0.2 s after it read the world, as an IP camera does:
+    at 10 fps a frame of the old world is then always on its way when the reset
+    comes.  Not more: the trial steers on poses one camera latency plus up to a
+    frame and a tick old, and the paper's controller, given poses 0.4-0.5 s old,
+    now and then pushes the object past the goal's side and stalls there, about
+    0.2 m off (bench/bench_pose_delay.py, 60 seeded fallback trials with poses 0.2 /
+    0.3 / 0.4 / 0.5 s old: 0, 0, 6, 6 stalled).  With 0.3 s it failed 1 run in 8 even
+    with the camera read newest-frame-first (load 5-13); read frame by frame, a
+    slow tracker's poses seconds old made it fail every time.)"""
+    twin, lab, _ = start_twin(tmp_path, seed=None, pose_source="camera", world={"camera": {"latency_s": 0.2}})
     try:
         with Server(tmp_path / "data", extra=("--config", str(lab))) as srv:
             c = srv.client()
@@ -178,7 +185,10 @@ def test_camera_trial_after_a_delivered_one_starts_from_the_reset(tmp_path):
                 print(f"camera trial {k + 1}: {s['ended_by']}, transport {s['transport_time_s']} s, "
                       f"final distance {s['final_distance_m']}")
                 assert any("lab twin reset" in e for e in events)
-                assert s["delivered"], (k, s, events[-5:])
+                # (the final distance tells a stall beside the goal (about 0.2 m) from a
+                # trial that never moved the object (0.55 m); the last events seldom do)
+                assert s["delivered"], (k, s["ended_by"], s["final_distance_m"], s["time_to_first_contact_s"],
+                                        events[-5:])
             # both moved the object 0.55 m: at the robots' top speed (0.13 m/s) no
             # faster than ~4 s, never 0.0 s
             for delivered, t, _ in got:
