@@ -23,7 +23,9 @@ class LoopbackPort:
 
     def __init__(self, robot: VirtualEpuck) -> None:
         self._robot = robot
-        self._cv = threading.Condition()
+        # the condition's own lock: taken directly where nobody waits or is woken
+        self._mutex = threading.Lock()
+        self._cv = threading.Condition(self._mutex)
         self._rx = bytearray()
         self._delayed: list[tuple[float, bytes]] = []
         self._readers = 0                # threads waiting in read(): only they need a notify
@@ -37,7 +39,7 @@ class LoopbackPort:
     def send_unsolicited(self, data: bytes) -> None:
         if not data or not self._robot.link_up:
             return
-        with self._cv:
+        with self._mutex:                # (notify_all needs only the lock held)
             d = self._robot.reply_delay_s
             if d > 0:
                 self._delayed.append((time.monotonic() + d, bytes(data)))
@@ -55,10 +57,13 @@ class LoopbackPort:
     def write(self, data: bytes) -> None:
         if self._closed:
             raise OSError(errno.EBADF, "loopback port is closed")
-        if not self._robot.link_up:
+        robot = self._robot
+        if not robot.link_up:
             return                       # out of range: bytes vanish
-        self.send_unsolicited(self._robot.receive(bytes(data)))
-        if self._robot.wifi_streaming and self._next_stream_t is None:
+        out = robot.receive(data if type(data) is bytes else bytes(data))
+        if out:                          # (send_unsolicited sends nothing for nothing)
+            self.send_unsolicited(out)
+        if robot.wifi_streaming and self._next_stream_t is None:
             self._next_stream_t = time.monotonic()
 
     def _stream(self) -> None:
@@ -87,6 +92,22 @@ class LoopbackPort:
 
     def read(self, timeout_s: float) -> bytes:
         deadline = time.monotonic() + max(0.0, timeout_s)
+        with self._mutex:                # the first pass of the loop below, without the condition
+            if self._closed:
+                raise OSError(errno.EBADF, "loopback port is closed")
+            if self._delayed:
+                self._release()
+            if self._next_stream_t is not None:
+                self._stream()
+            if self._rx:
+                out = bytes(self._rx)
+                self._rx.clear()
+                return out
+            if deadline - time.monotonic() <= 0:
+                return b""
+        return self._wait(deadline)
+
+    def _wait(self, deadline: float) -> bytes:
         with self._cv:
             while True:
                 if self._closed:
@@ -111,11 +132,14 @@ class LoopbackPort:
                     self._readers -= 1
 
     def discard_input(self) -> int:
-        with self._cv:
-            self._release()
-            self._stream()
+        with self._mutex:
+            if self._delayed:
+                self._release()
+            if self._next_stream_t is not None:
+                self._stream()
             n = len(self._rx)
-            self._rx.clear()
+            if n:
+                self._rx.clear()
             return n
 
     def close(self) -> None:

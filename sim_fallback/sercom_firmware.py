@@ -124,6 +124,36 @@ _I16x2 = struct.Struct("<hh")
 _MIC_BUFFER = 600                                 # Asercom.c:526: e_send_uart1_char(ptr, 600)
 
 
+def _plain_maker(cls, names: tuple[str, ...]):
+    """A function making ``cls(*values)`` for a frozen dataclass whose fields
+    are exactly ``names`` (all init fields, no ``__post_init__``, no slots),
+    without the dataclass ``__init__`` (an ``object.__setattr__`` per field):
+    the same instance -- fields, ``==``, ``hash``, ``repr`` -- for half the
+    cost.  Any other class gets its own constructor."""
+    fields = getattr(cls, "__dataclass_fields__", None)
+    params = getattr(cls, "__dataclass_params__", None)
+    init = cls.__dict__.get("__init__")
+    plain = (fields is not None and params is not None and params.frozen and params.init
+             and tuple(fields) == names and all(f.init for f in fields.values())
+             and not hasattr(cls, "__post_init__") and "__slots__" not in cls.__dict__
+             and getattr(getattr(init, "__code__", None), "co_filename", None) == "<string>")   # generated
+    if not plain or names != ("left", "right"):     # pragma: no cover - another codec layout
+        return cls
+    new = object.__new__
+
+    def make(left, right):
+        obj = new(cls)
+        d = obj.__dict__
+        d["left"] = left
+        d["right"] = right
+        return obj
+    return make
+
+
+_set_speed = _plain_maker(C.SetSpeed, ("left", "right"))   # C.SetSpeed(left, right), for the history
+_GET_SPEED = C.GetSpeed()                                  # a frozen, field-less value: one serves every entry
+
+
 class SercomFirmware:
     """One robot's SerCom loop.  ``robot`` is the :class:`VirtualEpuck` it drives."""
 
@@ -134,6 +164,8 @@ class SercomFirmware:
         self.ops = {_neg(k): (k, n) for k, n in (_E2_OPS if epuck2 else _E1_OPS).items()}
         if epuck2:
             self.ops.update(_E2_EXTRA)
+        # opcode -> (name, argument bytes, handler or None: _binary's generic answer)
+        self._ops = {b: (k, n, _BINARY.get(k)) for b, (k, n) in self.ops.items()}
         # the static variables of run_asercom() (Asercom.c:57-62)
         self.speed = [0, 0]                 # speedl, speedr
         self.position = [0, 0]              # positionl, positionr
@@ -164,23 +196,42 @@ class SercomFirmware:
         command that keeps the firmware busy (``K``) sets :attr:`pause`; the
         rest of ``data`` waits in :attr:`held`."""
         out = bytearray()
-        data = bytes(data)
+        if type(data) is not bytes:
+            data = bytes(data)
+        robot, ops = self.robot, self._ops
         k, n = 0, len(data)
         while k < n:
-            if self.pause is not None or self.robot.rebooting:
+            if self.pause is not None or robot._rebooting:
                 if self.pause is not None:
                     self.held += data[k:]
                 break
             m = self._mode
-            if m == "chain":                 # as _byte does in a chain, one call less
+            if m == "chain":                 # as _byte and _opcode do in a chain, calls fewer
                 b = data[k]
                 k += 1
                 if b == 0:                   # } while (c); then send the answer
                     out += self._answer
                     self._answer = bytearray()
                     self._mode = "top"
+                    continue
+                op = ops.get(b)
+                if op is None:               # default: silently ignored
+                    continue
+                size = op[1]
+                if size:
+                    if n - k < size:         # the arguments end in a later write
+                        self._op, self._args, self._mode = op, bytearray(data[k:]), "args"
+                        k = n
+                        continue
+                    args = data[k:k + size]
+                    k += size
                 else:
-                    out += self._opcode(b)
+                    args = b""
+                handler = op[2]
+                sent = (handler(self, robot, self._answer, args) if handler is not None
+                        else self._binary(op[0], args))
+                if sent:
+                    out += sent
                 continue
             if m == "args":
                 # a binary command's argument bytes at once: byte by byte they
@@ -193,7 +244,12 @@ class SercomFirmware:
                     self._mode = "chain"
                     out += self._binary(self._op[0], bytes(self._args))
                 continue
-            out += self._byte(data[k])
+            b = data[k]
+            if m == "top" and b >= 0x80:     # if (c < 0): binary mode (as _byte; the chain loop above)
+                self._answer = bytearray()
+                self._mode = "chain"
+                continue
+            out += self._byte(b)
             k += 1
         return bytes(out)
 
@@ -255,9 +311,10 @@ class SercomFirmware:
     def _b_speed(self, r, a, args):                    # Asercom.c:339-358
         # _arg16 of both: int16 on the dsPIC, 0..65535 on the STM32
         s16 = _I16x2.unpack(args)
-        self.speed = list(_U16x2.unpack(args) if self.epuck2 else s16)
-        r._log(C.SetSpeed(*s16))
-        r._motors(*self.speed)
+        speed = _U16x2.unpack(args) if self.epuck2 else s16
+        self.speed = list(speed)
+        r.history.append((r.clock(), _set_speed(s16[0], s16[1])))     # r._log, inlined
+        r._motors(speed[0], speed[1])
 
     def _b_steps(self, r, a, args):                    # Asercom.c:473-492
         self.position = [self._arg16(args, 0), self._arg16(args, 1)]
@@ -279,8 +336,9 @@ class SercomFirmware:
             r.e_set_led(n, v)
 
     def _b_get_speed(self, r, a, args):                # Asercom.c:359-364
-        r._log(C.GetSpeed())
-        a += _U16x2.pack(self.speed[0] & 0xFFFF, self.speed[1] & 0xFFFF)
+        r.history.append((r.clock(), _GET_SPEED))                     # r._log, inlined
+        speed = self.speed
+        a += _U16x2.pack(speed[0] & 0xFFFF, speed[1] & 0xFFFF)
 
     def _b_get_steps(self, r, a, args):
         r._log(C.GetSteps())

@@ -208,13 +208,17 @@ class VirtualEpuck:
         """e_set_speed_left/right: the e-puck1 clamps the int16 value to +-1000
         (e_motors.c); the e-puck2 wrapper casts to int16_t (epuck1x e_motors.c)."""
         m = self.max_steps_per_s
-        left, right = C.wrap_int16(int(left)), C.wrap_int16(int(right))
-        self.speeds = (max(-m, min(m, left)), max(-m, min(m, right)))   # _clamp, inlined
+        left = ((int(left) + 32768) & 0xFFFF) - 32768          # C.wrap_int16, inlined
+        right = ((int(right) + 32768) & 0xFFFF) - 32768
+        left = -m if left < -m else m if left > m else left      # _clamp, inlined
+        right = -m if right < -m else m if right > m else right
+        self.speeds = (left, right)
         if self.motor_quantisation:
-            self.wheel_speeds = (quantise_epuck1(self.speeds[0]), quantise_epuck1(self.speeds[1]))
+            ws = (quantise_epuck1(left), quantise_epuck1(right))
         else:
-            self.wheel_speeds = (float(self.speeds[0]), float(self.speeds[1]))
-        self.wheels.set_wheel_speeds(*self.wheel_speeds)
+            ws = (float(left), float(right))
+        self.wheel_speeds = ws
+        self.wheels.set_wheel_speeds(ws[0], ws[1])
 
     def _set_speeds(self, left: int, right: int) -> None:   # the WiFi path
         self._wifi_speeds = (int(left), int(right))
@@ -301,20 +305,22 @@ class VirtualEpuck:
     def receive(self, data: bytes) -> bytes:
         """Run the firmware on incoming bytes; return the bytes it answers."""
         with self._lock:
-            out = bytearray()
             if self.framing == "wifi":
+                out = bytearray()
                 for req in self._wifi.feed(data):
                     out += self._wifi_request(req)
+                out = bytes(out)
             elif self._rebooting:
                 return b""                         # the UART is not read while it boots
             else:
                 fw = self._firmware
-                out += fw.feed(data)
-                self._schedule_pause(fw)
+                out = fw.feed(data)
+                if fw.pause is not None:
+                    self._schedule_pause(fw)
             if out and self._prefix_next_reply:
-                out[:0] = self._prefix_next_reply
+                out = self._prefix_next_reply + out
                 self._prefix_next_reply = b""
-            return bytes(out)
+            return out
 
     def _log(self, cmd) -> None:
         self.history.append((self.clock(), cmd))
