@@ -19,7 +19,7 @@ commands (directly or via :mod:`sim_fallback.virtual_epuck`) and frames out.
 from __future__ import annotations
 
 import dataclasses
-
+import functools
 import math
 from dataclasses import dataclass
 
@@ -28,6 +28,7 @@ import pymunk
 
 from hil.model import Arena, BodyPose, Frame, ObjectSpec, RobotSpec, EPUCK1
 from hil.limits import robot_names
+from sim_fallback.plain_values import plain_fields
 
 G = 9.81
 
@@ -152,6 +153,45 @@ def _finish(space: pymunk.Space) -> None:
     space._post_step_callbacks.clear()
 
 
+def drive_speeds(commands: list, factors: list, metres_per_step: float,
+                 axle_m: float) -> tuple[list[float], list[float]]:
+    """Per robot, from its ``[left, right]`` wheel commands (steps/s) and
+    wheel factors: its control body's forward speed (m/s, the wheels' mean)
+    and turn rate (rad/s, their difference over the axle).  Python floats,
+    bit for bit the numpy expressions ``mps = commands * metres_per_step *
+    factors``, ``mps.mean(axis=1)``, ``(mps[:, 1] - mps[:, 0]) / axle_m``
+    (tests/test_plant.py checks them), but for the sign of a zero mean
+    (numpy's sum starts from +0.0), which does not matter: a body whose
+    speed is zero is not driven."""
+    lin, ang = [], []
+    for (cl, cr), (fl, fr) in zip(commands, factors):
+        ml, mr = cl * metres_per_step * fl, cr * metres_per_step * fr
+        lin.append((ml + mr) / 2)
+        ang.append((mr - ml) / axle_m)
+    return lin, ang
+
+
+def _pose_maker():
+    """``BodyPose(x, y, yaw)`` (valid), without the frozen dataclass
+    ``__init__`` where that gives the same value (:mod:`sim_fallback.plain_values`)."""
+    if plain_fields(BodyPose) != ("x", "y", "yaw", "valid"):    # pragma: no cover - another model layout
+        return BodyPose
+    new, valid = object.__new__, BodyPose.__dataclass_fields__["valid"].default
+
+    def make(x, y, yaw):
+        obj = new(BodyPose)
+        d = obj.__dict__
+        d["x"] = x
+        d["y"] = y
+        d["yaw"] = yaw
+        d["valid"] = valid
+        return obj
+    return make
+
+
+_body_pose = _pose_maker()
+
+
 class Plant:
     """A pymunk world of robots, one pushed object, walls and obstacles."""
 
@@ -169,7 +209,8 @@ class Plant:
         self.space.iterations = settings.solver_iterations
         self.space.gravity = (0.0, 0.0)
         self.time_s = 0.0
-        self._commands = np.zeros((self.n, 2))   # clamped steps/s
+        self._commands = np.zeros((self.n, 2))   # clamped steps/s (changed in place only)
+        self._command_rows = list(self._commands)   # its rows, as views
         self._steps = np.zeros((self.n, 2))      # cumulative wheel steps
         self._build_walls()
         self._build_object(object_pose)
@@ -280,8 +321,14 @@ class Plant:
     def set_wheel_speeds(self, i: int, left_steps_per_s: float, right_steps_per_s: float) -> None:
         """Command robot i's wheels (steps/s), clamped to the firmware's limit."""
         lim = self.spec.max_steps_per_s
-        self._commands[i, 0] = max(-lim, min(lim, float(left_steps_per_s)))
-        self._commands[i, 1] = max(-lim, min(lim, float(right_steps_per_s)))
+        row = self._command_rows[i]          # a view of self._commands[i]
+        # max(-lim, min(lim, v)), inlined (the same value, NaN included: min keeps lim)
+        v = float(left_steps_per_s)
+        v = v if v < lim else lim
+        row[0] = v if v > -lim else -lim
+        v = float(right_steps_per_s)
+        v = v if v < lim else lim
+        row[1] = v if v > -lim else -lim
 
     def set_all_wheel_speeds(self, steps: np.ndarray) -> None:
         lim = self.spec.max_steps_per_s
@@ -302,17 +349,16 @@ class Plant:
         """Advance by ``duration_s`` in fixed physics steps."""
         dt = self.settings.physics_dt_s
         n_sub = max(1, int(round(duration_s / dt)))
-        mps = self._commands * self.spec.metres_per_step * self.wheel_factors   # (N, 2)
-        lin = mps.mean(axis=1)
-        ang = (mps[:, 1] - mps[:, 0]) / self.spec.axle_m
         ctrls, bodies = self._ctrl_ptrs, self._body_ptrs
         set_w, set_velocity, get_angle = _SET_ANGULAR_VELOCITY, _SET_VELOCITY, _GET_ANGLE
-        for ctrl, w in zip(ctrls, ang.tolist()):
+        lin, ang = drive_speeds(self._commands.tolist(), np.asarray(self.wheel_factors, float).tolist(),
+                                self.spec.metres_per_step, self.spec.axle_m)
+        moving, still = [], (0.0, 0.0)
+        for ctrl, body, v, w in zip(ctrls, bodies, lin, ang):
             set_w(ctrl, w)
-        moving = [(bodies[i], ctrls[i], v) for i, v in enumerate(lin.tolist()) if v != 0.0]
-        still = (0.0, 0.0)
-        for ctrl in ctrls:
             set_velocity(ctrl, still)
+            if v != 0.0:
+                moving.append((body, ctrl, v))
         cos, sin, space_step = math.cos, math.sin, self._space_step
         for _ in range(n_sub):
             # The control body drives along the robot's current heading.
@@ -349,9 +395,10 @@ class Plant:
     def frame(self, names: list[str] | None = None) -> Frame:
         """The plant as a pose source: every robot and the object."""
         names = names or self._names
-        bodies = {nm: BodyPose(x, y, a) for nm, (x, y, a) in zip(names, self._poses())}
+        pose = _body_pose
+        bodies = {nm: pose(x, y, a) for nm, (x, y, a) in zip(names, self._poses())}
         x, y, a = self.object_state()
-        bodies["object"] = BodyPose(float(x), float(y), float(a))
+        bodies["object"] = pose(float(x), float(y), float(a))
         return Frame(self.time_s, bodies)
 
 
@@ -360,6 +407,8 @@ class PlantWheelPort:
 
     def __init__(self, plant: Plant, i: int):
         self.plant, self.i = plant, i
+        # the firmware's every motor command: plant.set_wheel_speeds(i, ...), one call less
+        self.set_wheel_speeds = functools.partial(plant.set_wheel_speeds, i)
 
     def set_wheel_speeds(self, left_steps_per_s: float, right_steps_per_s: float) -> None:
         self.plant.set_wheel_speeds(self.i, left_steps_per_s, right_steps_per_s)

@@ -37,6 +37,7 @@ import struct
 
 from hil import epuck_codec as C
 from hil.epuck_codec import BANNER                  # Asercom.c:117-119
+from sim_fallback.plain_values import plain_fields
 
 # ------------------------------------------------------------------ constants
 VERSION = {False: b"v,Version 1.2.2 August 2008 GCtronic\r\n",   # Asercom.c:1013
@@ -124,20 +125,11 @@ _I16x2 = struct.Struct("<hh")
 _MIC_BUFFER = 600                                 # Asercom.c:526: e_send_uart1_char(ptr, 600)
 
 
-def _plain_maker(cls, names: tuple[str, ...]):
-    """A function making ``cls(*values)`` for a frozen dataclass whose fields
-    are exactly ``names`` (all init fields, no ``__post_init__``, no slots),
-    without the dataclass ``__init__`` (an ``object.__setattr__`` per field):
-    the same instance -- fields, ``==``, ``hash``, ``repr`` -- for half the
-    cost.  Any other class gets its own constructor."""
-    fields = getattr(cls, "__dataclass_fields__", None)
-    params = getattr(cls, "__dataclass_params__", None)
-    init = cls.__dict__.get("__init__")
-    plain = (fields is not None and params is not None and params.frozen and params.init
-             and tuple(fields) == names and all(f.init for f in fields.values())
-             and not hasattr(cls, "__post_init__") and "__slots__" not in cls.__dict__
-             and getattr(getattr(init, "__code__", None), "co_filename", None) == "<string>")   # generated
-    if not plain or names != ("left", "right"):     # pragma: no cover - another codec layout
+def _speed_maker(cls):
+    """``cls(left, right)`` for the history's two-field commands, without the
+    frozen dataclass ``__init__`` where that gives the same value
+    (:mod:`sim_fallback.plain_values`); otherwise ``cls`` itself."""
+    if plain_fields(cls) != ("left", "right"):     # pragma: no cover - another codec layout
         return cls
     new = object.__new__
 
@@ -150,7 +142,7 @@ def _plain_maker(cls, names: tuple[str, ...]):
     return make
 
 
-_set_speed = _plain_maker(C.SetSpeed, ("left", "right"))   # C.SetSpeed(left, right), for the history
+_set_speed = _speed_maker(C.SetSpeed)   # C.SetSpeed(left, right), for the history
 _GET_SPEED = C.GetSpeed()                                  # a frozen, field-less value: one serves every entry
 
 
@@ -206,32 +198,36 @@ class SercomFirmware:
                     self.held += data[k:]
                 break
             m = self._mode
-            if m == "chain":                 # as _byte and _opcode do in a chain, calls fewer
-                b = data[k]
-                k += 1
-                if b == 0:                   # } while (c); then send the answer
-                    out += self._answer
-                    self._answer = bytearray()
-                    self._mode = "top"
-                    continue
-                op = ops.get(b)
-                if op is None:               # default: silently ignored
-                    continue
-                size = op[1]
-                if size:
-                    if n - k < size:         # the arguments end in a later write
-                        self._op, self._args, self._mode = op, bytearray(data[k:]), "args"
-                        k = n
+            if m == "chain":                 # as _byte and _opcode do for each byte, calls fewer
+                answer = self._answer
+                while k < n:
+                    b = data[k]
+                    k += 1
+                    if b == 0:               # } while (c); then send the answer
+                        out += answer
+                        self._answer = bytearray()
+                        self._mode = "top"
+                        break
+                    op = ops.get(b)
+                    if op is None:           # default: silently ignored
                         continue
-                    args = data[k:k + size]
-                    k += size
-                else:
-                    args = b""
-                handler = op[2]
-                sent = (handler(self, robot, self._answer, args) if handler is not None
-                        else self._binary(op[0], args))
-                if sent:
-                    out += sent
+                    size = op[1]
+                    if size:
+                        if n - k < size:     # the arguments end in a later write
+                            self._op, self._args, self._mode = op, bytearray(data[k:]), "args"
+                            k = n
+                            break
+                        args = data[k:k + size]
+                        k += size
+                    else:
+                        args = b""
+                    handler = op[2]
+                    sent = (handler(self, robot, answer, args) if handler is not None
+                            else self._binary(op[0], args))
+                    if sent:
+                        out += sent
+                    if self.pause is not None or robot._rebooting:   # (the outer loop's test)
+                        break
                 continue
             if m == "args":
                 # a binary command's argument bytes at once: byte by byte they

@@ -159,3 +159,64 @@ def test_fast_physics_step_moves_the_world_as_pymunks_step():
     assert np.array_equal(fast.robot_states(), ref.robot_states())
     assert fast.object_state() == ref.object_state()
     assert fast.object_state() != (0.0, 0.0, 0.0)           # the object was pushed
+
+
+# ------------------------------------------------ the Python-float fast paths (issue 25)
+from hypothesis import given, settings                  # noqa: E402
+from hypothesis import strategies as st                 # noqa: E402
+
+from hil.model import BodyPose                           # noqa: E402
+from sim_fallback.plant import drive_speeds              # noqa: E402
+
+_speed = st.one_of(st.floats(-1100, 1100), st.integers(-1100, 1100).map(float), st.just(0.0), st.just(-0.0))
+_factor = st.one_of(st.floats(0.5, 1.5), st.just(1.0))
+
+
+def _bits(a):
+    return np.asarray(a, float).tobytes()
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.lists(st.tuples(_speed, _speed, _factor, _factor), min_size=1, max_size=25),
+       st.sampled_from([EPUCK1, EPUCK1.__class__(wheel_diameter_m=0.0405, axle_m=0.0528)]))
+def test_drive_speeds_are_numpys_expressions_bit_for_bit(rows, spec):
+    commands = np.array([r[:2] for r in rows], float)
+    factors = np.array([r[2:] for r in rows], float)
+    mps = commands * spec.metres_per_step * factors          # the plant's numpy expressions
+    lin, ang = drive_speeds(commands.tolist(), factors.tolist(), spec.metres_per_step, spec.axle_m)
+    want_lin = mps.mean(axis=1)
+    # the plant only drives a body whose speed is not 0.0, so the sign of a zero does not matter
+    assert _bits(np.where(want_lin == 0.0, 0.0, want_lin)) == _bits([v if v else 0.0 for v in lin])
+    assert _bits((mps[:, 1] - mps[:, 0]) / spec.axle_m) == _bits(ang)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-5000, 5000)),
+       st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-5000, 5000)))
+def test_wheel_commands_clamp_as_max_min(left, right):
+    p = make(robots=((0.9, 0.9, 0.0), (0.5, 0.9, 0.0)))
+    lim = p.spec.max_steps_per_s
+    want = (float(max(-lim, min(lim, float(left)))), float(max(-lim, min(lim, float(right)))))
+    p.set_wheel_speeds(1, left, right)
+    assert p.commanded(1) == want and p.commanded(0) == (0.0, 0.0)
+    assert p._commands[1].tolist() == list(want)
+    p.wheel_port(0).set_wheel_speeds(right, left)            # the port is robot 0's, the same clamp
+    assert p.commanded(0) == want[::-1] and p.commanded(1) == want
+    p.set_all_wheel_speeds(np.zeros((2, 2)))
+    p.set_wheel_speeds(0, left, right)                       # still the same array after set_all
+    assert p.commanded(0) == want and not np.any(p._commands[1])
+
+
+def test_frame_poses_are_body_pose_values():
+    p = make(robots=((0.9, 0.9, 0.3), (0.5, 0.9, -1.0)))
+    p.set_wheel_speeds(0, 500, 300)
+    p.step(0.5)
+    fr = p.frame()
+    assert list(fr.bodies) == ["r0", "r1", "object"]
+    for (x, y, yaw), nm in zip(p.robot_states().tolist(), ["r0", "r1"]):
+        got, want = fr.bodies[nm], BodyPose(x, y, yaw)
+        assert type(got) is BodyPose and got == want and hash(got) == hash(want) and repr(got) == repr(want)
+        assert list(vars(got).items()) == list(vars(want).items())
+    assert fr.bodies["object"] == BodyPose(*p.object_state())
+    with pytest.raises(AttributeError):                      # frozen
+        fr.bodies["r0"].x = 0.0

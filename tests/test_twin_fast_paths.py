@@ -132,9 +132,9 @@ def test_the_cheap_maker_falls_back_to_the_constructor_for_other_classes():
         a: int
         b: int
 
-    assert S._plain_maker(Checked, ("left", "right")) is Checked
-    assert S._plain_maker(Named, ("left", "right")) is Named
-    assert S._plain_maker(C.SetSpeed, ("left", "right"))(3, -4) == C.SetSpeed(3, -4)
+    assert S._speed_maker(Checked) is Checked
+    assert S._speed_maker(Named) is Named
+    assert S._speed_maker(C.SetSpeed) is not C.SetSpeed and S._speed_maker(C.SetSpeed)(3, -4) == C.SetSpeed(3, -4)
 
 
 def test_a_reader_waiting_on_the_loopback_is_woken_by_unsolicited_bytes(no_leaks):
@@ -155,3 +155,48 @@ def test_a_reader_waiting_on_the_loopback_is_woken_by_unsolicited_bytes(no_leaks
         assert port.discard_input() == 3 and port.read(0) == b""
     finally:
         port.close()
+
+
+def test_plain_fields_only_for_classes_whose_init_just_stores_the_fields():
+    from typing import ClassVar
+
+    from hil.model import BodyPose
+    from sim_fallback.plain_values import plain_fields
+
+    assert plain_fields(C.SetSpeed) == ("left", "right")
+    assert plain_fields(BodyPose) == ("x", "y", "yaw", "valid")
+
+    @dataclasses.dataclass(frozen=True)
+    class Post:
+        a: int
+
+        def __post_init__(self):
+            pass
+
+    @dataclasses.dataclass(frozen=True)
+    class Factory:
+        a: list = dataclasses.field(default_factory=list)
+
+    @dataclasses.dataclass(frozen=True)
+    class Own:
+        a: int
+
+        def __init__(self, a):
+            object.__setattr__(self, "a", a * 2)
+
+    Class = dataclasses.make_dataclass("Class", [("a", int), ("k", ClassVar[int], 3)], frozen=True)
+
+    @dataclasses.dataclass(frozen=True)
+    class NoInit:
+        a: int = dataclasses.field(default=1, init=False)
+
+    @dataclasses.dataclass
+    class Mutable:
+        a: int
+
+    @dataclasses.dataclass(frozen=True, slots=True)
+    class Slots:
+        a: int
+
+    for cls in (Post, Factory, Own, Class, NoInit, Mutable, Slots, int):
+        assert plain_fields(cls) is None, cls
