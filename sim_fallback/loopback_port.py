@@ -61,8 +61,15 @@ class LoopbackPort:
         if not robot.link_up:
             return                       # out of range: bytes vanish
         out = robot.receive(data if type(data) is bytes else bytes(data))
-        if out:                          # (send_unsolicited sends nothing for nothing)
-            self.send_unsolicited(out)
+        if out and robot.link_up:        # send_unsolicited(out), inlined
+            with self._mutex:
+                d = robot.reply_delay_s
+                if d > 0:
+                    self._delayed.append((time.monotonic() + d, out))
+                else:
+                    self._rx += out
+                if self._readers:
+                    self._cv.notify_all()
         if robot.wifi_streaming and self._next_stream_t is None:
             self._next_stream_t = time.monotonic()
 
@@ -91,7 +98,7 @@ class LoopbackPort:
         self._delayed = keep
 
     def read(self, timeout_s: float) -> bytes:
-        deadline = time.monotonic() + max(0.0, timeout_s)
+        t0 = time.monotonic() if timeout_s > 0 else None     # (no wait: no deadline to keep)
         with self._mutex:                # the first pass of the loop below, without the condition
             if self._closed:
                 raise OSError(errno.EBADF, "loopback port is closed")
@@ -103,9 +110,9 @@ class LoopbackPort:
                 out = bytes(self._rx)
                 self._rx.clear()
                 return out
-            if deadline - time.monotonic() <= 0:
+            if t0 is None or t0 + timeout_s - time.monotonic() <= 0:
                 return b""
-        return self._wait(deadline)
+        return self._wait(t0 + timeout_s)
 
     def _wait(self, deadline: float) -> bytes:
         with self._cv:

@@ -198,6 +198,9 @@ class SercomFirmware:
                     self.held += data[k:]
                 break
             m = self._mode
+            if m == "top" and data[k] >= 0x80:   # if (c < 0): binary mode (as _byte does)
+                self._answer = bytearray()
+                self._mode = m = "chain"
             if m == "chain":                 # as _byte and _opcode do for each byte, calls fewer
                 answer = self._answer
                 while k < n:
@@ -211,7 +214,7 @@ class SercomFirmware:
                     op = ops.get(b)
                     if op is None:           # default: silently ignored
                         continue
-                    size = op[1]
+                    what, size, handler = op
                     if size:
                         if n - k < size:     # the arguments end in a later write
                             self._op, self._args, self._mode = op, bytearray(data[k:]), "args"
@@ -221,13 +224,12 @@ class SercomFirmware:
                         k += size
                     else:
                         args = b""
-                    handler = op[2]
                     sent = (handler(self, robot, answer, args) if handler is not None
-                            else self._binary(op[0], args))
+                            else self._binary(what, args))
                     if sent:
                         out += sent
-                    if self.pause is not None or robot._rebooting:   # (the outer loop's test)
-                        break
+                    # no binary command makes the firmware busy or reboots it
+                    # (only text K and R do), so the test above need not run here
                 continue
             if m == "args":
                 # a binary command's argument bytes at once: byte by byte they
@@ -240,12 +242,7 @@ class SercomFirmware:
                     self._mode = "chain"
                     out += self._binary(self._op[0], bytes(self._args))
                 continue
-            b = data[k]
-            if m == "top" and b >= 0x80:     # if (c < 0): binary mode (as _byte; the chain loop above)
-                self._answer = bytearray()
-                self._mode = "chain"
-                continue
-            out += self._byte(b)
+            out += self._byte(data[k])
             k += 1
         return bytes(out)
 
