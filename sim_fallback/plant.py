@@ -288,6 +288,7 @@ class Plant:
         gear.max_force = self.object_friction_torque_nm
         self.space.add(body, shape, pivot, gear)
         self.object_body = body
+        self._object_ptr = _ptr(body)
 
     def _build_robots(self, poses):
         s, spec = self.settings, self.spec
@@ -386,8 +387,9 @@ class Plant:
         return np.array([(b.velocity.x, b.velocity.y) for b in self.robot_bodies])
 
     def object_state(self) -> tuple[float, float, float]:
-        b = self.object_body
-        return b.position.x, b.position.y, b.angle
+        ptr = self._object_ptr               # (the accessors Body.position / .angle call)
+        p = _GET_POSITION(ptr)
+        return p.x, p.y, _GET_ANGLE(ptr)
 
     def object_speed(self) -> float:
         return float(abs(self.object_body.velocity))

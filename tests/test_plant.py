@@ -210,13 +210,17 @@ def test_wheel_commands_clamp_as_max_min(left, right):
 def test_frame_poses_are_body_pose_values():
     p = make(robots=((0.9, 0.9, 0.3), (0.5, 0.9, -1.0)))
     p.set_wheel_speeds(0, 500, 300)
+    p.object_body.apply_impulse_at_local_point((0.2, 0.1), (0.01, 0.0))   # the object moves and turns
     p.step(0.5)
+    assert p.object_state()[2] != 0.0
     fr = p.frame()
     assert list(fr.bodies) == ["r0", "r1", "object"]
     for (x, y, yaw), nm in zip(p.robot_states().tolist(), ["r0", "r1"]):
         got, want = fr.bodies[nm], BodyPose(x, y, yaw)
         assert type(got) is BodyPose and got == want and hash(got) == hash(want) and repr(got) == repr(want)
         assert list(vars(got).items()) == list(vars(want).items())
+    b = p.object_body
+    assert p.object_state() == (b.position.x, b.position.y, b.angle)     # what pymunk's properties read
     assert fr.bodies["object"] == BodyPose(*p.object_state())
     with pytest.raises(AttributeError):                      # frozen
         fr.bodies["r0"].x = 0.0
