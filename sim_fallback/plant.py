@@ -357,9 +357,10 @@ class Plant:
         moving, still = [], (0.0, 0.0)
         for ctrl, body, v, w in zip(ctrls, bodies, lin, ang):
             set_w(ctrl, w)
-            set_velocity(ctrl, still)
             if v != 0.0:
-                moving.append((body, ctrl, v))
+                moving.append((body, ctrl, v))     # its velocity is set before each sub-step
+            else:
+                set_velocity(ctrl, still)
         cos, sin, space_step = math.cos, math.sin, self._space_step
         for _ in range(n_sub):
             # The control body drives along the robot's current heading.
