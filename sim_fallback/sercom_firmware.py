@@ -201,7 +201,7 @@ class SercomFirmware:
             if m == "top" and data[k] >= 0x80:   # if (c < 0): binary mode (as _byte does)
                 self._answer = bytearray()
                 self._mode = m = "chain"
-            if m == "chain":                 # as _byte and _opcode do for each byte, calls fewer
+            if m == "chain":                 # the chain's opcodes and their arguments (Asercom.c:257-592)
                 answer = self._answer
                 while k < n:
                     b = data[k]
@@ -247,7 +247,7 @@ class SercomFirmware:
         return bytes(out)
 
     def _byte(self, b: int) -> bytes:
-        # a binary chain's bytes ("args", "chain") are taken by feed itself
+        # a text byte (top, skip_crlf, text); a binary chain's bytes are taken by feed itself
         m = self._mode
         if m == "text":
             if b in (0x0D, 0x0A):                      # the line ends at CR or LF
@@ -263,10 +263,7 @@ class SercomFirmware:
                 self._line = bytearray([b])
                 self._mode = "text"
             return b""
-        if b >= 0x80:                                  # if (c < 0): binary mode
-            self._answer = bytearray()
-            self._mode = "chain"
-            return self._opcode(b)
+        # (top: a byte >= 0x80 starts a binary chain, Asercom.c "if (c < 0)": feed takes it)
         if b in (0x0D, 0x0A):
             self._mode = "skip_crlf"
         elif b != 0:
@@ -275,15 +272,6 @@ class SercomFirmware:
         return b""
 
     # -------------------------------------------------------------- binary
-    def _opcode(self, b: int) -> bytes:
-        op = self.ops.get(b)
-        if op is None:                                 # default: silently ignored
-            return b""
-        if op[1]:
-            self._op, self._args, self._mode = op, bytearray(), "args"
-            return b""
-        return self._binary(op[0], b"")
-
     def _arg16(self, args: bytes, k: int) -> int:
         # (unsigned char) c1 + ((unsigned int) c2 << 8): int16 on the dsPIC, 0..65535 on the STM32
         v = args[2 * k] | args[2 * k + 1] << 8
