@@ -76,7 +76,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions (a smoke run)")
     a = ap.parse_args()
-    commands, reps, ticks = (2000, 3, 30) if a.quick else (10000, 9, 60)
+    commands, reps, ticks = (2000, 3, 30) if a.quick else (10000, 9, 200)
     gc.collect()
     print(f"load average: {' '.join(f'{x:.2f}' for x in os.getloadavg())} on {os.cpu_count()} cores")
     print(f"robot side: {robot_side_us(commands, reps):.2f} us CPU per drive command "
