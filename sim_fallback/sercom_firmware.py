@@ -207,9 +207,10 @@ class SercomFirmware:
                     b = data[k]
                     k += 1
                     if b == 0:               # } while (c); then send the answer
+                        self._mode = "top"   # (the next chain starts a new answer)
+                        if k == n and not out:
+                            return bytes(answer)     # the usual write: one whole chain
                         out += answer
-                        self._answer = bytearray()
-                        self._mode = "top"
                         break
                     op = ops.get(b)
                     if op is None:           # default: silently ignored
