@@ -51,6 +51,7 @@ class LinkJob(NamedTuple):
     t_enqueued: float
 
 
+_new_job = tuple.__new__        # LinkJob(...) without the namedtuple's Python-level __new__ (per command)
 _UNSET = object()
 
 
@@ -134,10 +135,14 @@ class LinkState:
 
     def __init__(self, options: LinkOptions) -> None:
         self.options = options
-        self.cv = threading.Condition()
+        # cv's lock, held as ``with st.lock`` on the per-command paths: the
+        # same lock as ``with st.cv`` without Condition's Python-level enter/exit
+        self.lock = threading.RLock()
+        self.cv = threading.Condition(self.lock)
         self.status = LinkStatus.CONNECTING
         self.pending: LinkJob | None = None
         self.seq = self.acked_seq = self.failed_seq = 0
+        self.ack_waiters = 0                  # threads waiting in EpuckLink.wait_acked
         self.closing = self.estopped = self.ever_connected = False
         self.speeds = (0, 0)                  # last acknowledged
         self.last_req = (0, 0)                # WiFi: the speeds last written
@@ -148,7 +153,7 @@ class LinkState:
         self.battery_raw: int | None = None
         self.battery_t: float | None = None
         self.last_error = ""
-        self.wake = lambda: None              # set by the link: end the worker's wait
+        self.wake = None                      # set by a link with a worker: end its wait
 
     # ------------------------------------------------ caller side (cv held)
     def hand_over(self, kind: JobKind, left: int = 0, right: int = 0) -> int:
@@ -157,9 +162,12 @@ class LinkState:
         now = time.monotonic()
         if kind is JobKind.DRIVE:
             self.last_cmd_t = now
-        self.pending = LinkJob(kind, self.seq, left, right, now)
-        self.cv.notify_all()
-        self.wake()
+        self.pending = _new_job(LinkJob, (kind, self.seq, left, right, now))
+        # no cv.notify_all(): nothing waits on cv for the mailbox (cv's
+        # waiters wait for acknowledgements and status); a worker is woken
+        # by wake() (its pipe, or the hub)
+        if self.wake is not None:
+            self.wake()
         return self.seq
 
     def accepts_commands(self) -> bool:
@@ -183,13 +191,14 @@ class LinkState:
 
     def acked(self, kind: JobKind, seq: int, left: int, right: int) -> None:
         """A drive/stop (or poll) acknowledged."""
-        with self.cv:
+        with self.lock:
             if kind is not JobKind.POLL:
                 self.speeds = (left, right)
                 self.acked_seq = max(self.acked_seq, seq)
             if kind is JobKind.STOP:
                 self.count["stops_acked"] += 1
-            self.cv.notify_all()
+            if self.ack_waiters:            # threads in EpuckLink.wait_acked (counted under this lock)
+                self.cv.notify_all()
 
     def connected(self) -> None:
         with self.cv:
