@@ -3,9 +3,11 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from hil.model import Arena, ObjectSpec, EPUCK1
-from sim_fallback.plant import Plant, PlantSettings
+from hil.model import Arena, BodyPose, ObjectSpec, EPUCK1
+from sim_fallback.plant import Plant, PlantSettings, drive_speeds
 
 HEAVY = ObjectSpec.make("rectangle", (0.14, 0.48), 0.55, friction=0.5)
 
@@ -162,12 +164,6 @@ def test_fast_physics_step_moves_the_world_as_pymunks_step():
 
 
 # ------------------------------------------------ the Python-float fast paths (issue 25)
-from hypothesis import given, settings                  # noqa: E402
-from hypothesis import strategies as st                 # noqa: E402
-
-from hil.model import BodyPose                           # noqa: E402
-from sim_fallback.plant import drive_speeds              # noqa: E402
-
 _speed = st.one_of(st.floats(-1100, 1100), st.integers(-1100, 1100).map(float), st.just(0.0), st.just(-0.0))
 _factor = st.one_of(st.floats(0.5, 1.5), st.just(1.0))
 
