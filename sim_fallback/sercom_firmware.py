@@ -37,6 +37,7 @@ import struct
 
 from hil import epuck_codec as C
 from hil.epuck_codec import BANNER                  # Asercom.c:117-119
+from sim_fallback.plain_values import plain_fields
 
 # ------------------------------------------------------------------ constants
 VERSION = {False: b"v,Version 1.2.2 August 2008 GCtronic\r\n",   # Asercom.c:1013
@@ -124,6 +125,27 @@ _I16x2 = struct.Struct("<hh")
 _MIC_BUFFER = 600                                 # Asercom.c:526: e_send_uart1_char(ptr, 600)
 
 
+def _speed_maker(cls):
+    """``cls(left, right)`` for the history's two-field commands, without the
+    frozen dataclass ``__init__`` where that gives the same value
+    (:mod:`sim_fallback.plain_values`); otherwise ``cls`` itself."""
+    if plain_fields(cls) != ("left", "right"):     # pragma: no cover - another codec layout
+        return cls
+    new = object.__new__
+
+    def make(left, right):
+        obj = new(cls)
+        d = obj.__dict__
+        d["left"] = left
+        d["right"] = right
+        return obj
+    return make
+
+
+_set_speed = _speed_maker(C.SetSpeed)   # C.SetSpeed(left, right), for the history
+_GET_SPEED = C.GetSpeed()                                  # a frozen, field-less value: one serves every entry
+
+
 class SercomFirmware:
     """One robot's SerCom loop.  ``robot`` is the :class:`VirtualEpuck` it drives."""
 
@@ -134,6 +156,8 @@ class SercomFirmware:
         self.ops = {_neg(k): (k, n) for k, n in (_E2_OPS if epuck2 else _E1_OPS).items()}
         if epuck2:
             self.ops.update(_E2_EXTRA)
+        # opcode -> (name, argument bytes, handler or None: _binary's generic answer)
+        self._ops = {b: (k, n, _BINARY.get(k)) for b, (k, n) in self.ops.items()}
         # the static variables of run_asercom() (Asercom.c:57-62)
         self.speed = [0, 0]                 # speedl, speedr
         self.position = [0, 0]              # positionl, positionr
@@ -164,23 +188,49 @@ class SercomFirmware:
         command that keeps the firmware busy (``K``) sets :attr:`pause`; the
         rest of ``data`` waits in :attr:`held`."""
         out = bytearray()
-        data = bytes(data)
+        if type(data) is not bytes:
+            data = bytes(data)
+        robot, ops = self.robot, self._ops
         k, n = 0, len(data)
         while k < n:
-            if self.pause is not None or self.robot.rebooting:
+            if self.pause is not None or robot._rebooting:
                 if self.pause is not None:
                     self.held += data[k:]
                 break
             m = self._mode
-            if m == "chain":                 # as _byte does in a chain, one call less
-                b = data[k]
-                k += 1
-                if b == 0:                   # } while (c); then send the answer
-                    out += self._answer
-                    self._answer = bytearray()
-                    self._mode = "top"
-                else:
-                    out += self._opcode(b)
+            if m == "top" and data[k] >= 0x80:   # if (c < 0): binary mode (as _byte does)
+                self._answer = bytearray()
+                self._mode = m = "chain"
+            if m == "chain":                 # the chain's opcodes and their arguments (Asercom.c:257-592)
+                answer = self._answer
+                while k < n:
+                    b = data[k]
+                    k += 1
+                    if b == 0:               # } while (c); then send the answer
+                        self._mode = "top"   # (the next chain starts a new answer)
+                        if k == n and not out:
+                            return bytes(answer)     # the usual write: one whole chain
+                        out += answer
+                        break
+                    op = ops.get(b)
+                    if op is None:           # default: silently ignored
+                        continue
+                    what, size, handler = op
+                    if size:
+                        if n - k < size:     # the arguments end in a later write
+                            self._op, self._args, self._mode = op, bytearray(data[k:]), "args"
+                            k = n
+                            break
+                        args = data[k:k + size]
+                        k += size
+                    else:
+                        args = b""
+                    sent = (handler(self, robot, answer, args) if handler is not None
+                            else self._binary(what, args))
+                    if sent:
+                        out += sent
+                    # no binary command makes the firmware busy or reboots it
+                    # (only text K and R do), so the test above need not run here
                 continue
             if m == "args":
                 # a binary command's argument bytes at once: byte by byte they
@@ -198,7 +248,7 @@ class SercomFirmware:
         return bytes(out)
 
     def _byte(self, b: int) -> bytes:
-        # a binary chain's bytes ("args", "chain") are taken by feed itself
+        # a text byte (top, skip_crlf, text); a binary chain's bytes are taken by feed itself
         m = self._mode
         if m == "text":
             if b in (0x0D, 0x0A):                      # the line ends at CR or LF
@@ -214,10 +264,7 @@ class SercomFirmware:
                 self._line = bytearray([b])
                 self._mode = "text"
             return b""
-        if b >= 0x80:                                  # if (c < 0): binary mode
-            self._answer = bytearray()
-            self._mode = "chain"
-            return self._opcode(b)
+        # (top: a byte >= 0x80 starts a binary chain, Asercom.c "if (c < 0)": feed takes it)
         if b in (0x0D, 0x0A):
             self._mode = "skip_crlf"
         elif b != 0:
@@ -226,15 +273,6 @@ class SercomFirmware:
         return b""
 
     # -------------------------------------------------------------- binary
-    def _opcode(self, b: int) -> bytes:
-        op = self.ops.get(b)
-        if op is None:                                 # default: silently ignored
-            return b""
-        if op[1]:
-            self._op, self._args, self._mode = op, bytearray(), "args"
-            return b""
-        return self._binary(op[0], b"")
-
     def _arg16(self, args: bytes, k: int) -> int:
         # (unsigned char) c1 + ((unsigned int) c2 << 8): int16 on the dsPIC, 0..65535 on the STM32
         v = args[2 * k] | args[2 * k + 1] << 8
@@ -255,9 +293,10 @@ class SercomFirmware:
     def _b_speed(self, r, a, args):                    # Asercom.c:339-358
         # _arg16 of both: int16 on the dsPIC, 0..65535 on the STM32
         s16 = _I16x2.unpack(args)
-        self.speed = list(_U16x2.unpack(args) if self.epuck2 else s16)
-        r._log(C.SetSpeed(*s16))
-        r._motors(*self.speed)
+        speed = _U16x2.unpack(args) if self.epuck2 else s16
+        self.speed = list(speed)
+        r.history.append((r.clock(), _set_speed(s16[0], s16[1])))     # r._log, inlined
+        r._motors(speed[0], speed[1])
 
     def _b_steps(self, r, a, args):                    # Asercom.c:473-492
         self.position = [self._arg16(args, 0), self._arg16(args, 1)]
@@ -279,8 +318,9 @@ class SercomFirmware:
             r.e_set_led(n, v)
 
     def _b_get_speed(self, r, a, args):                # Asercom.c:359-364
-        r._log(C.GetSpeed())
-        a += _U16x2.pack(self.speed[0] & 0xFFFF, self.speed[1] & 0xFFFF)
+        r.history.append((r.clock(), _GET_SPEED))                     # r._log, inlined
+        speed = self.speed
+        a += _U16x2.pack(speed[0] & 0xFFFF, speed[1] & 0xFFFF)
 
     def _b_get_steps(self, r, a, args):
         r._log(C.GetSteps())
