@@ -28,7 +28,7 @@ import pymunk
 
 from hil.model import Arena, BodyPose, Frame, ObjectSpec, RobotSpec, EPUCK1
 from hil.limits import robot_names
-from sim_fallback.plain_values import plain_fields
+from hil.plain_values import plain_maker
 
 G = 9.81
 
@@ -171,25 +171,7 @@ def drive_speeds(commands: list, factors: list, metres_per_step: float,
     return lin, ang
 
 
-def _pose_maker():
-    """``BodyPose(x, y, yaw)`` (valid), without the frozen dataclass
-    ``__init__`` where that gives the same value (:mod:`sim_fallback.plain_values`)."""
-    if plain_fields(BodyPose) != ("x", "y", "yaw", "valid"):    # pragma: no cover - another model layout
-        return BodyPose
-    new, valid = object.__new__, BodyPose.__dataclass_fields__["valid"].default
-
-    def make(x, y, yaw):
-        obj = new(BodyPose)
-        d = obj.__dict__
-        d["x"] = x
-        d["y"] = y
-        d["yaw"] = yaw
-        d["valid"] = valid
-        return obj
-    return make
-
-
-_body_pose = _pose_maker()
+_body_pose = plain_maker(BodyPose)     # BodyPose(x, y, yaw, valid), cheaply
 
 
 class Plant:
@@ -399,9 +381,9 @@ class Plant:
         """The plant as a pose source: every robot and the object."""
         names = names or self._names
         pose = _body_pose
-        bodies = {nm: pose(x, y, a) for nm, (x, y, a) in zip(names, self._poses())}
+        bodies = {nm: pose(x, y, a, True) for nm, (x, y, a) in zip(names, self._poses())}
         x, y, a = self.object_state()
-        bodies["object"] = pose(float(x), float(y), float(a))
+        bodies["object"] = pose(float(x), float(y), float(a), True)
         return Frame(self.time_s, bodies)
 
 

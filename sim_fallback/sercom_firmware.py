@@ -37,7 +37,7 @@ import struct
 
 from hil import epuck_codec as C
 from hil.epuck_codec import BANNER                  # Asercom.c:117-119
-from sim_fallback.plain_values import plain_fields
+from hil.plain_values import plain_maker
 
 # ------------------------------------------------------------------ constants
 VERSION = {False: b"v,Version 1.2.2 August 2008 GCtronic\r\n",   # Asercom.c:1013
@@ -125,24 +125,7 @@ _I16x2 = struct.Struct("<hh")
 _MIC_BUFFER = 600                                 # Asercom.c:526: e_send_uart1_char(ptr, 600)
 
 
-def _speed_maker(cls):
-    """``cls(left, right)`` for the history's two-field commands, without the
-    frozen dataclass ``__init__`` where that gives the same value
-    (:mod:`sim_fallback.plain_values`); otherwise ``cls`` itself."""
-    if plain_fields(cls) != ("left", "right"):     # pragma: no cover - another codec layout
-        return cls
-    new = object.__new__
-
-    def make(left, right):
-        obj = new(cls)
-        d = obj.__dict__
-        d["left"] = left
-        d["right"] = right
-        return obj
-    return make
-
-
-_set_speed = _speed_maker(C.SetSpeed)   # C.SetSpeed(left, right), for the history
+_set_speed = plain_maker(C.SetSpeed)   # C.SetSpeed(left, right), for the history
 _GET_SPEED = C.GetSpeed()                                  # a frozen, field-less value: one serves every entry
 
 

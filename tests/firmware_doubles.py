@@ -13,7 +13,10 @@
   meanwhile go out with it in one burst (in order, as RFCOMM delivers them);
   it records how long each reply waited.
 
-Both can go *deaf* (``deaf = True``): requests are read and logged but not
+* :class:`LoggedWheels`: a wheel port that only records the speeds it is set
+  to (the twin's fast-path tests compare them with the firmware's).
+
+Both robots can go *deaf* (``deaf = True``): requests are read and logged but not
 applied (a command lost on the radio), while the stream goes on.
 """
 from __future__ import annotations
@@ -187,3 +190,16 @@ class SlowAckBtRobot:
         self._thread.join(2.0)
         os.close(self.master)
         os.close(self.slave)
+
+
+class LoggedWheels:
+    """A wheel port that records every ``set_wheel_speeds`` and never turns."""
+
+    def __init__(self) -> None:
+        self.log: list[tuple[float, float]] = []
+
+    def set_wheel_speeds(self, left, right):
+        self.log.append((left, right))
+
+    def wheel_steps(self):
+        return (0.0, 0.0)

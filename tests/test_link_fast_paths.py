@@ -21,20 +21,11 @@ from hil.epuck_codec import checks
 from hil.link_dialects import BinaryDialect, Verdict
 from sim_fallback.virtual_epuck import VirtualEpuck
 
-
-class _Wheels:
-    def __init__(self) -> None:
-        self.log = []
-
-    def set_wheel_speeds(self, left, right):
-        self.log.append((left, right))
-
-    def wheel_steps(self):
-        return (0, 0)
+from firmware_doubles import LoggedWheels
 
 
 def _robot(protocol: str):
-    w = _Wheels()
+    w = LoggedWheels()
     return VirtualEpuck(w, protocol=protocol, clock=lambda: 0.0, banner_at_boot=False), w
 
 

@@ -16,15 +16,7 @@ import pytest
 
 from hil import epuck_codec as C
 from hil.epuck_link import open_loopback_link
-from sim_fallback.virtual_epuck import VirtualEpuck
-
-
-class _Wheels:
-    def set_wheel_speeds(self, left, right):
-        pass
-
-    def wheel_steps(self):
-        return (0, 0)
+from sim_fallback.virtual_epuck import IdealWheels, VirtualEpuck
 
 
 @pytest.fixture
@@ -33,7 +25,7 @@ def rig():
 
     def make(protocol="epuck1-binary", timeout_s=0.3):
         fw = {"epuck1-text": "epuck1", "epuck1-binary": "epuck1"}.get(protocol, protocol)
-        rb = VirtualEpuck(_Wheels(), protocol=fw, name="r0", motor_quantisation=False, wifi_stream=False)
+        rb = VirtualEpuck(IdealWheels(), protocol=fw, name="r0", motor_quantisation=False, wifi_stream=False)
         link = open_loopback_link(rb, protocol, "r0", inline=True, timeout_s=timeout_s)
         made.append(link)
         assert link.state == "connected"

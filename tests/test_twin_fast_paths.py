@@ -24,19 +24,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from hil import epuck_codec as C
+from hil.plain_values import plain_maker
 from sim_fallback import sercom_firmware as S
 from sim_fallback.virtual_epuck import VirtualEpuck
 
-
-class _Wheels:
-    def __init__(self) -> None:
-        self.log = []
-
-    def set_wheel_speeds(self, left, right):
-        self.log.append((left, right))
-
-    def wheel_steps(self):
-        return (0.0, 0.0)
+from firmware_doubles import LoggedWheels
 
 
 def _int16(v: int) -> int:
@@ -62,7 +54,7 @@ def test_binary_drive_chains_split_anywhere_answer_as_the_firmware(kind, speeds,
     protocol, quantised = kind
     limit = 1100 if protocol == "epuck2" else 1000
     ticks = iter(range(10_000))
-    w = _Wheels()
+    w = LoggedWheels()
     r = VirtualEpuck(w, protocol=protocol, clock=lambda: float(next(ticks)), banner_at_boot=False,
                      motor_quantisation=quantised)
     # -D l r -E 0, as raw bytes (l, r any 16-bit pattern: the codec would refuse some)
@@ -89,7 +81,7 @@ def test_binary_drive_chains_split_anywhere_answer_as_the_firmware(kind, speeds,
 
 
 def test_a_chain_then_text_and_other_opcodes_as_the_firmware():
-    w = _Wheels()
+    w = LoggedWheels()
     r = VirtualEpuck(w, protocol="epuck1", clock=lambda: 0.0, banner_at_boot=False, motor_quantisation=False)
     chain = (bytes([0x100 - ord("D")]) + struct.pack("<hh", -300, 200)
              + bytes([0x01])                                   # no such opcode: ignored (default:)
@@ -103,7 +95,7 @@ def test_a_chain_then_text_and_other_opcodes_as_the_firmware():
 
 @pytest.mark.parametrize("left,right", [(0, 0), (-32768, 32767), (1000, -1000), (12, -7)])
 def test_history_values_are_the_codecs_values(left, right):
-    r = VirtualEpuck(_Wheels(), protocol="epuck1", clock=lambda: 0.0, banner_at_boot=False)
+    r = VirtualEpuck(LoggedWheels(), protocol="epuck1", clock=lambda: 0.0, banner_at_boot=False)
     r.receive(C.encode_binary_chain([C.SetSpeed(left, right), C.GetSpeed()]))
     (_, got), (_, got_e) = list(r.history)
     want = C.SetSpeed(left, right)
@@ -132,13 +124,16 @@ def test_the_cheap_maker_falls_back_to_the_constructor_for_other_classes():
         a: int
         b: int
 
-    assert S._speed_maker(Checked) is Checked
-    assert S._speed_maker(Named) is Named
-    assert S._speed_maker(C.SetSpeed) is not C.SetSpeed and S._speed_maker(C.SetSpeed)(3, -4) == C.SetSpeed(3, -4)
+    assert plain_maker(Checked) is Checked
+    made = plain_maker(Named)(1, 2)                 # any plain frozen dataclass: the same value
+    assert plain_maker(Named) is not Named and made == Named(1, 2) and repr(made) == repr(Named(1, 2))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        made.a = 3
+    assert plain_maker(C.SetSpeed) is not C.SetSpeed and plain_maker(C.SetSpeed)(3, -4) == C.SetSpeed(3, -4)
 
 
 def test_a_reader_waiting_on_the_loopback_is_woken_by_unsolicited_bytes(no_leaks):
-    r = VirtualEpuck(_Wheels(), protocol="epuck1", banner_at_boot=False)
+    r = VirtualEpuck(LoggedWheels(), protocol="epuck1", banner_at_boot=False)
     port = r.open_loopback()
     try:
         got = []
@@ -161,7 +156,7 @@ def test_plain_fields_only_for_classes_whose_init_just_stores_the_fields():
     from typing import ClassVar
 
     from hil.model import BodyPose
-    from sim_fallback.plain_values import plain_fields
+    from hil.plain_values import plain_fields
 
     assert plain_fields(C.SetSpeed) == ("left", "right")
     assert plain_fields(BodyPose) == ("x", "y", "yaw", "valid")

@@ -82,6 +82,7 @@ from typing import IO, Iterable, Iterator, Sequence
 import numpy as np
 
 from hil.model import BodyPose, Frame
+from hil.plain_values import plain_maker
 from hil.sources.base import Clock, PoseSource
 from hil.sources.motive_floor import _UNIT_SCALE, FloorTransform, yaw_from_euler, yaw_from_quaternion
 from hil.sources.motive_header import (
@@ -446,52 +447,8 @@ def _scanner(data_bytes: int):
     return rows.scan_rows if rows is not None else None
 
 
-def _is_plain(cls, sample: tuple) -> bool:
-    """True when ``cls(*sample)`` is nothing but its fields in ``__dict__`` (a dataclass
-    with no ``__post_init__``, no slots): then filling ``__dict__`` builds the same object."""
-    import dataclasses
-    if not dataclasses.is_dataclass(cls) or hasattr(cls, "__post_init__") or \
-            any("__slots__" in vars(k) for k in cls.__mro__[:-1]):
-        return False
-    names = tuple(f.name for f in dataclasses.fields(cls))
-    try:
-        return len(names) == len(sample) and vars(cls(*sample)) == dict(zip(names, sample))
-    except TypeError:
-        return False
-
-
-def _pose_factory():
-    if not _is_plain(BodyPose, (1.0, 2.0, 3.0, False)):
-        return BodyPose
-
-    def pose(x, y, yaw, valid, _new=object.__new__, _cls=BodyPose):
-        # BodyPose(x, y, yaw, valid) without the frozen-dataclass __init__ overhead
-        o = _new(_cls)
-        d = o.__dict__
-        d["x"] = x
-        d["y"] = y
-        d["yaw"] = yaw
-        d["valid"] = valid
-        return o
-    return pose
-
-
-def _frame_factory():
-    if not _is_plain(Frame, (1.0, {}, 2)):
-        return Frame
-
-    def frame(t, bodies, index, _new=object.__new__, _cls=Frame):
-        o = _new(_cls)
-        d = o.__dict__
-        d["t"] = t
-        d["bodies"] = bodies
-        d["index"] = index
-        return o
-    return frame
-
-
-_new_pose = _pose_factory()
-_new_frame = _frame_factory()
+_new_pose = plain_maker(BodyPose)      # BodyPose(x, y, yaw, valid), cheaply
+_new_frame = plain_maker(Frame)        # Frame(t, bodies, index)
 
 
 def _pt(p):
