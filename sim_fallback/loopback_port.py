@@ -39,10 +39,14 @@ class LoopbackPort:
     def send_unsolicited(self, data: bytes) -> None:
         if not data or not self._robot.link_up:
             return
+        self._queue(bytes(data))
+
+    def _queue(self, data: bytes) -> None:
+        """Bytes the robot sends (now, or after its reply delay)."""
         with self._mutex:                # (notify_all needs only the lock held)
             d = self._robot.reply_delay_s
             if d > 0:
-                self._delayed.append((time.monotonic() + d, bytes(data)))
+                self._delayed.append((time.monotonic() + d, data))
             else:
                 self._rx += data
             if self._readers:
@@ -61,15 +65,8 @@ class LoopbackPort:
         if not robot.link_up:
             return                       # out of range: bytes vanish
         out = robot.receive(data if type(data) is bytes else bytes(data))
-        if out and robot.link_up:        # send_unsolicited(out), inlined
-            with self._mutex:
-                d = robot.reply_delay_s
-                if d > 0:
-                    self._delayed.append((time.monotonic() + d, out))
-                else:
-                    self._rx += out
-                if self._readers:
-                    self._cv.notify_all()
+        if out and robot.link_up:        # send_unsolicited(out): out is bytes already
+            self._queue(out)
         if robot.wifi_streaming and self._next_stream_t is None:
             self._next_stream_t = time.monotonic()
 
