@@ -41,10 +41,7 @@ class RequestReply:
         # inline (lockstep) links read in the caller's thread: the conversation
         # calls the read itself instead of yielding it to run_here (the same
         # call with the same timeout, one generator round trip less a reply)
-        self._read_now = self._read_port if link.options.inline else None
-
-    def _read_port(self, timeout_s: float) -> bytes:
-        return self.link.tr.read(timeout_s)
+        self._read_now = link._read if link.options.inline else None
 
     # ------------------------------------------------------------ worker
     def connect(self):
@@ -125,7 +122,7 @@ class RequestReply:
         try:
             try:
                 outstanding = self._start(ex, None if job.kind is JobKind.POLL else job.t_enqueued, None)
-                data = self.link.tr.read(0.0)       # what _read_now(0.0) reads
+                data = self.link.tr.read(0.0)       # inline: what link._read(0.0) reads
                 verdict = None
                 if data:
                     verdict, _ = self._replies(data, ex, outstanding, self.link.options.max_retries > 0)

@@ -282,6 +282,8 @@ class ConversationHost(Protocol):
 
     def release(self) -> None: ...                # worker exit: port closed, link closed
 
+    def _read(self, timeout_s: float) -> bytes: ...   # what arrived within timeout_s (inline: the port's read)
+
 
 class WakePipe:
     """io="thread" links: the worker's reads return early when a command
