@@ -4,6 +4,8 @@ the operations that need them, and every error the server answers, each with
 the body it really sends (``{"detail": "..."}``)."""
 from __future__ import annotations
 
+import re
+
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
@@ -27,12 +29,20 @@ WHY = {
     413: "request body too large",
     421: "the Host header names no host this server answers to",
     422: "invalid request: the detail names the field",
+    503: "the server cannot do this now (storage, or a part not ready)",
+    507: "storage full or failing: nothing was kept",
 }
-# errors raised by the handlers (beyond the generic ones below)
-CONFLICTS = {("post", "/trials"), ("post", "/trials/{trial_id}/start"), ("post", "/trials/{trial_id}/stop"),
-             ("post", "/trials/{trial_id}/goal"), ("post", "/trials/{trial_id}/fail"),
-             ("get", "/trials/{trial_id}/summary"), ("put", "/config")}
 NOT_FOUND_WITHOUT_PARAM = {("post", "/trials")}         # replay_of names a trial
+
+
+def answers(*codes: int, **why: str) -> dict:
+    """The ``responses=`` of a route for the errors its handler (or a dependency
+    of it) raises beyond the generic ones ``complete`` adds to every operation:
+    each with the body the server sends.  ``why`` overrides a description
+    (``answers(409, c409="...")``)."""
+    return {c: {"description": why.get(f"c{c}", WHY[c]),
+                "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}}
+            for c in codes}
 
 
 def install_openapi(app: FastAPI, token_required: bool) -> None:
@@ -65,8 +75,9 @@ def _needs_auth(app: FastAPI) -> set[tuple[str, str]]:
         if deps is None:
             continue
         if any(getattr(d.call, "__name__", "") == "auth" for d in deps.dependencies):
+            path = re.sub(r"\{(\w+):\w+\}", r"{\1}", r.path)   # {job_id:int}: the document's {job_id}
             for m in r.methods:
-                out.add((m.lower(), r.path))
+                out.add((m.lower(), path))
     return out
 
 
@@ -94,8 +105,6 @@ def complete(doc: dict, app: FastAPI, token_required: bool) -> dict:
                 codes |= {400, 403, 411, 413}
             if "{" in path or (method, path) in NOT_FOUND_WITHOUT_PARAM:
                 codes.add(404)
-            if (method, path) in CONFLICTS:
-                codes.add(409)
             if (method, path) in authed:
                 op["description"] = (op.get("description", "") + "\n\nNeeds the server's token "
                                      "when it requires one (beyond loopback, or --require-token).").strip()

@@ -16,7 +16,8 @@ import httpx
 import pytest
 import yaml
 
-from test_server_util import ROOT, Server, lab_twin, robots_moving, trial_state, wait_ended, wait_for
+from test_server_util import ROOT, Server, lab_twin, robots_moving, trial_state, trial_story,
+                              wait_ended, wait_for
 
 GOAL = [-0.2, 0.0]          # the twin's object starts at (-0.45, 0): a short transport
 
@@ -90,7 +91,7 @@ def test_second_server_on_the_same_lab_file_is_refused_and_touches_nothing(lab, 
         assert all(os.path.basename(e[1]).startswith("hil-") or e[1].startswith(str(other))
                    or "__pycache__" in e[1] for e in writes), writes
         st = wait_ended(c, tid, 200)
-        assert st["state"] == "finished" and st["summary"]["delivered"], st
+        assert st["state"] == "finished" and st["summary"]["delivered"], trial_story(c, tid)
         print("first server's trial:", st["summary"]["ended_by"], st["summary"]["transport_time_s"], "s")
 
 

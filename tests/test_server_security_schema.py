@@ -67,3 +67,23 @@ def test_schemathesis_all_checks_find_nothing(tmp_path):
     assert "Test cases:" in out, out[-3000:]
     assert not (found - KNOWN_ELSEWHERE), sorted(found)
     assert p.returncode == 0 or found, out[-3000:]            # a non-zero exit always names its failures
+
+
+def test_every_operation_answers_401_without_a_token_exactly_when_documented(tmp_path):
+    """Each documented operation, sent without a token to a server that requires
+    one: it answers 401 exactly when its OpenAPI entry lists 401 and a security
+    requirement (the oracle is the server's answer, not the route table the
+    document is built from; ``/calibrations/{job_id}/cancel`` once needed the
+    token without saying so)."""
+    import httpx
+    with Server(tmp_path / "data", env={"HIL_TOKEN": TOKEN}, extra=["--require-token"]) as srv:
+        doc = httpx.get(srv.url + "/openapi.json").json()
+        wrong = []
+        for path, item in doc["paths"].items():
+            url = srv.url + re.sub(r"\{[^}]+\}", "1", path)
+            for method, op in item.items():
+                r = httpx.request(method.upper(), url, json={}, timeout=10)
+                says = "401" in op["responses"] and bool(op.get("security"))
+                if (r.status_code == 401) != says:
+                    wrong.append(f"{method.upper()} {path}: answered {r.status_code}, document lists 401: {says}")
+        assert not wrong, wrong

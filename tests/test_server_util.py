@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -39,6 +40,8 @@ class Server:
         self.env = dict(os.environ, **(env or {}))
         self.proc = None
         self.log = self.data.parent / f"server-{self.port}.log"
+        self.undocumented: list[str] = []     # answers of client() requests that /openapi.json does not list
+        self._operations = None
 
     def start(self, timeout_s: float = 30.0) -> "Server":
         if self.proc is not None and self.proc.poll() is None:
@@ -51,6 +54,7 @@ class Server:
                 raise RuntimeError(f"server exited: {self.log.read_text()[-2000:]}")
             try:
                 if httpx.get(self.url + "/api", timeout=0.5).status_code == 200:
+                    self._read_operations()
                     return self
             except httpx.HTTPError:
                 pass
@@ -58,7 +62,35 @@ class Server:
         raise RuntimeError("server did not come up")
 
     def client(self, **kw) -> httpx.Client:
-        return httpx.Client(base_url=self.url, timeout=10.0, **kw)
+        """A client of this server; every answer it gets is checked against the
+        server's own OpenAPI document (an undocumented status fails the test
+        when the server's ``with`` block ends)."""
+        hooks = kw.pop("event_hooks", {})
+        hooks = {**hooks, "response": [*hooks.get("response", []), self._check_documented]}
+        return httpx.Client(base_url=self.url, timeout=10.0, event_hooks=hooks, **kw)
+
+    def _read_operations(self) -> None:
+        """The operations of the server's /openapi.json, literal paths first."""
+        doc = httpx.get(self.url + "/openapi.json", timeout=10.0).json()
+        self._operations = sorted(
+            ((re.compile("^" + re.sub(r"\\\{[^}]+\\\}", "[^/]+", re.escape(path)) + "$"),
+              path.count("{"), path, item) for path, item in doc["paths"].items()), key=lambda t: t[1])
+
+    def _check_documented(self, response: httpx.Response) -> None:
+        if self._operations is None:
+            return
+        path, method = response.request.url.path, response.request.method.lower()
+        for rx, _, template, item in self._operations:     # literal paths before templated ones
+            if rx.match(path):
+                op = item.get(method)
+                if op is not None and str(response.status_code) not in op.get("responses", {}):
+                    response.read()                   # a hook sees the answer before its body is read
+                    self.undocumented.append(f"{method.upper()} {template} answered {response.status_code}: "
+                                             f"{response.text[:200]}")
+                return
+
+    def assert_documented(self) -> None:
+        assert not self.undocumented, "answers the OpenAPI document does not list:\n" + "\n".join(self.undocumented)
 
     def kill(self) -> None:
         self.proc.send_signal(signal.SIGKILL)
@@ -80,6 +112,8 @@ class Server:
 
     def __exit__(self, *exc):
         self.stop()
+        if exc[0] is None:
+            self.assert_documented()
 
 
 def wait_for(pred, timeout_s: float, every_s: float = 0.05, what: str = "condition"):
@@ -105,6 +139,22 @@ def wait_ended(c: httpx.Client, tid: int, timeout_s: float = 60.0) -> dict:
     return wait_for(lambda: (lambda s: s if s["state"] in ("finished", "stopped", "estopped", "failed",
                                                            "aborted") else None)(trial_state(c, tid)),
                     timeout_s, 0.1, f"trial {tid} to end")
+
+
+def trial_story(c: httpx.Client, tid: int, last: int = 12) -> str:
+    """What a trial did, for an assertion message: its state and summary
+    figures, its events counted by kind, and the last few of them."""
+    import collections
+    st = trial_state(c, tid)
+    summ = st.get("summary") or {}
+    try:
+        events = c.get(f"/trials/{tid}/events").json()
+    except (httpx.HTTPError, ValueError) as e:
+        events = [{"text": f"(events unreadable: {e})"}]
+    kinds = collections.Counter(str(e.get("text", "?")).split(":")[0].split(" ")[0] for e in events)
+    brief = {k: v for k, v in summ.items() if not isinstance(v, (list, dict))}
+    return (f"trial {tid} {st.get('state')} {brief} error={st.get('error')!r}; events {dict(kinds)}; "
+            f"last: {events[-last:]}")
 
 
 def csv_rows(path_or_text) -> int:

@@ -7,6 +7,7 @@ import json
 from fastapi import APIRouter, Body, Depends, HTTPException, Query, Request
 
 from ..api_models import Created, JobRequest, Ok
+from ..server_openapi import answers
 from ..calibration_jobs import (DRIVES_ROBOTS, IMAGES_DIR, KINDS, ArenaParams, CameraParams, RobotsParams,
                                 validate_params)
 from .context import ServerContext
@@ -32,7 +33,7 @@ async def _start_job(ctx: ServerContext, kind: str, params) -> Created:
 
 
 @router.post("/calibrations", response_model=Created, status_code=201, dependencies=[Depends(auth)],
-             summary="start a calibration run (kind + that kind's parameters)")
+             responses=answers(409), summary="start a calibration run (kind + that kind's parameters)")
 async def start_job(req: JobRequest, ctx: ServerContext = Depends(context)):
     if req.kind not in KINDS:
         raise HTTPException(422, f"kind: unknown calibration kind {req.kind!r}; known: {sorted(KINDS)}")
@@ -60,13 +61,13 @@ async def start_arena(params: ArenaParams = Body(default_factory=ArenaParams),
 
 
 @router.post("/calibrations/robots", response_model=Created, status_code=201, dependencies=[Depends(auth)],
-             summary="drive the configured robots one at a time and fit their calibration")
+             responses=answers(409), summary="drive the configured robots one at a time and fit their calibration")
 async def start_robots(params: RobotsParams = Body(default_factory=RobotsParams),
                        ctx: ServerContext = Depends(context)):
     return await _start_job(ctx, "robots", params)
 
 
-@router.post("/calibrations/images", status_code=201, dependencies=[Depends(auth)],
+@router.post("/calibrations/images", status_code=201, dependencies=[Depends(auth)], responses=answers(507),
              summary="upload a calibration image (raw body, at most 32 MiB) for the camera / arena kinds")
 async def upload_image(request: Request, name: str = Query(..., max_length=69),
                        ctx: ServerContext = Depends(context)):

@@ -12,6 +12,7 @@ from starlette.requests import HTTPConnection
 
 from ..api_models import Created, Ok
 from ..campaign_service import CampaignRequest, CampaignService
+from ..server_openapi import answers
 from .deps import auth, path_id
 
 
@@ -29,10 +30,10 @@ async def lifespan(app):
         await asyncio.to_thread(svc.shutdown)
 
 
-router = APIRouter(lifespan=lifespan, tags=["campaigns"])
+# every route needs the campaign service (503 until the lifespan made it)
+router = APIRouter(lifespan=lifespan, tags=["campaigns"], responses=answers(503))
 # the answer when the robots or the campaign are not free for the request
-CONFLICT = {409: {"description": "the robots are busy, or the campaign is not in a state that allows this",
-                  "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}}}
+CONFLICT = answers(409, c409="the robots are busy, or the campaign is not in a state that allows this")
 
 
 def campaigns(conn: HTTPConnection) -> CampaignService:

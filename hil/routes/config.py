@@ -8,6 +8,7 @@ from fastapi import APIRouter, Body, Depends, HTTPException
 
 from ..api_models import ValidateResult
 from ..lab_config import LabConfig, LabConfigError, parse_lab_config
+from ..server_openapi import answers
 from .context import ServerContext
 from .deps import auth, context, robots_free
 
@@ -20,7 +21,7 @@ async def get_config(ctx: ServerContext = Depends(context)):
 
 
 @router.put("/config", response_model=LabConfig, dependencies=[Depends(auth), Depends(robots_free)],
-            summary="replace the lab configuration")
+            responses=answers(409, 507), summary="replace the lab configuration")
 async def put_config(cfg: dict[str, Any] = Body(...), ctx: ServerContext = Depends(context)):
     from ..device_lock import DeviceLockError
     try:

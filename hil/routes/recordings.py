@@ -4,13 +4,14 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, HTTPException, Path as PathParam, Query, Request
 
 from ..limits import MAX_UPLOAD_NAME, UPLOAD_NAME_PATTERN
+from ..server_openapi import answers
 from .deps import auth, get_manager
 from .uploads import MAX_UPLOAD_BYTES, check_recording_name, receive_file, recorded_bodies
 
 router = APIRouter()
 
 
-@router.post("/recordings", status_code=201, dependencies=[Depends(auth)],
+@router.post("/recordings", status_code=201, dependencies=[Depends(auth)], responses=answers(507),
              summary="upload a Motive CSV for replay (raw body, at most 64 MiB)")
 async def upload(request: Request, name: str = Query(..., max_length=MAX_UPLOAD_NAME), manager=Depends(get_manager)):
     check_recording_name(name)

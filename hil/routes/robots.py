@@ -6,6 +6,7 @@ import asyncio
 from fastapi import APIRouter, Depends, HTTPException, Path as PathParam
 
 from ..limits import MAX_NAME
+from ..server_openapi import answers
 from .context import ServerContext
 from .deps import auth, context
 
@@ -55,7 +56,7 @@ def robot(r=Depends(configured_robot), ctx: ServerContext = Depends(context)):
     return robot_status(ctx, r)
 
 
-@router.post("/robots/{name}/ping", dependencies=[Depends(auth)],
+@router.post("/robots/{name}/ping", dependencies=[Depends(auth)], responses=answers(409),
              summary="exchange stop and a battery poll on the robot's held link (or report the trial's link)")
 async def ping(r=Depends(configured_robot), ctx: ServerContext = Depends(context)):
     from ..jsonable import jsonable as _jsonable

@@ -7,6 +7,7 @@ from fastapi import APIRouter, Depends, HTTPException, Query
 from fastapi.responses import FileResponse
 
 from ..api_models import Created, FailRequest, GoalRequest, Ok, TrialRequest
+from ..server_openapi import answers
 from .context import ServerContext
 from .deps import auth, context, get_manager, path_id, trial_record
 
@@ -35,7 +36,7 @@ async def scenario(name: str):
 
 
 @router.post("/trials", response_model=Created, status_code=201, dependencies=[Depends(auth)],
-             summary="create a trial (and start it with start: true)")
+             responses=answers(409, 503), summary="create a trial (and start it with start: true)")
 async def create_trial(req: TrialRequest, ctx: ServerContext = Depends(context)):
     gen = ctx.manager.estop_gen        # read on arrival (the event loop, as /estop): an e-stop after it stops it
     busy = ctx.jobs_busy() if req.mode == "hardware" else None
@@ -64,25 +65,26 @@ def trial_status(trial_id: int = path_id(), manager=Depends(get_manager)):
     return _jsonable(manager.status(trial_id))
 
 
-@router.post("/trials/{trial_id}/start", response_model=Ok, dependencies=[Depends(auth)])
+@router.post("/trials/{trial_id}/start", response_model=Ok, dependencies=[Depends(auth)], responses=answers(409))
 async def start_trial(trial_id: int = path_id(), manager=Depends(get_manager)):
     manager.start(trial_id, manager.estop_gen)
     return Ok()
 
 
-@router.post("/trials/{trial_id}/stop", response_model=Ok, summary="stop a trial (no token needed)")
+@router.post("/trials/{trial_id}/stop", response_model=Ok, responses=answers(409),
+             summary="stop a trial (no token needed)")
 async def stop_trial(trial_id: int = path_id(), manager=Depends(get_manager)):
     manager.stop(trial_id)
     return Ok()
 
 
-@router.post("/trials/{trial_id}/goal", response_model=Ok, dependencies=[Depends(auth)])
+@router.post("/trials/{trial_id}/goal", response_model=Ok, dependencies=[Depends(auth)], responses=answers(409))
 async def goal(req: GoalRequest, trial_id: int = path_id(), manager=Depends(get_manager)):
     manager.change_goal(trial_id, req.goal)
     return Ok()
 
 
-@router.post("/trials/{trial_id}/fail", response_model=Ok, dependencies=[Depends(auth)],
+@router.post("/trials/{trial_id}/fail", response_model=Ok, dependencies=[Depends(auth)], responses=answers(409),
              summary="make a robot fail (it stops for good)")
 async def fail(req: FailRequest, trial_id: int = path_id(), manager=Depends(get_manager)):
     manager.fail_robot(trial_id, req.robot)
@@ -102,7 +104,7 @@ def events(trial_id: int = path_id(), rec: dict = Depends(trial_record), ctx: Se
     return _jsonable(ctx.store.events(trial_id))
 
 
-@router.get("/trials/{trial_id}/summary", summary="a finished trial's summary")
+@router.get("/trials/{trial_id}/summary", responses=answers(409), summary="a finished trial's summary")
 def summary(trial_id: int = path_id(), rec: dict = Depends(trial_record)):
     if rec["summary"] is None:
         raise HTTPException(409, f"trial {trial_id} has no summary yet ({rec['state']})")
