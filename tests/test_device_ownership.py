@@ -16,8 +16,8 @@ import httpx
 import pytest
 import yaml
 
-from test_server_util import ROOT, Server, lab_twin, robots_moving, trial_state, trial_story,
-                              wait_ended, wait_for
+from test_server_util import (ROOT, Server, lab_twin, robots_moving, trial_state, trial_story, wait_ended,
+                              wait_for)
 
 GOAL = [-0.2, 0.0]          # the twin's object starts at (-0.45, 0): a short transport
 
