@@ -91,9 +91,11 @@ def test_second_server_on_the_same_lab_file_is_refused_and_touches_nothing(lab, 
         assert all(os.path.basename(e[1]).startswith("hil-") or e[1].startswith(str(other))
                    or "__pycache__" in e[1] for e in writes), writes
         st = wait_ended(c, tid, 200)
-        # nothing the refused server could have harmed: no link lost, no pose stale, no robot held
+        # nothing the refused server could have harmed: no link lost, no pose stale, no robot
+        # held, and the pose stream had one sender throughout
         harm = [e["text"] for e in c.get(f"/trials/{tid}/events").json()
-                if e["text"].split(":")[0].split(" ")[0] in ("link_lost", "pose_stale", "held")]
+                if e["text"].split(":")[0].split(" ")[0] in ("link_lost", "pose_stale", "held")
+                or any(w in e["text"] for w in ("second sender", "sender changed", "refused"))]
         assert not harm, trial_story(c, tid)
         assert st["state"] == "finished" and st["summary"]["delivered"], trial_story(c, tid)
         print("first server's trial:", st["summary"]["ended_by"], st["summary"]["transport_time_s"], "s")
