@@ -45,8 +45,16 @@ def test_health_message_is_built_once_for_every_page(tmp_path):
         stuck.close()
         texts = [[m for _, m in g] for g in got]
         assert all(len(t) >= 4 for t in texts), [len(t) for t in texts]
-        # the middle of client 0's messages: the very same texts (same wall_time) reached every page
+        # built once: a beat (its wall_time) is the very same text on every page that got it ...
+        by_beat: dict[float, set[str]] = {}
+        for t in texts:
+            for m in t:
+                by_beat.setdefault(json.loads(m)["wall_time"], set()).add(m)
+        assert all(len(v) == 1 for v in by_beat.values()), [sorted(v) for v in by_beat.values() if len(v) > 1]
+        # ... and the pages got the same beats: of the middle of client 0's messages, each other
+        # page has most (a page whose queue filled under load drops its oldest, by design; a
+        # message built per page would share none)
         mid = texts[0][1:-1]
         for other in texts[1:]:
             shared = sum(m in set(other) for m in mid)
-            assert shared >= len(mid) - 1, (shared, len(mid))
+            assert shared >= max(2, len(mid) // 2), (shared, len(mid))
