@@ -111,10 +111,7 @@ def complete(doc: dict, app: FastAPI, token_required: bool) -> dict:
                 if token_required:
                     op["security"] = [{"bearer": []}, {"hilToken": []}]
                     codes.add(401)
-            responses = op.setdefault("responses", {})
-            for c in sorted(codes):
-                responses[str(c)] = {"description": WHY[c],
-                                     "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}}
+            op.setdefault("responses", {}).update({str(c): r for c, r in answers(*sorted(codes)).items()})
     return doc
 
 
