@@ -4,8 +4,6 @@ the operations that need them, and every error the server answers, each with
 the body it really sends (``{"detail": "..."}``)."""
 from __future__ import annotations
 
-import re
-
 from fastapi import FastAPI
 from fastapi.openapi.utils import get_openapi
 
@@ -75,9 +73,8 @@ def _needs_auth(app: FastAPI) -> set[tuple[str, str]]:
         if deps is None:
             continue
         if any(getattr(d.call, "__name__", "") == "auth" for d in deps.dependencies):
-            path = re.sub(r"\{(\w+):\w+\}", r"{\1}", r.path)   # {job_id:int}: the document's {job_id}
-            for m in r.methods:
-                out.add((m.lower(), path))
+            for m in r.methods:             # path_format: {job_id:int} as the document's {job_id}
+                out.add((m.lower(), r.path_format))
     return out
 
 
