@@ -16,7 +16,7 @@ import httpx
 import pytest
 import yaml
 
-from test_server_util import (ROOT, Server, lab_twin, robots_moving, trial_state, trial_story, wait_ended,
+from test_server_util import (ROOT, Server, event_kind, lab_twin, robots_moving, trial_state, trial_story, wait_ended,
                               wait_for)
 
 GOAL = [-0.2, 0.0]          # the twin's object starts at (-0.45, 0): a short transport
@@ -94,7 +94,7 @@ def test_second_server_on_the_same_lab_file_is_refused_and_touches_nothing(lab, 
         # nothing the refused server could have harmed: no link lost, no pose stale, no robot
         # held, and the pose stream had one sender throughout
         harm = [e["text"] for e in c.get(f"/trials/{tid}/events").json()
-                if e["text"].split(":")[0].split(" ")[0] in ("link_lost", "pose_stale", "held")
+                if event_kind(e["text"]) in ("link_lost", "pose_stale", "held")
                 or any(w in e["text"] for w in ("second sender", "sender changed", "refused"))]
         assert not harm, trial_story(c, tid)
         assert st["state"] == "finished" and st["summary"]["delivered"], trial_story(c, tid)

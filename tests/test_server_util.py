@@ -141,6 +141,11 @@ def wait_ended(c: httpx.Client, tid: int, timeout_s: float = 60.0) -> dict:
                     timeout_s, 0.1, f"trial {tid} to end")
 
 
+def event_kind(text: str) -> str:
+    """The kind of a trial event from its stored text ("link_lost: e1" -> "link_lost")."""
+    return str(text).split(":")[0].split(" ")[0]
+
+
 def trial_story(c: httpx.Client, tid: int, last: int = 12) -> str:
     """What a trial did, for an assertion message: its state and summary
     figures, its events counted by kind, and the last few of them."""
@@ -151,7 +156,7 @@ def trial_story(c: httpx.Client, tid: int, last: int = 12) -> str:
         events = c.get(f"/trials/{tid}/events").json()
     except (httpx.HTTPError, ValueError) as e:
         events = [{"text": f"(events unreadable: {e})"}]
-    kinds = collections.Counter(str(e.get("text", "?")).split(":")[0].split(" ")[0] for e in events)
+    kinds = collections.Counter(event_kind(e.get("text", "?")) for e in events)
     brief = {k: v for k, v in summ.items() if not isinstance(v, (list, dict))}
     return (f"trial {tid} {st.get('state')} {brief} error={st.get('error')!r}; events {dict(kinds)}; "
             f"last: {events[-last:]}")
